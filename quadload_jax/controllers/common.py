@@ -1,0 +1,83 @@
+"""Pieces shared by the cascaded controllers (Fig. 3): controller interface, Eq. 13, its time derivative."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..plant import State, euler_rates
+
+
+class Observation(NamedTuple):
+    """What a controller measures at a control instant.
+
+    Attributes:
+      state: the full plant :class:`~quadload_jax.plant.State` (perfect state feedback; the load's
+        (r, s) is available but the cascades of the paper do not use it).
+      accel: vehicle acceleration, world frame, m/s^2, (3,) (as an accelerometer plus known gravity
+        gives it; the rollout takes it from the velocity over the last physics step).
+    """
+
+    state: State
+    accel: jnp.ndarray
+
+
+class Controller(NamedTuple):
+    """A controller: static, hashable bundle of pure functions (a jit static argument).
+
+    ``init(gains, params, obs, reference_fn, t) -> ctrl_state`` and
+    ``apply(gains, params, ctrl_state, obs, reference_fn, t, dt) -> (inputs, ctrl_state, info)`` where
+    ``inputs`` are the commanded (U1 N, U2 N, U3 N, U4 N m), ``reference_fn(t) ->``
+    :class:`~quadload_jax.mission.Reference`, ``dt`` the controller's sample time (s, static) and ``info``
+    a dict of arrays to log (at least ``desired_euler`` (3,) rad).  ``params`` are the plant's
+    parameters: a controller may read only what it is allowed to know (m_q, inertia, l, g, the rotor
+    limits), never ``load_mass`` (the uncertainty); its load-mass knowledge is ``gains.load_mass_estimate``.
+    """
+
+    name: str
+    init: Callable[..., Any]
+    apply: Callable[..., Any]
+    control_every: int = 1  #: physics steps per controller update (zero-order hold in between)
+
+
+def tilt_command(accel_des, euler, mass_model, gravity, tilt_limit):
+    """Eq. 13 with the NOTES.md convention (z up): desired world acceleration -> (U1, phi_d, theta_d).
+
+    U1 = m (g + a_z) / (cos phi cos theta), phi_d = asin(-m a_y / U1), theta_d = asin(m a_x / (U1 cos phi_d)).
+    ``mass_model`` is the mass the controller believes it carries (kg); ``tilt_limit`` (rad) clips both
+    commanded angles.  U1 is floored at 0.1 m g so that the angles stay defined when the demand asks for
+    free fall.
+    """
+    cf, ct = jnp.cos(euler[0]), jnp.cos(euler[1])
+    u1 = mass_model * (gravity + accel_des[2]) / (cf * ct)
+    u1 = jnp.maximum(u1, 0.1 * mass_model * gravity)
+    smax = jnp.sin(tilt_limit)
+    phi_d = jnp.arcsin(jnp.clip(-mass_model * accel_des[1] / u1, -smax, smax))
+    theta_d = jnp.arcsin(jnp.clip(mass_model * accel_des[0] / (u1 * jnp.cos(phi_d)), -smax, smax))
+    return u1, phi_d, theta_d
+
+
+def command_with_rate(command_fn, obs: Observation, reference_fn, t):
+    """Evaluate ``command_fn(pos, vel, euler, ref) -> pytree`` and its time derivative along the motion.
+
+    The derivative is exact (``jax.jvp``) given the measured velocity, acceleration and Euler rates and
+    the analytic reference rates; discontinuous terms (``sign``, ``clip``) contribute zero, which is what
+    keeps the derivative of a chattering command bounded.
+
+    Returns:
+      ``(value, rate)`` with the structure of ``command_fn``'s output.
+    """
+    st = obs.state
+
+    def f(pos, vel, euler, tt):
+        return command_fn(pos, vel, euler, reference_fn(tt))
+
+    tangents = (
+        st.vel,
+        obs.accel,
+        euler_rates(st.euler, st.body_rates),
+        jnp.ones_like(jnp.asarray(t, dtype=st.vel.dtype)),
+    )
+    return jax.jvp(f, (st.pos, st.vel, st.euler, jnp.asarray(t, dtype=st.vel.dtype)), tangents)

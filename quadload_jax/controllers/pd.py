@@ -1,0 +1,97 @@
+"""PD cascade (Fig. 3, Table 2; NOTES.md "PD is never written out").
+
+Outer loop, per world axis: a = a_ref + K_p (p_ref - p) + K_d (v_ref - v) (feed-forward a_ref optional),
+then Eq. 13 gives U1 and the desired roll/pitch.  Inner loop:
+U2 = (I_x/l)(K_pphi e_phi + K_dphi de_phi), U3 = (I_y/l)(...theta...), U4 = I_z (K_ppsi e_psi + K_dpsi de_psi),
+with de = d/dt(angle_d) - d/dt(angle): the derivative of the *error*, where d/dt(angle_d) is the exact
+rate of the Eq. 13 command along the motion (``attitude_rate_ff=False`` drops it, the lightly damped
+variant NOTES.md warns about).  Gains in (m/s^2)/m, (m/s^2)/(m/s), (rad/s^2)/rad and (rad/s^2)/(rad/s).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from ..plant import euler_rates
+from .common import Controller, Observation, command_with_rate, tilt_command
+
+
+class PDGains(NamedTuple):
+    """PD gains (Table 2) and the controller's knowledge; all array leaves.
+
+    Attributes:
+      kp_pos: (K_px, K_py, K_pz) = (10, 10, 20) 1/s^2.
+      kd_pos: (K_dx, K_dy, K_dz) = (8, 8, 15) 1/s.
+      kp_att: (K_pphi, K_ptheta, K_ppsi) = (50, 50, 20) 1/s^2.
+      kd_att: (K_dphi, K_dtheta, K_dpsi) = (20, 20, 15) 1/s.
+      load_mass_estimate: load mass the controller assumes, kg (0: knows only m_q, the default).
+      tilt_limit: bound on the commanded roll and pitch, rad.
+    """
+
+    kp_pos: jnp.ndarray
+    kd_pos: jnp.ndarray
+    kp_att: jnp.ndarray
+    kd_att: jnp.ndarray
+    load_mass_estimate: jnp.ndarray
+    tilt_limit: jnp.ndarray
+
+
+def pd_gains(
+    kp_pos=(10.0, 10.0, 20.0),
+    kd_pos=(8.0, 8.0, 15.0),
+    kp_att=(50.0, 50.0, 20.0),
+    kd_att=(20.0, 20.0, 15.0),
+    load_mass_estimate=0.0,
+    tilt_limit=math.radians(30.0),
+    dtype=None,
+) -> PDGains:
+    """Table 2 PD gains as a pytree."""
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return PDGains(f(kp_pos), f(kd_pos), f(kp_att), f(kd_att), f(load_mass_estimate), f(tilt_limit))
+
+
+def _accel_demand(gains, pos, vel, ref, feedforward):
+    a = gains.kp_pos * (ref.pos - pos) + gains.kd_pos * (ref.vel - vel)
+    return a + ref.acc if feedforward else a
+
+
+def attitude_inputs(params, kp_att, kd_att, euler_d, euler_d_rate, euler, euler_rate):
+    """Attitude PD: (U2, U3, U4) from angle errors and error rates (Eq. 5 scaling)."""
+    e = euler_d - euler
+    de = euler_d_rate - euler_rate
+    ang_acc = kp_att * e + kd_att * de
+    scale = jnp.stack([params.inertia[0] / params.arm_length, params.inertia[1] / params.arm_length,
+                       params.inertia[2]])
+    return scale * ang_acc
+
+
+def make_pd(feedforward: bool = True, attitude_rate_ff: bool = True) -> Controller:
+    """The PD cascade as a :class:`Controller` (runs every physics step)."""
+
+    def init(gains, params, obs, reference_fn, t):
+        return ()
+
+    def apply(gains, params, ctrl_state, obs: Observation, reference_fn, t, dt):
+        st = obs.state
+        mass_model = params.quad_mass + gains.load_mass_estimate
+
+        def command(pos, vel, euler, ref):
+            a = _accel_demand(gains, pos, vel, ref, feedforward)
+            u1, phi_d, theta_d = tilt_command(a, euler, mass_model, params.gravity, gains.tilt_limit)
+            return u1, jnp.stack([phi_d, theta_d, ref.yaw])
+
+        if attitude_rate_ff:
+            (u1, euler_d), (_, euler_d_rate) = command_with_rate(command, obs, reference_fn, t)
+        else:
+            u1, euler_d = command(st.pos, st.vel, st.euler, reference_fn(t))
+            euler_d_rate = jnp.zeros_like(euler_d)
+        rates = euler_rates(st.euler, st.body_rates)
+        u234 = attitude_inputs(params, gains.kp_att, gains.kd_att, euler_d, euler_d_rate, st.euler, rates)
+        inputs = jnp.concatenate([u1[None], u234])
+        return inputs, ctrl_state, {"desired_euler": euler_d}
+
+    name = "pd" if (feedforward and attitude_rate_ff) else f"pd(ff={feedforward},rate_ff={attitude_rate_ff})"
+    return Controller(name=name, init=init, apply=apply, control_every=1)

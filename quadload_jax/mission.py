@@ -1,0 +1,171 @@
+"""Reference missions: the paper's square (Sec. 4.1) and its one-edge variant (Sec. 5, Fig. 12).
+
+A mission is a pytree of array leaves (start point, edge directions, edge length, phase durations), so
+missions can be scaled or batched; the number of edges is static (the leading axis of ``directions``).
+Each edge is a rest-to-rest trapezoidal velocity profile: accelerate for ``accel_time``, cruise for
+``cruise_time``, decelerate for ``accel_time``; after the last edge the vehicle hovers for
+``hover_time``.  With the defaults (1.0 m, 2.5 s, 10 s) the cruise speed is 0.08 m/s and the
+acceleration 0.032 m/s^2, as in the paper (which states 0.5 m per edge but whose profile gives 1.0 m;
+NOTES.md).  World frame, z up, SI units.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+SQUARE_DIRECTIONS = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0))
+
+
+class Mission(NamedTuple):
+    """Piecewise-trapezoidal reference.
+
+    Attributes:
+      start: hover point at t = 0, world frame, m, (3,).
+      directions: unit direction of each edge, (n_edges, 3); n_edges is static.
+      edge_length: distance flown along each edge, m, ().
+      accel_time: duration of the acceleration (and of the deceleration) phase, s, ().
+      cruise_time: duration of the constant-speed phase, s, ().
+      hover_time: hover after the last edge, s, ().
+    """
+
+    start: jnp.ndarray
+    directions: jnp.ndarray
+    edge_length: jnp.ndarray
+    accel_time: jnp.ndarray
+    cruise_time: jnp.ndarray
+    hover_time: jnp.ndarray
+
+
+class Reference(NamedTuple):
+    """Reference at one instant (world frame): pos m (3,), vel m/s (3,), acc m/s^2 (3,), yaw rad ()."""
+
+    pos: jnp.ndarray
+    vel: jnp.ndarray
+    acc: jnp.ndarray
+    yaw: jnp.ndarray
+
+
+def square_mission(
+    edge_length: float = 1.0,
+    accel_time: float = 2.5,
+    cruise_time: float = 10.0,
+    hover_time: float = 15.0,
+    start=(0.0, 0.0, 1.5),
+    directions=SQUARE_DIRECTIONS,
+    dtype=None,
+) -> Mission:
+    """The paper's square mission (+x, +y, -x, -y, then hover): 75 s with the defaults.
+
+    ``directions=SQUARE_DIRECTIONS[:1]`` with ``hover_time=60`` gives the Fig. 12 experiment.
+    """
+    for name, v in (("edge_length", edge_length), ("accel_time", accel_time)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be positive and finite, got {v}")
+    for name, v in (("cruise_time", cruise_time), ("hover_time", hover_time)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be non-negative and finite, got {v}")
+    dirs = np.asarray(directions, dtype=float).reshape(-1, 3)
+    norms = np.linalg.norm(dirs, axis=1)
+    if np.any(norms == 0):
+        raise ValueError("edge directions must be non-zero")
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return Mission(
+        start=f(start),
+        directions=f(dirs / norms[:, None]),
+        edge_length=f(edge_length),
+        accel_time=f(accel_time),
+        cruise_time=f(cruise_time),
+        hover_time=f(hover_time),
+    )
+
+
+def edge_duration(mission: Mission):
+    """Duration of one edge, s: 2 accel_time + cruise_time (15 s by default)."""
+    return 2.0 * mission.accel_time + mission.cruise_time
+
+
+def mission_duration(mission: Mission) -> float:
+    """Total duration (n_edges edges + final hover), s, as a Python float (75 s by default)."""
+    n = int(np.shape(mission.directions)[0])
+    return float(n * edge_duration(mission) + mission.hover_time)
+
+
+def cruise_speed(mission: Mission):
+    """Cruise speed, m/s: edge_length / (accel_time + cruise_time)."""
+    return mission.edge_length / (mission.accel_time + mission.cruise_time)
+
+
+def peak_acceleration(mission: Mission):
+    """Magnitude of the reference acceleration during the accel/decel phases, m/s^2."""
+    return cruise_speed(mission) / mission.accel_time
+
+
+def _edge_profile(tau, ta, tc, v, a):
+    """Distance, speed, acceleration along one edge at local time tau in [0, 2 ta + tc]."""
+    t1 = ta
+    t2 = ta + tc
+    t3 = 2.0 * ta + tc
+    tau = jnp.clip(tau, 0.0, t3)
+    in1 = tau < t1
+    in2 = (tau >= t1) & (tau < t2)
+    d1 = 0.5 * a * tau**2
+    d2 = 0.5 * a * ta**2 + v * (tau - t1)
+    u = tau - t2
+    d3 = 0.5 * a * ta**2 + v * tc + v * u - 0.5 * a * u**2
+    dist = jnp.where(in1, d1, jnp.where(in2, d2, d3))
+    speed = jnp.where(in1, a * tau, jnp.where(in2, v, jnp.maximum(v - a * u, 0.0)))
+    acc = jnp.where(in1, a, jnp.where(in2, 0.0, jnp.where(tau < t3, -a, 0.0)))
+    return dist, speed, acc
+
+
+def reference(mission: Mission, t) -> Reference:
+    """Reference position, velocity, acceleration (world, z up) and yaw (0) at time ``t`` s (scalar)."""
+    n = mission.directions.shape[0]
+    te = edge_duration(mission)
+    v = cruise_speed(mission)
+    a = peak_acceleration(mission)
+    k = jnp.clip(jnp.floor(t / te), 0, n - 1).astype(jnp.int32)
+    tau = t - k * te
+    dist, speed, acc = _edge_profile(tau, mission.accel_time, mission.cruise_time, v, a)
+    # Edges completed before edge k.
+    done = (jnp.arange(n) < k).astype(mission.directions.dtype)
+    corner = mission.start + mission.edge_length * (done @ mission.directions)
+    direction = mission.directions[k]
+    return Reference(
+        pos=corner + dist * direction,
+        vel=speed * direction,
+        acc=acc * direction,
+        yaw=jnp.zeros((), mission.directions.dtype),
+    )
+
+
+def phase_changes(mission: Mission, axis: int) -> np.ndarray:
+    """Times (s, ascending, NumPy) at which the reference acceleration along world ``axis`` (0: x, 1: y)
+    changes: start and end of every accel and decel phase of the edges that move along that axis."""
+    dirs = np.asarray(mission.directions)
+    ta, tc = float(mission.accel_time), float(mission.cruise_time)
+    te = 2 * ta + tc
+    out = []
+    for k in range(dirs.shape[0]):
+        if abs(dirs[k, axis]) > 1e-9:
+            t0 = k * te
+            out += [t0, t0 + ta, t0 + ta + tc, t0 + te]
+    return np.array(sorted(set(out)), dtype=float)
+
+
+def maneuver_starts(mission: Mission, axis: int) -> np.ndarray:
+    """Start times (s) of the paper's stabilisation episodes for the tilt that drives ``axis``: the start of
+    the acceleration and of the deceleration phase of every edge along that axis (roll: 15, 27.5, 45, 57.5
+    s; pitch: 0, 12.5, 30, 42.5 s on the square)."""
+    dirs = np.asarray(mission.directions)
+    ta, tc = float(mission.accel_time), float(mission.cruise_time)
+    te = 2 * ta + tc
+    out = []
+    for k in range(dirs.shape[0]):
+        if abs(dirs[k, axis]) > 1e-9:
+            out += [k * te, k * te + ta + tc]
+    return np.array(out, dtype=float)

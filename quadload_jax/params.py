@@ -1,0 +1,144 @@
+"""Physical parameters of the quadrotor, its rotors and the suspended load (paper Table 1).
+
+Every field is an array leaf so that any of them (load mass, cable length, inertia, thrust limit, ...)
+can be swept with ``jax.vmap`` or differentiated.  Units are SI throughout; the world frame is
+x, y horizontal and **z up**, gravity ``-gravity * e_z``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+#: Gravitational acceleration used throughout, m/s^2 (paper: g = 9.81).
+GRAVITY = 9.81
+
+# Table 1 of the paper.
+TABLE1 = dict(
+    inertia=(7.5e-3, 7.5e-3, 1.3e-2),  # I_x, I_y, I_z  kg m^2
+    quad_mass=1.0,  # m_q  kg
+    thrust_coeff=3.13e-5,  # b  N s^2 / rad^2
+    drag_coeff=7.5e-7,  # d  N m s^2 / rad^2
+    arm_length=0.25,  # l  m
+    cable_length=0.5,  # L  m
+    max_payload=0.6,  # M_max  kg
+)
+
+
+class Params(NamedTuple):
+    """Plant parameters (one vehicle + one load); a pytree whose leaves are all arrays.
+
+    Attributes:
+      quad_mass: m_q, vehicle mass, kg, shape ().
+      inertia: (I_x, I_y, I_z), principal moments of inertia in the body frame, kg m^2, shape (3,).
+      arm_length: l, rotor centre to centre of gravity, m, shape ().
+      thrust_coeff: b in F_i = b w_i^2, N s^2/rad^2, shape ().
+      drag_coeff: d in Q_i = d w_i^2, N m s^2/rad^2, shape ().
+      rotor_speed_max: w_max, rotor speed limit, rad/s, shape (); ``inf`` means no limit.
+      load_mass: m_L, suspended point mass, kg, shape ().
+      cable_length: L, massless taut cable attached at the centre of gravity, m, shape ().
+      gravity: g, m/s^2, shape ().
+    """
+
+    quad_mass: jnp.ndarray
+    inertia: jnp.ndarray
+    arm_length: jnp.ndarray
+    thrust_coeff: jnp.ndarray
+    drag_coeff: jnp.ndarray
+    rotor_speed_max: jnp.ndarray
+    load_mass: jnp.ndarray
+    cable_length: jnp.ndarray
+    gravity: jnp.ndarray
+
+
+def default_rotor_speed_max(
+    quad_mass: float = TABLE1["quad_mass"],
+    max_payload: float = TABLE1["max_payload"],
+    thrust_coeff: float = TABLE1["thrust_coeff"],
+    gravity: float = GRAVITY,
+) -> float:
+    """Rotor speed limit (rad/s) at which the total thrust is (m_q + M_max) g (NOTES.md): ~354 rad/s."""
+    return math.sqrt((quad_mass + max_payload) * gravity / (4.0 * thrust_coeff))
+
+
+def make_params(
+    load_mass: float = 0.3,
+    *,
+    cable_length: float = TABLE1["cable_length"],
+    quad_mass: float = TABLE1["quad_mass"],
+    inertia=TABLE1["inertia"],
+    arm_length: float = TABLE1["arm_length"],
+    thrust_coeff: float = TABLE1["thrust_coeff"],
+    drag_coeff: float = TABLE1["drag_coeff"],
+    rotor_speed_max: float | None = None,
+    max_total_thrust: float | None = None,
+    gravity: float = GRAVITY,
+    dtype=None,
+) -> Params:
+    """Build validated :class:`Params` with Table 1 defaults.
+
+    Args:
+      load_mass: m_L, kg (> 0).
+      cable_length: L, m (> 0).
+      rotor_speed_max: per-rotor speed limit w_max, rad/s; ``math.inf`` for no limit.  Default: the speed
+        at which the four rotors give (m_q + M_max) g in total (15.70 N, ~354 rad/s).
+      max_total_thrust: alternative to ``rotor_speed_max``: the total thrust 4 b w_max^2, N.
+      dtype: floating dtype of the leaves (default: JAX's default float, float32 unless x64 is on).
+
+    Raises:
+      ValueError: on non-finite or non-positive masses, lengths, inertia or coefficients.
+    """
+    _positive("load_mass", load_mass, "kg")
+    _positive("cable_length", cable_length, "m")
+    _positive("quad_mass", quad_mass, "kg")
+    _positive("arm_length", arm_length, "m")
+    _positive("thrust_coeff", thrust_coeff, "N s^2/rad^2")
+    _positive("drag_coeff", drag_coeff, "N m s^2/rad^2")
+    _positive("gravity", gravity, "m/s^2")
+    inertia = np.asarray(inertia, dtype=float)
+    if inertia.shape != (3,) or not np.all(np.isfinite(inertia)) or np.any(inertia <= 0):
+        raise ValueError(f"inertia must be three positive finite numbers (kg m^2), got {inertia.tolist()}")
+    if rotor_speed_max is not None and max_total_thrust is not None:
+        raise ValueError("give rotor_speed_max or max_total_thrust, not both")
+    if max_total_thrust is not None:
+        if not (max_total_thrust > 0):
+            raise ValueError(f"max_total_thrust must be > 0 N, got {max_total_thrust}")
+        rotor_speed_max = math.sqrt(max_total_thrust / (4.0 * thrust_coeff))
+    if rotor_speed_max is None:
+        rotor_speed_max = default_rotor_speed_max(quad_mass, TABLE1["max_payload"], thrust_coeff, gravity)
+    if math.isnan(rotor_speed_max) or rotor_speed_max <= 0:
+        raise ValueError(f"rotor_speed_max must be > 0 rad/s (or inf), got {rotor_speed_max}")
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return Params(
+        quad_mass=f(quad_mass),
+        inertia=f(inertia),
+        arm_length=f(arm_length),
+        thrust_coeff=f(thrust_coeff),
+        drag_coeff=f(drag_coeff),
+        rotor_speed_max=f(rotor_speed_max),
+        load_mass=f(load_mass),
+        cable_length=f(cable_length),
+        gravity=f(gravity),
+    )
+
+
+def max_total_thrust(params: Params):
+    """Largest total thrust 4 b w_max^2 the rotors can give, N (inf without a limit)."""
+    return 4.0 * params.thrust_coeff * params.rotor_speed_max**2
+
+
+def max_liftable_load(params: Params):
+    """Heaviest load the rotors can hold in hover, kg: max_total_thrust / g - m_q."""
+    return max_total_thrust(params) / params.gravity - params.quad_mass
+
+
+def _positive(name: str, value, unit: str) -> None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number ({unit}), got {value!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be a positive finite number ({unit}), got {value!r}")

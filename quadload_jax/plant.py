@@ -1,0 +1,242 @@
+"""Coupled quadrotor + cable-suspended load dynamics (paper Eqs. 1-8 with the NOTES.md corrections).
+
+World frame {W}: x, y horizontal, **z up**, gravity ``-g e_z``.  Attitude: ZYX Euler angles
+(yaw psi, pitch theta, roll phi), body-to-world rotation ``R = Rz(psi) Ry(theta) Rx(phi)``; the rotors
+push along the body +z axis.  The load is a point mass on a massless taut cable of length L attached at
+the vehicle's centre of gravity, at ``quad_pos + (r, s, -zeta)``, ``zeta = sqrt(L^2 - r^2 - s^2) > 0``.
+
+The coupled accelerations are computed in closed form from the cable tension
+
+    T = m_q m_L / (M L) * (|dv|^2 - F.d / m_q),     M = m_q + m_L,
+
+with ``d = (r, s, -zeta)`` the cable vector (vehicle -> load), ``dv`` its rate and ``F`` the thrust in the
+world frame; then ``a_q = (F + T d / L) / m_q - g e_z`` and ``a_L = -T d / (L m_L) - g e_z``.  This is the
+same motion as the corrected Eq. 8 (verified in the tests against an independent Lagrange-multiplier
+model) without a linear solve.  The cable force on the vehicle acts through its centre of gravity, so the
+rotational dynamics (Euler's equations, Eq. 4) are not affected by the load.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .params import Params
+from .rotors import rotor_speeds_to_inputs
+
+# Status bits (per run, OR-accumulated over a rollout; jax-md style bitmask instead of exceptions).
+STATUS_OK = 0
+STATUS_SLACK = 1  #: cable tension fell below zero (taut-cable model no longer valid)
+STATUS_LOAD_ABOVE = 2  #: load reached the vehicle's horizontal plane (zeta <= 0)
+STATUS_SATURATED = 4  #: at least one rotor was clipped at 0 or w_max
+STATUS_NONFINITE = 8  #: the state became NaN/inf; the run's state was frozen at its last finite value
+STATUS_TILT = 16  #: |roll| or |pitch| exceeded 6 deg (the paper's small-angle range); informational
+
+STATUS_BITS = {
+    STATUS_SLACK: "cable slack (tension < 0)",
+    STATUS_LOAD_ABOVE: "load at or above the vehicle's horizontal plane",
+    STATUS_SATURATED: "rotor saturation",
+    STATUS_NONFINITE: "non-finite state (run diverged)",
+    STATUS_TILT: "tilt beyond 6 deg",
+}
+#: Bits that make a run's results invalid (as opposed to informational ones).
+STATUS_FATAL = STATUS_SLACK | STATUS_LOAD_ABOVE | STATUS_NONFINITE
+
+
+def describe_status(status: int) -> str:
+    """Human-readable list of the bits set in ``status`` ("ok" for 0)."""
+    status = int(status)
+    if status == 0:
+        return "ok"
+    return ", ".join(text for bit, text in STATUS_BITS.items() if status & bit)
+
+
+class State(NamedTuple):
+    """Plant state; every leaf may carry leading batch axes.
+
+    Attributes:
+      pos: vehicle centre of gravity, world frame, m, (3,).
+      vel: its velocity, world frame, m/s, (3,).
+      euler: (phi, theta, psi) roll, pitch, yaw (ZYX), rad, (3,).
+      body_rates: (p, q, r) angular velocity in the body frame, rad/s, (3,).
+      cable: (r, s) horizontal offset of the load from the vehicle, world frame, m, (2,).
+      cable_rate: (dr/dt, ds/dt), m/s, (2,).
+    """
+
+    pos: jnp.ndarray
+    vel: jnp.ndarray
+    euler: jnp.ndarray
+    body_rates: jnp.ndarray
+    cable: jnp.ndarray
+    cable_rate: jnp.ndarray
+
+
+class PlantAux(NamedTuple):
+    """Quantities computed alongside the state derivative (for logging and status).
+
+    Attributes:
+      inputs: generalised inputs (U1 N, U2 N, U3 N, U4 N m) produced by the rotors, (4,).
+      thrust_world: thrust vector in the world frame, N, (3,).
+      cable_tension: T, N (>= 0 while the cable is taut).
+      zeta_sq: L^2 - r^2 - s^2, m^2 (must stay > 0: load below the vehicle).
+      quad_acc: vehicle acceleration, world frame, m/s^2, (3,).
+      load_acc: load acceleration, world frame, m/s^2, (3,).
+    """
+
+    inputs: jnp.ndarray
+    thrust_world: jnp.ndarray
+    cable_tension: jnp.ndarray
+    zeta_sq: jnp.ndarray
+    quad_acc: jnp.ndarray
+    load_acc: jnp.ndarray
+
+
+_ZETA_SQ_FLOOR = 1e-12  # m^2; keeps sqrt and divisions finite if the load reaches the horizontal plane
+
+
+def rotation_matrix(euler):
+    """Body-to-world rotation R = Rz(psi) Ry(theta) Rx(phi) for ``euler = (phi, theta, psi)``, (3, 3)."""
+    phi, theta, psi = euler[0], euler[1], euler[2]
+    cf, sf = jnp.cos(phi), jnp.sin(phi)
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    cp, sp = jnp.cos(psi), jnp.sin(psi)
+    return jnp.array(
+        [
+            [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
+            [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
+            [-st, ct * sf, ct * cf],
+        ]
+    )
+
+
+def thrust_direction(euler):
+    """Body z axis in the world frame, (3,): (cf st cp + sf sp, cf st sp - sf cp, cf ct) (Eq. 5)."""
+    phi, theta, psi = euler[0], euler[1], euler[2]
+    cf, sf = jnp.cos(phi), jnp.sin(phi)
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    cp, sp = jnp.cos(psi), jnp.sin(psi)
+    return jnp.stack([cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct])
+
+
+def euler_rates(euler, body_rates):
+    """ZYX Euler-angle rates (dphi, dtheta, dpsi) rad/s from body rates (p, q, r) rad/s."""
+    phi, theta = euler[0], euler[1]
+    cf, sf = jnp.cos(phi), jnp.sin(phi)
+    ct, tt = jnp.cos(theta), jnp.tan(theta)
+    p, q, r = body_rates[0], body_rates[1], body_rates[2]
+    return jnp.stack([p + sf * tt * q + cf * tt * r, cf * q - sf * r, (sf * q + cf * r) / ct])
+
+
+def body_rates_from_euler_rates(euler, rates):
+    """Inverse of :func:`euler_rates`: body rates (p, q, r) from (dphi, dtheta, dpsi), rad/s."""
+    phi, theta = euler[0], euler[1]
+    cf, sf = jnp.cos(phi), jnp.sin(phi)
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    dphi, dtheta, dpsi = rates[0], rates[1], rates[2]
+    return jnp.stack([dphi - st * dpsi, cf * dtheta + sf * ct * dpsi, -sf * dtheta + cf * ct * dpsi])
+
+
+def cable_vector(params: Params, state: State):
+    """(d, d_dot, zeta_sq): cable vector vehicle -> load (3,) m, its rate (3,) m/s, L^2 - r^2 - s^2 m^2."""
+    r, s = state.cable[0], state.cable[1]
+    dr, ds = state.cable_rate[0], state.cable_rate[1]
+    zeta_sq = params.cable_length**2 - r**2 - s**2
+    zeta = jnp.sqrt(jnp.maximum(zeta_sq, _ZETA_SQ_FLOOR))
+    d = jnp.stack([r, s, -zeta])
+    d_dot = jnp.stack([dr, ds, (r * dr + s * ds) / zeta])  # d/dt(-zeta) = (r dr + s ds)/zeta
+    return d, d_dot, zeta_sq
+
+
+def load_position(params: Params, state: State):
+    """Load position, world frame, m, (3,)."""
+    return state.pos + cable_vector(params, state)[0]
+
+
+def load_velocity(params: Params, state: State):
+    """Load velocity, world frame, m/s, (3,)."""
+    return state.vel + cable_vector(params, state)[1]
+
+
+def vector_field(params: Params, state: State, rotor_speeds):
+    """Time derivative of the plant state for held rotor speeds.
+
+    Args:
+      params: plant parameters (scalar leaves; vmap for batches).
+      state: current :class:`State`.
+      rotor_speeds: (4,) rad/s, already within [0, w_max] (see :func:`quadload_jax.rotors.mix`).
+
+    Returns:
+      ``(d_state, aux)``: ``d_state`` is a :class:`State` of derivatives, ``aux`` a :class:`PlantAux`.
+    """
+    g = params.gravity
+    m_q, m_l = params.quad_mass, params.load_mass
+    total = m_q + m_l
+    length = params.cable_length
+
+    inputs = rotor_speeds_to_inputs(params, rotor_speeds)
+    thrust_world = inputs[0] * thrust_direction(state.euler)
+
+    # Cable tension and the coupled translational accelerations (closed form, see module docstring).
+    d, d_dot, zeta_sq = cable_vector(params, state)
+    tension = m_q * m_l / (total * length) * (jnp.sum(d_dot**2) - jnp.dot(thrust_world, d) / m_q)
+    e_z = jnp.array([0.0, 0.0, 1.0], dtype=d.dtype)
+    quad_acc = (thrust_world + tension * d / length) / m_q - g * e_z
+    load_acc = -tension * d / (length * m_l) - g * e_z
+    rel_acc = load_acc - quad_acc
+
+    # Rotational dynamics, Euler's equations in the body frame: I w' = -w x (I w) + tau.
+    inertia = params.inertia
+    w = state.body_rates
+    torque = jnp.stack([params.arm_length * inputs[1], params.arm_length * inputs[2], inputs[3]])
+    w_dot = (torque - jnp.cross(w, inertia * w)) / inertia
+
+    d_state = State(
+        pos=state.vel,
+        vel=quad_acc,
+        euler=euler_rates(state.euler, w),
+        body_rates=w_dot,
+        cable=state.cable_rate,
+        cable_rate=rel_acc[:2],
+    )
+    aux = PlantAux(
+        inputs=inputs,
+        thrust_world=thrust_world,
+        cable_tension=tension,
+        zeta_sq=zeta_sq,
+        quad_acc=quad_acc,
+        load_acc=load_acc,
+    )
+    return d_state, aux
+
+
+def hover_state(params: Params, pos=(0.0, 0.0, 1.5), swing_angle=0.0, dtype=None) -> State:
+    """Vehicle at rest at ``pos`` (m, world), level, the load at rest ``swing_angle`` rad off the vertical
+    in the x-z plane (0: straight down)."""
+    dtype = dtype or jnp.asarray(params.cable_length).dtype
+    z3 = jnp.zeros(3, dtype)
+    r = params.cable_length * jnp.sin(jnp.asarray(swing_angle, dtype))
+    return State(
+        pos=jnp.asarray(pos, dtype),
+        vel=z3,
+        euler=z3,
+        body_rates=z3,
+        cable=jnp.stack([r, jnp.zeros((), dtype)]).astype(dtype),
+        cable_rate=jnp.zeros(2, dtype),
+    )
+
+
+def hover_rotor_speeds(params: Params):
+    """Equal rotor speeds (4,) rad/s whose total thrust holds vehicle and load in hover: (m_q + m_L) g."""
+    w = jnp.sqrt((params.quad_mass + params.load_mass) * params.gravity / (4.0 * params.thrust_coeff))
+    return jnp.stack([w, w, w, w])
+
+
+def total_energy(params: Params, state: State):
+    """Mechanical energy, J: translational KE of vehicle and load, rotational KE, potential m g z."""
+    v_l = load_velocity(params, state)
+    p_l = load_position(params, state)
+    ke = 0.5 * params.quad_mass * jnp.sum(state.vel**2) + 0.5 * params.load_mass * jnp.sum(v_l**2)
+    ke_rot = 0.5 * jnp.sum(params.inertia * state.body_rates**2)
+    pe = params.gravity * (params.quad_mass * state.pos[2] + params.load_mass * p_l[2])
+    return ke + ke_rot + pe

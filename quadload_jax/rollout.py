@@ -1,0 +1,200 @@
+"""The one closed-loop rollout: a pure, jittable ``lax.scan`` over time (everything else reuses it).
+
+Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 physics steps.  The carry
+holds the plant state, the controller's state, the held rotor speeds, the last velocity (for the measured
+acceleration) and a per-run status bitmask (see :mod:`quadload_jax.plant`).  A run whose state turns
+non-finite is frozen at its last finite state and flagged, so one diverging member of a batch never
+contaminates the others and logs stay plottable.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import plant
+from .controllers.common import Controller, Observation
+from .integrators import rk4_step
+from .mission import Mission, reference
+from .params import Params
+from .rotors import mix
+
+_TILT_INFO = math.radians(6.0)
+
+
+class SimConfig(NamedTuple):
+    """Static simulation settings (hashable; a jit static argument).
+
+    Attributes:
+      dt: physics step, s (RK4).  Default 1 ms.
+      duration: simulated time, s.  Default 75 s (the square mission).
+      log_every: physics steps between logged samples (a multiple of the controller's period).
+    """
+
+    dt: float = 1e-3
+    duration: float = 75.0
+    log_every: int = 10
+
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+
+class Log(NamedTuple):
+    """Logged series, one row per logged sample (leading axis n_log; batch axes in front of it).
+
+    Attributes:
+      t: time, s.  quad_pos, quad_vel: vehicle, world, m and m/s (3,).  euler: (phi, theta, psi) rad.
+      body_rates: (p, q, r) rad/s.  cable: (r, s) m.  cable_rate: m/s.  load_pos, load_vel: world, m, m/s.
+      cable_tension: N.  controls: applied (U1 N, U2 N, U3 N, U4 N m) as produced by the clipped rotors.
+      controls_cmd: what the controller commanded.  rotor_speeds: rad/s (4,).  ref_pos, ref_vel, ref_acc:
+      reference, world.  desired_euler: commanded (phi_d, theta_d, psi_d) rad.  status: bitmask so far.
+    """
+
+    t: jnp.ndarray
+    quad_pos: jnp.ndarray
+    quad_vel: jnp.ndarray
+    euler: jnp.ndarray
+    body_rates: jnp.ndarray
+    cable: jnp.ndarray
+    cable_rate: jnp.ndarray
+    load_pos: jnp.ndarray
+    load_vel: jnp.ndarray
+    cable_tension: jnp.ndarray
+    controls: jnp.ndarray
+    controls_cmd: jnp.ndarray
+    rotor_speeds: jnp.ndarray
+    ref_pos: jnp.ndarray
+    ref_vel: jnp.ndarray
+    ref_acc: jnp.ndarray
+    desired_euler: jnp.ndarray
+    status: jnp.ndarray
+
+
+class RolloutResult(NamedTuple):
+    """``log``: :class:`Log`; ``final_state``: :class:`~quadload_jax.plant.State`; ``status``: int32 bitmask."""
+
+    log: Log
+    final_state: plant.State
+    status: jnp.ndarray
+
+
+def _tree_where(cond, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def _all_finite(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def _step_status(aux: plant.PlantAux, state: plant.State):
+    s = jnp.where(aux.cable_tension < 0.0, plant.STATUS_SLACK, 0)
+    s = s | jnp.where(aux.zeta_sq <= 0.0, plant.STATUS_LOAD_ABOVE, 0)
+    tilt = jnp.maximum(jnp.abs(state.euler[0]), jnp.abs(state.euler[1]))
+    s = s | jnp.where(tilt > _TILT_INFO, plant.STATUS_TILT, 0)
+    return s.astype(jnp.int32)
+
+
+def rollout(
+    params: Params,
+    gains,
+    mission: Mission,
+    init_state: plant.State,
+    controller: Controller,
+    config: SimConfig = SimConfig(),
+) -> RolloutResult:
+    """Simulate the closed loop from ``init_state`` for ``config.duration`` seconds.
+
+    Pure and unjitted (jit it, or use :func:`simulate`; vmap it for batches, see
+    :mod:`quadload_jax.sweep`).  ``params``/``gains``/``mission``/``init_state`` are pytrees of arrays;
+    ``controller`` and ``config`` are static.
+
+    Returns:
+      :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at
+      t = 0, each recorded at the start of its log interval.
+    """
+    dt = config.dt
+    k = controller.control_every
+    if config.log_every % k != 0:
+        raise ValueError(f"log_every ({config.log_every}) must be a multiple of control_every ({k})")
+    n_ctrl_per_log = config.log_every // k
+    n_log = config.n_steps() // config.log_every
+    if n_log < 1:
+        raise ValueError("duration shorter than one log interval")
+    dtype = init_state.vel.dtype
+    ref_fn = lambda tt: reference(mission, tt)  # noqa: E731
+    dt_ctrl = k * dt
+
+    def physics_step(carry, _):
+        state, rotor_speeds, status, i = carry
+        t = i * dt
+
+        def f(tt, y):
+            return plant.vector_field(params, y, rotor_speeds)
+
+        new_state, aux = rk4_step(f, t, state, dt)
+        finite = _all_finite(new_state)
+        status = status | _step_status(aux, state) | jnp.where(finite, 0, plant.STATUS_NONFINITE)
+        new_state = _tree_where(finite, new_state, state)
+        return (new_state, rotor_speeds, status, i + 1), None
+
+    def control_step(carry, _):
+        state, ctrl_state, prev_vel, status, i = carry
+        t = i * dt
+        obs = Observation(state=state, accel=(state.vel - prev_vel) / dt)
+        cmd, ctrl_state, info = controller.apply(gains, params, ctrl_state, obs, ref_fn, t, dt_ctrl)
+        rotor_speeds, saturated = mix(params, cmd)
+        status = status | jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
+        # Velocity one physics step before the end of this control period (for the next measurement).
+        if k > 1:
+            (state, _, status, i), _ = jax.lax.scan(
+                physics_step, (state, rotor_speeds, status, i), None, length=k - 1
+            )
+        last_vel = state.vel
+        (state, _, status, i), _ = physics_step((state, rotor_speeds, status, i), None)
+        out = (cmd, rotor_speeds, info)
+        return (state, ctrl_state, last_vel, status, i), out
+
+    def log_step(carry, _):
+        state, ctrl_state, prev_vel, status, i = carry
+        t = i * dt
+        carry, (cmds, speeds, infos) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
+        # Sample recorded at the start of the interval, with the control applied during it.
+        rotor_speeds = speeds[0]
+        _, aux = plant.vector_field(params, state, rotor_speeds)
+        ref = ref_fn(t)
+        row = Log(
+            t=jnp.asarray(t, dtype),
+            quad_pos=state.pos,
+            quad_vel=state.vel,
+            euler=state.euler,
+            body_rates=state.body_rates,
+            cable=state.cable,
+            cable_rate=state.cable_rate,
+            load_pos=plant.load_position(params, state),
+            load_vel=plant.load_velocity(params, state),
+            cable_tension=aux.cable_tension,
+            controls=aux.inputs,
+            controls_cmd=cmds[0],
+            rotor_speeds=rotor_speeds,
+            ref_pos=ref.pos,
+            ref_vel=ref.vel,
+            ref_acc=ref.acc,
+            desired_euler=infos["desired_euler"][0],
+            status=status,
+        )
+        return carry, row
+
+    ctrl_state = controller.init(
+        gains, params, Observation(init_state, jnp.zeros(3, dtype)), ref_fn, jnp.zeros((), dtype)
+    )
+    carry0 = (init_state, ctrl_state, init_state.vel, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    (state, _, _, status, _), log = jax.lax.scan(log_step, carry0, None, length=n_log)
+    return RolloutResult(log=log, final_state=state, status=status)
+
+
+simulate = jax.jit(rollout, static_argnames=("controller", "config"))
+simulate.__doc__ = "Jitted :func:`rollout` (``controller`` and ``config`` static)."
