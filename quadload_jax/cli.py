@@ -1,0 +1,344 @@
+"""Command-line interface: ``quadload simulate`` (one closed loop) and ``quadload sweep`` (the comparison).
+
+Every bad input is refused at the boundary with one line on stderr and exit code 2; nothing is written
+unless the run succeeds (outputs go to a temporary file that is renamed into place).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+
+#: Largest accepted physics step, s.  PD is stable up to ~0.1 s (saturates at 0.12 s), but the metrics
+#: move by ~5 % at 10 ms against 1 ms and the 'sign' SMC chatters in proportion to dt: 20 ms is the bound.
+DT_MAX = 0.02
+
+
+class CLIError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse prints usage + error by default)
+        raise CLIError(message)
+
+
+def _finite_float(name):
+    def conv(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
+        return v
+
+    return conv
+
+
+def _check_writable(path: str, what: str, suffixes: tuple | None = None) -> str:
+    path = os.path.abspath(path)
+    if os.path.isdir(path):
+        raise CLIError(f"{what} {path} is a directory")
+    parent = os.path.dirname(path)
+    if not os.path.isdir(parent):
+        raise CLIError(f"cannot write {what} {path}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise CLIError(f"cannot write {what} {path}: directory {parent} is not writable")
+    if os.path.exists(path) and not os.access(path, os.W_OK):
+        raise CLIError(f"cannot write {what} {path}: file is not writable")
+    if suffixes and not path.lower().endswith(suffixes):
+        raise CLIError(f"{what} {path} must end with one of {', '.join(suffixes)}")
+    return path
+
+
+def _atomic_write(path: str, write_fn) -> None:
+    """Call ``write_fn(file_object)`` on a temporary file beside ``path``, then rename it into place."""
+    parent = os.path.dirname(path)
+    fd, tmp = tempfile.mkstemp(dir=parent, prefix=".tmp-", suffix=os.path.splitext(path)[1])
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write_fn(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _add_plant_args(p):
+    p.add_argument("--cable-length", type=_finite_float("--cable-length"), default=0.5, help="L, m (0.5)")
+    p.add_argument("--dt", type=_finite_float("--dt"), default=1e-3, help=f"physics step, s (1e-3; <= {DT_MAX})")
+    p.add_argument("--duration", type=_finite_float("--duration"), default=None,
+                   help="simulated time, s (default: the mission, 75 s)")
+    p.add_argument("--max-thrust", type=_finite_float("--max-thrust"), default=None,
+                   help="maximum total thrust 4 b w_max^2, N (default (m_q + M_max) g = 15.70 N)")
+    p.add_argument("--no-thrust-limit", action="store_true", help="rotors without a speed limit")
+    p.add_argument("--edge-length", type=_finite_float("--edge-length"), default=1.0,
+                   help="square edge, m (1.0: the paper's profile, NOTES.md)")
+    p.add_argument("--load-estimate", default="none",
+                   help="controller's load-mass knowledge: 'none' (knows only m_q, default), 'true', or kg")
+    p.add_argument("--log-every", type=int, default=None, help="physics steps per logged sample")
+    p.add_argument("--band-deg", type=_finite_float("--band-deg"), default=0.2,
+                   help="stabilisation band for t_smax, deg (0.2)")
+    p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--switching", choices=("sign", "sat", "tanh"), default=None,
+                   help="SMC switching function (default sign)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="quadload", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+
+    sim = sub.add_parser("simulate", help="run one closed loop on the square mission and print its metrics")
+    sim.add_argument("--controller", default="pd", help="pd, smc or mpc")
+    sim.add_argument("--load-mass", type=_finite_float("--load-mass"), default=0.3, help="m_L, kg (0.3)")
+    sim.add_argument("--initial-swing", type=_finite_float("--initial-swing"), default=0.0,
+                     help="initial cable angle off the vertical in the x-z plane, deg")
+    sim.add_argument("--out", default=None, help="write the logged series to this .npz")
+    sim.add_argument("--plot", default=None, help="write Figs. 5/7/8/10 analogues to this .png")
+    sim.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    _add_plant_args(sim)
+
+    sw = sub.add_parser("sweep", help="batched comparison of controllers over load masses (Tables 3, 4)")
+    sw.add_argument("--controllers", default="pd,smc,mpc", help="comma-separated: pd,smc,mpc")
+    sw.add_argument("--masses", default="paper",
+                    help="'paper' (0.005, 0.05, ..., 0.5), a comma list, or start:stop:count")
+    sw.add_argument("--out", required=True, help="output directory (results.csv, ...)")
+    sw.add_argument("--figures", action="store_true", help="also write the Figs. 5-11 analogues (PNG)")
+    _add_plant_args(sw)
+    return parser
+
+
+def _parse_masses(text: str):
+    from .sweep import PAPER_MASSES
+
+    if text == "paper":
+        return list(PAPER_MASSES)
+    try:
+        if ":" in text:
+            a, b, n = text.split(":")
+            n = int(n)
+            a, b = float(a), float(b)
+            if n < 1:
+                raise ValueError
+            return [a + (b - a) * i / max(n - 1, 1) for i in range(n)]
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise CLIError(f"--masses must be 'paper', a comma list or start:stop:count, got {text!r}") from None
+
+
+def _common_setup(args, load_masses):
+    """Validate the plant options and build (params, mission, config, dtype)."""
+    if args.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from .mission import mission_duration, square_mission
+    from .params import make_params, max_liftable_load, max_total_thrust
+
+    dtype = jnp.float64 if args.x64 else jnp.float32
+    if not (args.dt > 0):
+        raise CLIError(f"--dt must be > 0 s, got {args.dt}")
+    if args.dt > DT_MAX:
+        raise CLIError(f"--dt {args.dt} s is too coarse: the bound for a stable, accurate loop is {DT_MAX} s")
+    if not (args.cable_length > 0):
+        raise CLIError(f"--cable-length must be > 0 m, got {args.cable_length}")
+    if args.no_thrust_limit and args.max_thrust is not None:
+        raise CLIError("give --max-thrust or --no-thrust-limit, not both")
+    if args.max_thrust is not None and not (args.max_thrust > 0):
+        raise CLIError(f"--max-thrust must be > 0 N, got {args.max_thrust}")
+    if not (args.edge_length > 0):
+        raise CLIError(f"--edge-length must be > 0 m, got {args.edge_length}")
+    if not (args.band_deg > 0):
+        raise CLIError(f"--band-deg must be > 0 deg, got {args.band_deg}")
+    for m in load_masses:
+        if not (math.isfinite(m) and m > 0):
+            raise CLIError(f"load mass must be a positive finite number of kg, got {m}")
+    try:
+        params = make_params(
+            load_masses[0],
+            cable_length=args.cable_length,
+            rotor_speed_max=math.inf if args.no_thrust_limit else None,
+            max_total_thrust=args.max_thrust,
+            dtype=dtype,
+        )
+        mission = square_mission(edge_length=args.edge_length, dtype=dtype)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    lift = float(max_liftable_load(params))
+    heavy = max(load_masses)
+    if heavy > lift:
+        raise CLIError(
+            f"load mass {heavy} kg is beyond what the rotors can lift: the maximum total thrust "
+            f"{float(max_total_thrust(params)):.2f} N holds at most {lift:.3f} kg besides the "
+            f"{float(params.quad_mass)} kg vehicle"
+        )
+    duration = mission_duration(mission) if args.duration is None else args.duration
+    if not (duration > 0):
+        raise CLIError(f"--duration must be > 0 s, got {duration}")
+    return params, mission, duration, dtype
+
+
+def _config(args, duration, controller):
+    from .rollout import SimConfig
+
+    k = controller.control_every
+    if args.log_every is not None:
+        if args.log_every < 1:
+            raise CLIError(f"--log-every must be >= 1, got {args.log_every}")
+        log_every = args.log_every
+    else:
+        log_every = max(1, int(round(0.01 / args.dt)))  # 10 ms samples
+    log_every = max(k, (log_every // k) * k)
+    n_steps = int(round(duration / args.dt))
+    if n_steps < log_every:
+        raise CLIError(f"--duration {duration} s is shorter than one log interval ({log_every * args.dt} s)")
+    return SimConfig(dt=args.dt, duration=duration, log_every=log_every)
+
+
+def _controller(args, name):
+    from .sweep import controller_names, get_controller
+
+    if name not in controller_names():
+        raise CLIError(f"unknown controller {name!r}; choose from {', '.join(controller_names())}")
+    opts = {}
+    if args.switching is not None:
+        if name != "smc":
+            raise CLIError("--switching applies to the smc controller only")
+        opts["switching"] = args.switching
+    import jax.numpy as jnp
+
+    dtype = jnp.float64 if args.x64 else jnp.float32
+    try:
+        return get_controller(name, dtype=dtype, **opts)
+    except ImportError as e:
+        raise CLIError(f"controller {name!r} is not available: {e}") from None
+
+
+def _load_estimate(args):
+    text = args.load_estimate
+    if text in ("none", "true"):
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise CLIError(f"--load-estimate must be 'none', 'true' or a mass in kg, got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise CLIError(f"--load-estimate must be a finite mass >= 0 kg, got {text!r}")
+    return v
+
+
+def cmd_simulate(args) -> int:
+    if not (abs(args.initial_swing) < 90.0):
+        raise CLIError(f"--initial-swing must be within (-90, 90) deg (load below the vehicle), got {args.initial_swing}")
+    out = _check_writable(args.out, "output", (".npz",)) if args.out else None
+    plot = _check_writable(args.plot, "plot", (".png", ".pdf", ".svg")) if args.plot else None
+    estimate = _load_estimate(args)
+    controller, gains = _controller(args, args.controller)
+    params, mission, duration, dtype = _common_setup(args, [args.load_mass])
+    config = _config(args, duration, controller)
+
+    import jax
+    import numpy as np
+
+    from . import plant
+    from .metrics import compute_metrics, episodes
+    from .rollout import simulate
+    from .sweep import with_load_estimate
+
+    if estimate == "true":
+        gains = with_load_estimate(gains, args.load_mass)
+    elif estimate != "none":
+        gains = with_load_estimate(gains, estimate)
+    state0 = plant.hover_state(params, mission.start, math.radians(args.initial_swing))
+    res = simulate(params, gains, mission, state0, controller, config)
+    eps = episodes(mission, config.duration)
+    metrics = jax.jit(compute_metrics, static_argnums=(1,))(res.log, eps, params.cable_length, params.gravity,
+                                                            args.band_deg)
+    from .metrics import METRIC_NAMES
+
+    metrics = {k: float(metrics[k]) for k in METRIC_NAMES}
+    status = int(res.status)
+    log = jax.tree_util.tree_map(np.asarray, res.log)
+
+    if args.json:
+        print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass, "status": status,
+                          "status_text": plant.describe_status(status), **metrics}))
+    else:
+        print(f"controller {args.controller}, load mass {args.load_mass} kg, {config.duration} s at dt = "
+              f"{config.dt} s, load estimate {args.load_estimate}")
+        for k, v in metrics.items():
+            print(f"  {k:<16s} {v:.6g}")
+        print(f"  status           {status} ({plant.describe_status(status)})")
+    if out:
+        data = dict(log._asdict())
+        data["final_status"] = np.int32(status)
+        data["load_mass"] = np.float64(args.load_mass)
+        data["cable_length"] = np.float64(args.cable_length)
+        data["dt"] = np.float64(config.dt)
+        data["controller"] = np.array(args.controller)
+        data["metrics_json"] = np.array(json.dumps(metrics))
+        _atomic_write(out, lambda fh: np.savez(fh, **data))
+    if plot:
+        from .plots import plot_runs
+
+        _atomic_write(plot, lambda fh: plot_runs({args.controller: log}, fh,
+                                                 f"{args.controller}, m_L = {args.load_mass} kg",
+                                                 fmt=os.path.splitext(plot)[1][1:]))
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .paper import run_comparison
+
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    if not names:
+        raise CLIError("--controllers is empty")
+    masses = _parse_masses(args.masses)
+    if not masses:
+        raise CLIError("--masses is empty")
+    out = os.path.abspath(args.out)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise CLIError(f"--out {out} exists and is not a directory")
+    parent = os.path.dirname(out)
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
+        raise CLIError(f"cannot create output directory {out}")
+    controllers = {n: _controller(args, n) for n in names}
+    params, mission, duration, dtype = _common_setup(args, masses)
+    estimate = _load_estimate(args)
+    if estimate not in ("none", "true"):
+        raise CLIError("sweep takes --load-estimate none or true")
+    configs = {n: _config(args, duration, c) for n, (c, _) in controllers.items()}
+    os.makedirs(out, exist_ok=True)
+    run_comparison(controllers, masses, params, mission, configs, out, estimate == "true",
+                   args.figures, args.band_deg)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        if args.command == "simulate":
+            return cmd_simulate(args)
+        return cmd_sweep(args)
+    except CLIError as e:
+        print(f"quadload: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("quadload: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,242 @@
+"""Sliding-mode cascade (paper Sec. 3.2, Eqs. 11-13, Table 2) with the NOTES.md corrections.
+
+Surfaces (Eq. 11), per axis i in Table 2's order (phi, theta, psi, x, y, z), with e = desired - actual:
+
+    S_i = de_i + lam_i e_i.
+
+Position level (world frame, z up): desired accelerations
+
+    a_j = jdd_d + lam_j de_j + k_j sw(S_j),     j = x, y, z   (jdd_d dropped when ``feedforward=False``),
+
+then Eq. 13 once (:func:`~quadload_jax.controllers.common.tilt_command`, U_x, U_y read as desired
+accelerations in m/s^2): U1 = m (g + a_z)/(cos phi cos theta), phi_d = asin(-m a_y/U1),
+theta_d = asin(m a_x/(U1 cos phi_d)), with m = m_q + ``load_mass_estimate``.
+
+Attitude level, Eq. 12 corrected (+k sw(S), each input with its own surface, the right gyroscopic
+product, Euler-angle rates from :func:`~quadload_jax.plant.euler_rates`):
+
+    U2 = (I_x/l) (k_phi   sw(S_phi)   - (I_y - I_z)/I_x thetadot psidot + phidd_d   + lam_phi   de_phi)
+    U3 = (I_y/l) (k_theta sw(S_theta) - (I_z - I_x)/I_y phidot psidot   + thetadd_d + lam_theta de_theta)
+    U4 =  I_z    (k_psi   sw(S_psi)   - (I_x - I_y)/I_z phidot thetadot + psidd_d   + lam_psi   de_psi)
+
+Why these signs: Eq. 5 (and the plant's Euler equations I w' = -w x (I w) + tau, whose x row reads
+I_x pdot = (I_y - I_z) q r + l U2, with body rates ~ Euler rates near hover) gives
+phidd = (I_y - I_z)/I_x thetadot psidot + (l/I_x) U2.  Then dS_phi/dt = phidd_d - phidd + lam de_phi,
+and the law above makes dS_phi/dt = -k_phi sw(S_phi): S dS/dt = -k |S| < 0 in 'sign' mode.  The paper's
+-k sign(S) would give +k|S| (repelling surface).  The same holds at the position level:
+dS_x/dt = xdd_d - xdd + lam de_x = -k_x sw(S_x) when the vehicle achieves a_x.
+
+Rates of the command.  phidot_d, thetadot_d are the exact time derivative of the Eq. 13 command along
+the measured motion (:func:`~quadload_jax.controllers.common.command_with_rate`, ``jax.jvp``): ``sign``
+contributes zero, ``sat``/``tanh`` contribute dS/dt / Phi inside the layer.  A second derivative by a
+second jvp would need the jerk of the vehicle (not measured) and, through the Euler rates, the angular
+acceleration the current U2..U4 is about to produce (an algebraic loop), so phidd_d is taken as a
+**first-order filtered derivative of the analytic rate**: the controller state carries x_f, a low-pass
+copy of the rate with time constant tau = ``rate_filter_tau`` (default 20 ms),
+
+    alpha = 1 - exp(-dt/tau),   phidd_d = alpha (phidot_d - x_f)/dt,   x_f <- x_f + alpha (phidot_d - x_f),
+
+i.e. the exact ZOH discretisation of s/(tau s + 1).  A step of the rate by D gives a spike of at most
+D/tau instead of the D/dt of a raw difference (tau = 0 recovers the raw backward difference), and the
+lag (tau = 20 ms) is small beside the slowest attitude content it must follow (the pendulum period,
+1.2 s, and the position surfaces' 1/lam = 0.44 s).  The yaw reference is constant: psidot_d = psidd_d = 0.
+
+Switching function ``sw`` (a static choice of :func:`make_smc`):
+  ``'sign'``: sign(S), the paper's law; evaluated once per 1 ms step (zero-order hold) it chatters.
+  ``'sat'``: clip(S/Phi, -1, 1), the boundary-layer law: inside |S| < Phi the surface dynamics become
+    linear, dS/dt = -(k/Phi) S, so each loop has the poles -lam and -k/Phi.  It is differentiable
+    (almost everywhere) and the practical default for anything differentiated.
+  ``'tanh'``: tanh(S/Phi), a smooth variant (same slope k/Phi at S = 0).
+Boundary-layer defaults (``smc_gains``), chosen by the pole -k/Phi they give with Table 2's k:
+  attitude Phi = 0.02 rad/s -> k/Phi = 20 1/s (the PD's K_d = 20 rate gain; poles -0.5, -20),
+  x, y Phi = 0.1 m/s -> k/Phi = 6 1/s (poles -2.25, -6, about the PD's -1.6, -6.4; kept well below the
+  attitude pole -20 so the cascade stays separated), z Phi = 0.05 m/s -> k/Phi = 8 1/s (poles -5, -8).
+  Inside the layer a constant disturbance d (< k) leaves a steady error Phi d/(k lam).
+
+Robustness is only as large as the switching gain: at hover a load the controller does not know needs
+a_z = m_L g / m_q, and with Table 2's k_z = 0.4 m/s^2 (< 0.49 m/s^2 already at m_L = 0.05 kg) only the
+un-switched lam_z de_z term can supply the rest: the vehicle settles into a steady sink at
+de_z = (m_L g/m_q - k_z)/lam_z (about 0.51 m/s at 0.3 kg).  Give ``load_mass_estimate`` or a k_z above
+M_max g / m_q = 5.9 m/s^2 to hold altitude.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from ..plant import euler_rates
+from .common import Controller, Observation, command_with_rate, tilt_command
+
+SWITCHING_MODES = ("sign", "sat", "tanh")
+
+
+class SMCGains(NamedTuple):
+    """SMC gains (Table 2) and the controller's knowledge; all array leaves.
+
+    Index order of the (6,) leaves is Table 2's: (phi, theta, psi, x, y, z).
+
+    Attributes:
+      k: switching gains k_i: (0.4, 0.4, 0.4) rad/s^2 for the angles, (0.6, 0.6, 0.4) m/s^2 for x, y, z.
+      lam: surface slopes lambda_i, 1/s: (0.5, 0.5, 0.5, 2.25, 2.25, 5).
+      boundary_layer: Phi_i, width of sat(S/Phi) / tanh(S/Phi), in the units of S_i (rad/s, m/s):
+        (0.02, 0.02, 0.02, 0.1, 0.1, 0.05); unused in 'sign' mode.
+      load_mass_estimate: load mass the controller assumes, kg (0: knows only m_q, the default).
+      tilt_limit: bound on the commanded roll and pitch, rad (30 deg, as the PD).
+      rate_filter_tau: time constant of the filtered derivative that gives phidd_d, thetadd_d, s (0.02).
+    """
+
+    k: jnp.ndarray
+    lam: jnp.ndarray
+    boundary_layer: jnp.ndarray
+    load_mass_estimate: jnp.ndarray
+    tilt_limit: jnp.ndarray
+    rate_filter_tau: jnp.ndarray
+
+
+def smc_gains(
+    k=(0.4, 0.4, 0.4, 0.6, 0.6, 0.4),
+    lam=(0.5, 0.5, 0.5, 2.25, 2.25, 5.0),
+    boundary_layer=(0.02, 0.02, 0.02, 0.1, 0.1, 0.05),
+    load_mass_estimate=0.0,
+    tilt_limit=math.radians(30.0),
+    rate_filter_tau=0.02,
+    dtype=None,
+) -> SMCGains:
+    """Table 2 SMC gains as a pytree (see :class:`SMCGains` for units and order).
+
+    Raises:
+      ValueError: if a (6,) argument has the wrong length, or (for plain Python/NumPy input) if k, lam,
+        boundary_layer are not positive, the load-mass estimate is negative or rate_filter_tau < 0.
+    """
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    out = SMCGains(f(k), f(lam), f(boundary_layer), f(load_mass_estimate), f(tilt_limit),
+                   f(rate_filter_tau))
+    for name in ("k", "lam", "boundary_layer"):
+        v = getattr(out, name)
+        if v.shape != (6,):
+            raise ValueError(f"{name} must have 6 entries (phi, theta, psi, x, y, z), got shape {v.shape}")
+    _check_concrete(out)
+    return out
+
+
+def _check_concrete(g: SMCGains) -> None:
+    """Value checks where the leaves are concrete (skipped under tracing)."""
+    import numpy as np
+
+    try:
+        k, lam, phi = np.asarray(g.k), np.asarray(g.lam), np.asarray(g.boundary_layer)
+        est, tau = float(g.load_mass_estimate), float(g.rate_filter_tau)
+    except Exception:  # traced values (inside jit/vmap/grad): nothing to check
+        return
+    for name, v in (("k", k), ("lam", lam), ("boundary_layer", phi)):
+        if not np.all(np.isfinite(v)) or np.any(v <= 0):
+            raise ValueError(f"{name} must be positive and finite, got {v.tolist()}")
+    if not (math.isfinite(est) and est >= 0):
+        raise ValueError(f"load_mass_estimate must be >= 0 kg, got {est}")
+    if not (math.isfinite(tau) and tau >= 0):
+        raise ValueError(f"rate_filter_tau must be >= 0 s, got {tau}")
+
+
+def switching_function(mode: str):
+    """``sw(S, Phi)`` for ``mode`` in ('sign', 'sat', 'tanh') (Phi ignored by 'sign')."""
+    if mode == "sign":
+        return lambda s, width: jnp.sign(s)
+    if mode == "sat":
+        return lambda s, width: jnp.clip(s / width, -1.0, 1.0)
+    if mode == "tanh":
+        return lambda s, width: jnp.tanh(s / width)
+    raise ValueError(f"switching must be one of {SWITCHING_MODES}, got {mode!r}")
+
+
+def position_demand(gains: SMCGains, pos, vel, ref, sw, feedforward: bool = True):
+    """Position surfaces and desired accelerations: ``(a (3,) m/s^2, S (3,) m/s)`` for x, y, z."""
+    k, lam, width = gains.k[3:], gains.lam[3:], gains.boundary_layer[3:]
+    e = ref.pos - pos
+    de = ref.vel - vel
+    s = de + lam * e
+    a = lam * de + k * sw(s, width)
+    if feedforward:
+        a = a + ref.acc
+    return a, s
+
+
+def gyroscopic_terms(inertia, rates):
+    """Eq. 5's coupling in Euler-rate form, rad/s^2: ((I_y-I_z)/I_x thd psd, (I_z-I_x)/I_y phd psd,
+    (I_x-I_y)/I_z phd thd) -- the angular acceleration the plant adds on its own."""
+    ix, iy, iz = inertia[0], inertia[1], inertia[2]
+    pd, td, sd = rates[0], rates[1], rates[2]
+    return jnp.stack([(iy - iz) / ix * td * sd, (iz - ix) / iy * pd * sd, (ix - iy) / iz * pd * td])
+
+
+def attitude_inputs(params, gains: SMCGains, sw, euler_d, euler_d_rate, euler_d_acc, euler, rates):
+    """Corrected Eq. 12: ``(U2 N, U3 N, U4 N m) (3,), S_att (3,) rad/s`` from the attitude errors.
+
+    ``rates`` are Euler-angle rates (phidot, thetadot, psidot); each input uses its own surface.
+    """
+    k, lam, width = gains.k[:3], gains.lam[:3], gains.boundary_layer[:3]
+    e = euler_d - euler
+    de = euler_d_rate - rates
+    s = de + lam * e
+    ang_acc = k * sw(s, width) - gyroscopic_terms(params.inertia, rates) + euler_d_acc + lam * de
+    scale = jnp.stack([params.inertia[0] / params.arm_length, params.inertia[1] / params.arm_length,
+                       params.inertia[2]])
+    return scale * ang_acc, s
+
+
+@functools.lru_cache(maxsize=None)
+def make_smc(switching: str = "sign", feedforward: bool = True) -> Controller:
+    """The SMC cascade as a :class:`Controller` (runs every physics step).
+
+    Args:
+      switching: 'sign' (the paper's law), 'sat' (boundary layer, the one to differentiate) or 'tanh'.
+      feedforward: include the reference acceleration in the position demand (as the PD's option).
+        The attitude level always uses phidd_d (it is part of Eq. 12).
+
+    Cached: the same arguments return the identical object (it is a jit static argument).
+    The controller state is the low-pass copy x_f (3,) rad/s of the commanded Euler rates (see the module
+    docstring); ``info`` holds ``desired_euler`` (3,) rad, ``desired_euler_rate`` (3,) rad/s,
+    ``desired_euler_acc`` (3,) rad/s^2 and ``surfaces`` (6,) (phi, theta, psi in rad/s, x, y, z in m/s).
+    """
+    sw = switching_function(switching)
+
+    def command_fn(gains, params):
+        mass_model = params.quad_mass + gains.load_mass_estimate
+
+        def command(pos, vel, euler, ref):
+            a, s = position_demand(gains, pos, vel, ref, sw, feedforward)
+            u1, phi_d, theta_d = tilt_command(a, euler, mass_model, params.gravity, gains.tilt_limit)
+            return u1, jnp.stack([phi_d, theta_d, ref.yaw]), s
+
+        return command
+
+    def init(gains, params, obs: Observation, reference_fn, t):
+        (_, _, _), (_, euler_d_rate, _) = command_with_rate(command_fn(gains, params), obs, reference_fn, t)
+        return euler_d_rate
+
+    def apply(gains, params, ctrl_state, obs: Observation, reference_fn, t, dt):
+        st = obs.state
+        (u1, euler_d, s_pos), (_, euler_d_rate, _) = command_with_rate(
+            command_fn(gains, params), obs, reference_fn, t
+        )
+        # First-order filtered derivative of the analytic command rate (exact ZOH discretisation).
+        alpha = 1.0 - jnp.exp(-dt / gains.rate_filter_tau)
+        innov = euler_d_rate - ctrl_state
+        euler_d_acc = alpha * innov / dt
+        new_ctrl_state = ctrl_state + alpha * innov
+        rates = euler_rates(st.euler, st.body_rates)
+        u234, s_att = attitude_inputs(params, gains, sw, euler_d, euler_d_rate, euler_d_acc, st.euler, rates)
+        inputs = jnp.concatenate([u1[None], u234])
+        info = {
+            "desired_euler": euler_d,
+            "desired_euler_rate": euler_d_rate,
+            "desired_euler_acc": euler_d_acc,
+            "surfaces": jnp.concatenate([s_att, s_pos]),
+        }
+        return inputs, new_ctrl_state, info
+
+    name = f"smc({switching})" if feedforward else f"smc({switching},ff=False)"
+    return Controller(name=name, init=init, apply=apply, control_every=1)

@@ -1,0 +1,158 @@
+"""Mission metrics (paper Sec. 4.2 and the NOTES.md variants), computed from a :class:`~quadload_jax.rollout.Log`.
+
+All functions are pure ``jnp`` over one run's log (vmap them for batches).  Episode boundaries come from
+the mission's timing and are static (Python floats), see :func:`episodes`.
+
+Definitions implemented (angles in degrees, band +-0.2 deg by default):
+
+* ``e_max_m``: max over t of the horizontal Euclidean error |(x_ref - x, y_ref - y)|; ``e_max_x_m``,
+  ``e_max_y_m`` per axis; ``e_max_z_m`` the altitude error (reported apart: it dominates for a controller
+  that knows only m_q); ``rms_xy_m`` and ``rms_z_m`` the RMS errors.
+* ``phi_max_deg``, ``theta_max_deg``: max |roll|, max |pitch|.
+* ``swing_max_deg``: max cable angle off the vertical, asin(sqrt(r^2 + s^2)/L).
+* ``t_smax_s`` (the paper's, as we read it): the tilt that drives an axis has two stabilisation episodes per
+  edge along that axis, starting when the reference acceleration starts (accel phase) and when the
+  deceleration starts (roll: 15, 27.5, 45, 57.5 s; pitch: 0, 12.5, 30, 42.5 s).  An episode lasts until the
+  next one of the same angle (or the end).  Its stabilisation time is (first time, after the episode's
+  peak |angle|, that |angle| <= band) - (episode start); if the angle never re-enters the band, the episode
+  length (censored); 0 if it never leaves the band.  ``t_smax_s`` is the maximum over all episodes of roll and pitch
+  (``t_smax_roll_s``/``t_smax_pitch_s`` apart).
+* ``t_settle_exit_s`` (conventional): per episode, the last exit from the band minus the episode start.
+* ``t_settle_rel_s`` (NOTES.md, the one used for tables and tuning): the angle is measured relative to the
+  quasi-static tilt the reference demands, phi - phi_ref with phi_ref = -atan(a_y,ref / g) and
+  theta - theta_ref with theta_ref = atan(a_x,ref / g); every change of the reference acceleration
+  starts a window that lasts until the next change on the same axis; settling = last time the relative
+  angle is outside the band minus the change time (0 if it never leaves); the maximum over windows.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .mission import Mission, maneuver_starts, mission_duration, phase_changes
+
+METRIC_NAMES = (
+    "e_max_m",
+    "e_max_x_m",
+    "e_max_y_m",
+    "e_max_z_m",
+    "rms_xy_m",
+    "rms_z_m",
+    "phi_max_deg",
+    "theta_max_deg",
+    "swing_max_deg",
+    "t_smax_s",
+    "t_smax_roll_s",
+    "t_smax_pitch_s",
+    "t_settle_exit_s",
+    "t_settle_rel_s",
+)
+
+
+class Episodes(NamedTuple):
+    """Static episode boundaries (tuples of (start, end) seconds) for the roll and pitch metrics."""
+
+    roll: tuple
+    pitch: tuple
+    roll_rel: tuple
+    pitch_rel: tuple
+
+
+def _windows(starts, end):
+    starts = [float(s) for s in starts if s < end]
+    return tuple((s, starts[i + 1] if i + 1 < len(starts) else end) for i, s in enumerate(starts))
+
+
+def episodes(mission: Mission, duration: float | None = None) -> Episodes:
+    """Episode windows of ``mission`` (concrete values) over ``duration`` s (default: the mission's)."""
+    end = mission_duration(mission) if duration is None else float(duration)
+    return Episodes(
+        roll=_windows(maneuver_starts(mission, 1), end),
+        pitch=_windows(maneuver_starts(mission, 0), end),
+        roll_rel=_windows(phase_changes(mission, 1), end),
+        pitch_rel=_windows(phase_changes(mission, 0), end),
+    )
+
+
+def _first_true(mask):
+    """(index of the first True, any True) for a 1-D boolean array."""
+    return jnp.argmax(mask), jnp.any(mask)
+
+
+def _paper_time(t, angle_abs, window, band):
+    t0, t1 = window
+    inside = (t >= t0) & (t < t1)
+    masked = jnp.where(inside, angle_abs, -1.0)
+    i_peak = jnp.argmax(masked)
+    after = inside & (jnp.arange(t.shape[0]) >= i_peak) & (angle_abs <= band)
+    i_in, found = _first_true(after)
+    never_left = jnp.max(masked) <= band
+    return jnp.where(never_left, 0.0, jnp.where(found, t[i_in] - t0, t1 - t0))
+
+
+def _last_exit_time(t, dev_abs, window, band):
+    t0, t1 = window
+    outside = (t >= t0) & (t < t1) & (dev_abs > band)
+    dt = t[1] - t[0]
+    last = jnp.max(jnp.where(outside, t + dt, t0))  # first sample back inside (one sample later)
+    return jnp.minimum(last, t1) - t0
+
+
+def _max_over(values):
+    if not values:
+        return jnp.asarray(0.0)
+    return jnp.max(jnp.stack(values))
+
+
+def compute_metrics(log, eps: Episodes, cable_length, gravity=9.81, band_deg: float = 0.2) -> dict:
+    """Metrics of one run (see module docstring).  ``log`` fields have a leading time axis only.
+
+    Returns:
+      dict name -> scalar array, keys :data:`METRIC_NAMES`.
+    """
+    t = log.t
+    err = log.ref_pos - log.quad_pos
+    e_h = jnp.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
+    deg = 180.0 / jnp.pi
+    roll = jnp.abs(log.euler[:, 0]) * deg
+    pitch = jnp.abs(log.euler[:, 1]) * deg
+    rs = jnp.sqrt(jnp.sum(log.cable**2, axis=-1))
+    swing = jnp.arcsin(jnp.clip(rs / cable_length, 0.0, 1.0)) * deg
+
+    t_roll = [_paper_time(t, roll, w, band_deg) for w in eps.roll]
+    t_pitch = [_paper_time(t, pitch, w, band_deg) for w in eps.pitch]
+    t_exit = [_last_exit_time(t, roll, w, band_deg) for w in eps.roll]
+    t_exit += [_last_exit_time(t, pitch, w, band_deg) for w in eps.pitch]
+    roll_ref = -jnp.arctan(log.ref_acc[:, 1] / gravity)
+    pitch_ref = jnp.arctan(log.ref_acc[:, 0] / gravity)
+    roll_dev = jnp.abs(log.euler[:, 0] - roll_ref) * deg
+    pitch_dev = jnp.abs(log.euler[:, 1] - pitch_ref) * deg
+    t_rel = [_last_exit_time(t, roll_dev, w, band_deg) for w in eps.roll_rel]
+    t_rel += [_last_exit_time(t, pitch_dev, w, band_deg) for w in eps.pitch_rel]
+
+    t_smax_roll = _max_over(t_roll)
+    t_smax_pitch = _max_over(t_pitch)
+    return {
+        "e_max_m": jnp.max(e_h),
+        "e_max_x_m": jnp.max(jnp.abs(err[:, 0])),
+        "e_max_y_m": jnp.max(jnp.abs(err[:, 1])),
+        "e_max_z_m": jnp.max(jnp.abs(err[:, 2])),
+        "rms_xy_m": jnp.sqrt(jnp.mean(e_h**2)),
+        "rms_z_m": jnp.sqrt(jnp.mean(err[:, 2] ** 2)),
+        "phi_max_deg": jnp.max(roll),
+        "theta_max_deg": jnp.max(pitch),
+        "swing_max_deg": jnp.max(swing),
+        "t_smax_s": jnp.maximum(t_smax_roll, t_smax_pitch),
+        "t_smax_roll_s": t_smax_roll,
+        "t_smax_pitch_s": t_smax_pitch,
+        "t_settle_exit_s": _max_over(t_exit),
+        "t_settle_rel_s": _max_over(t_rel),
+    }
+
+
+def metrics_to_python(metrics: dict) -> dict:
+    """Convert a metrics dict of (possibly batched) arrays to NumPy floats/arrays."""
+    return {k: np.asarray(v).tolist() if np.ndim(v) else float(v) for k, v in metrics.items()}
