@@ -1,0 +1,144 @@
+"""Closed-loop rollout: batching, status bits, fault isolation, knowledge settings, decimation, jit reuse."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadload_jax import plant
+from quadload_jax.controllers.pd import make_pd, pd_gains
+from quadload_jax.mission import square_mission
+from quadload_jax.params import make_params
+from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.sweep import PAPER_MASSES, batch_params, hover_states, run_batch, sweep_load_masses
+from quadload_jax.metrics import episodes
+
+F64 = jnp.float64
+SHORT = SimConfig(dt=1e-3, duration=6.0, log_every=10)
+
+
+def test_vmap_over_masses_equals_python_loop():
+    masses = [0.005, 0.2, 0.5]
+    base = make_params(0.3, dtype=F64)
+    mis = square_mission(dtype=F64)
+    ctrl, gains = make_pd(), pd_gains(dtype=F64)
+    batched = sweep_load_masses(masses, ctrl, gains, base, mis, SHORT)
+    for i, m in enumerate(masses):
+        p = make_params(m, dtype=F64)
+        single = simulate(p, gains, mis, plant.hover_state(p, mis.start), ctrl, SHORT)
+        np.testing.assert_allclose(batched.log.quad_pos[i], single.log.quad_pos, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(batched.log.cable[i], single.log.cable, rtol=0, atol=1e-12)
+        assert int(batched.status[i]) == int(single.status)
+
+
+def test_pd_holds_the_whole_mission_for_every_paper_mass():
+    base = make_params(0.3)
+    res = sweep_load_masses(PAPER_MASSES, make_pd(), pd_gains(), base, square_mission(), SimConfig(), keep_log=False)
+    assert np.all(np.asarray(res.status) == 0), res.status
+    e = np.asarray(res.metrics["e_max_m"])
+    assert np.all(e < 0.01)
+    # the altitude error of a controller that knows only m_q is the load's weight over K_pz: m_L g / (m_q K_pz)
+    np.testing.assert_allclose(res.metrics["e_max_z_m"], np.array(PAPER_MASSES) * 9.81 / 20.0, rtol=0.02)
+
+
+def test_attitude_error_rate_matters():
+    """NOTES.md: with the body rate alone as the D term (no rate of the commanded angle) the loop is
+    lightly damped; in our model the swing grows over the mission for 0.2 kg and beyond 6 deg from 0.3 kg."""
+    base = make_params(0.3)
+    mis = square_mission()
+    masses = [0.2, 0.3, 0.5]
+    good = sweep_load_masses(masses, make_pd(), pd_gains(), base, mis, SimConfig(), keep_log=False)
+    naive = sweep_load_masses(masses, make_pd(attitude_rate_ff=False), pd_gains(), base, mis, SimConfig(), keep_log=False)
+    phi_good = np.asarray(good.metrics["phi_max_deg"])
+    phi_naive = np.asarray(naive.metrics["phi_max_deg"])
+    assert np.all(phi_good < 0.5) and np.all(np.asarray(good.status) == 0)
+    assert phi_naive[0] > 3 * phi_good[0]
+    assert np.all(phi_naive[1:] > 6.0)
+    assert np.all(np.asarray(naive.status)[1:] & plant.STATUS_TILT)
+
+
+def test_load_estimate_removes_altitude_offset():
+    base = make_params(0.3)
+    mis = square_mission()
+    res = sweep_load_masses([0.3], make_pd(), pd_gains(), base, mis, SimConfig(duration=20.0), estimate_load=True)
+    assert float(res.metrics["e_max_z_m"][0]) < 2e-3
+
+
+def test_diverging_member_is_flagged_and_isolated():
+    base = make_params(0.3, dtype=F64)
+    mis = square_mission(dtype=F64)
+    params_b = batch_params(base, load_mass=jnp.array([0.1, 0.3, 0.5], F64))
+    s0 = hover_states(params_b, mis)
+    g = pd_gains(dtype=F64)
+    gains_b = jax.tree_util.tree_map(lambda x: jnp.stack([x, x, x]), g)
+    gains_b = gains_b._replace(kd_att=gains_b.kd_att.at[1].set(-40.0))  # member 1: negative damping
+    eps = episodes(mis, SHORT.duration)
+    res = run_batch(params_b, gains_b, mis, s0, make_pd(), SHORT, eps, True, True)
+    status = np.asarray(res.status)
+    assert status[1] & plant.STATUS_FATAL, status
+    assert status[0] == 0 and status[2] == 0
+    assert np.all(np.isfinite(np.asarray(res.log.quad_pos)))  # frozen, not NaN
+    for i in (0, 2):
+        p = jax.tree_util.tree_map(lambda x: x[i], params_b)
+        single = simulate(p, g, mis, plant.hover_state(p, mis.start), make_pd(), SHORT)
+        np.testing.assert_allclose(res.log.quad_pos[i], single.log.quad_pos, atol=1e-12)
+
+
+def test_slack_cable_is_flagged():
+    """Load swung 60 deg to +x, vehicle pitched 40 deg towards it: the thrust has a component along the
+    cable (T = m_q m_L/(M L) (|dv|^2 - F.d/m_q) < 0), so the cable is slack at once."""
+    p = make_params(0.3, dtype=F64)
+    mis = square_mission(dtype=F64)
+    s0 = plant.hover_state(p, mis.start, swing_angle=math.radians(60))._replace(
+        euler=jnp.array([0.0, math.radians(40), 0.0], F64))
+    _, aux = plant.vector_field(p, s0, plant.hover_rotor_speeds(p))
+    assert float(aux.cable_tension) < 0
+    res = simulate(p, pd_gains(dtype=F64), mis, s0, make_pd(), SimConfig(duration=0.1))
+    assert int(res.status) & plant.STATUS_SLACK
+    assert int(res.status) & plant.STATUS_TILT
+    hover = simulate(p, pd_gains(dtype=F64), mis, plant.hover_state(p, mis.start), make_pd(), SimConfig(duration=0.1))
+    assert int(hover.status) == 0
+
+
+def test_float32_default_and_no_recompilation():
+    f32 = jnp.float32
+    p = make_params(0.3, dtype=f32)
+    mis = square_mission(dtype=f32)
+    assert p.load_mass.dtype == jnp.float32
+    ctrl, g = make_pd(), pd_gains(dtype=f32)
+    cfg = SimConfig(duration=1.0)
+    simulate(p, g, mis, plant.hover_state(p, mis.start), ctrl, cfg)
+    n = simulate._cache_size()
+    p2 = make_params(0.45, cable_length=0.7, dtype=f32)
+    res = simulate(p2, g._replace(kp_pos=g.kp_pos * 1.1), mis, plant.hover_state(p2, mis.start), ctrl, cfg)
+    assert simulate._cache_size() == n
+    assert res.log.quad_pos.dtype == jnp.float32
+
+
+def test_zero_order_hold_and_decimation():
+    p = make_params(0.3, dtype=F64)
+    mis = square_mission(dtype=F64)
+    g = pd_gains(dtype=F64)
+    s0 = plant.hover_state(p, mis.start)
+    fine = simulate(p, g, mis, s0, make_pd(), SimConfig(duration=4.0, log_every=1))
+    coarse = simulate(p, g, mis, s0, make_pd(), SimConfig(duration=4.0, log_every=20))
+    np.testing.assert_allclose(coarse.log.quad_pos, fine.log.quad_pos[::20], atol=1e-12)
+    np.testing.assert_allclose(coarse.log.t, fine.log.t[::20], atol=1e-12)
+    # a controller updated every 5 ms holds its command in between
+    held = simulate(p, g, mis, s0, make_pd()._replace(control_every=5), SimConfig(duration=4.0, log_every=5))
+    u = np.asarray(held.log.controls_cmd)
+    assert np.all(np.isfinite(u)) and int(held.status) == 0
+    assert float(np.max(np.abs(held.log.quad_pos - fine.log.quad_pos[::5]))) < 1e-3
+
+
+def test_initial_swing_is_damped():
+    p = make_params(0.3, dtype=F64)
+    s0 = plant.hover_state(p, (0.0, 0.0, 1.5), swing_angle=math.radians(10))
+    # hold position: an edge of (almost) zero length
+    mis = square_mission(edge_length=1e-9, dtype=F64, directions=[(1, 0, 0)], hover_time=10.0)
+    res = simulate(p, pd_gains(dtype=F64), mis, s0, make_pd(), SimConfig(duration=20.0))
+    swing = np.degrees(np.arcsin(np.hypot(*np.asarray(res.log.cable).T) / 0.5))
+    assert swing[0] == pytest.approx(10, abs=1e-6)
+    assert swing[-200:].max() < swing[:200].max()
