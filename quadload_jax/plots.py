@@ -51,3 +51,104 @@ def plot_runs(logs: dict, path, title: str = "", fmt: str | None = None) -> None
     fig.tight_layout()
     fig.savefig(path, dpi=110, format=fmt)
     plt.close(fig)
+
+
+def _save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
+    """Analogues of the paper's Figs. 5-11 for several controllers at one load mass; returns the paths."""
+    import os
+
+    paths = []
+    first = next(iter(logs.values()))
+    t_ref = np.asarray(first.t)
+    tag = f"m_L = {load_mass:g} kg"
+
+    def two_panel(fname, title, ylabel, series, ref=None, scale=1.0):
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+        for col, axname in enumerate(("x", "y") if ref is not None or "position" in title else ("a", "b")):
+            ax = axes[col]
+            if ref is not None:
+                ax.plot(t_ref, ref[:, col] * scale, "k:", lw=1.5, label="reference")
+            for i, (label, log) in enumerate(logs.items()):
+                ax.plot(np.asarray(log.t), series(log)[:, col] * scale, _STYLES[i % 4], lw=1, label=label)
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(ylabel[col])
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=8)
+        fig.suptitle(f"{title}, {tag}")
+        paths.append(_save(fig, os.path.join(out_dir, fname)))
+
+    two_panel("fig05_position.png", "Fig. 5: position", ("x (m)", "y (m)"), lambda L: np.asarray(L.quad_pos),
+              ref=np.asarray(first.ref_pos))
+    # Fig. 6: acceleration (x), desired vs actual, from the logged velocity
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(t_ref, np.asarray(first.ref_acc)[:, 0], "k:", lw=1.5, label="desired")
+    for i, (label, log) in enumerate(logs.items()):
+        t = np.asarray(log.t)
+        acc = np.gradient(np.asarray(log.quad_vel)[:, 0], t)
+        ax.plot(t, acc, _STYLES[i % 4], lw=1, label=label)
+    ax.set_xlim(0, 30)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("x acceleration (m/s$^2$)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"Fig. 6: acceleration profile, {tag}")
+    paths.append(_save(fig, os.path.join(out_dir, "fig06_acceleration.png")))
+    # Fig. 7: errors, one row per controller + the desired acceleration
+    n = len(logs)
+    fig, axes = plt.subplots(n + 1, 2, figsize=(12, 2.4 * (n + 1)), sharex=True)
+    axes = np.atleast_2d(axes)
+    for i, (label, log) in enumerate(logs.items()):
+        err = (np.asarray(log.ref_pos) - np.asarray(log.quad_pos)) * 1e3
+        for col, axname in enumerate("xy"):
+            axes[i, col].plot(np.asarray(log.t), err[:, col], lw=1)
+            axes[i, col].set_ylabel(f"{label}: {axname} error (mm)")
+            axes[i, col].grid(True, alpha=0.3)
+    for col, axname in enumerate("xy"):
+        axes[n, col].plot(t_ref, np.asarray(first.ref_acc)[:, col], "k", lw=1)
+        axes[n, col].set_ylabel(f"desired {axname} acc (m/s$^2$)")
+        axes[n, col].set_xlabel("time (s)")
+        axes[n, col].grid(True, alpha=0.3)
+    fig.suptitle(f"Fig. 7: position errors, {tag}")
+    paths.append(_save(fig, os.path.join(out_dir, "fig07_position_error.png")))
+    two_panel("fig08_roll_pitch.png", "Fig. 8: attitude", ("roll phi (deg)", "pitch theta (deg)"),
+              lambda L: np.degrees(np.asarray(L.euler)))
+    # Fig. 9: 3-D trajectory of vehicle and load (first controller)
+    fig = plt.figure(figsize=(8, 7))
+    ax = fig.add_subplot(projection="3d")
+    label, log = next(iter(logs.items()))
+    qp, lp, rp = np.asarray(log.quad_pos), np.asarray(log.load_pos), np.asarray(log.ref_pos)
+    ax.plot(rp[:, 0], rp[:, 1], rp[:, 2], "k--", lw=1, label="desired vehicle path")
+    ax.plot(rp[:, 0], rp[:, 1], rp[:, 2] - 0.5, "k:", lw=1, label="desired load path (0.5 m below)")
+    ax.plot(qp[:, 0], qp[:, 1], qp[:, 2], lw=1, label=f"{label}: vehicle")
+    ax.plot(lp[:, 0], lp[:, 1], lp[:, 2], lw=1, label=f"{label}: load")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"Fig. 9: 3-D trajectory, {tag}")
+    paths.append(_save(fig, os.path.join(out_dir, "fig09_trajectory_3d.png")))
+    two_panel("fig10_relative_load_position.png", "Fig. 10: relative load position",
+              ("r (mm)", "s (mm)"), lambda L: np.asarray(L.cable), scale=1e3)
+    # Fig. 11: x-y paths of vehicle and load
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
+    for col, (what, key) in enumerate((("vehicle", "quad_pos"), ("load", "load_pos"))):
+        ax = axes[col]
+        ax.plot(rp[:, 0], rp[:, 1], "k--", lw=1, label="desired")
+        for i, (label, log) in enumerate(logs.items()):
+            pth = np.asarray(getattr(log, key))
+            ax.plot(pth[:, 0], pth[:, 1], _STYLES[i % 4], lw=1, label=label)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_title(f"Fig. 11: {what} path, {tag}")
+    paths.append(_save(fig, os.path.join(out_dir, "fig11_paths.png")))
+    return paths

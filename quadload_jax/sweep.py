@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import importlib
-import math
 from typing import Any, NamedTuple
 
 import jax
@@ -94,6 +93,7 @@ def run_batch(
     eps: Episodes,
     keep_log: bool = True,
     batch_gains: bool = False,
+    band_deg=0.2,
 ) -> BatchResult:
     """vmap of :func:`~quadload_jax.rollout.rollout` + metrics over a leading batch axis.
 
@@ -102,7 +102,7 @@ def run_batch(
 
     def one(p, g, s0):
         res: RolloutResult = rollout(p, g, mission, s0, controller, config)
-        m = compute_metrics(res.log, eps, p.cable_length, p.gravity)
+        m = compute_metrics(res.log, eps, p.cable_length, p.gravity, band_deg)
         return m, res.status, (res.log if keep_log else None)
 
     metrics, status, log = jax.vmap(one, in_axes=(0, 0 if batch_gains else None, 0))(params, gains, init_state)
@@ -124,6 +124,7 @@ def sweep_load_masses(
     estimate_load: bool = False,
     keep_log: bool = True,
     swing_angle: float = 0.0,
+    band_deg: float = 0.2,
 ) -> BatchResult:
     """Run ``controller`` for every load mass in one jitted, vmapped scan.
 
@@ -137,19 +138,11 @@ def sweep_load_masses(
     if estimate_load:
         g_b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, masses.shape + jnp.shape(x)), gains)
         g_b = with_load_estimate(g_b, masses)
-        return run_batch(params_b, g_b, mission, s0, controller, config, eps, keep_log, True)
-    return run_batch(params_b, gains, mission, s0, controller, config, eps, keep_log, False)
+        return run_batch(params_b, g_b, mission, s0, controller, config, eps, keep_log, True, band_deg)
+    return run_batch(params_b, gains, mission, s0, controller, config, eps, keep_log, False, band_deg)
 
 
 def slice_log(log, i: int):
     """Member ``i`` of a batched Log, as NumPy arrays."""
     return jax.tree_util.tree_map(lambda x: np.asarray(x[i]), log)
 
-
-def stable_dt_bound() -> float:
-    """Largest physics step (s) the CLI accepts: 10 ms (see README, "Time step")."""
-    return 0.01
-
-
-def deg(x) -> float:
-    return math.degrees(float(x))

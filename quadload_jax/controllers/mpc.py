@@ -117,9 +117,10 @@ class _Axis(NamedTuple):
     dtd: np.ndarray  # D' D (N, N)
 
 
-def _axis_constants(dt, horizon, disturbance, discretization, w, v) -> _Axis:
+def _axis_constants(dt, horizon, disturbance, discretization, w, v, w_dist=None) -> _Axis:
     a, b, c = kalman.axis_model(dt, disturbance, discretization)
-    gain = kalman.predictor_gain(a, c, w, v)
+    wd = w if w_dist is None else w_dist
+    gain = kalman.predictor_gain(a, c, np.array([w, w, wd][: a.shape[0]]), v)
     lam, gam = condense(a, b, c, horizon)
     d, _ = move_matrix(horizon)
     return _Axis(a=a, b=b, c=c, k=gain.K[:, 0], lam=lam, gam=gam, gtg=gam.T @ gam, gtl=gam.T @ lam,
@@ -299,6 +300,7 @@ def make_mpc(
     physics_dt: float = 1e-3,
     noise_w: float = kalman.PAPER_W,
     noise_v: float = kalman.PAPER_V,
+    noise_w_dist: float | None = None,
     precondition: bool = True,
     debug_info: bool = False,
     unroll: int = 1,
@@ -315,18 +317,19 @@ def make_mpc(
       discretization: ``'euler'`` (Eq. 14/15 as printed) or ``'zoh'`` (exact ZOH double integrator).
       physics_dt: the rollout's physics step the controller is built for (``SimConfig.dt``).
       noise_w, noise_v: W = noise_w I, V = noise_v I of Eq. 17 (paper: 1e-4 both).
+      noise_w_dist: W entry of the disturbance states of the offset-free form (default: ``noise_w``).
       precondition: Jacobi-scale the QPs (``False`` for comparison only).
       debug_info: add the QP data (f, bounds, warm start, solution) to the info dict.
       unroll: unroll factor of the QP iteration scan (speed knob).
     """
     return _make_mpc(float(dt_mpc), float(dt_att), int(horizon), int(K), int(K_att), str(estimator),
                      str(discretization), float(physics_dt), float(noise_w), float(noise_v),
-                     bool(precondition), bool(debug_info), int(unroll))
+                     None if noise_w_dist is None else float(noise_w_dist), bool(precondition), bool(debug_info), int(unroll))
 
 
 @functools.lru_cache(maxsize=None)
 def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretization, physics_dt, noise_w,
-              noise_v, precondition, debug_info, unroll) -> Controller:
+              noise_v, noise_w_dist, precondition, debug_info, unroll) -> Controller:
     if estimator not in kalman.ESTIMATORS:
         raise ValueError(f"estimator must be one of {kalman.ESTIMATORS}, got {estimator!r}")
     if horizon < 3:
@@ -341,7 +344,7 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         raise ValueError(f"dt_mpc ({dt_mpc}) must be a positive multiple of dt_att ({dt_att})")
 
     offset_free = estimator == "offset_free"
-    tax = _axis_constants(dt_mpc, horizon, offset_free, discretization, noise_w, noise_v)
+    tax = _axis_constants(dt_mpc, horizon, offset_free, discretization, noise_w, noise_v, noise_w_dist)
     rax = _axis_constants(dt_att, horizon, False, discretization, noise_w, noise_v)
     n_t = tax.a.shape[0]
     steps = np.arange(1, horizon + 1)

@@ -1,0 +1,151 @@
+"""The paper's three-controller comparison (Tables 3 and 4, Figs. 5-11), regenerated in batched runs.
+
+``run_comparison`` runs one jitted, vmapped scan per controller over all load masses, writes
+``results.csv`` (one row per controller x mass) and ``results.json``, prints our tables beside the
+paper's, and optionally writes the figures (the 0.3 kg case for the time plots).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from . import plant
+from .metrics import METRIC_NAMES
+from .sweep import slice_log, sweep_load_masses
+
+#: Table 3: e_max (m) per load mass, for PD, SMC, MPC.
+PAPER_TABLE3 = {
+    0.005: (0.0500, 0.0387, 0.0163), 0.05: (0.0501, 0.0389, 0.0164), 0.1: (0.0502, 0.0390, 0.0166),
+    0.15: (0.0503, 0.0392, 0.0167), 0.2: (0.0504, 0.0393, 0.0168), 0.25: (0.0505, 0.0395, 0.0170),
+    0.3: (0.0506, 0.0396, 0.0171), 0.35: (0.0507, 0.0397, 0.0173), 0.4: (0.0508, 0.0398, 0.0174),
+    0.45: (0.0509, 0.0399, 0.0175), 0.5: (0.0510, 0.0401, 0.0177),
+}
+#: Table 4: (Phi_max deg, t_smax s) per load mass, for PD, SMC, MPC.
+PAPER_TABLE4 = {
+    0.005: ((1.58, 5.25), (1.63, 2.51), (3.51, 2.73)), 0.05: ((1.75, 8.52), (1.65, 4.91), (3.52, 2.73)),
+    0.1: ((1.78, 9.08), (1.66, 5.53), (3.55, 2.73)), 0.15: ((1.95, 9.73), (1.66, 5.71), (3.57, 2.73)),
+    0.2: ((2.06, 9.88), (1.67, 5.77), (3.59, 2.73)), 0.25: ((2.16, 10.52), (1.68, 6.22), (3.61, 2.73)),
+    0.3: ((2.32, 10.96), (1.69, 6.24), (3.63, 2.73)), 0.35: ((2.73, 11.07), (1.70, 6.62), (3.65, 2.73)),
+    0.4: ((3.00, 12.86), (1.71, 6.89), (3.67, 2.73)), 0.45: ((3.02, 13.57), (1.71, 7.53), (3.69, 2.73)),
+    0.5: ((3.29, 13.76), (1.73, 8.16), (3.72, 2.73)),
+}
+_PAPER_INDEX = {"pd": 0, "smc": 1, "mpc": 2}
+
+CSV_COLUMNS = ("controller", "load_mass_kg", "load_estimate", "e_max_m", "phi_max_deg", "t_smax_s", "status",
+               "status_text") + tuple(m for m in METRIC_NAMES if m not in ("e_max_m", "phi_max_deg", "t_smax_s"))
+
+
+def _paper_value(table, mass, ctrl):
+    key = min(table, key=lambda m: abs(m - mass))
+    if abs(key - mass) > 1e-9 or ctrl not in _PAPER_INDEX:
+        return None
+    return table[key][_PAPER_INDEX[ctrl]]
+
+
+def _fmt(v, spec):
+    return format(v, spec) if v is not None else "-"
+
+
+def print_tables(rows, file=sys.stdout):
+    """Tables 3 and 4, ours beside the paper's (paper values only for the paper's masses)."""
+    ctrls = list(dict.fromkeys(r["controller"] for r in rows))
+    masses = sorted({r["load_mass_kg"] for r in rows})
+    by = {(r["controller"], r["load_mass_kg"]): r for r in rows}
+    print("\nTable 3: maximum horizontal tracking error e_max (mm), ours | paper", file=file)
+    print("  m_L (kg) " + "".join(f"{c:>20s}" for c in ctrls), file=file)
+    for m in masses:
+        cells = []
+        for c in ctrls:
+            r = by.get((c, m))
+            paper = _paper_value(PAPER_TABLE3, m, c)
+            cells.append(f"{r['e_max_m'] * 1e3:9.2f} | {_fmt(paper and paper * 1e3, '7.1f')}")
+        print(f"  {m:8.4g} " + "".join(f"{x:>20s}" for x in cells), file=file)
+    print("\nTable 4: Phi_max (deg) and t_smax (s, paper's definition), ours | paper", file=file)
+    print("  m_L (kg) " + "".join(f"{c + ' Phi_max':>18s}{c + ' t_smax':>18s}" for c in ctrls), file=file)
+    for m in masses:
+        cells = []
+        for c in ctrls:
+            r = by.get((c, m))
+            paper = _paper_value(PAPER_TABLE4, m, c)
+            cells.append(f"{r['phi_max_deg']:7.3f} | {_fmt(paper and paper[0], '5.2f')}")
+            cells.append(f"{r['t_smax_s']:7.2f} | {_fmt(paper and paper[1], '5.2f')}")
+        print(f"  {m:8.4g} " + "".join(f"{x:>18s}" for x in cells), file=file)
+    print("\nAlso (ours only): altitude error e_max_z (mm) and t_settle_rel (s, NOTES.md relative-tilt settling)",
+          file=file)
+    print("  m_L (kg) " + "".join(f"{c + ' e_z':>14s}{c + ' t_rel':>12s}" for c in ctrls), file=file)
+    for m in masses:
+        cells = []
+        for c in ctrls:
+            r = by[(c, m)]
+            cells += [f"{r['e_max_z_m'] * 1e3:14.1f}", f"{r['t_settle_rel_s']:12.2f}"]
+        print(f"  {m:8.4g} " + "".join(cells), file=file)
+
+
+def _write_atomic(path, text):
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def write_results(rows, out_dir):
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
+    _write_atomic(os.path.join(out_dir, "results.csv"), buf.getvalue())
+    _write_atomic(os.path.join(out_dir, "results.json"), json.dumps(rows, indent=1))
+
+
+def run_comparison(controllers, masses, params, mission, configs, out_dir, estimate_load=False, figures=False,
+                   band_deg=0.2, figure_mass=0.3, file=sys.stdout):
+    """Run every controller over ``masses`` (one batched call each) and write the results.
+
+    Args:
+      controllers: dict name -> (Controller, gains).
+      masses: list of load masses, kg.
+      params: base :class:`~quadload_jax.params.Params` (its load_mass is replaced per member).
+      configs: dict name -> SimConfig.
+      estimate_load: give each controller the true load mass (else it knows only m_q).
+      figures: also write Figs. 5-11 analogues for ``figure_mass`` (nearest mass in the sweep).
+
+    Returns:
+      list of row dicts (the CSV rows).
+    """
+    rows, logs = [], {}
+    i_fig = int(np.argmin(np.abs(np.asarray(masses) - figure_mass)))
+    for name, (ctrl, gains) in controllers.items():
+        t0 = time.perf_counter()
+        res = sweep_load_masses(masses, ctrl, gains, params, mission, configs[name], estimate_load=estimate_load,
+                                keep_log=figures, band_deg=band_deg)
+        status = np.asarray(res.status)
+        metrics = {k: np.asarray(v) for k, v in res.metrics.items()}
+        elapsed = time.perf_counter() - t0
+        n_bad = int(np.sum(status & plant.STATUS_FATAL != 0))
+        print(f"[{name}] {len(masses)} closed loops x {configs[name].duration:g} s in {elapsed:.1f} s "
+              f"(compile included); {n_bad} with fatal status", file=file, flush=True)
+        for i, m in enumerate(masses):
+            row = {"controller": name, "load_mass_kg": float(m), "load_estimate": "true" if estimate_load else "none",
+                   "status": int(status[i]), "status_text": plant.describe_status(int(status[i]))}
+            row.update({k: float(metrics[k][i]) for k in METRIC_NAMES})
+            rows.append(row)
+        if figures:
+            logs[name] = slice_log(res.log, i_fig)
+        write_results(rows, out_dir)  # after every controller: an interruption keeps what finished
+    print_tables(rows, file=file)
+    if figures:
+        from .plots import comparison_figures
+
+        paths = comparison_figures(logs, out_dir, float(masses[i_fig]))
+        print(f"\nfigures: {', '.join(os.path.basename(p) for p in paths)}", file=file)
+    print(f"\nwrote {os.path.join(out_dir, 'results.csv')}", file=file)
+    return rows

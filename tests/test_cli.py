@@ -1,0 +1,87 @@
+"""`quadload simulate`: runs end to end, writes a valid NPZ and PNG, refuses bad input with exit 2."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from quadload_jax.cli import main
+
+NPZ_KEYS = ("t", "quad_pos", "quad_vel", "euler", "body_rates", "load_pos", "load_vel", "cable_tension",
+            "controls", "rotor_speeds", "ref_pos", "ref_vel", "ref_acc", "status")
+
+
+def test_simulate_end_to_end(tmp_path):
+    out, png = tmp_path / "run.npz", tmp_path / "run.png"
+    proc = subprocess.run(
+        [sys.executable, "-m", "quadload_jax.cli", "simulate", "--controller", "pd", "--load-mass", "0.3",
+         "--duration", "4", "--initial-swing", "5", "--out", str(out), "--plot", str(png)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "e_max_m" in proc.stdout and "status" in proc.stdout
+    d = np.load(out)
+    for k in NPZ_KEYS:
+        assert k in d.files, k
+    n = d["t"].shape[0]
+    assert n == 400 and d["quad_pos"].shape == (n, 3) and d["controls"].shape == (n, 4)
+    np.testing.assert_allclose(np.linalg.norm(d["load_pos"] - d["quad_pos"], axis=1), 0.5, atol=1e-5)
+    swing0 = np.degrees(np.arcsin((d["load_pos"][0, 0] - d["quad_pos"][0, 0]) / 0.5))
+    assert abs(swing0 - 5.0) < 1e-3
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp")]
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--load-mass", "0"], "load mass"),
+        (["--load-mass", "-0.1"], "load mass"),
+        (["--load-mass", "nan"], "--load-mass"),
+        (["--load-mass", "0.7"], "beyond what the rotors can lift"),
+        (["--load-mass", "0.3", "--no-thrust-limit", "--max-thrust", "5"], "not both"),
+        (["--cable-length", "0"], "--cable-length"),
+        (["--dt", "0"], "--dt"),
+        (["--dt", "-1e-3"], "--dt"),
+        (["--dt", "0.05"], "too coarse"),
+        (["--controller", "lqr"], "unknown controller"),
+        (["--initial-swing", "95"], "--initial-swing"),
+        (["--duration", "0"], "--duration"),
+        (["--out", "/nonexistent-dir/run.npz"], "does not exist"),
+        (["--out", "run.txt"], ".npz"),
+        (["--load-estimate", "heavy"], "--load-estimate"),
+        (["--bogus"], "unrecognized"),
+    ],
+)
+def test_bad_input_exit_2_one_line(args, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code = main(["simulate", "--duration", "1", *args] if "--duration" not in args else ["simulate", *args])
+    err = capsys.readouterr().err
+    assert code == 2
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and needle in lines[0], err
+    assert "Traceback" not in err
+    assert os.listdir(tmp_path) == []
+
+
+def test_unwritable_output_directory(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.access(ro, os.W_OK):
+            pytest.skip("running as a user that can write read-only directories")
+        code = main(["simulate", "--duration", "1", "--out", str(ro / "run.npz")])
+        assert code == 2 and "not writable" in capsys.readouterr().err
+    finally:
+        ro.chmod(0o700)
+
+
+def test_json_metrics(capsys):
+    import json
+
+    assert main(["simulate", "--duration", "2", "--json", "--load-estimate", "true"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert rec["status"] == 0 and rec["e_max_z_m"] < 0.01 and rec["load_mass_kg"] == 0.3
