@@ -1,1 +1,24 @@
-"""quadload_jax: differentiable, vectorised simulator of a quadrotor with an uncertain slung load."""
+"""quadload_jax: differentiable, vectorised simulator of a quadrotor with an uncertain slung load.
+
+World frame z up, SI units.  The public API::
+
+    from quadload_jax import make_params, square_mission, hover_state, simulate, SimConfig
+    from quadload_jax import get_controller, sweep_load_masses, compute_metrics, episodes
+"""
+
+from .metrics import METRIC_NAMES, compute_metrics, episodes
+from .mission import Mission, Reference, reference, square_mission
+from .params import Params, make_params, max_liftable_load, max_total_thrust
+from .plant import (STATUS_FATAL, STATUS_LOAD_ABOVE, STATUS_NONFINITE, STATUS_SATURATED, STATUS_SLACK,
+                    STATUS_TILT, State, describe_status, hover_state, vector_field)
+from .rollout import Log, RolloutResult, SimConfig, rollout, simulate
+from .sweep import PAPER_MASSES, batch_params, get_controller, run_batch, sweep_load_masses
+
+__all__ = [
+    "METRIC_NAMES", "compute_metrics", "episodes", "Mission", "Reference", "reference", "square_mission",
+    "Params", "make_params", "max_liftable_load", "max_total_thrust", "STATUS_FATAL", "STATUS_LOAD_ABOVE",
+    "STATUS_NONFINITE", "STATUS_SATURATED", "STATUS_SLACK", "STATUS_TILT", "State", "describe_status",
+    "hover_state", "vector_field", "Log", "RolloutResult", "SimConfig", "rollout", "simulate", "PAPER_MASSES",
+    "batch_params", "get_controller", "run_batch", "sweep_load_masses",
+]
+__version__ = "0.1.0"

@@ -62,6 +62,7 @@ DEFAULT_DT_ATT = 0.01
 DEFAULT_HORIZON = 25  # Table 2: N = M = 25
 DEFAULT_ITERS = 60  # translational QP iterations (see the module docstring of tests/test_mpc.py)
 DEFAULT_ITERS_ATT = 60
+DEFAULT_W_DIST = 10.0  # W entry of the offset-free disturbance states (the paper's 1e-4 is far too slow)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -165,12 +166,14 @@ def move_weight(ratio: float, gain: float, dt: float, y: float = 1.0) -> float:
 _G = GRAVITY
 _B_ROT = (TABLE1["arm_length"] / TABLE1["inertia"][0], TABLE1["arm_length"] / TABLE1["inertia"][1],
           1.0 / TABLE1["inertia"][2])
-#: Default translational weights: Y = 1/m^2 and r = 3e-4 on every axis at dT = 0.05 s.
+#: Default translational weights: Y = 1/m^2; r = 3e-4 on x, y and 3e-3 on z at dT = 0.05 s.
 DEFAULT_Y_TRANS = (1.0, 1.0, 1.0)
-DEFAULT_S_TRANS = tuple(move_weight(3e-4, b, DEFAULT_DT_MPC) for b in (_G, -_G, 1.0))
+DEFAULT_R_TRANS = (3e-4, 3e-4, 3e-3)
+DEFAULT_S_TRANS = tuple(move_weight(r, b, DEFAULT_DT_MPC) for r, b in zip(DEFAULT_R_TRANS, (_G, -_G, 1.0)))
 #: Default rotational weights: Y = 1/rad^2 and r = 1e-3 on every axis at dT = 0.01 s.
 DEFAULT_Y_ROT = (1.0, 1.0, 1.0)
-DEFAULT_S_ROT = tuple(move_weight(1e-3, b, DEFAULT_DT_ATT) for b in _B_ROT)
+DEFAULT_R_ROT = (1e-3, 1e-3, 1e-3)
+DEFAULT_S_ROT = tuple(move_weight(r, b, DEFAULT_DT_ATT) for r, b in zip(DEFAULT_R_ROT, _B_ROT))
 
 
 def mpc_gains(
@@ -300,7 +303,7 @@ def make_mpc(
     physics_dt: float = 1e-3,
     noise_w: float = kalman.PAPER_W,
     noise_v: float = kalman.PAPER_V,
-    noise_w_dist: float | None = None,
+    noise_w_dist: float | None = DEFAULT_W_DIST,
     precondition: bool = True,
     debug_info: bool = False,
     unroll: int = 1,

@@ -57,7 +57,14 @@ Robustness is only as large as the switching gain: at hover a load the controlle
 a_z = m_L g / m_q, and with Table 2's k_z = 0.4 m/s^2 (< 0.49 m/s^2 already at m_L = 0.05 kg) only the
 un-switched lam_z de_z term can supply the rest: the vehicle settles into a steady sink at
 de_z = (m_L g/m_q - k_z)/lam_z (about 0.51 m/s at 0.3 kg).  Give ``load_mass_estimate`` or a k_z above
-M_max g / m_q = 5.9 m/s^2 to hold altitude.
+M_max g / m_q = 5.9 m/s^2 to hold altitude -- but only with 'sat'/'tanh': under 'sign' a large k_z makes
+U1 chatter by +-k_z m N every step, which saturates the rotors at both ends (0 and the 15.7 N ceiling)
+and, through Eq. 13's division by U1, makes the tilt command jump between ~2 and ~12 deg; on the
+square mission 'sign' diverged for every load with k_z = 6.5 m/s^2.
+
+Under 'sign' the position law acts on a chain of relative degree three (a_x -> tilt -> xdd) through an
+attitude loop with lam = 0.5 1/s, so there is no ideal sliding at the position level: even at an exact
+hover the round-off starts a zero-order-hold limit cycle of ~1 cm / 0.4 deg.  'sat' removes it.
 """
 
 from __future__ import annotations
@@ -67,6 +74,7 @@ import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from ..plant import euler_rates
 from .common import Controller, Observation, command_with_rate, tilt_command
@@ -117,28 +125,27 @@ def smc_gains(
                    f(rate_filter_tau))
     for name in ("k", "lam", "boundary_layer"):
         v = getattr(out, name)
-        if v.shape != (6,):
+        if v.shape[-1:] != (6,):  # leading batch axes are allowed (vmapped sweeps)
             raise ValueError(f"{name} must have 6 entries (phi, theta, psi, x, y, z), got shape {v.shape}")
     _check_concrete(out)
     return out
 
 
 def _check_concrete(g: SMCGains) -> None:
-    """Value checks where the leaves are concrete (skipped under tracing)."""
-    import numpy as np
-
+    """Value checks where the leaves are concrete (skipped under tracing); any leading batch shape."""
     try:
-        k, lam, phi = np.asarray(g.k), np.asarray(g.lam), np.asarray(g.boundary_layer)
-        est, tau = float(g.load_mass_estimate), float(g.rate_filter_tau)
+        vals = {name: np.asarray(getattr(g, name)) for name in
+                ("k", "lam", "boundary_layer", "load_mass_estimate", "rate_filter_tau")}
     except Exception:  # traced values (inside jit/vmap/grad): nothing to check
         return
-    for name, v in (("k", k), ("lam", lam), ("boundary_layer", phi)):
+    for name in ("k", "lam", "boundary_layer"):
+        v = vals[name]
         if not np.all(np.isfinite(v)) or np.any(v <= 0):
             raise ValueError(f"{name} must be positive and finite, got {v.tolist()}")
-    if not (math.isfinite(est) and est >= 0):
-        raise ValueError(f"load_mass_estimate must be >= 0 kg, got {est}")
-    if not (math.isfinite(tau) and tau >= 0):
-        raise ValueError(f"rate_filter_tau must be >= 0 s, got {tau}")
+    for name, unit in (("load_mass_estimate", "kg"), ("rate_filter_tau", "s")):
+        v = vals[name]
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise ValueError(f"{name} must be >= 0 {unit} and finite, got {v.tolist()}")
 
 
 def switching_function(mode: str):

@@ -1,0 +1,397 @@
+"""MPC (Sec. 3.3): condensed prediction, QP solver, Kalman predictor, closed loop, vmap, gradients.
+
+K (the fixed number of accelerated projected-gradient iterations) was chosen on QPs captured from the
+square mission (``capture_qps`` below, with the warm start the controller really uses): see the report
+numbers in ``test_captured_mission_qps_suboptimality``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadload_jax import plant
+from quadload_jax.controllers import kalman, mpc, qp
+from quadload_jax.controllers.common import Observation
+from quadload_jax.integrators import rk4_step
+from quadload_jax.mission import reference, square_mission
+from quadload_jax.params import make_params
+from quadload_jax.rollout import SimConfig, rollout, simulate
+from quadload_jax.rotors import mix
+
+from qp_reference import random_box_qp, solve_box_qp
+
+F64 = jnp.float64
+PIECE = SimConfig(duration=20.0)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Helpers
+
+
+def capture_qps(params, gains, mission, init_state, controller, n_ctrl, physics_dt=1e-3):
+    """Closed loop (same ZOH scheme as rollout.py) returning the controller's info at every control step.
+
+    Needs a controller built with ``debug_info=True``.  Returns ``(infos, ctrl_state_final)`` with infos
+    stacked over the ``n_ctrl`` control steps.
+    """
+    k = controller.control_every
+    dt_ctrl = k * physics_dt
+    ref_fn = lambda tt: reference(mission, tt)  # noqa: E731
+
+    def physics(carry, _):
+        state, speeds = carry
+        new, _ = rk4_step(lambda tt, y: plant.vector_field(params, y, speeds), 0.0, state, physics_dt)
+        return (new, speeds), None
+
+    def ctrl(carry, _):
+        state, cs, prev_vel, i = carry
+        t = i * physics_dt
+        obs = Observation(state=state, accel=(state.vel - prev_vel) / physics_dt)
+        cmd, cs, info = controller.apply(gains, params, cs, obs, ref_fn, t, dt_ctrl)
+        speeds, _ = mix(params, cmd)
+        (state, _), _ = jax.lax.scan(physics, (state, speeds), None, length=k - 1)
+        last_vel = state.vel
+        (state, _), _ = physics((state, speeds), None)
+        return (state, cs, last_vel, i + k), info
+
+    cs0 = controller.init(gains, params, Observation(init_state, jnp.zeros(3)), ref_fn, 0.0)
+    (_, cs, _, _), infos = jax.jit(
+        lambda c: jax.lax.scan(ctrl, c, None, length=n_ctrl))((init_state, cs0, init_state.vel, 0))
+    return infos, cs
+
+
+def _errors(res):
+    e = np.asarray(res.log.quad_pos - res.log.ref_pos)
+    return e, np.hypot(e[..., 0], e[..., 1])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Condensed prediction (Eqs. 19-21)
+
+
+def test_per_axis_condensed_matrices_are_blocks_of_eq20():
+    dt, n = 0.05, 6
+    a6, b6, c6 = kalman.translational_model(dt, 9.81)
+    # Eq. 14 with our signs: +g dT (theta -> v_x), -g dT (phi -> v_y), dT (G -> v_z)
+    assert b6[1, 0] == pytest.approx(9.81 * dt) and b6[3, 1] == pytest.approx(-9.81 * dt)
+    assert b6[5, 2] == pytest.approx(dt) and np.count_nonzero(b6) == 3
+    lam6, gam6 = mpc.condense(a6, b6, c6, n)
+    a1, b1, c1 = kalman.axis_model(dt)
+    lam1, gam1 = mpc.condense(a1, b1, c1, n)
+    for j, gain in enumerate((9.81, -9.81, 1.0)):
+        np.testing.assert_allclose(lam6[j::3, 2 * j:2 * j + 2], lam1, atol=1e-14)
+        np.testing.assert_allclose(gam6[j::3, j::3], gain * gam1, atol=1e-14)
+    # Prediction check against direct simulation of Eq. 18
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal(6)
+    u = rng.standard_normal((n, 3))
+    ys, xx = [], x.copy()
+    for i in range(n):
+        ys.append(c6 @ xx)
+        xx = a6 @ xx + b6 @ u[i]
+    np.testing.assert_allclose(lam6 @ x + gam6 @ u.ravel(), np.concatenate(ys), atol=1e-12)
+    assert np.all(gam6[:3] == 0)  # y(k+1|k) does not depend on U
+
+
+def test_qp_objective_is_eq21():
+    """0.5 U'HU + f'U differs from Eq. 21 (simulated) by a U-independent constant."""
+    c = mpc.make_mpc()
+    ax = mpc._axis_constants(0.05, 25, True, "euler", 1e-4, 1e-4, 10.0)
+    g = mpc.mpc_gains(dtype=F64)
+    p = make_params(0.3, dtype=F64)
+    b = mpc.trans_gains(p)
+    h = mpc.axis_hessians(ax, g.y_trans, g.s_trans, b)
+    rng = np.random.default_rng(1)
+    xhat = jnp.asarray(rng.standard_normal((3, 3)))
+    ref = jnp.asarray(rng.standard_normal((3, 25)))
+    u_prev = jnp.asarray(rng.standard_normal(3)) * 0.01
+    f = mpc.axis_linear_terms(ax, g.y_trans, g.s_trans, b, xhat, ref, u_prev)
+    plans = [jnp.asarray(rng.standard_normal((3, 25))) * 0.05 for _ in range(3)]
+    diffs = []
+    for plan in plans:
+        j21 = mpc.axis_costs(ax, g.y_trans, g.s_trans, b, xhat, ref, u_prev, plan)
+        jqp = jax.vmap(qp.objective)(h, f, plan)
+        diffs.append(np.asarray(j21 - jqp))
+    np.testing.assert_allclose(diffs[0], diffs[1], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(diffs[0], diffs[2], rtol=1e-9, atol=1e-9)
+    assert c is mpc.make_mpc(dt_mpc=0.05, K=mpc.DEFAULT_ITERS)
+
+
+def test_preconditioning_reduces_kappa():
+    p = make_params(0.3, dtype=F64)
+    g = mpc.mpc_gains(dtype=F64)
+    out = {}
+    for name, ax, y, s, b in (
+        ("trans", mpc._axis_constants(0.05, 25, True, "euler", 1e-4, 1e-4, 10.0), g.y_trans, g.s_trans,
+         mpc.trans_gains(p)),
+        ("rot", mpc._axis_constants(0.01, 25, False, "euler", 1e-4, 1e-4), g.y_rot, g.s_rot, mpc.rot_gains(p)),
+    ):
+        h = mpc.axis_hessians(ax, y, s, b)
+        raw = np.asarray(qp.condition_number(h))
+        scaled = np.asarray(jax.vmap(qp.prepare)(h).kappa)
+        # one stacked 75-variable QP (the paper's form) without any scaling
+        full = np.asarray(qp.condition_number(jax.scipy.linalg.block_diag(*h)))
+        out[name] = (full, raw, scaled)
+        assert np.all(scaled < 400) and np.all(scaled < raw)
+    # the NOTES.md example: dT = 0.05, Y = 300, S = 1 on the tilt axis: kappa ~ 3e4 unscaled
+    ax = mpc._axis_constants(0.05, 25, False, "euler", 1e-4, 1e-4)
+    h = mpc.axis_hessians(ax, jnp.array([300.0]), jnp.array([1.0]), jnp.array([9.81]))
+    assert float(qp.condition_number(h)[0]) == pytest.approx(3.0e4, rel=0.05)
+    print("kappa (stacked unscaled, per-axis unscaled, per-axis Jacobi):", out)
+
+
+# ----------------------------------------------------------------------------------------------------
+# QP solver
+
+
+def test_qp_converges_to_exact_on_random_problems():
+    rng = np.random.default_rng(2)
+    worst = 0.0
+    subopt = []
+    for n, kappa in ((10, 10.0), (25, 100.0), (25, 1000.0), (75, 300.0)):
+        for _ in range(4):
+            h, f, lo, hi = random_box_qp(rng, n, kappa)
+            ex = solve_box_qp(h, f, lo, hi)
+            assert ex.kkt < 1e-10
+            q = qp.prepare(jnp.asarray(h), precondition=False)
+            u = np.asarray(qp.solve(q, jnp.asarray(f), jnp.asarray(lo), jnp.asarray(hi), iters=3000))
+            worst = max(worst, (qp.objective(h, f, u) - ex.obj) / abs(ex.obj))
+            u60 = np.asarray(qp.solve(q, jnp.asarray(f), jnp.asarray(lo), jnp.asarray(hi), iters=60))
+            subopt.append((n, kappa, (qp.objective(h, f, u60) - ex.obj) / abs(ex.obj)))
+            assert np.all(u >= lo) and np.all(u <= hi)
+    assert worst < 1e-10
+    for n, kappa, s in subopt:
+        assert s >= -1e-12
+        if kappa <= 100:
+            assert s < 1e-3
+    print("random QPs, K=60 cold start (n, kappa, rel. subopt):", [(n, k, f"{s:.1e}") for n, k, s in subopt])
+
+
+def test_qp_jit_vmap_and_gradient():
+    rng = np.random.default_rng(3)
+    probs = [random_box_qp(rng, 12, 20.0) for _ in range(3)]
+    h = jnp.asarray(np.stack([p[0] for p in probs]))
+    f = jnp.asarray(np.stack([p[1] for p in probs]))
+    lo = jnp.asarray(np.stack([p[2] for p in probs]))
+    hi = jnp.asarray(np.stack([p[3] for p in probs]))
+    qs = jax.vmap(qp.prepare)(h)
+    batched = jax.jit(jax.vmap(lambda q, f, lo, hi: qp.solve(q, f, lo, hi, iters=400)))(qs, f, lo, hi)
+    for i in range(3):
+        qi = qp.prepare(h[i])
+        ui = qp.solve(qi, f[i], lo[i], hi[i], iters=400)
+        np.testing.assert_allclose(batched[i], ui, rtol=1e-10, atol=1e-12)
+        ex = solve_box_qp(*probs[i])
+        np.testing.assert_allclose(ui, ex.u, atol=1e-8)
+    # Gradient by unrolling = implicit derivative on the active set: du_F/df_F = -H_FF^-1
+    q0 = qp.prepare(h[0])
+    ex = solve_box_qp(*probs[0])
+    free = (ex.u > probs[0][2] + 1e-6) & (ex.u < probs[0][3] - 1e-6)
+    w = jnp.asarray(rng.standard_normal(12))
+    grad = jax.grad(lambda ff: w @ qp.solve(q0, ff, lo[0], hi[0], iters=600))(f[0])
+    hf = probs[0][0][np.ix_(free, free)]
+    expect = np.zeros(12)
+    expect[free] = -np.linalg.solve(hf, np.asarray(w)[free])
+    np.testing.assert_allclose(np.asarray(grad), expect, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def captured():
+    """QPs from 10 s of the square mission at 0.3 kg (the controller's own warm starts)."""
+    p = make_params(0.3, dtype=F64)
+    ctrl = mpc.make_mpc(debug_info=True)
+    g = mpc.mpc_gains(dtype=F64)
+    m = square_mission(dtype=F64)
+    infos, cs = capture_qps(p, g, m, plant.hover_state(p), ctrl, n_ctrl=1000)
+    return infos, cs
+
+
+def test_captured_mission_qps_suboptimality(captured):
+    infos, cs = captured
+    rng = np.random.default_rng(4)
+    upd = np.flatnonzero(np.asarray(infos["qp_trans_updated"]))
+    t_steps = rng.choice(upd, 30, replace=False)
+    r_steps = rng.choice(len(upd) * 5, 30, replace=False)
+    rel = {"trans": [], "rot": []}
+    for kind, steps, qpd in (("trans", t_steps, cs.trans_qp), ("rot", r_steps, cs.rot_qp)):
+        hs = np.asarray(qpd.hessian)
+        for i in steps:
+            for ax in range(3):
+                f = np.asarray(infos[f"qp_{kind}_f"][i, ax])
+                lo = np.asarray(infos[f"qp_{kind}_lo"][i, ax])
+                hi = np.asarray(infos[f"qp_{kind}_hi"][i, ax])
+                u = np.asarray(infos[f"qp_{kind}_u"][i, ax])
+                ex = solve_box_qp(hs[ax], f, lo, hi)
+                assert ex.kkt < 1e-9
+                if abs(ex.obj) > 0:
+                    rel[kind].append((qp.objective(hs[ax], f, u) - ex.obj) / abs(ex.obj))
+    for kind, v in rel.items():
+        v = np.asarray(v)
+        assert np.all(v > -1e-9)
+        q = np.quantile(v, [0.5, 0.9, 0.99, 1.0])
+        print(f"{kind}: (J_K - J*)/|J*| median {q[0]:.1e}, 90% {q[1]:.1e}, 99% {q[2]:.1e}, max {q[3]:.1e}")
+        assert q[1] < 1e-3 and q[3] < 1e-2
+
+
+# ----------------------------------------------------------------------------------------------------
+# Kalman predictor (Eq. 17)
+
+
+@pytest.mark.parametrize("augmented", [False, True])
+def test_dare_gain_and_blocks(augmented):
+    dt = 0.05
+    a6, b6, c6 = kalman.translational_model(dt)
+    if augmented:
+        a6, b6, c6 = kalman.augment_disturbance(a6, b6, c6, dt)
+    full = kalman.predictor_gain(a6, c6)
+    assert kalman.riccati_residual(full) < 1e-12
+    # K = A P C' (C P C' + V)^-1 and the estimator is stable
+    k = a6 @ full.P @ c6.T @ np.linalg.inv(c6 @ full.P @ c6.T + 1e-4 * np.eye(3))
+    np.testing.assert_allclose(full.K, k, atol=1e-12)
+    assert np.max(np.abs(np.linalg.eigvals(a6 - full.K @ c6))) < 1.0
+    # the per-axis gain is the block of the full gain (W, V diagonal)
+    a1, _, c1 = kalman.axis_model(dt, augmented)
+    one = kalman.predictor_gain(a1, c1)
+    assert kalman.riccati_residual(one) < 1e-12
+    for j in range(3):
+        rows = [2 * j, 2 * j + 1] + ([6 + j] if augmented else [])
+        np.testing.assert_allclose(full.K[rows, j], one.K[:, 0], atol=1e-10)
+
+
+def test_offset_free_estimator_converges_on_constant_disturbance():
+    dt, d_true, gain = 0.05, -2.94, 1.0
+    out = {}
+    for aug in (False, True):
+        a, b, c = kalman.axis_model(dt, aug)
+        k = kalman.predictor_gain(a, c, np.array([1e-4, 1e-4, 10.0][: a.shape[0]])).K[:, 0]
+        x = np.array([0.0, 0.0])  # true (p, v)
+        xh = jnp.zeros((1, a.shape[0]))
+        for i in range(400):
+            u = 0.3 * math.sin(0.7 * i * dt) - d_true  # hover-like input plus excitation
+            xh = kalman.predict_axes(a, b, c, k, xh, jnp.array([gain]), jnp.array([u]), jnp.array([x[0]]))
+            x = np.array([x[0] + dt * x[1], x[1] + dt * (gain * u + d_true)])
+        out[aug] = (np.asarray(xh[0]), x)
+    xh, x = out[True]
+    assert xh[2] == pytest.approx(d_true, abs=1e-3) and xh[0] == pytest.approx(x[0], abs=1e-4)
+    assert xh[1] == pytest.approx(x[1], abs=1e-3)
+    xh, x = out[False]
+    assert abs(xh[0] - x[0]) > 0.05  # plain predictor: biased by the unmodelled acceleration
+
+
+# ----------------------------------------------------------------------------------------------------
+# Closed loop
+
+
+def test_offset_free_removes_altitude_offset_plain_does_not():
+    p = make_params(0.3, dtype=F64)
+    m = square_mission(dtype=F64)
+    g = mpc.mpc_gains(dtype=F64)
+    ez = {}
+    for est in ("offset_free", "plain"):
+        res = simulate(p, g, m, plant.hover_state(p), mpc.make_mpc(estimator=est), PIECE)
+        assert int(res.status) & plant.STATUS_FATAL == 0
+        e, _ = _errors(res)
+        ez[est] = np.abs(e[-200:, 2]).max()  # last 2 s
+    assert ez["offset_free"] < 2e-3
+    assert ez["plain"] > 0.1
+
+
+def test_closed_loop_stable_and_vmap_equals_loop():
+    m = square_mission(dtype=F64)
+    g = mpc.mpc_gains(dtype=F64)
+    ctrl = mpc.make_mpc()
+    masses = (0.005, 0.3, 0.5)
+    ps = [make_params(ml, dtype=F64) for ml in masses]
+    singles = [simulate(p, g, m, plant.hover_state(p), ctrl, PIECE) for p in ps]
+    pb = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
+    s0 = jax.vmap(plant.hover_state)(pb)
+    batched = jax.jit(jax.vmap(lambda p, s: rollout(p, g, m, s, ctrl, PIECE)))(pb, s0)
+    for i, res in enumerate(singles):
+        assert int(res.status) & plant.STATUS_FATAL == 0
+        e, eh = _errors(res)
+        assert eh.max() < 0.01
+        assert np.abs(np.asarray(res.log.euler[:, :2])).max() < math.radians(6.0)
+        np.testing.assert_allclose(np.asarray(batched.log.quad_pos[i]), np.asarray(res.log.quad_pos),
+                                   atol=1e-9)
+        assert int(batched.status[i]) == int(res.status)
+    e, _ = _errors(singles[1])
+    assert np.abs(e[-200:, 2]).max() < 2e-3
+
+
+def test_multirate_cond_stays_a_branch_under_vmap():
+    """t is unbatched in the rollout, so the translational update's lax.cond is not turned into select."""
+    m = square_mission(dtype=F64)
+    g = mpc.mpc_gains(dtype=F64)
+    ctrl = mpc.make_mpc()
+    pb = jax.vmap(lambda ml: make_params(0.3, dtype=F64)._replace(load_mass=ml))(jnp.array([0.1, 0.3]))
+    s0 = jax.vmap(plant.hover_state)(pb)
+    cfg = SimConfig(duration=0.1)
+    jaxpr = jax.make_jaxpr(jax.vmap(lambda p, s: rollout(p, g, m, s, ctrl, cfg)))(pb, s0)
+
+    def prims(jx, acc):
+        for eqn in jx.eqns:
+            acc.add(eqn.primitive.name)
+            for sub in jax.core.jaxprs_in_params(eqn.params) if hasattr(jax.core, "jaxprs_in_params") else ():
+                prims(sub, acc)
+            for v in eqn.params.values():
+                for s in (v if isinstance(v, (tuple, list)) else (v,)):
+                    if hasattr(s, "jaxpr") and hasattr(s.jaxpr, "eqns"):
+                        prims(s.jaxpr, acc)
+                    elif hasattr(s, "eqns"):
+                        prims(s, acc)
+        return acc
+
+    names = prims(jaxpr.jaxpr, set())
+    assert "cond" in names
+    # and the held steps really skip the update: the tilt command only changes every dt_mpc
+    res = simulate(make_params(0.3, dtype=F64), g, m, plant.hover_state(make_params(0.3, dtype=F64)), ctrl,
+                   SimConfig(duration=1.0, log_every=10))
+    th = np.asarray(res.log.desired_euler[:, 1])
+    changes = np.flatnonzero(np.diff(th) != 0) + 1
+    assert changes.size > 3 and np.all(changes % 5 == 0)
+
+
+def test_gradient_wrt_weight_is_finite():
+    p = make_params(0.3, dtype=F64)
+    m = square_mission(dtype=F64)
+    ctrl = mpc.make_mpc(K=20, K_att=20)
+    cfg = SimConfig(duration=1.0, log_every=10)
+    s0 = plant.hover_state(p)
+
+    def cost(scale):
+        g = mpc.mpc_gains(dtype=F64)
+        g = g._replace(y_trans=g.y_trans * scale)
+        res = rollout(p, g, m, s0, ctrl, cfg)
+        return jnp.mean(jnp.sum((res.log.quad_pos - res.log.ref_pos) ** 2, axis=-1))
+
+    val, grad = jax.jit(jax.value_and_grad(cost))(jnp.asarray(1.0, F64))
+    assert np.isfinite(float(val)) and np.isfinite(float(grad)) and float(grad) != 0.0
+    eps = 1e-4
+    fd = (cost(jnp.asarray(1.0 + eps, F64)) - cost(jnp.asarray(1.0 - eps, F64))) / (2 * eps)
+    assert float(grad) == pytest.approx(float(fd), rel=2e-2)
+
+
+def test_bounds_are_realisable_and_validation():
+    p = make_params(0.5, dtype=F64)
+    g = mpc.mpc_gains(dtype=F64)
+    rng = np.random.default_rng(5)
+    for u1 in (3.0, 9.81, 14.7, 15.5):
+        lo, hi = mpc.torque_bounds(g, p, jnp.asarray(u1))
+        for _ in range(20):
+            u = rng.uniform(np.asarray(lo), np.asarray(hi))
+            _, sat = mix(p, jnp.concatenate([jnp.array([u1]), jnp.asarray(u)]))
+            assert not bool(sat)
+    lo, hi = mpc.trans_bounds(g, p, 25)
+    assert float(hi[0, 0]) == pytest.approx(math.radians(6.0))
+    assert float(hi[2, 0]) == pytest.approx(0.97 * 4 * 3.13e-5 * float(p.rotor_speed_max) ** 2 - 9.81)
+    with pytest.raises(ValueError):
+        mpc.make_mpc(estimator="nope")
+    with pytest.raises(ValueError):
+        mpc.make_mpc(dt_mpc=0.035)
+    with pytest.raises(ValueError):
+        simulate(p, g, square_mission(dtype=F64), plant.hover_state(p), mpc.make_mpc(),
+                 SimConfig(duration=0.1, dt=2e-3, log_every=10))
