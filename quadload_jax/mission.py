@@ -60,12 +60,12 @@ def square_mission(
 ) -> Mission:
     """The paper's square mission (+x, +y, -x, -y, then hover): 75 s with the defaults.
 
-    ``directions=SQUARE_DIRECTIONS[:1]`` with ``hover_time=60`` gives the Fig. 12 experiment.
+    ``directions=SQUARE_DIRECTIONS[:1]`` with ``hover_time=60`` gives the Fig. 12 experiment;
+    ``edge_length=0`` a pure hover.
     """
-    for name, v in (("edge_length", edge_length), ("accel_time", accel_time)):
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be positive and finite, got {v}")
-    for name, v in (("cruise_time", cruise_time), ("hover_time", hover_time)):
+    if not (math.isfinite(accel_time) and accel_time > 0):
+        raise ValueError(f"accel_time must be positive and finite, got {accel_time}")
+    for name, v in (("edge_length", edge_length), ("cruise_time", cruise_time), ("hover_time", hover_time)):
         if not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{name} must be non-negative and finite, got {v}")
     dirs = np.asarray(directions, dtype=float).reshape(-1, 3)

@@ -32,6 +32,7 @@ STATUS_LOAD_ABOVE = 2  #: load reached the vehicle's horizontal plane (zeta <= 0
 STATUS_SATURATED = 4  #: at least one rotor was clipped at 0 or w_max
 STATUS_NONFINITE = 8  #: the state became NaN/inf; the run's state was frozen at its last finite value
 STATUS_TILT = 16  #: |roll| or |pitch| exceeded 6 deg (the paper's small-angle range); informational
+STATUS_BELOW_GROUND = 32  #: the vehicle went below z = 0 (the model has no ground); informational
 
 STATUS_BITS = {
     STATUS_SLACK: "cable slack (tension < 0)",
@@ -39,6 +40,7 @@ STATUS_BITS = {
     STATUS_SATURATED: "rotor saturation",
     STATUS_NONFINITE: "non-finite state (run diverged)",
     STATUS_TILT: "tilt beyond 6 deg",
+    STATUS_BELOW_GROUND: "vehicle below z = 0",
 }
 #: Bits that make a run's results invalid (as opposed to informational ones).
 STATUS_FATAL = STATUS_SLACK | STATUS_LOAD_ABOVE | STATUS_NONFINITE

@@ -95,6 +95,7 @@ def _step_status(aux: plant.PlantAux, state: plant.State):
     s = s | jnp.where(aux.zeta_sq <= 0.0, plant.STATUS_LOAD_ABOVE, 0)
     tilt = jnp.maximum(jnp.abs(state.euler[0]), jnp.abs(state.euler[1]))
     s = s | jnp.where(tilt > _TILT_INFO, plant.STATUS_TILT, 0)
+    s = s | jnp.where(state.pos[2] < 0.0, plant.STATUS_BELOW_GROUND, 0)
     return s.astype(jnp.int32)
 
 

@@ -52,6 +52,8 @@ def test_episode_starts_follow_the_paper():
 
 def test_bad_mission_is_refused():
     with pytest.raises(ValueError):
-        square_mission(edge_length=0.0)
+        square_mission(edge_length=-1.0)
+    with pytest.raises(ValueError):
+        square_mission(accel_time=0.0)
     with pytest.raises(ValueError):
         square_mission(accel_time=-1.0)

@@ -136,8 +136,8 @@ def test_zero_order_hold_and_decimation():
 def test_initial_swing_is_damped():
     p = make_params(0.3, dtype=F64)
     s0 = plant.hover_state(p, (0.0, 0.0, 1.5), swing_angle=math.radians(10))
-    # hold position: an edge of (almost) zero length
-    mis = square_mission(edge_length=1e-9, dtype=F64, directions=[(1, 0, 0)], hover_time=10.0)
+    # hold position: an edge of zero length
+    mis = square_mission(edge_length=0.0, dtype=F64, directions=[(1, 0, 0)], hover_time=10.0)
     res = simulate(p, pd_gains(dtype=F64), mis, s0, make_pd(), SimConfig(duration=20.0))
     swing = np.degrees(np.arcsin(np.hypot(*np.asarray(res.log.cable).T) / 0.5))
     assert swing[0] == pytest.approx(10, abs=1e-6)

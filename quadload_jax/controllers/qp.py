@@ -17,8 +17,10 @@ condition number kappa = L/mu of ``Hs = diag(s) H diag(s)`` is much smaller than
 variables have different units or sensitivities (MPC: tilt in rad next to thrust in m/s^2, early inputs
 of the horizon acting on many more predicted outputs than late ones).  The step ``1/L`` and the momentum
 ``beta = (sqrt(kappa) - 1)/(sqrt(kappa) + 1)`` are computed once by :func:`prepare` (an eigen-decomposition
-of ``Hs``), outside any time loop; they are wrapped in ``stop_gradient``: they are properties of the
-algorithm, not of the solution, and the eigenvalue derivative is undefined where eigenvalues coincide.
+of ``Hs``), outside any time loop.  They are differentiable (so the gradient of a K-iteration solve is the
+gradient of what was computed, K iterations and all): the extreme eigenvalues are taken as Rayleigh
+quotients v'Hs v of gradient-stopped eigenvectors, whose derivative is exact for a simple eigenvalue and
+finite always (differentiating ``eigh`` itself divides by eigenvalue gaps).
 
 The number of iterations ``iters`` is a static Python int: the solve is a ``lax.scan`` of fixed length, so
 it jits, vmaps (batched ``H``/``f``/bounds) and is reverse-differentiable by unrolling (the derivative of
@@ -77,8 +79,15 @@ def prepare(h, precondition: bool = True) -> BoxQP:
     h = 0.5 * (h + jnp.swapaxes(h, -1, -2))
     s = jacobi_scale(h) if precondition else jnp.ones(h.shape[:-1], h.dtype)
     hs = h * s[..., :, None] * s[..., None, :]
-    w = jnp.linalg.eigvalsh(jax.lax.stop_gradient(hs))
-    lmax, lmin = w[..., -1], jnp.maximum(w[..., 0], w[..., -1] * jnp.finfo(h.dtype).eps)
+    # Extreme eigenvalues as Rayleigh quotients of the (gradient-stopped) eigenvectors: the same values,
+    # and their derivative v'dHs v is the exact derivative of a simple eigenvalue, finite even where
+    # eigenvalues coincide (differentiating eigh itself would divide by their differences).
+    _, vec = jnp.linalg.eigh(jax.lax.stop_gradient(hs))
+    vec = jax.lax.stop_gradient(vec)
+    v_max, v_min = vec[..., :, -1], vec[..., :, 0]
+    lmax = jnp.einsum("...i,...ij,...j->...", v_max, hs, v_max)
+    lmin = jnp.einsum("...i,...ij,...j->...", v_min, hs, v_min)
+    lmin = jnp.maximum(lmin, lmax * jnp.finfo(h.dtype).eps)
     kappa = lmax / lmin
     rk = jnp.sqrt(kappa)
     return BoxQP(
@@ -114,8 +123,8 @@ def solve(qp: BoxQP, f, lo, hi, u0=None, iters: int = 60, unroll: int = 1):
     lo_s, hi_s = lo / s, hi / s
     fs = f * s
     hs = qp.hessian_scaled
-    step = jax.lax.stop_gradient(qp.step)
-    beta = jax.lax.stop_gradient(qp.momentum)
+    step = qp.step
+    beta = qp.momentum
     z0 = jnp.zeros_like(f) if u0 is None else u0 / s
     z0 = jnp.clip(z0, lo_s, hi_s)
 
