@@ -249,7 +249,7 @@ def cmd_simulate(args) -> int:
     import numpy as np
 
     from . import plant
-    from .metrics import compute_metrics, episodes
+    from .metrics import episodes
     from .rollout import simulate
     from .sweep import with_load_estimate
 
@@ -258,10 +258,9 @@ def cmd_simulate(args) -> int:
     elif estimate != "none":
         gains = with_load_estimate(gains, estimate)
     state0 = plant.hover_state(params, mission.start, math.radians(args.initial_swing))
-    res = simulate(params, gains, mission, state0, controller, config)
     eps = episodes(mission, config.duration)
-    metrics = jax.jit(compute_metrics, static_argnums=(1,))(res.log, eps, params.cable_length, params.gravity,
-                                                            args.band_deg)
+    res = simulate(params, gains, mission, state0, controller, config, episodes=eps, band_deg=args.band_deg)
+    metrics = res.metrics
     from .metrics import METRIC_NAMES
 
     metrics = {k: float(metrics[k]) for k in METRIC_NAMES}

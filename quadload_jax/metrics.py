@@ -156,3 +156,109 @@ def compute_metrics(log, eps: Episodes, cable_length, gravity=9.81, band_deg: fl
 def metrics_to_python(metrics: dict) -> dict:
     """Convert a metrics dict of (possibly batched) arrays to NumPy floats/arrays."""
     return {k: np.asarray(v).tolist() if np.ndim(v) else float(v) for k, v in metrics.items()}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Online metrics: the same definitions accumulated sample by sample in the rollout's carry, so that a sweep's
+# memory does not grow with the number of time steps.  They see exactly the samples the log would hold, so
+# they equal :func:`compute_metrics` of the full log (tested).
+
+
+class OnlineMetrics(NamedTuple):
+    """Accumulators carried through the scan (one run).  Episode arrays have one entry per window."""
+
+    e_max: jnp.ndarray
+    e_abs_max: jnp.ndarray  # (3,) max |error| per axis
+    sum_eh2: jnp.ndarray
+    sum_ez2: jnp.ndarray
+    count: jnp.ndarray
+    tilt_max: jnp.ndarray  # (2,) max |roll|, |pitch| in deg
+    swing_max: jnp.ndarray
+    peak: jnp.ndarray  # (n_roll + n_pitch,) running peak |angle| per paper episode
+    enter: jnp.ndarray  # time of first in-band sample after the running peak, or -1
+    exit: jnp.ndarray  # (n_roll + n_pitch,) end of the last out-of-band sample (last-exit settling)
+    exit_rel: jnp.ndarray  # (n_roll_rel + n_pitch_rel,) same for the relative tilt
+
+
+def _episode_arrays(eps: Episodes):
+    paper = eps.roll + eps.pitch
+    rel = eps.roll_rel + eps.pitch_rel
+    axis = [0] * len(eps.roll) + [1] * len(eps.pitch)
+    axis_rel = [0] * len(eps.roll_rel) + [1] * len(eps.pitch_rel)
+    as_arr = lambda w, i: np.array([x[i] for x in w], dtype=float)  # noqa: E731
+    return (as_arr(paper, 0), as_arr(paper, 1), np.array(axis, int),
+            as_arr(rel, 0), as_arr(rel, 1), np.array(axis_rel, int))
+
+
+def online_init(eps: Episodes, dtype) -> OnlineMetrics:
+    """Empty accumulators for the episodes ``eps``."""
+    t0, _, _, r0, _, _ = _episode_arrays(eps)
+    z = jnp.zeros((), dtype)
+    return OnlineMetrics(
+        e_max=z, e_abs_max=jnp.zeros(3, dtype), sum_eh2=z, sum_ez2=z, count=z, tilt_max=jnp.zeros(2, dtype),
+        swing_max=z, peak=-jnp.ones(t0.shape, dtype), enter=-jnp.ones(t0.shape, dtype),
+        exit=jnp.asarray(t0, dtype), exit_rel=jnp.asarray(r0, dtype),
+    )
+
+
+def online_update(acc: OnlineMetrics, row, eps: Episodes, dt_log: float, cable_length, gravity,
+                  band_deg: float = 0.2) -> OnlineMetrics:
+    """Fold one logged sample ``row`` (a Log without the time axis) into the accumulators."""
+    t0, t1, axis, r0, r1, axis_rel = _episode_arrays(eps)
+    t = row.t
+    err = row.ref_pos - row.quad_pos
+    e_h = jnp.sqrt(err[0] ** 2 + err[1] ** 2)
+    deg = 180.0 / jnp.pi
+    tilt = jnp.abs(row.euler[:2]) * deg
+    rs = jnp.sqrt(jnp.sum(row.cable**2))
+    swing = jnp.arcsin(jnp.clip(rs / cable_length, 0.0, 1.0)) * deg
+
+    # paper's t_smax: running peak, first in-band sample at or after it
+    a = tilt[axis] if axis.size else jnp.zeros((0,), tilt.dtype)
+    inside = (t >= t0) & (t < t1)
+    new_peak = inside & (a > acc.peak)
+    peak = jnp.where(new_peak, a, acc.peak)
+    enter = jnp.where(new_peak, -1.0, acc.enter)
+    enter = jnp.where(inside & (enter < 0) & (a <= band_deg), t, enter)
+    exit_ = jnp.where(inside & (a > band_deg), t + dt_log, acc.exit)
+
+    ref_tilt = jnp.stack([-jnp.arctan(row.ref_acc[1] / gravity), jnp.arctan(row.ref_acc[0] / gravity)])
+    dev = jnp.abs(row.euler[:2] - ref_tilt) * deg
+    d = dev[axis_rel] if axis_rel.size else jnp.zeros((0,), dev.dtype)
+    inside_rel = (t >= r0) & (t < r1)
+    exit_rel = jnp.where(inside_rel & (d > band_deg), t + dt_log, acc.exit_rel)
+
+    return OnlineMetrics(
+        e_max=jnp.maximum(acc.e_max, e_h), e_abs_max=jnp.maximum(acc.e_abs_max, jnp.abs(err)),
+        sum_eh2=acc.sum_eh2 + e_h**2, sum_ez2=acc.sum_ez2 + err[2] ** 2, count=acc.count + 1.0,
+        tilt_max=jnp.maximum(acc.tilt_max, tilt), swing_max=jnp.maximum(acc.swing_max, swing),
+        peak=peak, enter=enter, exit=exit_, exit_rel=exit_rel,
+    )
+
+
+def online_finalize(acc: OnlineMetrics, eps: Episodes, band_deg: float = 0.2) -> dict:
+    """Metrics dict (keys :data:`METRIC_NAMES`) from the accumulators."""
+    t0, t1, axis, r0, r1, _ = _episode_arrays(eps)
+    n_roll = len(eps.roll)
+    never_left = acc.peak <= band_deg
+    ts = jnp.where(never_left, 0.0, jnp.where(acc.enter >= 0, acc.enter - t0, t1 - t0))
+    t_exit = jnp.minimum(acc.exit, t1) - t0
+    t_rel = jnp.minimum(acc.exit_rel, r1) - r0
+    mx = lambda x: jnp.max(x) if x.shape[0] else jnp.zeros((), acc.e_max.dtype)  # noqa: E731
+    t_roll, t_pitch = mx(ts[:n_roll]), mx(ts[n_roll:])
+    return {
+        "e_max_m": acc.e_max,
+        "e_max_x_m": acc.e_abs_max[0],
+        "e_max_y_m": acc.e_abs_max[1],
+        "e_max_z_m": acc.e_abs_max[2],
+        "rms_xy_m": jnp.sqrt(acc.sum_eh2 / acc.count),
+        "rms_z_m": jnp.sqrt(acc.sum_ez2 / acc.count),
+        "phi_max_deg": acc.tilt_max[0],
+        "theta_max_deg": acc.tilt_max[1],
+        "swing_max_deg": acc.swing_max,
+        "t_smax_s": jnp.maximum(t_roll, t_pitch),
+        "t_smax_roll_s": t_roll,
+        "t_smax_pitch_s": t_pitch,
+        "t_settle_exit_s": mx(t_exit),
+        "t_settle_rel_s": mx(t_rel),
+    }

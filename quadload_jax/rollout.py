@@ -48,7 +48,7 @@ class Log(NamedTuple):
     Attributes:
       t: time, s.  quad_pos, quad_vel: vehicle, world, m and m/s (3,).  euler: (phi, theta, psi) rad.
       body_rates: (p, q, r) rad/s.  cable: (r, s) m.  cable_rate: m/s.  load_pos, load_vel: world, m, m/s.
-      cable_tension: N.  controls: applied (U1 N, U2 N, U3 N, U4 N m) as produced by the clipped rotors.
+      load_mass: kg (constant unless a load schedule is given).  cable_tension: N.  controls: applied (U1 N, U2 N, U3 N, U4 N m) as produced by the clipped rotors.
       controls_cmd: what the controller commanded.  rotor_speeds: rad/s (4,).  ref_pos, ref_vel, ref_acc:
       reference, world.  desired_euler: commanded (phi_d, theta_d, psi_d) rad.  status: bitmask so far.
     """
@@ -62,6 +62,7 @@ class Log(NamedTuple):
     cable_rate: jnp.ndarray
     load_pos: jnp.ndarray
     load_vel: jnp.ndarray
+    load_mass: jnp.ndarray
     cable_tension: jnp.ndarray
     controls: jnp.ndarray
     controls_cmd: jnp.ndarray
@@ -74,11 +75,58 @@ class Log(NamedTuple):
 
 
 class RolloutResult(NamedTuple):
-    """``log``: :class:`Log`; ``final_state``: :class:`~quadload_jax.plant.State`; ``status``: int32 bitmask."""
+    """``log``: :class:`Log` (None with ``keep_log=False``); ``final_state``:
+    :class:`~quadload_jax.plant.State`; ``status``: int32 bitmask; ``metrics``: dict of online metrics
+    (None unless ``episodes`` was given)."""
 
-    log: Log
+    log: Log | None
     final_state: plant.State
     status: jnp.ndarray
+    metrics: dict | None = None
+
+
+class LoadSchedule(NamedTuple):
+    """Load mass as a function of time (the controllers are not told): piecewise linear through
+    ``(times[i], masses[i])``, constant before the first and after the last point.  A repeated time makes a
+    step (``times = (0, 20, 20, 75)``, ``masses = (0.3, 0.3, 0.05, 0.05)`` drops 0.25 kg at 20 s).  When the
+    mass changes, the load's velocity is unchanged (mass leaving or joining with the load's velocity: a
+    leak or a drop without impulse).
+
+    Attributes:
+      times: (K,) s, non-decreasing.  masses: (K,) kg, > 0.
+    """
+
+    times: jnp.ndarray
+    masses: jnp.ndarray
+
+
+def make_load_schedule(times, masses, dtype=None) -> LoadSchedule:
+    """Validated :class:`LoadSchedule` (ValueError on unsorted times, non-positive or non-finite masses)."""
+    import numpy as np
+
+    t = np.asarray(times, dtype=float).ravel()
+    m = np.asarray(masses, dtype=float).ravel()
+    if t.size < 1 or t.shape != m.shape:
+        raise ValueError("a load schedule needs matching, non-empty times and masses")
+    if not (np.all(np.isfinite(t)) and np.all(np.diff(t) >= 0)):
+        raise ValueError(f"load schedule times must be finite and non-decreasing, got {t.tolist()}")
+    if not (np.all(np.isfinite(m)) and np.all(m > 0)):
+        raise ValueError(f"load schedule masses must be positive and finite (kg), got {m.tolist()}")
+    if t.size == 1:
+        t, m = np.concatenate([t, t]), np.concatenate([m, m])
+    return LoadSchedule(jnp.asarray(t, dtype), jnp.asarray(m, dtype))
+
+
+def load_mass_at(schedule: LoadSchedule, t):
+    """Load mass (kg) of ``schedule`` at time ``t`` s."""
+    times, masses = schedule.times, schedule.masses
+    k = times.shape[0]
+    i = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, k - 2)
+    t0, t1 = times[i], times[i + 1]
+    m0, m1 = masses[i], masses[i + 1]
+    w = jnp.clip((t - t0) / jnp.maximum(t1 - t0, 1e-12), 0.0, 1.0)
+    m = m0 + w * (m1 - m0)
+    return jnp.where(t >= times[-1], masses[-1], jnp.where(t < times[0], masses[0], m))
 
 
 def _tree_where(cond, a, b):
@@ -106,17 +154,31 @@ def rollout(
     init_state: plant.State,
     controller: Controller,
     config: SimConfig = SimConfig(),
+    *,
+    episodes=None,
+    keep_log: bool = True,
+    band_deg: float = 0.2,
+    load_schedule: LoadSchedule | None = None,
 ) -> RolloutResult:
     """Simulate the closed loop from ``init_state`` for ``config.duration`` seconds.
 
     Pure and unjitted (jit it, or use :func:`simulate`; vmap it for batches, see
-    :mod:`quadload_jax.sweep`).  ``params``/``gains``/``mission``/``init_state`` are pytrees of arrays;
-    ``controller`` and ``config`` are static.
+    :mod:`quadload_jax.sweep`).  ``params``/``gains``/``mission``/``init_state``/``load_schedule`` are
+    pytrees of arrays; ``controller``, ``config``, ``episodes``, ``keep_log`` and ``band_deg`` are static.
+
+    Args:
+      episodes: :class:`~quadload_jax.metrics.Episodes` of the mission; when given, the metrics are
+        accumulated online in the carry (memory independent of the number of steps).
+      keep_log: return the logged series (False: only status, final state and online metrics).
+      band_deg: stabilisation band of the online metrics, deg.
+      load_schedule: time-varying load mass (replaces ``params.load_mass`` in the plant only).
 
     Returns:
       :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at
       t = 0, each recorded at the start of its log interval.
     """
+    from .metrics import online_finalize, online_init, online_update
+
     dt = config.dt
     k = controller.control_every
     if config.log_every % k != 0:
@@ -129,12 +191,17 @@ def rollout(
     ref_fn = lambda tt: reference(mission, tt)  # noqa: E731
     dt_ctrl = k * dt
 
+    def plant_params(tt):
+        if load_schedule is None:
+            return params
+        return params._replace(load_mass=load_mass_at(load_schedule, tt).astype(params.load_mass.dtype))
+
     def physics_step(carry, _):
         state, rotor_speeds, status, i = carry
         t = i * dt
 
         def f(tt, y):
-            return plant.vector_field(params, y, rotor_speeds)
+            return plant.vector_field(plant_params(tt), y, rotor_speeds)
 
         new_state, aux = rk4_step(f, t, state, dt)
         finite = _all_finite(new_state)
@@ -159,13 +226,15 @@ def rollout(
         out = (cmd, rotor_speeds, info)
         return (state, ctrl_state, last_vel, status, i), out
 
-    def log_step(carry, _):
+    def log_step(outer, _):
+        carry, acc = outer
         state, ctrl_state, prev_vel, status, i = carry
         t = i * dt
         carry, (cmds, speeds, infos) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
         # Sample recorded at the start of the interval, with the control applied during it.
         rotor_speeds = speeds[0]
-        _, aux = plant.vector_field(params, state, rotor_speeds)
+        p_t = plant_params(t)
+        _, aux = plant.vector_field(p_t, state, rotor_speeds)
         ref = ref_fn(t)
         row = Log(
             t=jnp.asarray(t, dtype),
@@ -175,8 +244,9 @@ def rollout(
             body_rates=state.body_rates,
             cable=state.cable,
             cable_rate=state.cable_rate,
-            load_pos=plant.load_position(params, state),
-            load_vel=plant.load_velocity(params, state),
+            load_pos=plant.load_position(p_t, state),
+            load_vel=plant.load_velocity(p_t, state),
+            load_mass=p_t.load_mass,
             cable_tension=aux.cable_tension,
             controls=aux.inputs,
             controls_cmd=cmds[0],
@@ -187,15 +257,20 @@ def rollout(
             desired_euler=infos["desired_euler"][0],
             status=status,
         )
-        return carry, row
+        if episodes is not None:
+            acc = online_update(acc, row, episodes, config.log_every * dt, params.cable_length, params.gravity,
+                                band_deg)
+        return (carry, acc), (row if keep_log else None)
 
     ctrl_state = controller.init(
         gains, params, Observation(init_state, jnp.zeros(3, dtype)), ref_fn, jnp.zeros((), dtype)
     )
     carry0 = (init_state, ctrl_state, init_state.vel, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-    (state, _, _, status, _), log = jax.lax.scan(log_step, carry0, None, length=n_log)
-    return RolloutResult(log=log, final_state=state, status=status)
+    acc0 = online_init(episodes, dtype) if episodes is not None else None
+    ((state, _, _, status, _), acc), log = jax.lax.scan(log_step, (carry0, acc0), None, length=n_log)
+    metrics = online_finalize(acc, episodes, band_deg) if episodes is not None else None
+    return RolloutResult(log=log, final_state=state, status=status, metrics=metrics)
 
 
-simulate = jax.jit(rollout, static_argnames=("controller", "config"))
+simulate = jax.jit(rollout, static_argnames=("controller", "config", "episodes", "keep_log", "band_deg"))
 simulate.__doc__ = "Jitted :func:`rollout` (``controller`` and ``config`` static)."

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import plant
-from .metrics import Episodes, compute_metrics, episodes
+from .metrics import Episodes, episodes
 from .mission import Mission
 from .params import Params
 from .rollout import RolloutResult, SimConfig, rollout
@@ -82,7 +82,8 @@ class BatchResult(NamedTuple):
     log: Any
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "config", "eps", "keep_log", "batch_gains"))
+@functools.partial(jax.jit, static_argnames=("controller", "config", "eps", "keep_log", "batch_gains", "band_deg",
+                                             "batch_schedule"))
 def run_batch(
     params: Params,
     gains,
@@ -93,19 +94,24 @@ def run_batch(
     eps: Episodes,
     keep_log: bool = True,
     batch_gains: bool = False,
-    band_deg=0.2,
+    band_deg: float = 0.2,
+    load_schedule=None,
+    batch_schedule: bool = False,
 ) -> BatchResult:
-    """vmap of :func:`~quadload_jax.rollout.rollout` + metrics over a leading batch axis.
+    """vmap of :func:`~quadload_jax.rollout.rollout` over a leading batch axis, metrics accumulated online.
 
-    ``params`` and ``init_state`` carry the batch axis on every leaf; ``gains`` too if ``batch_gains``.
+    ``params`` and ``init_state`` carry the batch axis on every leaf; ``gains`` too if ``batch_gains``;
+    ``load_schedule`` (optional :class:`~quadload_jax.rollout.LoadSchedule`) too if ``batch_schedule``.
+    With ``keep_log=False`` memory does not grow with the number of time steps.
     """
 
-    def one(p, g, s0):
-        res: RolloutResult = rollout(p, g, mission, s0, controller, config)
-        m = compute_metrics(res.log, eps, p.cable_length, p.gravity, band_deg)
-        return m, res.status, (res.log if keep_log else None)
+    def one(p, g, s0, sched):
+        res: RolloutResult = rollout(p, g, mission, s0, controller, config, episodes=eps, keep_log=keep_log,
+                                     band_deg=band_deg, load_schedule=sched)
+        return res.metrics, res.status, res.log
 
-    metrics, status, log = jax.vmap(one, in_axes=(0, 0 if batch_gains else None, 0))(params, gains, init_state)
+    axes = (0, 0 if batch_gains else None, 0, 0 if batch_schedule else None)
+    metrics, status, log = jax.vmap(one, in_axes=axes)(params, gains, init_state, load_schedule)
     return BatchResult(metrics=metrics, status=status, log=log)
 
 

@@ -19,7 +19,7 @@ def synthetic_log(t, roll_deg, pitch_deg, err_xy=(0.0, 0.0), ref_acc=None):
     acc = np.zeros((n, 3)) if ref_acc is None else ref_acc
     f = lambda a: jnp.asarray(a)  # noqa: E731
     return Log(t=f(t), quad_pos=f(z), quad_vel=f(z), euler=f(euler), body_rates=f(z), cable=f(np.zeros((n, 2))),
-               cable_rate=f(np.zeros((n, 2))), load_pos=f(z), load_vel=f(z), cable_tension=f(np.ones(n)),
+               cable_rate=f(np.zeros((n, 2))), load_pos=f(z), load_vel=f(z), load_mass=f(np.ones(n)), cable_tension=f(np.ones(n)),
                controls=f(np.zeros((n, 4))), controls_cmd=f(np.zeros((n, 4))), rotor_speeds=f(np.zeros((n, 4))),
                ref_pos=f(ref_pos), ref_vel=f(z), ref_acc=f(acc), desired_euler=f(z), status=f(np.zeros(n, int)))
 
@@ -65,3 +65,25 @@ def test_relative_settling_uses_quasi_static_tilt():
     assert abs(float(m["t_settle_rel_s"]) - expected) < 0.02
     # plain pitch would count the 2.9 deg quasi-static tilt as unsettled
     assert float(m["theta_max_deg"]) > 2.8
+
+
+def test_online_metrics_equal_full_log_metrics():
+    """The metrics accumulated in the scan's carry equal those computed from the full log (PD and the
+    chattering sign-SMC, whose ripples exercise every episode rule)."""
+    from quadload_jax.metrics import episodes, METRIC_NAMES
+    from quadload_jax.mission import square_mission
+    from quadload_jax.params import make_params
+    from quadload_jax.rollout import SimConfig
+    from quadload_jax.sweep import get_controller, sweep_load_masses
+
+    mis = square_mission(dtype=jnp.float64)
+    eps = episodes(mis)
+    for name in ("pd", "smc"):
+        ctrl, gains = get_controller(name, dtype=jnp.float64)
+        res = sweep_load_masses([0.05, 0.3], ctrl, gains, make_params(0.3, dtype=jnp.float64), mis,
+                                SimConfig(log_every=10), keep_log=True)
+        for i in range(2):
+            log = type(res.log)(*[x[i] for x in res.log])
+            ref = compute_metrics(log, eps, 0.5)
+            for k in METRIC_NAMES:
+                np.testing.assert_allclose(res.metrics[k][i], ref[k], rtol=1e-9, atol=1e-9, err_msg=f"{name} {k}")

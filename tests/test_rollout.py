@@ -11,7 +11,7 @@ from quadload_jax import plant
 from quadload_jax.controllers.pd import make_pd, pd_gains
 from quadload_jax.mission import square_mission
 from quadload_jax.params import make_params
-from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.rollout import LoadSchedule, SimConfig, simulate
 from quadload_jax.sweep import PAPER_MASSES, batch_params, hover_states, run_batch, sweep_load_masses
 from quadload_jax.metrics import episodes
 
@@ -142,3 +142,43 @@ def test_initial_swing_is_damped():
     swing = np.degrees(np.arcsin(np.hypot(*np.asarray(res.log.cable).T) / 0.5))
     assert swing[0] == pytest.approx(10, abs=1e-6)
     assert swing[-200:].max() < swing[:200].max()
+
+
+def test_load_schedule_drop_and_batching():
+    from quadload_jax.rollout import load_mass_at, make_load_schedule
+
+    sched = make_load_schedule([0.0, 10.0, 10.0, 75.0], [0.3, 0.3, 0.05, 0.05], dtype=F64)
+    assert float(load_mass_at(sched, jnp.asarray(9.999))) == pytest.approx(0.3)
+    assert float(load_mass_at(sched, jnp.asarray(10.0))) == pytest.approx(0.05)
+    ramp = make_load_schedule([5.0, 15.0], [0.4, 0.2], dtype=F64)
+    assert float(load_mass_at(ramp, jnp.asarray(10.0))) == pytest.approx(0.3)
+    assert float(load_mass_at(ramp, jnp.asarray(0.0))) == pytest.approx(0.4)
+    with pytest.raises(ValueError):
+        make_load_schedule([0.0, 5.0], [0.3, 0.0])
+    with pytest.raises(ValueError):
+        make_load_schedule([5.0, 1.0], [0.3, 0.2])
+
+    p = make_params(0.3, dtype=F64)
+    mis = square_mission(edge_length=0.0, dtype=F64, hover_time=25.0)
+    g = pd_gains(dtype=F64)
+    s0 = plant.hover_state(p, mis.start)
+    cfg = SimConfig(duration=25.0)
+    res = simulate(p, g, mis, s0, make_pd(), cfg, load_schedule=sched)
+    t = np.asarray(res.log.t)
+    z_err = np.asarray(res.log.ref_pos[:, 2] - res.log.quad_pos[:, 2])
+    # PD knows only m_q: steady altitude offset m_L g / (m_q K_pz) before and after the drop
+    assert z_err[(t > 8) & (t < 10)].mean() == pytest.approx(0.3 * 9.81 / 20, rel=0.02)
+    assert z_err[t > 23].mean() == pytest.approx(0.05 * 9.81 / 20, rel=0.02)
+    np.testing.assert_allclose(np.asarray(res.log.load_mass)[t >= 10], 0.05)
+    # a constant schedule is the same as none
+    const = simulate(p, g, mis, s0, make_pd(), SimConfig(duration=3.0), load_schedule=make_load_schedule([0.0], [0.3], dtype=F64))
+    plain = simulate(p, g, mis, s0, make_pd(), SimConfig(duration=3.0))
+    np.testing.assert_allclose(const.log.quad_pos, plain.log.quad_pos, atol=1e-14)
+    # batched schedules (drop time x mass) in one vmapped call equal single runs
+    drops = jnp.array([5.0, 12.0], F64)
+    scheds = jax.vmap(lambda td: LoadSchedule(jnp.stack([0.0, td, td, 75.0]), jnp.array([0.3, 0.3, 0.05, 0.05])))(drops)
+    params_b = batch_params(p, load_mass=jnp.array([0.3, 0.3], F64))
+    eps = episodes(mis, cfg.duration)
+    out = run_batch(params_b, g, mis, hover_states(params_b, mis), make_pd(), cfg, eps, True, False, 0.2, scheds, True)
+    single = simulate(p, g, mis, s0, make_pd(), cfg, load_schedule=LoadSchedule(scheds.times[1], scheds.masses[1]))
+    np.testing.assert_allclose(out.log.quad_pos[1], single.log.quad_pos, atol=1e-12)
