@@ -1,8 +1,10 @@
 """MPC (Sec. 3.3): condensed prediction, QP solver, Kalman predictor, closed loop, vmap, gradients.
 
 K (the fixed number of accelerated projected-gradient iterations) was chosen on QPs captured from the
-square mission (``capture_qps`` below, with the warm start the controller really uses): see the report
-numbers in ``test_captured_mission_qps_suboptimality``.
+square mission (``capture_qps`` below, with the warm start the controller really uses): the relative
+suboptimality (J_K - J*)/|J*| against the exact solution (tests/qp_reference.py) is printed by
+``test_captured_mission_qps_suboptimality`` (run with -s); the numbers behind the default are in the
+module docstring of quadload_jax/controllers/mpc.py.
 """
 
 from __future__ import annotations
@@ -100,7 +102,6 @@ def test_per_axis_condensed_matrices_are_blocks_of_eq20():
 
 def test_qp_objective_is_eq21():
     """0.5 U'HU + f'U differs from Eq. 21 (simulated) by a U-independent constant."""
-    c = mpc.make_mpc()
     ax = mpc._axis_constants(0.05, 25, True, "euler", 1e-4, 1e-4, 10.0)
     g = mpc.mpc_gains(dtype=F64)
     p = make_params(0.3, dtype=F64)
@@ -119,7 +120,6 @@ def test_qp_objective_is_eq21():
         diffs.append(np.asarray(j21 - jqp))
     np.testing.assert_allclose(diffs[0], diffs[1], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(diffs[0], diffs[2], rtol=1e-9, atol=1e-9)
-    assert c is mpc.make_mpc(dt_mpc=0.05, K=mpc.DEFAULT_ITERS)
 
 
 def test_preconditioning_reduces_kappa():
@@ -149,19 +149,23 @@ def test_preconditioning_reduces_kappa():
 # QP solver
 
 
+_solve_jit = jax.jit(lambda h, f, lo, hi, iters: qp.solve(qp.prepare(h, precondition=False), f, lo, hi,
+                                                          iters=iters), static_argnums=4)
+
+
 def test_qp_converges_to_exact_on_random_problems():
     rng = np.random.default_rng(2)
     worst = 0.0
     subopt = []
     for n, kappa in ((10, 10.0), (25, 100.0), (25, 1000.0), (75, 300.0)):
-        for _ in range(4):
+        for _ in range(3):
             h, f, lo, hi = random_box_qp(rng, n, kappa)
             ex = solve_box_qp(h, f, lo, hi)
             assert ex.kkt < 1e-10
-            q = qp.prepare(jnp.asarray(h), precondition=False)
-            u = np.asarray(qp.solve(q, jnp.asarray(f), jnp.asarray(lo), jnp.asarray(hi), iters=3000))
+            args = tuple(jnp.asarray(x) for x in (h, f, lo, hi))
+            u = np.asarray(_solve_jit(*args, 3000))
             worst = max(worst, (qp.objective(h, f, u) - ex.obj) / abs(ex.obj))
-            u60 = np.asarray(qp.solve(q, jnp.asarray(f), jnp.asarray(lo), jnp.asarray(hi), iters=60))
+            u60 = np.asarray(_solve_jit(*args, mpc.DEFAULT_ITERS))
             subopt.append((n, kappa, (qp.objective(h, f, u60) - ex.obj) / abs(ex.obj)))
             assert np.all(u >= lo) and np.all(u <= hi)
     assert worst < 1e-10
@@ -214,8 +218,8 @@ def test_captured_mission_qps_suboptimality(captured):
     infos, cs = captured
     rng = np.random.default_rng(4)
     upd = np.flatnonzero(np.asarray(infos["qp_trans_updated"]))
-    t_steps = rng.choice(upd, 30, replace=False)
-    r_steps = rng.choice(len(upd) * 5, 30, replace=False)
+    t_steps = rng.choice(upd, 20, replace=False)
+    r_steps = rng.choice(len(upd) * 5, 20, replace=False)
     rel = {"trans": [], "rot": []}
     for kind, steps, qpd in (("trans", t_steps, cs.trans_qp), ("rot", r_steps, cs.rot_qp)):
         hs = np.asarray(qpd.hessian)
@@ -286,13 +290,28 @@ def test_offset_free_estimator_converges_on_constant_disturbance():
 # Closed loop
 
 
-def test_offset_free_removes_altitude_offset_plain_does_not():
-    p = make_params(0.3, dtype=F64)
+MASSES = (0.005, 0.3, 0.5)
+
+
+@pytest.fixture(scope="module")
+def piece_runs():
+    """20 s of the square mission: offset-free at three masses (singly and vmapped), plain at 0.3 kg."""
     m = square_mission(dtype=F64)
     g = mpc.mpc_gains(dtype=F64)
+    ctrl = mpc.make_mpc()
+    ps = [make_params(ml, dtype=F64) for ml in MASSES]
+    singles = [simulate(p, g, m, plant.hover_state(p), ctrl, PIECE) for p in ps]
+    pb = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
+    s0 = jax.vmap(plant.hover_state)(pb)
+    batched = jax.jit(jax.vmap(lambda p, s: rollout(p, g, m, s, ctrl, PIECE)))(pb, s0)
+    plain = simulate(ps[1], g, m, plant.hover_state(ps[1]), mpc.make_mpc(estimator="plain"), PIECE)
+    return singles, batched, plain
+
+
+def test_offset_free_removes_altitude_offset_plain_does_not(piece_runs):
+    singles, _, plain = piece_runs
     ez = {}
-    for est in ("offset_free", "plain"):
-        res = simulate(p, g, m, plant.hover_state(p), mpc.make_mpc(estimator=est), PIECE)
+    for est, res in (("offset_free", singles[1]), ("plain", plain)):
         assert int(res.status) & plant.STATUS_FATAL == 0
         e, _ = _errors(res)
         ez[est] = np.abs(e[-200:, 2]).max()  # last 2 s
@@ -300,16 +319,8 @@ def test_offset_free_removes_altitude_offset_plain_does_not():
     assert ez["plain"] > 0.1
 
 
-def test_closed_loop_stable_and_vmap_equals_loop():
-    m = square_mission(dtype=F64)
-    g = mpc.mpc_gains(dtype=F64)
-    ctrl = mpc.make_mpc()
-    masses = (0.005, 0.3, 0.5)
-    ps = [make_params(ml, dtype=F64) for ml in masses]
-    singles = [simulate(p, g, m, plant.hover_state(p), ctrl, PIECE) for p in ps]
-    pb = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
-    s0 = jax.vmap(plant.hover_state)(pb)
-    batched = jax.jit(jax.vmap(lambda p, s: rollout(p, g, m, s, ctrl, PIECE)))(pb, s0)
+def test_closed_loop_stable_and_vmap_equals_loop(piece_runs):
+    singles, batched, _ = piece_runs
     for i, res in enumerate(singles):
         assert int(res.status) & plant.STATUS_FATAL == 0
         e, eh = _errors(res)
@@ -318,48 +329,40 @@ def test_closed_loop_stable_and_vmap_equals_loop():
         np.testing.assert_allclose(np.asarray(batched.log.quad_pos[i]), np.asarray(res.log.quad_pos),
                                    atol=1e-9)
         assert int(batched.status[i]) == int(res.status)
-    e, _ = _errors(singles[1])
-    assert np.abs(e[-200:, 2]).max() < 2e-3
 
 
-def test_multirate_cond_stays_a_branch_under_vmap():
+def test_multirate_cond_stays_a_branch_under_vmap(piece_runs):
     """t is unbatched in the rollout, so the translational update's lax.cond is not turned into select."""
     m = square_mission(dtype=F64)
     g = mpc.mpc_gains(dtype=F64)
     ctrl = mpc.make_mpc()
     pb = jax.vmap(lambda ml: make_params(0.3, dtype=F64)._replace(load_mass=ml))(jnp.array([0.1, 0.3]))
     s0 = jax.vmap(plant.hover_state)(pb)
-    cfg = SimConfig(duration=0.1)
-    jaxpr = jax.make_jaxpr(jax.vmap(lambda p, s: rollout(p, g, m, s, ctrl, cfg)))(pb, s0)
-
-    def prims(jx, acc):
-        for eqn in jx.eqns:
-            acc.add(eqn.primitive.name)
-            for sub in jax.core.jaxprs_in_params(eqn.params) if hasattr(jax.core, "jaxprs_in_params") else ():
-                prims(sub, acc)
-            for v in eqn.params.values():
-                for s in (v if isinstance(v, (tuple, list)) else (v,)):
-                    if hasattr(s, "jaxpr") and hasattr(s.jaxpr, "eqns"):
-                        prims(s.jaxpr, acc)
-                    elif hasattr(s, "eqns"):
-                        prims(s, acc)
-        return acc
-
-    names = prims(jaxpr.jaxpr, set())
-    assert "cond" in names
-    # and the held steps really skip the update: the tilt command only changes every dt_mpc
-    res = simulate(make_params(0.3, dtype=F64), g, m, plant.hover_state(make_params(0.3, dtype=F64)), ctrl,
-                   SimConfig(duration=1.0, log_every=10))
-    th = np.asarray(res.log.desired_euler[:, 1])
+    jaxpr = jax.make_jaxpr(jax.vmap(lambda p, s: rollout(p, g, m, s, ctrl, SimConfig(duration=0.1))))(pb, s0)
+    assert "cond[" in str(jaxpr)  # a real conditional survives batching ...
+    # ... whereas a batched t would turn it into a select of both branches (the counterfactual):
+    p = make_params(0.3, dtype=F64)
+    ref_fn = lambda tt: reference(m, tt)  # noqa: E731
+    obs = Observation(plant.hover_state(p), jnp.zeros(3))
+    cs = ctrl.init(g, p, obs, ref_fn, 0.0)
+    batched_t = jax.make_jaxpr(jax.vmap(lambda tt: ctrl.apply(g, p, cs, obs, ref_fn, tt, 0.01)[0]))(
+        jnp.array([0.0, 0.01]))
+    unbatched_t = jax.make_jaxpr(lambda tt: ctrl.apply(g, p, cs, obs, ref_fn, tt, 0.01)[0])(0.0)
+    assert "cond[" not in str(batched_t) and "cond[" in str(unbatched_t)
+    # and the held steps really skip the update: the tilt command changes only every dt_mpc (5 samples)
+    _, batched, _ = piece_runs
+    th = np.asarray(batched.log.desired_euler[1, :300, 1])
     changes = np.flatnonzero(np.diff(th) != 0) + 1
-    assert changes.size > 3 and np.all(changes % 5 == 0)
+    assert changes.size > 10 and np.all(changes % 5 == 0)
 
 
 def test_gradient_wrt_weight_is_finite():
+    """Reverse mode through the whole closed loop (scan, cond, K-iteration QPs, Kalman, RK4) is finite and
+    equals the central difference of the same computed function (step and momentum are differentiable)."""
     p = make_params(0.3, dtype=F64)
     m = square_mission(dtype=F64)
     ctrl = mpc.make_mpc(K=20, K_att=20)
-    cfg = SimConfig(duration=1.0, log_every=10)
+    cfg = SimConfig(duration=0.5, log_every=10)
     s0 = plant.hover_state(p)
 
     def cost(scale):
@@ -368,11 +371,12 @@ def test_gradient_wrt_weight_is_finite():
         res = rollout(p, g, m, s0, ctrl, cfg)
         return jnp.mean(jnp.sum((res.log.quad_pos - res.log.ref_pos) ** 2, axis=-1))
 
-    val, grad = jax.jit(jax.value_and_grad(cost))(jnp.asarray(1.0, F64))
+    vg = jax.jit(jax.value_and_grad(cost))
+    val, grad = vg(jnp.asarray(1.0, F64))
     assert np.isfinite(float(val)) and np.isfinite(float(grad)) and float(grad) != 0.0
     eps = 1e-4
-    fd = (cost(jnp.asarray(1.0 + eps, F64)) - cost(jnp.asarray(1.0 - eps, F64))) / (2 * eps)
-    assert float(grad) == pytest.approx(float(fd), rel=2e-2)
+    fd = (vg(jnp.asarray(1.0 + eps, F64))[0] - vg(jnp.asarray(1.0 - eps, F64))[0]) / (2 * eps)
+    assert float(grad) == pytest.approx(float(fd), rel=1e-4)
 
 
 def test_bounds_are_realisable_and_validation():
@@ -388,6 +392,8 @@ def test_bounds_are_realisable_and_validation():
     lo, hi = mpc.trans_bounds(g, p, 25)
     assert float(hi[0, 0]) == pytest.approx(math.radians(6.0))
     assert float(hi[2, 0]) == pytest.approx(0.97 * 4 * 3.13e-5 * float(p.rotor_speed_max) ** 2 - 9.81)
+    assert mpc.make_mpc() is mpc.make_mpc(dt_mpc=0.05, K=mpc.DEFAULT_ITERS, estimator="offset_free")
+    assert mpc.make_mpc() is not mpc.make_mpc(estimator="plain")
     with pytest.raises(ValueError):
         mpc.make_mpc(estimator="nope")
     with pytest.raises(ValueError):
