@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
     sim = sub.add_parser("simulate", help="run one closed loop on the square mission and print its metrics")
-    sim.add_argument("--controller", default="pd", help="pd, smc or mpc")
+    sim.add_argument("--controller", default="pd", help="pd, smc or mpc (variants: smc-sat, smc-tanh, mpc-plain)")
     sim.add_argument("--load-mass", type=_finite_float("--load-mass"), default=0.3, help="m_L, kg (0.3)")
     sim.add_argument("--initial-swing", type=_finite_float("--initial-swing"), default=0.0,
                      help="initial cable angle off the vertical in the x-z plane, deg")
@@ -204,15 +204,15 @@ def _config(args, duration, controller):
 
 
 def _controller(args, name):
-    from .sweep import controller_names, get_controller
+    from .sweep import controller_family, controller_names, get_controller
 
     if name not in controller_names():
         raise CLIError(f"unknown controller {name!r}; choose from {', '.join(controller_names())}")
     opts = {}
-    if args.switching is not None:
-        if name != "smc":
-            raise CLIError("--switching applies to the smc controller only")
+    if args.switching is not None and name == "smc":
         opts["switching"] = args.switching
+    if controller_family(name) == "mpc":
+        opts["physics_dt"] = args.dt  # the MPC's sample times are multiples of the physics step
     import jax.numpy as jnp
 
     dtype = jnp.float64 if args.x64 else jnp.float32
@@ -241,6 +241,8 @@ def cmd_simulate(args) -> int:
     out = _check_writable(args.out, "output", (".npz",)) if args.out else None
     plot = _check_writable(args.plot, "plot", (".png", ".pdf", ".svg")) if args.plot else None
     estimate = _load_estimate(args)
+    if args.switching is not None and args.controller != "smc":
+        raise CLIError("--switching applies to the smc controller only")
     controller, gains = _controller(args, args.controller)
     params, mission, duration, dtype = _common_setup(args, [args.load_mass])
     config = _config(args, duration, controller)

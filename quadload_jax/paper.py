@@ -42,6 +42,7 @@ CSV_COLUMNS = ("controller", "load_mass_kg", "load_estimate", "e_max_m", "phi_ma
 
 
 def _paper_value(table, mass, ctrl):
+    ctrl = ctrl.split("-")[0]
     key = min(table, key=lambda m: abs(m - mass))
     if abs(key - mass) > 1e-9 or ctrl not in _PAPER_INDEX:
         return None
@@ -53,37 +54,39 @@ def _fmt(v, spec):
 
 
 def print_tables(rows, file=sys.stdout):
-    """Tables 3 and 4, ours beside the paper's (paper values only for the paper's masses)."""
+    """Tables 3 and 4, ours beside the paper's (paper values only for the paper's masses).  A '!' marks a
+    run with a fatal status bit (its numbers are not valid)."""
     ctrls = list(dict.fromkeys(r["controller"] for r in rows))
     masses = sorted({r["load_mass_kg"] for r in rows})
     by = {(r["controller"], r["load_mass_kg"]): r for r in rows}
+    bad = lambda r: "!" if r["status"] & plant.STATUS_FATAL else " "  # noqa: E731
     print("\nTable 3: maximum horizontal tracking error e_max (mm), ours | paper", file=file)
-    print("  m_L (kg) " + "".join(f"{c:>20s}" for c in ctrls), file=file)
+    print("  m_L (kg) " + "".join(f"{c:>22s}" for c in ctrls), file=file)
     for m in masses:
         cells = []
         for c in ctrls:
-            r = by.get((c, m))
+            r = by[(c, m)]
             paper = _paper_value(PAPER_TABLE3, m, c)
-            cells.append(f"{r['e_max_m'] * 1e3:9.2f} | {_fmt(paper and paper * 1e3, '7.1f')}")
-        print(f"  {m:8.4g} " + "".join(f"{x:>20s}" for x in cells), file=file)
+            cells.append(f"{r['e_max_m'] * 1e3:10.2f}{bad(r)}| {_fmt(paper and paper * 1e3, '6.1f'):>6s}")
+        print(f"  {m:8.4g} " + "".join(f"{x:>22s}" for x in cells), file=file)
     print("\nTable 4: Phi_max (deg) and t_smax (s, paper's definition), ours | paper", file=file)
     print("  m_L (kg) " + "".join(f"{c + ' Phi_max':>18s}{c + ' t_smax':>18s}" for c in ctrls), file=file)
     for m in masses:
         cells = []
         for c in ctrls:
-            r = by.get((c, m))
+            r = by[(c, m)]
             paper = _paper_value(PAPER_TABLE4, m, c)
-            cells.append(f"{r['phi_max_deg']:7.3f} | {_fmt(paper and paper[0], '5.2f')}")
-            cells.append(f"{r['t_smax_s']:7.2f} | {_fmt(paper and paper[1], '5.2f')}")
+            cells.append(f"{r['phi_max_deg']:8.3f}{bad(r)}| {_fmt(paper and paper[0], '5.2f'):>5s}")
+            cells.append(f"{r['t_smax_s']:8.2f}{bad(r)}| {_fmt(paper and paper[1], '5.2f'):>5s}")
         print(f"  {m:8.4g} " + "".join(f"{x:>18s}" for x in cells), file=file)
     print("\nAlso (ours only): altitude error e_max_z (mm) and t_settle_rel (s, NOTES.md relative-tilt settling)",
           file=file)
-    print("  m_L (kg) " + "".join(f"{c + ' e_z':>14s}{c + ' t_rel':>12s}" for c in ctrls), file=file)
+    print("  m_L (kg) " + "".join(f"{c + ' e_z':>18s}{c + ' t_rel':>16s}" for c in ctrls), file=file)
     for m in masses:
         cells = []
         for c in ctrls:
             r = by[(c, m)]
-            cells += [f"{r['e_max_z_m'] * 1e3:14.1f}", f"{r['t_settle_rel_s']:12.2f}"]
+            cells += [f"{r['e_max_z_m'] * 1e3:17.1f}{bad(r)}", f"{r['t_settle_rel_s']:15.2f}{bad(r)}"]
         print(f"  {m:8.4g} " + "".join(cells), file=file)
 
 

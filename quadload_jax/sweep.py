@@ -24,11 +24,15 @@ from .rollout import RolloutResult, SimConfig, rollout
 #: The paper's eleven load masses, kg (Sec. 4.1).
 PAPER_MASSES = (0.005, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 
-# name -> (module, factory, gains constructor)
+# name -> (module, factory, gains constructor, factory options)
 _REGISTRY = {
-    "pd": ("quadload_jax.controllers.pd", "make_pd", "pd_gains"),
-    "smc": ("quadload_jax.controllers.smc", "make_smc", "smc_gains"),
-    "mpc": ("quadload_jax.controllers.mpc", "make_mpc", "mpc_gains"),
+    "pd": ("quadload_jax.controllers.pd", "make_pd", "pd_gains", {}),
+    "smc": ("quadload_jax.controllers.smc", "make_smc", "smc_gains", {}),
+    "mpc": ("quadload_jax.controllers.mpc", "make_mpc", "mpc_gains", {}),
+    # variants, so that one sweep can compare them
+    "smc-sat": ("quadload_jax.controllers.smc", "make_smc", "smc_gains", {"switching": "sat"}),
+    "smc-tanh": ("quadload_jax.controllers.smc", "make_smc", "smc_gains", {"switching": "tanh"}),
+    "mpc-plain": ("quadload_jax.controllers.mpc", "make_mpc", "mpc_gains", {"estimator": "plain"}),
 }
 
 
@@ -38,15 +42,23 @@ def controller_names() -> tuple:
 
 
 def get_controller(name: str, dtype=None, **options):
-    """``(controller, default_gains)`` for a registered controller name ('pd', 'smc', 'mpc').
+    """``(controller, default_gains)`` for a registered controller name: 'pd', 'smc', 'mpc', or the variants
+    'smc-sat', 'smc-tanh' (boundary-layer switching) and 'mpc-plain' (estimator without the disturbance
+    state).
 
-    ``options`` are passed to the controller factory (e.g. ``switching='sat'`` for SMC).
+    ``options`` are passed to the controller factory (e.g. ``switching='sat'`` for SMC,
+    ``physics_dt=0.002`` for MPC when the physics step is not 1 ms).
     """
     if name not in _REGISTRY:
         raise ValueError(f"unknown controller {name!r}; choose from {', '.join(_REGISTRY)}")
-    mod_name, factory, gains_fn = _REGISTRY[name]
+    mod_name, factory, gains_fn, preset = _REGISTRY[name]
     mod = importlib.import_module(mod_name)
-    return getattr(mod, factory)(**options), getattr(mod, gains_fn)(dtype=dtype)
+    return getattr(mod, factory)(**{**preset, **options}), getattr(mod, gains_fn)(dtype=dtype)
+
+
+def controller_family(name: str) -> str:
+    """'pd', 'smc' or 'mpc' for a registered name (variants included)."""
+    return name.split("-")[0]
 
 
 def with_load_estimate(gains, estimate):
