@@ -102,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", default=None, help="write the logged series to this .npz")
     sim.add_argument("--plot", default=None, help="write Figs. 5/7/8/10 analogues to this .png")
     sim.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    sim.add_argument("--gains", default=None, help="gains file (JSON, as written by quadload tune)")
     _add_plant_args(sim)
 
     sw = sub.add_parser("sweep", help="batched comparison of controllers over load masses (Tables 3, 4)")
@@ -222,6 +223,19 @@ def _controller(args, name):
         raise CLIError(f"controller {name!r} is not available: {e}") from None
 
 
+def _load_gains_file(args, name, default_gains):
+    """Gains from ``args.gains`` for controller ``name`` (its family must match the file's)."""
+    from .gains_io import load_gains
+    from .sweep import controller_family
+
+    try:
+        _, gains = load_gains(args.gains, expected_controller=controller_family(name),
+                              dtype=default_gains.load_mass_estimate.dtype)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    return gains
+
+
 def _load_estimate(args):
     text = args.load_estimate
     if text in ("none", "true"):
@@ -244,6 +258,8 @@ def cmd_simulate(args) -> int:
     if args.switching is not None and args.controller != "smc":
         raise CLIError("--switching applies to the smc controller only")
     controller, gains = _controller(args, args.controller)
+    if args.gains:
+        gains = _load_gains_file(args, args.controller, gains)
     params, mission, duration, dtype = _common_setup(args, [args.load_mass])
     config = _config(args, duration, controller)
 
