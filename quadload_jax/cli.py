@@ -13,6 +13,8 @@ import os
 import sys
 import tempfile
 
+from .schedules import SCHEDULE_HELP
+
 #: Largest accepted physics step, s.  PD is stable up to ~0.1 s (saturates at 0.12 s), but the metrics
 #: move by ~5 % at 10 ms against 1 ms and the 'sign' SMC chatters in proportion to dt: 20 ms is the bound.
 DT_MAX = 0.02
@@ -103,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--plot", default=None, help="write Figs. 5/7/8/10 analogues to this .png")
     sim.add_argument("--json", action="store_true", help="print the metrics as JSON")
     sim.add_argument("--gains", default=None, help="gains file (JSON, as written by quadload tune)")
+    sim.add_argument("--load-schedule", default=None, metavar="SPEC", help=SCHEDULE_HELP)
     _add_plant_args(sim)
 
     sw = sub.add_parser("sweep", help="batched comparison of controllers over load masses (Tables 3, 4)")
@@ -112,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", required=True, help="output directory (results.csv, ...)")
     sw.add_argument("--figures", action="store_true", help="also write the Figs. 5-11 analogues (PNG)")
     _add_plant_args(sw)
+
+    from .critical_mass import add_critical_mass_parser
+
+    add_critical_mass_parser(sub)
     return parser
 
 
@@ -260,8 +267,27 @@ def cmd_simulate(args) -> int:
     controller, gains = _controller(args, args.controller)
     if args.gains:
         gains = _load_gains_file(args, args.controller, gains)
-    params, mission, duration, dtype = _common_setup(args, [args.load_mass])
+    schedule_pts = None
+    masses = [args.load_mass]
+    if args.load_schedule is not None:
+        from .schedules import initial_mass, parse_schedule_points
+
+        try:
+            schedule_pts = parse_schedule_points(args.load_schedule)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        if estimate == "true":
+            raise CLIError("--load-estimate true is ambiguous with --load-schedule (the controller is not told "
+                           "of the changes): give 'none' or a mass in kg")
+        args.load_mass = initial_mass(args.load_schedule)
+        masses = [args.load_mass] + list(schedule_pts[1])
+    params, mission, duration, dtype = _common_setup(args, masses)
     config = _config(args, duration, controller)
+    schedule = None
+    if schedule_pts is not None:
+        from .rollout import make_load_schedule
+
+        schedule = make_load_schedule(*schedule_pts, dtype=dtype)
 
     import jax
     import numpy as np
@@ -277,7 +303,8 @@ def cmd_simulate(args) -> int:
         gains = with_load_estimate(gains, estimate)
     state0 = plant.hover_state(params, mission.start, math.radians(args.initial_swing))
     eps = episodes(mission, config.duration)
-    res = simulate(params, gains, mission, state0, controller, config, episodes=eps, band_deg=args.band_deg)
+    res = simulate(params, gains, mission, state0, controller, config, episodes=eps, band_deg=args.band_deg,
+                   load_schedule=schedule)
     metrics = res.metrics
     from .metrics import METRIC_NAMES
 
@@ -286,10 +313,13 @@ def cmd_simulate(args) -> int:
     log = jax.tree_util.tree_map(np.asarray, res.log)
 
     if args.json:
-        print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass, "status": status,
+        print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass,
+                          "load_schedule": args.load_schedule, "status": status,
                           "status_text": plant.describe_status(status), **metrics}))
     else:
-        print(f"controller {args.controller}, load mass {args.load_mass} kg, {config.duration} s at dt = "
+        load = (f"load schedule {args.load_schedule!r}" if schedule is not None
+                else f"load mass {args.load_mass} kg")
+        print(f"controller {args.controller}, {load}, {config.duration} s at dt = "
               f"{config.dt} s, load estimate {args.load_estimate}")
         for k, v in metrics.items():
             print(f"  {k:<16s} {v:.6g}")
@@ -297,7 +327,9 @@ def cmd_simulate(args) -> int:
     if out:
         data = dict(log._asdict())
         data["final_status"] = np.int32(status)
-        data["load_mass"] = np.float64(args.load_mass)
+        data["load_mass_kg"] = np.float64(args.load_mass)  # initial; the series is data["load_mass"]
+        if schedule is not None:
+            data["load_schedule"] = np.array(args.load_schedule)
         data["cable_length"] = np.float64(args.cable_length)
         data["dt"] = np.float64(config.dt)
         data["controller"] = np.array(args.controller)
@@ -348,6 +380,10 @@ def main(argv=None) -> int:
             return 2
         if args.command == "simulate":
             return cmd_simulate(args)
+        if args.command == "critical-mass":
+            from .critical_mass import cmd_critical_mass
+
+            return cmd_critical_mass(args)
         return cmd_sweep(args)
     except CLIError as e:
         print(f"quadload: error: {e}", file=sys.stderr)
@@ -358,4 +394,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from quadload_jax.cli import main as _main  # one CLIError class for the modules that raise it
+
+    sys.exit(_main())

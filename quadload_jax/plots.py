@@ -1,12 +1,13 @@
-"""Figures: the paper's Figs. 5, 7, 8 and 10 for one or several runs (matplotlib, Agg backend)."""
+"""Figures: the paper's Figs. 5-11 for one or several runs.
+
+Uses matplotlib's object-oriented ``Figure`` (no pyplot), so importing this module leaves the caller's
+backend alone (a notebook keeps inline plotting) and works headless.
+"""
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 _STYLES = ("-", "--", "-.", ":")
 
@@ -15,7 +16,8 @@ def plot_runs(logs: dict, path, title: str = "", fmt: str | None = None) -> None
     """Write a 4x2 figure to ``path``: x/y tracking (Fig. 5), x/y error (Fig. 7), roll/pitch (Fig. 8) and
     the load's relative position r/s (Fig. 10) to ``path`` (file name or binary file object, ``fmt``
     e.g. "png").  ``logs`` maps a label to a single-run Log (NumPy or JAX)."""
-    fig, axes = plt.subplots(4, 2, figsize=(12, 12), sharex=True)
+    fig = Figure(figsize=(12, 12))
+    axes = fig.subplots(4, 2, sharex=True)
     first = next(iter(logs.values()))
     t0 = np.asarray(first.t)
     for col, (axis, name) in enumerate(((0, "x"), (1, "y"))):
@@ -50,13 +52,11 @@ def plot_runs(logs: dict, path, title: str = "", fmt: str | None = None) -> None
         fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110, format=fmt)
-    plt.close(fig)
 
 
 def _save(fig, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
@@ -70,7 +70,8 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     tag = f"m_L = {load_mass:g} kg"
 
     def two_panel(fname, title, ylabel, series, ref=None, scale=1.0):
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+        fig = Figure(figsize=(12, 4.2))
+        axes = fig.subplots(1, 2)
         for col, axname in enumerate(("x", "y") if ref is not None or "position" in title else ("a", "b")):
             ax = axes[col]
             if ref is not None:
@@ -87,7 +88,8 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     two_panel("fig05_position.png", "Fig. 5: position", ("x (m)", "y (m)"), lambda L: np.asarray(L.quad_pos),
               ref=np.asarray(first.ref_pos))
     # Fig. 6: acceleration (x), desired vs actual, from the logged velocity
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig = Figure(figsize=(8, 4))
+    ax = fig.subplots()
     ax.plot(t_ref, np.asarray(first.ref_acc)[:, 0], "k:", lw=1.5, label="desired")
     for i, (label, log) in enumerate(logs.items()):
         t = np.asarray(log.t)
@@ -102,7 +104,8 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     paths.append(_save(fig, os.path.join(out_dir, "fig06_acceleration.png")))
     # Fig. 7: errors, one row per controller + the desired acceleration
     n = len(logs)
-    fig, axes = plt.subplots(n + 1, 2, figsize=(12, 2.4 * (n + 1)), sharex=True)
+    fig = Figure(figsize=(12, 2.4 * (n + 1)))
+    axes = fig.subplots(n + 1, 2, sharex=True)
     axes = np.atleast_2d(axes)
     for i, (label, log) in enumerate(logs.items()):
         err = (np.asarray(log.ref_pos) - np.asarray(log.quad_pos)) * 1e3
@@ -120,7 +123,7 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     two_panel("fig08_roll_pitch.png", "Fig. 8: attitude", ("roll phi (deg)", "pitch theta (deg)"),
               lambda L: np.degrees(np.asarray(L.euler)))
     # Fig. 9: 3-D trajectory of vehicle and load (first controller)
-    fig = plt.figure(figsize=(8, 7))
+    fig = Figure(figsize=(8, 7))
     ax = fig.add_subplot(projection="3d")
     label, log = next(iter(logs.items()))
     qp, lp, rp = np.asarray(log.quad_pos), np.asarray(log.load_pos), np.asarray(log.ref_pos)
@@ -137,7 +140,8 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     two_panel("fig10_relative_load_position.png", "Fig. 10: relative load position",
               ("r (mm)", "s (mm)"), lambda L: np.asarray(L.cable), scale=1e3)
     # Fig. 11: x-y paths of vehicle and load
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
+    fig = Figure(figsize=(12, 5.5))
+    axes = fig.subplots(1, 2)
     for col, (what, key) in enumerate((("vehicle", "quad_pos"), ("load", "load_pos"))):
         ax = axes[col]
         ax.plot(rp[:, 0], rp[:, 1], "k--", lw=1, label="desired")

@@ -1,0 +1,162 @@
+"""Load-mass schedules from text, for ``quadload simulate --load-schedule SPEC``.
+
+A schedule is the load mass as a function of time (kg against s), piecewise linear and constant outside
+its points (:class:`~quadload_jax.rollout.LoadSchedule`); the controllers are not told.  Four forms, every
+mass in kg, every time in s from the start of the run (spaces are ignored):
+
+``0.3``
+    constant 0.3 kg.
+``step:0.3@20>0.05``
+    0.3 kg until t = 20 s, then 0.05 kg (a drop).  More steps chain: ``step:0.05@10>0.35@40>0.05`` picks
+    up 0.3 kg at 10 s and drops it at 40 s.  Read ``M@T>`` as "M until T, then".  Times > 0, increasing.
+``ramp:0.4@5>0.2@15``
+    0.4 kg until 5 s, linearly down to 0.2 kg at 15 s, then constant (a leaking load).  Read ``M@T`` as
+    "M at T"; more points chain: ``ramp:0.4@5>0.2@15>0.2@30>0.1@40``.  Times >= 0, increasing.
+``points:0=0.3,20=0.3,20=0.05``
+    the general form: ``T=M`` points, linear in between; a repeated time is a step (at most two points
+    per time).  Times >= 0, non-decreasing.
+
+Masses must be positive (use 0.005 kg, the paper's stand-in, for "no load": the taut-cable model needs a
+mass).  Any other text raises ``ValueError`` with a message that says what is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+
+#: One-line summary for the CLI's --help.
+SCHEDULE_HELP = ("load mass against time, the controller not told (overrides --load-mass): 'M' constant kg; "
+                 "'step:M0@T1>M1[@T2>M2...]' M0 until T1 s, then M1, ...; 'ramp:M0@T0>M1@T1[>...]' linear "
+                 "between the points; 'points:T0=M0,T1=M1,...' (a repeated time is a step)")
+
+_FORMS = "'M', 'step:M0@T1>M1...', 'ramp:M0@T0>M1@T1...' or 'points:T0=M0,T1=M1,...'"
+
+
+def _number(text: str, what: str, spec: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise ValueError(f"load schedule {spec!r}: {what} {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise ValueError(f"load schedule {spec!r}: {what} {text!r} is not finite")
+    return v
+
+
+def _mass(text: str, spec: str) -> float:
+    m = _number(text, "mass", spec)
+    if m <= 0:
+        raise ValueError(f"load schedule {spec!r}: mass {text!r} must be > 0 kg (use 0.005 kg for 'no load')")
+    return m
+
+
+def _time(text: str, spec: str) -> float:
+    t = _number(text, "time", spec)
+    if t < 0:
+        raise ValueError(f"load schedule {spec!r}: time {text!r} must be >= 0 s")
+    return t
+
+
+def parse_schedule_points(text: str) -> tuple:
+    """``(times, masses)`` (two tuples of floats, s and kg) of a schedule spec (see the module docstring).
+
+    Raises:
+      ValueError: with a message naming the offending part.
+    """
+    if not isinstance(text, str):
+        raise ValueError(f"load schedule must be a string, got {type(text).__name__}")
+    spec = text
+    s = "".join(text.split())
+    if not s:
+        raise ValueError(f"load schedule is empty; give {_FORMS}")
+    kind, sep, body = s.partition(":")
+    if not sep:
+        try:
+            float(s)
+        except ValueError:
+            raise ValueError(f"load schedule {spec!r} is not understood; give {_FORMS}") from None
+        m = _mass(s, spec)
+        return (0.0,), (m,)
+    kind = kind.lower()
+    if not body:
+        raise ValueError(f"load schedule {spec!r}: nothing after '{kind}:'")
+    if kind == "step":
+        parts = body.split(">")
+        if len(parts) < 2:
+            raise ValueError(f"load schedule {spec!r}: a step needs 'M0@T1>M1' (at least one change)")
+        masses, change_times = [], []
+        for i, part in enumerate(parts):
+            last = i == len(parts) - 1
+            if last:
+                if "@" in part:
+                    raise ValueError(f"load schedule {spec!r}: the last mass {part!r} takes no '@time' "
+                                     "(it holds to the end)")
+                masses.append(_mass(part, spec))
+            else:
+                m, at, t = part.partition("@")
+                if not at or not m or not t:
+                    raise ValueError(f"load schedule {spec!r}: {part!r} must be 'MASS@TIME' (MASS kg held "
+                                     "until TIME s)")
+                masses.append(_mass(m, spec))
+                change_times.append(_time(t, spec))
+        if change_times[0] <= 0:
+            raise ValueError(f"load schedule {spec!r}: step times must be > 0 s (a change at 0 is just a "
+                             "different constant)")
+        if any(b <= a for a, b in zip(change_times, change_times[1:])):
+            raise ValueError(f"load schedule {spec!r}: step times must increase, got {change_times}")
+        times, ms = [0.0], [masses[0]]
+        for t, m_before, m_after in zip(change_times, masses, masses[1:]):
+            times += [t, t]
+            ms += [m_before, m_after]
+        return tuple(times), tuple(ms)
+    if kind == "ramp":
+        parts = body.split(">")
+        if len(parts) < 2:
+            raise ValueError(f"load schedule {spec!r}: a ramp needs at least two points 'M0@T0>M1@T1'")
+        times, ms = [], []
+        for part in parts:
+            m, at, t = part.partition("@")
+            if not at or not m or not t:
+                raise ValueError(f"load schedule {spec!r}: ramp point {part!r} must be 'MASS@TIME'")
+            ms.append(_mass(m, spec))
+            times.append(_time(t, spec))
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError(f"load schedule {spec!r}: ramp times must increase, got {times} "
+                             "(use 'step:' or 'points:' for a jump)")
+        return tuple(times), tuple(ms)
+    if kind == "points":
+        times, ms = [], []
+        for part in body.split(","):
+            if not part:
+                raise ValueError(f"load schedule {spec!r}: empty point (doubled or trailing ',')")
+            t, eq, m = part.partition("=")
+            if not eq or not t or not m:
+                raise ValueError(f"load schedule {spec!r}: point {part!r} must be 'TIME=MASS'")
+            times.append(_time(t, spec))
+            ms.append(_mass(m, spec))
+        if any(b < a for a, b in zip(times, times[1:])):
+            raise ValueError(f"load schedule {spec!r}: point times must not decrease, got {times}")
+        if any(a == b == c for a, b, c in zip(times, times[1:], times[2:])):
+            raise ValueError(f"load schedule {spec!r}: at most two points may share a time (a step)")
+        return tuple(times), tuple(ms)
+    raise ValueError(f"load schedule {spec!r}: unknown form {kind!r}; give {_FORMS}")
+
+
+def parse_load_schedule(text: str, dtype=None):
+    """Parse a schedule spec into a :class:`~quadload_jax.rollout.LoadSchedule` (pass it to
+    ``rollout(..., load_schedule=...)``).  ValueError on invalid text (see the module docstring)."""
+    from .rollout import make_load_schedule
+
+    times, masses = parse_schedule_points(text)
+    return make_load_schedule(times, masses, dtype=dtype)
+
+
+def schedule_masses(text: str) -> tuple:
+    """The masses (kg) a spec visits, e.g. to check them against what the rotors can lift."""
+    return parse_schedule_points(text)[1]
+
+
+def initial_mass(text: str) -> float:
+    """Load mass (kg) at t = 0 under the spec (the mass of the initial hover)."""
+    times, masses = parse_schedule_points(text)
+    at0 = [m for t, m in zip(times, masses) if t <= 0.0]  # a 'points' step at t = 0 takes its second mass
+    return float(at0[-1] if at0 else masses[0])
