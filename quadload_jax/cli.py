@@ -108,36 +108,16 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--load-schedule", default=None, metavar="SPEC", help=SCHEDULE_HELP)
     _add_plant_args(sim)
 
-    sw = sub.add_parser("sweep", help="batched comparison of controllers over load masses (Tables 3, 4)")
-    sw.add_argument("--controllers", default="pd,smc,mpc", help="comma-separated: pd,smc,mpc")
-    sw.add_argument("--masses", default="paper",
-                    help="'paper' (0.005, 0.05, ..., 0.5), a comma list, or start:stop:count")
-    sw.add_argument("--out", required=True, help="output directory (results.csv, ...)")
-    sw.add_argument("--figures", action="store_true", help="also write the Figs. 5-11 analogues (PNG)")
-    _add_plant_args(sw)
+    sw = sub.add_parser("sweep", help="batched sweeps over grids of load mass, cable length, thrust, gains "
+                                      "(Tables 3, 4 for the paper's masses)")
+    from .bigsweep import add_sweep_arguments
+
+    add_sweep_arguments(sw)
 
     from .critical_mass import add_critical_mass_parser
 
     add_critical_mass_parser(sub)
     return parser
-
-
-def _parse_masses(text: str):
-    from .sweep import PAPER_MASSES
-
-    if text == "paper":
-        return list(PAPER_MASSES)
-    try:
-        if ":" in text:
-            a, b, n = text.split(":")
-            n = int(n)
-            a, b = float(a), float(b)
-            if n < 1:
-                raise ValueError
-            return [a + (b - a) * i / max(n - 1, 1) for i in range(n)]
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise CLIError(f"--masses must be 'paper', a comma list or start:stop:count, got {text!r}") from None
 
 
 def _common_setup(args, load_masses):
@@ -149,7 +129,7 @@ def _common_setup(args, load_masses):
     import jax.numpy as jnp
 
     from .mission import mission_duration, square_mission
-    from .params import make_params, max_liftable_load, max_total_thrust
+    from .params import GRAVITY, TABLE1, make_params
 
     dtype = jnp.float64 if args.x64 else jnp.float32
     if not (args.dt > 0):
@@ -180,13 +160,19 @@ def _common_setup(args, load_masses):
         mission = square_mission(edge_length=args.edge_length, dtype=dtype)
     except ValueError as e:
         raise CLIError(str(e)) from None
-    lift = float(max_liftable_load(params))
+    # in float64 from the inputs (a float32 round trip would refuse exactly M_max = 0.6 kg)
+    if args.no_thrust_limit:
+        thrust = math.inf
+    elif args.max_thrust is not None:
+        thrust = args.max_thrust
+    else:
+        thrust = (TABLE1["quad_mass"] + TABLE1["max_payload"]) * GRAVITY
+    lift = thrust / GRAVITY - TABLE1["quad_mass"]
     heavy = max(load_masses)
-    if heavy > lift:
+    if heavy > lift * (1 + 1e-12):
         raise CLIError(
             f"load mass {heavy} kg is beyond what the rotors can lift: the maximum total thrust "
-            f"{float(max_total_thrust(params)):.2f} N holds at most {lift:.3f} kg besides the "
-            f"{float(params.quad_mass)} kg vehicle"
+            f"{thrust:.2f} N holds at most {lift:.3f} kg besides the {TABLE1['quad_mass']} kg vehicle"
         )
     duration = mission_duration(mission) if args.duration is None else args.duration
     if not (duration > 0):
@@ -344,33 +330,6 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def cmd_sweep(args) -> int:
-    from .paper import run_comparison
-
-    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-    if not names:
-        raise CLIError("--controllers is empty")
-    masses = _parse_masses(args.masses)
-    if not masses:
-        raise CLIError("--masses is empty")
-    out = os.path.abspath(args.out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise CLIError(f"--out {out} exists and is not a directory")
-    parent = os.path.dirname(out)
-    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
-        raise CLIError(f"cannot create output directory {out}")
-    controllers = {n: _controller(args, n) for n in names}
-    params, mission, duration, dtype = _common_setup(args, masses)
-    estimate = _load_estimate(args)
-    if estimate not in ("none", "true"):
-        raise CLIError("sweep takes --load-estimate none or true")
-    configs = {n: _config(args, duration, c) for n, (c, _) in controllers.items()}
-    os.makedirs(out, exist_ok=True)
-    run_comparison(controllers, masses, params, mission, configs, out, estimate == "true",
-                   args.figures, args.band_deg)
-    return 0
-
-
 def main(argv=None) -> int:
     parser = build_parser()
     try:
@@ -384,6 +343,8 @@ def main(argv=None) -> int:
             from .critical_mass import cmd_critical_mass
 
             return cmd_critical_mass(args)
+        from .bigsweep import cmd_sweep
+
         return cmd_sweep(args)
     except CLIError as e:
         print(f"quadload: error: {e}", file=sys.stderr)

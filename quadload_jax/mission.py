@@ -109,7 +109,8 @@ def _edge_profile(tau, ta, tc, v, a):
     t1 = ta
     t2 = ta + tc
     t3 = 2.0 * ta + tc
-    tau = jnp.clip(tau, 0.0, t3)
+    # where, not clip: clip's derivative is 1/2 at a boundary, and tau == 0 exactly at the phase start
+    tau = jnp.where(tau < 0.0, 0.0, jnp.where(tau > t3, t3, tau))
     in1 = tau < t1
     in2 = (tau >= t1) & (tau < t2)
     d1 = 0.5 * a * tau**2

@@ -53,9 +53,10 @@ def _fmt(v, spec):
     return format(v, spec) if v is not None else "-"
 
 
-def print_tables(rows, file=sys.stdout):
+def print_tables(rows, file=None):
     """Tables 3 and 4, ours beside the paper's (paper values only for the paper's masses).  A '!' marks a
     run with a fatal status bit (its numbers are not valid)."""
+    file = sys.stdout if file is None else file
     ctrls = list(dict.fromkeys(r["controller"] for r in rows))
     masses = sorted({r["load_mass_kg"] for r in rows})
     by = {(r["controller"], r["load_mass_kg"]): r for r in rows}
@@ -110,7 +111,7 @@ def write_results(rows, out_dir):
 
 
 def run_comparison(controllers, masses, params, mission, configs, out_dir, estimate_load=False, figures=False,
-                   band_deg=0.2, figure_mass=0.3, file=sys.stdout):
+                   band_deg=0.2, figure_mass=0.3, file=None):
     """Run every controller over ``masses`` (one batched call each) and write the results.
 
     Args:
@@ -124,6 +125,7 @@ def run_comparison(controllers, masses, params, mission, configs, out_dir, estim
     Returns:
       list of row dicts (the CSV rows).
     """
+    file = sys.stdout if file is None else file
     rows, logs = [], {}
     i_fig = int(np.argmin(np.abs(np.asarray(masses) - figure_mass)))
     for name, (ctrl, gains) in controllers.items():

@@ -1,0 +1,279 @@
+"""Sweep grids: parse value specs, take the Cartesian product of the axes, number its members stably.
+
+A grid is an ordered list of :class:`Axis` (load mass, cable length, thrust limit, gain scalings).  Its
+members are the Cartesian product in row-major order, the *last* axis varying fastest, so member ``i``
+of a grid is always the same combination (ids are stable across runs, chunkings and machines) and a grid
+that varies only the load mass numbers its members in the order of the masses.  Members are computed on
+demand for a range of ids (:meth:`Grid.members`), so a grid of 10^7 members costs nothing until it runs.
+
+Value specs (:func:`parse_values`):
+
+* ``paper``: the paper's eleven load masses (only where a default list is given, i.e. ``--masses``);
+* a comma list ``0.1,0.2,0.35``;
+* ``start:stop:count``: ``count`` evenly spaced values from ``start`` to ``stop`` inclusive
+  (``0.005:0.6:10000``).
+
+Gain scalings (``--gain-scales``, repeatable):
+
+* ``VALUES``: one scalar multiplying all of the controller's gains (:data:`SCALABLE_GAINS`: PD
+  ``kp_pos, kd_pos, kp_att, kd_att``; SMC ``k, lam``; MPC the output weights ``y_trans, y_rot``, i.e.
+  the move weights divided by the scalar: a uniform scaling of all MPC weights would change nothing);
+* ``FIELD=VALUES``: scales one field of the gains (``kp_att=0.5:2:7``); every controller of the sweep must
+  have that field;
+* ``CTRL.FIELD=VALUES``: one field of one controller (``pd.kd_att=0.5,1,2``); the other controllers'
+  grids do not have this axis.
+
+Scalings multiply (``--gain-scales 2 --gain-scales kp_att=0.5`` gives kp_att x 1).  Any finite value is
+accepted: a negative or zero scale gives an unstable loop, which the sweep flags in its status.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+#: Gains leaves multiplied by the scalar ``--gain-scales`` (per controller name).  For a controller not
+#: listed here, every leaf except ``load_mass_estimate`` and ``tilt_limit``.
+SCALABLE_GAINS = {
+    "pd": ("kp_pos", "kd_pos", "kp_att", "kd_att"),
+    "smc": ("k", "lam"),
+    "mpc": ("y_trans", "y_rot"),
+}
+_NEVER_SCALED = ("load_mass_estimate", "tilt_limit")
+
+#: Column names of the plant axes, in grid order.
+LOAD_MASS = "load_mass_kg"
+CABLE_LENGTH = "cable_length_m"
+MAX_THRUST = "max_thrust_n"
+ROTOR_SPEED_MAX = "rotor_speed_max_rad_s"
+GAIN_SCALE = "gain_scale"
+
+
+class GridError(ValueError):
+    """A grid spec that cannot be parsed or does not fit the controllers (the CLI turns it into exit 2)."""
+
+
+def parse_values(text: str, what: str, *, paper=None, positive: bool = False, allow_inf: bool = False,
+                 max_count: int = 100_000_000) -> tuple:
+    """Values of a spec: ``'paper'`` (when ``paper`` is given), ``'a,b,c'`` or ``'start:stop:count'``.
+
+    Args:
+      what: option name, for error messages.
+      positive: require every value > 0.
+      allow_inf: accept ``inf`` (e.g. no thrust limit).
+
+    Returns:
+      tuple of Python floats, in the order given (duplicates are kept: they are distinct members).
+
+    Raises:
+      GridError: on anything else (empty, non-numeric, NaN, count < 1, out of range).
+    """
+    text = (text or "").strip()
+    form = "a comma list or start:stop:count" + (" or 'paper'" if paper is not None else "")
+    if not text:
+        raise GridError(f"{what} is empty")
+    if paper is not None and text == "paper":
+        values = [float(v) for v in paper]
+    elif ":" in text:
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise GridError(f"{what} must be {form}, got {text!r}")
+        try:
+            a, b = float(parts[0]), float(parts[1])
+            n = int(parts[2])
+        except ValueError:
+            raise GridError(f"{what} must be {form}, got {text!r}") from None
+        if n < 1:
+            raise GridError(f"{what}: the count in start:stop:count must be >= 1, got {parts[2]!r}")
+        if n > max_count:
+            raise GridError(f"{what}: {n} values is more than the {max_count} a grid axis may hold")
+        if not (math.isfinite(a) and math.isfinite(b)):
+            raise GridError(f"{what}: start and stop must be finite, got {text!r}")
+        values = [a] if n == 1 else np.linspace(a, b, n).tolist()
+    else:
+        try:
+            values = [float(x) for x in text.split(",") if x.strip()]
+        except ValueError:
+            raise GridError(f"{what} must be {form}, got {text!r}") from None
+        if not values:
+            raise GridError(f"{what} is empty")
+    for v in values:
+        if math.isnan(v) or (math.isinf(v) and not allow_inf):
+            raise GridError(f"{what}: values must be finite, got {v}")
+        if positive and not v > 0:
+            raise GridError(f"{what}: values must be > 0, got {v:g}")
+    return tuple(values)
+
+
+class Axis(NamedTuple):
+    """One grid axis.
+
+    Attributes:
+      name: column name in results.csv (``load_mass_kg``, ``cable_length_m``, ``max_thrust_n``,
+        ``rotor_speed_max_rad_s``, ``gain_scale``, ``gain_scale_<field>``, ``gain_scale_<ctrl>_<field>``).
+      values: tuple of floats.
+      spec: the text it was parsed from (for messages and the manifest).
+      controllers: the controllers whose grids have this axis (None: all).
+      field: for a named gain scaling, the gains field it scales (None otherwise).
+    """
+
+    name: str
+    values: tuple
+    spec: str = ""
+    controllers: tuple | None = None
+    field: str | None = None
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "values": [repr(float(v)) for v in self.values], "spec": self.spec,
+                "controllers": None if self.controllers is None else list(self.controllers), "field": self.field}
+
+    @staticmethod
+    def from_json(d: dict) -> "Axis":
+        return Axis(d["name"], tuple(float(v) for v in d["values"]), d.get("spec", ""),
+                    None if d.get("controllers") is None else tuple(d["controllers"]), d.get("field"))
+
+
+def parse_gain_scale(text: str, controllers=None) -> Axis:
+    """``VALUES``, ``FIELD=VALUES`` or ``CTRL.FIELD=VALUES`` -> an :class:`Axis` (see module docstring)."""
+    text = text.strip()
+    if "=" not in text:
+        return Axis(GAIN_SCALE, parse_values(text, "--gain-scales"), text)
+    key, _, spec = text.partition("=")
+    key = key.strip()
+    ctrl, field = (key.split(".", 1) if "." in key else (None, key))
+    if not field.isidentifier() or (ctrl is not None and not ctrl.isidentifier()):
+        raise GridError(f"--gain-scales: expected FIELD=VALUES or CTRL.FIELD=VALUES, got {text!r}")
+    if ctrl is not None and controllers is not None and ctrl not in controllers:
+        raise GridError(f"--gain-scales {text!r}: controller {ctrl!r} is not in the sweep ({', '.join(controllers)})")
+    values = parse_values(spec, f"--gain-scales {key}")
+    name = f"gain_scale_{field}" if ctrl is None else f"gain_scale_{ctrl}_{field}"
+    return Axis(name, values, text, None if ctrl is None else (ctrl,), field)
+
+
+class Grid(NamedTuple):
+    """An ordered tuple of :class:`Axis`; members are their Cartesian product (last axis fastest)."""
+
+    axes: tuple
+
+    # -- structure -------------------------------------------------------------------------------------
+    def axes_for(self, controller: str) -> tuple:
+        """The axes of ``controller``'s grid (axes restricted to other controllers dropped)."""
+        return tuple(a for a in self.axes if a.controllers is None or controller in a.controllers)
+
+    def shape(self, controller: str) -> tuple:
+        return tuple(len(a.values) for a in self.axes_for(controller))
+
+    def size(self, controller: str) -> int:
+        return int(np.prod(self.shape(controller), dtype=np.int64))
+
+    def axis(self, name: str) -> Axis | None:
+        return next((a for a in self.axes if a.name == name), None)
+
+    def columns(self, controllers) -> tuple:
+        """Grid column names over all ``controllers`` (in grid order)."""
+        names = []
+        for a in self.axes:
+            if a.controllers is None or any(c in a.controllers for c in controllers):
+                names.append(a.name)
+        return tuple(names)
+
+    def varied(self, controller: str) -> tuple:
+        """Names of the axes of ``controller`` with more than one value."""
+        return tuple(a.name for a in self.axes_for(controller) if len(a.values) > 1)
+
+    def members(self, controller: str, start: int, stop: int) -> dict:
+        """Members ``start <= id < stop`` of ``controller``'s grid: ``{"member_id": int64 array,
+        axis name: float64 array}``."""
+        axes = self.axes_for(controller)
+        n = self.size(controller)
+        if not (0 <= start <= stop <= n):
+            raise IndexError(f"member range [{start}, {stop}) outside [0, {n})")
+        ids = np.arange(start, stop, dtype=np.int64)
+        out = {"member_id": ids}
+        if not axes:
+            return out
+        idx = np.unravel_index(ids, self.shape(controller)) if ids.size else [ids] * len(axes)
+        for a, i in zip(axes, idx):
+            out[a.name] = np.asarray(a.values, dtype=np.float64)[i]
+        return out
+
+    # -- identity --------------------------------------------------------------------------------------
+    def to_json(self) -> list:
+        return [a.to_json() for a in self.axes]
+
+    @staticmethod
+    def from_json(items) -> "Grid":
+        return Grid(tuple(Axis.from_json(d) for d in items))
+
+    def digest(self) -> str:
+        """SHA-256 of the axes (names, exact values, restrictions): equal grids, equal digests."""
+        payload = json.dumps([{k: v for k, v in a.to_json().items() if k != "spec"} for a in self.axes],
+                             sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()
+
+
+def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=None, gain_scales=()) -> Grid:
+    """Grid from already parsed values (tuples of floats or None) and gain-scale :class:`Axis` objects.
+
+    Axis order: load mass, cable length, thrust limit (total N or per-rotor rad/s), gain scalings as given.
+    Axes left None are not in the grid (the base parameters apply).
+    """
+    if max_thrusts is not None and rotor_speeds_max is not None:
+        raise GridError("give --max-thrusts or --rotor-speeds-max, not both")
+    axes = [Axis(LOAD_MASS, tuple(float(m) for m in masses))]
+    if cable_lengths is not None:
+        axes.append(Axis(CABLE_LENGTH, tuple(cable_lengths)))
+    if max_thrusts is not None:
+        axes.append(Axis(MAX_THRUST, tuple(max_thrusts)))
+    if rotor_speeds_max is not None:
+        axes.append(Axis(ROTOR_SPEED_MAX, tuple(rotor_speeds_max)))
+    names = [a.name for a in axes]
+    for g in gain_scales:
+        if g.name in names:
+            raise GridError(f"--gain-scales: {g.spec!r} repeats the axis {g.name}")
+        names.append(g.name)
+        axes.append(g)
+    return Grid(tuple(axes))
+
+
+def scalable_fields(controller: str, gains) -> tuple:
+    """Fields of ``gains`` that the scalar gain scale multiplies for ``controller``."""
+    if controller in SCALABLE_GAINS:
+        return SCALABLE_GAINS[controller]
+    return tuple(f for f in gains._fields if f not in _NEVER_SCALED)
+
+
+def check_gain_fields(grid: Grid, gains_by_controller: dict) -> None:
+    """Raise :class:`GridError` if a named gain scaling names a field a controller of the sweep lacks."""
+    for a in grid.axes:
+        if a.field is None:
+            continue
+        for name, gains in gains_by_controller.items():
+            if a.controllers is not None and name not in a.controllers:
+                continue
+            if a.field not in gains._fields:
+                raise GridError(f"--gain-scales {a.spec!r}: {name} gains have no field {a.field!r} "
+                                f"(fields: {', '.join(gains._fields)})")
+            if a.field == "load_mass_estimate":
+                raise GridError(f"--gain-scales {a.spec!r}: the load-mass estimate is set by --load-estimate")
+
+
+def gain_multipliers(grid: Grid, controller: str, gains, members: dict) -> dict:
+    """Per-field multipliers ``{field: float64 array (n,)}`` for the members of ``controller``
+    (fields not scaled are absent)."""
+    n = members["member_id"].shape[0]
+    out = {}
+    for a in grid.axes_for(controller):
+        if a.name == GAIN_SCALE:
+            fields = scalable_fields(controller, gains)
+        elif a.field is not None:
+            fields = (a.field,)
+        else:
+            continue
+        for f in fields:
+            out[f] = out.get(f, np.ones(n)) * members[a.name]
+    return out

@@ -1,0 +1,146 @@
+"""Run a sweep's chunks as Ray tasks (optional extra: ``pip install 'quadload_jax[ray]'``).
+
+The grid is split into the same chunks as the local sweep (:mod:`quadload_jax.bigsweep`); each chunk is
+one Ray task that runs one batched, jitted JAX call on the worker's local devices and returns the chunk's
+rows.  Ray retries a task whose worker dies or that raises (``max_retries``); the driver writes each
+returned chunk atomically into the same ``OUT/chunks/`` files and manifest as the local runner, so a
+Ray sweep can be resumed locally and the other way round, and the merged ``results.csv`` is the same.
+
+Workers keep their compiled program between tasks (one per controller and batch shape per worker
+process).  Pointing it at a cluster: docs/sweeps.md.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import time
+import warnings
+
+INSTALL_HINT = "pip install 'quadload_jax[ray]', or pip install ray"
+#: Test hook: a folder; the first attempt of every chunk task creates a marker file in it and fails, so
+#: that the retry path runs.  Never set it outside tests.
+FAIL_ONCE_ENV = "QUADLOAD_SWEEP_FAIL_ONCE"
+
+_RUNNERS: dict = {}  # per worker process: (spec digest, controller, batch shape) -> compiled ChunkRunner
+
+
+def available() -> bool:
+    """True when the ``ray`` package can be imported."""
+    return importlib.util.find_spec("ray") is not None
+
+
+def _require_ray():
+    if not available():
+        raise ImportError(f"the Ray runner needs the optional package ray: {INSTALL_HINT}")
+    import ray
+
+    return ray
+
+
+def _maybe_fail(controller: str, index: int) -> None:
+    folder = os.environ.get(FAIL_ONCE_ENV)
+    if not folder:
+        return
+    try:
+        fd = os.open(os.path.join(folder, f"{controller}-{index:06d}.failed"), os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return
+    os.close(fd)
+    raise RuntimeError(f"injected failure of chunk {controller}-{index:06d} (first attempt, {FAIL_ONCE_ENV})")
+
+
+def run_chunk_task(spec_json: dict, controller: str, index: int, start: int, stop: int, batch_shape: int):
+    """One chunk, in a worker: returns a :class:`~quadload_jax.bigsweep.ChunkResult`."""
+    _maybe_fail(controller, index)
+    import jax
+
+    from .bigsweep import ChunkRunner, SweepSpec
+
+    spec = SweepSpec.from_json(spec_json)
+    jax.config.update("jax_enable_x64", bool(spec.x64))
+    key = (spec.digest(), controller, int(batch_shape))
+    runner = _RUNNERS.get(key)
+    if runner is None:
+        runner = ChunkRunner(spec, controller, int(batch_shape))
+        runner.compile(shrink=False)
+        _RUNNERS.clear()  # one compiled program per worker at a time
+        _RUNNERS[key] = runner
+    return runner.rows(start, stop, index)
+
+
+def run_sweep_ray(spec, out_dir: str, manifest: dict, cols, *, chunk_size=None, memory_limit=None, address=None,
+                  max_retries: int = 2, num_cpus: float = 1, num_gpus: float | None = None, progress=None,
+                  file=None) -> None:
+    """Run every chunk of ``spec`` not yet in ``manifest`` as a Ray task; write each result as it arrives.
+
+    Args:
+      address: Ray cluster address (``auto``, ``HOST:6379`` or ``ray://HOST:10001``); None joins the instance
+        this process already started, or starts a local one.
+      chunk_size: members per task (default: sized to this machine's memory, as the local runner does).
+      max_retries: Ray retries of a task that fails or whose worker dies.
+      num_cpus, num_gpus: resources per task (num_gpus default: 1 if the cluster has GPUs, else 0).
+
+    Raises:
+      bigsweep.SweepError: if some chunks still failed after their retries (the others are written;
+        ``--resume`` runs the rest again).
+    """
+    ray = _require_ray()
+    from .bigsweep import ChunkRunner, SweepError, _controller_entry, _plan_chunks, _record_chunk, chunk_id
+
+    started_here = False
+    if not ray.is_initialized():
+        with warnings.catch_warnings():  # Ray starts its processes with fork+exec: harmless for JAX here
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            ray.init(address=address, include_dashboard=False, ignore_reinit_error=True)
+        started_here = True
+    try:
+        if num_gpus is None:
+            num_gpus = 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
+        remote = ray.remote(max_retries=max_retries, retry_exceptions=True, num_cpus=num_cpus,
+                            num_gpus=num_gpus)(run_chunk_task)
+        spec_json = spec.to_json()
+        spec_ref = ray.put(spec_json)
+        done = set(manifest["chunks_done"])
+        pending = {}
+        for name in spec.controllers:
+            entry = manifest["controllers"].get(name)
+            if entry is None:
+                # Plan on the driver (no compile): the batch shape is fixed before any task runs.
+                planner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit,
+                                      devices=None)
+                entry = _controller_entry(manifest, name, spec.grid.size(name), planner.batch_shape, 1)
+            for k, s, e in _plan_chunks(entry["n_members"], entry["batch_shape"]):
+                if chunk_id(name, k) not in done:
+                    ref = remote.remote(spec_ref, name, k, s, e, entry["batch_shape"])
+                    pending[ref] = (name, k, s, e)
+        from .bigsweep import write_manifest
+
+        write_manifest(out_dir, manifest)
+        if file is not None:
+            print(f"ray: {len(pending)} chunk tasks on {ray.cluster_resources().get('CPU', 0):g} CPUs, "
+                  f"{ray.cluster_resources().get('GPU', 0):g} GPUs", file=file, flush=True)
+        if progress is not None:
+            progress.start("ray")
+        failed = []
+        t0 = time.perf_counter()
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            ref = ready[0]
+            name, k, s, e = pending.pop(ref)
+            try:
+                res = ray.get(ref)
+            except Exception as exc:  # noqa: BLE001 - RayTaskError after the retries
+                failed.append(f"{chunk_id(name, k)}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
+                continue
+            _record_chunk(out_dir, manifest, res, cols)
+            if progress is not None:
+                progress.update(e - s)
+        if file is not None:
+            print(f"ray: done in {time.perf_counter() - t0:.1f} s", file=file, flush=True)
+        if failed:
+            raise SweepError(f"{len(failed)} chunk(s) failed after {max_retries} retries (rerun with --resume): "
+                             + "; ".join(failed[:3]))
+    finally:
+        if started_here:
+            ray.shutdown()

@@ -1,0 +1,75 @@
+"""The batch axis sharded over 4 local devices (XLA_FLAGS=--xla_force_host_platform_device_count=4, in a
+subprocess) gives the single-device results.
+
+Not bitwise: XLA compiles the 4-partition program differently (other fusion and vectorisation decisions),
+so float32 results agree to rounding (measured: <= 2e-6 absolute on metrics of order 1, statuses equal),
+float64 to ~5e-15.  Within one device count the results are bitwise reproducible (test_bigsweep.py).
+"""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+ARGS = ["--controllers", "pd", "--masses", "0.005:0.5:30", "--cable-lengths", "0.5,0.8", "--duration", "3",
+        "--chunk-size", "16", "--no-progress"]  # 60 members: 4 chunks of 16, the last one padded
+
+_DRIVER = textwrap.dedent("""
+    import json, sys
+    import jax
+    import quadload_jax.bigsweep as b
+
+    code = b.main(sys.argv[1:])
+    spec = b.SweepSpec.from_json(json.load(open(sys.argv[sys.argv.index("--out") + 1] + "/manifest.json"))["spec"])
+    r = b.ChunkRunner(spec, "pd", 16)
+    r.compile()  # the program of the sweep (cached in this process)
+    params_b, gains, mission, s0, _ = r.inputs(0, 5)
+    hlo = r._exe.as_text()
+    print("INFO " + json.dumps({
+        "devices": len(jax.devices()),
+        "sharding": str(getattr(params_b.load_mass.sharding, "spec", None)),
+        "shard_shapes": sorted({tuple(s.data.shape) for s in params_b.load_mass.addressable_shards}),
+        "collectives": [w for w in ("all-reduce", "all-gather", "all-to-all", "collective-permute") if w in hlo],
+    }))
+    sys.exit(code)
+""")
+
+
+def _run(tmp_path, name, devices, extra=()):
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    out = tmp_path / name
+    cmd = [sys.executable, "-c", _DRIVER, *ARGS, *extra, "--out", str(out)]
+    return out, subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _load(out):
+    with open(out / "results.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    metric_cols = [k for k in rows[0] if k.endswith(("_m", "_deg", "_s"))]
+    return rows, np.array([[float(r[k]) for k in metric_cols] for r in rows])
+
+
+def test_four_devices_equal_one(tmp_path):
+    runs = {d: _run(tmp_path, f"d{d}", d) for d in (1, 4)}
+    infos = {}
+    for key, (out, proc) in runs.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr
+        infos[key] = json.loads(next(line[5:] for line in stdout.splitlines() if line.startswith("INFO ")))
+    assert infos[4] == {"devices": 4, "sharding": "P('batch',)", "shard_shapes": [[4]],
+                        "collectives": []}
+    assert infos[1]["devices"] == 1 and infos[1]["shard_shapes"] == [[16]]
+    one_rows, one = _load(runs[1][0])
+    four_rows, four = _load(runs[4][0])
+    assert [int(r["member_id"]) for r in four_rows] == list(range(60))  # padding dropped
+    assert [r["status"] for r in four_rows] == [r["status"] for r in one_rows]
+    np.testing.assert_allclose(four, one, rtol=1e-4, atol=1e-5)
+    man = json.loads((runs[4][0] / "manifest.json").read_text())
+    assert man["controllers"]["pd"]["devices"] == 4 and man["controllers"]["pd"]["batch_shape"] == 16
