@@ -112,20 +112,25 @@ def rotation_matrix(euler):
     )
 
 
-def thrust_direction(euler):
+def _trig(euler):
+    """(cos, sin) of the three Euler angles, each (3,): computed once per evaluation (transcendentals
+    dominate the cost of the vector field on CPU)."""
+    return jnp.cos(euler), jnp.sin(euler)
+
+
+def thrust_direction(euler, trig=None):
     """Body z axis in the world frame, (3,): (cf st cp + sf sp, cf st sp - sf cp, cf ct) (Eq. 5)."""
-    phi, theta, psi = euler[0], euler[1], euler[2]
-    cf, sf = jnp.cos(phi), jnp.sin(phi)
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    cp, sp = jnp.cos(psi), jnp.sin(psi)
+    c, s = _trig(euler) if trig is None else trig
+    cf, ct, cp = c[0], c[1], c[2]
+    sf, st, sp = s[0], s[1], s[2]
     return jnp.stack([cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct])
 
 
-def euler_rates(euler, body_rates):
+def euler_rates(euler, body_rates, trig=None):
     """ZYX Euler-angle rates (dphi, dtheta, dpsi) rad/s from body rates (p, q, r) rad/s."""
-    phi, theta = euler[0], euler[1]
-    cf, sf = jnp.cos(phi), jnp.sin(phi)
-    ct, tt = jnp.cos(theta), jnp.tan(theta)
+    c, s = _trig(euler) if trig is None else trig
+    cf, sf, ct = c[0], s[0], c[1]
+    tt = s[1] / ct
     p, q, r = body_rates[0], body_rates[1], body_rates[2]
     return jnp.stack([p + sf * tt * q + cf * tt * r, cf * q - sf * r, (sf * q + cf * r) / ct])
 
@@ -177,7 +182,8 @@ def vector_field(params: Params, state: State, rotor_speeds):
     length = params.cable_length
 
     inputs = rotor_speeds_to_inputs(params, rotor_speeds)
-    thrust_world = inputs[0] * thrust_direction(state.euler)
+    trig = _trig(state.euler)
+    thrust_world = inputs[0] * thrust_direction(state.euler, trig)
 
     # Cable tension and the coupled translational accelerations (closed form, see module docstring).
     d, d_dot, zeta_sq = cable_vector(params, state)
@@ -196,7 +202,7 @@ def vector_field(params: Params, state: State, rotor_speeds):
     d_state = State(
         pos=state.vel,
         vel=quad_acc,
-        euler=euler_rates(state.euler, w),
+        euler=euler_rates(state.euler, w, trig),
         body_rates=w_dot,
         cable=state.cable_rate,
         cable_rate=rel_acc[:2],
