@@ -953,14 +953,7 @@ def spec_from_args(args) -> SweepSpec:
         if not ray_runner.available():
             raise CLIError(f"--runner ray needs the optional package ray ({ray_runner.INSTALL_HINT})")
 
-    out = os.path.abspath(args.out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise CLIError(f"--out {out} exists and is not a directory")
-    parent = os.path.dirname(out)
-    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
-        raise CLIError(f"cannot create output directory {out}")
-    if os.path.isdir(out) and not os.access(out, os.W_OK):
-        raise CLIError(f"cannot write to output directory {out}")
+    out = _cli.check_output_dir(args.out)
 
     controllers = {n: _cli._controller(args, n) for n in names}
     _grid_error(_grid.check_gain_fields, grid, {n: g for n, (_, g) in controllers.items()})
@@ -1061,15 +1054,7 @@ def build_parser():
 
 def main(argv=None) -> int:
     """``python -m quadload_jax.bigsweep OPTIONS``: the same as ``quadload sweep OPTIONS``."""
-    try:
-        args = build_parser().parse_args(argv)
-        return cmd_sweep(args)
-    except _cli.CLIError as e:
-        print(f"quadload: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("quadload: interrupted", file=sys.stderr)
-        return 130
+    return _cli.main(argv, parser=build_parser())
 
 
 if __name__ == "__main__":

@@ -58,6 +58,19 @@ def _check_writable(path: str, what: str, suffixes: tuple | None = None) -> str:
     return path
 
 
+def check_output_dir(path: str, flag: str = "--out") -> str:
+    """Absolute path of an output directory that exists and is writable or can be created (else CLIError)."""
+    out = os.path.abspath(path)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise CLIError(f"{flag} {out} exists and is not a directory")
+    parent = os.path.dirname(out)
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
+        raise CLIError(f"cannot create output directory {out}")
+    if os.path.isdir(out) and not os.access(out, os.W_OK):
+        raise CLIError(f"output directory {out} is not writable")
+    return out
+
+
 def _atomic_write(path: str, write_fn) -> None:
     """Call ``write_fn(file_object)`` on a temporary file beside ``path``, then rename it into place."""
     parent = os.path.dirname(path)
@@ -330,16 +343,17 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    parser = build_parser()
+def main(argv=None, parser=None) -> int:
+    """Entry point of ``quadload``; ``parser`` lets a module reuse the error handling with its own parser."""
+    parser = parser or build_parser()
     try:
         args = parser.parse_args(argv)
-        if args.command is None:
+        if getattr(args, "command", "sweep") is None:
             parser.print_help()
             return 2
-        if args.command == "simulate":
+        if getattr(args, "command", "sweep") == "simulate":
             return cmd_simulate(args)
-        if args.command == "critical-mass":
+        if getattr(args, "command", "sweep") == "critical-mass":
             from .critical_mass import cmd_critical_mass
 
             return cmd_critical_mass(args)

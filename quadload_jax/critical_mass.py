@@ -1003,7 +1003,7 @@ def cmd_critical_mass(args) -> int:
     ``--recovery``) into ``--out``; raises :class:`quadload_jax.cli.CLIError` on bad input."""
     import time
 
-    from .cli import DT_MAX, CLIError, _controller
+    from .cli import DT_MAX, CLIError, _controller, check_output_dir
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     if not names:
@@ -1039,14 +1039,7 @@ def cmd_critical_mass(args) -> int:
         drop_masses = _float_list(args.drop_masses, "--drop-masses")
         if max(drop_times) >= 75.0:
             raise CLIError("--drop-times must lie inside the 75 s square mission")
-    out = os.path.abspath(args.out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise CLIError(f"--out {out} exists and is not a directory")
-    parent = os.path.dirname(out)
-    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
-        raise CLIError(f"cannot create output directory {out}")
-    if os.path.isdir(out) and not os.access(out, os.W_OK):
-        raise CLIError(f"output directory {out} is not writable")
+    out = check_output_dir(args.out)
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
