@@ -116,6 +116,7 @@ class SweepSpec(NamedTuple):
     band_deg: float = 0.2
     load_estimate: str = "none"
     x64: bool = False
+    gains: dict | None = None  #: controller family -> gains fields (from --gains files); None: Table 2
 
     def to_json(self) -> dict:
         d = self._asdict()
@@ -342,6 +343,12 @@ class ChunkRunner:
         self.n_dev = len(self.devices)
         self.ctrl, self.gains = get_controller(controller, dtype=self.dtype,
                                                **spec.controller_options.get(controller, {}))
+        from .gains_io import dict_to_gains
+        from .sweep import controller_family
+
+        fields = (spec.gains or {}).get(controller_family(controller))
+        if fields:
+            self.gains = dict_to_gains(controller_family(controller), fields, dtype=self.dtype)
         self.mission = square_mission(edge_length=spec.edge_length, dtype=self.dtype)
         self.base = make_params(0.3, cable_length=spec.cable_length, rotor_speed_max=spec.rotor_speed_max,
                                 max_total_thrust=spec.max_total_thrust, dtype=self.dtype)
@@ -873,6 +880,8 @@ def add_sweep_arguments(parser) -> None:
                    help="load masses, kg: 'paper' (0.005, 0.05, ..., 0.5), a comma list, or start:stop:count")
     p.add_argument("--out", required=True, help="output directory (results.csv, manifest.json, chunks/)")
     p.add_argument("--figures", action="store_true", help="also write the Figs. 5-11 analogues (PNG)")
+    p.add_argument("--gains", action="append", default=None, metavar="FILE",
+                   help="gains file (as written by quadload tune) for the controllers of its family; repeatable")
     _cli._add_plant_args(p)
     g = p.add_argument_group("grids (each a comma list or start:stop:count; the sweep is their Cartesian product)")
     g.add_argument("--cable-lengths", default=None, help="cable lengths L, m (instead of --cable-length)")
@@ -986,13 +995,35 @@ def spec_from_args(args) -> SweepSpec:
                        f"{top:.2f} N{where} holds at most {lift:.3f} kg besides the {m_q} kg vehicle")
     log_every = {n: _cli._config(args, duration, c).log_every for n, (c, _) in controllers.items()}
     opts = {n: ({"switching": args.switching} if (args.switching is not None and n == "smc") else {}) for n in names}
+    gains = _gains_from_files(args.gains or [], names)
     return SweepSpec(
         controllers=tuple(names), controller_options=opts, grid=grid, dt=float(args.dt), duration=float(duration),
         log_every=log_every, cable_length=float(args.cable_length if cable is None else cable[0]),
         rotor_speed_max=math.inf if args.no_thrust_limit else None, max_total_thrust=args.max_thrust,
         edge_length=float(args.edge_length), band_deg=float(args.band_deg), load_estimate=estimate,
-        x64=bool(args.x64),
+        x64=bool(args.x64), gains=gains or None,
     )
+
+
+def _gains_from_files(paths, names) -> dict:
+    """``--gains`` files -> {controller family: gains fields}; each family once, and one that is swept."""
+    from .cli import CLIError
+    from .gains_io import gains_to_dict, load_gains
+    from .sweep import controller_family
+
+    out = {}
+    families = {controller_family(n) for n in names}
+    for path in paths:
+        try:
+            fam, g = load_gains(path)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        if fam in out:
+            raise CLIError(f"--gains gives {fam} gains twice")
+        if fam not in families:
+            raise CLIError(f"--gains {path} holds {fam} gains but no {fam} controller is swept")
+        out[fam] = gains_to_dict(fam, g)
+    return out
 
 
 def set_cpu_devices(text) -> int | None:

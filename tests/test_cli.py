@@ -85,3 +85,38 @@ def test_json_metrics(capsys):
     assert main(["simulate", "--duration", "2", "--json", "--load-estimate", "true"]) == 0
     rec = json.loads(capsys.readouterr().out)
     assert rec["status"] == 0 and rec["e_max_z_m"] < 0.01 and rec["load_mass_kg"] == 0.3
+
+
+def test_gains_file_used_by_simulate_and_sweep(tmp_path, capsys):
+    """A gains file changes the closed loop the same way in `simulate` and `sweep` (and equals the API)."""
+    import csv
+    import json
+
+    import jax.numpy as jnp
+
+    from quadload_jax import make_params, square_mission, sweep_load_masses
+    from quadload_jax.controllers.pd import make_pd, pd_gains
+    from quadload_jax.gains_io import save_gains
+    from quadload_jax.rollout import SimConfig
+
+    g = pd_gains()._replace(kp_pos=jnp.array([6.0, 6.0, 30.0]), kd_pos=jnp.array([5.0, 5.0, 12.0]))
+    path = tmp_path / "gains.json"
+    save_gains(path, "pd", g)
+    assert main(["simulate", "--duration", "3", "--json", "--gains", str(path)]) == 0
+    sim = json.loads(capsys.readouterr().out)
+    assert main(["sweep", "--controllers", "pd", "--masses", "0.3", "--duration", "3", "--no-progress",
+                 "--gains", str(path), "--out", str(tmp_path / "sw")]) == 0
+    capsys.readouterr()
+    row = next(csv.DictReader(open(tmp_path / "sw" / "results.csv")))
+    api = sweep_load_masses([0.3], make_pd(), pd_gains(dtype=jnp.float64)._replace(
+        kp_pos=jnp.array([6.0, 6.0, 30.0]), kd_pos=jnp.array([5.0, 5.0, 12.0])),
+        make_params(0.3, dtype=jnp.float64), square_mission(dtype=jnp.float64), SimConfig(duration=3.0), keep_log=False)
+    default = sweep_load_masses([0.3], make_pd(), pd_gains(dtype=jnp.float64), make_params(0.3, dtype=jnp.float64),
+                                square_mission(dtype=jnp.float64), SimConfig(duration=3.0), keep_log=False)
+    tuned_ez = float(api.metrics["e_max_z_m"][0])
+    assert abs(tuned_ez - float(default.metrics["e_max_z_m"][0])) > 1e-3  # the file matters
+    assert sim["e_max_z_m"] == pytest.approx(tuned_ez, rel=1e-4)
+    assert float(row["e_max_z_m"]) == pytest.approx(tuned_ez, rel=1e-4)
+    # a file of the wrong family is refused
+    assert main(["sweep", "--controllers", "smc", "--masses", "0.3", "--duration", "1", "--gains", str(path),
+                 "--out", str(tmp_path / "sw2")]) == 2

@@ -1,0 +1,177 @@
+"""Controller gains on disk: a small, validated JSON format (``quadload tune`` writes it; ``--gains`` reads it).
+
+Format (``format`` and ``version`` are checked)::
+
+    {"format": "quadload-gains", "version": 1, "controller": "pd",
+     "gains": {"kp_pos": [10.0, 10.0, 20.0], ..., "tilt_limit": 0.5236},
+     "meta": {...free-form, e.g. how the gains were tuned...}}
+
+Every field of the controller's gains NamedTuple (:class:`~quadload_jax.controllers.pd.PDGains`,
+:class:`~quadload_jax.controllers.smc.SMCGains`) must be present, with its shape, finite, and positive
+(``load_mass_estimate`` and ``rate_filter_tau`` may be 0); unknown fields are refused.  Values are written
+with ``repr`` precision, so a save/load round trip is exact in float64.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+
+import numpy as np
+
+FORMAT = "quadload-gains"
+VERSION = 1
+
+#: controller -> {field: (shape, minimum kind)}; kind 'pos' (> 0) or 'nonneg' (>= 0).
+_SPECS = {
+    "pd": {
+        "kp_pos": ((3,), "pos"),
+        "kd_pos": ((3,), "pos"),
+        "kp_att": ((3,), "pos"),
+        "kd_att": ((3,), "pos"),
+        "load_mass_estimate": ((), "nonneg"),
+        "tilt_limit": ((), "pos"),
+    },
+    "smc": {
+        "k": ((6,), "pos"),
+        "lam": ((6,), "pos"),
+        "boundary_layer": ((6,), "pos"),
+        "load_mass_estimate": ((), "nonneg"),
+        "tilt_limit": ((), "pos"),
+        "rate_filter_tau": ((), "nonneg"),
+    },
+}
+
+
+def supported_controllers() -> tuple:
+    """Controller names whose gains can be saved and loaded."""
+    return tuple(_SPECS)
+
+
+def _spec(name: str) -> dict:
+    if name not in _SPECS:
+        raise ValueError(f"gains files support the controllers {', '.join(_SPECS)}, not {name!r}")
+    return _SPECS[name]
+
+
+def _validate_fields(name: str, fields: dict, where: str) -> dict:
+    spec = _spec(name)
+    missing = [k for k in spec if k not in fields]
+    if missing:
+        raise ValueError(f"{where}: {name} gains are missing field(s) {', '.join(missing)}")
+    unknown = [k for k in fields if k not in spec]
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)} for {name} gains "
+                         f"(expected {', '.join(spec)})")
+    out = {}
+    for key, (shape, kind) in spec.items():
+        try:
+            v = np.asarray(fields[key], dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: {key} must be numbers, got {fields[key]!r}") from None
+        if v.shape != shape:
+            raise ValueError(f"{where}: {key} must have shape {shape}, got {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{where}: {key} must be finite, got {v.tolist()}")
+        if kind == "pos" and np.any(v <= 0):
+            raise ValueError(f"{where}: {key} must be positive, got {v.tolist()}")
+        if kind == "nonneg" and np.any(v < 0):
+            raise ValueError(f"{where}: {key} must be >= 0, got {v.tolist()}")
+        if key == "tilt_limit" and not float(v) < math.pi / 2:
+            raise ValueError(f"{where}: tilt_limit must be below pi/2 rad, got {float(v)}")
+        out[key] = v
+    return out
+
+
+def gains_to_dict(controller_name: str, gains) -> dict:
+    """Validated ``{field: list or float}`` of a gains NamedTuple (unbatched)."""
+    fields = gains._asdict() if hasattr(gains, "_asdict") else dict(gains)
+    clean = _validate_fields(controller_name, fields, "gains")
+    return {k: (v.tolist() if v.ndim else float(v)) for k, v in clean.items()}
+
+
+def _constructor(name: str):
+    if name == "pd":
+        from .controllers.pd import PDGains
+
+        return PDGains
+    from .controllers.smc import SMCGains
+
+    return SMCGains
+
+
+def dict_to_gains(controller_name: str, fields: dict, dtype=None, where: str = "gains"):
+    """Gains NamedTuple of ``controller_name`` from a field dict (validated), leaves ``jnp`` arrays."""
+    import jax.numpy as jnp
+
+    clean = _validate_fields(controller_name, fields, where)
+    cls = _constructor(controller_name)
+    return cls(**{k: jnp.asarray(v, dtype=dtype) for k, v in clean.items()})
+
+
+def save_gains(path, controller_name: str, gains, meta: dict | None = None) -> str:
+    """Write ``gains`` of ``controller_name`` ('pd' or 'smc') to ``path`` (JSON, atomic replace).
+
+    Raises:
+      ValueError: unsupported controller, or gains that would not load back (see module docstring).
+    Returns:
+      the absolute path written.
+    """
+    doc = {"format": FORMAT, "version": VERSION, "controller": controller_name,
+           "gains": gains_to_dict(controller_name, gains), "meta": dict(meta or {})}
+    text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    path = os.path.abspath(os.fspath(path))
+    parent = os.path.dirname(path)
+    fd, tmp = tempfile.mkstemp(dir=parent, prefix=".tmp-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_gains(path, expected_controller: str | None = None, dtype=None):
+    """Read a gains file: ``(controller_name, gains NamedTuple)``.
+
+    Args:
+      expected_controller: if given, the file must hold this controller's gains.
+      dtype: dtype of the returned leaves (default JAX's default float).
+    Raises:
+      ValueError: unreadable file, not JSON, wrong format/version, wrong controller, missing or unknown
+        fields, wrong shapes, non-finite or non-positive values.  (``OSError`` subclasses are turned into
+        ValueError too, so the CLI has one exception to report.)
+    """
+    where = os.fspath(path)
+    try:
+        with open(path) as fh:
+            doc = json.load(fh)
+    except OSError as e:
+        raise ValueError(f"cannot read gains file {where}: {e.strerror or e}") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where} is not a valid JSON gains file: {e}") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise ValueError(f"{where} is not a quadload gains file (missing \"format\": \"{FORMAT}\")")
+    if doc.get("version") != VERSION:
+        raise ValueError(f"{where}: unsupported gains file version {doc.get('version')!r} (expected {VERSION})")
+    name = doc.get("controller")
+    if not isinstance(name, str):
+        raise ValueError(f"{where}: missing controller name")
+    _spec(name)
+    if expected_controller is not None and name != expected_controller:
+        raise ValueError(f"{where} holds gains for controller {name!r}, not {expected_controller!r}")
+    fields = doc.get("gains")
+    if not isinstance(fields, dict):
+        raise ValueError(f"{where}: missing \"gains\" object")
+    return name, dict_to_gains(name, fields, dtype=dtype, where=where)
+
+
+def load_meta(path) -> dict:
+    """The free-form ``meta`` object of a gains file (no validation beyond JSON)."""
+    with open(path) as fh:
+        return dict(json.load(fh).get("meta") or {})
