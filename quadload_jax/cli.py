@@ -130,6 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
     from .critical_mass import add_critical_mass_parser
 
     add_critical_mass_parser(sub)
+    try:
+        from .tune import add_tune_parser
+    except ImportError:  # pragma: no cover - tuner not installed
+        pass
+    else:
+        add_tune_parser(sub)
     return parser
 
 
@@ -353,6 +359,10 @@ def main(argv=None, parser=None) -> int:
             return 2
         if getattr(args, "command", "sweep") == "simulate":
             return cmd_simulate(args)
+        if getattr(args, "command", "sweep") == "tune":
+            from .tune import cmd_tune
+
+            return cmd_tune(args)
         if getattr(args, "command", "sweep") == "critical-mass":
             from .critical_mass import cmd_critical_mass
 
