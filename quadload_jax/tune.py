@@ -831,21 +831,9 @@ def parse_masses(text: str) -> list:
 
 
 def _check_out_dir(path: str) -> str:
-    from .cli import CLIError
+    from .cli import check_output_dir
 
-    try:
-        from .cli import check_output_dir
-    except ImportError:  # older cli.py
-        check_output_dir = None
-    if check_output_dir is not None:
-        return check_output_dir(path, "--out")
-    out = os.path.abspath(path)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise CLIError(f"--out {out} exists and is not a directory")
-    parent = os.path.dirname(out)
-    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
-        raise CLIError(f"cannot create output directory {out}")
-    return out
+    return check_output_dir(path, "--out")
 
 
 def _split(text: str, what: str) -> list:
