@@ -7,8 +7,9 @@ its rate filter are kept (:data:`PARAMETERS`)::
     pd : kp_xy, kp_z, kd_xy, kd_z, kp_att (roll = pitch), kd_att (roll = pitch)
     smc: k_att, lam_att (roll = pitch), k_xy, lam_xy, k_z, lam_z
 
-By default the altitude pair (kp_z, kd_z / k_z, lam_z) is tuned only when 'e_z' is an objective
-(:func:`default_params` says why); ``params`` selects any subset.
+By default PD tunes kp_xy, kd_xy, kp_att, kd_att and SMC its surface slopes lam_att, lam_xy: the altitude
+pair only when 'e_z' is an objective, the SMC switching gains k only on request (:func:`default_params`
+says why, with the measurements); ``params`` selects any subset.
 
 Parametrisation.  ``gain = base * exp(B tanh(theta / B))`` with ``B = log(bound)`` (default bound 10):
 every gain stays positive and within [base / bound, base * bound] of Table 2, theta = 0 is Table 2, and
@@ -26,8 +27,8 @@ The penalties keep the constraints: tilt within 6 deg and no rotor saturation on
 
 Gradients.  Forward mode (``jax.jacfwd``, default) or reverse mode (``jax.value_and_grad``) through the
 whole closed loop (the one rollout, 1 ms RK4 steps, vmapped over the masses).  Forward mode needs no
-stored trajectory (memory flat in the horizon) and, with six parameters, costs less than reverse mode
-here; reverse mode stores the scan's residuals (memory grows linearly with the horizon: rollout.py has no
+stored trajectory (its memory hardly grows with the horizon) and, with these few parameters, costs less
+than reverse mode here; reverse mode stores the scan's residuals (memory grows linearly with the horizon: rollout.py has no
 checkpoint inside its scans, and a checkpoint around the loss does not reach them).  Measurements in
 ``docs/autotuning.md``.  SMC is tuned with the boundary-layer switching ('sat'): 'sign' has zero gradient.
 
@@ -484,8 +485,8 @@ def tune(
         [base / bound, base * bound].  clip_norm: global-norm clip of the gradient on theta.
       gradient: 'forward' (jacfwd) or 'reverse'.  schedule: 'cosine' (decay from lr to lr_final_frac * lr
         over the run) or 'constant'.  temps, band_deg: surrogate temperatures and band.
-      params: names of the tuned parameters (default :func:`default_params`: all but the altitude loop's
-        unless 'e_z' is an objective).
+      params: names of the tuned parameters (default :func:`default_params`: PD kp_xy, kd_xy, kp_att,
+        kd_att; SMC lam_att, lam_xy; plus the altitude pair when 'e_z' is an objective).
       rho_tilt, rho_sat: penalty weights.  robust_temperature: soft worst case temperature (relative).
       progress: called with one line per step (None: silent).
 

@@ -102,6 +102,26 @@ def test_tuning_is_reproducible_for_a_fixed_seed(pd_problem):
     assert a.history[0]["J"] != c.history[0]["J"]
 
 
+def test_a_non_finite_step_is_not_applied(pd_problem, monkeypatch):
+    """A diverging evaluation (NaN objective or gradient) sends theta back to the best iterate and halves lr."""
+    real = T.Problem.value_and_grad
+    calls = []
+
+    def flaky(self, theta, refs, mode="forward"):
+        J, g, aux = real(self, theta, refs, mode)
+        calls.append(np.asarray(theta))
+        if len(calls) == 2:
+            return J * np.nan, g, aux
+        return J, g, aux
+
+    monkeypatch.setattr(T.Problem, "value_and_grad", flaky)
+    res = T.tune("pd", masses=MASSES, steps=3, horizon=HORIZON, schedule="constant", progress=None)
+    assert [r["finite"] for r in res.history] == [1, 0, 1, 1]
+    np.testing.assert_array_equal(calls[2], calls[0])  # back to the best iterate (step 0)
+    assert [r["lr"] for r in res.history] == [0.05, 0.05, 0.025, 0.025]
+    assert res.best_step != 1 and math.isfinite(res.history[res.best_step]["J"])
+
+
 def test_parametrisation_is_bounded_positive_and_identity_at_zero():
     _, base = get_controller("smc", dtype=jnp.float64)
     n = len(T.PARAMETERS["smc"])
