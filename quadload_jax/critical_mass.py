@@ -964,26 +964,14 @@ def add_critical_mass_parser(subparsers):
 
 
 def _float_list(text: str, option: str, positive: bool = True) -> list:
+    """A comma list or start:stop:count of finite values (> 0 if ``positive``); CLIError if bad."""
     from .cli import CLIError
+    from .grid import GridError, parse_values
 
     try:
-        t = "".join(text.split())
-        if ":" in t:
-            a, b, n = t.split(":")
-            a, b, n = float(a), float(b), int(n)
-            if n < 1:
-                raise ValueError
-            vals = [a + (b - a) * i / max(n - 1, 1) for i in range(n)]
-        else:
-            vals = [float(x) for x in t.split(",") if x]
-    except ValueError:
-        raise CLIError(f"{option} must be a comma list or start:stop:count, got {text!r}") from None
-    if not vals:
-        raise CLIError(f"{option} is empty")
-    for v in vals:
-        if not math.isfinite(v) or (positive and v <= 0):
-            raise CLIError(f"{option} values must be positive and finite, got {v:g}")
-    return vals
+        return list(parse_values("".join(text.split()), option, positive=positive))
+    except GridError as e:
+        raise CLIError(str(e)) from None
 
 
 def _atomic_png(path, plot_fn):

@@ -812,23 +812,12 @@ def add_tune_parser(subparsers):
 def parse_masses(text: str) -> list:
     """``'paper'`` (the 11 paper masses), a comma list, or ``start:stop:count`` -> list of kg (CLIError if bad)."""
     from .cli import CLIError
+    from .grid import GridError, parse_values
 
-    if text.strip() == "paper":
-        return list(PAPER_MASSES)
     try:
-        if ":" in text:
-            a, b, n = text.split(":")
-            a, b, n = float(a), float(b), int(n)
-            if n < 1:
-                raise ValueError
-            out = [a + (b - a) * i / max(n - 1, 1) for i in range(n)]
-        else:
-            out = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise CLIError(f"--masses must be 'paper', a comma list or start:stop:count, got {text!r}") from None
-    if not out:
-        raise CLIError("--masses is empty")
-    return out
+        return list(parse_values(text, "--masses", paper=PAPER_MASSES))
+    except GridError as e:
+        raise CLIError(str(e)) from None
 
 
 def _check_out_dir(path: str) -> str:

@@ -80,6 +80,14 @@ def claims(rows) -> list:
     return out
 
 
+def _row(rows, controller, mass):
+    return next(r for r in rows if r["controller"] == controller and abs(r["load_mass_kg"] - mass) < 1e-12)
+
+
+def _mark(r):
+    return " (!)" if r["status"] & plant.STATUS_FATAL else ""
+
+
 def markdown(results: dict) -> str:
     buf = io.StringIO()
     w = lambda s="": buf.write(s + "\n")  # noqa: E731
@@ -91,11 +99,7 @@ def markdown(results: dict) -> str:
         w("| m_L (kg) | " + " | ".join(f"{c} e_max (mm)" for c in CONTROLLERS) + " | paper PD / SMC / MPC (mm) |")
         w("|---" * (len(CONTROLLERS) + 2) + "|")
         for m in PAPER_MASSES:
-            cells = []
-            for c in CONTROLLERS:
-                r = next(r for r in rows if r["controller"] == c and abs(r["load_mass_kg"] - m) < 1e-12)
-                mark = " (!)" if r["status"] & plant.STATUS_FATAL else ""
-                cells.append(f"{1e3 * r['e_max_m']:.2f}{mark}")
+            cells = [f"{1e3 * r['e_max_m']:.2f}{_mark(r)}" for r in (_row(rows, c, m) for c in CONTROLLERS)]
             paper = " / ".join(f"{1e3 * v:.1f}" for v in PAPER_TABLE3[m])
             w(f"| {m:g} | " + " | ".join(cells) + f" | {paper} |")
         w()
@@ -103,21 +107,15 @@ def markdown(results: dict) -> str:
           + " | paper PD / SMC / MPC |")
         w("|---" * (len(CONTROLLERS) + 2) + "|")
         for m in PAPER_MASSES:
-            cells = []
-            for c in CONTROLLERS:
-                r = next(r for r in rows if r["controller"] == c and abs(r["load_mass_kg"] - m) < 1e-12)
-                mark = " (!)" if r["status"] & plant.STATUS_FATAL else ""
-                cells.append(f"{r['phi_max_deg']:.3f} / {r['t_smax_s']:.2f}{mark}")
+            cells = [f"{r['phi_max_deg']:.3f} / {r['t_smax_s']:.2f}{_mark(r)}"
+                     for r in (_row(rows, c, m) for c in CONTROLLERS)]
             paper = " / ".join(f"{a:.2f}, {b:.2f} s" for a, b in PAPER_TABLE4[m])
             w(f"| {m:g} | " + " | ".join(cells) + f" | {paper} |")
         w()
         w("| m_L (kg) | " + " | ".join(f"{c} e_z (mm)" for c in CONTROLLERS) + " |")
         w("|---" * (len(CONTROLLERS) + 1) + "|")
         for m in PAPER_MASSES:
-            cells = []
-            for c in CONTROLLERS:
-                r = next(r for r in rows if r["controller"] == c and abs(r["load_mass_kg"] - m) < 1e-12)
-                cells.append(f"{1e3 * r['e_max_z_m']:.1f}")
+            cells = [f"{1e3 * _row(rows, c, m)['e_max_z_m']:.1f}" for c in CONTROLLERS]
             w(f"| {m:g} | " + " | ".join(cells) + " |")
         w()
         w("(!) = fatal status bit (diverged, slack cable or load above the vehicle): numbers not valid.")
