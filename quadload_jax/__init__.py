@@ -12,7 +12,9 @@ from .params import Params, make_params, max_liftable_load, max_total_thrust
 from .plant import (STATUS_FATAL, STATUS_LOAD_ABOVE, STATUS_NONFINITE, STATUS_SATURATED, STATUS_SLACK,
                     STATUS_TILT, State, describe_status, hover_state, vector_field)
 from .rollout import Log, RolloutResult, SimConfig, rollout, simulate
-from .sweep import PAPER_MASSES, batch_params, get_controller, run_batch, sweep_load_masses
+from .batch import batch_params, run_batch, sweep_load_masses
+from .controllers.registry import get_controller
+from .paper import PAPER_MASSES
 
 __all__ = [
     "METRIC_NAMES", "compute_metrics", "episodes", "Mission", "Reference", "reference", "square_mission",

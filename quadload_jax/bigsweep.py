@@ -68,12 +68,9 @@ TABLE_MAX_MASSES = 64
 def _cli_module():
     """quadload_jax.cli, imported late (cli imports this module), and the very module object that runs as
     ``python -m quadload_jax.cli`` when it does, so that its ``except CLIError`` catches ours."""
-    main = sys.modules.get("__main__")
-    if getattr(getattr(main, "__spec__", None), "name", None) == "quadload_jax.cli":
-        return main
-    from . import cli
+    from . import _legacy_cli
 
-    return cli
+    return _legacy_cli
 
 
 class _CLIProxy:
@@ -468,8 +465,8 @@ class ChunkRunner:
         from .sweep import run_batch
 
         params_b, gains, mission, s0 = args
-        return run_batch.lower(params_b, gains, mission, s0, self.ctrl, self.config, self.eps, self.keep_log,
-                               self.batch_gains, self.spec.band_deg)
+        return run_batch.lower(params_b, gains, mission, s0, self.ctrl, self.config, episodes=self.eps,
+                               keep_log=self.keep_log, batch_gains=self.batch_gains, band_deg=self.spec.band_deg)
 
     def compile(self, shrink: bool = True):
         """Compile for the batch shape; with ``shrink``, halve it while the compiled program's memory
@@ -1007,7 +1004,7 @@ def spec_from_args(args) -> SweepSpec:
 
 def _gains_from_files(paths, names) -> dict:
     """``--gains`` files -> {controller family: gains fields}; each family once, and one that is swept."""
-    from .cli import CLIError
+    from ._legacy_cli import CLIError
     from .gains_io import gains_to_dict, load_gains
     from .sweep import controller_family
 

@@ -631,7 +631,7 @@ def fig12_experiment(controllers: dict, masses=(0.5, 0.55), thrusts=None, durati
         k = ctrl.control_every
         cfg = SimConfig(dt=dt, duration=float(duration), log_every=max(k, int(round(log_dt / dt)) // k * k))
         eps = episodes(mission, cfg.duration)
-        res = run_batch(params_b, gains, mission, s0, ctrl, cfg, eps, True)
+        res = run_batch(params_b, gains, mission, s0, ctrl, cfg, episodes=eps, keep_log=True)
         status = np.asarray(res.status)
         for i, (u, m) in enumerate(pairs):
             log = slice_log(res.log, i)
@@ -832,7 +832,8 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
         k = ctrl.control_every
         cfg = SimConfig(dt=dt, duration=end, log_every=max(k, int(round(log_dt / dt)) // k * k))
         eps = episodes(mission, cfg.duration)
-        res = run_batch(params_b, gains, mission, s0, ctrl, cfg, eps, True, False, band_deg, sched, True)
+        res = run_batch(params_b, gains, mission, s0, ctrl, cfg, episodes=eps, keep_log=True, band_deg=band_deg,
+                        load_schedule=sched, batch_schedule=True)
         log_np = jax.tree_util.tree_map(np.asarray, res.log)
         logs[name] = log_np
         status = np.asarray(res.status)
@@ -922,7 +923,7 @@ _CM_DESCRIPTION = ("critical motion mass: simulated surfaces (thrust limit x mis
 def add_critical_mass_parser(subparsers):
     """Add ``critical-mass`` to ``subparsers`` (an argparse sub-parser action whose parser_class raises
     :class:`quadload_jax.cli.CLIError`); returns the new parser."""
-    from .cli import DT_MAX, _finite_float
+    from ._legacy_cli import DT_MAX, _finite_float
 
     p = subparsers.add_parser("critical-mass", help=_CM_DESCRIPTION, description=_CM_DESCRIPTION)
     p.add_argument("--controllers", default="pd,smc,mpc",
@@ -965,7 +966,7 @@ def add_critical_mass_parser(subparsers):
 
 def _float_list(text: str, option: str, positive: bool = True) -> list:
     """A comma list or start:stop:count of finite values (> 0 if ``positive``); CLIError if bad."""
-    from .cli import CLIError
+    from ._legacy_cli import CLIError
     from .grid import GridError, parse_values
 
     try:
@@ -991,7 +992,7 @@ def cmd_critical_mass(args) -> int:
     ``--recovery``) into ``--out``; raises :class:`quadload_jax.cli.CLIError` on bad input."""
     import time
 
-    from .cli import DT_MAX, CLIError, _controller, check_output_dir
+    from ._legacy_cli import DT_MAX, CLIError, _controller, check_output_dir
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     if not names:

@@ -6,8 +6,8 @@ Format (``format`` and ``version`` are checked)::
      "gains": {"kp_pos": [10.0, 10.0, 20.0], ..., "tilt_limit": 0.5236},
      "meta": {...free-form, e.g. how the gains were tuned...}}
 
-Every field of the controller's gains NamedTuple (:class:`~quadload_jax.controllers.pd.PDGains`,
-:class:`~quadload_jax.controllers.smc.SMCGains`) must be present, with its shape, finite, and positive
+Every field the controller's registry entry lists (:data:`~quadload_jax.controllers.registry.REGISTRY`,
+``file_fields``: PD and SMC) must be present, with its shape, finite, and positive
 (``load_mass_estimate`` and ``rate_filter_tau`` may be 0); unknown fields are refused.  Values are written
 with ``repr`` precision, so a save/load round trip is exact in float64.
 """
@@ -17,43 +17,26 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 
+import jax.numpy as jnp
 import numpy as np
+
+from .controllers.registry import REGISTRY, file_families
+from .io import atomic_write
 
 FORMAT = "quadload-gains"
 VERSION = 1
 
-#: controller -> {field: (shape, minimum kind)}; kind 'pos' (> 0) or 'nonneg' (>= 0).
-_SPECS = {
-    "pd": {
-        "kp_pos": ((3,), "pos"),
-        "kd_pos": ((3,), "pos"),
-        "kp_att": ((3,), "pos"),
-        "kd_att": ((3,), "pos"),
-        "load_mass_estimate": ((), "nonneg"),
-        "tilt_limit": ((), "pos"),
-    },
-    "smc": {
-        "k": ((6,), "pos"),
-        "lam": ((6,), "pos"),
-        "boundary_layer": ((6,), "pos"),
-        "load_mass_estimate": ((), "nonneg"),
-        "tilt_limit": ((), "pos"),
-        "rate_filter_tau": ((), "nonneg"),
-    },
-}
-
-
 def supported_controllers() -> tuple:
-    """Controller names whose gains can be saved and loaded."""
-    return tuple(_SPECS)
+    """Controller families whose gains can be saved and loaded."""
+    return file_families()
 
 
 def _spec(name: str) -> dict:
-    if name not in _SPECS:
-        raise ValueError(f"gains files support the controllers {', '.join(_SPECS)}, not {name!r}")
-    return _SPECS[name]
+    spec = REGISTRY[name].file_fields if name in REGISTRY else None
+    if spec is None:
+        raise ValueError(f"gains files support the controllers {', '.join(file_families())}, not {name!r}")
+    return spec
 
 
 def _validate_fields(name: str, fields: dict, where: str) -> dict:
@@ -92,22 +75,10 @@ def gains_to_dict(controller_name: str, gains) -> dict:
     return {k: (v.tolist() if v.ndim else float(v)) for k, v in clean.items()}
 
 
-def _constructor(name: str):
-    if name == "pd":
-        from .controllers.pd import PDGains
-
-        return PDGains
-    from .controllers.smc import SMCGains
-
-    return SMCGains
-
-
 def dict_to_gains(controller_name: str, fields: dict, dtype=None, where: str = "gains"):
     """Gains NamedTuple of ``controller_name`` from a field dict (validated), leaves ``jnp`` arrays."""
-    import jax.numpy as jnp
-
     clean = _validate_fields(controller_name, fields, where)
-    cls = _constructor(controller_name)
+    cls = REGISTRY[controller_name].gains_type
     return cls(**{k: jnp.asarray(v, dtype=dtype) for k, v in clean.items()})
 
 
@@ -121,19 +92,7 @@ def save_gains(path, controller_name: str, gains, meta: dict | None = None) -> s
     """
     doc = {"format": FORMAT, "version": VERSION, "controller": controller_name,
            "gains": gains_to_dict(controller_name, gains), "meta": dict(meta or {})}
-    text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
-    path = os.path.abspath(os.fspath(path))
-    parent = os.path.dirname(path)
-    fd, tmp = tempfile.mkstemp(dir=parent, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
 
 
 def load_gains(path, expected_controller: str | None = None, dtype=None):

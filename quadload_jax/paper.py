@@ -17,7 +17,10 @@ import numpy as np
 
 from . import plant
 from .metrics import METRIC_NAMES
-from .sweep import slice_log, sweep_load_masses
+from .batch import slice_log, sweep_load_masses
+
+#: The paper's eleven load masses, kg (Sec. 4.1).
+PAPER_MASSES = (0.005, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 
 #: Table 3: e_max (m) per load mass, for PD, SMC, MPC.
 PAPER_TABLE3 = {

@@ -16,6 +16,10 @@ import numpy as np
 #: Gravitational acceleration used throughout, m/s^2 (paper: g = 9.81).
 GRAVITY = 9.81
 
+#: Largest roll or pitch of the small-angle regime the paper's linearised controllers assume, rad (6 deg):
+#: the rollout flags a run that leaves it (status bit 16) and the MPC's default tilt limit.
+SMALL_ANGLE_LIMIT = math.radians(6.0)
+
 # Table 1 of the paper.
 TABLE1 = dict(
     inertia=(7.5e-3, 7.5e-3, 1.3e-2),  # I_x, I_y, I_z  kg m^2
@@ -26,6 +30,10 @@ TABLE1 = dict(
     cable_length=0.5,  # L  m
     max_payload=0.6,  # M_max  kg
 )
+
+
+#: The default total thrust limit, N: (m_q + M_max) g = 15.70 N (docs/model.md, 'Thrust limit').
+DEFAULT_TOTAL_THRUST = (TABLE1["quad_mass"] + TABLE1["max_payload"]) * GRAVITY
 
 
 class Params(NamedTuple):
@@ -60,7 +68,7 @@ def default_rotor_speed_max(
     thrust_coeff: float = TABLE1["thrust_coeff"],
     gravity: float = GRAVITY,
 ) -> float:
-    """Rotor speed limit (rad/s) at which the total thrust is (m_q + M_max) g (NOTES.md): ~354 rad/s."""
+    """Rotor speed limit (rad/s) at which the total thrust is (m_q + M_max) g (docs/model.md, 'Thrust limit'): ~354 rad/s."""
     return math.sqrt((quad_mass + max_payload) * gravity / (4.0 * thrust_coeff))
 
 
@@ -133,6 +141,16 @@ def max_total_thrust(params: Params):
 def max_liftable_load(params: Params):
     """Heaviest load the rotors can hold in hover, kg: max_total_thrust / g - m_q."""
     return max_total_thrust(params) / params.gravity - params.quad_mass
+
+
+def lift_limit(total_thrust: float | None = None, quad_mass: float = TABLE1["quad_mass"],
+               gravity: float = GRAVITY) -> float:
+    """Heaviest load a total thrust limit can hold in hover, kg, in float64 from the options (``None``: the
+    default limit (m_q + M_max) g, which gives exactly M_max; ``inf``: no limit).  The check commands make
+    before they run: float32 leaves would put the default limit a hair below M_max."""
+    if total_thrust is None:
+        total_thrust = DEFAULT_TOTAL_THRUST
+    return total_thrust / gravity - quad_mass
 
 
 def _positive(name: str, value, unit: str) -> None:

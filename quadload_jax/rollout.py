@@ -9,7 +9,6 @@ contaminates the others and logs stay plottable.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import jax
@@ -19,10 +18,23 @@ from . import plant
 from .controllers.common import Controller, Observation
 from .integrators import rk4_step
 from .mission import Mission, reference
-from .params import Params
+from .metrics import online_finalize, online_init, online_update
+from .params import SMALL_ANGLE_LIMIT, Params
 from .rotors import mix
+from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
 
-_TILT_INFO = math.radians(6.0)
+#: Default interval between logged samples, s.
+LOG_INTERVAL = 0.01
+
+
+def log_every_steps(dt: float, control_every: int = 1, log_every: int | None = None,
+                    log_interval: float = LOG_INTERVAL) -> int:
+    """Physics steps between logged samples: ``log_every`` if given, else the steps nearest
+    ``log_interval`` s, rounded down to a multiple of the controller period ``control_every`` (at least one
+    period).  The one rule every command uses, so that a run logs alike whichever command started it."""
+    n = log_every if log_every is not None else max(1, int(round(log_interval / dt)))
+    k = int(control_every)
+    return max(k, (int(n) // k) * k)
 
 
 class SimConfig(NamedTuple):
@@ -85,50 +97,6 @@ class RolloutResult(NamedTuple):
     metrics: dict | None = None
 
 
-class LoadSchedule(NamedTuple):
-    """Load mass as a function of time (the controllers are not told): piecewise linear through
-    ``(times[i], masses[i])``, constant before the first and after the last point.  A repeated time makes a
-    step (``times = (0, 20, 20, 75)``, ``masses = (0.3, 0.3, 0.05, 0.05)`` drops 0.25 kg at 20 s).  When the
-    mass changes, the load's velocity is unchanged (mass leaving or joining with the load's velocity: a
-    leak or a drop without impulse).
-
-    Attributes:
-      times: (K,) s, non-decreasing.  masses: (K,) kg, > 0.
-    """
-
-    times: jnp.ndarray
-    masses: jnp.ndarray
-
-
-def make_load_schedule(times, masses, dtype=None) -> LoadSchedule:
-    """Validated :class:`LoadSchedule` (ValueError on unsorted times, non-positive or non-finite masses)."""
-    import numpy as np
-
-    t = np.asarray(times, dtype=float).ravel()
-    m = np.asarray(masses, dtype=float).ravel()
-    if t.size < 1 or t.shape != m.shape:
-        raise ValueError("a load schedule needs matching, non-empty times and masses")
-    if not (np.all(np.isfinite(t)) and np.all(np.diff(t) >= 0)):
-        raise ValueError(f"load schedule times must be finite and non-decreasing, got {t.tolist()}")
-    if not (np.all(np.isfinite(m)) and np.all(m > 0)):
-        raise ValueError(f"load schedule masses must be positive and finite (kg), got {m.tolist()}")
-    if t.size == 1:
-        t, m = np.concatenate([t, t]), np.concatenate([m, m])
-    return LoadSchedule(jnp.asarray(t, dtype), jnp.asarray(m, dtype))
-
-
-def load_mass_at(schedule: LoadSchedule, t):
-    """Load mass (kg) of ``schedule`` at time ``t`` s."""
-    times, masses = schedule.times, schedule.masses
-    k = times.shape[0]
-    i = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, k - 2)
-    t0, t1 = times[i], times[i + 1]
-    m0, m1 = masses[i], masses[i + 1]
-    w = jnp.clip((t - t0) / jnp.maximum(t1 - t0, 1e-12), 0.0, 1.0)
-    m = m0 + w * (m1 - m0)
-    return jnp.where(t >= times[-1], masses[-1], jnp.where(t < times[0], masses[0], m))
-
-
 def _tree_where(cond, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
 
@@ -142,7 +110,7 @@ def _step_status(aux: plant.PlantAux, state: plant.State):
     s = jnp.where(aux.cable_tension < 0.0, plant.STATUS_SLACK, 0)
     s = s | jnp.where(aux.zeta_sq <= 0.0, plant.STATUS_LOAD_ABOVE, 0)
     tilt = jnp.maximum(jnp.abs(state.euler[0]), jnp.abs(state.euler[1]))
-    s = s | jnp.where(tilt > _TILT_INFO, plant.STATUS_TILT, 0)
+    s = s | jnp.where(tilt > SMALL_ANGLE_LIMIT, plant.STATUS_TILT, 0)
     s = s | jnp.where(state.pos[2] < 0.0, plant.STATUS_BELOW_GROUND, 0)
     return s.astype(jnp.int32)
 
@@ -163,7 +131,7 @@ def rollout(
     """Simulate the closed loop from ``init_state`` for ``config.duration`` seconds.
 
     Pure and unjitted (jit it, or use :func:`simulate`; vmap it for batches, see
-    :mod:`quadload_jax.sweep`).  ``params``/``gains``/``mission``/``init_state``/``load_schedule`` are
+    :mod:`quadload_jax.batch`).  ``params``/``gains``/``mission``/``init_state``/``load_schedule`` are
     pytrees of arrays; ``controller``, ``config``, ``episodes``, ``keep_log`` and ``band_deg`` are static.
 
     Args:
@@ -177,8 +145,6 @@ def rollout(
       :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at
       t = 0, each recorded at the start of its log interval.
     """
-    from .metrics import online_finalize, online_init, online_update
-
     dt = config.dt
     k = controller.control_every
     if config.log_every % k != 0:

@@ -1,7 +1,8 @@
-"""Load-mass schedules from text, for ``quadload simulate --load-schedule SPEC``.
+"""Load-mass schedules: the load mass as a function of time, and the text form of
+``quadload simulate --load-schedule SPEC``.
 
-A schedule is the load mass as a function of time (kg against s), piecewise linear and constant outside
-its points (:class:`~quadload_jax.rollout.LoadSchedule`); the controllers are not told.  Four forms, every
+A schedule (:class:`LoadSchedule`, an array pytree that the rollout takes and a batch can vmap) is the load
+mass in kg against time in s, piecewise linear and constant outside its points; the controllers are not told.  Four forms, every
 mass in kg, every time in s from the start of the run (spaces are ignored):
 
 ``0.3``
@@ -23,6 +24,10 @@ mass).  Any other text raises ``ValueError`` with a message that says what is wr
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
 
 #: One-line summary for the CLI's --help.
 SCHEDULE_HELP = ("load mass against time, the controller not told (overrides --load-mass): 'M' constant kg; "
@@ -30,6 +35,48 @@ SCHEDULE_HELP = ("load mass against time, the controller not told (overrides --l
                  "between the points; 'points:T0=M0,T1=M1,...' (a repeated time is a step)")
 
 _FORMS = "'M', 'step:M0@T1>M1...', 'ramp:M0@T0>M1@T1...' or 'points:T0=M0,T1=M1,...'"
+
+
+class LoadSchedule(NamedTuple):
+    """Load mass as a function of time (the controllers are not told): piecewise linear through
+    ``(times[i], masses[i])``, constant before the first and after the last point.  A repeated time makes a
+    step (``times = (0, 20, 20, 75)``, ``masses = (0.3, 0.3, 0.05, 0.05)`` drops 0.25 kg at 20 s).  When the
+    mass changes, the load's velocity is unchanged (mass leaving or joining with the load's velocity: a
+    leak or a drop without impulse).
+
+    Attributes:
+      times: (K,) s, non-decreasing.  masses: (K,) kg, > 0.
+    """
+
+    times: jnp.ndarray
+    masses: jnp.ndarray
+
+
+def make_load_schedule(times, masses, dtype=None) -> LoadSchedule:
+    """Validated :class:`LoadSchedule` (ValueError on unsorted times, non-positive or non-finite masses)."""
+    t = np.asarray(times, dtype=float).ravel()
+    m = np.asarray(masses, dtype=float).ravel()
+    if t.size < 1 or t.shape != m.shape:
+        raise ValueError("a load schedule needs matching, non-empty times and masses")
+    if not (np.all(np.isfinite(t)) and np.all(np.diff(t) >= 0)):
+        raise ValueError(f"load schedule times must be finite and non-decreasing, got {t.tolist()}")
+    if not (np.all(np.isfinite(m)) and np.all(m > 0)):
+        raise ValueError(f"load schedule masses must be positive and finite (kg), got {m.tolist()}")
+    if t.size == 1:
+        t, m = np.concatenate([t, t]), np.concatenate([m, m])
+    return LoadSchedule(jnp.asarray(t, dtype), jnp.asarray(m, dtype))
+
+
+def load_mass_at(schedule: LoadSchedule, t):
+    """Load mass (kg) of ``schedule`` at time ``t`` s."""
+    times, masses = schedule.times, schedule.masses
+    k = times.shape[0]
+    i = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, k - 2)
+    t0, t1 = times[i], times[i + 1]
+    m0, m1 = masses[i], masses[i + 1]
+    w = jnp.clip((t - t0) / jnp.maximum(t1 - t0, 1e-12), 0.0, 1.0)
+    m = m0 + w * (m1 - m0)
+    return jnp.where(t >= times[-1], masses[-1], jnp.where(t < times[0], masses[0], m))
 
 
 def _number(text: str, what: str, spec: str) -> float:
@@ -142,10 +189,8 @@ def parse_schedule_points(text: str) -> tuple:
 
 
 def parse_load_schedule(text: str, dtype=None):
-    """Parse a schedule spec into a :class:`~quadload_jax.rollout.LoadSchedule` (pass it to
-    ``rollout(..., load_schedule=...)``).  ValueError on invalid text (see the module docstring)."""
-    from .rollout import make_load_schedule
-
+    """Parse a schedule spec into a :class:`LoadSchedule` (pass it to ``rollout(..., load_schedule=...)``).
+    ValueError on invalid text (see the module docstring)."""
     times, masses = parse_schedule_points(text)
     return make_load_schedule(times, masses, dtype=dtype)
 

@@ -769,7 +769,7 @@ def result_meta(res: TuneResult, extra: dict | None = None) -> dict:
 
 def add_tune_parser(subparsers):
     """Add the ``tune`` sub-command to ``subparsers`` (an ``argparse`` subparsers object)."""
-    from .cli import _finite_float
+    from ._legacy_cli import _finite_float
 
     p = subparsers.add_parser("tune", help="tune PD or SMC gains by gradient descent through the mission")
     p.add_argument("--controller", default="pd", help="pd or smc")
@@ -811,7 +811,7 @@ def add_tune_parser(subparsers):
 
 def parse_masses(text: str) -> list:
     """``'paper'`` (the 11 paper masses), a comma list, or ``start:stop:count`` -> list of kg (CLIError if bad)."""
-    from .cli import CLIError
+    from ._legacy_cli import CLIError
     from .grid import GridError, parse_values
 
     try:
@@ -821,7 +821,7 @@ def parse_masses(text: str) -> list:
 
 
 def _check_out_dir(path: str) -> str:
-    from .cli import check_output_dir
+    from ._legacy_cli import check_output_dir
 
     return check_output_dir(path, "--out")
 
@@ -829,7 +829,7 @@ def _check_out_dir(path: str) -> str:
 def _split(text: str, what: str) -> list:
     items = [x.strip() for x in text.split(",") if x.strip()]
     if not items:
-        from .cli import CLIError
+        from ._legacy_cli import CLIError
 
         raise CLIError(f"{what} is empty")
     return items
@@ -837,7 +837,7 @@ def _split(text: str, what: str) -> list:
 
 def cmd_tune(args) -> int:
     """Run ``quadload tune`` (``args`` from :func:`add_tune_parser`); bad input raises ``cli.CLIError``."""
-    from .cli import CLIError, _common_setup
+    from ._legacy_cli import CLIError, _common_setup
     from .gains_io import save_gains
 
     if args.controller not in PARAMETERS:
@@ -925,7 +925,7 @@ def cmd_tune(args) -> int:
 
 def _standalone_main(argv=None) -> int:
     """``python -m quadload_jax.tune ...`` (the same as ``quadload tune ...`` once the CLI wires it)."""
-    from .cli import CLIError, _Parser
+    from ._legacy_cli import CLIError, _Parser
 
     parser = _Parser(prog="quadload")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)

@@ -67,14 +67,13 @@ gives 99th percentiles up to 2.3e-3 and maxima up to 3.2e-2, with closed-loop me
 from __future__ import annotations
 
 import functools
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import GRAVITY, TABLE1, max_total_thrust
+from ..params import GRAVITY, SMALL_ANGLE_LIMIT, TABLE1, max_total_thrust
 from ..plant import euler_rates
 from . import kalman, qp
 from .common import Controller, Observation
@@ -204,7 +203,7 @@ def mpc_gains(
     y_rot=DEFAULT_Y_ROT,
     s_rot=DEFAULT_S_ROT,
     load_mass_estimate=0.0,
-    tilt_limit=math.radians(6.0),
+    tilt_limit=SMALL_ANGLE_LIMIT,
     thrust_margin=0.03,
     thrust_min=0.2,
     yaw_share=0.2,

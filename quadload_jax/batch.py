@@ -1,0 +1,140 @@
+"""Batches of closed loops: the rollout vmapped over a leading batch axis of plant parameters (load masses,
+cable lengths, thrust limits) and, optionally, of gains, missions and load schedules.
+
+:func:`batched_rollout` is the one vmap of :func:`~quadload_jax.rollout.rollout` (unjitted, so a tuner can
+differentiate through it inside its own jitted step); :func:`run_batch` is it jitted, the entry point of
+sweeps and the critical-mass search.  Static options are keyword-only.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import plant
+from .controllers.registry import with_load_estimate
+from .metrics import Episodes, episodes as mission_episodes
+from .mission import Mission
+from .params import Params
+from .rollout import SimConfig, rollout
+
+
+def batch_params(base: Params, **overrides) -> Params:
+    """Broadcast ``base`` to a batch: each override (e.g. ``load_mass=array(B)``) is a 1-D array of one
+    common length B; every other leaf is repeated.  Returns Params whose leaves have a leading axis B."""
+    sizes = {np.shape(v)[0] for v in overrides.values()}
+    if len(sizes) != 1:
+        raise ValueError(f"batched overrides must share one length, got {sorted(sizes)}")
+    (b,) = sizes
+    unknown = set(overrides) - set(base._fields)
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {sorted(unknown)}")
+    fields = {}
+    for name, leaf in base._asdict().items():
+        leaf = jnp.asarray(leaf)
+        if name in overrides:
+            fields[name] = jnp.asarray(overrides[name], leaf.dtype).reshape((b,) + leaf.shape)
+        else:
+            fields[name] = jnp.broadcast_to(leaf, (b,) + leaf.shape)
+    return Params(**fields)
+
+
+def broadcast_tree(tree, size: int):
+    """Every leaf of ``tree`` repeated along a new leading axis of length ``size``."""
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (size,) + jnp.shape(x)), tree)
+
+
+def hover_states(params_b: Params, mission: Mission, swing_angle=0.0) -> plant.State:
+    """Batched initial states: hover at the mission's start, load ``swing_angle`` rad off vertical (x-z)."""
+    return jax.vmap(lambda p: plant.hover_state(p, mission.start, swing_angle))(params_b)
+
+
+class BatchResult(NamedTuple):
+    """Outcome of a batch (leading axis B on every leaf).
+
+    Attributes:
+      metrics: dict of (B,) arrays (None without episodes).  status: (B,) int32 bitmask.
+      log: :class:`~quadload_jax.rollout.Log` with leading (B, n_log), or None (``keep_log=False``).
+      final_state: :class:`~quadload_jax.plant.State` at the end of each run.
+    """
+
+    metrics: Any
+    status: Any
+    log: Any
+    final_state: Any = None
+
+
+def batched_rollout(
+    params: Params,
+    gains,
+    mission: Mission,
+    init_state: plant.State,
+    controller,
+    config: SimConfig,
+    *,
+    episodes: Episodes | None = None,
+    keep_log: bool = True,
+    band_deg: float = 0.2,
+    load_schedule=None,
+    batch_gains: bool = False,
+    batch_mission: bool = False,
+    batch_schedule: bool = False,
+) -> BatchResult:
+    """vmap of :func:`~quadload_jax.rollout.rollout` over a leading batch axis (pure, unjitted).
+
+    ``params`` and ``init_state`` carry the batch axis on every leaf; ``gains``, ``mission`` and
+    ``load_schedule`` too when ``batch_gains``, ``batch_mission``, ``batch_schedule`` (else they are shared).
+    With ``episodes`` the metrics are accumulated online; with ``keep_log=False`` memory does not grow with
+    the number of time steps.
+    """
+
+    def one(p, g, m, s0, sched):
+        res = rollout(p, g, m, s0, controller, config, episodes=episodes, keep_log=keep_log, band_deg=band_deg,
+                      load_schedule=sched)
+        return BatchResult(res.metrics, res.status, res.log, res.final_state)
+
+    axes = (0, 0 if batch_gains else None, 0 if batch_mission else None, 0, 0 if batch_schedule else None)
+    return jax.vmap(one, in_axes=axes)(params, gains, mission, init_state, load_schedule)
+
+
+#: :func:`batched_rollout` jitted (``controller``, ``config`` and the keyword options static).
+run_batch = jax.jit(batched_rollout, static_argnames=(
+    "controller", "config", "episodes", "keep_log", "band_deg", "batch_gains", "batch_mission", "batch_schedule"))
+
+
+def sweep_load_masses(
+    load_masses,
+    controller,
+    gains,
+    base_params: Params,
+    mission: Mission,
+    config: SimConfig = SimConfig(),
+    *,
+    estimate_load: bool = False,
+    keep_log: bool = True,
+    swing_angle: float = 0.0,
+    band_deg: float = 0.2,
+) -> BatchResult:
+    """Run ``controller`` for every load mass in one jitted, vmapped scan, metrics included.
+
+    ``estimate_load=True`` gives each run's controller the true load mass as its estimate (the
+    "load-mass estimate given" setting); otherwise the controller knows what ``gains`` says (only m_q by
+    default).
+    """
+    masses = jnp.asarray(load_masses, base_params.load_mass.dtype)
+    params_b = batch_params(base_params, load_mass=masses)
+    s0 = hover_states(params_b, mission, swing_angle)
+    eps = mission_episodes(mission, config.duration)
+    if estimate_load:
+        gains = with_load_estimate(broadcast_tree(gains, masses.shape[0]), masses)
+    return run_batch(params_b, gains, mission, s0, controller, config, episodes=eps, keep_log=keep_log,
+                     band_deg=band_deg, batch_gains=estimate_load)
+
+
+def slice_log(log, i: int):
+    """Member ``i`` of a batched Log, as NumPy arrays."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x[i]), log)

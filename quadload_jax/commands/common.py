@@ -1,0 +1,251 @@
+"""What every subcommand shares: the one-line error, the parser, number and list options, the plant options
+and their validation, precision, controllers, gains files, the load-mass lift check.
+
+The command line is the boundary: input is validated here and a bad value raises :class:`CLIError`
+(printed by :func:`quadload_jax.cli.main` as one line, exit code 2); precision (``--x64``) and the CPU
+device count are set here, never by library code.  Nothing outside ``commands/`` and ``cli`` imports this
+package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from ..controllers.registry import controller_family, controller_names, controller_options, get_controller
+from ..grid import GridError, parse_values
+from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
+from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit
+from ..rollout import SimConfig, log_every_steps
+
+#: Largest accepted physics step, s.  PD is stable up to ~0.1 s (saturates at 0.12 s), but the metrics
+#: move by ~5 % at 10 ms against 1 ms and the 'sign' SMC chatters in proportion to dt: 20 ms is the bound.
+DT_MAX = 0.02
+
+
+class CLIError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse parser whose errors raise :class:`CLIError` (one line, exit 2) instead of printing usage."""
+
+    def error(self, message):
+        raise CLIError(message)
+
+
+def finite_float(name):
+    """argparse ``type`` for a finite float option ``name``."""
+
+    def conv(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
+        return v
+
+    return conv
+
+
+def values(text: str, option: str, **kw) -> tuple:
+    """:func:`quadload_jax.grid.parse_values` with its error as a :class:`CLIError`."""
+    try:
+        return parse_values(text, option, **kw)
+    except GridError as e:
+        raise CLIError(str(e)) from None
+
+
+def names_list(text: str, option: str, *, unique: bool = True) -> list:
+    """A comma list of names (empty or, with ``unique``, repeated names refused)."""
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        raise CLIError(f"{option} is empty")
+    if unique and len(set(items)) != len(items):
+        raise CLIError(f"{option} names a controller twice: {text!r}" if option == "--controllers"
+                       else f"{option} repeats a name: {text}")
+    return items
+
+
+def output_dir(path: str, flag: str = "--out") -> str:
+    """:func:`quadload_jax.io.check_output_dir` with its error as a :class:`CLIError`."""
+    try:
+        return _check_output_dir(path, flag)
+    except OutputError as e:
+        raise CLIError(str(e)) from None
+
+
+def output_file(path: str, what: str, suffixes: tuple | None = None) -> str:
+    """:func:`quadload_jax.io.check_output_file` with its error as a :class:`CLIError`."""
+    try:
+        return check_output_file(path, what, suffixes)
+    except OutputError as e:
+        raise CLIError(str(e)) from None
+
+
+def set_precision(x64: bool):
+    """Turn on float64 for this process when ``x64`` (the command boundary's choice); returns the dtype."""
+    import jax
+    import jax.numpy as jnp
+
+    if x64:
+        jax.config.update("jax_enable_x64", True)
+    return jnp.float64 if x64 else jnp.float32
+
+
+def add_plant_args(p) -> None:
+    """The plant, mission and run options shared by ``simulate`` and ``sweep``."""
+    p.add_argument("--cable-length", type=finite_float("--cable-length"), default=0.5, help="L, m (0.5)")
+    p.add_argument("--dt", type=finite_float("--dt"), default=1e-3, help=f"physics step, s (1e-3; <= {DT_MAX})")
+    p.add_argument("--duration", type=finite_float("--duration"), default=None,
+                   help="simulated time, s (default: the mission, 75 s)")
+    p.add_argument("--max-thrust", type=finite_float("--max-thrust"), default=None,
+                   help="maximum total thrust 4 b w_max^2, N (default (m_q + M_max) g = 15.70 N)")
+    p.add_argument("--no-thrust-limit", action="store_true", help="rotors without a speed limit")
+    p.add_argument("--edge-length", type=finite_float("--edge-length"), default=1.0,
+                   help="square edge, m (1.0: the paper's profile, docs/model.md)")
+    p.add_argument("--load-estimate", default="none",
+                   help="controller's load-mass knowledge: 'none' (knows only m_q, default), 'true', or kg")
+    p.add_argument("--log-every", type=int, default=None, help="physics steps per logged sample")
+    p.add_argument("--band-deg", type=finite_float("--band-deg"), default=0.2,
+                   help="stabilisation band for t_smax, deg (0.2)")
+    p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--switching", choices=("sign", "sat", "tanh"), default=None,
+                   help="SMC switching function (default sign)")
+
+
+def check_dt(dt: float) -> None:
+    """Refuse a physics step outside (0, :data:`DT_MAX`]."""
+    if not (dt > 0):
+        raise CLIError(f"--dt must be > 0 s, got {dt}")
+    if dt > DT_MAX:
+        raise CLIError(f"--dt {dt} s is too coarse: the bound for a stable, accurate loop is {DT_MAX} s")
+
+
+def check_liftable(masses, total_thrust: float | None, where: str = "") -> None:
+    """Refuse a load heavier than the total thrust limit (N; None: the default, ``inf``: none) can hold."""
+    if total_thrust is None:
+        total_thrust = DEFAULT_TOTAL_THRUST
+    lift = lift_limit(total_thrust)
+    heavy = max(masses)
+    if heavy > lift * (1 + 1e-12):
+        raise CLIError(
+            f"load mass {heavy} kg is beyond what the rotors can lift: the maximum total thrust "
+            f"{total_thrust:.2f} N{where} holds at most {lift:.3f} kg besides the {TABLE1['quad_mass']} kg vehicle")
+
+
+def thrust_option(args) -> float | None:
+    """The total thrust limit the options give, N (None: the default; ``inf``: ``--no-thrust-limit``)."""
+    if args.no_thrust_limit and args.max_thrust is not None:
+        raise CLIError("give --max-thrust or --no-thrust-limit, not both")
+    if args.max_thrust is not None and not (args.max_thrust > 0):
+        raise CLIError(f"--max-thrust must be > 0 N, got {args.max_thrust}")
+    return math.inf if args.no_thrust_limit else args.max_thrust
+
+
+def plant_setup(args, load_masses):
+    """Validate the plant options (:func:`add_plant_args`) and build ``(params, mission, duration, dtype)``.
+
+    ``load_masses``: every load mass the command will fly (kg); the heaviest must be liftable.  Sets
+    float64 on with ``args.x64``.
+    """
+    from ..mission import mission_duration, square_mission
+    from ..params import make_params
+
+    dtype = set_precision(args.x64)
+    check_dt(args.dt)
+    if not (args.cable_length > 0):
+        raise CLIError(f"--cable-length must be > 0 m, got {args.cable_length}")
+    thrust = thrust_option(args)
+    if not (args.edge_length > 0):
+        raise CLIError(f"--edge-length must be > 0 m, got {args.edge_length}")
+    if not (args.band_deg > 0):
+        raise CLIError(f"--band-deg must be > 0 deg, got {args.band_deg}")
+    for m in load_masses:
+        if not (math.isfinite(m) and m > 0):
+            raise CLIError(f"load mass must be a positive finite number of kg, got {m}")
+    try:
+        params = make_params(load_masses[0], cable_length=args.cable_length,
+                             rotor_speed_max=math.inf if args.no_thrust_limit else None,
+                             max_total_thrust=args.max_thrust, dtype=dtype)
+        mission = square_mission(edge_length=args.edge_length, dtype=dtype)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    check_liftable(load_masses, thrust)
+    duration = mission_duration(mission) if args.duration is None else args.duration
+    if not (duration > 0):
+        raise CLIError(f"--duration must be > 0 s, got {duration}")
+    return params, mission, duration, dtype
+
+
+def sim_config(args, duration: float, controller) -> SimConfig:
+    """The :class:`~quadload_jax.rollout.SimConfig` of the options (``--dt``, ``--log-every``)."""
+    if args.log_every is not None and args.log_every < 1:
+        raise CLIError(f"--log-every must be >= 1, got {args.log_every}")
+    log_every = log_every_steps(args.dt, controller.control_every, args.log_every)
+    n_steps = int(round(duration / args.dt))
+    if n_steps < log_every:
+        raise CLIError(f"--duration {duration} s is shorter than one log interval ({log_every * args.dt} s)")
+    return SimConfig(dt=args.dt, duration=duration, log_every=log_every)
+
+
+def build_controller(name: str, *, dt: float, switching: str | None = None, x64: bool = False):
+    """``(controller, default_gains)`` of a registered name, with the options the command line sets."""
+    import jax.numpy as jnp
+
+    if name not in controller_names():
+        raise CLIError(f"unknown controller {name!r}; choose from {', '.join(controller_names())}")
+    try:
+        return get_controller(name, dtype=jnp.float64 if x64 else jnp.float32,
+                              **controller_options(name, physics_dt=dt, switching=switching))
+    except ImportError as e:
+        raise CLIError(f"controller {name!r} is not available: {e}") from None
+
+
+def gains_file(path: str, name: str, dtype):
+    """Gains of controller ``name`` from a gains file (its family must match the file's)."""
+    from ..gains_io import load_gains
+
+    try:
+        _, gains = load_gains(path, expected_controller=controller_family(name), dtype=dtype)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    return gains
+
+
+def load_estimate(text: str):
+    """``--load-estimate``: ``'none'``, ``'true'`` or a mass >= 0 kg (float)."""
+    if text in ("none", "true"):
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise CLIError(f"--load-estimate must be 'none', 'true' or a mass in kg, got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise CLIError(f"--load-estimate must be a finite mass >= 0 kg, got {text!r}")
+    return v
+
+
+def set_cpu_devices(text) -> int | None:
+    """Apply ``--cpu-devices N|auto`` (``jax_num_cpu_devices``); must run before JAX executes anything."""
+    import os
+
+    if text is None:
+        return None
+    if text == "auto":
+        n = os.cpu_count() or 1
+    else:
+        try:
+            n = int(text)
+        except ValueError:
+            raise CLIError(f"--cpu-devices must be a count or 'auto', got {text!r}") from None
+        if n < 1:
+            raise CLIError(f"--cpu-devices must be >= 1, got {n}")
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:
+        raise CLIError("--cpu-devices must be set before JAX has run anything in this process") from None
+    return n

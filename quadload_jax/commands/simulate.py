@@ -1,0 +1,110 @@
+"""``quadload simulate``: one closed loop on the square mission; metrics printed, log (NPZ) and figure (PNG)
+written."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+from ..schedules import SCHEDULE_HELP
+from .common import (CLIError, add_plant_args, build_controller, finite_float, gains_file, load_estimate,
+                     output_file, plant_setup, sim_config)
+
+
+def add_parser(subparsers):
+    """Add ``simulate`` to ``subparsers``; returns its parser."""
+    sim = subparsers.add_parser("simulate", help="run one closed loop on the square mission and print its metrics")
+    sim.add_argument("--controller", default="pd", help="pd, smc or mpc (variants: smc-sat, smc-tanh, mpc-plain)")
+    sim.add_argument("--load-mass", type=finite_float("--load-mass"), default=0.3, help="m_L, kg (0.3)")
+    sim.add_argument("--initial-swing", type=finite_float("--initial-swing"), default=0.0,
+                     help="initial cable angle off the vertical in the x-z plane, deg")
+    sim.add_argument("--out", default=None, help="write the logged series to this .npz")
+    sim.add_argument("--plot", default=None, help="write Figs. 5/7/8/10 analogues to this .png")
+    sim.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    sim.add_argument("--gains", default=None, help="gains file (JSON, as written by quadload tune)")
+    sim.add_argument("--load-schedule", default=None, metavar="SPEC", help=SCHEDULE_HELP)
+    add_plant_args(sim)
+    return sim
+
+
+def run(args) -> int:
+    """Validate, run one jitted rollout, print the metrics, write the NPZ and the figure."""
+    if not (abs(args.initial_swing) < 90.0):
+        raise CLIError(f"--initial-swing must be within (-90, 90) deg (load below the vehicle), got {args.initial_swing}")
+    out = output_file(args.out, "output", (".npz",)) if args.out else None
+    plot = output_file(args.plot, "plot", (".png", ".pdf", ".svg")) if args.plot else None
+    estimate = load_estimate(args.load_estimate)
+    if args.switching is not None and args.controller != "smc":
+        raise CLIError("--switching applies to the smc controller only")
+    controller, gains = build_controller(args.controller, dt=args.dt, switching=args.switching, x64=args.x64)
+    if args.gains:
+        gains = gains_file(args.gains, args.controller, gains.load_mass_estimate.dtype)
+    schedule_pts = None
+    masses = [args.load_mass]
+    if args.load_schedule is not None:
+        from ..schedules import initial_mass, parse_schedule_points
+
+        try:
+            schedule_pts = parse_schedule_points(args.load_schedule)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        if estimate == "true":
+            raise CLIError("--load-estimate true is ambiguous with --load-schedule (the controller is not told "
+                           "of the changes): give 'none' or a mass in kg")
+        args.load_mass = initial_mass(args.load_schedule)
+        masses = [args.load_mass] + list(schedule_pts[1])
+    params, mission, duration, dtype = plant_setup(args, masses)
+    config = sim_config(args, duration, controller)
+
+    import jax
+    import numpy as np
+
+    from .. import plant
+    from ..controllers.registry import with_load_estimate
+    from ..io import atomic_write
+    from ..metrics import METRIC_NAMES, episodes
+    from ..rollout import simulate
+    from ..schedules import make_load_schedule
+
+    schedule = make_load_schedule(*schedule_pts, dtype=dtype) if schedule_pts is not None else None
+    if estimate == "true":
+        gains = with_load_estimate(gains, args.load_mass)
+    elif estimate != "none":
+        gains = with_load_estimate(gains, estimate)
+    state0 = plant.hover_state(params, mission.start, math.radians(args.initial_swing))
+    res = simulate(params, gains, mission, state0, controller, config, episodes=episodes(mission, config.duration),
+                   band_deg=args.band_deg, load_schedule=schedule)
+    metrics = {k: float(res.metrics[k]) for k in METRIC_NAMES}
+    status = int(res.status)
+    log = jax.tree_util.tree_map(np.asarray, res.log)
+
+    if args.json:
+        print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass,
+                          "load_schedule": args.load_schedule, "status": status,
+                          "status_text": plant.describe_status(status), **metrics}))
+    else:
+        load = (f"load schedule {args.load_schedule!r}" if schedule is not None
+                else f"load mass {args.load_mass} kg")
+        print(f"controller {args.controller}, {load}, {config.duration} s at dt = "
+              f"{config.dt} s, load estimate {args.load_estimate}")
+        for k, v in metrics.items():
+            print(f"  {k:<16s} {v:.6g}")
+        print(f"  status           {status} ({plant.describe_status(status)})")
+    if out:
+        data = dict(log._asdict())
+        data["final_status"] = np.int32(status)
+        data["load_mass_kg"] = np.float64(args.load_mass)  # initial; the series is data["load_mass"]
+        if schedule is not None:
+            data["load_schedule"] = np.array(args.load_schedule)
+        data["cable_length"] = np.float64(args.cable_length)
+        data["dt"] = np.float64(config.dt)
+        data["controller"] = np.array(args.controller)
+        data["metrics_json"] = np.array(json.dumps(metrics))
+        atomic_write(out, lambda fh: np.savez(fh, **data))
+    if plot:
+        from ..plots import plot_runs
+
+        atomic_write(plot, lambda fh: plot_runs({args.controller: log}, fh, f"{args.controller}, m_L = {args.load_mass} kg",
+                                                fmt=os.path.splitext(plot)[1][1:]))
+    return 0

@@ -1,0 +1,187 @@
+"""The controllers, each described once: how to build it, its gains, which gains a file holds, which a
+scalar gain scaling multiplies, which the tuner moves.
+
+Everything that needs to know about controllers (the command line, batches, sweeps, gains files, the
+tuner) reads :data:`REGISTRY`; adding a controller means adding its module here in ``controllers/`` and
+one :class:`ControllerEntry` below.
+
+Names: a *family* (``pd``, ``smc``, ``mpc``) is one controller design with one gains type; a *variant*
+(``smc-sat``, ``smc-tanh``, ``mpc-plain``) is the same family built with other factory options, so that one
+sweep can compare them.  Gains files and tuning are per family.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+
+from . import mpc, pd, smc
+
+#: Gains fields no scaling or tuning ever touches: the controller's knowledge and its command limits.
+KNOWLEDGE_FIELDS = ("load_mass_estimate", "tilt_limit")
+
+
+class TunableParameter(NamedTuple):
+    """One coordinate the tuner moves: ``gains.<field>[indices]`` multiplied by one common factor.
+
+    Attributes:
+      name: parameter name (``kp_xy``).  field: gains field.  indices: entries of the field it scales.
+      altitude: belongs to the altitude loop (tuned by default only when the altitude error is an objective).
+      default: tuned when the caller does not choose the parameters.
+    """
+
+    name: str
+    field: str
+    indices: tuple
+    altitude: bool = False
+    default: bool = True
+
+
+class ControllerEntry(NamedTuple):
+    """How one family is built, stored, scaled and tuned.
+
+    Attributes:
+      family: ``pd``, ``smc`` or ``mpc``.
+      factory: ``factory(**options) -> Controller``.
+      default_gains: ``default_gains(dtype=None) -> gains`` (Table 2, or the MPC's documented defaults).
+      gains_type: the gains NamedTuple class.
+      file_fields: ``{field: (shape, kind)}`` a gains file must hold, kind ``'pos'`` (> 0) or ``'nonneg'``
+        (>= 0); None: this family's gains are not saved to files.
+      scalable: the fields a scalar ``--gain-scales`` multiplies (for the MPC the output weights, i.e. the
+        move weights relative to them: a uniform scaling of every weight would change nothing).
+      tunable: the :class:`TunableParameter` coordinates of the tuner (empty: not tunable).
+      physics_dt_option: the factory takes ``physics_dt`` (its sample times are multiples of the step).
+      switching_option: the factory takes ``switching`` (``sign``, ``sat``, ``tanh``).
+    """
+
+    family: str
+    factory: Callable
+    default_gains: Callable
+    gains_type: type
+    file_fields: dict | None
+    scalable: tuple
+    tunable: tuple = ()
+    physics_dt_option: bool = False
+    switching_option: bool = False
+
+
+REGISTRY = {
+    "pd": ControllerEntry(
+        family="pd", factory=pd.make_pd, default_gains=pd.pd_gains, gains_type=pd.PDGains,
+        file_fields={
+            "kp_pos": ((3,), "pos"), "kd_pos": ((3,), "pos"), "kp_att": ((3,), "pos"),
+            "kd_att": ((3,), "pos"), "load_mass_estimate": ((), "nonneg"), "tilt_limit": ((), "pos"),
+        },
+        scalable=("kp_pos", "kd_pos", "kp_att", "kd_att"),
+        tunable=(
+            TunableParameter("kp_xy", "kp_pos", (0, 1)),
+            TunableParameter("kp_z", "kp_pos", (2,), altitude=True),
+            TunableParameter("kd_xy", "kd_pos", (0, 1)),
+            TunableParameter("kd_z", "kd_pos", (2,), altitude=True),
+            TunableParameter("kp_att", "kp_att", (0, 1)),
+            TunableParameter("kd_att", "kd_att", (0, 1)),
+        ),
+    ),
+    "smc": ControllerEntry(
+        family="smc", factory=smc.make_smc, default_gains=smc.smc_gains, gains_type=smc.SMCGains,
+        file_fields={
+            "k": ((6,), "pos"), "lam": ((6,), "pos"), "boundary_layer": ((6,), "pos"),
+            "load_mass_estimate": ((), "nonneg"), "tilt_limit": ((), "pos"), "rate_filter_tau": ((), "nonneg"),
+        },
+        scalable=("k", "lam"),
+        # The switching gains k are not tuned by default: the gradient comes from the boundary-layer law,
+        # where k acts only as k / Phi inside the layer, and what it learns does not transfer to 'sign'
+        # (docs/autotuning.md).
+        tunable=(
+            TunableParameter("k_att", "k", (0, 1), default=False),
+            TunableParameter("lam_att", "lam", (0, 1)),
+            TunableParameter("k_xy", "k", (3, 4), default=False),
+            TunableParameter("lam_xy", "lam", (3, 4)),
+            TunableParameter("k_z", "k", (5,), altitude=True, default=False),
+            TunableParameter("lam_z", "lam", (5,), altitude=True),
+        ),
+        switching_option=True,
+    ),
+    "mpc": ControllerEntry(
+        family="mpc", factory=mpc.make_mpc, default_gains=mpc.mpc_gains, gains_type=mpc.MPCGains,
+        file_fields=None, scalable=("y_trans", "y_rot"), physics_dt_option=True,
+    ),
+}
+
+#: name -> (family, factory options): the families under their own names, and the variants.
+NAMES = {
+    "pd": ("pd", {}),
+    "smc": ("smc", {}),
+    "mpc": ("mpc", {}),
+    "smc-sat": ("smc", {"switching": "sat"}),
+    "smc-tanh": ("smc", {"switching": "tanh"}),
+    "mpc-plain": ("mpc", {"estimator": "plain"}),
+}
+
+
+def controller_names() -> tuple:
+    """Every name :func:`get_controller` accepts (families and variants)."""
+    return tuple(NAMES)
+
+
+def controller_family(name: str) -> str:
+    """The family (``pd``, ``smc``, ``mpc``) of a registered name; ValueError for an unknown one."""
+    if name not in NAMES:
+        raise ValueError(f"unknown controller {name!r}; choose from {', '.join(NAMES)}")
+    return NAMES[name][0]
+
+
+def entry(name: str) -> ControllerEntry:
+    """The :class:`ControllerEntry` of a name or family."""
+    return REGISTRY[controller_family(name)]
+
+
+def controller_options(name: str, *, physics_dt: float | None = None, switching: str | None = None) -> dict:
+    """Factory options of ``name``: its variant's, plus ``physics_dt`` / ``switching`` where the family
+    takes them (``switching`` only for the family under its own name: a variant fixes its law)."""
+    family, preset = NAMES[name] if name in NAMES else (controller_family(name), {})
+    e = REGISTRY[family]
+    opts = dict(preset)
+    if physics_dt is not None and e.physics_dt_option:
+        opts["physics_dt"] = physics_dt
+    if switching is not None and e.switching_option and name == family:
+        opts["switching"] = switching
+    return opts
+
+
+def get_controller(name: str, dtype=None, **options):
+    """``(controller, default_gains)`` for a registered name: ``pd``, ``smc``, ``mpc``, or the variants
+    ``smc-sat``, ``smc-tanh`` (boundary-layer switching) and ``mpc-plain`` (estimator without the
+    disturbance state).
+
+    ``options`` go to the family's factory on top of the variant's (e.g. ``switching='sat'`` for SMC,
+    ``physics_dt=0.002`` for MPC when the physics step is not 1 ms).  ``dtype``: of the gains' leaves.
+    """
+    family, preset = NAMES[name] if name in NAMES else (controller_family(name), {})
+    e = REGISTRY[family]
+    return e.factory(**{**preset, **options}), e.default_gains(dtype=dtype)
+
+
+def scalable_fields(name: str, gains=None) -> tuple:
+    """Fields a scalar gain scaling multiplies for ``name`` (every field but :data:`KNOWLEDGE_FIELDS` for
+    a gains type the registry does not list)."""
+    family = NAMES.get(name, (name, None))[0]
+    if family in REGISTRY:
+        return REGISTRY[family].scalable
+    return tuple(f for f in gains._fields if f not in KNOWLEDGE_FIELDS)
+
+
+def file_families() -> tuple:
+    """Families whose gains can be saved to and loaded from files."""
+    return tuple(f for f, e in REGISTRY.items() if e.file_fields is not None)
+
+
+def tunable_families() -> tuple:
+    """Families the tuner supports."""
+    return tuple(f for f, e in REGISTRY.items() if e.tunable)
+
+
+def with_load_estimate(gains, estimate):
+    """Copy of ``gains`` with ``load_mass_estimate`` replaced (kg; may be batched)."""
+    return gains._replace(load_mass_estimate=jnp.asarray(estimate, dtype=gains.load_mass_estimate.dtype))
