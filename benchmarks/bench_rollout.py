@@ -17,10 +17,12 @@ import time
 import jax
 import numpy as np
 
+from quadload_jax.batch import sweep_load_masses
+from quadload_jax.controllers.registry import get_controller
 from quadload_jax.mission import square_mission
 from quadload_jax.params import make_params
+from quadload_jax.plant import STATUS_FATAL
 from quadload_jax.rollout import SimConfig
-from quadload_jax.sweep import get_controller, sweep_load_masses
 
 
 def bench(controller_name: str, batch: int, duration: float, repeats: int, keep_log: bool) -> dict:
@@ -43,7 +45,7 @@ def bench(controller_name: str, batch: int, duration: float, repeats: int, keep_
     steps = batch * config.n_steps()
     return dict(controller=controller_name, batch=batch, duration_s=duration, compile_s=first - run, run_s=run,
                 plant_steps_per_s=steps / run, sim_s_per_wall_s=batch * duration / run,
-                ok=int(np.sum(np.asarray(res.status) & 0b1011 == 0)))
+                ok=int(np.sum((np.asarray(res.status) & STATUS_FATAL) == 0)))
 
 
 def main():

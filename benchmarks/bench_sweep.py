@@ -10,7 +10,7 @@ Sections (each prints its ratio against the issue's target, and by how much a mi
   b4096    PD closed-loop plant steps/s (RK4, 1 ms, float32) at B = 4096                 target >= 2e7
   mpc      MPC against PD per simulated second at B = 1024                               target <= 2x
   sizes    time against batch size, B in 1, 16, 256, 4096, 16384
-  rss      peak RSS of a 10,000-mass PD sweep (`python -m quadload_jax.bigsweep`, run in a subprocess,
+  rss      peak RSS of a 10,000-mass PD sweep (`python -m quadload_jax.sweep`, run in a subprocess,
            resource.getrusage(RUSAGE_CHILDREN).ru_maxrss)                               target <= 2 GB
 
     python benchmarks/bench_sweep.py                 # the full set (~15 min on 2 cores)
@@ -40,11 +40,12 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from quadload_jax import plant  # noqa: E402
-from quadload_jax.metrics import episodes  # noqa: E402
+from quadload_jax.metrics import episodes as mission_episodes  # noqa: E402
 from quadload_jax.mission import square_mission  # noqa: E402
 from quadload_jax.params import make_params  # noqa: E402
 from quadload_jax.rollout import SimConfig, rollout  # noqa: E402
-from quadload_jax.sweep import batch_params, get_controller, hover_states, run_batch  # noqa: E402
+from quadload_jax.batch import batch_params, hover_states, run_batch  # noqa: E402
+from quadload_jax.controllers.registry import get_controller  # noqa: E402
 
 F32 = jnp.float32
 RESULTS: dict = {}
@@ -65,15 +66,15 @@ def setup(name: str, batch: int, duration: float):
     mission = square_mission(dtype=F32)
     base = make_params(0.3, dtype=F32)
     config = SimConfig(dt=1e-3, duration=duration, log_every=10)
-    eps = episodes(mission, duration)
+    episodes = mission_episodes(mission, duration)
     params_b = batch_params(base, load_mass=np.linspace(0.005, 0.5, batch))
     s0 = hover_states(params_b, mission)
-    return ctrl, gains, mission, base, config, eps, params_b, s0
+    return ctrl, gains, mission, base, config, episodes, params_b, s0
 
 
 def time_batched(name: str, batch: int, duration: float, repeats: int) -> dict:
     """Compile once (timed apart), then the best of ``repeats`` runs."""
-    ctrl, gains, mission, base, config, eps, params_b, s0 = setup(name, batch, duration)
+    ctrl, gains, mission, base, config, episodes, params_b, s0 = setup(name, batch, duration)
     devices = jax.devices()
     if len(devices) > 1:  # shard the batch axis as the sweep does
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -81,7 +82,8 @@ def time_batched(name: str, batch: int, duration: float, repeats: int) -> dict:
         sh = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
         params_b, s0 = jax.device_put(params_b, sh), jax.device_put(s0, sh)
     t0 = time.perf_counter()
-    exe = run_batch.lower(params_b, gains, mission, s0, ctrl, config, eps, False, False, 0.2).compile()
+    exe = run_batch.lower(params_b, gains, mission, s0, ctrl, config, episodes=episodes, keep_log=False,
+                          batch_gains=False, band_deg=0.2).compile()
     compile_s = time.perf_counter() - t0
     runs = []
     for k in range(max(1, repeats)):
@@ -104,10 +106,10 @@ def time_loop(batch: int, subset: int, duration: float) -> dict:
     ctrl, gains = get_controller("pd", dtype=F32)
     mission = square_mission(dtype=F32)
     config = SimConfig(dt=1e-3, duration=duration, log_every=10)
-    eps = episodes(mission, duration)
+    episodes = mission_episodes(mission, duration)
 
     def one(p, s0):
-        r = rollout(p, gains, mission, s0, ctrl, config, episodes=eps, keep_log=False)
+        r = rollout(p, gains, mission, s0, ctrl, config, episodes=episodes, keep_log=False)
         return r.metrics, r.status
 
     f = jax.jit(one)
@@ -236,7 +238,7 @@ def section_rss(args):
     n = args.rss_members
     print(f"\n[rss] peak RSS of a {n}-mass PD sweep ({args.rss_duration:g} s each), in a subprocess", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "quadload_jax.bigsweep", "--controllers", "pd", "--masses", f"0.005:0.6:{n}",
+        cmd = [sys.executable, "-m", "quadload_jax.sweep", "--controllers", "pd", "--masses", f"0.005:0.6:{n}",
                "--duration", str(args.rss_duration), "--out", os.path.join(tmp, "sweep"), "--no-progress"]
         wrapper = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
                    "p = subprocess.run(sys.argv[1:], capture_output=True, text=True); "

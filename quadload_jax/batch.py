@@ -48,9 +48,11 @@ def broadcast_tree(tree, size: int):
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (size,) + jnp.shape(x)), tree)
 
 
-def hover_states(params_b: Params, mission: Mission, swing_angle=0.0) -> plant.State:
-    """Batched initial states: hover at the mission's start, load ``swing_angle`` rad off vertical (x-z)."""
-    return jax.vmap(lambda p: plant.hover_state(p, mission.start, swing_angle))(params_b)
+def hover_states(params_b: Params, mission: Mission, swing_angle=0.0, *, batch_mission: bool = False) -> plant.State:
+    """Batched initial states: hover at the mission's start, load ``swing_angle`` rad off vertical (x-z).
+    ``mission`` is shared, or batched along the leading axis with ``batch_mission``."""
+    return jax.vmap(lambda p, m: plant.hover_state(p, m.start, swing_angle),
+                    in_axes=(0, 0 if batch_mission else None))(params_b, mission)
 
 
 class BatchResult(NamedTuple):

@@ -1,4 +1,5 @@
-"""Mission metrics (paper Sec. 4.2 and the NOTES.md variants), computed from a :class:`~quadload_jax.rollout.Log`.
+"""Mission metrics (the paper's Sec. 4.2 and robust variants; docs/model.md, 'Metrics'), computed from a
+:class:`~quadload_jax.rollout.Log`.
 
 All functions are pure ``jnp`` over one run's log (vmap them for batches).  Episode boundaries come from
 the mission's timing and are static (Python floats), see :func:`episodes`.
@@ -15,12 +16,13 @@ Definitions implemented (angles in degrees, band +-0.2 deg by default):
   deceleration starts (roll: 15, 27.5, 45, 57.5 s; pitch: 0, 12.5, 30, 42.5 s).  An episode lasts until the
   next one of the same angle (or the end).  Its stabilisation time is (first time, after the episode's
   peak |angle|, that |angle| <= band) - (episode start); if the angle never re-enters the band, the episode
-  length (censored); 0 if it never leaves the band.  ``t_smax_s`` is the maximum over all episodes of roll and pitch
-  (``t_smax_roll_s``/``t_smax_pitch_s`` apart).
+  length (censored); 0 if it never leaves the band.  ``t_smax_s`` is the maximum over all episodes of roll
+  and pitch (``t_smax_roll_s``/``t_smax_pitch_s`` apart).
 * ``t_settle_exit_s`` (conventional): per episode, the last exit from the band minus the episode start.
-* ``t_settle_rel_s`` (NOTES.md, the one used for tables and tuning): the angle is measured relative to the
-  quasi-static tilt the reference demands, phi - phi_ref with phi_ref = -atan(a_y,ref / g) and
-  theta - theta_ref with theta_ref = atan(a_x,ref / g); every change of the reference acceleration
+* ``t_settle_rel_s`` (relative-tilt settling, the one that measures stabilisation on this mission; why:
+  docs/model.md, 'Metrics'): the angle is measured relative to the quasi-static tilt the reference demands,
+  phi - phi_ref with phi_ref = -atan(a_y,ref / g) and theta - theta_ref with theta_ref = atan(a_x,ref / g)
+  (:func:`~quadload_jax.mission.quasi_static_tilt`); every change of the reference acceleration
   starts a window that lasts until the next change on the same axis; settling = last time the relative
   angle is outside the band minus the change time (0 if it never leaves); the maximum over windows.
 """
@@ -32,7 +34,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .mission import Mission, maneuver_starts, mission_duration, phase_changes
+from .mission import Mission, maneuver_starts, mission_duration, phase_changes, quasi_static_tilt
 
 METRIC_NAMES = (
     "e_max_m",
@@ -126,10 +128,9 @@ def compute_metrics(log, eps: Episodes, cable_length, gravity=9.81, band_deg: fl
     t_pitch = [_paper_time(t, pitch, w, band_deg) for w in eps.pitch]
     t_exit = [_last_exit_time(t, roll, w, band_deg) for w in eps.roll]
     t_exit += [_last_exit_time(t, pitch, w, band_deg) for w in eps.pitch]
-    roll_ref = -jnp.arctan(log.ref_acc[:, 1] / gravity)
-    pitch_ref = jnp.arctan(log.ref_acc[:, 0] / gravity)
-    roll_dev = jnp.abs(log.euler[:, 0] - roll_ref) * deg
-    pitch_dev = jnp.abs(log.euler[:, 1] - pitch_ref) * deg
+    tilt_ref = quasi_static_tilt(jnp.asarray(log.ref_acc), gravity)
+    roll_dev = jnp.abs(log.euler[:, 0] - tilt_ref[:, 0]) * deg
+    pitch_dev = jnp.abs(log.euler[:, 1] - tilt_ref[:, 1]) * deg
     t_rel = [_last_exit_time(t, roll_dev, w, band_deg) for w in eps.roll_rel]
     t_rel += [_last_exit_time(t, pitch_dev, w, band_deg) for w in eps.pitch_rel]
 
@@ -222,7 +223,7 @@ def online_update(acc: OnlineMetrics, row, eps: Episodes, dt_log: float, cable_l
     enter = jnp.where(inside & (enter < 0) & (a <= band_deg), t, enter)
     exit_ = jnp.where(inside & (a > band_deg), t + dt_log, acc.exit)
 
-    ref_tilt = jnp.stack([-jnp.arctan(row.ref_acc[1] / gravity), jnp.arctan(row.ref_acc[0] / gravity)])
+    ref_tilt = quasi_static_tilt(row.ref_acc, gravity)
     dev = jnp.abs(row.euler[:2] - ref_tilt) * deg
     d = dev[axis_rel] if axis_rel.size else jnp.zeros((0,), dev.dtype)
     inside_rel = (t >= r0) & (t < r1)

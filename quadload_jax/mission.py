@@ -1,12 +1,13 @@
-"""Reference missions: the paper's square (Sec. 4.1) and its one-edge variant (Sec. 5, Fig. 12).
+"""Reference missions: the paper's square (Sec. 4.1) and its one-edge variant (Sec. 5, Fig. 12)
+(docs/model.md, 'Mission').
 
 A mission is a pytree of array leaves (start point, edge directions, edge length, phase durations), so
 missions can be scaled or batched; the number of edges is static (the leading axis of ``directions``).
 Each edge is a rest-to-rest trapezoidal velocity profile: accelerate for ``accel_time``, cruise for
 ``cruise_time``, decelerate for ``accel_time``; after the last edge the vehicle hovers for
 ``hover_time``.  With the defaults (1.0 m, 2.5 s, 10 s) the cruise speed is 0.08 m/s and the
-acceleration 0.032 m/s^2, as in the paper (which states 0.5 m per edge but whose profile gives 1.0 m;
-NOTES.md).  World frame, z up, SI units.
+acceleration 0.032 m/s^2, as in the paper, whose text states 0.5 m per edge but whose profile covers
+1.0 m: we keep the profile.  World frame, z up, SI units.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def square_mission(
 ) -> Mission:
     """The paper's square mission (+x, +y, -x, -y, then hover): 75 s with the defaults.
 
-    ``directions=SQUARE_DIRECTIONS[:1]`` with ``hover_time=60`` gives the Fig. 12 experiment;
+    ``directions=SQUARE_DIRECTIONS[:1]`` with ``hover_time=60`` gives the mission of Fig. 12;
     ``edge_length=0`` a pure hover.
     """
     if not (math.isfinite(accel_time) and accel_time > 0):
@@ -170,3 +171,14 @@ def maneuver_starts(mission: Mission, axis: int) -> np.ndarray:
         if abs(dirs[k, axis]) > 1e-9:
             out += [k * te, k * te + ta + tc]
     return np.array(out, dtype=float)
+
+
+def quasi_static_tilt(ref_acc, gravity=9.81):
+    """(roll, pitch) the reference's horizontal acceleration demands in steady flight, rad, shape (..., 2):
+    roll = -atan(a_y / g), pitch = atan(a_x / g) (thrust along body +z, world z up, ZYX Euler angles).
+
+    ``ref_acc``: (..., 3) m/s^2, world frame.  A NumPy array gives a NumPy result (float64), a JAX array
+    a JAX one (traceable, differentiable).
+    """
+    xp = np if isinstance(ref_acc, np.ndarray) else jnp
+    return xp.stack([-xp.arctan(ref_acc[..., 1] / gravity), xp.arctan(ref_acc[..., 0] / gravity)], axis=-1)

@@ -1,13 +1,15 @@
 """The paper's three-controller comparison (Tables 3 and 4, Figs. 5-11), regenerated in batched runs.
 
+Zhou, Zhang, Zhang and Liu, "Stabilization and Trajectory Control of a Quadrotor with Uncertain Suspended
+Load": its load masses, its Tables 3 and 4, and the results row every comparison writes.
 ``run_comparison`` runs one jitted, vmapped scan per controller over all load masses, writes
 ``results.csv`` (one row per controller x mass) and ``results.json``, prints our tables beside the
-paper's, and optionally writes the figures (the 0.3 kg case for the time plots).
+paper's, and optionally writes the figures (the 0.3 kg case for the time plots).  The sweep
+(:mod:`quadload_jax.sweep`) writes the same columns, built by the same :func:`result_fields`.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import sys
@@ -16,8 +18,9 @@ import time
 import numpy as np
 
 from . import plant
-from .metrics import METRIC_NAMES
 from .batch import slice_log, sweep_load_masses
+from .io import atomic_write, csv_text
+from .metrics import METRIC_NAMES
 
 #: The paper's eleven load masses, kg (Sec. 4.1).
 PAPER_MASSES = (0.005, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
@@ -40,8 +43,28 @@ PAPER_TABLE4 = {
 }
 _PAPER_INDEX = {"pd": 0, "smc": 1, "mpc": 2}
 
+#: Columns of the comparison's results.csv (the sweep's adds member_id and its grid columns).
 CSV_COLUMNS = ("controller", "load_mass_kg", "load_estimate", "e_max_m", "phi_max_deg", "t_smax_s", "status",
                "status_text") + tuple(m for m in METRIC_NAMES if m not in ("e_max_m", "phi_max_deg", "t_smax_s"))
+
+
+def result_fields(metrics: dict, status, *, load_estimate: str) -> list:
+    """The results columns of each run of a batch besides its controller and plant values: ``load_estimate``,
+    ``status`` (int bitmask), ``status_text`` and every metric of :data:`~quadload_jax.metrics.METRIC_NAMES`
+    (Python floats, exact), in :data:`CSV_COLUMNS` order.
+
+    Args:
+      metrics: metric name -> (B,) array.  status: (B,) int array.  load_estimate: ``'none'`` or ``'true'``.
+    """
+    status = np.asarray(status)
+    values = {k: np.asarray(metrics[k]) for k in METRIC_NAMES}
+    rows = []
+    for i in range(status.shape[0]):
+        s = int(status[i])
+        row = {"load_estimate": load_estimate, "status": s, "status_text": plant.describe_status(s)}
+        row.update({k: float(values[k][i]) for k in METRIC_NAMES})
+        rows.append(row)
+    return rows
 
 
 def _paper_value(table, mass, ctrl):
@@ -83,7 +106,7 @@ def print_tables(rows, file=None):
             cells.append(f"{r['phi_max_deg']:8.3f}{bad(r)}| {_fmt(paper and paper[0], '5.2f'):>5s}")
             cells.append(f"{r['t_smax_s']:8.2f}{bad(r)}| {_fmt(paper and paper[1], '5.2f'):>5s}")
         print(f"  {m:8.4g} " + "".join(f"{x:>18s}" for x in cells), file=file)
-    print("\nAlso (ours only): altitude error e_max_z (mm) and t_settle_rel (s, NOTES.md relative-tilt settling)",
+    print("\nAlso (ours only): altitude error e_max_z (mm) and t_settle_rel (s, relative-tilt settling, docs/model.md)",
           file=file)
     print("  m_L (kg) " + "".join(f"{c + ' e_z':>18s}{c + ' t_rel':>16s}" for c in ctrls), file=file)
     for m in masses:
@@ -94,23 +117,11 @@ def print_tables(rows, file=None):
         print(f"  {m:8.4g} " + "".join(cells), file=file)
 
 
-def _write_atomic(path, text):
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def write_results(rows, out_dir):
-    import io
-
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
-    _write_atomic(os.path.join(out_dir, "results.csv"), buf.getvalue())
-    _write_atomic(os.path.join(out_dir, "results.json"), json.dumps(rows, indent=1))
+    """Write ``rows`` to ``out_dir``/results.csv (:data:`CSV_COLUMNS`, floats to 9 significant digits) and
+    results.json (exact), each atomically."""
+    atomic_write(os.path.join(out_dir, "results.csv"), csv_text(rows, CSV_COLUMNS, float_format=".9g"))
+    atomic_write(os.path.join(out_dir, "results.json"), json.dumps(rows, indent=1))
 
 
 def run_comparison(controllers, masses, params, mission, configs, out_dir, estimate_load=False, figures=False,
@@ -136,16 +147,12 @@ def run_comparison(controllers, masses, params, mission, configs, out_dir, estim
         res = sweep_load_masses(masses, ctrl, gains, params, mission, configs[name], estimate_load=estimate_load,
                                 keep_log=figures, band_deg=band_deg)
         status = np.asarray(res.status)
-        metrics = {k: np.asarray(v) for k, v in res.metrics.items()}
         elapsed = time.perf_counter() - t0
         n_bad = int(np.sum(status & plant.STATUS_FATAL != 0))
         print(f"[{name}] {len(masses)} closed loops x {configs[name].duration:g} s in {elapsed:.1f} s "
               f"(compile included); {n_bad} with fatal status", file=file, flush=True)
-        for i, m in enumerate(masses):
-            row = {"controller": name, "load_mass_kg": float(m), "load_estimate": "true" if estimate_load else "none",
-                   "status": int(status[i]), "status_text": plant.describe_status(int(status[i]))}
-            row.update({k: float(metrics[k][i]) for k in METRIC_NAMES})
-            rows.append(row)
+        fields = result_fields(res.metrics, status, load_estimate="true" if estimate_load else "none")
+        rows.extend({"controller": name, "load_mass_kg": float(m), **f} for m, f in zip(masses, fields))
         if figures:
             logs[name] = slice_log(res.log, i_fig)
         write_results(rows, out_dir)  # after every controller: an interruption keeps what finished

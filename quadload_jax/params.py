@@ -1,8 +1,9 @@
-"""Physical parameters of the quadrotor, its rotors and the suspended load (paper Table 1).
+"""Physical parameters of the quadrotor, its rotors and the suspended load (Table 1 of Zhou, Zhang, Zhang
+and Liu, "Stabilization and Trajectory Control of a Quadrotor with Uncertain Suspended Load").
 
 Every field is an array leaf so that any of them (load mass, cable length, inertia, thrust limit, ...)
 can be swept with ``jax.vmap`` or differentiated.  Units are SI throughout; the world frame is
-x, y horizontal and **z up**, gravity ``-gravity * e_z``.
+x, y horizontal and **z up**, gravity ``-gravity * e_z`` (docs/model.md, 'Frames and state').
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ TABLE1 = dict(
 )
 
 
-#: The default total thrust limit, N: (m_q + M_max) g = 15.70 N (docs/model.md, 'Thrust limit').
+#: The default total thrust limit, N: (m_q + M_max) g = 15.70 N (docs/model.md, 'Rotors and thrust limit').
 DEFAULT_TOTAL_THRUST = (TABLE1["quad_mass"] + TABLE1["max_payload"]) * GRAVITY
 
 
@@ -68,7 +69,9 @@ def default_rotor_speed_max(
     thrust_coeff: float = TABLE1["thrust_coeff"],
     gravity: float = GRAVITY,
 ) -> float:
-    """Rotor speed limit (rad/s) at which the total thrust is (m_q + M_max) g (docs/model.md, 'Thrust limit'): ~354 rad/s."""
+    """Rotor speed limit (rad/s) at which the total thrust is (m_q + M_max) g, ~354 rad/s: the paper gives no
+    limit; this one lets the vehicle just hover with the maximum payload (docs/model.md, 'Rotors and thrust
+    limit')."""
     return math.sqrt((quad_mass + max_payload) * gravity / (4.0 * thrust_coeff))
 
 

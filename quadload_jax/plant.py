@@ -1,4 +1,5 @@
-"""Coupled quadrotor + cable-suspended load dynamics (paper Eqs. 1-8 with the NOTES.md corrections).
+"""Coupled quadrotor + cable-suspended load dynamics (the paper's Eqs. 1-8, Eq. 8 corrected: docs/model.md,
+'Equations of motion').
 
 World frame {W}: x, y horizontal, **z up**, gravity ``-g e_z``.  Attitude: ZYX Euler angles
 (yaw psi, pitch theta, roll phi), body-to-world rotation ``R = Rz(psi) Ry(theta) Rx(phi)``; the rotors
@@ -11,7 +12,7 @@ The coupled accelerations are computed in closed form from the cable tension
 
 with ``d = (r, s, -zeta)`` the cable vector (vehicle -> load), ``dv`` its rate and ``F`` the thrust in the
 world frame; then ``a_q = (F + T d / L) / m_q - g e_z`` and ``a_L = -T d / (L m_L) - g e_z``.  This is the
-same motion as the corrected Eq. 8 (verified in the tests against an independent Lagrange-multiplier
+same motion as the corrected Eq. 8 (checked in the tests against an independent Lagrange-multiplier
 model) without a linear solve.  The cable force on the vehicle acts through its centre of gravity, so the
 rotational dynamics (Euler's equations, Eq. 4) are not affected by the load.
 """
@@ -25,7 +26,8 @@ import jax.numpy as jnp
 from .params import Params
 from .rotors import rotor_speeds_to_inputs
 
-# Status bits (per run, OR-accumulated over a rollout; jax-md style bitmask instead of exceptions).
+# Status bits (per run, OR-accumulated over a rollout; a bitmask instead of exceptions, so that one bad
+# member of a batch never stops the others; docs/model.md, 'Status bits').
 STATUS_OK = 0
 STATUS_SLACK = 1  #: cable tension fell below zero (taut-cable model no longer valid)
 STATUS_LOAD_ABOVE = 2  #: load reached the vehicle's horizontal plane (zeta <= 0)

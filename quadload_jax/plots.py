@@ -6,8 +6,12 @@ backend alone (a notebook keeps inline plotting) and works headless.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from matplotlib.figure import Figure
+
+from .io import atomic_write
 
 _STYLES = ("-", "--", "-.", ":")
 
@@ -55,15 +59,14 @@ def plot_runs(logs: dict, path, title: str = "", fmt: str | None = None) -> None
 
 
 def _save(fig, path):
+    """Write ``fig`` to ``path`` atomically (format from the suffix); returns the path."""
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_write(path, lambda fh: fig.savefig(fh, dpi=110, format=os.path.splitext(path)[1][1:] or "png"))
     return path
 
 
 def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     """Analogues of the paper's Figs. 5-11 for several controllers at one load mass; returns the paths."""
-    import os
-
     paths = []
     first = next(iter(logs.values()))
     t_ref = np.asarray(first.t)

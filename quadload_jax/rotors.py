@@ -1,4 +1,4 @@
-"""Rotor model and mixer (paper Eq. 6).
+"""Rotor model and mixer (the paper's Eq. 6; the thrust limit: docs/model.md, 'Rotors and thrust limit').
 
 Rotor i gives thrust ``F_i = b w_i^2`` along the body z axis and reaction torque ``Q_i = d w_i^2``.
 The generalised inputs are

@@ -47,12 +47,8 @@ sample times ``i * log_every * dt`` (:func:`sample_times`), reproduced with the 
 :mod:`quadload_jax.metrics` applies to ``log.t`` (``t0 <= t < t1``).  Windows are assumed to start on a
 sample (true for the square mission at 10 ms logging); otherwise the offset to the first sample is added.
 
-Which metric to tune: see ``docs/autotuning.md``.  Short version: with the Table 2 gains our model's
-relative-tilt settling time ``t_settle_rel_s`` is 0-0.03 s for PD and for the boundary-layer SMC (the tilt
-stays within 0.2 deg of the quasi-static tilt almost everywhere), ``t_settle_exit_s`` is pinned at the end
-of the 2.5 s manoeuvre (~2.5 s) for every stable controller, while the paper's ``t_smax_s`` ranges over
-0.7-1.4 s and depends on the gains and the mass: ``t_smax`` is the one that discriminates, so it is the
-tuning target (``t_settle_rel`` is offered as an objective too).
+Which metric to tune: ``docs/autotuning.md`` (and docs/model.md, 'Metrics', for why the paper's
+``t_smax`` is the default target on this mission and ``t_settle_rel`` an alternative).
 """
 
 from __future__ import annotations
@@ -65,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .metrics import Episodes
+from .mission import quasi_static_tilt
 from .rotors import inputs_to_rotor_forces
 
 _DEG = 180.0 / math.pi
@@ -348,9 +345,7 @@ def soft_t_smax(log, windows: SurrogateWindows, band_deg=0.2, temps: Temperature
 
 def relative_tilt_deg(log, gravity=9.81):
     """(roll, pitch) deviation from the quasi-static tilt the reference demands, deg, (n, 2) (signed)."""
-    roll_ref = -jnp.arctan(log.ref_acc[:, 1] / gravity)
-    pitch_ref = jnp.arctan(log.ref_acc[:, 0] / gravity)
-    return jnp.stack([log.euler[:, 0] - roll_ref, log.euler[:, 1] - pitch_ref], axis=-1) * _DEG
+    return (log.euler[:, :2] - quasi_static_tilt(jnp.asarray(log.ref_acc), gravity)) * _DEG
 
 
 def soft_t_settle_rel(log, windows: SurrogateWindows, band_deg=0.2, gravity=9.81,

@@ -32,7 +32,7 @@ SMALL = os.environ.get("QUADLOAD_SMALL", "") not in ("", "0")
 DEFAULTS = dict(
     steps=3 if SMALL else 200,
     tune_masses="0.05,0.5" if SMALL else "paper",
-    horizon=3.0 if SMALL else 32.5,
+    horizon=3.0 if SMALL else 32.5,  # quadload_jax.tune.DEFAULT_TUNING_HORIZON_S: two edges of the square
     grid=11 if SMALL else 101,
     out="runs/autotune_small" if SMALL else "runs/autotune",
 )
@@ -69,7 +69,7 @@ def _parser():
 
 
 def _masses(text):
-    from quadload_jax.sweep import PAPER_MASSES
+    from quadload_jax.paper import PAPER_MASSES
 
     if text == "paper":
         return list(PAPER_MASSES)
@@ -81,15 +81,17 @@ def bench_one(mode: str, controller: str, horizon: float, n_masses: int, params:
     import resource
 
     import jax
-
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
 
+    from quadload_jax.commands.common import set_precision
+
+    set_precision(True)
+    from quadload_jax.batch import batched_rollout
     from quadload_jax.mission import square_mission
+    from quadload_jax.paper import PAPER_MASSES
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
-    from quadload_jax.sweep import PAPER_MASSES
     from quadload_jax.tune import Problem, TuneSpec, parameter_names
 
     masses = PAPER_MASSES[-n_masses:]
@@ -99,13 +101,10 @@ def bench_one(mode: str, controller: str, horizon: float, n_masses: int, params:
     refs = np.ones(2)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
-    if mode == "rollout":  # the bare closed loop (log kept), vmapped over the masses: the unit of cost
-        from quadload_jax.rollout import rollout
-
+    if mode == "rollout":  # the bare closed loop (log kept), batched over the masses: the unit of cost
         ctrl = prob.controller
         cfg = prob.config
-        sim = jax.jit(lambda g: jax.vmap(lambda p, s0: rollout(p, g, prob.mission, s0, ctrl, cfg).log.quad_pos)(
-            prob.params_b, prob.s0_b))
+        sim = jax.jit(lambda g: batched_rollout(prob.params_b, g, prob.mission, prob.s0_b, ctrl, cfg).log.quad_pos)
 
     def run(theta):
         if mode == "rollout":
@@ -176,16 +175,16 @@ def main(argv=None) -> int:
     if args.bench:
         return bench(args)
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     import numpy as np
 
+    from quadload_jax.commands.common import set_precision
+
+    set_precision(True)  # float64, as quadload tune
     from quadload_jax.gains_io import save_gains
     from quadload_jax.mission import mission_duration, square_mission
     from quadload_jax.params import make_params
-    from quadload_jax.tune import (BEFORE_AFTER_METRICS, before_after_rows, multipliers, print_summary,
-                                   result_meta, summarize_rows, tune, write_csv)
+    from quadload_jax.tune import (BEFORE_AFTER_METRICS, before_after_rows, multipliers, print_before_after,
+                                   result_meta, summarize_rows, tune, write_table)
 
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for c in controllers:
@@ -217,22 +216,22 @@ def main(argv=None) -> int:
         d = os.path.join(args.out, c)
         os.makedirs(d, exist_ok=True)
         save_gains(os.path.join(d, "gains.json"), c, res.gains, meta=result_meta(res, {"script": "sweeps/autotune.py"}))
-        write_csv(os.path.join(d, "history.csv"), res.history)
+        write_table(os.path.join(d, "history.csv"), res.history)
         print(f"\n{c}: tuned in {t_tune:.1f} s ({args.steps} steps, compile {res.compile_s:.1f} s); best step "
               f"{res.best_step}; multipliers " + ", ".join(f"{k}={v:.3g}" for k, v in multipliers(c, res.theta, names=res.params).items()))
         t0 = time.perf_counter()
         rows = before_after_rows(c, res.base_gains, res.gains, grid, params, mission)
         all_rows += rows
         all_summary += summarize_rows(rows)
-        print_summary(rows, f"{c}: true metrics on the held-out grid ({len(grid)} masses, "
-                            f"{grid[0]:.3f}-{grid[-1]:.3f} kg), full mission; Table 2 vs tuned "
-                            f"(evaluation {time.perf_counter() - t0:.1f} s)")
+        print_before_after(rows, f"{c}: true metrics on the held-out grid ({len(grid)} masses, "
+                                 f"{grid[0]:.3f}-{grid[-1]:.3f} kg), full mission; Table 2 vs tuned "
+                                 f"(evaluation {time.perf_counter() - t0:.1f} s)")
         tune_rows = before_after_rows(c, res.base_gains, res.gains, tune_masses, params, mission)
-        write_csv(os.path.join(d, "before_after.csv"), tune_rows)
+        write_table(os.path.join(d, "before_after.csv"), tune_rows)
     cols = ["controller", "switching", "load_mass_kg"] + [f"{k}_{t}" for k in BEFORE_AFTER_METRICS
                                                           for t in ("table2", "tuned")] + ["status_table2", "status_tuned"]
-    write_csv(os.path.join(args.out, "heldout.csv"), all_rows, cols)
-    write_csv(os.path.join(args.out, "summary.csv"), all_summary)
+    write_table(os.path.join(args.out, "heldout.csv"), all_rows, cols)
+    write_table(os.path.join(args.out, "summary.csv"), all_summary)
     print(f"\nwrote {args.out}/heldout.csv, summary.csv and <controller>/gains.json, history.csv, before_after.csv")
     return 0
 

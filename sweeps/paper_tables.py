@@ -19,11 +19,12 @@ import sys
 import numpy as np
 
 from quadload_jax import plant
+from quadload_jax.controllers.registry import get_controller
+from quadload_jax.io import atomic_write
 from quadload_jax.mission import square_mission
-from quadload_jax.paper import PAPER_TABLE3, PAPER_TABLE4, print_tables, run_comparison
+from quadload_jax.paper import PAPER_MASSES, PAPER_TABLE3, PAPER_TABLE4, run_comparison
 from quadload_jax.params import make_params
 from quadload_jax.rollout import SimConfig
-from quadload_jax.sweep import PAPER_MASSES, get_controller
 
 CONTROLLERS = ("pd", "smc", "smc-sat", "mpc", "mpc-plain")
 
@@ -146,8 +147,7 @@ def main(argv=None):
         for claim, verdict, evidence in claims(results[setting]):
             print(f"- {claim}: {verdict} ({evidence})")
     os.makedirs(os.path.dirname(os.path.abspath(args.markdown)), exist_ok=True)
-    with open(args.markdown, "w") as fh:
-        fh.write(markdown(results))
+    atomic_write(args.markdown, markdown(results))
     print(f"\nwrote {args.markdown}")
 
 

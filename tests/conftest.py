@@ -1,4 +1,19 @@
-import jax
+"""Tests run in JAX's float32 default, as users do.  A test that needs float64 (precision checks, finite
+differences, agreement with the NumPy reference) says so: ``@pytest.mark.x64``, or
+``pytestmark = pytest.mark.x64`` for a whole module.  The precision of each test is restored after it, so a
+command run in-process with ``--x64`` does not leak into the next test."""
 
-# Precision tests need float64; float32 paths are exercised with explicit dtypes.
-jax.config.update("jax_enable_x64", True)
+import jax
+import pytest
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "x64: run this test with jax_enable_x64 on (float64)")
+
+
+@pytest.fixture(autouse=True)
+def _precision(request):
+    before = bool(jax.config.jax_enable_x64)
+    jax.config.update("jax_enable_x64", request.node.get_closest_marker("x64") is not None)
+    yield
+    jax.config.update("jax_enable_x64", before)

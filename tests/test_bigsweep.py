@@ -1,6 +1,6 @@
-"""Dense sweeps (quadload_jax.grid, quadload_jax.bigsweep): grid parsing and member ids, the results.csv
-contract with the paper's tables, SIGKILL + --resume equal to an uninterrupted run, an unstable member
-flagged while the rest of its chunk is unchanged, and the CLI's refusals (exit 2, one line)."""
+"""Dense sweeps (quadload_jax.sweep): grid parsing and member ids, the results.csv contract with the paper's
+tables, SIGKILL + --resume equal to an uninterrupted run, an unstable member flagged while the rest of its
+chunk is unchanged, the progress bar, and the CLI's refusals (exit 2, one line)."""
 
 import csv
 import json
@@ -14,8 +14,15 @@ import time
 import numpy as np
 import pytest
 
-from quadload_jax import bigsweep, grid, plant
-from quadload_jax.grid import GridError, parse_values
+from quadload_jax import bigsweep, plant
+from quadload_jax import sweep as qs
+from quadload_jax.cli import main as cli_main
+from quadload_jax.sweep import grid
+from quadload_jax.sweep.grid import GridError, parse_values
+
+
+def sweep_main(argv):
+    return cli_main(["sweep", *argv])
 
 # Short runs: 3 s of the mission at 1 ms, chunks of 16 members.
 SHORT = ["--duration", "3", "--chunk-size", "16", "--no-progress"]
@@ -81,6 +88,8 @@ def test_named_gain_scalings():
     assert mult["kd_att"].tolist() == [2.0, 6.0] and mult["kp_pos"].tolist() == [2.0, 2.0]
     assert "load_mass_estimate" not in mult and "tilt_limit" not in mult
     assert set(grid.gain_multipliers(g, "smc", smc_gains(), g.members("smc", 0, 1))) == {"k", "lam"}
+    # a variant scales the fields of its family (not its boundary layer or rate filter)
+    assert set(grid.gain_multipliers(g, "smc-sat", smc_gains(), g.members("smc-sat", 0, 1))) == {"k", "lam"}
     grid.check_gain_fields(g, {"pd": pd_gains(), "smc": smc_gains()})
     with pytest.raises(GridError, match="no field"):
         grid.check_gain_fields(grid.make_grid((0.3,), gain_scales=[a]), {"pd": pd_gains(), "smc": smc_gains()})
@@ -90,12 +99,12 @@ def test_named_gain_scalings():
 
 def test_auto_batch_shape():
     # bounded by memory, capped, a multiple of the devices and of the lanes, no larger than needed
-    assert bigsweep.auto_batch_shape(11, 1000, 1e9, 1, "cpu") == 16
-    assert bigsweep.auto_batch_shape(10_000, 1000, 1e9, 1, "cpu") == 256
-    assert bigsweep.auto_batch_shape(10_000, 1e6, 100e6, 1, "cpu") == 64
-    assert bigsweep.auto_batch_shape(10_000, 1000, 1e9, 4, "cpu") == 1024
-    assert bigsweep.auto_batch_shape(100_000, 1000, 1e12, 1, "gpu") == 16384
-    assert bigsweep.auto_batch_shape(30, 1000, 1e9, 4, "cpu") == 32
+    assert qs.auto_batch_shape(11, 1000, 1e9, 1, "cpu") == 16
+    assert qs.auto_batch_shape(10_000, 1000, 1e9, 1, "cpu") == 256
+    assert qs.auto_batch_shape(10_000, 1e6, 100e6, 1, "cpu") == 64
+    assert qs.auto_batch_shape(10_000, 1000, 1e9, 4, "cpu") == 1024
+    assert qs.auto_batch_shape(100_000, 1000, 1e12, 1, "gpu") == 16384
+    assert qs.auto_batch_shape(30, 1000, 1e9, 4, "cpu") == 32
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -126,7 +135,7 @@ def test_auto_batch_shape():
     (["--bogus"], "unrecognized"),
 ])
 def test_bad_input_exit_2_one_line(args, needle, capsys, tmp_path):
-    code = bigsweep.main(["--controllers", "pd", "--out", str(tmp_path / "o"), *args])
+    code = sweep_main(["--controllers", "pd", "--out", str(tmp_path / "o"), *args])
     err = capsys.readouterr().err
     lines = [x for x in err.splitlines() if x.strip()]
     assert code == 2 and len(lines) == 1 and needle in lines[0], err
@@ -135,8 +144,8 @@ def test_bad_input_exit_2_one_line(args, needle, capsys, tmp_path):
 
 def test_paper_masses_contract_and_tables(tmp_path, capsys):
     out = tmp_path / "paper"
-    assert bigsweep.main(["--controllers", "pd", "--masses", "paper", "--out", str(out), "--duration", "2",
-                          "--no-progress"]) == 0
+    assert sweep_main(["--controllers", "pd", "--masses", "paper", "--out", str(out), "--duration", "2",
+                       "--no-progress"]) == 0
     text = capsys.readouterr().out
     assert "Table 3" in text and "Table 4" in text and "50.6" in text  # the paper's 0.3 kg PD value beside ours
     rows = _rows(out / "results.csv")
@@ -148,8 +157,8 @@ def test_paper_masses_contract_and_tables(tmp_path, capsys):
     assert man["complete"] and man["chunks_done"] == ["pd-000000"] and man["controllers"]["pd"]["batch_shape"] == 16
     assert len(json.loads((out / "results.json").read_text())) == 11
     # a second run of a finished sweep starts over quietly; --resume of a finished one recomputes nothing
-    assert bigsweep.main(["--controllers", "pd", "--masses", "paper", "--out", str(out), "--duration", "2",
-                          "--no-progress", "--resume"]) == 0
+    assert sweep_main(["--controllers", "pd", "--masses", "paper", "--out", str(out), "--duration", "2",
+                       "--no-progress", "--resume"]) == 0
     assert _rows(out / "results.csv") == rows
     assert "closed loops in" not in capsys.readouterr().out
 
@@ -160,16 +169,16 @@ def test_paper_masses_contract_and_tables(tmp_path, capsys):
 
 def _spec(masses, gain_scales, duration=3.0):
     axes = [grid.Axis(grid.GAIN_SCALE, tuple(gain_scales))]
-    return bigsweep.SweepSpec(controllers=("pd",), controller_options={"pd": {}},
-                              grid=grid.make_grid(masses, gain_scales=axes), dt=1e-3, duration=duration,
-                              log_every={"pd": 10})
+    return qs.SweepSpec(controllers=("pd",), controller_options={"pd": {}},
+                        grid=grid.make_grid(masses, gain_scales=axes), dt=1e-3, duration=duration,
+                        log_every={"pd": 10})
 
 
 def test_unstable_member_flagged_rest_of_chunk_unchanged(tmp_path):
     masses = tuple(np.linspace(0.005, 0.5, 8).tolist())
     # 8 masses x (stable, negative gains): one chunk of 16 holding both
-    mixed = bigsweep.run_sweep(_spec(masses, (1.0, -1.0)), str(tmp_path / "mixed"), chunk_size=16, progress=False)
-    clean = bigsweep.run_sweep(_spec(masses, (1.0,)), str(tmp_path / "clean"), chunk_size=16, progress=False)
+    mixed = qs.run_sweep(_spec(masses, (1.0, -1.0)), str(tmp_path / "mixed"), chunk_size=16, progress=False)
+    clean = qs.run_sweep(_spec(masses, (1.0,)), str(tmp_path / "clean"), chunk_size=16, progress=False)
     assert len(mixed) == 16 and len(clean) == 8
     bad = [r for r in mixed if r["gain_scale"] == -1.0]
     good = [r for r in mixed if r["gain_scale"] == 1.0]
@@ -186,27 +195,30 @@ def test_unstable_member_flagged_rest_of_chunk_unchanged(tmp_path):
 
 _SLOW_DRIVER = textwrap.dedent("""
     import os, sys, time
-    import quadload_jax.bigsweep as b
+    from quadload_jax.cli import standalone_main
+    from quadload_jax.sweep import store
 
-    orig = b._record_chunk
+    orig = store.record_chunk
 
-    def record(out_dir, manifest, res, cols):
+    def record(out_dir, manifest, res, cols, **kw):
         if res.index >= 1:  # chunk 1 is in flight: leave a torn temporary file and wait to be killed
             with open(os.path.join(out_dir, "chunks", ".tmp-torn.csv"), "w") as fh:
                 fh.write("controller,member_id\\npd,1")
             print("INFLIGHT", flush=True)
             time.sleep(120)
-        orig(out_dir, manifest, res, cols)
+        orig(out_dir, manifest, res, cols, **kw)
 
-    b._record_chunk = record
-    sys.exit(b.main(sys.argv[1:]))
+    store.record_chunk = record
+    sys.exit(standalone_main("sweep", sys.argv[1:]))
 """)
 
 
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path, capsys):
     args = ["--controllers", "pd", "--masses", "0.005:0.5:56", *SHORT]  # 4 chunks, the last one padded
     env = _env(tmp_path)
-    full = subprocess.Popen([sys.executable, "-m", "quadload_jax.bigsweep", *args, "--out", str(tmp_path / "full")],
+    # the uninterrupted run through `python -m quadload_jax.sweep`, the resumed one through the old
+    # `python -m quadload_jax.bigsweep`: both are `quadload sweep`
+    full = subprocess.Popen([sys.executable, "-m", "quadload_jax.sweep", *args, "--out", str(tmp_path / "full")],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     killed = subprocess.Popen([sys.executable, "-c", _SLOW_DRIVER, *args, "--out", str(tmp_path / "part")], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -228,7 +240,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path, capsys):
 
     # without --resume an unfinished sweep is refused; with other settings too (in-process: nothing runs)
     for extra, needle in (([], "--resume"), (["--resume", "--band-deg", "0.3"], "other settings")):
-        assert bigsweep.main([*args, *extra, "--out", str(part)]) == 2
+        assert sweep_main([*args, *extra, "--out", str(part)]) == 2
         err = capsys.readouterr().err
         assert needle in err and len(err.strip().splitlines()) == 1, err
 
@@ -250,21 +262,54 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path, capsys):
 
 
 def test_ray_runner_missing_is_one_line(monkeypatch, capsys, tmp_path):
-    from quadload_jax import ray_runner
+    from quadload_jax.sweep import ray as sweep_ray
 
-    monkeypatch.setattr(ray_runner, "available", lambda: False)
+    monkeypatch.setattr(sweep_ray, "available", lambda: False)
     assert bigsweep.main(["--controllers", "pd", "--runner", "ray", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "pip install" in err and "ray" in err
 
 
-def test_progress_bar_line():
+def test_progress_bar_in_a_log_file():
     import io
 
+    # not a terminal: one line per redraw, at most one per interval, and always the last one
     buf = io.StringIO()
-    bar = bigsweep.Progress(100, 20, buf, min_interval=0.0)
+    bar = qs.Progress(100, 20, buf, min_interval=3600.0)
     bar.start("pd")
     time.sleep(0.01)
     bar.update(30)
-    line = buf.getvalue().strip().splitlines()[-1]
-    assert "50/100 members" in line and "members/s" in line and "ETA" in line and "[############" in line
+    bar.update(10)  # within the interval: no line
+    bar.start("smc")
+    bar.update(40)
+    bar.close()
+    lines = buf.getvalue().splitlines()
+    assert "\r" not in buf.getvalue() and len(lines) == 2, lines
+    assert "20/100 members" in lines[0] and "sweep pd" in lines[0]
+    assert "100/100 members" in lines[1] and "sweep smc" in lines[1] and "members/s" in lines[1]
+    assert "ETA" in lines[1] and "[" + "#" * 24 + "]" in lines[1]
+    buf = io.StringIO()
+    bar = qs.Progress(10, 0, buf, min_interval=0.0)
+    bar.start("pd")
+    bar.update(5)
+    assert "5/10 members ( 50.0 %)" in buf.getvalue().splitlines()[-1]
+    quiet = io.StringIO()
+    bar = qs.Progress(10, 0, quiet, enabled=False)
+    bar.start("pd")
+    bar.update(10)
+    bar.close()
+    assert quiet.getvalue() == ""
+
+
+def test_float64_spec_needs_x64():
+    # the library never turns x64 on: a float64 spec in a float32 process is refused, not silently downcast
+    spec = _spec((0.1,), (1.0,))._replace(x64=True)
+    with pytest.raises(qs.SweepError, match="x64"):
+        qs.ChunkRunner(spec, "pd", 8)
+
+
+def test_old_names_still_import():
+    from quadload_jax.sweep import PAPER_MASSES, get_controller, run_batch, slice_log  # noqa: F401
+
+    assert bigsweep.SweepSpec is qs.SweepSpec and bigsweep.run_sweep is qs.run_sweep
+    assert len(PAPER_MASSES) == 11 and get_controller("pd")[1].kp_pos.shape == (3,)

@@ -27,7 +27,12 @@ def test_simulate_end_to_end(tmp_path):
         assert k in d.files, k
     n = d["t"].shape[0]
     assert n == 400 and d["quad_pos"].shape == (n, 3) and d["controls"].shape == (n, 4)
-    np.testing.assert_allclose(np.linalg.norm(d["load_pos"] - d["quad_pos"], axis=1), 0.5, atol=1e-5)
+    # the columns belong together: the load velocity is the time derivative of the load position (central
+    # differences on the 10 ms log), and the swinging load's tension averages its weight m_L g
+    fd = (d["load_pos"][2:] - d["load_pos"][:-2]) / (d["t"][2:] - d["t"][:-2])[:, None]
+    assert np.max(np.abs(d["load_vel"][1:-1, :2])) > 0.05  # the load does swing
+    np.testing.assert_allclose(fd, d["load_vel"][1:-1], atol=2e-3)
+    assert float(np.mean(d["cable_tension"])) == pytest.approx(0.3 * 9.81, rel=0.02)
     swing0 = np.degrees(np.arcsin((d["load_pos"][0, 0] - d["quad_pos"][0, 0]) / 0.5))
     assert abs(swing0 - 5.0) < 1e-3
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
@@ -64,6 +69,21 @@ def test_bad_input_exit_2_one_line(args, needle, capsys, tmp_path, monkeypatch):
     assert len(lines) == 1 and needle in lines[0], err
     assert "Traceback" not in err
     assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("flag", ["--out", "--plot"])
+def test_output_under_a_regular_file_is_refused(flag, tmp_path, capsys):
+    """A path below a regular file cannot be written by anyone, root included: refused before running,
+    one line, nothing written, the file untouched."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    target = blocker / ("run.npz" if flag == "--out" else "run.png")
+    code = main(["simulate", "--duration", "1", flag, str(target)])
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 2 and len(lines) == 1 and str(blocker) in lines[0], err
+    assert "Traceback" not in err
+    assert os.listdir(tmp_path) == ["file"] and blocker.read_text() == "x"
 
 
 def test_unwritable_output_directory(tmp_path, capsys):
@@ -108,11 +128,11 @@ def test_gains_file_used_by_simulate_and_sweep(tmp_path, capsys):
                  "--gains", str(path), "--out", str(tmp_path / "sw")]) == 0
     capsys.readouterr()
     row = next(csv.DictReader(open(tmp_path / "sw" / "results.csv")))
-    api = sweep_load_masses([0.3], make_pd(), pd_gains(dtype=jnp.float64)._replace(
+    api = sweep_load_masses([0.3], make_pd(), pd_gains()._replace(
         kp_pos=jnp.array([6.0, 6.0, 30.0]), kd_pos=jnp.array([5.0, 5.0, 12.0])),
-        make_params(0.3, dtype=jnp.float64), square_mission(dtype=jnp.float64), SimConfig(duration=3.0), keep_log=False)
-    default = sweep_load_masses([0.3], make_pd(), pd_gains(dtype=jnp.float64), make_params(0.3, dtype=jnp.float64),
-                                square_mission(dtype=jnp.float64), SimConfig(duration=3.0), keep_log=False)
+        make_params(0.3), square_mission(), SimConfig(duration=3.0), keep_log=False)
+    default = sweep_load_masses([0.3], make_pd(), pd_gains(), make_params(0.3), square_mission(),
+                                SimConfig(duration=3.0), keep_log=False)
     tuned_ez = float(api.metrics["e_max_z_m"][0])
     assert abs(tuned_ez - float(default.metrics["e_max_z_m"][0])) > 1e-3  # the file matters
     assert sim["e_max_z_m"] == pytest.approx(tuned_ez, rel=1e-4)

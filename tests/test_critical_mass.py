@@ -1,8 +1,9 @@
 """Critical motion mass (quadload_jax.critical_mass) and load schedules from text (quadload_jax.schedules).
 
-Analytic formulas against hand values; the simulated surface on a tiny grid (monotone in the thrust limit,
-never above the hover limit); schedule parsing; the batched drop experiment against single runs; the CLI's
-refusals.  Short horizons and float32 for the closed loops (the file runs in well under a minute).
+Analytic formulas against hand values (float64); the simulated surface on a tiny grid (monotone in the
+thrust limit, never above the hover limit); the CSV format; schedule parsing; the batched drop experiment
+against single runs (float64); the command's refusals.  Short horizons and float32 for the closed loops
+(the file runs in well under a minute).
 """
 
 from __future__ import annotations
@@ -14,11 +15,16 @@ import numpy as np
 import pytest
 
 from quadload_jax import critical_mass as cm
-from quadload_jax.cli import CLIError, _Parser
+from quadload_jax.batch import slice_log
+from quadload_jax.commands import critical_mass as cm_command
+from quadload_jax.commands.common import CLIError, Parser
+from quadload_jax.controllers.registry import get_controller
+from quadload_jax.critical_mass.surface import _grid_result
+from quadload_jax.io import read_csv
 from quadload_jax.mission import SQUARE_DIRECTIONS, square_mission
+from quadload_jax.params import make_params
 from quadload_jax.rollout import LoadSchedule, load_mass_at, simulate
 from quadload_jax.schedules import initial_mass, parse_load_schedule, parse_schedule_points, schedule_masses
-from quadload_jax.sweep import get_controller, slice_log
 
 G = 9.81
 F32 = jnp.float32
@@ -27,6 +33,7 @@ F32 = jnp.float32
 # ------------------------------------------------------------------------------------------ analytic
 
 
+@pytest.mark.x64
 def test_critical_motion_mass_hand_values():
     # a -> 0: m_cm is the hover limit U1_max/g - m_q: 15.696 N holds 1.6 kg in total, 0.6 kg of load
     assert float(cm.critical_motion_mass(15.696, 0.0)) == pytest.approx(0.6, abs=1e-12)
@@ -50,6 +57,7 @@ def test_critical_motion_mass_hand_values():
     assert math.isnan(float(cm.critical_motion_mass(9.0, 0.0)))
 
 
+@pytest.mark.x64
 def test_critical_acceleration_hand_values_and_inverse():
     # 0.5 kg at 15.696 N: sqrt(15.696^2 - 14.715^2) / 1.5 = 3.6413 m/s^2
     a = float(cm.critical_acceleration(0.5, 15.696))
@@ -70,17 +78,28 @@ def test_scaled_mission_keeps_timing():
     m = cm.scaled_mission(2.0, hold_time=5.0)
     from quadload_jax.mission import mission_duration, peak_acceleration
 
-    assert float(peak_acceleration(m)) == pytest.approx(2.0, rel=1e-12)
+    assert float(peak_acceleration(m)) == pytest.approx(2.0, rel=1e-6)
     assert float(m.edge_length) == pytest.approx(62.5)
     assert mission_duration(m) == pytest.approx(20.0)
-    assert float(peak_acceleration(cm.scaled_mission(cm.PAPER_ACCEL))) == pytest.approx(0.032)
+    assert float(peak_acceleration(cm.scaled_mission(cm.PAPER_ACCEL))) == pytest.approx(0.032, rel=1e-6)
+
+
+def test_cells_missions_one_per_member():
+    # members keep their own acceleration (the missions are built once per distinct value, then gathered)
+    ms = cm.cells_missions([2.0, 0.5, 2.0, 1.0], hold_time=3.0)
+    np.testing.assert_allclose(np.asarray(ms.edge_length), [62.5, 15.625, 62.5, 31.25], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ms.hover_time), 3.0)
+    assert ms.directions.shape == (4, 1, 3)
+    p = cm.cells_params(make_params(0.1, dtype=F32), [14.0, np.inf], [0.2, 0.3])
+    np.testing.assert_allclose(4.0 * p.thrust_coeff * p.rotor_speed_max**2, [14.0, np.inf], rtol=1e-6)
+    np.testing.assert_allclose(p.load_mass, [0.2, 0.3], rtol=1e-7)
 
 
 def test_grid_result_logic():
     masses = np.array([0.1, 0.2, 0.3, 0.4])
     passed = np.array([[True, True, False, False], [False, True, True, False], [True, True, True, True],
                        [False, False, False, False]])
-    m, up = cm._grid_result(passed, masses)
+    m, up = _grid_result(passed, masses)
     np.testing.assert_allclose(m, [0.2, 0.0, 0.4, 0.0])
     np.testing.assert_allclose(up, [0.3, 0.1, np.nan, 0.1])
 
@@ -113,7 +132,20 @@ def test_simulated_critical_mass_within_hover_limit(tiny_surface):
     # with the altitude held, no controller carries more than the rotors can hover
     assert np.all(s.m_cm[:, 0] <= s.hover + 1e-9)
     rows = cm.surface_rows([s])
-    assert len(rows) == 3 and set(cm.SURFACE_COLUMNS) <= set(rows[0])
+    assert len(rows) == 3 and [r["u1_max_N"] for r in rows] == [12.5, 14.0, 16.0]
+    assert [r["m_cm_sim_kg"] for r in rows] == pytest.approx(s.m_cm[:, 0].tolist())
+
+
+def test_csv_format(tmp_path):
+    # 6 significant digits for floats, inf/nan as Python writes them, CRLF line ends, missing cells empty
+    rows = [{"controller": "pd", "u1_max_N": 1.0 / 3.0, "accel_mps2": 2.0, "m_cm_sim_kg": 0.0,
+             "m_cm_sim_upper_kg": float("nan"), "hover_limit_kg": float("inf"), "note": "a, b"}]
+    path = cm.write_table(tmp_path / "t.csv", rows, cm.SURFACE_COLUMNS)
+    assert open(path, "rb").read() == (
+        b"controller,u1_max_N,accel_mps2,m_cm_sim_kg,m_cm_sim_upper_kg,m_cm_xy_kg,m_cm_xy_upper_kg,"
+        b"m_cm_analytic_kg,hover_limit_kg,method,note\r\n"
+        b'pd,0.333333,2,0,nan,,,,inf,,"a, b"\r\n')
+    assert [p.name for p in tmp_path.iterdir()] == ["t.csv"]
 
 
 def test_grid_method_brackets_the_bisection(tiny_surface):
@@ -159,11 +191,11 @@ def test_parse_schedule_forms(text, times, masses):
 
 
 def test_parse_schedule_evaluates():
-    s = parse_load_schedule("step:0.3@20>0.05", dtype=jnp.float64)
+    s = parse_load_schedule("step:0.3@20>0.05", dtype=F32)
     assert isinstance(s, LoadSchedule)
     assert float(load_mass_at(s, jnp.asarray(19.99))) == pytest.approx(0.3)
     assert float(load_mass_at(s, jnp.asarray(20.0))) == pytest.approx(0.05)
-    r = parse_load_schedule("ramp:0.4@5>0.2@15", dtype=jnp.float64)
+    r = parse_load_schedule("ramp:0.4@5>0.2@15", dtype=F32)
     assert [float(load_mass_at(r, jnp.asarray(t))) for t in (0, 5, 10, 15, 30)] == pytest.approx(
         [0.4, 0.4, 0.3, 0.2, 0.2])
     assert initial_mass("ramp:0.4@5>0.2@15") == 0.4
@@ -202,6 +234,7 @@ def test_parse_schedule_rejects(text, needle):
 # ------------------------------------------------------------------------------------------ drops in flight
 
 
+@pytest.mark.x64
 def test_drop_sweep_batched_equals_single_run():
     ctrl, gains = get_controller("pd", dtype=jnp.float64)
     mission = square_mission(edge_length=0.2, accel_time=1.0, cruise_time=1.0, hover_time=3.0,
@@ -213,7 +246,6 @@ def test_drop_sweep_batched_equals_single_run():
     i = 2  # the drop at 4 s
     sched = LoadSchedule(jnp.asarray([0.0, 4.0, 4.0, 4.0]), jnp.asarray([0.3, 0.3, 0.005, 0.005]))
     from quadload_jax import plant
-    from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
 
     p = make_params(0.3, dtype=jnp.float64)
@@ -253,9 +285,9 @@ def test_change_schedules_validation():
 
 
 def _parse(argv):
-    parser = _Parser(prog="quadload")
-    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
-    cm.add_critical_mass_parser(sub)
+    parser = Parser(prog="quadload")
+    sub = parser.add_subparsers(dest="command", parser_class=Parser)
+    cm_command.add_parser(sub)
     return parser.parse_args(argv)
 
 
@@ -266,8 +298,8 @@ def _parse(argv):
         (["--controllers", "pd,pd"], "twice"),
         (["--controllers", "lqr"], "unknown controller"),
         (["--thrusts", "a,b"], "--thrusts"),
-        (["--thrusts", "-3"], "positive"),
-        (["--accels", "0,1"], "positive"),
+        (["--thrusts", "-3"], "> 0"),
+        (["--accels", "0,1"], "> 0"),
         (["--mass-range", "0.5:0.1"], "--mass-range"),
         (["--dt", "0.5"], "--dt"),
         (["--iters", "-1"], "--iters"),
@@ -280,8 +312,8 @@ def _parse(argv):
 def test_cli_refuses_bad_input(tmp_path, extra, needle):
     with pytest.raises(CLIError, match=None) as e:
         args = _parse(["critical-mass", "--out", str(tmp_path / "o")] + extra)
-        cm.cmd_critical_mass(args)
-    assert needle in str(e.value)
+        cm_command.run(args)
+    assert needle in str(e.value) and "\n" not in str(e.value)
     assert not (tmp_path / "o").exists()
 
 
@@ -289,7 +321,7 @@ def test_cli_refuses_file_as_out(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(CLIError, match="not a directory"):
-        cm.cmd_critical_mass(_parse(["critical-mass", "--out", str(f)]))
+        cm_command.run(_parse(["critical-mass", "--out", str(f)]))
 
 
 @pytest.mark.slow
@@ -298,9 +330,15 @@ def test_cli_end_to_end(tmp_path):
     args = _parse(["critical-mass", "--controllers", "pd", "--out", str(out), "--thrusts", "13,16", "--accels",
                    "0.032,2", "--probes", "3", "--iters", "1", "--hold-time", "3", "--fig12-duration", "20",
                    "--no-unlimited"])
-    assert cm.cmd_critical_mass(args) == 0
+    assert cm_command.run(args) == 0
     for name in ("critical_mass_surface.csv", "critical_mass_surface.png", "critical_mass_lines.png", "fig12.csv",
                  "fig12.png"):
         assert (out / name).stat().st_size > 100, name
     assert (out / "fig12.png").read_bytes()[:4] == b"\x89PNG"
     assert not [p for p in out.iterdir() if ".tmp" in p.name]
+    fig12 = read_csv(out / "fig12.csv")
+    assert [(r["u1_max_N"], r["load_mass_kg"]) for r in fig12] == [("14.7151", "0.5"), ("14.7151", "0.55"),
+                                                                  ("15.696", "0.5"), ("15.696", "0.55")]
+    assert tuple(fig12[0]) == cm.FIG12_COLUMNS
+    assert len(read_csv(out / "critical_mass_surface.csv")) == 4  # --no-unlimited: no extra row
+

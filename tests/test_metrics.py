@@ -1,7 +1,10 @@
-"""Metric definitions on synthetic logs with known answers."""
+"""Metric definitions on synthetic logs with known answers (float32); the online accumulation against the
+full-log definitions on real closed loops (float64: the two must agree to rounding)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from quadload_jax.metrics import Episodes, compute_metrics
 from quadload_jax.rollout import Log
@@ -38,8 +41,8 @@ def test_paper_stabilisation_time_first_entry_after_peak():
     # last exit: leaves at 9.5 s
     assert abs(float(m["t_settle_exit_s"]) - 4.5) < 0.011
     assert abs(float(m["phi_max_deg"]) - 1.0) < 0.01
-    assert abs(float(m["e_max_m"]) - 0.05) < 1e-9
-    assert abs(float(m["e_max_x_m"]) - 0.03) < 1e-9
+    assert abs(float(m["e_max_m"]) - 0.05) < 1e-7
+    assert abs(float(m["e_max_x_m"]) - 0.03) < 1e-7
 
 
 def test_episode_that_never_leaves_the_band_is_zero_and_censoring():
@@ -49,7 +52,7 @@ def test_episode_that_never_leaves_the_band_is_zero_and_censoring():
     eps = Episodes(roll=((0.0, 10.0),), pitch=((2.0, 10.0),), roll_rel=(), pitch_rel=())
     m = compute_metrics(synthetic_log(t, roll, pitch), eps, 0.5)
     assert float(m["t_smax_roll_s"]) == 0.0
-    assert abs(float(m["t_smax_pitch_s"]) - 8.0) < 1e-9
+    assert abs(float(m["t_smax_pitch_s"]) - 8.0) < 1e-6
 
 
 def test_relative_settling_uses_quasi_static_tilt():
@@ -67,23 +70,26 @@ def test_relative_settling_uses_quasi_static_tilt():
     assert float(m["theta_max_deg"]) > 2.8
 
 
+@pytest.mark.x64
 def test_online_metrics_equal_full_log_metrics():
     """The metrics accumulated in the scan's carry equal those computed from the full log (PD and the
-    chattering sign-SMC, whose ripples exercise every episode rule)."""
+    chattering sign-SMC, whose ripples exercise every episode rule), over the whole mission."""
+    from quadload_jax.batch import sweep_load_masses
+    from quadload_jax.controllers.registry import get_controller
     from quadload_jax.metrics import episodes, METRIC_NAMES
     from quadload_jax.mission import square_mission
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
-    from quadload_jax.sweep import get_controller, sweep_load_masses
 
     mis = square_mission(dtype=jnp.float64)
     eps = episodes(mis)
+    full_log_metrics = jax.jit(compute_metrics, static_argnames=("eps", "band_deg"))
     for name in ("pd", "smc"):
         ctrl, gains = get_controller(name, dtype=jnp.float64)
         res = sweep_load_masses([0.05, 0.3], ctrl, gains, make_params(0.3, dtype=jnp.float64), mis,
                                 SimConfig(log_every=10), keep_log=True)
         for i in range(2):
             log = type(res.log)(*[x[i] for x in res.log])
-            ref = compute_metrics(log, eps, 0.5)
+            ref = full_log_metrics(log, eps=eps, cable_length=0.5)
             for k in METRIC_NAMES:
                 np.testing.assert_allclose(res.metrics[k][i], ref[k], rtol=1e-9, atol=1e-9, err_msg=f"{name} {k}")

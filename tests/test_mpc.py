@@ -1,10 +1,11 @@
 """MPC (Sec. 3.3): condensed prediction, QP solver, Kalman predictor, closed loop, vmap, gradients.
 
 K (the fixed number of accelerated projected-gradient iterations) was chosen on QPs captured from the
-square mission (``capture_qps`` below, with the warm start the controller really uses): the relative
-suboptimality (J_K - J*)/|J*| against the exact solution (tests/qp_reference.py) is printed by
-``test_captured_mission_qps_suboptimality`` (run with -s); the numbers behind the default are in the
-module docstring of quadload_jax/controllers/mpc.py.
+square mission (``capture_qps`` below, with the warm start the controller really uses); the relative
+suboptimality (J_K - J*)/|J*| against the exact solution (tests/qp_reference.py) is held to the bounds
+documented in docs/model.md, 'Controllers' by ``test_captured_mission_qps_suboptimality`` (run with -s to
+see the quantiles).  QP, conditioning and gradient checks run in float64 (``x64``); the closed loops run
+in the float32 default.
 """
 
 from __future__ import annotations
@@ -29,6 +30,12 @@ from qp_reference import random_box_qp, solve_box_qp
 
 F64 = jnp.float64
 PIECE = SimConfig(duration=20.0)
+ATOL = 1e-4  # m: batched against single runs in float32 (the QPs amplify rounding to ~2e-5 m over 20 s)
+
+#: Documented relative suboptimality of the K = 60 solves on the mission's QPs (docs/model.md,
+#: 'Controllers'): 99th percentile and maximum, translation and attitude.
+SUBOPT_P99 = {"trans": 6.4e-5, "rot": 1.0e-4}
+SUBOPT_MAX = {"trans": 1.0e-3, "rot": 2.3e-4}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -100,6 +107,7 @@ def test_per_axis_condensed_matrices_are_blocks_of_eq20():
     assert np.all(gam6[:3] == 0)  # y(k+1|k) does not depend on U
 
 
+@pytest.mark.x64
 def test_qp_objective_is_eq21():
     """0.5 U'HU + f'U differs from Eq. 21 (simulated) by a U-independent constant."""
     ax = mpc._axis_constants(0.05, 25, True, "euler", 1e-4, 1e-4, 10.0)
@@ -122,6 +130,7 @@ def test_qp_objective_is_eq21():
     np.testing.assert_allclose(diffs[0], diffs[2], rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.x64
 def test_preconditioning_reduces_kappa():
     p = make_params(0.3, dtype=F64)
     g = mpc.mpc_gains(dtype=F64)
@@ -138,7 +147,7 @@ def test_preconditioning_reduces_kappa():
         full = np.asarray(qp.condition_number(jax.scipy.linalg.block_diag(*h)))
         out[name] = (full, raw, scaled)
         assert np.all(scaled < 400) and np.all(scaled < raw)
-    # the NOTES.md example: dT = 0.05, Y = 300, S = 1 on the tilt axis: kappa ~ 3e4 unscaled
+    # badly chosen weights: dT = 0.05, Y = 300, S = 1 on the tilt axis: kappa ~ 3e4 unscaled
     ax = mpc._axis_constants(0.05, 25, False, "euler", 1e-4, 1e-4)
     h = mpc.axis_hessians(ax, jnp.array([300.0]), jnp.array([1.0]), jnp.array([9.81]))
     assert float(qp.condition_number(h)[0]) == pytest.approx(3.0e4, rel=0.05)
@@ -153,7 +162,11 @@ _solve_jit = jax.jit(lambda h, f, lo, hi, iters: qp.solve(qp.prepare(h, precondi
                                                           iters=iters), static_argnums=4)
 
 
+@pytest.mark.x64
 def test_qp_converges_to_exact_on_random_problems():
+    """3000 iterations reach the exact optimum; K = 60 (the MPC's default) from a cold start obeys the
+    method's convergence bound J_K - J* <= (1 - 1/sqrt(kappa))^K (J_0 - J* + mu/2 |u_0 - u*|^2) on every
+    problem, from kappa = 10 to 1000 (unscaled here, so kappa is the problem's own)."""
     rng = np.random.default_rng(2)
     worst = 0.0
     subopt = []
@@ -165,17 +178,22 @@ def test_qp_converges_to_exact_on_random_problems():
             args = tuple(jnp.asarray(x) for x in (h, f, lo, hi))
             u = np.asarray(_solve_jit(*args, 3000))
             worst = max(worst, (qp.objective(h, f, u) - ex.obj) / abs(ex.obj))
-            u60 = np.asarray(_solve_jit(*args, mpc.DEFAULT_ITERS))
-            subopt.append((n, kappa, (qp.objective(h, f, u60) - ex.obj) / abs(ex.obj)))
             assert np.all(u >= lo) and np.all(u <= hi)
+            k = mpc.DEFAULT_ITERS
+            u_k = np.asarray(_solve_jit(*args, k))
+            u0 = np.clip(np.zeros(n), lo, hi)
+            mu = float(np.linalg.eigvalsh(h)[0])
+            bound = (1 - 1 / math.sqrt(kappa)) ** k * (
+                qp.objective(h, f, u0) - ex.obj + 0.5 * mu * np.sum((u0 - ex.u) ** 2))
+            gap = qp.objective(h, f, u_k) - ex.obj
+            assert -1e-12 * abs(ex.obj) <= gap <= bound, (n, kappa, gap, bound)
+            subopt.append((n, kappa, gap / abs(ex.obj), gap / bound))
     assert worst < 1e-10
-    for n, kappa, s in subopt:
-        assert s >= -1e-12
-        if kappa <= 100:
-            assert s < 1e-3
-    print("random QPs, K=60 cold start (n, kappa, rel. subopt):", [(n, k, f"{s:.1e}") for n, k, s in subopt])
+    print("random QPs, K=60 cold start (n, kappa, rel. subopt, gap/bound):",
+          [(n, k, f"{s:.1e}", f"{r:.1e}") for n, k, s, r in subopt])
 
 
+@pytest.mark.x64
 def test_qp_jit_vmap_and_gradient():
     rng = np.random.default_rng(3)
     probs = [random_box_qp(rng, 12, 20.0) for _ in range(3)]
@@ -205,15 +223,19 @@ def test_qp_jit_vmap_and_gradient():
 
 @pytest.fixture(scope="module")
 def captured():
-    """QPs from 10 s of the square mission at 0.3 kg (the controller's own warm starts)."""
-    p = make_params(0.3, dtype=F64)
-    ctrl = mpc.make_mpc(debug_info=True)
-    g = mpc.mpc_gains(dtype=F64)
-    m = square_mission(dtype=F64)
-    infos, cs = capture_qps(p, g, m, plant.hover_state(p), ctrl, n_ctrl=1000)
+    """QPs from 10 s of the square mission at 0.3 kg (the controller's own warm starts), in float64: a module
+    fixture is built before the per-test ``x64`` marker applies, so it turns float64 on itself."""
+    with jax.enable_x64(True):
+        p = make_params(0.3, dtype=F64)
+        ctrl = mpc.make_mpc(debug_info=True)
+        g = mpc.mpc_gains(dtype=F64)
+        m = square_mission(dtype=F64)
+        infos, cs = capture_qps(p, g, m, plant.hover_state(p), ctrl, n_ctrl=1000)
+    assert infos["qp_trans_f"].dtype == jnp.float64
     return infos, cs
 
 
+@pytest.mark.x64
 def test_captured_mission_qps_suboptimality(captured):
     infos, cs = captured
     rng = np.random.default_rng(4)
@@ -238,7 +260,7 @@ def test_captured_mission_qps_suboptimality(captured):
         assert np.all(v > -1e-9)
         q = np.quantile(v, [0.5, 0.9, 0.99, 1.0])
         print(f"{kind}: (J_K - J*)/|J*| median {q[0]:.1e}, 90% {q[1]:.1e}, 99% {q[2]:.1e}, max {q[3]:.1e}")
-        assert q[1] < 1e-3 and q[3] < 1e-2
+        assert q[1] <= SUBOPT_P99[kind] and q[3] <= SUBOPT_MAX[kind], (kind, q)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -296,10 +318,10 @@ MASSES = (0.005, 0.3, 0.5)
 @pytest.fixture(scope="module")
 def piece_runs():
     """20 s of the square mission: offset-free at three masses (singly and vmapped), plain at 0.3 kg."""
-    m = square_mission(dtype=F64)
-    g = mpc.mpc_gains(dtype=F64)
+    m = square_mission()
+    g = mpc.mpc_gains()
     ctrl = mpc.make_mpc()
-    ps = [make_params(ml, dtype=F64) for ml in MASSES]
+    ps = [make_params(ml) for ml in MASSES]
     singles = [simulate(p, g, m, plant.hover_state(p), ctrl, PIECE) for p in ps]
     pb = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ps)
     s0 = jax.vmap(plant.hover_state)(pb)
@@ -327,21 +349,21 @@ def test_closed_loop_stable_and_vmap_equals_loop(piece_runs):
         assert eh.max() < 0.01
         assert np.abs(np.asarray(res.log.euler[:, :2])).max() < math.radians(6.0)
         np.testing.assert_allclose(np.asarray(batched.log.quad_pos[i]), np.asarray(res.log.quad_pos),
-                                   atol=1e-9)
+                                   atol=ATOL)
         assert int(batched.status[i]) == int(res.status)
 
 
 def test_multirate_cond_stays_a_branch_under_vmap(piece_runs):
     """t is unbatched in the rollout, so the translational update's lax.cond is not turned into select."""
-    m = square_mission(dtype=F64)
-    g = mpc.mpc_gains(dtype=F64)
+    m = square_mission()
+    g = mpc.mpc_gains()
     ctrl = mpc.make_mpc()
-    pb = jax.vmap(lambda ml: make_params(0.3, dtype=F64)._replace(load_mass=ml))(jnp.array([0.1, 0.3]))
+    pb = jax.vmap(lambda ml: make_params(0.3)._replace(load_mass=ml))(jnp.array([0.1, 0.3]))
     s0 = jax.vmap(plant.hover_state)(pb)
     jaxpr = jax.make_jaxpr(jax.vmap(lambda p, s: rollout(p, g, m, s, ctrl, SimConfig(duration=0.1))))(pb, s0)
     assert "cond[" in str(jaxpr)  # a real conditional survives batching ...
     # ... whereas a batched t would turn it into a select of both branches (the counterfactual):
-    p = make_params(0.3, dtype=F64)
+    p = make_params(0.3)
     ref_fn = lambda tt: reference(m, tt)  # noqa: E731
     obs = Observation(plant.hover_state(p), jnp.zeros(3))
     cs = ctrl.init(g, p, obs, ref_fn, 0.0)
@@ -356,6 +378,7 @@ def test_multirate_cond_stays_a_branch_under_vmap(piece_runs):
     assert changes.size > 10 and np.all(changes % 5 == 0)
 
 
+@pytest.mark.x64
 def test_gradient_wrt_weight_is_finite():
     """Reverse mode through the whole closed loop (scan, cond, K-iteration QPs, Kalman, RK4) is finite and
     equals the central difference of the same computed function (step and momentum are differentiable)."""
@@ -380,8 +403,8 @@ def test_gradient_wrt_weight_is_finite():
 
 
 def test_bounds_are_realisable_and_validation():
-    p = make_params(0.5, dtype=F64)
-    g = mpc.mpc_gains(dtype=F64)
+    p = make_params(0.5)
+    g = mpc.mpc_gains()
     rng = np.random.default_rng(5)
     for u1 in (3.0, 9.81, 14.7, 15.5):
         lo, hi = mpc.torque_bounds(g, p, jnp.asarray(u1))
@@ -391,7 +414,7 @@ def test_bounds_are_realisable_and_validation():
             assert not bool(sat)
     lo, hi = mpc.trans_bounds(g, p, 25)
     assert float(hi[0, 0]) == pytest.approx(math.radians(6.0))
-    assert float(hi[2, 0]) == pytest.approx(0.97 * 4 * 3.13e-5 * float(p.rotor_speed_max) ** 2 - 9.81)
+    assert float(hi[2, 0]) == pytest.approx(0.97 * 4 * 3.13e-5 * float(p.rotor_speed_max) ** 2 - 9.81, rel=1e-5)
     assert mpc.make_mpc() is mpc.make_mpc(dt_mpc=0.05, K=mpc.DEFAULT_ITERS, estimator="offset_free")
     assert mpc.make_mpc() is not mpc.make_mpc(estimator="plain")
     with pytest.raises(ValueError):
@@ -399,5 +422,5 @@ def test_bounds_are_realisable_and_validation():
     with pytest.raises(ValueError):
         mpc.make_mpc(dt_mpc=0.035)
     with pytest.raises(ValueError):
-        simulate(p, g, square_mission(dtype=F64), plant.hover_state(p), mpc.make_mpc(),
+        simulate(p, g, square_mission(), plant.hover_state(p), mpc.make_mpc(),
                  SimConfig(duration=0.1, dt=2e-3, log_every=10))

@@ -14,6 +14,8 @@ from quadload_jax.params import make_params
 
 from reference_model import default_params, simulate_reference
 
+pytestmark = pytest.mark.x64  # agreement to 1e-6 with a float64 reference needs float64
+
 TOL = 1e-6
 F64 = jnp.float64
 

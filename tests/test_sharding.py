@@ -4,6 +4,7 @@ subprocess) gives the single-device results.
 Not bitwise: XLA compiles the 4-partition program differently (other fusion and vectorisation decisions),
 so float32 results agree to rounding (measured: <= 2e-6 absolute on metrics of order 1, statuses equal),
 float64 to ~5e-15.  Within one device count the results are bitwise reproducible (test_bigsweep.py).
+The partitioned program has no collectives (the members are independent).
 """
 
 import csv
@@ -21,14 +22,15 @@ ARGS = ["--controllers", "pd", "--masses", "0.005:0.5:30", "--cable-lengths", "0
 _DRIVER = textwrap.dedent("""
     import json, sys
     import jax
-    import quadload_jax.bigsweep as b
+    from quadload_jax.cli import standalone_main
+    from quadload_jax.sweep import ChunkRunner, SweepSpec
 
-    code = b.main(sys.argv[1:])
-    spec = b.SweepSpec.from_json(json.load(open(sys.argv[sys.argv.index("--out") + 1] + "/manifest.json"))["spec"])
-    r = b.ChunkRunner(spec, "pd", 16)
+    code = standalone_main("sweep", sys.argv[1:])
+    spec = SweepSpec.from_json(json.load(open(sys.argv[sys.argv.index("--out") + 1] + "/manifest.json"))["spec"])
+    r = ChunkRunner(spec, "pd", 16)
     r.compile()  # the program of the sweep (cached in this process)
     params_b, gains, mission, s0, _ = r.inputs(0, 5)
-    hlo = r._exe.as_text()
+    hlo = r.executable.as_text()
     print("INFO " + json.dumps({
         "devices": len(jax.devices()),
         "sharding": str(getattr(params_b.load_mass.sharding, "spec", None)),

@@ -1,6 +1,8 @@
-"""Sliding-mode cascade (quadload_jax.controllers.smc): Eq. 11-13 with the NOTES.md corrections.
+"""Sliding-mode cascade (quadload_jax.controllers.smc): Eqs. 11-13 with Eq. 12 corrected (docs/model.md,
+'Controllers'), checked against the plant's own dynamics.
 
-Short horizons throughout (the whole file runs in well under a minute on 2 CPU cores).
+Short horizons throughout, all in the float32 default (the gradient check's central difference too: its
+step is large enough for float32).
 """
 
 from __future__ import annotations
@@ -124,12 +126,16 @@ def test_each_input_uses_its_own_surface():
         assert float(u[0]) == float(base[0])  # U2 unchanged
 
 
-def test_gyroscopic_products():
-    inertia = jnp.array([7.5e-3, 8.0e-3, 1.3e-2])
-    ix, iy, iz = (float(v) for v in inertia)
-    got = gyroscopic_terms(inertia, jnp.array([1.0, 2.0, 3.0]))
-    want = [(iy - iz) / ix * 2.0 * 3.0, (iz - ix) / iy * 1.0 * 3.0, (ix - iy) / iz * 1.0 * 2.0]
-    np.testing.assert_allclose(got, want, rtol=1e-6)
+def test_gyroscopic_products_are_the_plants_torque_free_acceleration():
+    """At level attitude Euler rates are body rates, so the products the SMC compensates must be exactly the
+    angular acceleration the plant's Euler equations I w' = -w x (I w) give with no torque (equal rotors),
+    for an asymmetric inertia (all three products non-zero)."""
+    params = make_params(0.3, inertia=(7.5e-3, 8.0e-3, 1.3e-2))
+    rates = jnp.array([1.0, -2.0, 3.0])
+    got = gyroscopic_terms(params.inertia, rates)
+    w_dot = _plant_body_acc(params, jnp.zeros(3), rates, jnp.zeros(3), 12.0)
+    np.testing.assert_allclose(got, w_dot, rtol=1e-5)
+    assert np.all(np.abs(np.asarray(got)) > 0.05)  # every product matters
 
 
 def test_gyroscopic_compensation_cancels_plant_at_level_attitude():
@@ -224,6 +230,10 @@ def test_filtered_command_acceleration():
         np.testing.assert_allclose(info["desired_euler_acc"], alpha * (rate - x_f) / dt, rtol=1e-4, atol=1e-6)
         np.testing.assert_allclose(new_state, x_f + alpha * (rate - x_f), atol=1e-7)
         assert float(jnp.abs(rate[0])) > 1e-3  # a non-trivial rate
+        if tau > 0:  # a step D of the rate gives a spike of at most D/tau, not the raw D/dt
+            gap = np.abs(np.asarray(rate - x_f))
+            assert np.all(np.abs(np.asarray(info["desired_euler_acc"])) <= gap / tau * (1 + 1e-5))
+            assert float(jnp.abs(info["desired_euler_acc"][0])) < 0.1 * gap[0] / dt
 
 
 # ------------------------------------------------------------------------------------- closed loop
@@ -267,7 +277,7 @@ def test_hover_with_load_mass_estimate_stays_put(mode, pos_tol, tilt_tol):
 
 
 def test_without_estimate_table2_kz_sinks_at_predicted_rate():
-    """NOTES.md: k_z = 0.4 m/s^2 < m_L g / m_q, so only lam_z de_z supplies the rest: a steady sink at
+    """k_z = 0.4 m/s^2 < m_L g / m_q, so only lam_z de_z supplies the rest: a steady sink at
     (m_L g/m_q - k_z)/lam_z (0.51 m/s at 0.3 kg); a k_z above the weight holds altitude."""
     params = make_params(0.3)
     st0 = plant.hover_state(params)

@@ -1,6 +1,9 @@
 """Surrogates: bias bounds of the smooth blocks, exactness at zero temperature against the true metrics
 (on real closed-loop logs and on hand-made signals), convergence as the temperature goes to zero, finite
-gradients."""
+gradients.
+
+Every check here is a precision bound (exact to 1e-8 at zero temperature, bias bounds to 1e-12), so the
+module runs in float64."""
 
 import math
 
@@ -14,8 +17,10 @@ from quadload_jax import plant
 from quadload_jax import surrogates as S
 from quadload_jax.mission import square_mission
 from quadload_jax.params import make_params
+from quadload_jax.controllers.registry import get_controller
 from quadload_jax.rollout import Log, SimConfig, simulate
-from quadload_jax.sweep import get_controller
+
+pytestmark = pytest.mark.x64
 
 TOL = 1e-9  # exactness of the zero-temperature surrogates (float64)
 DURATION = 17.5  # one edge plus 2.5 s: two pitch episodes, six relative-tilt windows
@@ -32,7 +37,11 @@ def _run(name, **opts):
 
 @pytest.fixture(scope="module")
 def runs():
-    return {"pd": _run("pd"), "smc_sat": _run("smc", switching="sat"), "smc_sign": _run("smc", switching="sign")}
+    # A module fixture is built before the per-test x64 marker applies: turn float64 on for it.
+    with jax.enable_x64(True):
+        out = {"pd": _run("pd"), "smc_sat": _run("smc", switching="sat"), "smc_sign": _run("smc", switching="sign")}
+    assert all(log.quad_pos.dtype == jnp.float64 for _, _, log in out.values())
+    return out
 
 
 _surrogates = jax.jit(S.surrogate_metrics, static_argnames=("windows", "band_deg", "temps"))

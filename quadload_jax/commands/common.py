@@ -12,8 +12,9 @@ from __future__ import annotations
 import argparse
 import math
 
-from ..controllers.registry import controller_family, controller_names, controller_options, get_controller
-from ..grid import GridError, parse_values
+from ..controllers.registry import (REGISTRY, controller_family, controller_names, controller_options,
+                                    get_controller)
+from ..sweep.grid import GridError, parse_values
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit
 from ..rollout import SimConfig, log_every_steps
@@ -50,7 +51,7 @@ def finite_float(name):
 
 
 def values(text: str, option: str, **kw) -> tuple:
-    """:func:`quadload_jax.grid.parse_values` with its error as a :class:`CLIError`."""
+    """:func:`quadload_jax.sweep.grid.parse_values` with its error as a :class:`CLIError`."""
     try:
         return parse_values(text, option, **kw)
     except GridError as e:
@@ -144,10 +145,11 @@ def thrust_option(args) -> float | None:
     return math.inf if args.no_thrust_limit else args.max_thrust
 
 
-def plant_setup(args, load_masses):
+def plant_setup(args, load_masses, *, check_lift: bool = True):
     """Validate the plant options (:func:`add_plant_args`) and build ``(params, mission, duration, dtype)``.
 
-    ``load_masses``: every load mass the command will fly (kg); the heaviest must be liftable.  Sets
+    ``load_masses``: every load mass the command will fly (kg); with ``check_lift`` the heaviest must be
+    liftable at the thrust limit of the options (a command with a grid of limits checks it itself).  Sets
     float64 on with ``args.x64``.
     """
     from ..mission import mission_duration, square_mission
@@ -172,7 +174,8 @@ def plant_setup(args, load_masses):
         mission = square_mission(edge_length=args.edge_length, dtype=dtype)
     except ValueError as e:
         raise CLIError(str(e)) from None
-    check_liftable(load_masses, thrust)
+    if check_lift:
+        check_liftable(load_masses, thrust)
     duration = mission_duration(mission) if args.duration is None else args.duration
     if not (duration > 0):
         raise CLIError(f"--duration must be > 0 s, got {duration}")
@@ -201,6 +204,16 @@ def build_controller(name: str, *, dt: float, switching: str | None = None, x64:
                               **controller_options(name, physics_dt=dt, switching=switching))
     except ImportError as e:
         raise CLIError(f"controller {name!r} is not available: {e}") from None
+
+
+def check_switching(switching: str | None, names) -> None:
+    """Refuse ``--switching`` unless a controller of ``names`` takes it: a family with a switching option,
+    under its own name (a variant such as ``smc-sat`` fixes its law)."""
+    if switching is None:
+        return
+    if not any(n in REGISTRY and REGISTRY[n].switching_option for n in names):
+        takers = [f for f, e in REGISTRY.items() if e.switching_option]
+        raise CLIError(f"--switching applies to the {', '.join(takers)} controller only")
 
 
 def gains_file(path: str, name: str, dtype):

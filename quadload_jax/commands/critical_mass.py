@@ -1,10 +1,126 @@
-"""TRANSITIONAL wrapper of quadload critical-mass."""
-from .. import critical_mass as _cm
+"""``quadload critical-mass``: simulated critical-mass surfaces beside the paper's formula, the Fig. 12
+experiment and, optionally, loads dropped in flight; every input validated here, then
+:func:`quadload_jax.critical_mass.run_study`."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+
+from ..critical_mass.drops import DROP_TIMES
+from .common import (DT_MAX, CLIError, build_controller, check_dt, check_liftable, finite_float, names_list,
+                     output_dir, set_precision, values)
+
+DESCRIPTION = ("critical motion mass: simulated surfaces (thrust limit x mission acceleration) beside the "
+               "paper's formula, the Fig. 12 experiment and (optionally) loads dropped in flight")
+
+#: Length of the square mission the drops are flown on, s.
+SQUARE_DURATION = 75.0
 
 
-def add_parser(sub):
-    return _cm.add_critical_mass_parser(sub)
+def add_parser(subparsers):
+    """Add ``critical-mass`` to ``subparsers``; returns its parser."""
+    p = subparsers.add_parser("critical-mass", help=DESCRIPTION, description=DESCRIPTION)
+    p.add_argument("--controllers", default="pd,smc,mpc",
+                   help="comma-separated: pd,smc,mpc (variants smc-sat, smc-tanh, mpc-plain)")
+    p.add_argument("--out", required=True, help="output directory (created)")
+    p.add_argument("--thrusts", default="12:20:5",
+                   help="total thrust limits U1_max, N: a comma list or start:stop:count (12:20:5)")
+    p.add_argument("--accels", default="0.032,0.5,1,2,3,4",
+                   help="peak mission accelerations, m/s^2 (the 1 m / 15 s edge scaled), comma list or "
+                        "start:stop:count (0.032,0.5,1,2,3,4)")
+    p.add_argument("--method", choices=("bisect", "grid"), default="bisect",
+                   help="per cell: geometric probe + vectorised bisection (default), or a dense mass grid")
+    p.add_argument("--probes", type=int, default=10, help="bisect: probe masses per cell (10)")
+    p.add_argument("--iters", type=int, default=6, help="bisect: halvings after the probe (6)")
+    p.add_argument("--mass-points", type=int, default=24, help="grid: masses per cell (24)")
+    p.add_argument("--mass-range", default=None,
+                   help="MIN:MAX kg searched (default 0.005 : 1.25 x the hover limit of the largest thrust)")
+    p.add_argument("--hold-time", type=finite_float("--hold-time"), default=10.0,
+                   help="hover after the 15 s edge, s (10)")
+    p.add_argument("--arrive-window", type=finite_float("--arrive-window"), default=2.0,
+                   help="arrival no later than this after the reference arrives, s (2)")
+    p.add_argument("--e-frac", type=finite_float("--e-frac"), default=0.1,
+                   help="horizontal error tolerance as a fraction of the edge (0.1; at least 0.1 m)")
+    p.add_argument("--no-unlimited", action="store_true", help="skip the no-thrust-limit reference row")
+    p.add_argument("--no-fig12", action="store_true", help="skip the Fig. 12 experiment")
+    p.add_argument("--fig12-duration", type=finite_float("--fig12-duration"), default=75.0,
+                   help="Fig. 12 run length, s (75)")
+    p.add_argument("--recovery", action="store_true",
+                   help="also drop the load in flight (square mission): drop time x mass, recovery table")
+    p.add_argument("--drop-times", default=",".join(f"{t:g}" for t in DROP_TIMES),
+                   help="recovery: drop times, s (7.5,13.5,16,22,62: cruising and braking along x, "
+                        "accelerating and cruising along y, hovering)")
+    p.add_argument("--drop-masses", default="0.1,0.3,0.5", help="recovery: carried masses, kg")
+    p.add_argument("--dt", type=finite_float("--dt"), default=1e-3, help=f"physics step, s (1e-3; <= {DT_MAX})")
+    p.add_argument("--switching", choices=("sign", "sat", "tanh"), default=None,
+                   help="SMC switching function (default sign, the paper's)")
+    p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    return p
 
 
-def run(args):
-    return _cm.cmd_critical_mass(args)
+def _positive_values(text: str, option: str) -> list:
+    """A comma list or start:stop:count of positive finite values (blanks ignored)."""
+    return list(values("".join(text.split()), option, positive=True))
+
+
+def _mass_range(text: str | None):
+    """``--mass-range MIN:MAX`` as (MIN, MAX) kg, or None."""
+    if text is None:
+        return None
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise CLIError(f"--mass-range must be MIN:MAX (kg), got {text!r}") from None
+    if not (0 < lo < hi and math.isfinite(hi)):
+        raise CLIError(f"--mass-range must satisfy 0 < MIN < MAX, got {text!r}")
+    return lo, hi
+
+
+def run(args) -> int:
+    """Validate the options, build the controllers, run the study into ``--out`` (created) and print where
+    the files went."""
+    names = names_list(args.controllers, "--controllers")
+    thrusts = _positive_values(args.thrusts, "--thrusts")
+    accels = _positive_values(args.accels, "--accels")
+    check_dt(args.dt)
+    if not (args.hold_time > 0):
+        raise CLIError(f"--hold-time must be > 0 s, got {args.hold_time}")
+    if not (args.arrive_window >= 0):
+        raise CLIError(f"--arrive-window must be >= 0 s, got {args.arrive_window}")
+    if not (args.e_frac > 0):
+        raise CLIError(f"--e-frac must be > 0, got {args.e_frac}")
+    if args.probes < 2 or args.iters < 0 or args.mass_points < 2:
+        raise CLIError("need --probes >= 2, --iters >= 0 and --mass-points >= 2")
+    m_range = _mass_range(args.mass_range)
+    if not args.no_fig12 and not (args.fig12_duration > 15.0):
+        raise CLIError(f"--fig12-duration must exceed the 15 s edge, got {args.fig12_duration}")
+    drop_times = drop_masses = None
+    if args.recovery:
+        drop_times = _positive_values(args.drop_times, "--drop-times")
+        drop_masses = _positive_values(args.drop_masses, "--drop-masses")
+        if max(drop_times) >= SQUARE_DURATION:
+            raise CLIError(f"--drop-times must lie inside the {SQUARE_DURATION:g} s square mission")
+    out = output_dir(args.out)
+    dtype = set_precision(args.x64)
+    controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64) for n in names}
+    if drop_masses is not None:
+        try:
+            check_liftable(drop_masses, None, " of the default rotors")
+        except CLIError as e:
+            raise CLIError(f"--drop-masses: {e}") from None
+
+    from ..critical_mass import Criterion, run_study
+
+    os.makedirs(out, exist_ok=True)
+    t0 = time.perf_counter()
+    written = run_study(controllers, out, thrusts, accels, method=args.method, m_range=m_range,
+                        n_mass=args.mass_points, iters=args.iters, n_probe=args.probes, hold_time=args.hold_time,
+                        crit=Criterion(e_frac=args.e_frac, arrive_window=args.arrive_window),
+                        unlimited=not args.no_unlimited, fig12=not args.no_fig12,
+                        fig12_duration=args.fig12_duration, drop_times=drop_times, drop_masses=drop_masses,
+                        dt=args.dt, dtype=dtype)
+    print(f"\n{time.perf_counter() - t0:.1f} s; wrote " + ", ".join(sorted({os.path.basename(w) for w in written}))
+          + f" in {out}")
+    return 0

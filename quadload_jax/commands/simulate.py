@@ -8,8 +8,8 @@ import math
 import os
 
 from ..schedules import SCHEDULE_HELP
-from .common import (CLIError, add_plant_args, build_controller, finite_float, gains_file, load_estimate,
-                     output_file, plant_setup, sim_config)
+from .common import (CLIError, add_plant_args, build_controller, check_switching, finite_float, gains_file,
+                     load_estimate, output_file, plant_setup, sim_config)
 
 
 def add_parser(subparsers):
@@ -35,8 +35,7 @@ def run(args) -> int:
     out = output_file(args.out, "output", (".npz",)) if args.out else None
     plot = output_file(args.plot, "plot", (".png", ".pdf", ".svg")) if args.plot else None
     estimate = load_estimate(args.load_estimate)
-    if args.switching is not None and args.controller != "smc":
-        raise CLIError("--switching applies to the smc controller only")
+    check_switching(args.switching, [args.controller])
     controller, gains = build_controller(args.controller, dt=args.dt, switching=args.switching, x64=args.x64)
     if args.gains:
         gains = gains_file(args.gains, args.controller, gains.load_mass_estimate.dtype)

@@ -1,13 +1,177 @@
-"""TRANSITIONAL wrapper of quadload sweep (replaced by the sweep package's command)."""
-from .. import bigsweep
+"""``quadload sweep``: the options of a dense sweep, validated into a :class:`~quadload_jax.sweep.SweepSpec`,
+then :func:`quadload_jax.sweep.run_sweep` and its report (Tables 3 and 4 for the paper's masses)."""
+
+from __future__ import annotations
+
+import math
+import os
+
+from ..controllers.registry import REGISTRY, controller_family
+from ..paper import PAPER_MASSES
+from ..params import TABLE1
+from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
+from ..sweep import ray as sweep_ray
+from ..sweep.grid import GridError, check_gain_fields, make_grid, parse_gain_scale
+from ..sweep.store import RESULTS
+from .common import (CLIError, add_plant_args, build_controller, check_liftable, finite_float, load_estimate,
+                     names_list, output_dir, plant_setup, set_cpu_devices, set_precision, sim_config, thrust_option,
+                     values)
+
+HELP = "batched sweeps over grids of load mass, cable length, thrust, gains (Tables 3, 4 for the paper's masses)"
 
 
-def add_parser(sub):
-    p = sub.add_parser("sweep", help="batched sweeps over grids of load mass, cable length, thrust, gains "
-                                     "(Tables 3, 4 for the paper's masses)")
-    bigsweep.add_sweep_arguments(p)
+def add_parser(subparsers):
+    """Add ``sweep`` to ``subparsers``; returns its parser."""
+    p = subparsers.add_parser("sweep", help=HELP)
+    add_arguments(p)
     return p
 
 
-def run(args):
-    return bigsweep.cmd_sweep(args)
+def add_arguments(p) -> None:
+    """The ``sweep`` options."""
+    p.add_argument("--controllers", default="pd,smc,mpc", help="comma-separated: pd,smc,mpc")
+    p.add_argument("--masses", default="paper",
+                   help="load masses, kg: 'paper' (0.005, 0.05, ..., 0.5), a comma list, or start:stop:count")
+    p.add_argument("--out", required=True, help="output directory (results.csv, manifest.json, chunks/)")
+    p.add_argument("--figures", action="store_true", help="also write the Figs. 5-11 analogues (PNG)")
+    p.add_argument("--gains", action="append", default=None, metavar="FILE",
+                   help="gains file (as written by quadload tune) for the controllers of its family; repeatable")
+    add_plant_args(p)
+    g = p.add_argument_group("grids (each a comma list or start:stop:count; the sweep is their Cartesian product)")
+    g.add_argument("--cable-lengths", default=None, help="cable lengths L, m (instead of --cable-length)")
+    g.add_argument("--max-thrusts", default=None, help="total thrust limits 4 b w_max^2, N ('inf': none)")
+    g.add_argument("--rotor-speeds-max", default=None, help="per-rotor speed limits w_max, rad/s ('inf': none)")
+    g.add_argument("--gain-scales", action="append", default=None, metavar="[[CTRL.]FIELD=]VALUES",
+                   help="scale all gains by each value, or one gains field (kp_att=0.5:2:4, pd.kd_att=1,2); "
+                        "repeatable")
+    r = p.add_argument_group("execution")
+    r.add_argument("--chunk-size", type=int, default=None,
+                   help="members per batched call (default: sized to the memory available)")
+    r.add_argument("--memory-limit", type=finite_float("--memory-limit"), default=None,
+                   help="GB one batched call may use per device (default: half of what is available)")
+    r.add_argument("--resume", action="store_true", help="continue the interrupted sweep in --out")
+    r.add_argument("--restart", action="store_true", help="discard an unfinished sweep in --out and start over")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    r.add_argument("--runner", default="local", help="'local' (all local devices, default) or 'ray'")
+    r.add_argument("--ray-address", default=None, help="Ray cluster address (default: start or join a local one)")
+    r.add_argument("--max-retries", type=int, default=2, help="retries of a failed chunk (2)")
+    r.add_argument("--cpu-devices", default=None, metavar="N|auto",
+                   help="on a CPU-only host, split it into N JAX devices (auto: one per core) so the sharded "
+                        "batch uses every core (default: 1 device; results differ in the last digits)")
+
+
+def _grid(fn, *a, **k):
+    try:
+        return fn(*a, **k)
+    except GridError as e:
+        raise CLIError(str(e)) from None
+
+
+def spec_from_args(args) -> SweepSpec:
+    """Validate the ``sweep`` options (CLIError on bad input) and build the :class:`SweepSpec`.  Sets the
+    process's precision (``--x64``)."""
+    names = names_list(args.controllers, "--controllers")
+    masses = values(args.masses, "--masses", paper=PAPER_MASSES, positive=True)
+    cable = None
+    if args.cable_lengths is not None:
+        if args.cable_length != 0.5:
+            raise CLIError("give --cable-length or --cable-lengths, not both")
+        cable = values(args.cable_lengths, "--cable-lengths", positive=True)
+    thrusts = speeds = None
+    if args.max_thrusts is not None or args.rotor_speeds_max is not None:
+        if args.max_thrust is not None or args.no_thrust_limit:
+            raise CLIError("give --max-thrust/--no-thrust-limit or a thrust grid (--max-thrusts, --rotor-speeds-max), "
+                           "not both")
+        if args.max_thrusts is not None and args.rotor_speeds_max is not None:
+            raise CLIError("give --max-thrusts or --rotor-speeds-max, not both")
+        if args.max_thrusts is not None:
+            thrusts = values(args.max_thrusts, "--max-thrusts", positive=True, allow_inf=True)
+        else:
+            speeds = values(args.rotor_speeds_max, "--rotor-speeds-max", positive=True, allow_inf=True)
+    gain_axes = [_grid(parse_gain_scale, t, names) for t in (args.gain_scales or [])]
+    grid = _grid(make_grid, masses, cable, thrusts, speeds, gain_axes)
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if args.memory_limit is not None and not args.memory_limit > 0:
+        raise CLIError(f"--memory-limit must be > 0 GB, got {args.memory_limit}")
+    if args.max_retries < 0:
+        raise CLIError(f"--max-retries must be >= 0, got {args.max_retries}")
+    if args.runner not in ("local", "ray"):
+        raise CLIError(f"--runner must be 'local' or 'ray', got {args.runner!r}")
+    if args.ray_address is not None and args.runner != "ray":
+        raise CLIError("--ray-address needs --runner ray")
+    if args.resume and args.restart:
+        raise CLIError("give --resume or --restart, not both")
+    if args.runner == "ray" and not sweep_ray.available():
+        raise CLIError(f"--runner ray needs the optional package ray ({sweep_ray.INSTALL_HINT})")
+    output_dir(args.out)
+
+    set_precision(args.x64)
+    controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64) for n in names}
+    _grid(check_gain_fields, grid, {n: g for n, (_, g) in controllers.items()})
+    _, _, duration, _ = plant_setup(args, [min(masses)], check_lift=False)
+    estimate = load_estimate(args.load_estimate)
+    if estimate not in ("none", "true"):
+        raise CLIError("sweep takes --load-estimate none or true")
+    # The heaviest load must be liftable at the largest thrust limit of the grid; members that cannot
+    # hover at a smaller limit are run and flagged (saturation, altitude loss).
+    if thrusts is not None:
+        top = max(thrusts)
+    elif speeds is not None:
+        top = 4.0 * TABLE1["thrust_coeff"] * max(speeds) ** 2
+    else:
+        top = thrust_option(args)
+    check_liftable(masses, top, " (the largest of the grid)" if (thrusts or speeds) else "")
+    log_every = {n: sim_config(args, duration, c).log_every for n, (c, _) in controllers.items()}
+    # --switching goes to the family that takes it, under its own name (a variant fixes its law)
+    opts = {n: ({"switching": args.switching}
+                if args.switching is not None and n == controller_family(n) and REGISTRY[n].switching_option
+                else {}) for n in names}
+    gains = _gains_from_files(args.gains or [], names)
+    return SweepSpec(
+        controllers=tuple(names), controller_options=opts, grid=grid, dt=float(args.dt), duration=float(duration),
+        log_every=log_every, cable_length=float(args.cable_length if cable is None else cable[0]),
+        rotor_speed_max=math.inf if args.no_thrust_limit else None, max_total_thrust=args.max_thrust,
+        edge_length=float(args.edge_length), band_deg=float(args.band_deg), load_estimate=estimate,
+        x64=bool(args.x64), gains=gains or None,
+    )
+
+
+def _gains_from_files(paths, names) -> dict:
+    """``--gains`` files -> {controller family: gains fields}; each family once, and one that is swept."""
+    from ..gains_io import gains_to_dict, load_gains
+
+    out = {}
+    families = {controller_family(n) for n in names}
+    for path in paths:
+        try:
+            fam, g = load_gains(path)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        if fam in out:
+            raise CLIError(f"--gains gives {fam} gains twice")
+        if fam not in families:
+            raise CLIError(f"--gains {path} holds {fam} gains but no {fam} controller is swept")
+        out[fam] = gains_to_dict(fam, g)
+    return out
+
+
+def run(args) -> int:
+    """Validate, run (or resume) the chunked sweep, merge, print the tables or a summary, write figures."""
+    set_cpu_devices(args.cpu_devices)
+    spec = spec_from_args(args)
+    out = os.path.abspath(args.out)
+    print(describe(spec), flush=True)
+    try:
+        rows = run_sweep(spec, out, resume=args.resume, restart=args.restart, chunk_size=args.chunk_size,
+                         memory_limit=None if args.memory_limit is None else args.memory_limit * 1e9,
+                         runner=args.runner, ray_address=args.ray_address, max_retries=args.max_retries,
+                         progress=not args.no_progress)
+    except SweepError as e:
+        raise CLIError(str(e)) from None
+    print_report(rows, spec)
+    if args.figures:
+        paths = write_figures(spec, out)
+        print(f"\nfigures: {', '.join(os.path.basename(p) for p in paths)}")
+    print(f"\nwrote {os.path.join(out, RESULTS)} ({len(rows)} rows)")
+    return 0

@@ -1,10 +1,145 @@
-"""TRANSITIONAL wrapper of quadload tune."""
-from .. import tune as _t
+"""``quadload tune``: options and their validation; the tuning itself is :func:`quadload_jax.tune.tune`.
+
+Tuning runs in float64 (gradients through tens of thousands of RK4 steps): this command turns it on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from ..controllers.registry import tunable_families
+from ..paper import PAPER_MASSES
+from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, parameter_names, print_before_after,
+                    print_result, tune, write_run)
+from .common import CLIError, finite_float, names_list, output_dir, plant_setup, set_precision, values
 
 
-def add_parser(sub):
-    return _t.add_tune_parser(sub)
+def add_parser(subparsers):
+    """Add the ``tune`` sub-command to ``subparsers`` (an ``argparse`` subparsers object)."""
+    p = subparsers.add_parser("tune", help="tune PD or SMC gains by gradient descent through the mission")
+    p.add_argument("--controller", default="pd", help="pd or smc")
+    p.add_argument("--masses", default="paper",
+                   help="tuning load masses: 'paper' (0.005, 0.05, ..., 0.5), a comma list, or start:stop:count")
+    p.add_argument("--objective", default="t_smax,e_max",
+                   help=f"comma list of {', '.join(OBJECTIVES)} (t_smax,e_max)")
+    p.add_argument("--weights", default=None, help="comma list, one per objective (default all 1)")
+    p.add_argument("--steps", type=int, default=200, help="Adam steps (200)")
+    p.add_argument("--out", required=True, help="output directory (gains.json, history.csv, before_after.csv)")
+    p.add_argument("--robust", choices=("mean", "worst"), default="worst",
+                   help="aggregate over the masses: mean or (soft) worst case (worst)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the initial perturbation (0)")
+    p.add_argument("--init-scale", type=finite_float("--init-scale"), default=0.0,
+                   help="std of the initial log-gain perturbation (0: start at Table 2)")
+    p.add_argument("--lr", type=finite_float("--lr"), default=0.05, help="Adam learning rate, log-gain units (0.05)")
+    p.add_argument("--clip", type=finite_float("--clip"), default=1.0, help="gradient global-norm clip (1.0)")
+    p.add_argument("--bound", type=finite_float("--bound"), default=10.0,
+                   help="gains stay within Table 2 / bound .. Table 2 * bound (10)")
+    p.add_argument("--horizon", type=finite_float("--horizon"), default=DEFAULT_TUNING_HORIZON_S,
+                   help=f"tuning horizon, s ({DEFAULT_TUNING_HORIZON_S}: two edges; 0 = whole mission)")
+    p.add_argument("--params", default=None,
+                   help="comma list of the tuned parameters (default: all but the altitude loop's unless the "
+                        "objectives include e_z); "
+                        + "; ".join(f"{c}: " + ",".join(parameter_names(c)) for c in tunable_families()))
+    p.add_argument("--gradient", choices=("forward", "reverse"), default="forward", help="AD mode (forward)")
+    p.add_argument("--switching", choices=("sat", "tanh"), default="sat", help="SMC switching while tuning (sat)")
+    p.add_argument("--rho-tilt", type=finite_float("--rho-tilt"), default=1e3, help="tilt penalty weight")
+    p.add_argument("--rho-sat", type=finite_float("--rho-sat"), default=1e4, help="saturation penalty weight")
+    p.add_argument("--band-deg", type=finite_float("--band-deg"), default=0.2, help="t_smax band, deg (0.2)")
+    p.add_argument("--cable-length", type=finite_float("--cable-length"), default=0.5, help="L, m (0.5)")
+    p.add_argument("--max-thrust", type=finite_float("--max-thrust"), default=None,
+                   help="maximum total thrust, N (default (m_q + M_max) g = 15.70 N)")
+    p.add_argument("--no-thrust-limit", action="store_true", help="rotors without a speed limit")
+    p.add_argument("--edge-length", type=finite_float("--edge-length"), default=1.0, help="square edge, m (1.0)")
+    p.add_argument("--quiet", action="store_true", help="no per-step progress lines")
+    return p
 
 
-def run(args):
-    return _t.cmd_tune(args)
+def _names(text: str, option: str, known, unknown_message) -> list:
+    """A comma list whose every name is in ``known`` and none repeats (``unknown_message(bad)``: the error
+    for the unknown ones)."""
+    items = names_list(text, option, unique=False)
+    bad = [n for n in items if n not in known]
+    if bad:
+        raise CLIError(unknown_message(bad))
+    if len(set(items)) != len(items):
+        raise CLIError(f"{option} repeats a name: {text}")
+    return items
+
+
+def _weights(text, n: int) -> list:
+    if text is None:
+        weights = [1.0] * n
+    else:
+        try:
+            weights = [float(w) for w in names_list(text, "--weights", unique=False)]
+        except ValueError:
+            raise CLIError(f"--weights must be numbers, got {text!r}") from None
+    if len(weights) != n:
+        raise CLIError(f"--weights has {len(weights)} value(s) for {n} objective(s)")
+    if not all(math.isfinite(w) and w >= 0 for w in weights) or not any(w > 0 for w in weights):
+        raise CLIError(f"--weights must be finite, >= 0 and not all 0, got {text}")
+    return weights
+
+
+def _check_numbers(args) -> None:
+    if args.steps < 0:
+        raise CLIError(f"--steps must be >= 0, got {args.steps}")
+    if not args.lr > 0:
+        raise CLIError(f"--lr must be > 0, got {args.lr}")
+    if not args.clip > 0:
+        raise CLIError(f"--clip must be > 0, got {args.clip}")
+    if not args.bound > 1:
+        raise CLIError(f"--bound must be > 1, got {args.bound}")
+    if args.init_scale < 0:
+        raise CLIError(f"--init-scale must be >= 0, got {args.init_scale}")
+    if args.horizon < 0:
+        raise CLIError(f"--horizon must be >= 0 s, got {args.horizon}")
+    if args.rho_tilt < 0 or args.rho_sat < 0:
+        raise CLIError("--rho-tilt and --rho-sat must be >= 0")
+
+
+def run(args) -> int:
+    """Run ``quadload tune`` (``args`` from :func:`add_parser`); bad input raises :class:`CLIError`."""
+    families = tunable_families()
+    if args.controller not in families:
+        raise CLIError(f"--controller must be one of {', '.join(families)} for tuning, got {args.controller!r}")
+    objectives = _names(args.objective, "--objective", OBJECTIVES, lambda bad: (
+        f"unknown objective {bad[0]!r} in --objective; choose from {', '.join(OBJECTIVES)}"))
+    weights = _weights(args.weights, len(objectives))
+    _check_numbers(args)
+    params_sel = None
+    if args.params is not None:
+        known = parameter_names(args.controller)
+        params_sel = _names(args.params, "--params", known, lambda bad: (
+            f"unknown {args.controller} parameter(s) {', '.join(bad)} in --params; choose from {', '.join(known)}"))
+    masses = list(values(args.masses, "--masses", paper=PAPER_MASSES))
+    out = output_dir(args.out, "--out")
+
+    set_precision(True)  # float64: the gradients run through the whole closed loop
+    setup_args = argparse.Namespace(x64=True, dt=1e-3, cable_length=args.cable_length,
+                                    no_thrust_limit=args.no_thrust_limit, max_thrust=args.max_thrust,
+                                    edge_length=args.edge_length, band_deg=args.band_deg, duration=None)
+    params, mission, duration, _ = plant_setup(setup_args, masses)
+    horizon = None if args.horizon == 0 else min(args.horizon, duration)
+    if horizon is not None and horizon < 0.01:
+        raise CLIError(f"--horizon {args.horizon} s is shorter than one log interval")
+
+    progress = None if args.quiet else (lambda line: print(line, flush=True))
+    try:
+        res = tune(controller=args.controller, masses=masses, objectives=objectives, weights=weights,
+                   steps=args.steps, robust=args.robust, lr=args.lr, seed=args.seed, init_scale=args.init_scale,
+                   horizon=horizon, base_params=params, mission=mission, switching=args.switching,
+                   bound=args.bound, clip_norm=args.clip, gradient=args.gradient, band_deg=args.band_deg,
+                   rho_tilt=args.rho_tilt, rho_sat=args.rho_sat, params=params_sel, progress=progress)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+
+    rows = before_after_rows(args.controller, res.base_gains, res.gains, masses, params, mission,
+                             band_deg=args.band_deg)
+    path = write_run(out, res, rows, {"seed": args.seed, "lr": args.lr, "gradient": args.gradient})
+    print_result(res)
+    print_before_after(rows, f"True metrics on the full mission ({duration:g} s) over the tuning masses, "
+                             f"Table 2 vs tuned")
+    print(f"\nwrote {path}, history.csv, before_after.csv")
+    return 0

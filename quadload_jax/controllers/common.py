@@ -1,4 +1,5 @@
-"""Pieces shared by the cascaded controllers (Fig. 3): controller interface, Eq. 13, its time derivative."""
+"""Pieces shared by the cascaded controllers (Fig. 3): controller interface, Eq. 13, its time derivative
+(docs/model.md, 'Controllers')."""
 
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ class Controller(NamedTuple):
 
 
 def tilt_command(accel_des, euler, mass_model, gravity, tilt_limit):
-    """Eq. 13 with the NOTES.md convention (z up): desired world acceleration -> (U1, phi_d, theta_d).
+    """Eq. 13 written for z up: desired world acceleration -> (U1, phi_d, theta_d).
 
     U1 = m (g + a_z) / (cos phi cos theta), phi_d = asin(-m a_y / U1), theta_d = asin(m a_x / (U1 cos phi_d)).
     ``mass_model`` is the mass the controller believes it carries (kg); ``tilt_limit`` (rad) clips both

@@ -11,7 +11,7 @@ whose P is the solution of the filtering DARE, i.e. of the control DARE for the 
 never on B, so it is solved ONCE, offline, in float64 with SciPy, at controller-construction time; the
 closed loop only applies the constant gain (pure ``jnp``).  Paper defaults: W = V = 1e-4 I, Z = 0.
 
-Two model forms (z up, NOTES.md):
+Two model forms (z up; docs/model.md, 'Controllers'):
 
 * ``plain``: the Eq. 16 state; per translational axis (p, v), measured y = p.
 * ``offset_free``: each translational axis gets a constant disturbance state d (an unmodelled
@@ -86,8 +86,8 @@ def _six_state(dt, gains, discretization):
 def translational_model(dt: float, gravity: float = 9.81, discretization: str = "euler"):
     """Eq. 14 in our z-up convention: state (x, vx, y, vy, z, vz), input (theta, phi, G), y = (x, y, z).
 
-    B has +g dT (theta -> v_x), -g dT (phi -> v_y) and +dT (G -> v_z) with G = U1/m_q - g (NOTES.md; the
-    paper's signs are for z down).  Float64 NumPy ``(A, B, C)``.
+    B has +g dT (theta -> v_x), -g dT (phi -> v_y) and +dT (G -> v_z) with G = U1/m_q - g (the paper's
+    printed signs are for z down; docs/model.md, 'Controllers').  Float64 NumPy ``(A, B, C)``.
     """
     return _six_state(dt, (gravity, -gravity, 1.0), discretization)
 

@@ -2,7 +2,7 @@
 
 Structure (Fig. 3/4):
 
-* **Translational MPC** every ``dt_mpc`` (dT): Eq. 14 in z up (NOTES.md): per axis a double integrator,
+* **Translational MPC** every ``dt_mpc`` (dT): Eq. 14 corrected for z up: per axis a double integrator,
   inputs (theta, phi, G) with gains (+g, -g, 1) on (v_x, v_y, v_z), G = U1/m - g, where m is the mass the
   controller believes in (m_q + ``load_mass_estimate``; by default it knows only m_q).  Outputs the desired
   tilt (theta_d, phi_d) and the thrust U1 = m (g + G) / (cos phi cos theta).
@@ -34,34 +34,19 @@ and |U4| <= 4 c yaw_share h, so any input inside the box is realisable by the ro
 
 Weights (the paper gives none).  For one axis with input gain b the Hessian is
 H = S (r Gamma_0' Gamma_0 + D'D) with Gamma_0 the unit-gain Gamma for dT = 1 and the dimensionless
-r = Y b^2 dT^4 / S: r alone fixes both kappa(H) and the speed of the loop in samples (90 % rise on a
-step: ~17 samples at r = 1e-4, ~14 at 3e-4, ~10 at 3e-3).  After Jacobi scaling kappa ~ 160-300 for r in
-[1e-5, 3e-3] (minimum ~164 near r = 1e-4, where a numerically optimised diagonal scaling is no better);
-it grows beyond (517 at r = 1e-2, 3.9e3 at 0.1): the Laplacian-like move penalty D'D is a floor no
-diagonal scaling removes.  The NOTES.md example (dT = 0.05, Y = 300, S = 1 on tilt: r = 0.18) has
-kappa = 3.0e4 unscaled.  Defaults: Y = 1 everywhere; dT = 0.05 s (horizon 1.25 s, about one pendulum
-period); r = 3e-4 on x, y and 3e-3 on z; attitude dT = 0.01 s with r = 1e-3 on all three angles.  With
-them kappa is 270/270/1399 (x/y/z) unscaled and 176/176/303 scaled (translation), 637 -> 265 (attitude);
-the paper's single stacked 75-variable translational QP would have kappa = 1.4e5 unscaled, 586 scaled.
-dT = 0.02 s or 0.1 s with the same r (faster or slower loops) was worse in closed loop (0.02 s: tilt
-beyond 6 deg and 5-12 cm errors from 0.25 kg, divergence at 0.5 kg; 0.1 s: 3-4x the horizontal and
-altitude errors); a slower attitude loop (r = 1e-4) lets the heaviest loads reach the tilt limit.
-Change dT and you should rescale S by dT^4 (:func:`move_weight`) to keep the same r.
+r = Y b^2 dT^4 / S: r alone fixes both the conditioning of H and the speed of the loop in samples.
+Defaults: Y = 1 everywhere; dT = 0.05 s (horizon 1.25 s, about one pendulum period); r = 3e-4 on x, y and
+3e-3 on z; attitude dT = 0.01 s with r = 1e-3 on all three angles, which keep kappa(H) in the low hundreds
+after Jacobi scaling.  Change dT and you should rescale S by dT^4 (:func:`move_weight`) to keep the same r.
 
 Offset-free estimator: W = V = 1e-4 I on the model states as in Eq. 17; the disturbance states get
-``noise_w_dist`` (default 10).  With the paper's 1e-4 for them too the disturbance estimate converges
-with tau ~ 1.15 s: at 0.3 kg the vehicle sinks 0.62 m before it recovers and at 0.45-0.5 kg it diverges.
-With 10 the estimator's slow poles move to ~17 rad/s (damping ~0.6), a few times the pendulum's 5 rad/s.
-The plain form (the Eq. 16 state only) has no integral action; with W = V its steady altitude error is
-about 0.47 m per m/s^2 of unmodelled acceleration (22 mm at 0.005 kg, 1.4 m at 0.3 kg; below z = 0 from
-0.35 kg, divergence at 0.5 kg), which is what NOTES.md warns about.
+``noise_w_dist`` (default 10), because with the paper's 1e-4 for them too the disturbance estimate is too
+slow for the load's weight.  The plain form (the Eq. 16 state only) has no integral action.
 
-Iterations: K = K_att = 60 by default.  On QPs captured in closed loop (20 s of the square at 0.3 and
-0.5 kg, 300 per-axis QPs of each kind and mass, the controller's own shifted warm start) the relative
-suboptimality (J_K - J*)/|J*| against an exact solver has median ~7e-9 (translation) / ~3e-7 (attitude),
-99th percentile <= 6.4e-5 / 1.0e-4 and maximum <= 1.0e-3 / 2.3e-4 (cold starts: medians 2-4e-6).  K = 30
-gives 99th percentiles up to 2.3e-3 and maxima up to 3.2e-2, with closed-loop metrics unchanged to within
-0.5 mm; K = 60 costs ~30 % more wall time than K = 30.
+Iterations: K = K_att = 60 by default, chosen on QPs captured in closed loop against an exact solver.
+
+The choices above, their measured conditioning, closed-loop comparisons and QP suboptimality are in
+docs/model.md, 'Controllers'.
 """
 
 from __future__ import annotations
@@ -81,9 +66,9 @@ from .common import Controller, Observation
 DEFAULT_DT_MPC = 0.05
 DEFAULT_DT_ATT = 0.01
 DEFAULT_HORIZON = 25  # Table 2: N = M = 25
-DEFAULT_ITERS = 60  # translational QP iterations (see "Iterations" above)
+DEFAULT_ITERS = 60  # translational QP iterations (docs/model.md, 'Controllers')
 DEFAULT_ITERS_ATT = 60
-DEFAULT_W_DIST = 10.0  # W entry of the offset-free disturbance states (the paper's 1e-4 is far too slow)
+DEFAULT_W_DIST = 10.0  # W entry of the offset-free disturbance states (the paper's 1e-4 is too slow)
 
 
 # ----------------------------------------------------------------------------------------------------

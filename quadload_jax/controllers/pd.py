@@ -1,11 +1,13 @@
-"""PD cascade (Fig. 3, Table 2; NOTES.md "PD is never written out").
+"""PD cascade (Fig. 3, Table 2).  The paper never writes the PD law out; this is the same cascade as its
+SMC (docs/model.md, 'Controllers').
 
 Outer loop, per world axis: a = a_ref + K_p (p_ref - p) + K_d (v_ref - v) (feed-forward a_ref optional),
 then Eq. 13 gives U1 and the desired roll/pitch.  Inner loop:
 U2 = (I_x/l)(K_pphi e_phi + K_dphi de_phi), U3 = (I_y/l)(...theta...), U4 = I_z (K_ppsi e_psi + K_dpsi de_psi),
 with de = d/dt(angle_d) - d/dt(angle): the derivative of the *error*, where d/dt(angle_d) is the exact
-rate of the Eq. 13 command along the motion (``attitude_rate_ff=False`` drops it, the lightly damped
-variant NOTES.md warns about).  Gains in (m/s^2)/m, (m/s^2)/(m/s), (rad/s^2)/rad and (rad/s^2)/(rad/s).
+rate of the Eq. 13 command along the motion (``attitude_rate_ff=False`` drops it: with these
+inertia-scaled gains that loop is lightly damped and the load's swing grows).  Gains in (m/s^2)/m,
+(m/s^2)/(m/s), (rad/s^2)/rad and (rad/s^2)/(rad/s).
 """
 
 from __future__ import annotations

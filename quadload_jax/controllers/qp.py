@@ -25,9 +25,12 @@ finite always (differentiating ``eigh`` itself divides by eigenvalue gaps).
 The number of iterations ``iters`` is a static Python int: the solve is a ``lax.scan`` of fixed length, so
 it jits, vmaps (batched ``H``/``f``/bounds) and is reverse-differentiable by unrolling (the derivative of
 ``clip`` is 1 inside the box and 0 at an active bound, which at convergence gives the derivative of the
-solution on the active set).  Convergence: for the strongly convex case the error contracts roughly like
-``(1 - 1/sqrt(kappa))`` per iteration; a warm start (the previous MPC solution shifted by one step) makes
-the initial error small in closed loop.
+solution on the active set).  Convergence: for this constant-momentum method the objective gap obeys
+
+    J(u_K) - J* <= (1 - 1/sqrt(kappa))^K (J(u_0) - J* + mu/2 ||z_0 - z*||^2),   mu = lambda_min(Hs),
+
+(tested on random problems); a warm start (the previous MPC solution shifted by one step) makes the
+initial gap small in closed loop.  Measured suboptimality of the MPC's QPs: docs/model.md, 'Controllers'.
 """
 
 from __future__ import annotations

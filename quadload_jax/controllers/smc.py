@@ -1,4 +1,5 @@
-"""Sliding-mode cascade (paper Sec. 3.2, Eqs. 11-13, Table 2) with the NOTES.md corrections.
+"""Sliding-mode cascade (the paper's Sec. 3.2, Eqs. 11-13, Table 2) with Eq. 12 corrected (docs/model.md,
+'Controllers').
 
 Surfaces (Eq. 11), per axis i in Table 2's order (phi, theta, psi, x, y, z), with e = desired - actual:
 
@@ -58,13 +59,12 @@ a_z = m_L g / m_q, and with Table 2's k_z = 0.4 m/s^2 (< 0.49 m/s^2 already at m
 un-switched lam_z de_z term can supply the rest: the vehicle settles into a steady sink at
 de_z = (m_L g/m_q - k_z)/lam_z (about 0.51 m/s at 0.3 kg).  Give ``load_mass_estimate`` or a k_z above
 M_max g / m_q = 5.9 m/s^2 to hold altitude -- but only with 'sat'/'tanh': under 'sign' a large k_z makes
-U1 chatter by +-k_z m N every step, which saturates the rotors at both ends (0 and the 15.7 N ceiling)
-and, through Eq. 13's division by U1, makes the tilt command jump between ~2 and ~12 deg; on the
-square mission 'sign' diverged for every load with k_z = 6.5 m/s^2.
+U1 chatter by +-k_z m N every step, which saturates the rotors at both ends and, through Eq. 13's
+division by U1, makes the tilt command jump.
 
 Under 'sign' the position law acts on a chain of relative degree three (a_x -> tilt -> xdd) through an
-attitude loop with lam = 0.5 1/s, so there is no ideal sliding at the position level: even at an exact
-hover the round-off starts a zero-order-hold limit cycle of ~1 cm / 0.4 deg.  'sat' removes it.
+attitude loop with lam = 0.5 1/s, so there is no ideal sliding at the position level: round-off alone
+starts a zero-order-hold limit cycle at hover.  'sat' removes it.  (Measured sizes: docs/model.md.)
 """
 
 from __future__ import annotations

@@ -15,9 +15,11 @@ Value specs (:func:`parse_values`):
 
 Gain scalings (``--gain-scales``, repeatable):
 
-* ``VALUES``: one scalar multiplying all of the controller's gains (:data:`SCALABLE_GAINS`: PD
-  ``kp_pos, kd_pos, kp_att, kd_att``; SMC ``k, lam``; MPC the output weights ``y_trans, y_rot``, i.e.
-  the move weights divided by the scalar: a uniform scaling of all MPC weights would change nothing);
+* ``VALUES``: one scalar multiplying all of the controller's gains (the registry's ``scalable`` fields,
+  :func:`quadload_jax.controllers.registry.scalable_fields`: PD ``kp_pos, kd_pos, kp_att, kd_att``; SMC
+  ``k, lam``; MPC the output weights ``y_trans, y_rot``, i.e. the move weights divided by the scalar: a
+  uniform scaling of all MPC weights would change nothing; a variant such as ``smc-sat`` scales the fields of
+  its family);
 * ``FIELD=VALUES``: scales one field of the gains (``kp_att=0.5:2:7``); every controller of the sweep must
   have that field;
 * ``CTRL.FIELD=VALUES``: one field of one controller (``pd.kd_att=0.5,1,2``); the other controllers'
@@ -36,14 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-#: Gains leaves multiplied by the scalar ``--gain-scales`` (per controller name).  For a controller not
-#: listed here, every leaf except ``load_mass_estimate`` and ``tilt_limit``.
-SCALABLE_GAINS = {
-    "pd": ("kp_pos", "kd_pos", "kp_att", "kd_att"),
-    "smc": ("k", "lam"),
-    "mpc": ("y_trans", "y_rot"),
-}
-_NEVER_SCALED = ("load_mass_estimate", "tilt_limit")
+from ..controllers.registry import scalable_fields
 
 #: Column names of the plant axes, in grid order.
 LOAD_MASS = "load_mass_kg"
@@ -51,6 +46,8 @@ CABLE_LENGTH = "cable_length_m"
 MAX_THRUST = "max_thrust_n"
 ROTOR_SPEED_MAX = "rotor_speed_max_rad_s"
 GAIN_SCALE = "gain_scale"
+#: The plant columns every results.csv row has (the grid's or the base plant's values).
+PLANT_COLUMNS = (LOAD_MASS, CABLE_LENGTH, MAX_THRUST, ROTOR_SPEED_MAX)
 
 
 class GridError(ValueError):
@@ -238,13 +235,6 @@ def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=Non
         names.append(g.name)
         axes.append(g)
     return Grid(tuple(axes))
-
-
-def scalable_fields(controller: str, gains) -> tuple:
-    """Fields of ``gains`` that the scalar gain scale multiplies for ``controller``."""
-    if controller in SCALABLE_GAINS:
-        return SCALABLE_GAINS[controller]
-    return tuple(f for f in gains._fields if f not in _NEVER_SCALED)
 
 
 def check_gain_fields(grid: Grid, gains_by_controller: dict) -> None:

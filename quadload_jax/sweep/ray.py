@@ -1,11 +1,13 @@
 """Run a sweep's chunks as Ray tasks (optional extra: ``pip install 'quadload_jax[ray]'``).
 
-The grid is split into the same chunks as the local sweep (:mod:`quadload_jax.bigsweep`); each chunk is
-one Ray task that runs one batched, jitted JAX call on the worker's local devices and returns the chunk's
-rows.  Ray retries a task whose worker dies or that raises (``max_retries``); the driver writes each
-returned chunk atomically into the same ``OUT/chunks/`` files and manifest as the local runner, so a
+The grid is split into the same chunks as the local runner (:mod:`quadload_jax.sweep.runner`); each chunk
+is one Ray task that runs one batched, jitted JAX call on the worker's local devices and returns the
+chunk's rows.  Ray retries a task whose worker dies or that raises (``max_retries``); the driver writes
+each returned chunk atomically into the same ``OUT/chunks/`` files and manifest as the local runner, so a
 Ray sweep can be resumed locally and the other way round, and the merged ``results.csv`` is the same.
 
+The tasks run with the spec's precision: their ``runtime_env`` sets ``JAX_ENABLE_X64`` (1 for a float64
+spec, 0 otherwise), so a worker's JAX starts in that mode and the library sets no global configuration.
 Workers keep their compiled program between tasks (one per controller and batch shape per worker
 process).  Pointing it at a cluster: docs/sweeps.md.
 """
@@ -16,6 +18,11 @@ import importlib.util
 import os
 import time
 import warnings
+
+from . import store
+from .runner import ChunkRunner
+from .spec import SweepSpec
+from .store import SweepError, chunk_id, controller_entry, plan_chunks, write_manifest
 
 INSTALL_HINT = "pip install 'quadload_jax[ray]', or pip install ray"
 #: Test hook: a folder; the first attempt of every chunk task creates a marker file in it and fails, so
@@ -43,22 +50,23 @@ def _maybe_fail(controller: str, index: int) -> None:
     if not folder:
         return
     try:
-        fd = os.open(os.path.join(folder, f"{controller}-{index:06d}.failed"), os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        fd = os.open(os.path.join(folder, f"{chunk_id(controller, index)}.failed"),
+                     os.O_CREAT | os.O_EXCL | os.O_WRONLY)
     except FileExistsError:
         return
     os.close(fd)
-    raise RuntimeError(f"injected failure of chunk {controller}-{index:06d} (first attempt, {FAIL_ONCE_ENV})")
+    raise RuntimeError(f"injected failure of chunk {chunk_id(controller, index)} (first attempt, {FAIL_ONCE_ENV})")
+
+
+def task_runtime_env(spec: SweepSpec) -> dict:
+    """The ``runtime_env`` of the chunk tasks: JAX's precision as the spec's."""
+    return {"env_vars": {"JAX_ENABLE_X64": "1" if spec.x64 else "0"}}
 
 
 def run_chunk_task(spec_json: dict, controller: str, index: int, start: int, stop: int, batch_shape: int):
-    """One chunk, in a worker: returns a :class:`~quadload_jax.bigsweep.ChunkResult`."""
+    """One chunk, in a worker: returns a :class:`~quadload_jax.sweep.runner.ChunkResult`."""
     _maybe_fail(controller, index)
-    import jax
-
-    from .bigsweep import ChunkRunner, SweepSpec
-
     spec = SweepSpec.from_json(spec_json)
-    jax.config.update("jax_enable_x64", bool(spec.x64))
     key = (spec.digest(), controller, int(batch_shape))
     runner = _RUNNERS.get(key)
     if runner is None:
@@ -69,9 +77,9 @@ def run_chunk_task(spec_json: dict, controller: str, index: int, start: int, sto
     return runner.rows(start, stop, index)
 
 
-def run_sweep_ray(spec, out_dir: str, manifest: dict, cols, *, chunk_size=None, memory_limit=None, address=None,
-                  max_retries: int = 2, num_cpus: float = 1, num_gpus: float | None = None, progress=None,
-                  file=None) -> None:
+def run_ray(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=None, memory_limit=None,
+            address=None, max_retries: int = 2, num_cpus: float = 1, num_gpus: float | None = None,
+            progress=None, file=None) -> None:
     """Run every chunk of ``spec`` not yet in ``manifest`` as a Ray task; write each result as it arrives.
 
     Args:
@@ -80,14 +88,13 @@ def run_sweep_ray(spec, out_dir: str, manifest: dict, cols, *, chunk_size=None, 
       chunk_size: members per task (default: sized to this machine's memory, as the local runner does).
       max_retries: Ray retries of a task that fails or whose worker dies.
       num_cpus, num_gpus: resources per task (num_gpus default: 1 if the cluster has GPUs, else 0).
+      progress: a :class:`~quadload_jax.sweep.progress.Progress` (or None).
 
     Raises:
-      bigsweep.SweepError: if some chunks still failed after their retries (the others are written;
-        ``--resume`` runs the rest again).
+      SweepError: if some chunks still failed after their retries (the others are written; ``--resume``
+        runs the rest again).
     """
     ray = _require_ray()
-    from .bigsweep import ChunkRunner, SweepError, _controller_entry, _plan_chunks, _record_chunk, chunk_id
-
     started_here = False
     if not ray.is_initialized():
         with warnings.catch_warnings():  # Ray starts its processes with fork+exec: harmless for JAX here
@@ -97,25 +104,21 @@ def run_sweep_ray(spec, out_dir: str, manifest: dict, cols, *, chunk_size=None, 
     try:
         if num_gpus is None:
             num_gpus = 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
-        remote = ray.remote(max_retries=max_retries, retry_exceptions=True, num_cpus=num_cpus,
-                            num_gpus=num_gpus)(run_chunk_task)
-        spec_json = spec.to_json()
-        spec_ref = ray.put(spec_json)
+        remote = ray.remote(max_retries=max_retries, retry_exceptions=True, num_cpus=num_cpus, num_gpus=num_gpus,
+                            runtime_env=task_runtime_env(spec))(run_chunk_task)
+        spec_ref = ray.put(spec.to_json())
         done = set(manifest["chunks_done"])
         pending = {}
         for name in spec.controllers:
             entry = manifest["controllers"].get(name)
             if entry is None:
                 # Plan on the driver (no compile): the batch shape is fixed before any task runs.
-                planner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit,
-                                      devices=None)
-                entry = _controller_entry(manifest, name, spec.grid.size(name), planner.batch_shape, 1)
-            for k, s, e in _plan_chunks(entry["n_members"], entry["batch_shape"]):
+                planner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit)
+                entry = controller_entry(manifest, name, spec.grid.size(name), planner.batch_shape, 1)
+            for k, s, e in plan_chunks(entry["n_members"], entry["batch_shape"]):
                 if chunk_id(name, k) not in done:
                     ref = remote.remote(spec_ref, name, k, s, e, entry["batch_shape"])
                     pending[ref] = (name, k, s, e)
-        from .bigsweep import write_manifest
-
         write_manifest(out_dir, manifest)
         if file is not None:
             print(f"ray: {len(pending)} chunk tasks on {ray.cluster_resources().get('CPU', 0):g} CPUs, "
@@ -123,6 +126,7 @@ def run_sweep_ray(spec, out_dir: str, manifest: dict, cols, *, chunk_size=None, 
         if progress is not None:
             progress.start("ray")
         failed = []
+        fmt = spec.metric_format()
         t0 = time.perf_counter()
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
@@ -133,7 +137,7 @@ def run_sweep_ray(spec, out_dir: str, manifest: dict, cols, *, chunk_size=None, 
             except Exception as exc:  # noqa: BLE001 - RayTaskError after the retries
                 failed.append(f"{chunk_id(name, k)}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
                 continue
-            _record_chunk(out_dir, manifest, res, cols)
+            store.record_chunk(out_dir, manifest, res, cols, float_format=fmt)
             if progress is not None:
                 progress.update(e - s)
         if file is not None:

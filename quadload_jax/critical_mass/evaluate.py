@@ -1,0 +1,154 @@
+"""The mission the critical-mass search flies, when a closed loop *meets* it, and the batched evaluation of
+(thrust limit, acceleration, load mass) cells.
+
+The mission is the first edge of the paper's square (+x, 2.5 s accelerating, 10 s cruising, 2.5 s braking),
+its profile scaled to a peak acceleration a (edge length 31.25 a m, timing unchanged), then a hover.  Every
+cell is one member of one jitted, vmapped :func:`~quadload_jax.batch.batched_rollout` (plant parameters
+and missions batched); each run is reduced in the same call to a few scalars and two pass flags
+(:class:`Criterion`).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import plant
+from ..batch import batch_params, batched_rollout, hover_states
+from ..mission import SQUARE_DIRECTIONS, Mission, square_mission
+from ..params import Params, make_params
+from ..rollout import SimConfig, log_every_steps
+
+#: Edge length per unit peak acceleration with the paper's timing: accel_time (accel_time + cruise), s^2.
+_EDGE_PER_ACCEL = 2.5 * (2.5 + 10.0)
+
+
+def scaled_mission(accel, hold_time: float = 10.0, dtype=None) -> Mission:
+    """The Fig. 12 one-edge mission (+x, 2.5 s accel, 10 s cruise, 2.5 s brake, then ``hold_time`` s of
+    hover) with its profile scaled to peak acceleration ``accel`` m/s^2: edge length 31.25 a m (1.0 m at
+    the paper's 0.032 m/s^2), timing unchanged, so arrival windows are the same in every cell."""
+    return square_mission(edge_length=float(accel) * _EDGE_PER_ACCEL, accel_time=2.5, cruise_time=10.0,
+                          hover_time=hold_time, directions=SQUARE_DIRECTIONS[:1], dtype=dtype)
+
+
+class Criterion(NamedTuple):
+    """When a closed loop meets the one-edge mission (all tolerances relative to the edge length D, so a
+    scaled profile is judged alike in every cell).
+
+    Attributes:
+      e_frac, e_abs: horizontal tracking: max_t |p_xy,ref - p_xy| <= max(e_abs, e_frac D) (0.1 m, 0.1:
+        10 cm up to a 1 m edge, 10 % of longer edges).
+      arrive_frac, arrive_abs: arrival radius max(arrive_abs, arrive_frac D) (0.05 m, 0.02: 5 cm up to a
+        2.5 m edge; the SMC's 'sign' limit cycle alone is 1-3 cm).
+      arrive_window: arrival no later than this many seconds after the reference arrives (end of the
+        edge, 15 s); arrival time = the first time after which the vehicle stays within the arrival radius
+        of the destination (horizontal distance) until the end of the run.  (2 s; the paper's 0.55 kg
+        case arrives 4 s late and is its example of a failure.)
+      z_tol, vz_tol, drift_window: the default criterion (``pass``) also needs the altitude *held*:
+        max |z_ref - z| <= z_tol (1.0 m) and |mean vertical speed| over the last ``drift_window`` (2 s)
+        <= vz_tol (5 mm/s).  A bounded steady offset (the m_q-only PD's m_L g/(m_q K_pz), 0.49 m per kg)
+        passes; sinking (thrust too small to hover, or the Table 2 SMC whose k_z is below the load's
+        weight) fails.  The horizontal-only criterion (``pass_xy``) is evaluated from the same runs.
+      Any fatal status bit (slack cable, load above the vehicle, non-finite state) fails both.
+    """
+
+    e_frac: float = 0.1
+    e_abs: float = 0.1
+    arrive_frac: float = 0.02
+    arrive_abs: float = 0.05
+    arrive_window: float = 2.0
+    z_tol: float = 1.0
+    vz_tol: float = 0.005
+    drift_window: float = 2.0
+
+
+def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion) -> dict:
+    """Scalars of one run from its (coarse) log, traceable: ``e_max_xy_m``, ``e_max_z_m``, ``vz_end_mps``
+    (mean vertical speed over the drift window), ``arrival_s``, ``first_reach_s``, ``pass_xy``, ``pass``,
+    ``status``.  ``dt_log``: the log's sample interval, s."""
+    t = log.t
+    err = log.ref_pos - log.quad_pos
+    e_xy = jnp.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
+    edge = mission.edge_length
+    dest = mission.start + edge * mission.directions[-1]  # one edge: the destination
+    dist = jnp.sqrt(jnp.sum((log.quad_pos[:, :2] - dest[:2]) ** 2, axis=-1))
+    t_end_edge = 2.0 * mission.accel_time + mission.cruise_time
+    radius = jnp.maximum(crit.arrive_abs, crit.arrive_frac * edge)
+    outside = dist > radius
+    # first time after which it stays inside: one sample after the last outside sample
+    last_out = jnp.max(jnp.where(outside, t, -jnp.inf))
+    arrival = jnp.where(outside[-1], jnp.inf, jnp.where(jnp.any(outside), last_out + dt_log, t[0]))
+    first_reach = jnp.min(jnp.where(outside, jnp.inf, t))
+    n_drift = max(1, int(round(crit.drift_window / dt_log)))
+    vz_mean = jnp.mean(log.quad_vel[-n_drift:, 2])
+    e_max_xy = jnp.max(e_xy)
+    e_max_z = jnp.max(jnp.abs(err[:, 2]))
+    ok_status = (status & plant.STATUS_FATAL) == 0
+    e_tol = jnp.maximum(crit.e_abs, crit.e_frac * edge)
+    ok_xy = ok_status & (e_max_xy <= e_tol) & (arrival <= t_end_edge + crit.arrive_window)
+    ok_z = (e_max_z <= crit.z_tol) & (jnp.abs(vz_mean) <= crit.vz_tol)
+    return {
+        "e_max_xy_m": e_max_xy,
+        "e_max_z_m": e_max_z,
+        "vz_end_mps": vz_mean,
+        "arrival_s": arrival,
+        "first_reach_s": first_reach,
+        "pass_xy": ok_xy,
+        "pass": ok_xy & ok_z,
+        "status": status,
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config", "crit"))
+def _evaluate_batch(params_b: Params, gains, mission_b: Mission, *, controller, config: SimConfig,
+                    crit: Criterion) -> dict:
+    """Hover start, rollout and :func:`run_summary` of every member (params and mission batched)."""
+    init = hover_states(params_b, mission_b, batch_mission=True)
+    res = batched_rollout(params_b, gains, mission_b, init, controller, config, keep_log=True, batch_mission=True)
+    dt_log = config.dt * config.log_every
+    return jax.vmap(lambda log, status, m: run_summary(log, status, m, dt_log, crit))(res.log, res.status,
+                                                                                      mission_b)
+
+
+def cells_params(base: Params, thrusts, masses) -> Params:
+    """``base`` batched over (total thrust limit N, load mass kg) pairs of equal length: the rotor speed
+    limit sqrt(U1_max / 4b) (``inf`` thrust: no limit) and the load mass set per member."""
+    w = np.sqrt(np.asarray(thrusts, float) / (4.0 * float(base.thrust_coeff)))
+    return batch_params(base, rotor_speed_max=w, load_mass=np.asarray(masses, float))
+
+
+def cells_missions(accels, hold_time: float, dtype=None) -> Mission:
+    """:func:`scaled_mission` for every peak acceleration of ``accels`` (m/s^2), stacked (leading axis)."""
+    accels = np.asarray(accels, float)
+    uniq, inverse = np.unique(accels, return_inverse=True)
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[scaled_mission(a, hold_time, dtype) for a in uniq])
+    return jax.tree_util.tree_map(lambda x: x[inverse.ravel()], stacked)
+
+
+def surface_config(hold_time: float, controller, dt: float = 1e-3, log_dt: float = 0.05) -> SimConfig:
+    """SimConfig for the one-edge mission: 15 s edge + ``hold_time``, logged about every ``log_dt`` s."""
+    return SimConfig(dt=dt, duration=15.0 + float(hold_time),
+                     log_every=log_every_steps(dt, controller.control_every, log_interval=log_dt))
+
+
+def evaluate_cells(controller, gains, thrusts, accels, masses, *, base_params: Params | None = None,
+                   hold_time: float = 10.0, config: SimConfig | None = None, crit: Criterion = Criterion(),
+                   dtype=None) -> dict:
+    """Run the one-edge mission for every (thrust N, accel m/s^2, load mass kg) triple (1-D arrays of
+    one length B) in one jitted, vmapped call; returns the dict of (B,) NumPy arrays of
+    :func:`run_summary` (``pass`` for the default criterion with altitude, ``pass_xy`` horizontal only)."""
+    dtype = dtype or jnp.result_type(float)
+    base = base_params if base_params is not None else make_params(0.1, dtype=dtype)
+    cfg = config or surface_config(hold_time, controller)
+    thrusts, accels, masses = (np.asarray(x, float).ravel() for x in (thrusts, accels, masses))
+    if not (thrusts.shape == accels.shape == masses.shape):
+        raise ValueError("thrusts, accels and masses must have one common length")
+    if np.any(masses <= 0) or np.any(thrusts <= 0) or np.any(accels <= 0):
+        raise ValueError("thrusts, accelerations and masses must be positive")
+    out = _evaluate_batch(cells_params(base, thrusts, masses), gains, cells_missions(accels, hold_time, dtype),
+                          controller=controller, config=cfg, crit=crit)
+    return {k: np.asarray(v) for k, v in out.items()}

@@ -1,0 +1,57 @@
+"""The whole critical-mass study into one directory, what ``quadload critical-mass`` runs: the simulated
+surface of every controller (CSV rewritten after each, then both surface figures), the Fig. 12 experiment,
+and optionally the in-flight load drops, each stage's summary printed as it finishes."""
+
+from __future__ import annotations
+
+import os
+
+from .drops import RECOVERY_COLUMNS, drop_sweep
+from .evaluate import Criterion
+from .fig12 import FIG12_COLUMNS, fig12_experiment
+from .plots import plot_fig12, plot_recovery, plot_surface_lines, plot_surfaces
+from .report import print_fig12, print_recovery, print_surface_summary, write_table
+from .surface import SURFACE_COLUMNS, simulated_surface, surface_rows
+
+
+def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect", m_range=None, n_mass: int = 24,
+              iters: int = 6, n_probe: int = 10, hold_time: float = 10.0, crit: Criterion = Criterion(),
+              unlimited: bool = True, fig12: bool = True, fig12_duration: float = 75.0, drop_times=None,
+              drop_masses=None, dt: float = 1e-3, dtype=None) -> list:
+    """Run the study and write its files into the existing directory ``out``.
+
+    Args:
+      controllers: name -> (Controller, gains).
+      thrusts, accels, method, m_range, n_mass, iters, n_probe, hold_time, crit, unlimited: the search,
+        as :func:`~quadload_jax.critical_mass.surface.simulated_surface`.
+      fig12, fig12_duration: run :func:`~quadload_jax.critical_mass.fig12.fig12_experiment` for that long, s.
+      drop_times, drop_masses: with both given, :func:`~quadload_jax.critical_mass.drops.drop_sweep` over
+        them (s, kg) on the square mission.
+      dt: physics step, s.  dtype: of the plant parameters and missions.
+
+    Returns:
+      the paths written, in order (``critical_mass_surface.csv`` once per controller): the surface CSV and
+      PNGs, ``fig12.csv``/``.png``, ``recovery.csv``/``.png``.
+    """
+    written = []
+    surfaces = []
+    for name, (ctrl, gains) in controllers.items():
+        surfaces.append(simulated_surface(ctrl, gains, thrusts, accels, name=name, method=method, m_range=m_range,
+                                          n_mass=n_mass, iters=iters, n_probe=n_probe, hold_time=hold_time,
+                                          crit=crit, dt=dt, dtype=dtype, verbose=True, unlimited=unlimited))
+        written.append(write_table(os.path.join(out, "critical_mass_surface.csv"), surface_rows(surfaces),
+                                   SURFACE_COLUMNS))
+    print_surface_summary(surfaces)
+    written.append(plot_surfaces(surfaces, os.path.join(out, "critical_mass_surface.png")))
+    written.append(plot_surface_lines(surfaces, os.path.join(out, "critical_mass_lines.png")))
+    if fig12:
+        rows, logs = fig12_experiment(controllers, duration=fig12_duration, dt=dt, dtype=dtype)
+        written.append(write_table(os.path.join(out, "fig12.csv"), rows, FIG12_COLUMNS))
+        written.append(plot_fig12(rows, logs, os.path.join(out, "fig12.png")))
+        print_fig12(rows)
+    if drop_times is not None and drop_masses is not None:
+        rows, logs, meta = drop_sweep(controllers, drop_times, drop_masses, dt=dt, dtype=dtype)
+        written.append(write_table(os.path.join(out, "recovery.csv"), rows, RECOVERY_COLUMNS))
+        written.append(plot_recovery(rows, logs, meta, os.path.join(out, "recovery.png")))
+        print_recovery(rows)
+    return written

@@ -1,0 +1,233 @@
+"""Simulated critical-mass surfaces: for one controller, the largest load mass with which the closed loop
+still meets the scaled one-edge mission (:class:`~quadload_jax.critical_mass.evaluate.Criterion`), on a
+grid of total thrust limits U1_max (N) and peak accelerations a (m/s^2), beside the paper's formula.
+
+All cells and trial masses of one search step run in one batched call
+(:func:`~quadload_jax.critical_mass.evaluate.evaluate_cells`): a dense mass grid (``method='grid'``, one
+call), or a geometric probe followed by a vectorised bisection (``method='bisect'``: one call for the probe,
+then one per halving, every cell and both criteria in each).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from ..params import Params, make_params
+from .analytic import critical_motion_mass, hover_limit
+from .evaluate import Criterion, evaluate_cells, surface_config
+
+
+class Surface(NamedTuple):
+    """A simulated critical-mass surface of one controller (arrays NumPy, kg unless stated).
+
+    Attributes:
+      controller: name.  thrusts: (T,) total thrust limits U1_max, N.  accels: (A,) peak accelerations, m/s^2.
+      m_cm: (T, A) largest load mass found to meet the mission with the default criterion (altitude held);
+        0 where even ``m_range[0]`` fails.  m_cm_upper: (T, A) the lightest mass found to fail above it
+        (the true value lies in [m_cm, m_cm_upper]); nan where nothing in ``m_range`` failed (censored).
+      m_cm_xy, m_cm_xy_upper: the same for the horizontal-only criterion.
+      analytic: (T, A) :func:`critical_motion_mass`.  hover: (T,) :func:`hover_limit`.
+      method: 'grid' or 'bisect'.  m_range: (m_min, m_max) searched.  n_runs: closed loops run.
+      wall_s: wall time including compilation, s.  criterion: the :class:`Criterion`.
+      m_cm_unlimited, m_cm_unlimited_upper: (A,) the same search without a thrust limit (rotor speed
+        unbounded; nan if not computed): what the controller's own robustness allows, the ceiling the
+        thrust-limited surface cannot exceed.
+    """
+
+    controller: str
+    thrusts: np.ndarray
+    accels: np.ndarray
+    m_cm: np.ndarray
+    m_cm_upper: np.ndarray
+    m_cm_xy: np.ndarray
+    m_cm_xy_upper: np.ndarray
+    analytic: np.ndarray
+    hover: np.ndarray
+    method: str
+    m_range: tuple
+    n_runs: int
+    wall_s: float
+    criterion: Criterion
+    m_cm_unlimited: np.ndarray
+    m_cm_unlimited_upper: np.ndarray
+
+
+def _grid_result(passed, masses):
+    """(m_cm, upper) from pass flags (..., n) on an ascending mass grid: the largest mass below the first
+    failure (0 if the lightest fails; the heaviest, upper nan, if none fails)."""
+    n = masses.shape[0]
+    fail = ~passed
+    first_fail = np.where(fail.any(-1), np.argmax(fail, -1), n)
+    m_cm = np.where(first_fail > 0, masses[np.maximum(first_fail - 1, 0)], 0.0)
+    upper = np.where(first_fail < n, masses[np.minimum(first_fail, n - 1)], np.nan)
+    return m_cm, upper
+
+
+def _grid_search(run, tt, aa, m_min, m_max, n_mass, name, verbose):
+    """m_cm and upper brackets, both criteria, from ``n_mass`` masses evenly over [m_min, m_max] per cell
+    in one call; returns (m_cm, m_up, m_xy, m_xy_up, n_runs)."""
+    if n_mass < 2:
+        raise ValueError("n_mass must be >= 2")
+    T, A = tt.shape
+    masses = np.linspace(m_min, m_max, int(n_mass))
+    out = run(np.repeat(tt.ravel(), masses.size), np.repeat(aa.ravel(), masses.size), np.tile(masses, T * A))
+    p_full = out["pass"].reshape(T, A, -1)
+    p_xy = out["pass_xy"].reshape(T, A, -1)
+    m_cm, m_up = _grid_result(p_full, masses)
+    m_xy, m_xy_up = _grid_result(p_xy, masses)
+    for label, p in (("altitude held", p_full), ("horizontal", p_xy)):
+        nonmono = np.any(~p[..., :-1] & p[..., 1:])  # a pass above a failure
+        if nonmono and verbose:
+            print(f"[{name}] note: pass/fail not monotone in the mass somewhere ({label})")
+    return m_cm, m_up, m_xy, m_xy_up, T * A * masses.size
+
+
+def _bisect_search(run, tt, aa, m_min, m_max, n_probe, iters, name, verbose):
+    """m_cm and upper brackets, both criteria: a geometric probe of ``n_probe`` masses per cell (one call),
+    then ``iters`` halvings between the largest passing probe and the next one, every cell and both
+    criteria in one call per halving (criterion-0 slots first); returns (m_cm, m_up, m_xy, m_xy_up, n_runs)."""
+    if iters < 0 or n_probe < 2:
+        raise ValueError("need iters >= 0 and n_probe >= 2")
+    T, A = tt.shape
+    probes = np.geomspace(m_min, m_max, int(n_probe))
+    out = run(np.repeat(tt.ravel(), probes.size), np.repeat(aa.ravel(), probes.size), np.tile(probes, T * A))
+    n_runs = T * A * probes.size
+    passed = np.stack([out["pass"].reshape(T * A, -1), out["pass_xy"].reshape(T * A, -1)])  # (2, TA, P)
+    any_pass = passed.any(-1)
+    k = np.where(any_pass, probes.size - 1 - np.argmax(passed[..., ::-1], -1), 0)  # largest passing probe
+    censored = any_pass & (k == probes.size - 1)
+    lo = probes[k]
+    hi = probes[np.minimum(k + 1, probes.size - 1)]
+    th = np.concatenate([tt.ravel(), tt.ravel()])
+    ac = np.concatenate([aa.ravel(), aa.ravel()])
+    for _ in range(int(iters)):
+        mid = 0.5 * (lo + hi)
+        out = run(th, ac, mid.ravel())
+        n_runs += th.size
+        ok = np.stack([out["pass"][: T * A], out["pass_xy"][T * A:]])
+        lo = np.where(ok, mid, lo)
+        hi = np.where(ok, hi, mid)
+    res = np.where(any_pass, lo, 0.0)
+    up = np.where(any_pass, np.where(censored, np.nan, hi), m_min)
+    if verbose:
+        for c, label in enumerate(("altitude held", "horizontal")):
+            p = passed[c]
+            if np.any(~p[:, :-1] & p[:, 1:]):
+                print(f"[{name}] note: a probe passes above a failing one ({label}): m_cm is the "
+                      f"largest passing mass", flush=True)
+    return res[0].reshape(T, A), up[0].reshape(T, A), res[1].reshape(T, A), up[1].reshape(T, A), n_runs
+
+
+def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = None, method: str = "bisect",
+                      m_range=None, n_mass: int = 24, iters: int = 6, n_probe: int = 10, hold_time: float = 10.0,
+                      crit: Criterion = Criterion(), dt: float = 1e-3, base_params: Params | None = None,
+                      dtype=None, verbose: bool = False, unlimited: bool = True) -> Surface:
+    """Simulated critical motion mass of ``controller`` on the (thrust limit x acceleration) grid.
+
+    Args:
+      thrusts: (T,) total thrust limits U1_max, N.  accels: (A,) peak accelerations of the scaled
+        one-edge mission (:func:`scaled_mission`), m/s^2.
+      method: m_cm is the largest mass found to pass (the definition: the heaviest load with which the
+        mission is still met; below it a controller may fail at a lighter load, e.g. the 'sign' SMC's limit
+        cycle at 0.005 kg, which the grid shows).  ``'grid'``: ``n_mass`` masses evenly over ``m_range``
+        for every cell, all T*A*n_mass closed loops in one vmapped call; resolution the grid spacing.
+        ``'bisect'``: a coarse probe of ``n_probe`` masses per cell, geometrically spaced over ``m_range``
+        (one call), then a vectorised bisection between the largest passing probe and the next one, for
+        every cell and both criteria at once (2*T*A closed loops per call, ``iters`` calls, one
+        compilation).  Resolution: the probe interval / 2^iters (0.6 kg / 64 = 9 g at the top with the
+        defaults); the brackets lie on one grid common to all cells, so the result is exactly monotone
+        in the thrust limit wherever pass/fail is monotone in the mass between probes.
+      m_range: (m_min, m_max), kg.  Default (0.005, 1.25 x the hover limit of the largest thrust).
+      hold_time: hover after the 15 s edge, s.  dt: physics step, s.
+      unlimited: also search each acceleration without a thrust limit (one more row of cells, same calls).
+
+    Returns:
+      :class:`Surface`.
+    """
+    thrusts = np.asarray(thrusts, float).ravel()
+    accels = np.asarray(accels, float).ravel()
+    if thrusts.size < 1 or accels.size < 1:
+        raise ValueError("need at least one thrust limit and one acceleration")
+    if not (np.all(np.isfinite(thrusts)) and np.all(thrusts > 0)):
+        raise ValueError(f"thrust limits must be positive and finite (N), got {thrusts.tolist()}")
+    if not (np.all(np.isfinite(accels)) and np.all(accels > 0)):
+        raise ValueError(f"accelerations must be positive and finite (m/s^2), got {accels.tolist()}")
+    if method not in ("grid", "bisect"):
+        raise ValueError(f"method must be 'grid' or 'bisect', got {method!r}")
+    base = base_params if base_params is not None else make_params(0.1, dtype=dtype)
+    g0, mq = float(base.gravity), float(base.quad_mass)
+    if m_range is None:
+        m_range = (0.005, 1.25 * (float(thrusts.max()) / g0 - mq))
+    m_min, m_max = (float(v) for v in m_range)
+    if not (0 < m_min < m_max and math.isfinite(m_max)):
+        raise ValueError(f"mass range must satisfy 0 < m_min < m_max, got {m_range}")
+    cfg = surface_config(hold_time, controller, dt)
+    t0 = time.perf_counter()
+    n_lim = thrusts.size
+    if unlimited:
+        thrusts = np.concatenate([thrusts, [np.inf]])
+    tt, aa = np.meshgrid(thrusts, accels, indexing="ij")  # (T, A)
+
+    def run(th, ac, ms):
+        return evaluate_cells(controller, gains, th, ac, ms, base_params=base, hold_time=hold_time, config=cfg,
+                              crit=crit, dtype=dtype)
+
+    if method == "grid":
+        m_cm, m_up, m_xy, m_xy_up, n_runs = _grid_search(run, tt, aa, m_min, m_max, n_mass, name, verbose)
+    else:
+        m_cm, m_up, m_xy, m_xy_up, n_runs = _bisect_search(run, tt, aa, m_min, m_max, n_probe, iters, name,
+                                                           verbose)
+    wall = time.perf_counter() - t0
+    thrusts = thrusts[:n_lim]
+    if unlimited:
+        unl, unl_up = m_cm[n_lim], m_up[n_lim]
+    else:
+        unl = unl_up = np.full(accels.size, np.nan)
+    m_cm, m_up, m_xy, m_xy_up = (x[:n_lim] for x in (m_cm, m_up, m_xy, m_xy_up))
+    tt, aa = tt[:n_lim], aa[:n_lim]
+    analytic = np.asarray(critical_motion_mass(tt, aa, mq, g0))
+    hover = np.asarray(hover_limit(thrusts, mq, g0))
+    if verbose:
+        print(f"[{name}] {n_runs} closed loops x {cfg.duration:g} s ({method}) in {wall:.1f} s", flush=True)
+    return Surface(name or getattr(controller, "name", "?"), thrusts, accels, m_cm, m_up, m_xy, m_xy_up,
+                   analytic, hover, method, (m_min, m_max), int(n_runs), wall, crit, unl, unl_up)
+
+
+SURFACE_COLUMNS = ("controller", "u1_max_N", "accel_mps2", "m_cm_sim_kg", "m_cm_sim_upper_kg", "m_cm_xy_kg",
+                   "m_cm_xy_upper_kg", "m_cm_analytic_kg", "hover_limit_kg", "method", "note")
+
+
+def surface_rows(surfaces) -> list:
+    """One dict per (controller, thrust, accel) cell (the CSV rows)."""
+    rows = []
+    for s in surfaces:
+        for i, u in enumerate(s.thrusts):
+            for j, a in enumerate(s.accels):
+                notes = []
+                if s.m_cm[i, j] == 0.0:
+                    notes.append(f"fails at {s.m_range[0]:g} kg")
+                if np.isnan(s.m_cm_upper[i, j]) or np.isnan(s.m_cm_xy_upper[i, j]):
+                    notes.append(f"censored at {s.m_range[1]:.3g} kg")
+                rows.append({
+                    "controller": s.controller, "u1_max_N": float(u), "accel_mps2": float(a),
+                    "m_cm_sim_kg": float(s.m_cm[i, j]), "m_cm_sim_upper_kg": float(s.m_cm_upper[i, j]),
+                    "m_cm_xy_kg": float(s.m_cm_xy[i, j]), "m_cm_xy_upper_kg": float(s.m_cm_xy_upper[i, j]),
+                    "m_cm_analytic_kg": float(s.analytic[i, j]), "hover_limit_kg": float(s.hover[i]),
+                    "method": s.method, "note": "; ".join(notes),
+                })
+        if np.any(np.isfinite(s.m_cm_unlimited)):
+            for j, a in enumerate(s.accels):
+                rows.append({
+                    "controller": s.controller, "u1_max_N": math.inf, "accel_mps2": float(a),
+                    "m_cm_sim_kg": float(s.m_cm_unlimited[j]), "m_cm_sim_upper_kg": float(s.m_cm_unlimited_upper[j]),
+                    "m_cm_xy_kg": math.nan, "m_cm_xy_upper_kg": math.nan, "m_cm_analytic_kg": math.inf,
+                    "hover_limit_kg": math.inf, "method": s.method,
+                    "note": "no thrust limit (robustness ceiling)" + (
+                        f"; censored at {s.m_range[1]:.3g} kg" if np.isnan(s.m_cm_unlimited_upper[j]) else ""),
+                })
+    return rows
+

@@ -1,0 +1,61 @@
+"""Run (or continue) a sweep into a folder: prepare it, run the chunks not done (locally or on Ray), merge.
+
+A member that diverges, goes slack or lifts its load is flagged in its ``status``/``status_text`` and keeps
+its row; the rollout freezes its state so the other members of its chunk are unaffected.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from . import ray as ray_runner
+from . import store
+from .progress import Progress
+from .runner import run_local
+from .spec import SweepSpec, columns
+from .store import SweepError
+
+
+def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: bool = False,
+              chunk_size: int | None = None, memory_limit: float | None = None, runner: str = "local",
+              ray_address: str | None = None, max_retries: int = 2, progress: bool = True, file=None,
+              err=None) -> list:
+    """Run (or continue) a sweep into ``out_dir``; returns the merged rows (typed, as results.csv).
+
+    Args:
+      resume: continue the unfinished sweep of the same spec in ``out_dir``.  restart: discard it.
+      chunk_size: members per batched call (default: sized to the memory); on resume the manifest's.
+      memory_limit: bytes one call may use per device (default: half of what is available).
+      runner: 'local' (this process, all local devices) or 'ray' (:mod:`quadload_jax.sweep.ray`).
+      max_retries: times a failed chunk is tried again before the sweep gives up on it.
+      progress: draw the progress bar on ``err``.
+      file, err: where the per-controller lines and the messages go (default stdout, stderr).
+
+    Raises:
+      SweepError: another sweep in ``out_dir`` (see :func:`quadload_jax.sweep.store.prepare`), chunks that
+        failed after their retries, an unknown runner.
+    """
+    if runner not in ("local", "ray"):
+        raise SweepError(f"unknown runner {runner!r} (local or ray)")
+    file = file or sys.stdout
+    err = err or sys.stderr
+    out_dir = os.path.abspath(out_dir)
+    manifest = store.prepare(out_dir, spec, resume=resume, restart=restart, err=err)
+    cols = columns(spec)
+    total = sum(spec.grid.size(c) for c in spec.controllers)
+    done_members = store.members_done(spec, manifest)
+    bar = Progress(total, done_members, err, enabled=progress)
+    if resume and done_members:
+        print(f"resuming: {done_members} of {total} members already done", file=err, flush=True)
+    try:
+        if runner == "ray":
+            ray_runner.run_ray(spec, out_dir, manifest, cols, chunk_size=chunk_size, memory_limit=memory_limit,
+                               address=ray_address, max_retries=max_retries, progress=bar, file=file)
+        else:
+            run_local(spec, out_dir, manifest, cols, chunk_size=chunk_size, memory_limit=memory_limit,
+                      max_retries=max_retries, progress=bar, file=file, err=err)
+    finally:
+        bar.close()
+    rows = store.merge(out_dir, spec, manifest)
+    return [store.typed_row(r) for r in rows]

@@ -1,0 +1,388 @@
+"""Running a sweep's chunks: one compiled, jitted, vmapped call per chunk, sized to the memory and sharded
+over the local devices, and the local runner that writes each chunk as it finishes.
+
+Members run in chunks of a fixed *batch shape* C: the metrics are accumulated online in the scan's carry,
+so memory does not grow with the number of time steps.  C is sized to the memory available (an estimate
+from the carry's size picks the first candidate, then the compiled program's own memory analysis is
+checked) or set by the caller.  The last chunk is padded to C by repeating its last member, so every
+chunk runs the *same* program: a member's result does not depend on which chunk it falls in, or on
+whether the sweep was interrupted.  The batch axis is sharded over the devices
+(``jax.sharding.NamedSharding`` on a 1-D mesh ``batch``; C is a multiple of the device count); the
+partitioned program needs no communication.
+
+Precision is the spec's: every array is built in :meth:`SweepSpec.dtype`; a float64 spec needs JAX's x64
+mode, which the caller (the command line, or a Ray worker's environment) turns on.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import plant
+from ..batch import batch_params, broadcast_tree, hover_states, run_batch
+from ..controllers.common import Observation
+from ..controllers.registry import controller_family, controller_options, get_controller
+from ..gains_io import dict_to_gains
+from ..metrics import episodes as mission_episodes, online_init
+from ..mission import reference, square_mission
+from ..paper import result_fields
+from ..params import make_params, max_total_thrust
+from ..rollout import SimConfig
+from . import store
+from .grid import CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, PLANT_COLUMNS, ROTOR_SPEED_MAX, gain_multipliers
+from .spec import SweepSpec
+from .store import SweepError, chunk_id, controller_entry, plan_chunks, write_manifest
+
+#: Default largest batch per device (members in one call).  On CPU the throughput peaks near 256 members
+#: (their working set stays in L2; benchmarks/bench_sweep.py, section sizes) and smaller chunks lose less
+#: on a kill; on accelerators larger batches pay.
+DEFAULT_CAP_PER_DEVICE = {"cpu": 256}
+DEFAULT_CAP_ACCEL = 16384
+#: Fraction of the available memory one batched call may use by default.
+DEFAULT_MEMORY_FRACTION = 0.5
+#: Lane multiple the per-device batch is rounded up to (vector width; keeps members in vector code).
+LANES = 8
+
+# Compiled programs of this process, keyed by everything that defines them (controller name and options,
+# config, episodes, batch shape, dtype, devices): a resumed sweep or a second runner does not recompile.
+_COMPILED: dict = {}
+_COMPILED_MAX = 8
+
+
+# --------------------------------------------------------------------------------------------------------
+# Devices and memory.
+
+
+def local_devices():
+    return list(jax.local_devices())
+
+
+def available_memory_per_device(devices) -> int:
+    """Bytes one device can still give: the accelerator's free memory, or (CPU) MemAvailable shared."""
+    d = devices[0]
+    if d.platform != "cpu":
+        try:
+            st = d.memory_stats() or {}
+        except Exception:  # noqa: BLE001 - not every backend has it
+            st = {}
+        if "bytes_limit" in st:
+            return int(st["bytes_limit"] - st.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024 // len(devices)
+    except OSError:
+        pass
+    return (2 << 30) // len(devices)
+
+
+def round_up(n: int, k: int) -> int:
+    return -(-int(n) // int(k)) * int(k)
+
+
+def auto_batch_shape(n_members: int, per_member_bytes: float, budget_per_device: float, n_devices: int,
+                     platform: str) -> int:
+    """Members per batched call: as many as the memory budget allows, capped per device, a multiple of the
+    device count (and, per device, of :data:`LANES`), never more than the sweep needs."""
+    cap = DEFAULT_CAP_PER_DEVICE.get(platform, DEFAULT_CAP_ACCEL)
+    by_memory = int(budget_per_device // max(per_member_bytes, 1.0))
+    per_dev = max(LANES, min(cap, by_memory))
+    per_dev = 1 << int(math.floor(math.log2(per_dev)))  # powers of two: the same shapes run to run
+    need = round_up(-(-n_members // n_devices), LANES)
+    return n_devices * max(1, min(per_dev, need))
+
+
+def size_text(n: float) -> str:
+    """Bytes as ``12.3 KiB``."""
+    for unit, k in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= k:
+            return f"{n / k:.1f} {unit}"
+    return f"{int(n)} B"
+
+
+# --------------------------------------------------------------------------------------------------------
+# One controller's chunks.
+
+
+class ChunkResult(NamedTuple):
+    """Rows of one chunk and the number of members with a fatal status.  Grid and plant cells are the
+    nominal values as Python reprs (strings); the metric cells are floats, written in the spec's
+    :meth:`~quadload_jax.sweep.spec.SweepSpec.metric_format`."""
+
+    controller: str
+    index: int
+    rows: list
+    n_fatal: int
+
+
+class ChunkRunner:
+    """Runs chunks of one controller's grid: builds the batched inputs, compiles ``run_batch`` once for the
+    fixed batch shape (sharded over ``devices``), and makes the rows.
+
+    Args:
+      spec: the sweep.
+      controller: a name in ``spec.controllers``.
+      batch_shape: members per call (rounded up to a multiple of the device count; None: sized to the memory).
+      devices: the devices to shard over (default: all local devices).
+      memory_budget: bytes one device may use for a call (default: half of what is available).
+      keep_log: keep the logged series (for figures of single members; batch shape 1).
+
+    Raises:
+      SweepError: a float64 spec while JAX runs in float32 (its arrays would silently be float32).
+    """
+
+    def __init__(self, spec: SweepSpec, controller: str, batch_shape: int | None = None, *, devices=None,
+                 memory_budget: float | None = None, keep_log: bool = False):
+        if spec.x64 and not jax.config.jax_enable_x64:
+            raise SweepError("this sweep runs in float64 (x64) but JAX runs in float32: enable x64 first "
+                             "(jax_enable_x64, or JAX_ENABLE_X64=1 in the environment)")
+        self.spec = spec
+        self.name = controller
+        self.dtype = spec.dtype()
+        self.devices = list(devices) if devices is not None else local_devices()
+        self.n_dev = len(self.devices)
+        # The MPC's sample times are multiples of the physics step: it is built for the spec's dt.
+        options = {**controller_options(controller, physics_dt=spec.dt), **spec.controller_options.get(controller, {})}
+        self.ctrl, self.gains = get_controller(controller, dtype=self.dtype, **options)
+        fields = (spec.gains or {}).get(controller_family(controller))
+        if fields:
+            self.gains = dict_to_gains(controller_family(controller), fields, dtype=self.dtype)
+        self.mission = square_mission(edge_length=spec.edge_length, dtype=self.dtype)
+        self.base = make_params(0.3, cable_length=spec.cable_length, rotor_speed_max=spec.rotor_speed_max,
+                                max_total_thrust=spec.max_total_thrust, dtype=self.dtype)
+        self.config = SimConfig(dt=spec.dt, duration=spec.duration, log_every=int(spec.log_every[controller]))
+        self.episodes = mission_episodes(self.mission, self.config.duration)
+        self.keep_log = keep_log
+        axes = spec.grid.axes_for(controller)
+        self.batch_gains = spec.load_estimate == "true" or any(
+            a.name == GAIN_SCALE or a.field is not None for a in axes)
+        self.n_members = spec.grid.size(controller)
+        self.memory_budget = (memory_budget if memory_budget is not None
+                              else DEFAULT_MEMORY_FRACTION * available_memory_per_device(self.devices))
+        self.per_member_estimate = self.estimate_member_bytes()
+        if batch_shape is None:
+            batch_shape = auto_batch_shape(self.n_members, self.per_member_estimate, self.memory_budget,
+                                           self.n_dev, self.devices[0].platform)
+        self.batch_shape = round_up(batch_shape, self.n_dev)
+        self.executable = None
+        self.compile_s = 0.0
+        self.memory_bytes = None
+        if self.n_dev > 1:
+            from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+            self.mesh = Mesh(np.array(self.devices), ("batch",))
+            self._batched = NamedSharding(self.mesh, PartitionSpec("batch"))
+            self._replicated = NamedSharding(self.mesh, PartitionSpec())
+        else:
+            self.mesh = None
+
+    # -- sizes -----------------------------------------------------------------------------------------
+    def estimate_member_bytes(self) -> float:
+        """Rough bytes per member of one call, before compiling: 2 x the scan carry (plant state,
+        controller state, online metrics) + 1 KiB of inputs, outputs and temporaries.  An upper bound of
+        the compiled programs' own analysis (PD 1.3 KiB vs 0.6, SMC 1.3 vs 0.7, MPC 62 vs 53 KiB)."""
+
+        def carry():
+            s0 = plant.hover_state(self.base, self.mission.start)
+            obs = Observation(s0, jnp.zeros(3, self.dtype))
+            cs = self.ctrl.init(self.gains, self.base, obs, lambda t: reference(self.mission, t),
+                                jnp.zeros((), self.dtype))
+            return s0, cs, online_init(self.episodes, self.dtype)
+
+        leaves = jax.tree_util.tree_leaves(jax.eval_shape(carry))
+        nbytes = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in leaves)
+        return 2.0 * nbytes + 1024.0
+
+    # -- inputs ----------------------------------------------------------------------------------------
+    def member_values(self, start: int, stop: int) -> dict:
+        """Grid values of members [start, stop) plus their plant values (float64, unpadded)."""
+        m = self.spec.grid.members(self.name, start, stop)
+        n = stop - start
+        b = float(self.base.thrust_coeff)
+        if CABLE_LENGTH not in m:
+            m[CABLE_LENGTH] = np.full(n, float(self.base.cable_length))
+        if MAX_THRUST in m:
+            m[ROTOR_SPEED_MAX] = np.sqrt(m[MAX_THRUST] / (4.0 * b))
+        elif ROTOR_SPEED_MAX in m:
+            m[MAX_THRUST] = 4.0 * b * m[ROTOR_SPEED_MAX] ** 2
+        else:
+            m[ROTOR_SPEED_MAX] = np.full(n, float(self.base.rotor_speed_max))
+            m[MAX_THRUST] = np.full(n, float(max_total_thrust(self.base)))
+        return m
+
+    def inputs(self, start: int, stop: int):
+        """``(params_b, gains, mission, init_state_b, values)`` for members [start, stop), padded to the batch
+        shape by repeating the last member (placed on the mesh when there are several devices)."""
+        n = stop - start
+        if not (0 < n <= self.batch_shape):
+            raise ValueError(f"a chunk holds 1..{self.batch_shape} members, got {n}")
+        vals = self.member_values(start, stop)
+        pad = self.batch_shape - n
+
+        def padded(x):
+            return np.concatenate([x, np.repeat(x[-1:], pad)]) if pad else x
+
+        masses = padded(vals[LOAD_MASS])
+        params_b = batch_params(self.base, load_mass=masses, cable_length=padded(vals[CABLE_LENGTH]),
+                                rotor_speed_max=padded(vals[ROTOR_SPEED_MAX]))
+        s0 = hover_states(params_b, self.mission)
+        gains = self.gains
+        if self.batch_gains:
+            c = self.batch_shape
+            gains = broadcast_tree(gains, c)
+            fields = {}
+            for f, k in gain_multipliers(self.spec.grid, self.name, self.gains, vals).items():
+                leaf = getattr(gains, f)
+                fields[f] = leaf * jnp.asarray(padded(k), leaf.dtype).reshape((c,) + (1,) * (leaf.ndim - 1))
+            if self.spec.load_estimate == "true":
+                fields["load_mass_estimate"] = jnp.asarray(masses, gains.load_mass_estimate.dtype)
+            gains = gains._replace(**fields)
+        mission = self.mission
+        if self.mesh is not None:
+            params_b = jax.device_put(params_b, self._batched)
+            s0 = jax.device_put(s0, self._batched)
+            gains = jax.device_put(gains, self._batched if self.batch_gains else self._replicated)
+            mission = jax.device_put(mission, self._replicated)
+        return params_b, gains, mission, s0, vals
+
+    # -- compile and run -------------------------------------------------------------------------------
+    def _lower(self, args):
+        params_b, gains, mission, s0 = args
+        return run_batch.lower(params_b, gains, mission, s0, self.ctrl, self.config, episodes=self.episodes,
+                               keep_log=self.keep_log, batch_gains=self.batch_gains, band_deg=self.spec.band_deg)
+
+    def compile(self, *, shrink: bool = True) -> float:
+        """Compile for the batch shape; with ``shrink``, halve it while the compiled program's memory
+        analysis exceeds the budget (per device).  Returns the compile time, s."""
+        t0 = time.perf_counter()
+        while True:
+            key = self._cache_key()
+            if key in _COMPILED:
+                exe, mem = _COMPILED[key]
+                self.memory_bytes = mem
+                break
+            n = min(self.batch_shape, max(self.n_members, 1))
+            exe = self._lower(self.inputs(0, n)[:4]).compile()
+            mem = None
+            try:
+                ma = exe.memory_analysis()
+                mem = int(ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes)
+            except Exception:  # noqa: BLE001 - memory analysis is optional on some backends
+                pass
+            self.memory_bytes = mem
+            if (shrink and mem is not None and mem > self.memory_budget
+                    and self.batch_shape // 2 >= self.n_dev * LANES):
+                self.batch_shape = round_up(self.batch_shape // 2, self.n_dev)
+                continue
+            if len(_COMPILED) >= _COMPILED_MAX:
+                _COMPILED.pop(next(iter(_COMPILED)))
+            _COMPILED[key] = (exe, mem)
+            break
+        self.executable = exe
+        self.compile_s = time.perf_counter() - t0
+        return self.compile_s
+
+    def _cache_key(self):
+        opts = tuple(sorted(self.spec.controller_options.get(self.name, {}).items()))
+        return (self.name, opts, self.config, self.episodes, self.keep_log, self.batch_gains, self.spec.band_deg,
+                self.batch_shape, bool(self.spec.x64), bool(jax.config.jax_enable_x64),
+                tuple(d.id for d in self.devices), self.devices[0].platform)
+
+    def run(self, start: int, stop: int):
+        """``(metrics, status, values, log)`` of members [start, stop): metric name -> (n,) NumPy, (n,) int
+        statuses, the grid and plant values, and the batched log (None without ``keep_log``)."""
+        if self.executable is None:
+            self.compile()
+        params_b, gains, mission, s0, vals = self.inputs(start, stop)
+        res = self.executable(params_b, gains, mission, s0)
+        n = stop - start
+        metrics = {k: np.asarray(v)[:n] for k, v in res.metrics.items()}
+        status = np.asarray(res.status)[:n].astype(np.int64)
+        return metrics, status, vals, res.log
+
+    def rows(self, start: int, stop: int, index: int = 0) -> ChunkResult:
+        """Run members [start, stop) and make their results.csv rows."""
+        metrics, status, vals, _ = self.run(start, stop)
+        grid_cols = PLANT_COLUMNS + tuple(c for c in vals if c.startswith(GAIN_SCALE))
+        fields = result_fields(metrics, status, load_estimate=self.spec.load_estimate)
+        rows = []
+        for i, f in enumerate(fields):
+            row = {"controller": self.name, "member_id": int(vals["member_id"][i])}
+            row.update({c: repr(float(vals[c][i])) for c in grid_cols})
+            row.update(f)
+            rows.append(row)
+        n_fatal = int(np.sum((status & plant.STATUS_FATAL) != 0))
+        return ChunkResult(self.name, index, rows, n_fatal)
+
+
+# --------------------------------------------------------------------------------------------------------
+# The local runner.
+
+
+def with_retries(fn, max_retries: int, what: str, err):
+    """``fn()``, tried again up to ``max_retries`` times when it raises; then a :class:`SweepError`."""
+    for attempt in range(max_retries + 1):
+        try:
+            return fn()
+        except Exception as e:  # noqa: BLE001 - a failed chunk is retried, then reported
+            if attempt == max_retries:
+                raise SweepError(f"chunk {what} failed {attempt + 1} time(s): {type(e).__name__}: {e}") from e
+            print(f"quadload: chunk {what} failed ({type(e).__name__}: {e}); retrying", file=err, flush=True)
+
+
+def run_local(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=None, memory_limit=None,
+              max_retries: int = 2, progress, file, err) -> None:
+    """Run every chunk of ``spec`` the manifest does not list, in this process on all local devices,
+    writing each as it finishes (:func:`quadload_jax.sweep.store.record_chunk`).
+
+    A controller the manifest already has keeps its batch shape (the chunks of a resumed sweep are the
+    same); a new one is sized to the memory unless ``chunk_size`` is given.
+    """
+    done = set(manifest["chunks_done"])
+    fmt = spec.metric_format()
+    for name in spec.controllers:
+        n_members = spec.grid.size(name)
+        entry = manifest["controllers"].get(name)
+        if entry is not None:
+            todo = [c for c in plan_chunks(entry["n_members"], entry["batch_shape"])
+                    if chunk_id(name, c[0]) not in done]
+            if not todo:
+                continue
+            if chunk_size is not None and chunk_size != entry["batch_shape"]:
+                print(f"quadload: resuming {name} with the manifest's chunk size {entry['batch_shape']}", file=err)
+            runner = ChunkRunner(spec, name, entry["batch_shape"], memory_budget=memory_limit)
+            if runner.batch_shape != entry["batch_shape"]:
+                print(f"quadload: {name}: the manifest's chunk size {entry['batch_shape']} is padded to "
+                      f"{runner.batch_shape} for {runner.n_dev} devices (results may differ in the last digits)",
+                      file=err)
+            if entry.get("devices", runner.n_dev) != runner.n_dev:
+                print(f"quadload: {name} was started on {entry['devices']} device(s), resumed on {runner.n_dev}: "
+                      f"its rows may differ from an uninterrupted run in the last digits", file=err)
+            runner.compile(shrink=False)
+        else:
+            runner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit)
+            runner.compile(shrink=chunk_size is None)
+            entry = controller_entry(manifest, name, n_members, runner.batch_shape, runner.n_dev)
+            write_manifest(out_dir, manifest)
+            todo = plan_chunks(n_members, runner.batch_shape)
+        mem = f", {size_text(runner.memory_bytes)} per call and device" if runner.memory_bytes else ""
+        print(f"[{name}] {n_members} members x {spec.duration:g} s in chunks of {runner.batch_shape} on "
+              f"{runner.n_dev} {runner.devices[0].platform} device(s){mem}; compiled in {runner.compile_s:.1f} s",
+              file=file, flush=True)
+        progress.start(name)
+        t0 = time.perf_counter()
+        for k, s, e in todo:
+            res = with_retries(lambda: runner.rows(s, e, k), max_retries, chunk_id(name, k), err)
+            store.record_chunk(out_dir, manifest, res, cols, float_format=fmt)
+            progress.update(e - s)
+        el = time.perf_counter() - t0
+        n_run = sum(e - s for _, s, e in todo)
+        print(f"[{name}] {n_run} closed loops in {el:.1f} s ({n_run * spec.duration / max(el, 1e-9):.1f} simulated "
+              f"s per s); {entry.get('fatal', 0)} with fatal status", file=file, flush=True)

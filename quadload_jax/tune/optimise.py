@@ -1,0 +1,252 @@
+"""The optimiser loop: Adam (optax) on theta with global-norm clipping and a cosine learning-rate decay,
+keeping the best iterate and stepping back from non-finite evaluations.
+
+Everything is deterministic for a fixed ``seed`` (the seed draws the initial theta when ``init_scale > 0``).
+A non-finite value or gradient (a diverging loop) is never applied: theta goes back to the best iterate and
+the learning rate is halved.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .. import plant
+from ..mission import Mission, mission_duration, square_mission
+from ..paper import PAPER_MASSES
+from ..params import Params, make_params
+from ..rollout import SimConfig
+from ..surrogates import Temperatures
+from .parametrisation import multipliers
+from .problem import Problem, TuneSpec
+
+#: True metrics reported in the progress lines and the history (worst case over the masses).
+REPORTED = ("t_smax_s", "e_max_m", "t_settle_rel_s", "t_settle_exit_s", "e_max_z_m", "phi_max_deg", "theta_max_deg")
+
+#: Default tuning horizon, s: the first two edges of the square mission plus 2.5 s (one x and one y edge,
+#: i.e. two pitch and two roll episodes; the last two edges mirror them).
+DEFAULT_TUNING_HORIZON_S = 32.5
+
+
+class TuneResult(NamedTuple):
+    """Outcome of :func:`tune`.
+
+    Attributes:
+      controller: 'pd' or 'smc'.  gains: the best iterate (lowest objective J).  final_gains: the last one.
+      base_gains: the starting (Table 2) gains.  theta: best theta (numpy).  best_step: its row in
+      ``history``.  history: list of dicts (one per evaluated iterate, see :func:`tune`).  refs: the
+      normalisation of each objective (its robust aggregate at the base gains).  spec: the
+      :class:`~quadload_jax.tune.problem.TuneSpec`.  masses: tuning masses, kg.  horizon: tuning horizon, s.
+      wall_s: total time, s.  compile_s: time of the first (compiling) gradient step, s.  params: the tuned
+      parameter names.
+    """
+
+    controller: str
+    gains: object
+    final_gains: object
+    base_gains: object
+    theta: np.ndarray
+    best_step: int
+    history: list
+    refs: dict
+    spec: TuneSpec
+    masses: tuple
+    horizon: float
+    wall_s: float
+    compile_s: float
+    params: tuple = ()
+
+
+def _summary(aux) -> dict:
+    """The history's true-metric columns of one evaluation (worst and mean over the masses, status)."""
+    true = {k: np.asarray(v, dtype=float) for k, v in aux["true"].items()}
+    out = {f"{k}_worst": float(np.max(true[k])) for k in REPORTED}
+    out.update({f"{k}_mean": float(np.mean(true[k])) for k in ("t_smax_s", "e_max_m")})
+    status = np.asarray(aux["status"])
+    out["status_any"] = int(np.bitwise_or.reduce(status))
+    out["n_fatal"] = int(np.sum((status & plant.STATUS_FATAL) != 0))
+    return out
+
+
+def format_progress(row: dict, steps: int, objectives) -> str:
+    """One progress line: step, objective, its terms and the worst-case true metrics."""
+    frac = row["step"] / max(steps, 1)
+    bar = "#" * int(round(20 * frac))
+    terms = " ".join(f"{o}={row['term_' + o]:.4f}" for o in objectives)
+    tilt = max(row["phi_max_deg_worst"], row["theta_max_deg_worst"])
+    return (f"[{bar:<20s}] {row['step']:>4d}/{steps} J={row['J']:.5f} ({terms}) | true worst: "
+            f"t_smax={row['t_smax_s_worst']:.2f} s e_max={row['e_max_m_worst'] * 1e3:.2f} mm "
+            f"t_rel={row['t_settle_rel_s_worst']:.2f} s tilt={tilt:.2f} deg"
+            f"{' status=' + str(row['status_any']) if row['status_any'] else ''} | {row['time_s']:.1f} s")
+
+
+def _check_options(steps, lr, clip_norm, init_scale, schedule, lr_final_frac, gradient) -> None:
+    if not (isinstance(steps, int) and steps >= 0):
+        raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
+    if not (math.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr must be > 0, got {lr}")
+    if not (math.isfinite(clip_norm) and clip_norm > 0):
+        raise ValueError(f"clip_norm must be > 0, got {clip_norm}")
+    if not (math.isfinite(init_scale) and init_scale >= 0):
+        raise ValueError(f"init_scale must be >= 0, got {init_scale}")
+    if schedule not in ("cosine", "constant"):
+        raise ValueError(f"schedule must be 'cosine' or 'constant', got {schedule!r}")
+    if not (math.isfinite(lr_final_frac) and 0 <= lr_final_frac <= 1):
+        raise ValueError(f"lr_final_frac must be in [0, 1], got {lr_final_frac}")
+    if gradient not in ("forward", "reverse"):
+        raise ValueError(f"gradient must be 'forward' or 'reverse', got {gradient!r}")
+
+
+def tune(
+    controller: str = "pd",
+    masses=PAPER_MASSES,
+    objectives=("t_smax", "e_max"),
+    weights=(1.0, 1.0),
+    steps: int = 200,
+    robust: str = "worst",
+    lr: float = 0.05,
+    seed: int = 0,
+    init_scale: float = 0.0,
+    horizon: float | None = DEFAULT_TUNING_HORIZON_S,
+    base_params: Params | None = None,
+    mission: Mission | None = None,
+    dt: float = 1e-3,
+    log_every: int = 10,
+    switching: str = "sat",
+    bound: float = 10.0,
+    clip_norm: float = 1.0,
+    gradient: str = "forward",
+    schedule: str = "cosine",
+    lr_final_frac: float = 0.1,
+    temps: Temperatures = Temperatures(),
+    band_deg: float = 0.2,
+    rho_tilt: float = 1e3,
+    rho_sat: float = 1e4,
+    robust_temperature: float = 0.01,
+    base_gains=None,
+    params=None,
+    progress: Callable[[str], None] | None = print,
+    dtype=None,
+) -> TuneResult:
+    """Tune ``controller``'s gains by Adam on the robust surrogate objective (:mod:`.problem`).
+
+    Args:
+      masses: tuning load masses, kg.  objectives, weights: objective names (:data:`.problem.OBJECTIVES`)
+        and their weights (relative to each objective's Table 2 value).  steps: number of Adam updates
+        (steps + 1 iterates are evaluated).  robust: 'mean' or 'worst' over the masses.  lr: Adam learning
+        rate on theta (log-gain units).  seed, init_scale: theta_0 ~ init_scale * N(0, I) from ``seed``.
+      horizon: tuning horizon, s (None: the whole mission).  base_params, mission: default Table 1 and the
+        square mission in ``dtype``.
+      switching: SMC switching during tuning ('sat' or 'tanh').  bound: gains stay within
+        [base / bound, base * bound].  clip_norm: global-norm clip of the gradient on theta.
+      gradient: 'forward' (jacfwd) or 'reverse'.  schedule: 'cosine' (decay from lr to lr_final_frac * lr
+        over the run) or 'constant'.  temps, band_deg: surrogate temperatures and band (deg).
+      params: names of the tuned parameters (default :func:`.parametrisation.default_params`).
+      rho_tilt, rho_sat: penalty weights.  robust_temperature: soft worst case temperature (relative).
+      progress: called with one line per step (None: silent).
+      dtype: precision when ``base_params`` is not given (default: JAX's default float dtype); otherwise
+        the dtype of ``base_params``.
+
+    Returns:
+      :class:`TuneResult`; ``history`` rows have: step, J, term_<objective>, term_tilt_penalty,
+      term_saturation_penalty, <metric>_worst for :data:`REPORTED`, t_smax_s_mean, e_max_m_mean, status_any,
+      n_fatal, grad_norm, lr, finite, x_<parameter> (gain / base gain), time_s.
+    """
+    t_start = time.perf_counter()
+    _check_options(steps, lr, clip_norm, init_scale, schedule, lr_final_frac, gradient)
+    masses = tuple(float(m) for m in masses)
+    if not masses or not all(math.isfinite(m) and m > 0 for m in masses):
+        raise ValueError(f"masses must be positive and finite, got {masses}")
+    if base_params is None:
+        base_params = make_params(masses[0], dtype=jnp.zeros(()).dtype if dtype is None else dtype)
+    if mission is None:
+        mission = square_mission(dtype=base_params.load_mass.dtype)
+    full = mission_duration(mission)
+    horizon = full if horizon is None else float(horizon)
+    if not (horizon > 0):
+        raise ValueError(f"horizon must be > 0 s, got {horizon}")
+    config = SimConfig(dt=dt, duration=min(horizon, full), log_every=log_every)
+    spec = TuneSpec(controller=controller, objectives=tuple(objectives),
+                    weights=tuple(float(w) for w in weights), robust=robust,
+                    robust_temperature=float(robust_temperature), bound=float(bound),
+                    rho_tilt=float(rho_tilt), rho_sat=float(rho_sat), band_deg=float(band_deg),
+                    temps=temps, switching=switching, params=tuple(params or ()))
+    prob = Problem(spec, masses, base_params, mission, config, base_gains)
+    refs = prob.references()  # compiles the value function once; the last iterate reuses it
+
+    n = prob.n_theta
+    theta = np.zeros(n)
+    if init_scale > 0:
+        theta = init_scale * np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (n,), prob.dtype), dtype=float)
+    theta = jnp.asarray(theta, prob.dtype)
+    opt = optax.chain(optax.clip_by_global_norm(clip_norm), optax.inject_hyperparams(optax.adam)(learning_rate=lr))
+    opt_state = opt.init(theta)
+    if schedule == "cosine":  # to lr_final_frac * lr at the last step
+        sched = optax.cosine_decay_schedule(lr, max(steps, 1), alpha=lr_final_frac)
+    else:
+        sched = optax.constant_schedule(lr)
+    lr_scale = 1.0  # halved after every non-finite step
+    names = prob.names
+
+    history = []
+    best = (math.inf, 0, theta)
+    compile_s = 0.0
+    for step in range(steps + 1):
+        t0 = time.perf_counter()
+        if step < steps:
+            J, grad, aux = prob.value_and_grad(theta, refs, gradient)
+        else:  # the last iterate: value only
+            J, aux = prob.value(theta, refs)
+            grad = jnp.zeros_like(theta)
+        J = float(J)
+        grad_np = np.asarray(grad, dtype=float)
+        finite = math.isfinite(J) and bool(np.all(np.isfinite(grad_np)))
+        if step == 0:
+            compile_s = time.perf_counter() - t0
+        row = {"step": step, "J": J}
+        row.update({f"term_{k}": float(v) for k, v in aux["terms"].items()})
+        row.update(_summary(aux))
+        row["grad_norm"] = float(np.linalg.norm(grad_np)) if finite else math.nan
+        cur_lr = float(sched(step)) * lr_scale
+        row["lr"] = cur_lr
+        row["finite"] = int(finite)
+        row.update({f"x_{k}": v for k, v in multipliers(controller, theta, bound, names).items()})
+        row["time_s"] = time.perf_counter() - t_start
+        history.append(row)
+        if progress is not None:
+            progress(format_progress(row, steps, spec.objectives))
+        if finite and J < best[0]:
+            best = (J, step, theta)
+        if step == steps:
+            break
+        if not finite:
+            theta = best[2]
+            lr_scale *= 0.5
+            continue
+        opt_state[1].hyperparams["learning_rate"] = jnp.asarray(cur_lr, prob.dtype)
+        updates, opt_state = opt.update(grad, opt_state, theta)
+        theta = optax.apply_updates(theta, updates)
+
+    _, best_step, theta_best = best
+    return TuneResult(
+        controller=controller,
+        gains=prob.gains(theta_best),
+        final_gains=prob.gains(theta),
+        base_gains=prob.base_gains,
+        theta=np.asarray(theta_best, dtype=float),
+        best_step=best_step,
+        history=history,
+        refs={o: float(r) for o, r in zip(spec.objectives, refs)},
+        spec=spec,
+        masses=masses,
+        horizon=config.duration,
+        wall_s=time.perf_counter() - t_start,
+        compile_s=compile_s,
+        params=names,
+    )

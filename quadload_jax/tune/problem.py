@@ -1,0 +1,267 @@
+"""The tuning problem: a static spec, the robust surrogate objective J(theta) over a set of load masses,
+and its value and gradient, jitted once per static setting.
+
+    J(theta) = sum_k w_k R_k( f_k(theta, m_i) / ref_k )  +  rho_tilt mean_i P_tilt  +  rho_sat mean_i P_sat
+
+``f_k`` the surrogate (:mod:`quadload_jax.surrogates`) of objective k on the run with load mass m_i;
+``ref_k`` its robust aggregate at theta = 0, so J = sum w_k at the base gains (up to the soft-max bias) and
+the weights are dimensionless; ``R_k`` the aggregate over the masses, 'mean' or 'worst' (a soft maximum at
+relative temperature ``robust_temperature``, bias <= T log n).  The penalties keep the constraints: tilt
+within 6 deg and no rotor saturation on the commanded thrusts.
+
+The runs are :func:`quadload_jax.batch.batched_rollout` (the rollout vmapped over the masses), so the
+gradient goes through the whole closed loop: forward mode (``jax.jacfwd``) needs no stored trajectory and,
+with a handful of parameters, costs less than reverse mode (``jax.value_and_grad``), whose memory grows
+linearly with the horizon (measurements in ``docs/autotuning.md``).  The precision is the dtype of the plant
+parameters given.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..batch import batch_params, batched_rollout, hover_states
+from ..controllers.registry import controller_options, get_controller
+from ..metrics import Episodes, compute_metrics, episodes as mission_episodes
+from ..mission import Mission
+from ..params import Params
+from ..rollout import SimConfig
+from ..surrogates import SurrogateWindows, Temperatures, soft_max, surrogate_metrics, windows_for
+from .parametrisation import default_params, gains_from_theta, parameter_names
+
+#: objective -> (surrogate key, true metric key, floor of the normalisation in the metric's unit).
+OBJECTIVES = {
+    "t_smax": ("t_smax", "t_smax_s", 0.05),
+    "e_max": ("e_max", "e_max_m", 1e-4),
+    "t_settle_rel": ("t_settle_rel", "t_settle_rel_s", 0.05),
+    "t_settle_exit": ("t_settle_exit", "t_settle_exit_s", 0.05),
+    "e_z": ("e_z_max", "e_max_z_m", 1e-3),
+}
+
+
+class TuneSpec(NamedTuple):
+    """Static description of a tuning problem (hashable)."""
+
+    controller: str = "pd"
+    objectives: tuple = ("t_smax", "e_max")
+    weights: tuple = (1.0, 1.0)
+    robust: str = "worst"
+    robust_temperature: float = 0.01
+    bound: float = 10.0
+    rho_tilt: float = 1e3
+    rho_sat: float = 1e4
+    band_deg: float = 0.2
+    temps: Temperatures = Temperatures()
+    switching: str = "sat"
+    params: tuple = ()  #: tuned parameter names; () = default_params(controller, objectives)
+
+    def tuned(self) -> tuple:
+        """The tuned parameter names (theta's entries, in order)."""
+        return tuple(self.params) if self.params else default_params(self.controller, self.objectives)
+
+
+def check_spec(spec: TuneSpec) -> None:
+    """Refuse an inconsistent :class:`TuneSpec` (ValueError naming the bad field)."""
+    all_names = parameter_names(spec.controller)
+    bad = [n for n in spec.params if n not in all_names]
+    if bad:
+        raise ValueError(f"unknown {spec.controller} parameter(s) {', '.join(bad)}; choose from {', '.join(all_names)}")
+    if len(set(spec.params)) != len(spec.params):
+        raise ValueError(f"parameters repeat: {','.join(spec.params)}")
+    if not spec.objectives:
+        raise ValueError("give at least one objective")
+    for o in spec.objectives:
+        if o not in OBJECTIVES:
+            raise ValueError(f"unknown objective {o!r}; choose from {', '.join(OBJECTIVES)}")
+    if len(set(spec.objectives)) != len(spec.objectives):
+        raise ValueError(f"objectives repeat: {','.join(spec.objectives)}")
+    if len(spec.weights) != len(spec.objectives):
+        raise ValueError(f"{len(spec.objectives)} objective(s) but {len(spec.weights)} weight(s)")
+    for w in spec.weights:
+        if not (math.isfinite(w) and w >= 0):
+            raise ValueError(f"weights must be finite and >= 0, got {w}")
+    if not any(w > 0 for w in spec.weights):
+        raise ValueError("at least one weight must be > 0")
+    if spec.robust not in ("mean", "worst"):
+        raise ValueError(f"robust must be 'mean' or 'worst', got {spec.robust!r}")
+    if not (spec.bound > 1 and math.isfinite(spec.bound)):
+        raise ValueError(f"bound must be a finite factor > 1, got {spec.bound}")
+    if spec.controller == "smc" and spec.switching == "sign":
+        raise ValueError("SMC is tuned with a differentiable switching ('sat' or 'tanh'): sign(S) has zero gradient")
+    for name in ("rho_tilt", "rho_sat", "robust_temperature"):
+        v = getattr(spec, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {v}")
+
+
+@functools.lru_cache(maxsize=None)
+def cached_controller(name: str, switching: str = "sat"):
+    """The controller object for ``name`` (with ``switching`` where the family takes it), cached: the same
+    object on every call, so that compiled code (it is a jit static argument) is reused across problems
+    and evaluations."""
+    ctrl, _ = get_controller(name, **controller_options(name, switching=switching))
+    return ctrl
+
+
+class _Static(NamedTuple):
+    """Everything static about a problem (hashable: the jit cache key, so equal problems share code)."""
+
+    spec: TuneSpec
+    controller: object
+    config: SimConfig
+    episodes: Episodes
+    windows: SurrogateWindows
+
+
+class _Data(NamedTuple):
+    """The array inputs of a problem besides theta (pytree)."""
+
+    refs: object
+    base_gains: object
+    params_b: Params
+    s0_b: object
+    mission: Mission
+
+
+def _evaluate(gains, data: _Data, st: _Static):
+    """Per-mass surrogates (dict of (B,)), true metrics (dict of (B,)) and status (B,) of ``gains``."""
+    spec = st.spec
+    res = batched_rollout(data.params_b, gains, data.mission, data.s0_b, st.controller, st.config)
+
+    def judge(log, p):
+        sur = surrogate_metrics(log, st.windows, p, spec.band_deg, spec.temps)
+        true = compute_metrics(log, st.episodes, p.cable_length, p.gravity, spec.band_deg)
+        return sur, true
+
+    sur, true = jax.vmap(judge)(res.log, data.params_b)
+    return sur, true, res.status
+
+
+def _aggregate(spec: TuneSpec, values, ref):
+    v = values / ref
+    if spec.robust == "mean":
+        return jnp.mean(v)
+    return soft_max(v, spec.robust_temperature)
+
+
+def objective_from_surrogates(spec: TuneSpec, sur: dict, refs):
+    """``(J, terms)`` from per-mass surrogates ``sur`` (dict of (B,)) and the normalisations ``refs`` (k,)."""
+    terms = {}
+    total = 0.0
+    for j, (name, w) in enumerate(zip(spec.objectives, spec.weights)):
+        agg = _aggregate(spec, sur[OBJECTIVES[name][0]], refs[j])
+        terms[name] = agg
+        total = total + w * agg
+    p_tilt = jnp.mean(sur["tilt_penalty"])
+    p_sat = jnp.mean(sur["saturation_penalty"])
+    terms["tilt_penalty"] = p_tilt
+    terms["saturation_penalty"] = p_sat
+    total = total + spec.rho_tilt * p_tilt + spec.rho_sat * p_sat
+    return total, terms
+
+
+def _loss(theta, data: _Data, st: _Static):
+    gains = gains_from_theta(st.spec.controller, data.base_gains, theta, st.spec.bound, st.spec.tuned())
+    sur, true, status = _evaluate(gains, data, st)
+    total, terms = objective_from_surrogates(st.spec, sur, data.refs)
+    return total, {"J": total, "terms": terms, "sur": sur, "true": true, "status": status}
+
+
+_value_jit = jax.jit(_loss, static_argnames=("st",))
+_fwd_jit = jax.jit(jax.jacfwd(_loss, has_aux=True), static_argnames=("st",))
+_rev_jit = jax.jit(jax.value_and_grad(_loss, has_aux=True), static_argnames=("st",))
+
+
+def _strong(tree, dtype):
+    """Floating leaves as strongly typed ``dtype`` arrays: weakly typed leaves (``jnp.asarray(0.3)``) would
+    give another abstract signature, hence another compilation, for the same problem."""
+
+    def conv(x):
+        x = jnp.asarray(x)
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            return jax.lax.convert_element_type(x, dtype)  # weak_type=False
+        return x
+
+    return jax.tree_util.tree_map(conv, tree)
+
+
+class Problem:
+    """One tuning problem: per-mass evaluation, objective J(theta), value and gradient (jitted).
+
+    Compiled code lives in module-level jits keyed by the static part (spec, controller, horizon, windows),
+    so a second Problem with equal settings (other masses of the same count, other base gains) compiles
+    nothing.  The dtype of every array is that of ``base_params``.
+
+    Args:
+      spec: :class:`TuneSpec`.
+      masses: load masses, kg.
+      base_params: plant parameters (the load mass is overridden per run).
+      mission: the reference mission.
+      config: :class:`~quadload_jax.rollout.SimConfig` of the tuning horizon.
+      base_gains: starting gains (default: Table 2 for ``spec.controller``), theta = 0.
+    """
+
+    def __init__(self, spec: TuneSpec, masses, base_params: Params, mission: Mission, config: SimConfig,
+                 base_gains=None):
+        check_spec(spec)
+        self.spec = spec
+        self.dtype = base_params.load_mass.dtype
+        self.controller = cached_controller(spec.controller, spec.switching)
+        _, table2 = get_controller(spec.controller, dtype=self.dtype)
+        self.base_gains = table2 if base_gains is None else base_gains
+        self.masses = tuple(float(m) for m in masses)
+        self.mission = mission
+        self.config = config
+        self.params_b = batch_params(base_params, load_mass=jnp.asarray(self.masses, self.dtype))
+        self.s0_b = hover_states(self.params_b, mission)
+        episodes = mission_episodes(mission, config.duration)
+        n_log = config.n_steps() // config.log_every
+        windows = windows_for(mission, n_log, config.dt, config.log_every, config.duration)
+        self.static = _Static(spec, self.controller, config, episodes, windows)
+        self.names = spec.tuned()
+        self.n_theta = len(self.names)
+
+    def _data(self, refs):
+        return _strong(_Data(jnp.asarray(refs, self.dtype), self.base_gains, self.params_b, self.s0_b,
+                             self.mission), self.dtype)
+
+    def gains(self, theta):
+        """Gains at ``theta``."""
+        return gains_from_theta(self.spec.controller, self.base_gains, jnp.asarray(theta, self.dtype),
+                                self.spec.bound, self.names)
+
+    def references(self, aux=None) -> np.ndarray:
+        """Normalisation of each objective: its (hard) robust aggregate at theta = 0, floored.
+
+        ``aux``: the aux output of :meth:`value` at theta = 0, if at hand (saves a rollout).
+        """
+        if aux is None:
+            _, aux = self.value(jnp.zeros(self.n_theta, self.dtype), np.ones(len(self.spec.objectives)))
+        sur = aux["sur"]
+        refs = []
+        for name in self.spec.objectives:
+            v = np.asarray(sur[OBJECTIVES[name][0]], dtype=float)
+            agg = float(np.mean(v)) if self.spec.robust == "mean" else float(np.max(v))
+            refs.append(max(agg, OBJECTIVES[name][2]))
+        return np.asarray(refs)
+
+    def value(self, theta, refs):
+        """``(J, aux)`` without a gradient; aux has 'J', 'terms', 'sur', 'true' (per mass) and 'status'."""
+        return _value_jit(jnp.asarray(theta, self.dtype), self._data(refs), st=self.static)
+
+    def value_and_grad(self, theta, refs, mode: str = "forward"):
+        """``(J, grad (n_theta,), aux)`` by forward (``jax.jacfwd``) or reverse mode (``jax.grad``)."""
+        theta = jnp.asarray(theta, self.dtype)
+        if mode == "forward":
+            grad, aux = _fwd_jit(theta, self._data(refs), st=self.static)
+        elif mode == "reverse":
+            (_, aux), grad = _rev_jit(theta, self._data(refs), st=self.static)
+        else:
+            raise ValueError(f"gradient mode must be 'forward' or 'reverse', got {mode!r}")
+        return aux["J"], grad, aux

@@ -1,0 +1,218 @@
+"""The package's layout is its architecture: floors that import only downwards, no import circles, one
+concern per module (size bound), no global JAX configuration in library code, no references to files a
+clone of the project does not have.
+
+The import graph is read from the source (every ``import`` statement, at module level or inside a
+function), so a circle hidden behind a late import is caught too.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
+
+#: Floors, lowest first.  A module may import modules of its own floor or below; a name ending in '.*'
+#: is a package with all its modules.  The applications (floor 8) do not import each other.
+FLOORS = (
+    ("params",),
+    ("rotors", "integrators", "mission"),
+    ("plant",),
+    ("controllers.*",),
+    ("metrics", "schedules", "surrogates"),
+    ("rollout",),
+    ("batch", "io", "plots", "gains_io"),
+    ("paper",),
+    ("sweep.*", "critical_mass.*", "tune.*"),
+    ("commands.*",),
+    ("cli", "bigsweep", "__init__"),  # and every package's __main__
+)
+APPLICATIONS = ("sweep", "critical_mass", "tune")
+MAX_LINES = 500
+
+
+def _modules() -> dict:
+    """Dotted module name (relative to the package, '' parts joined by '.') -> file path."""
+    out = {}
+    for path in PKG.rglob("*.py"):
+        rel = path.relative_to(PKG).with_suffix("")
+        parts = list(rel.parts)
+        if parts[-1] == "__init__" and len(parts) > 1:
+            parts = parts[:-1]
+        out[".".join(parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _floor(name: str) -> int:
+    if name.endswith("__main__"):  # `python -m quadload_jax.<package>`: an entry point, on the top floor
+        return len(FLOORS) - 1
+    for i, floor in enumerate(FLOORS):
+        for entry in floor:
+            if entry.endswith(".*"):
+                if name == entry[:-2] or name.startswith(entry[:-1]):
+                    return i
+            elif name == entry:
+                return i
+    raise AssertionError(f"module {name!r} is on no floor: add it to FLOORS in {__file__}")
+
+
+def _package_of(name: str, path: pathlib.Path) -> list:
+    """The package a module's relative imports start from, as parts."""
+    parts = name.split(".") if name != "__init__" else []
+    return parts if path.name == "__init__.py" else parts[:-1]
+
+
+def _imports(name: str, path: pathlib.Path) -> set:
+    """Internal modules ``name`` imports (resolved to module names of :data:`MODULES`)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    found = set()
+
+    def resolve(parts):
+        dotted = ".".join(parts)
+        if dotted in MODULES:
+            return dotted
+        return None
+
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("quadload_jax."):
+                    parts = alias.name.split(".")[1:]
+                    while parts and resolve(parts) is None:
+                        parts = parts[:-1]
+                    if parts:
+                        found.add(resolve(parts))
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = _package_of(name, path)
+                base = base[: len(base) - (node.level - 1)] if node.level > 1 else base
+            elif node.module and node.module.split(".")[0] == "quadload_jax":
+                base = []
+            else:
+                continue
+            mod = (node.module or "").split(".") if node.module else []
+            if not node.level:
+                mod = mod[1:]
+            target = base + [p for p in mod if p]
+            for alias in node.names:
+                sub = resolve(target + [alias.name])
+                if sub is not None:
+                    found.add(sub)
+                elif resolve(target) is not None:
+                    found.add(resolve(target))
+                elif not target:
+                    found.add("__init__")
+    found.discard(name)
+    return found
+
+
+GRAPH = {name: _imports(name, path) for name, path in MODULES.items()}
+
+
+def _app(name: str):
+    head = name.split(".")[0]
+    return head if head in APPLICATIONS else None
+
+
+def test_every_module_is_on_a_floor():
+    for name in MODULES:
+        _floor(name)
+
+
+def test_no_import_goes_up_a_floor():
+    bad = [f"{a} (floor {_floor(a)}) imports {b} (floor {_floor(b)})"
+           for a, deps in GRAPH.items() for b in deps if _floor(b) > _floor(a)]
+    assert not bad, "upward imports:\n" + "\n".join(sorted(bad))
+
+
+def test_applications_do_not_import_each_other():
+    bad = [f"{a} imports {b}" for a, deps in GRAPH.items() for b in deps
+           if _app(a) and _app(b) and _app(a) != _app(b)]
+    assert not bad, "\n".join(sorted(bad))
+
+
+def _cycle():
+    """One import cycle of GRAPH as a list of names, or None (a package's ``__init__`` re-exporting its own
+    modules is not a cycle with them unless a module imports the package back)."""
+    state = {}
+    stack = []
+
+    def visit(n):
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(GRAPH.get(n, ())):
+            if state.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if m not in state:
+                c = visit(m)
+                if c:
+                    return c
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(GRAPH):
+        if n not in state:
+            c = visit(n)
+            if c:
+                return c
+    return None
+
+
+def test_no_import_circle():
+    assert _cycle() is None, "import circle: " + " -> ".join(_cycle())
+
+
+def test_the_graph_reader_sees_a_planted_circle(monkeypatch):
+    # The checks above would pass on an empty graph: show that the reader finds real edges and a circle.
+    assert "plant" in GRAPH["rollout"] and "params" in GRAPH["plant"]
+    assert "controllers.pd" in GRAPH["controllers.registry"]
+    monkeypatch.setitem(GRAPH, "params", GRAPH["params"] | {"rollout"})
+    assert _cycle() is not None
+
+
+def test_modules_are_small():
+    big = {name: n for name, path in MODULES.items() if (n := len(path.read_text().splitlines())) > MAX_LINES}
+    assert not big, f"modules over {MAX_LINES} lines (split them by concern): {big}"
+
+
+def test_library_code_sets_no_global_jax_config():
+    # Precision and device counts are chosen at the command boundary (commands/), never by the library.
+    bad = []
+    for name, path in MODULES.items():
+        if name.startswith("commands") or name == "cli":
+            continue
+        for i, line in enumerate(path.read_text().splitlines(), 1):
+            if "config.update(" in line and "jax" in path.read_text():
+                bad.append(f"{name}:{i}: {line.strip()}")
+    assert not bad, "\n".join(bad)
+
+
+def test_the_repository_stands_on_its_own():
+    root = PKG.parent
+    bad = []
+    for base in ("quadload_jax", "docs", "README.md"):
+        p = root / base
+        files = [p] if p.is_file() else [f for f in p.rglob("*") if f.suffix in (".py", ".md")]
+        for f in files:
+            for i, line in enumerate(f.read_text().splitlines(), 1):
+                if "NOTES.md" in line or "shared/" in line:
+                    bad.append(f"{f.relative_to(root)}:{i}")
+    assert not bad, "references to files outside the repository: " + ", ".join(bad)
+
+
+@pytest.mark.parametrize("module", ["quadload_jax.rollout", "quadload_jax.batch", "quadload_jax.cli"])
+def test_modules_import_alone_without_setting_x64(module):
+    # A fresh interpreter: importing the library leaves JAX at its float32 default.
+    code = (f"import {module}, jax; import jax.numpy as jnp; "
+            "assert not jax.config.jax_enable_x64; assert jnp.zeros(1).dtype == jnp.float32")
+    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "JAX_ENABLE_X64": "0"})
