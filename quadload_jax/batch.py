@@ -130,10 +130,9 @@ def sweep_load_masses(
     masses = jnp.asarray(load_masses, base_params.load_mass.dtype)
     params_b = batch_params(base_params, load_mass=masses)
     s0 = hover_states(params_b, mission, swing_angle)
-    eps = mission_episodes(mission, config.duration)
     if estimate_load:
         gains = with_load_estimate(broadcast_tree(gains, masses.shape[0]), masses)
-    return run_batch(params_b, gains, mission, s0, controller, config, episodes=eps, keep_log=keep_log,
+    return run_batch(params_b, gains, mission, s0, controller, config, episodes=mission_episodes(mission, config.duration), keep_log=keep_log,
                      band_deg=band_deg, batch_gains=estimate_load)
 
 

@@ -140,6 +140,8 @@ def check_output_file(path, what: str = "output", suffixes: tuple | None = None)
     if os.path.isdir(path):
         raise OutputError(f"{what} {path} is a directory")
     parent = os.path.dirname(path)
+    if os.path.exists(parent) and not os.path.isdir(parent):
+        raise OutputError(f"cannot write {what} {path}: {parent} is not a directory")
     if not os.path.isdir(parent):
         raise OutputError(f"cannot write {what} {path}: directory {parent} does not exist")
     if not os.access(parent, os.W_OK):

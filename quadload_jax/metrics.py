@@ -109,7 +109,7 @@ def _max_over(values):
     return jnp.max(jnp.stack(values))
 
 
-def compute_metrics(log, eps: Episodes, cable_length, gravity=9.81, band_deg: float = 0.2) -> dict:
+def compute_metrics(log, episodes: Episodes, cable_length, gravity=9.81, band_deg: float = 0.2) -> dict:
     """Metrics of one run (see module docstring).  ``log`` fields have a leading time axis only.
 
     Returns:
@@ -124,15 +124,15 @@ def compute_metrics(log, eps: Episodes, cable_length, gravity=9.81, band_deg: fl
     rs = jnp.sqrt(jnp.sum(log.cable**2, axis=-1))
     swing = jnp.arcsin(jnp.clip(rs / cable_length, 0.0, 1.0)) * deg
 
-    t_roll = [_paper_time(t, roll, w, band_deg) for w in eps.roll]
-    t_pitch = [_paper_time(t, pitch, w, band_deg) for w in eps.pitch]
-    t_exit = [_last_exit_time(t, roll, w, band_deg) for w in eps.roll]
-    t_exit += [_last_exit_time(t, pitch, w, band_deg) for w in eps.pitch]
+    t_roll = [_paper_time(t, roll, w, band_deg) for w in episodes.roll]
+    t_pitch = [_paper_time(t, pitch, w, band_deg) for w in episodes.pitch]
+    t_exit = [_last_exit_time(t, roll, w, band_deg) for w in episodes.roll]
+    t_exit += [_last_exit_time(t, pitch, w, band_deg) for w in episodes.pitch]
     tilt_ref = quasi_static_tilt(jnp.asarray(log.ref_acc), gravity)
     roll_dev = jnp.abs(log.euler[:, 0] - tilt_ref[:, 0]) * deg
     pitch_dev = jnp.abs(log.euler[:, 1] - tilt_ref[:, 1]) * deg
-    t_rel = [_last_exit_time(t, roll_dev, w, band_deg) for w in eps.roll_rel]
-    t_rel += [_last_exit_time(t, pitch_dev, w, band_deg) for w in eps.pitch_rel]
+    t_rel = [_last_exit_time(t, roll_dev, w, band_deg) for w in episodes.roll_rel]
+    t_rel += [_last_exit_time(t, pitch_dev, w, band_deg) for w in episodes.pitch_rel]
 
     t_smax_roll = _max_over(t_roll)
     t_smax_pitch = _max_over(t_pitch)
@@ -181,19 +181,19 @@ class OnlineMetrics(NamedTuple):
     exit_rel: jnp.ndarray  # (n_roll_rel + n_pitch_rel,) same for the relative tilt
 
 
-def _episode_arrays(eps: Episodes):
-    paper = eps.roll + eps.pitch
-    rel = eps.roll_rel + eps.pitch_rel
-    axis = [0] * len(eps.roll) + [1] * len(eps.pitch)
-    axis_rel = [0] * len(eps.roll_rel) + [1] * len(eps.pitch_rel)
+def _episode_arrays(episodes: Episodes):
+    paper = episodes.roll + episodes.pitch
+    rel = episodes.roll_rel + episodes.pitch_rel
+    axis = [0] * len(episodes.roll) + [1] * len(episodes.pitch)
+    axis_rel = [0] * len(episodes.roll_rel) + [1] * len(episodes.pitch_rel)
     as_arr = lambda w, i: np.array([x[i] for x in w], dtype=float)  # noqa: E731
     return (as_arr(paper, 0), as_arr(paper, 1), np.array(axis, int),
             as_arr(rel, 0), as_arr(rel, 1), np.array(axis_rel, int))
 
 
-def online_init(eps: Episodes, dtype) -> OnlineMetrics:
-    """Empty accumulators for the episodes ``eps``."""
-    t0, _, _, r0, _, _ = _episode_arrays(eps)
+def online_init(episodes: Episodes, dtype) -> OnlineMetrics:
+    """Empty accumulators for ``episodes``."""
+    t0, _, _, r0, _, _ = _episode_arrays(episodes)
     z = jnp.zeros((), dtype)
     return OnlineMetrics(
         e_max=z, e_abs_max=jnp.zeros(3, dtype), sum_eh2=z, sum_ez2=z, count=z, tilt_max=jnp.zeros(2, dtype),
@@ -202,10 +202,10 @@ def online_init(eps: Episodes, dtype) -> OnlineMetrics:
     )
 
 
-def online_update(acc: OnlineMetrics, row, eps: Episodes, dt_log: float, cable_length, gravity,
+def online_update(acc: OnlineMetrics, row, episodes: Episodes, dt_log: float, cable_length, gravity,
                   band_deg: float = 0.2) -> OnlineMetrics:
     """Fold one logged sample ``row`` (a Log without the time axis) into the accumulators."""
-    t0, t1, axis, r0, r1, axis_rel = _episode_arrays(eps)
+    t0, t1, axis, r0, r1, axis_rel = _episode_arrays(episodes)
     t = row.t
     err = row.ref_pos - row.quad_pos
     e_h = jnp.sqrt(err[0] ** 2 + err[1] ** 2)
@@ -237,10 +237,10 @@ def online_update(acc: OnlineMetrics, row, eps: Episodes, dt_log: float, cable_l
     )
 
 
-def online_finalize(acc: OnlineMetrics, eps: Episodes, band_deg: float = 0.2) -> dict:
+def online_finalize(acc: OnlineMetrics, episodes: Episodes, band_deg: float = 0.2) -> dict:
     """Metrics dict (keys :data:`METRIC_NAMES`) from the accumulators."""
-    t0, t1, axis, r0, r1, _ = _episode_arrays(eps)
-    n_roll = len(eps.roll)
+    t0, t1, axis, r0, r1, _ = _episode_arrays(episodes)
+    n_roll = len(episodes.roll)
     never_left = acc.peak <= band_deg
     ts = jnp.where(never_left, 0.0, jnp.where(acc.enter >= 0, acc.enter - t0, t1 - t0))
     t_exit = jnp.minimum(acc.exit, t1) - t0

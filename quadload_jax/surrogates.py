@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .metrics import Episodes
+from .metrics import Episodes, episodes as mission_episodes
 from .mission import quasi_static_tilt
 from .rotors import inputs_to_rotor_forces
 
@@ -207,7 +207,7 @@ def sample_times(n_log: int, dt: float, log_every: int) -> np.ndarray:
     return (np.arange(n_log) * log_every) * dt
 
 
-def window_indices(eps: Episodes, times) -> SurrogateWindows:
+def window_indices(episodes: Episodes, times) -> SurrogateWindows:
     """Map the episode windows (s) onto the sample grid ``times`` (1-D, ascending, NumPy)."""
     times = np.asarray(times, dtype=float)
 
@@ -221,14 +221,13 @@ def window_indices(eps: Episodes, times) -> SurrogateWindows:
         return tuple(out)
 
     dt = float(times[1] - times[0]) if times.shape[0] > 1 else 0.0
-    return SurrogateWindows(conv(eps.roll), conv(eps.pitch), conv(eps.roll_rel), conv(eps.pitch_rel), dt)
+    return SurrogateWindows(conv(episodes.roll), conv(episodes.pitch), conv(episodes.roll_rel),
+                            conv(episodes.pitch_rel), dt)
 
 
 def windows_for(mission, n_log: int, dt: float, log_every: int, duration: float) -> SurrogateWindows:
     """Convenience: :func:`window_indices` of ``episodes(mission, duration)`` on the rollout's log grid."""
-    from .metrics import episodes
-
-    return window_indices(episodes(mission, duration), sample_times(n_log, dt, log_every))
+    return window_indices(mission_episodes(mission, duration), sample_times(n_log, dt, log_every))
 
 
 # --------------------------------------------------------------------------------------------------

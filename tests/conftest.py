@@ -1,7 +1,9 @@
 """Tests run in JAX's float32 default, as users do.  A test that needs float64 (precision checks, finite
 differences, agreement with the NumPy reference) says so: ``@pytest.mark.x64``, or
 ``pytestmark = pytest.mark.x64`` for a whole module.  The precision of each test is restored after it, so a
-command run in-process with ``--x64`` does not leak into the next test."""
+command run in-process with ``--x64`` does not leak into the next test.  A module- or session-scoped
+fixture is built before this per-test switch: one that needs float64 builds its inputs inside
+``with jax.enable_x64(True):``."""
 
 import jax
 import pytest

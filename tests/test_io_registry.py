@@ -72,6 +72,8 @@ def test_output_checks_refuse_what_cannot_be_written(tmp_path):
         io.check_output_file(tmp_path / "a.txt", "output", (".npz",))
     with pytest.raises(io.OutputError, match="is a directory"):
         io.check_output_file(tmp_path)
+    with pytest.raises(io.OutputError, match="file is not a directory"):
+        io.check_output_file(f / "a.npz")
 
 
 @pytest.mark.parametrize("name", registry.controller_names())

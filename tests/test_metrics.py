@@ -83,13 +83,13 @@ def test_online_metrics_equal_full_log_metrics():
 
     mis = square_mission(dtype=jnp.float64)
     eps = episodes(mis)
-    full_log_metrics = jax.jit(compute_metrics, static_argnames=("eps", "band_deg"))
+    full_log_metrics = jax.jit(compute_metrics, static_argnames=("episodes", "band_deg"))
     for name in ("pd", "smc"):
         ctrl, gains = get_controller(name, dtype=jnp.float64)
         res = sweep_load_masses([0.05, 0.3], ctrl, gains, make_params(0.3, dtype=jnp.float64), mis,
                                 SimConfig(log_every=10), keep_log=True)
         for i in range(2):
             log = type(res.log)(*[x[i] for x in res.log])
-            ref = full_log_metrics(log, eps=eps, cable_length=0.5)
+            ref = full_log_metrics(log, episodes=eps, cable_length=0.5)
             for k in METRIC_NAMES:
                 np.testing.assert_allclose(res.metrics[k][i], ref[k], rtol=1e-9, atol=1e-9, err_msg=f"{name} {k}")

@@ -45,7 +45,7 @@ def runs():
 
 
 _surrogates = jax.jit(S.surrogate_metrics, static_argnames=("windows", "band_deg", "temps"))
-_true_metrics = jax.jit(M.compute_metrics, static_argnames=("eps", "band_deg"))
+_true_metrics = jax.jit(M.compute_metrics, static_argnames=("episodes", "band_deg"))
 _paper_times = jax.jit(S._paper_times, static_argnames=("wins", "band", "dt", "t_a", "t_x"))
 _last_exits = jax.jit(S._last_exit_times, static_argnames=("wins", "band", "dt", "t_a", "t_x"))
 HARD = S.Temperatures(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -56,7 +56,7 @@ def _windows(m, log):
 
 
 def _true(p, m, log):
-    return _true_metrics(log, eps=M.episodes(m, CFG.duration), cable_length=p.cable_length, gravity=p.gravity)
+    return _true_metrics(log, episodes=M.episodes(m, CFG.duration), cable_length=p.cable_length, gravity=p.gravity)
 
 
 PAIRS = (("e_max", "e_max_m"), ("e_z_max", "e_max_z_m"), ("t_smax", "t_smax_s"),

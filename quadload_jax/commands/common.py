@@ -11,13 +11,19 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+
+import jax
+import jax.numpy as jnp
 
 from ..controllers.registry import (REGISTRY, controller_family, controller_names, controller_options,
                                     get_controller)
-from ..sweep.grid import GridError, parse_values
+from ..gains_io import load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
-from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit
+from ..mission import mission_duration, square_mission
+from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params
 from ..rollout import SimConfig, log_every_steps
+from ..sweep.grid import GridError, parse_values
 
 #: Largest accepted physics step, s.  PD is stable up to ~0.1 s (saturates at 0.12 s), but the metrics
 #: move by ~5 % at 10 ms against 1 ms and the 'sign' SMC chatters in proportion to dt: 20 ms is the bound.
@@ -87,9 +93,6 @@ def output_file(path: str, what: str, suffixes: tuple | None = None) -> str:
 
 def set_precision(x64: bool):
     """Turn on float64 for this process when ``x64`` (the command boundary's choice); returns the dtype."""
-    import jax
-    import jax.numpy as jnp
-
     if x64:
         jax.config.update("jax_enable_x64", True)
     return jnp.float64 if x64 else jnp.float32
@@ -152,9 +155,6 @@ def plant_setup(args, load_masses, *, check_lift: bool = True):
     liftable at the thrust limit of the options (a command with a grid of limits checks it itself).  Sets
     float64 on with ``args.x64``.
     """
-    from ..mission import mission_duration, square_mission
-    from ..params import make_params
-
     dtype = set_precision(args.x64)
     check_dt(args.dt)
     if not (args.cable_length > 0):
@@ -195,7 +195,6 @@ def sim_config(args, duration: float, controller) -> SimConfig:
 
 def build_controller(name: str, *, dt: float, switching: str | None = None, x64: bool = False):
     """``(controller, default_gains)`` of a registered name, with the options the command line sets."""
-    import jax.numpy as jnp
 
     if name not in controller_names():
         raise CLIError(f"unknown controller {name!r}; choose from {', '.join(controller_names())}")
@@ -218,8 +217,6 @@ def check_switching(switching: str | None, names) -> None:
 
 def gains_file(path: str, name: str, dtype):
     """Gains of controller ``name`` from a gains file (its family must match the file's)."""
-    from ..gains_io import load_gains
-
     try:
         _, gains = load_gains(path, expected_controller=controller_family(name), dtype=dtype)
     except ValueError as e:
@@ -242,8 +239,6 @@ def load_estimate(text: str):
 
 def set_cpu_devices(text) -> int | None:
     """Apply ``--cpu-devices N|auto`` (``jax_num_cpu_devices``); must run before JAX executes anything."""
-    import os
-
     if text is None:
         return None
     if text == "auto":
@@ -255,7 +250,6 @@ def set_cpu_devices(text) -> int | None:
             raise CLIError(f"--cpu-devices must be a count or 'auto', got {text!r}") from None
         if n < 1:
             raise CLIError(f"--cpu-devices must be >= 1, got {n}")
-    import jax
 
     try:
         jax.config.update("jax_num_cpu_devices", n)

@@ -8,7 +8,7 @@ import math
 import os
 import time
 
-from ..critical_mass.drops import DROP_TIMES
+from ..critical_mass import DROP_TIMES, Criterion, run_study
 from .common import (DT_MAX, CLIError, build_controller, check_dt, check_liftable, finite_float, names_list,
                      output_dir, set_precision, values)
 
@@ -110,8 +110,6 @@ def run(args) -> int:
             check_liftable(drop_masses, None, " of the default rotors")
         except CLIError as e:
             raise CLIError(f"--drop-masses: {e}") from None
-
-    from ..critical_mass import Criterion, run_study
 
     os.makedirs(out, exist_ok=True)
     t0 = time.perf_counter()

@@ -7,7 +7,15 @@ import json
 import math
 import os
 
-from ..schedules import SCHEDULE_HELP
+import jax
+import numpy as np
+
+from .. import plant
+from ..controllers.registry import with_load_estimate
+from ..io import atomic_write
+from ..metrics import METRIC_NAMES, episodes
+from ..rollout import simulate
+from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from .common import (CLIError, add_plant_args, build_controller, check_switching, finite_float, gains_file,
                      load_estimate, output_file, plant_setup, sim_config)
 
@@ -42,8 +50,6 @@ def run(args) -> int:
     schedule_pts = None
     masses = [args.load_mass]
     if args.load_schedule is not None:
-        from ..schedules import initial_mass, parse_schedule_points
-
         try:
             schedule_pts = parse_schedule_points(args.load_schedule)
         except ValueError as e:
@@ -55,16 +61,6 @@ def run(args) -> int:
         masses = [args.load_mass] + list(schedule_pts[1])
     params, mission, duration, dtype = plant_setup(args, masses)
     config = sim_config(args, duration, controller)
-
-    import jax
-    import numpy as np
-
-    from .. import plant
-    from ..controllers.registry import with_load_estimate
-    from ..io import atomic_write
-    from ..metrics import METRIC_NAMES, episodes
-    from ..rollout import simulate
-    from ..schedules import make_load_schedule
 
     schedule = make_load_schedule(*schedule_pts, dtype=dtype) if schedule_pts is not None else None
     if estimate == "true":
@@ -102,7 +98,7 @@ def run(args) -> int:
         data["metrics_json"] = np.array(json.dumps(metrics))
         atomic_write(out, lambda fh: np.savez(fh, **data))
     if plot:
-        from ..plots import plot_runs
+        from ..plots import plot_runs  # matplotlib, only when a figure is asked for
 
         atomic_write(plot, lambda fh: plot_runs({args.controller: log}, fh, f"{args.controller}, m_L = {args.load_mass} kg",
                                                 fmt=os.path.splitext(plot)[1][1:]))

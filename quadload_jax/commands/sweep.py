@@ -7,6 +7,7 @@ import math
 import os
 
 from ..controllers.registry import REGISTRY, controller_family
+from ..gains_io import gains_to_dict, load_gains
 from ..paper import PAPER_MASSES
 from ..params import TABLE1
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
@@ -139,8 +140,6 @@ def spec_from_args(args) -> SweepSpec:
 
 def _gains_from_files(paths, names) -> dict:
     """``--gains`` files -> {controller family: gains fields}; each family once, and one that is swept."""
-    from ..gains_io import gains_to_dict, load_gains
-
     out = {}
     families = {controller_family(n) for n in names}
     for path in paths:
