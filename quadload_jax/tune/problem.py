@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch import batch_params, batched_rollout, hover_states
-from ..controllers.registry import controller_options, get_controller
+from ..controllers.registry import REGISTRY, controller_options, get_controller
 from ..metrics import Episodes, compute_metrics, episodes as mission_episodes
 from ..mission import Mission
 from ..params import Params
@@ -92,7 +92,7 @@ def check_spec(spec: TuneSpec) -> None:
         raise ValueError(f"robust must be 'mean' or 'worst', got {spec.robust!r}")
     if not (spec.bound > 1 and math.isfinite(spec.bound)):
         raise ValueError(f"bound must be a finite factor > 1, got {spec.bound}")
-    if spec.controller == "smc" and spec.switching == "sign":
+    if REGISTRY[spec.controller].switching_option and spec.switching == "sign":
         raise ValueError("SMC is tuned with a differentiable switching ('sat' or 'tanh'): sign(S) has zero gradient")
     for name in ("rho_tilt", "rho_sat", "robust_temperature"):
         v = getattr(spec, name)

@@ -16,6 +16,7 @@ import numpy as np
 
 from .. import plant
 from ..batch import sweep_load_masses
+from ..controllers.registry import REGISTRY
 from ..gains_io import save_gains
 from ..io import write_csv
 from ..metrics import METRIC_NAMES
@@ -51,15 +52,17 @@ def before_after_rows(controller: str, base_gains, tuned_gains, masses, base_par
                       switchings=None, band_deg: float = 0.2) -> list:
     """Rows (dicts) of true metrics per mass and deployment: ``<metric>_table2``, ``<metric>_tuned``, status.
 
-    ``switchings``: SMC deployments to judge (default ('sat', 'sign')); ignored for PD.
+    ``switchings``: the switching laws to judge a controller that has one (SMC; default ('sat', 'sign'));
+    ignored for the others.
     """
-    if switchings is None:
-        switchings = ("sat", "sign") if controller == "smc" else ("-",)
-    if controller != "smc":
+    switchable = REGISTRY[controller].switching_option
+    if not switchable:
         switchings = ("-",)
+    elif switchings is None:
+        switchings = ("sat", "sign")  # the law it was tuned with, and the paper's
     rows = []
     for sw in switchings:
-        kw = {"switching": sw} if controller == "smc" else {}
+        kw = {"switching": sw} if switchable else {}
         before = evaluate_gains(controller, base_gains, masses, base_params, mission, config, band_deg=band_deg, **kw)
         after = evaluate_gains(controller, tuned_gains, masses, base_params, mission, config, band_deg=band_deg, **kw)
         for i, m in enumerate(masses):
@@ -163,7 +166,7 @@ def result_meta(res: TuneResult, extra: dict | None = None) -> dict:
         "robust": res.spec.robust,
         "masses_kg": list(res.masses),
         "horizon_s": res.horizon,
-        "tuning_switching": res.spec.switching if res.controller == "smc" else None,
+        "tuning_switching": res.spec.switching if REGISTRY[res.controller].switching_option else None,
         "bound": res.spec.bound,
         "tuned_parameters": list(res.params),
         "steps": len(res.history) - 1,
