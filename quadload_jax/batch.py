@@ -8,7 +8,6 @@ sweeps and the critical-mass search.  Static options are keyword-only.
 
 from __future__ import annotations
 
-import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -61,13 +60,11 @@ class BatchResult(NamedTuple):
     Attributes:
       metrics: dict of (B,) arrays (None without episodes).  status: (B,) int32 bitmask.
       log: :class:`~quadload_jax.rollout.Log` with leading (B, n_log), or None (``keep_log=False``).
-      final_state: :class:`~quadload_jax.plant.State` at the end of each run.
     """
 
     metrics: Any
     status: Any
     log: Any
-    final_state: Any = None
 
 
 def batched_rollout(
@@ -97,7 +94,7 @@ def batched_rollout(
     def one(p, g, m, s0, sched):
         res = rollout(p, g, m, s0, controller, config, episodes=episodes, keep_log=keep_log, band_deg=band_deg,
                       load_schedule=sched)
-        return BatchResult(res.metrics, res.status, res.log, res.final_state)
+        return BatchResult(res.metrics, res.status, res.log)
 
     axes = (0, 0 if batch_gains else None, 0 if batch_mission else None, 0, 0 if batch_schedule else None)
     return jax.vmap(one, in_axes=axes)(params, gains, mission, init_state, load_schedule)

@@ -1,5 +1,6 @@
 """``python -m quadload_jax.bigsweep OPTIONS``: the same as ``quadload sweep OPTIONS``.  The sweep itself is
-the package :mod:`quadload_jax.sweep`; its public names are re-exported here for old imports."""
+the package :mod:`quadload_jax.sweep`, whose public names are re-exported here for scripts that import
+them from ``quadload_jax.bigsweep``."""
 
 from __future__ import annotations
 

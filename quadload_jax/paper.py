@@ -19,6 +19,7 @@ import numpy as np
 
 from . import plant
 from .batch import slice_log, sweep_load_masses
+from .controllers.registry import controller_family
 from .io import atomic_write, csv_text
 from .metrics import METRIC_NAMES
 
@@ -68,7 +69,7 @@ def result_fields(metrics: dict, status, *, load_estimate: str) -> list:
 
 
 def _paper_value(table, mass, ctrl):
-    ctrl = ctrl.split("-")[0]
+    ctrl = controller_family(ctrl)
     key = min(table, key=lambda m: abs(m - mass))
     if abs(key - mass) > 1e-9 or ctrl not in _PAPER_INDEX:
         return None

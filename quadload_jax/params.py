@@ -17,9 +17,10 @@ import numpy as np
 #: Gravitational acceleration used throughout, m/s^2 (paper: g = 9.81).
 GRAVITY = 9.81
 
-#: Largest roll or pitch of the small-angle regime the paper's linearised controllers assume, rad (6 deg):
-#: the rollout flags a run that leaves it (status bit 16) and the MPC's default tilt limit.
-SMALL_ANGLE_LIMIT = math.radians(6.0)
+#: Largest roll or pitch of the small-angle regime the paper's linearised controllers assume (6 deg): the
+#: rollout flags a run that leaves it (status bit 16), the MPC's default tilt limit, the tuner's tilt penalty.
+SMALL_ANGLE_LIMIT_DEG = 6.0
+SMALL_ANGLE_LIMIT = math.radians(SMALL_ANGLE_LIMIT_DEG)  #: the same, rad
 
 # Table 1 of the paper.
 TABLE1 = dict(
@@ -72,7 +73,14 @@ def default_rotor_speed_max(
     """Rotor speed limit (rad/s) at which the total thrust is (m_q + M_max) g, ~354 rad/s: the paper gives no
     limit; this one lets the vehicle just hover with the maximum payload (docs/model.md, 'Rotors and thrust
     limit')."""
-    return math.sqrt((quad_mass + max_payload) * gravity / (4.0 * thrust_coeff))
+    return float(rotor_speed_for_thrust((quad_mass + max_payload) * gravity, thrust_coeff))
+
+
+def rotor_speed_for_thrust(total_thrust, thrust_coeff: float = TABLE1["thrust_coeff"]):
+    """Rotor speed limit w_max at which the four rotors give ``total_thrust`` N together: sqrt(U / 4b),
+    rad/s (floats or NumPy arrays; ``inf`` gives ``inf``)."""
+    w = np.sqrt(np.asarray(total_thrust, dtype=float) / (4.0 * thrust_coeff))
+    return float(w) if w.ndim == 0 else w
 
 
 def make_params(
@@ -117,7 +125,7 @@ def make_params(
     if max_total_thrust is not None:
         if not (max_total_thrust > 0):
             raise ValueError(f"max_total_thrust must be > 0 N, got {max_total_thrust}")
-        rotor_speed_max = math.sqrt(max_total_thrust / (4.0 * thrust_coeff))
+        rotor_speed_max = float(rotor_speed_for_thrust(max_total_thrust, thrust_coeff))
     if rotor_speed_max is None:
         rotor_speed_max = default_rotor_speed_max(quad_mass, TABLE1["max_payload"], thrust_coeff, gravity)
     if math.isnan(rotor_speed_max) or rotor_speed_max <= 0:
@@ -142,15 +150,18 @@ def max_total_thrust(params: Params):
 
 
 def max_liftable_load(params: Params):
-    """Heaviest load the rotors can hold in hover, kg: max_total_thrust / g - m_q."""
-    return max_total_thrust(params) / params.gravity - params.quad_mass
+    """Heaviest load the rotors can hold in hover, kg: max_total_thrust / g - m_q (:func:`lift_limit` of
+    the parameters' own limit)."""
+    return lift_limit(max_total_thrust(params), params.quad_mass, params.gravity)
 
 
 def lift_limit(total_thrust: float | None = None, quad_mass: float = TABLE1["quad_mass"],
                gravity: float = GRAVITY) -> float:
-    """Heaviest load a total thrust limit can hold in hover, kg, in float64 from the options (``None``: the
-    default limit (m_q + M_max) g, which gives exactly M_max; ``inf``: no limit).  The check commands make
-    before they run: float32 leaves would put the default limit a hair below M_max."""
+    """Heaviest load a total thrust limit (N) can hold in hover: U / g - m_q, kg.
+
+    ``None`` is the default limit (m_q + M_max) g, which gives M_max = 0.6 kg to the last bit of float64 (and
+    0.6 itself within 1e-12); ``inf`` gives ``inf``.  Floats, NumPy or JAX arrays.  Commands check loads
+    against it in float64, from their options: float32 leaves would put the default limit below M_max."""
     if total_thrust is None:
         total_thrust = DEFAULT_TOTAL_THRUST
     return total_thrust / gravity - quad_mass

@@ -1,7 +1,8 @@
 """Figures: the paper's Figs. 5-11 for one or several runs.
 
-Uses matplotlib's object-oriented ``Figure`` (no pyplot), so importing this module leaves the caller's
-backend alone (a notebook keeps inline plotting) and works headless.
+Uses matplotlib's object-oriented ``Figure`` (no pyplot), imported when the first figure is drawn, so
+importing this module costs nothing, leaves the caller's backend alone (a notebook keeps inline plotting)
+and works headless.  :func:`save_figure` writes every figure of the project.
 """
 
 from __future__ import annotations
@@ -9,7 +10,6 @@ from __future__ import annotations
 import os
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from .io import atomic_write
 
@@ -20,7 +20,7 @@ def plot_runs(logs: dict, path, title: str = "", fmt: str | None = None) -> None
     """Write a 4x2 figure to ``path``: x/y tracking (Fig. 5), x/y error (Fig. 7), roll/pitch (Fig. 8) and
     the load's relative position r/s (Fig. 10) to ``path`` (file name or binary file object, ``fmt``
     e.g. "png").  ``logs`` maps a label to a single-run Log (NumPy or JAX)."""
-    fig = Figure(figsize=(12, 12))
+    fig = new_figure(figsize=(12, 12))
     axes = fig.subplots(4, 2, sharex=True)
     first = next(iter(logs.values()))
     t0 = np.asarray(first.t)
@@ -58,11 +58,19 @@ def plot_runs(logs: dict, path, title: str = "", fmt: str | None = None) -> None
     fig.savefig(path, dpi=110, format=fmt)
 
 
-def _save(fig, path):
-    """Write ``fig`` to ``path`` atomically (format from the suffix); returns the path."""
+def new_figure(**kw):
+    """A matplotlib ``Figure`` (object-oriented, no pyplot); matplotlib is imported on the first figure."""
+    from matplotlib.figure import Figure
+
+    return Figure(**kw)
+
+
+def save_figure(fig, path, dpi: int = 110) -> str:
+    """Lay out ``fig`` and write it to ``path`` atomically, in the format its suffix names (PNG without
+    one); returns the absolute path."""
     fig.tight_layout()
-    atomic_write(path, lambda fh: fig.savefig(fh, dpi=110, format=os.path.splitext(path)[1][1:] or "png"))
-    return path
+    fmt = os.path.splitext(os.fspath(path))[1][1:].lower() or "png"
+    return atomic_write(path, lambda fh: fig.savefig(fh, dpi=dpi, format=fmt))
 
 
 def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
@@ -73,7 +81,7 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     tag = f"m_L = {load_mass:g} kg"
 
     def two_panel(fname, title, ylabel, series, ref=None, scale=1.0):
-        fig = Figure(figsize=(12, 4.2))
+        fig = new_figure(figsize=(12, 4.2))
         axes = fig.subplots(1, 2)
         for col, axname in enumerate(("x", "y") if ref is not None or "position" in title else ("a", "b")):
             ax = axes[col]
@@ -86,12 +94,12 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
             ax.grid(True, alpha=0.3)
             ax.legend(fontsize=8)
         fig.suptitle(f"{title}, {tag}")
-        paths.append(_save(fig, os.path.join(out_dir, fname)))
+        paths.append(save_figure(fig, os.path.join(out_dir, fname)))
 
     two_panel("fig05_position.png", "Fig. 5: position", ("x (m)", "y (m)"), lambda L: np.asarray(L.quad_pos),
               ref=np.asarray(first.ref_pos))
     # Fig. 6: acceleration (x), desired vs actual, from the logged velocity
-    fig = Figure(figsize=(8, 4))
+    fig = new_figure(figsize=(8, 4))
     ax = fig.subplots()
     ax.plot(t_ref, np.asarray(first.ref_acc)[:, 0], "k:", lw=1.5, label="desired")
     for i, (label, log) in enumerate(logs.items()):
@@ -104,10 +112,10 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"Fig. 6: acceleration profile, {tag}")
-    paths.append(_save(fig, os.path.join(out_dir, "fig06_acceleration.png")))
+    paths.append(save_figure(fig, os.path.join(out_dir, "fig06_acceleration.png")))
     # Fig. 7: errors, one row per controller + the desired acceleration
     n = len(logs)
-    fig = Figure(figsize=(12, 2.4 * (n + 1)))
+    fig = new_figure(figsize=(12, 2.4 * (n + 1)))
     axes = fig.subplots(n + 1, 2, sharex=True)
     axes = np.atleast_2d(axes)
     for i, (label, log) in enumerate(logs.items()):
@@ -122,11 +130,11 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
         axes[n, col].set_xlabel("time (s)")
         axes[n, col].grid(True, alpha=0.3)
     fig.suptitle(f"Fig. 7: position errors, {tag}")
-    paths.append(_save(fig, os.path.join(out_dir, "fig07_position_error.png")))
+    paths.append(save_figure(fig, os.path.join(out_dir, "fig07_position_error.png")))
     two_panel("fig08_roll_pitch.png", "Fig. 8: attitude", ("roll phi (deg)", "pitch theta (deg)"),
               lambda L: np.degrees(np.asarray(L.euler)))
     # Fig. 9: 3-D trajectory of vehicle and load (first controller)
-    fig = Figure(figsize=(8, 7))
+    fig = new_figure(figsize=(8, 7))
     ax = fig.add_subplot(projection="3d")
     label, log = next(iter(logs.items()))
     qp, lp, rp = np.asarray(log.quad_pos), np.asarray(log.load_pos), np.asarray(log.ref_pos)
@@ -139,11 +147,11 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     ax.set_zlabel("z (m)")
     ax.legend(fontsize=8)
     ax.set_title(f"Fig. 9: 3-D trajectory, {tag}")
-    paths.append(_save(fig, os.path.join(out_dir, "fig09_trajectory_3d.png")))
+    paths.append(save_figure(fig, os.path.join(out_dir, "fig09_trajectory_3d.png")))
     two_panel("fig10_relative_load_position.png", "Fig. 10: relative load position",
               ("r (mm)", "s (mm)"), lambda L: np.asarray(L.cable), scale=1e3)
     # Fig. 11: x-y paths of vehicle and load
-    fig = Figure(figsize=(12, 5.5))
+    fig = new_figure(figsize=(12, 5.5))
     axes = fig.subplots(1, 2)
     for col, (what, key) in enumerate((("vehicle", "quad_pos"), ("load", "load_pos"))):
         ax = axes[col]
@@ -157,5 +165,5 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
         ax.set_title(f"Fig. 11: {what} path, {tag}")
-    paths.append(_save(fig, os.path.join(out_dir, "fig11_paths.png")))
+    paths.append(save_figure(fig, os.path.join(out_dir, "fig11_paths.png")))
     return paths

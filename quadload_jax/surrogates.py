@@ -62,13 +62,14 @@ import numpy as np
 
 from .metrics import Episodes, episodes as mission_episodes
 from .mission import quasi_static_tilt
+from .params import SMALL_ANGLE_LIMIT_DEG
 from .rotors import inputs_to_rotor_forces
 
 _DEG = 180.0 / math.pi
 _EPS_NORM_M = 1e-9  # m, inside sqrt(e_x^2 + e_y^2 + eps^2)
 _EPS_ABS_DEG = 1e-6  # deg, inside sqrt(x^2 + eps^2) for |angle|
 _NEG_BIG = -1e3  # finite "minus infinity" for empty suffixes (deg; far below any angle)
-TILT_LIMIT_DEG = 6.0
+TILT_LIMIT_DEG = SMALL_ANGLE_LIMIT_DEG  #: the tilt penalty's limit, deg: the small-angle regime
 
 
 class Temperatures(NamedTuple):

@@ -11,6 +11,7 @@ import pytest
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "x64: run this test with jax_enable_x64 on (float64)")
+    jax.config.update("jax_enable_x64", False)  # whatever JAX_ENABLE_X64 says: module fixtures too
 
 
 @pytest.fixture(autouse=True)

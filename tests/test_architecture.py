@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -85,7 +86,9 @@ def _imports(name: str, path: pathlib.Path) -> set:
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
-                if alias.name.startswith("quadload_jax."):
+                if alias.name == "quadload_jax":
+                    found.add("__init__")
+                elif alias.name.startswith("quadload_jax."):
                     parts = alias.name.split(".")[1:]
                     while parts and resolve(parts) is None:
                         parts = parts[:-1]
@@ -185,28 +188,59 @@ def test_modules_are_small():
     assert not big, f"modules over {MAX_LINES} lines (split them by concern): {big}"
 
 
+def _config_writes(tree) -> list:
+    """Lines of ``tree`` that change JAX's global configuration: ``<...>.config.update(...)``, ``<...>.update(
+    "jax_...")`` and writes of JAX/XLA environment variables (``os.environ[...] = ...``, ``.setdefault``)."""
+    lines = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+            f = node.func
+            first = node.args[0] if node.args else None
+            named_jax = isinstance(first, ast.Constant) and str(first.value).startswith(("jax_", "JAX_", "XLA_"))
+            if f.attr == "update" and (named_jax or (isinstance(f.value, ast.Attribute) and f.value.attr == "config")):
+                lines.append(node.lineno)
+            if f.attr in ("setdefault", "putenv") and named_jax:
+                lines.append(node.lineno)
+        if isinstance(node, ast.Assign):
+            for t in node.targets:
+                if (isinstance(t, ast.Subscript) and isinstance(t.slice, ast.Constant)
+                        and str(t.slice.value).startswith(("JAX_", "XLA_"))):
+                    lines.append(node.lineno)
+    return sorted(lines)
+
+
 def test_library_code_sets_no_global_jax_config():
     # Precision and device counts are chosen at the command boundary (commands/), never by the library.
-    bad = []
-    for name, path in MODULES.items():
-        if name.startswith("commands") or name == "cli":
-            continue
-        for i, line in enumerate(path.read_text().splitlines(), 1):
-            if "config.update(" in line and "jax" in path.read_text():
-                bad.append(f"{name}:{i}: {line.strip()}")
-    assert not bad, "\n".join(bad)
+    bad = [f"{name}:{i}" for name, path in MODULES.items() if not (name.startswith("commands") or name == "cli")
+           for i in _config_writes(ast.parse(path.read_text()))]
+    assert not bad, "library code changes JAX's global configuration at " + ", ".join(bad)
+
+
+def test_the_config_check_sees_the_ways_to_change_it():
+    planted = ("import jax, os\njax.config.update('jax_enable_x64', True)\ncfg = jax.config\n"
+               "cfg.update('jax_num_cpu_devices', 2)\nos.environ['XLA_FLAGS'] = '-x'\n"
+               "os.environ.setdefault('JAX_ENABLE_X64', '1')\n")
+    assert _config_writes(ast.parse(planted)) == [2, 4, 5, 6]
+
+
+_ELSEWHERE = re.compile(r"NOTES\.md|\.\./shared|shared/paper")
 
 
 def test_the_repository_stands_on_its_own():
+    # What a clone holds must not send its reader to files it does not have.
     root = PKG.parent
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=root,
+                           capture_output=True, text=True, check=True).stdout.split()
     bad = []
-    for base in ("quadload_jax", "docs", "README.md"):
-        p = root / base
-        files = [p] if p.is_file() else [f for f in p.rglob("*") if f.suffix in (".py", ".md")]
-        for f in files:
-            for i, line in enumerate(f.read_text().splitlines(), 1):
-                if "NOTES.md" in line or "shared/" in line:
-                    bad.append(f"{f.relative_to(root)}:{i}")
+    for rel in files:
+        f = root / rel
+        if f.suffix not in (".py", ".md", ".ipynb", ".toml", ".txt", "") or f.resolve() == pathlib.Path(__file__):
+            continue
+        if not f.is_file():
+            continue
+        for i, line in enumerate(f.read_text(errors="replace").splitlines(), 1):
+            if _ELSEWHERE.search(line):
+                bad.append(f"{rel}:{i}")
     assert not bad, "references to files outside the repository: " + ", ".join(bad)
 
 

@@ -313,3 +313,29 @@ def test_old_names_still_import():
 
     assert bigsweep.SweepSpec is qs.SweepSpec and bigsweep.run_sweep is qs.run_sweep
     assert len(PAPER_MASSES) == 11 and get_controller("pd")[1].kp_pos.shape == (3,)
+
+
+def _sweep_spec(argv):
+    from quadload_jax.cli import build_parser
+    from quadload_jax.commands.sweep import spec_from_args
+
+    return spec_from_args(build_parser().parse_args(["sweep", *argv]))
+
+
+def test_the_mpc_of_a_sweep_is_built_for_its_time_step(tmp_path):
+    # The MPC's sample times are multiples of the physics step: at dt = 2 ms its attitude loop runs every
+    # 5 steps, not the 10 of the 1 ms default.
+    spec = _sweep_spec(["--controllers", "mpc,mpc-plain", "--masses", "0.3", "--dt", "0.002", "--duration", "1",
+                  "--out", str(tmp_path / "o")])
+    for name in ("mpc", "mpc-plain"):
+        r = qs.ChunkRunner(spec, name, 8)
+        assert r.ctrl.control_every == 5 and r.config.log_every % 5 == 0, name
+    assert qs.get_controller("mpc")[0].control_every == 10
+
+
+def test_the_lift_check_uses_the_largest_thrust_of_the_grid(tmp_path):
+    out = str(tmp_path / "o")
+    spec = _sweep_spec(["--masses", "0.7,0.9", "--max-thrusts", "20,30", "--out", out])  # 30 N lifts 2.06 kg
+    assert spec.grid.axis("load_mass_kg").values == (0.7, 0.9)
+    assert sweep_main(["--masses", "0.7,0.9", "--max-thrusts", "12,15", "--out", out]) == 2  # 15 N: 0.53 kg
+    assert sweep_main(["--masses", "0.7", "--out", out]) == 2  # the default 15.70 N: 0.6 kg

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from ..controllers.registry import (REGISTRY, controller_family, controller_names, controller_options,
-                                    get_controller)
+                                    get_controller, takes_switching)
 from ..gains_io import load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..mission import mission_duration, square_mission
@@ -210,8 +210,8 @@ def check_switching(switching: str | None, names) -> None:
     under its own name (a variant such as ``smc-sat`` fixes its law)."""
     if switching is None:
         return
-    if not any(n in REGISTRY and REGISTRY[n].switching_option for n in names):
-        takers = [f for f, e in REGISTRY.items() if e.switching_option]
+    if not any(takes_switching(n) for n in names):
+        takers = [f for f in REGISTRY if takes_switching(f)]
         raise CLIError(f"--switching applies to the {', '.join(takers)} controller only")
 
 

@@ -17,7 +17,7 @@ from ..metrics import METRIC_NAMES, episodes
 from ..rollout import simulate
 from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from .common import (CLIError, add_plant_args, build_controller, check_switching, finite_float, gains_file,
-                     load_estimate, output_file, plant_setup, sim_config)
+                     load_estimate, output_file, plant_setup, set_precision, sim_config)
 
 
 def add_parser(subparsers):
@@ -40,6 +40,7 @@ def run(args) -> int:
     """Validate, run one jitted rollout, print the metrics, write the NPZ and the figure."""
     if not (abs(args.initial_swing) < 90.0):
         raise CLIError(f"--initial-swing must be within (-90, 90) deg (load below the vehicle), got {args.initial_swing}")
+    set_precision(args.x64)  # before anything builds arrays (the controller's gains)
     out = output_file(args.out, "output", (".npz",)) if args.out else None
     plot = output_file(args.plot, "plot", (".png", ".pdf", ".svg")) if args.plot else None
     estimate = load_estimate(args.load_estimate)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import os
 
-from ..controllers.registry import REGISTRY, controller_family
+from ..controllers.registry import controller_family, takes_switching
 from ..gains_io import gains_to_dict, load_gains
 from ..paper import PAPER_MASSES
 from ..params import TABLE1
@@ -125,9 +125,8 @@ def spec_from_args(args) -> SweepSpec:
     check_liftable(masses, top, " (the largest of the grid)" if (thrusts or speeds) else "")
     log_every = {n: sim_config(args, duration, c).log_every for n, (c, _) in controllers.items()}
     # --switching goes to the family that takes it, under its own name (a variant fixes its law)
-    opts = {n: ({"switching": args.switching}
-                if args.switching is not None and n == controller_family(n) and REGISTRY[n].switching_option
-                else {}) for n in names}
+    opts = {n: ({"switching": args.switching} if args.switching is not None and takes_switching(n) else {})
+            for n in names}
     gains = _gains_from_files(args.gains or [], names)
     return SweepSpec(
         controllers=tuple(names), controller_options=opts, grid=grid, dt=float(args.dt), duration=float(duration),

@@ -137,15 +137,20 @@ def entry(name: str) -> ControllerEntry:
     return REGISTRY[controller_family(name)]
 
 
+def takes_switching(name: str) -> bool:
+    """Whether ``--switching`` applies to ``name``: a family with a switching option, under its own name
+    (a variant such as ``smc-sat`` fixes its law)."""
+    return name in REGISTRY and REGISTRY[name].switching_option
+
+
 def controller_options(name: str, *, physics_dt: float | None = None, switching: str | None = None) -> dict:
-    """Factory options of ``name``: its variant's, plus ``physics_dt`` / ``switching`` where the family
-    takes them (``switching`` only for the family under its own name: a variant fixes its law)."""
-    family, preset = NAMES[name] if name in NAMES else (controller_family(name), {})
-    e = REGISTRY[family]
-    opts = dict(preset)
-    if physics_dt is not None and e.physics_dt_option:
+    """Factory options of ``name``: its variant's, plus ``physics_dt`` where the family takes it and
+    ``switching`` where :func:`takes_switching`."""
+    family = controller_family(name)
+    opts = dict(NAMES[name][1])
+    if physics_dt is not None and REGISTRY[family].physics_dt_option:
         opts["physics_dt"] = physics_dt
-    if switching is not None and e.switching_option and name == family:
+    if switching is not None and takes_switching(name):
         opts["switching"] = switching
     return opts
 
@@ -158,18 +163,13 @@ def get_controller(name: str, dtype=None, **options):
     ``options`` go to the family's factory on top of the variant's (e.g. ``switching='sat'`` for SMC,
     ``physics_dt=0.002`` for MPC when the physics step is not 1 ms).  ``dtype``: of the gains' leaves.
     """
-    family, preset = NAMES[name] if name in NAMES else (controller_family(name), {})
-    e = REGISTRY[family]
-    return e.factory(**{**preset, **options}), e.default_gains(dtype=dtype)
+    e = REGISTRY[controller_family(name)]
+    return e.factory(**{**NAMES[name][1], **options}), e.default_gains(dtype=dtype)
 
 
-def scalable_fields(name: str, gains=None) -> tuple:
-    """Fields a scalar gain scaling multiplies for ``name`` (every field but :data:`KNOWLEDGE_FIELDS` for
-    a gains type the registry does not list)."""
-    family = NAMES.get(name, (name, None))[0]
-    if family in REGISTRY:
-        return REGISTRY[family].scalable
-    return tuple(f for f in gains._fields if f not in KNOWLEDGE_FIELDS)
+def scalable_fields(name: str) -> tuple:
+    """Fields a scalar gain scaling multiplies for ``name`` (a family or a variant: the same fields)."""
+    return entry(name).scalable
 
 
 def file_families() -> tuple:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..params import GRAVITY, TABLE1
+from ..params import GRAVITY, TABLE1, lift_limit
 
 #: Peak acceleration of the paper's profile (1.0 m edge, 2.5 s + 10 s + 2.5 s), m/s^2.
 PAPER_ACCEL = 0.032
@@ -57,4 +57,4 @@ def thrust_for_critical_mass(m_cm, accel, quad_mass=TABLE1["quad_mass"], gravity
 
 def hover_limit(u1_max, quad_mass=TABLE1["quad_mass"], gravity=GRAVITY):
     """Heaviest load the thrust limit can hold in hover, U1_max/g - m_q, kg (= m_cm at a = 0)."""
-    return jnp.asarray(u1_max, dtype=jnp.result_type(float)) / gravity - quad_mass
+    return lift_limit(jnp.asarray(u1_max, dtype=jnp.result_type(float)), quad_mass, gravity)

@@ -20,7 +20,7 @@ import numpy as np
 from .. import plant
 from ..batch import batch_params, batched_rollout, hover_states
 from ..mission import SQUARE_DIRECTIONS, Mission, square_mission
-from ..params import Params, make_params
+from ..params import Params, make_params, rotor_speed_for_thrust
 from ..rollout import SimConfig, log_every_steps
 
 #: Edge length per unit peak acceleration with the paper's timing: accel_time (accel_time + cruise), s^2.
@@ -117,7 +117,7 @@ def _evaluate_batch(params_b: Params, gains, mission_b: Mission, *, controller, 
 def cells_params(base: Params, thrusts, masses) -> Params:
     """``base`` batched over (total thrust limit N, load mass kg) pairs of equal length: the rotor speed
     limit sqrt(U1_max / 4b) (``inf`` thrust: no limit) and the load mass set per member."""
-    w = np.sqrt(np.asarray(thrusts, float) / (4.0 * float(base.thrust_coeff)))
+    w = rotor_speed_for_thrust(np.asarray(thrusts, float).ravel(), float(base.thrust_coeff))
     return batch_params(base, rotor_speed_max=w, load_mass=np.asarray(masses, float))
 
 

@@ -14,7 +14,7 @@ from .. import plant
 from ..batch import batch_params, hover_states, run_batch, slice_log
 from ..metrics import episodes as mission_episodes
 from ..mission import Mission
-from ..params import DEFAULT_TOTAL_THRUST, make_params
+from ..params import DEFAULT_TOTAL_THRUST, make_params, rotor_speed_for_thrust
 from ..rollout import SimConfig, log_every_steps
 from .analytic import PAPER_ACCEL, critical_acceleration, critical_motion_mass, hover_limit, thrust_for_critical_mass
 from .evaluate import scaled_mission
@@ -97,7 +97,7 @@ def fig12_experiment(controllers: dict, masses=(0.5, 0.55), thrusts=None, durati
     radius = radius_frac * float(mission.edge_length)
     base = make_params(masses[0], dtype=dtype)
     pairs = [(u, m) for u in thrusts for m in masses]
-    w = [math.sqrt(u / (4.0 * float(base.thrust_coeff))) for u, _ in pairs]
+    w = [rotor_speed_for_thrust(u, float(base.thrust_coeff)) for u, _ in pairs]
     params_b = batch_params(base, load_mass=np.array([m for _, m in pairs]), rotor_speed_max=np.array(w))
     s0 = hover_states(params_b, mission)
     rows, logs = [], {}

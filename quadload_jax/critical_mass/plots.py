@@ -2,24 +2,16 @@
 lines), m_cm against the thrust limit, the Fig. 12 runs, and the recovery after an in-flight load change.
 
 Matplotlib's object-oriented ``Figure`` (no pyplot, imported when a figure is drawn), so a notebook's backend
-is left alone; every figure is written through :func:`quadload_jax.io.atomic_write`, its format taken from
-the file name (PNG by default).
+is left alone; every figure is written by :func:`quadload_jax.plots.save_figure`.
 """
 
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
-from ..io import atomic_write
-
-
-def _figure(**kw):
-    from matplotlib.figure import Figure
-
-    return Figure(**kw)
+from ..plots import new_figure as _figure, save_figure
 
 
 def _colors() -> list:
@@ -32,13 +24,6 @@ def _colormap(name: str):
     import matplotlib
 
     return matplotlib.colormaps[name]
-
-
-def _save(fig, path) -> str:
-    """Lay out ``fig`` and write it to ``path`` atomically (110 dpi); returns the absolute path."""
-    fig.tight_layout()
-    fmt = os.path.splitext(os.fspath(path))[1][1:].lower() or "png"
-    return atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=110))
 
 
 def plot_surfaces(surfaces, path) -> str:
@@ -76,7 +61,7 @@ def plot_surfaces(surfaces, path) -> str:
             for t in leg.get_texts():
                 t.set_color("w")
             fig.colorbar(cf, ax=ax, label="simulated m_cm (kg)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _edges(x, y):
@@ -113,7 +98,7 @@ def plot_surface_lines(surfaces, path) -> str:
         ax.set_ylim(bottom=0)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_fig12(rows, logs, path) -> str:
@@ -146,7 +131,7 @@ def plot_fig12(rows, logs, path) -> str:
         for ax in axes[:, c]:
             ax.grid(True, alpha=0.3)
             ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_recovery(rows, logs, meta, path, mass: float | None = None, change_time: float | None = None) -> str:
@@ -200,4 +185,4 @@ def plot_recovery(rows, logs, meta, path, mass: float | None = None, change_time
     for ax in axes.ravel():
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)

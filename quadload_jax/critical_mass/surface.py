@@ -130,7 +130,7 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
 
     Args:
       thrusts: (T,) total thrust limits U1_max, N.  accels: (A,) peak accelerations of the scaled
-        one-edge mission (:func:`scaled_mission`), m/s^2.
+        one-edge mission (:func:`~quadload_jax.critical_mass.evaluate.scaled_mission`), m/s^2.
       method: m_cm is the largest mass found to pass (the definition: the heaviest load with which the
         mission is still met; below it a controller may fail at a lighter load, e.g. the 'sign' SMC's limit
         cycle at 0.005 kg, which the grid shows).  ``'grid'``: ``n_mass`` masses evenly over ``m_range``

@@ -14,8 +14,9 @@ The modules, in the order a sweep uses them:
 ``quadload sweep`` (:mod:`quadload_jax.commands.sweep`) builds the spec from the command line;
 ``python -m quadload_jax.sweep`` is the same command.
 
-The batch names that lived here before (:func:`get_controller`, :func:`run_batch`, ...) are re-exported
-from :mod:`quadload_jax.batch`, :mod:`quadload_jax.controllers.registry` and :mod:`quadload_jax.paper`.
+``quadload_jax.sweep`` also re-exports the batch API (:func:`get_controller`, :func:`run_batch`,
+:func:`sweep_load_masses`, ...; defined in :mod:`quadload_jax.batch`, :mod:`quadload_jax.controllers.registry`
+and :mod:`quadload_jax.paper`), which scripts import from here.
 """
 
 from ..batch import BatchResult, batch_params, hover_states, run_batch, slice_log, sweep_load_masses

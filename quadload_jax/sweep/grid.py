@@ -259,7 +259,7 @@ def gain_multipliers(grid: Grid, controller: str, gains, members: dict) -> dict:
     out = {}
     for a in grid.axes_for(controller):
         if a.name == GAIN_SCALE:
-            fields = scalable_fields(controller, gains)
+            fields = scalable_fields(controller)
         elif a.field is not None:
             fields = (a.field,)
         else:

@@ -32,7 +32,7 @@ from ..gains_io import dict_to_gains
 from ..metrics import episodes as mission_episodes, online_init
 from ..mission import reference, square_mission
 from ..paper import result_fields
-from ..params import make_params, max_total_thrust
+from ..params import make_params, max_total_thrust, rotor_speed_for_thrust
 from ..rollout import SimConfig
 from . import store
 from .grid import CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, PLANT_COLUMNS, ROTOR_SPEED_MAX, gain_multipliers
@@ -209,7 +209,7 @@ class ChunkRunner:
         if CABLE_LENGTH not in m:
             m[CABLE_LENGTH] = np.full(n, float(self.base.cable_length))
         if MAX_THRUST in m:
-            m[ROTOR_SPEED_MAX] = np.sqrt(m[MAX_THRUST] / (4.0 * b))
+            m[ROTOR_SPEED_MAX] = rotor_speed_for_thrust(m[MAX_THRUST], b)
         elif ROTOR_SPEED_MAX in m:
             m[MAX_THRUST] = 4.0 * b * m[ROTOR_SPEED_MAX] ** 2
         else:

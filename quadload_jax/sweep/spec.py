@@ -12,8 +12,10 @@ import jax.numpy as jnp
 from ..paper import CSV_COLUMNS
 from .grid import LOAD_MASS, PLANT_COLUMNS, Grid
 
-#: Version of the manifest and of the spec digest (a change of either's meaning bumps it).
-MANIFEST_VERSION = 1
+#: Version of the manifest and of the spec digest (a change of either's meaning, or of the results a spec
+#: gives, bumps it, so that --resume never mixes chunks of two versions).  2: a scalar gain scaling of a
+#: variant (smc-sat, ...) scales its family's fields only; the MPC is built for the spec's dt.
+MANIFEST_VERSION = 2
 
 _FLOAT_FIELDS = ("dt", "duration", "cable_length", "rotor_speed_max", "max_total_thrust", "edge_length", "band_deg")
 

@@ -1,8 +1,9 @@
-"""``python -m quadload_jax.tune OPTIONS``: the same as ``quadload tune OPTIONS``."""
+"""``python -m quadload_jax.tune OPTIONS``: the same as ``quadload tune OPTIONS`` (an entry point, on the
+command line's floor)."""
 
 import sys
 
-from quadload_jax.cli import standalone_main
+from ..cli import standalone_main
 
 if __name__ == "__main__":
     sys.exit(standalone_main("tune"))
