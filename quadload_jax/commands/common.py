@@ -56,12 +56,17 @@ def finite_float(name):
     return conv
 
 
-def values(text: str, option: str, **kw) -> tuple:
-    """:func:`quadload_jax.sweep.grid.parse_values` with its error as a :class:`CLIError`."""
+def grid_call(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` of :mod:`quadload_jax.sweep.grid`, its ``GridError`` as a :class:`CLIError`."""
     try:
-        return parse_values(text, option, **kw)
+        return fn(*args, **kwargs)
     except GridError as e:
         raise CLIError(str(e)) from None
+
+
+def values(text: str, option: str, **kw) -> tuple:
+    """:func:`quadload_jax.sweep.grid.parse_values` with its error as a :class:`CLIError`."""
+    return grid_call(parse_values, text, option, **kw)
 
 
 def names_list(text: str, option: str, *, unique: bool = True) -> list:

@@ -12,10 +12,10 @@ from ..paper import PAPER_MASSES
 from ..params import TABLE1
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
 from ..sweep import ray as sweep_ray
-from ..sweep.grid import GridError, check_gain_fields, make_grid, parse_gain_scale
+from ..sweep.grid import check_gain_fields, make_grid, parse_gain_scale
 from ..sweep.store import RESULTS
-from .common import (CLIError, add_plant_args, build_controller, check_liftable, finite_float, load_estimate,
-                     names_list, output_dir, plant_setup, set_cpu_devices, set_precision, sim_config, thrust_option,
+from .common import (CLIError, add_plant_args, build_controller, check_liftable, finite_float, grid_call,
+                     load_estimate, names_list, output_dir, plant_setup, set_cpu_devices, set_precision, sim_config, thrust_option,
                      values)
 
 HELP = "batched sweeps over grids of load mass, cable length, thrust, gains (Tables 3, 4 for the paper's masses)"
@@ -61,13 +61,6 @@ def add_arguments(p) -> None:
                         "batch uses every core (default: 1 device; results differ in the last digits)")
 
 
-def _grid(fn, *a, **k):
-    try:
-        return fn(*a, **k)
-    except GridError as e:
-        raise CLIError(str(e)) from None
-
-
 def spec_from_args(args) -> SweepSpec:
     """Validate the ``sweep`` options (CLIError on bad input) and build the :class:`SweepSpec`.  Sets the
     process's precision (``--x64``)."""
@@ -89,8 +82,8 @@ def spec_from_args(args) -> SweepSpec:
             thrusts = values(args.max_thrusts, "--max-thrusts", positive=True, allow_inf=True)
         else:
             speeds = values(args.rotor_speeds_max, "--rotor-speeds-max", positive=True, allow_inf=True)
-    gain_axes = [_grid(parse_gain_scale, t, names) for t in (args.gain_scales or [])]
-    grid = _grid(make_grid, masses, cable, thrusts, speeds, gain_axes)
+    gain_axes = [grid_call(parse_gain_scale, t, names) for t in (args.gain_scales or [])]
+    grid = grid_call(make_grid, masses, cable, thrusts, speeds, gain_axes)
     if args.chunk_size is not None and args.chunk_size < 1:
         raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     if args.memory_limit is not None and not args.memory_limit > 0:
@@ -109,7 +102,7 @@ def spec_from_args(args) -> SweepSpec:
 
     set_precision(args.x64)
     controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64) for n in names}
-    _grid(check_gain_fields, grid, {n: g for n, (_, g) in controllers.items()})
+    grid_call(check_gain_fields, grid, {n: g for n, (_, g) in controllers.items()})
     _, _, duration, _ = plant_setup(args, [min(masses)], check_lift=False)
     estimate = load_estimate(args.load_estimate)
     if estimate not in ("none", "true"):

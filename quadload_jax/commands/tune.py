@@ -12,7 +12,7 @@ from ..controllers.registry import tunable_families
 from ..paper import PAPER_MASSES
 from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, parameter_names, print_before_after,
                     print_result, tune, write_run)
-from .common import CLIError, finite_float, names_list, output_dir, plant_setup, set_precision, values
+from .common import CLIError, finite_float, names_list, output_dir, plant_setup, values
 
 
 def add_parser(subparsers):
@@ -116,7 +116,7 @@ def run(args) -> int:
     masses = list(values(args.masses, "--masses", paper=PAPER_MASSES))
     out = output_dir(args.out, "--out")
 
-    set_precision(True)  # float64: the gradients run through the whole closed loop
+    # float64 (plant_setup turns it on): the gradients run through the whole closed loop
     setup_args = argparse.Namespace(x64=True, dt=1e-3, cable_length=args.cable_length,
                                     no_thrust_limit=args.no_thrust_limit, max_thrust=args.max_thrust,
                                     edge_length=args.edge_length, band_deg=args.band_deg, duration=None)
