@@ -82,27 +82,35 @@ def batched_rollout(
     batch_gains: bool = False,
     batch_mission: bool = False,
     batch_schedule: bool = False,
+    environment=None,
+    key=None,
+    batch_environment: bool = False,
+    batch_key: bool = False,
 ) -> BatchResult:
     """vmap of :func:`~quadload_jax.rollout.rollout` over a leading batch axis (pure, unjitted).
 
-    ``params`` and ``init_state`` carry the batch axis on every leaf; ``gains``, ``mission`` and
-    ``load_schedule`` too when ``batch_gains``, ``batch_mission``, ``batch_schedule`` (else they are shared).
+    ``params`` and ``init_state`` carry the batch axis on every leaf; ``gains``, ``mission``,
+    ``load_schedule``, ``environment`` (:class:`~quadload_jax.environment.Environment`) and ``key`` (random
+    keys, (B, 2) batched) too when ``batch_gains``, ``batch_mission``, ``batch_schedule``,
+    ``batch_environment``, ``batch_key`` (else they are shared).
     With ``episodes`` the metrics are accumulated online; with ``keep_log=False`` memory does not grow with
     the number of time steps.
     """
 
-    def one(p, g, m, s0, sched):
+    def one(p, g, m, s0, sched, env, k):
         res = rollout(p, g, m, s0, controller, config, episodes=episodes, keep_log=keep_log, band_deg=band_deg,
-                      load_schedule=sched)
+                      load_schedule=sched, environment=env, key=k)
         return BatchResult(res.metrics, res.status, res.log)
 
-    axes = (0, 0 if batch_gains else None, 0 if batch_mission else None, 0, 0 if batch_schedule else None)
-    return jax.vmap(one, in_axes=axes)(params, gains, mission, init_state, load_schedule)
+    ax = lambda flag: 0 if flag else None  # noqa: E731
+    axes = (0, ax(batch_gains), ax(batch_mission), 0, ax(batch_schedule), ax(batch_environment), ax(batch_key))
+    return jax.vmap(one, in_axes=axes)(params, gains, mission, init_state, load_schedule, environment, key)
 
 
 #: :func:`batched_rollout` jitted (``controller``, ``config`` and the keyword options static).
 run_batch = jax.jit(batched_rollout, static_argnames=(
-    "controller", "config", "episodes", "keep_log", "band_deg", "batch_gains", "batch_mission", "batch_schedule"))
+    "controller", "config", "episodes", "keep_log", "band_deg", "batch_gains", "batch_mission", "batch_schedule",
+    "batch_environment", "batch_key"))
 
 
 def sweep_load_masses(

@@ -25,6 +25,17 @@ Definitions implemented (angles in degrees, band +-0.2 deg by default):
   (:func:`~quadload_jax.mission.quasi_static_tilt`); every change of the reference acceleration
   starts a window that lasts until the next change on the same axis; settling = last time the relative
   angle is outside the band minus the change time (0 if it never leaves); the maximum over windows.
+* ``swing_rms_deg``: RMS of the swing angle asin(sqrt(r^2 + s^2)/L).
+* ``t_swing_settle_s`` (load-swing settling): the swing is measured relative to the quasi-static swing the
+  reference demands, (r, s)_qs = -L a_h / sqrt(g^2 + |a_h|^2) (:func:`~quadload_jax.mission.quasi_static_swing`),
+  as the angle asin(|(r, s) - (r, s)_qs| / L); every change of the reference acceleration (on either axis)
+  starts a window that lasts until the next change; settling = last time the deviation is outside
+  ``swing_band_deg`` (default 0.2 deg, static, in :class:`Episodes`) minus the change time (0 if it never
+  leaves); the maximum over windows.
+
+Samples before ``Episodes.start`` (the mission's settle hover, :func:`episodes`) count in no metric; the
+episode windows of a mission with a settle hover begin after it.  With ``start = 0`` (default) no sample is
+masked and the metrics are computed by exactly the operations they were before the option existed.
 """
 
 from __future__ import annotations
@@ -34,7 +45,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .mission import Mission, maneuver_starts, mission_duration, phase_changes, quasi_static_tilt
+from .mission import (Mission, maneuver_starts, mission_duration, phase_changes, quasi_static_swing,
+                      quasi_static_tilt)
 
 METRIC_NAMES = (
     "e_max_m",
@@ -51,16 +63,30 @@ METRIC_NAMES = (
     "t_smax_pitch_s",
     "t_settle_exit_s",
     "t_settle_rel_s",
+    "swing_rms_deg",
+    "t_swing_settle_s",
 )
 
 
 class Episodes(NamedTuple):
-    """Static episode boundaries (tuples of (start, end) seconds) for the roll and pitch metrics."""
+    """Static windows of the metrics (hashable; a jit static argument).
+
+    Attributes:
+      roll, pitch: windows ((start, end) s tuples) of the paper's t_smax / t_settle_exit episodes.
+      roll_rel, pitch_rel: windows of t_settle_rel (between consecutive changes of a_y,ref resp. a_x,ref).
+      swing: windows of t_swing_settle (between consecutive changes of the reference acceleration, x or y;
+        default none).
+      start: samples with t < start are ignored by every metric, s (default 0: none).
+      swing_band_deg: band of t_swing_settle, deg (default 0.2).
+    """
 
     roll: tuple
     pitch: tuple
     roll_rel: tuple
     pitch_rel: tuple
+    swing: tuple = ()
+    start: float = 0.0
+    swing_band_deg: float = 0.2
 
 
 def _windows(starts, end):
@@ -68,14 +94,27 @@ def _windows(starts, end):
     return tuple((s, starts[i + 1] if i + 1 < len(starts) else end) for i, s in enumerate(starts))
 
 
-def episodes(mission: Mission, duration: float | None = None) -> Episodes:
-    """Episode windows of ``mission`` (concrete values) over ``duration`` s (default: the mission's)."""
+def _union(a, b, tol=1e-9):
+    """Sorted union of two time lists, times closer than ``tol`` s merged."""
+    out = []
+    for x in sorted(float(v) for v in list(a) + list(b)):
+        if not out or x - out[-1] > tol:
+            out.append(x)
+    return out
+
+
+def episodes(mission: Mission, duration: float | None = None, swing_band_deg: float = 0.2) -> Episodes:
+    """Metric windows of ``mission`` (concrete, unbatched values) over ``duration`` s (default: the
+    mission's); ``start`` is the mission's settle time (its hover before the first edge)."""
     end = mission_duration(mission) if duration is None else float(duration)
     return Episodes(
         roll=_windows(maneuver_starts(mission, 1), end),
         pitch=_windows(maneuver_starts(mission, 0), end),
         roll_rel=_windows(phase_changes(mission, 1), end),
         pitch_rel=_windows(phase_changes(mission, 0), end),
+        swing=_windows(_union(phase_changes(mission, 0), phase_changes(mission, 1)), end),
+        start=float(mission.settle_time),
+        swing_band_deg=float(swing_band_deg),
     )
 
 
@@ -101,6 +140,15 @@ def _last_exit_time(t, dev_abs, window, band):
     dt = t[1] - t[0]
     last = jnp.max(jnp.where(outside, t + dt, t0))  # first sample back inside (one sample later)
     return jnp.minimum(last, t1) - t0
+
+
+def swing_deviation_deg(cable, ref_acc, cable_length, gravity=9.81):
+    """Angle between the cable and its quasi-static direction, deg: asin(|(r, s) - (r, s)_qs| / L) with
+    (r, s)_qs of :func:`~quadload_jax.mission.quasi_static_swing`.  ``cable`` (..., 2) m, ``ref_acc``
+    (..., 3) m/s^2 (world); traceable."""
+    diff = cable - quasi_static_swing(ref_acc, cable_length, gravity)
+    dist = jnp.sqrt(jnp.sum(diff**2, axis=-1))
+    return jnp.arcsin(jnp.clip(dist / cable_length, 0.0, 1.0)) * (180.0 / jnp.pi)
 
 
 def _max_over(values):
@@ -133,24 +181,36 @@ def compute_metrics(log, episodes: Episodes, cable_length, gravity=9.81, band_de
     pitch_dev = jnp.abs(log.euler[:, 1] - tilt_ref[:, 1]) * deg
     t_rel = [_last_exit_time(t, roll_dev, w, band_deg) for w in episodes.roll_rel]
     t_rel += [_last_exit_time(t, pitch_dev, w, band_deg) for w in episodes.pitch_rel]
+    swing_dev = swing_deviation_deg(log.cable, jnp.asarray(log.ref_acc), cable_length, gravity)
+    t_swing = [_last_exit_time(t, swing_dev, w, episodes.swing_band_deg) for w in episodes.swing]
+
+    if episodes.start > 0.0:  # static: a mission with a settle hover; its samples count nowhere
+        valid = t >= episodes.start
+        n_valid = jnp.sum(valid.astype(e_h.dtype))
+        vmax = lambda x: jnp.max(jnp.where(valid, x, 0.0))  # noqa: E731  (every value is >= 0)
+        vmean = lambda x: jnp.sum(jnp.where(valid, x, 0.0)) / n_valid  # noqa: E731
+    else:
+        vmax, vmean = jnp.max, jnp.mean
 
     t_smax_roll = _max_over(t_roll)
     t_smax_pitch = _max_over(t_pitch)
     return {
-        "e_max_m": jnp.max(e_h),
-        "e_max_x_m": jnp.max(jnp.abs(err[:, 0])),
-        "e_max_y_m": jnp.max(jnp.abs(err[:, 1])),
-        "e_max_z_m": jnp.max(jnp.abs(err[:, 2])),
-        "rms_xy_m": jnp.sqrt(jnp.mean(e_h**2)),
-        "rms_z_m": jnp.sqrt(jnp.mean(err[:, 2] ** 2)),
-        "phi_max_deg": jnp.max(roll),
-        "theta_max_deg": jnp.max(pitch),
-        "swing_max_deg": jnp.max(swing),
+        "e_max_m": vmax(e_h),
+        "e_max_x_m": vmax(jnp.abs(err[:, 0])),
+        "e_max_y_m": vmax(jnp.abs(err[:, 1])),
+        "e_max_z_m": vmax(jnp.abs(err[:, 2])),
+        "rms_xy_m": jnp.sqrt(vmean(e_h**2)),
+        "rms_z_m": jnp.sqrt(vmean(err[:, 2] ** 2)),
+        "phi_max_deg": vmax(roll),
+        "theta_max_deg": vmax(pitch),
+        "swing_max_deg": vmax(swing),
         "t_smax_s": jnp.maximum(t_smax_roll, t_smax_pitch),
         "t_smax_roll_s": t_smax_roll,
         "t_smax_pitch_s": t_smax_pitch,
         "t_settle_exit_s": _max_over(t_exit),
         "t_settle_rel_s": _max_over(t_rel),
+        "swing_rms_deg": jnp.sqrt(vmean(swing**2)),
+        "t_swing_settle_s": _max_over(t_swing),
     }
 
 
@@ -179,6 +239,8 @@ class OnlineMetrics(NamedTuple):
     enter: jnp.ndarray  # time of first in-band sample after the running peak, or -1
     exit: jnp.ndarray  # (n_roll + n_pitch,) end of the last out-of-band sample (last-exit settling)
     exit_rel: jnp.ndarray  # (n_roll_rel + n_pitch_rel,) same for the relative tilt
+    sum_swing2: jnp.ndarray  # sum of swing angle^2, deg^2
+    exit_swing: jnp.ndarray  # (n_swing,) end of the last sample with swing deviation out of its band
 
 
 def _episode_arrays(episodes: Episodes):
@@ -198,8 +260,14 @@ def online_init(episodes: Episodes, dtype) -> OnlineMetrics:
     return OnlineMetrics(
         e_max=z, e_abs_max=jnp.zeros(3, dtype), sum_eh2=z, sum_ez2=z, count=z, tilt_max=jnp.zeros(2, dtype),
         swing_max=z, peak=-jnp.ones(t0.shape, dtype), enter=-jnp.ones(t0.shape, dtype),
-        exit=jnp.asarray(t0, dtype), exit_rel=jnp.asarray(r0, dtype),
+        exit=jnp.asarray(t0, dtype), exit_rel=jnp.asarray(r0, dtype), sum_swing2=z,
+        exit_swing=jnp.asarray(_swing_arrays(episodes)[0], dtype),
     )
+
+
+def _swing_arrays(episodes: Episodes):
+    return (np.array([w[0] for w in episodes.swing], dtype=float),
+            np.array([w[1] for w in episodes.swing], dtype=float))
 
 
 def online_update(acc: OnlineMetrics, row, episodes: Episodes, dt_log: float, cable_length, gravity,
@@ -229,11 +297,25 @@ def online_update(acc: OnlineMetrics, row, episodes: Episodes, dt_log: float, ca
     inside_rel = (t >= r0) & (t < r1)
     exit_rel = jnp.where(inside_rel & (d > band_deg), t + dt_log, acc.exit_rel)
 
+    s0, s1 = _swing_arrays(episodes)
+    swing_dev = swing_deviation_deg(row.cable, row.ref_acc, cable_length, gravity)
+    inside_swing = (t >= s0) & (t < s1)
+    exit_swing = jnp.where(inside_swing & (swing_dev > episodes.swing_band_deg), t + dt_log, acc.exit_swing)
+
+    if episodes.start > 0.0:  # static: samples of the settle hover change no accumulator
+        valid = t >= episodes.start
+        keep = lambda new, old: jnp.where(valid, new, old)  # noqa: E731
+    else:
+        keep = lambda new, old: new  # noqa: E731
     return OnlineMetrics(
-        e_max=jnp.maximum(acc.e_max, e_h), e_abs_max=jnp.maximum(acc.e_abs_max, jnp.abs(err)),
-        sum_eh2=acc.sum_eh2 + e_h**2, sum_ez2=acc.sum_ez2 + err[2] ** 2, count=acc.count + 1.0,
-        tilt_max=jnp.maximum(acc.tilt_max, tilt), swing_max=jnp.maximum(acc.swing_max, swing),
+        e_max=keep(jnp.maximum(acc.e_max, e_h), acc.e_max),
+        e_abs_max=keep(jnp.maximum(acc.e_abs_max, jnp.abs(err)), acc.e_abs_max),
+        sum_eh2=keep(acc.sum_eh2 + e_h**2, acc.sum_eh2), sum_ez2=keep(acc.sum_ez2 + err[2] ** 2, acc.sum_ez2),
+        count=keep(acc.count + 1.0, acc.count),
+        tilt_max=keep(jnp.maximum(acc.tilt_max, tilt), acc.tilt_max),
+        swing_max=keep(jnp.maximum(acc.swing_max, swing), acc.swing_max),
         peak=peak, enter=enter, exit=exit_, exit_rel=exit_rel,
+        sum_swing2=keep(acc.sum_swing2 + swing**2, acc.sum_swing2), exit_swing=exit_swing,
     )
 
 
@@ -245,6 +327,8 @@ def online_finalize(acc: OnlineMetrics, episodes: Episodes, band_deg: float = 0.
     ts = jnp.where(never_left, 0.0, jnp.where(acc.enter >= 0, acc.enter - t0, t1 - t0))
     t_exit = jnp.minimum(acc.exit, t1) - t0
     t_rel = jnp.minimum(acc.exit_rel, r1) - r0
+    s0, s1 = _swing_arrays(episodes)
+    t_swing = jnp.minimum(acc.exit_swing, s1) - s0
     mx = lambda x: jnp.max(x) if x.shape[0] else jnp.zeros((), acc.e_max.dtype)  # noqa: E731
     t_roll, t_pitch = mx(ts[:n_roll]), mx(ts[n_roll:])
     return {
@@ -262,4 +346,6 @@ def online_finalize(acc: OnlineMetrics, episodes: Episodes, band_deg: float = 0.
         "t_smax_pitch_s": t_pitch,
         "t_settle_exit_s": mx(t_exit),
         "t_settle_rel_s": mx(t_rel),
+        "swing_rms_deg": jnp.sqrt(acc.sum_swing2 / acc.count),
+        "t_swing_settle_s": mx(t_swing),
     }

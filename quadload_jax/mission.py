@@ -5,9 +5,11 @@ A mission is a pytree of array leaves (start point, edge directions, edge length
 missions can be scaled or batched; the number of edges is static (the leading axis of ``directions``).
 Each edge is a rest-to-rest trapezoidal velocity profile: accelerate for ``accel_time``, cruise for
 ``cruise_time``, decelerate for ``accel_time``; after the last edge the vehicle hovers for
-``hover_time``.  With the defaults (1.0 m, 2.5 s, 10 s) the cruise speed is 0.08 m/s and the
-acceleration 0.032 m/s^2, as in the paper, whose text states 0.5 m per edge but whose profile covers
-1.0 m: we keep the profile.  World frame, z up, SI units.
+``hover_time``.  An optional hover of ``settle_time`` s at ``start`` comes first (the whole profile is
+shifted by it), so the load take-up transient of a controller that knows only m_q is over before the first
+manoeuvre; the metrics ignore it (:func:`quadload_jax.metrics.episodes`).  With the defaults (1.0 m,
+2.5 s, 10 s) the cruise speed is 0.08 m/s and the acceleration 0.032 m/s^2, as in the paper, whose text
+states 0.5 m per edge but whose profile covers 1.0 m: we keep the profile.  World frame, z up, SI units.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ class Mission(NamedTuple):
       accel_time: duration of the acceleration (and of the deceleration) phase, s, ().
       cruise_time: duration of the constant-speed phase, s, ().
       hover_time: hover after the last edge, s, ().
+      settle_time: hover at ``start`` before the first edge, s, () (0: the mission starts at t = 0).
     """
 
     start: jnp.ndarray
@@ -39,6 +42,7 @@ class Mission(NamedTuple):
     accel_time: jnp.ndarray
     cruise_time: jnp.ndarray
     hover_time: jnp.ndarray
+    settle_time: jnp.ndarray
 
 
 class Reference(NamedTuple):
@@ -58,15 +62,18 @@ def square_mission(
     start=(0.0, 0.0, 1.5),
     directions=SQUARE_DIRECTIONS,
     dtype=None,
+    settle_time: float = 0.0,
 ) -> Mission:
     """The paper's square mission (+x, +y, -x, -y, then hover): 75 s with the defaults.
 
     ``directions=SQUARE_DIRECTIONS[:1]`` with ``hover_time=60`` gives the mission of Fig. 12;
-    ``edge_length=0`` a pure hover.
+    ``edge_length=0`` a pure hover.  ``settle_time`` s of hover at ``start`` precede the first edge
+    (default 0: today's mission, bit for bit).
     """
     if not (math.isfinite(accel_time) and accel_time > 0):
         raise ValueError(f"accel_time must be positive and finite, got {accel_time}")
-    for name, v in (("edge_length", edge_length), ("cruise_time", cruise_time), ("hover_time", hover_time)):
+    for name, v in (("edge_length", edge_length), ("cruise_time", cruise_time), ("hover_time", hover_time),
+                    ("settle_time", settle_time)):
         if not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{name} must be non-negative and finite, got {v}")
     dirs = np.asarray(directions, dtype=float).reshape(-1, 3)
@@ -81,6 +88,7 @@ def square_mission(
         accel_time=f(accel_time),
         cruise_time=f(cruise_time),
         hover_time=f(hover_time),
+        settle_time=f(settle_time),
     )
 
 
@@ -90,9 +98,10 @@ def edge_duration(mission: Mission):
 
 
 def mission_duration(mission: Mission) -> float:
-    """Total duration (n_edges edges + final hover), s, as a Python float (75 s by default)."""
+    """Total duration (initial settle hover + n_edges edges + final hover), s, as a Python float (75 s by
+    default)."""
     n = int(np.shape(mission.directions)[0])
-    return float(n * edge_duration(mission) + mission.hover_time)
+    return float(n * edge_duration(mission) + mission.hover_time + mission.settle_time)
 
 
 def cruise_speed(mission: Mission):
@@ -125,18 +134,33 @@ def _edge_profile(tau, ta, tc, v, a):
 
 
 def reference(mission: Mission, t) -> Reference:
-    """Reference position, velocity, acceleration (world, z up) and yaw (0) at time ``t`` s (scalar)."""
+    """Reference position, velocity, acceleration (world, z up) and yaw (0) at time ``t`` s (scalar).
+
+    The edges start at ``mission.settle_time``; before it the reference hovers at ``mission.start`` (zero
+    velocity and acceleration).  With ``settle_time = 0`` this is exactly the unshifted profile (t - 0 = t).
+    """
     n = mission.directions.shape[0]
     te = edge_duration(mission)
     v = cruise_speed(mission)
     a = peak_acceleration(mission)
-    k = jnp.clip(jnp.floor(t / te), 0, n - 1).astype(jnp.int32)
-    tau = t - k * te
+    settle = mission.settle_time
+    tm = t - settle  # mission time
+    k = jnp.clip(jnp.floor(tm / te), 0, n - 1).astype(jnp.int32)
+    # t - (k te + settle), not tm - k te: XLA (CPU) contracts a product and a difference into one fused
+    # multiply-add, and this is the form that rounds as the unshifted t - k te did when settle = 0
+    tau = t - (k * te + settle)
     dist, speed, acc = _edge_profile(tau, mission.accel_time, mission.cruise_time, v, a)
+    # Before the edges (the settle hover) the direction is zero: _edge_profile clamps tau < 0 to the accel
+    # phase's start (dist = speed = 0, acc = a), and a zero direction makes the reference a hover at start.
+    # Written so that a mission without a settle hover runs exactly as before the option existed (tested
+    # bit for bit): the test is on tau, not t (a second use of t would change how XLA fuses t's product
+    # into the difference above), guarded by settle > 0, and applied to the direction (a select on the
+    # acceleration changes how the controllers' sums are fused).
+    pre = (settle > 0.0) & (k == 0) & (tau < 0.0)
     # Edges completed before edge k.
     done = (jnp.arange(n) < k).astype(mission.directions.dtype)
     corner = mission.start + mission.edge_length * (done @ mission.directions)
-    direction = mission.directions[k]
+    direction = jnp.where(pre, 0.0, mission.directions[k])
     return Reference(
         pos=corner + dist * direction,
         vel=speed * direction,
@@ -147,14 +171,16 @@ def reference(mission: Mission, t) -> Reference:
 
 def phase_changes(mission: Mission, axis: int) -> np.ndarray:
     """Times (s, ascending, NumPy) at which the reference acceleration along world ``axis`` (0: x, 1: y)
-    changes: start and end of every accel and decel phase of the edges that move along that axis."""
+    changes: start and end of every accel and decel phase of the edges that move along that axis (shifted
+    by the mission's ``settle_time``)."""
     dirs = np.asarray(mission.directions)
     ta, tc = float(mission.accel_time), float(mission.cruise_time)
+    settle = float(mission.settle_time)
     te = 2 * ta + tc
     out = []
     for k in range(dirs.shape[0]):
         if abs(dirs[k, axis]) > 1e-9:
-            t0 = k * te
+            t0 = settle + k * te
             out += [t0, t0 + ta, t0 + ta + tc, t0 + te]
     return np.array(sorted(set(out)), dtype=float)
 
@@ -162,14 +188,16 @@ def phase_changes(mission: Mission, axis: int) -> np.ndarray:
 def maneuver_starts(mission: Mission, axis: int) -> np.ndarray:
     """Start times (s) of the paper's stabilisation episodes for the tilt that drives ``axis``: the start of
     the acceleration and of the deceleration phase of every edge along that axis (roll: 15, 27.5, 45, 57.5
-    s; pitch: 0, 12.5, 30, 42.5 s on the square)."""
+    s; pitch: 0, 12.5, 30, 42.5 s on the square; shifted by the mission's ``settle_time``)."""
     dirs = np.asarray(mission.directions)
     ta, tc = float(mission.accel_time), float(mission.cruise_time)
+    settle = float(mission.settle_time)
     te = 2 * ta + tc
     out = []
     for k in range(dirs.shape[0]):
         if abs(dirs[k, axis]) > 1e-9:
-            out += [k * te, k * te + ta + tc]
+            t0 = settle + k * te
+            out += [t0, t0 + ta + tc]
     return np.array(out, dtype=float)
 
 
@@ -182,3 +210,20 @@ def quasi_static_tilt(ref_acc, gravity=9.81):
     """
     xp = np if isinstance(ref_acc, np.ndarray) else jnp
     return xp.stack([-xp.arctan(ref_acc[..., 1] / gravity), xp.arctan(ref_acc[..., 0] / gravity)], axis=-1)
+
+
+def quasi_static_swing(ref_acc, cable_length, gravity=9.81):
+    """Horizontal cable offset (r, s) of a load at rest relative to a vehicle that accelerates steadily at
+    the reference's horizontal acceleration a_h, m, shape (..., 2): (r, s)_qs = -L a_h / sqrt(g^2 + |a_h|^2).
+
+    Derivation: in steady acceleration the load accelerates with the vehicle, m_L a = -m_L g e_z - T d / L,
+    so the cable vector d = (r, s, -zeta) (vehicle to load, world z up) is parallel to -(a + g e_z); with
+    a = (a_x, a_y, 0) and |d| = L, d = -L (a_x, a_y, g) / sqrt(g^2 + a_x^2 + a_y^2) (the load trails the
+    acceleration by atan(|a_h| / g)).
+
+    ``ref_acc``: (..., 3) m/s^2, world frame; ``cable_length`` L, m.  NumPy in, NumPy out; JAX in, JAX out.
+    """
+    xp = np if isinstance(ref_acc, np.ndarray) else jnp
+    a_h = ref_acc[..., :2]
+    norm = xp.sqrt(gravity**2 + xp.sum(a_h**2, axis=-1, keepdims=True))
+    return -cable_length * a_h / norm

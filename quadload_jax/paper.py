@@ -33,7 +33,7 @@ PAPER_TABLE3 = {
     0.3: (0.0506, 0.0396, 0.0171), 0.35: (0.0507, 0.0397, 0.0173), 0.4: (0.0508, 0.0398, 0.0174),
     0.45: (0.0509, 0.0399, 0.0175), 0.5: (0.0510, 0.0401, 0.0177),
 }
-#: Table 4: (Phi_max deg, t_smax s) per load mass, for PD, SMC, MPC.
+#: Table 4: (Phi_max deg, t_smax s) per load mass, for PD, SMC, MPC (its Phi_max is the roll angle).
 PAPER_TABLE4 = {
     0.005: ((1.58, 5.25), (1.63, 2.51), (3.51, 2.73)), 0.05: ((1.75, 8.52), (1.65, 4.91), (3.52, 2.73)),
     0.1: ((1.78, 9.08), (1.66, 5.53), (3.55, 2.73)), 0.15: ((1.95, 9.73), (1.66, 5.71), (3.57, 2.73)),
@@ -44,7 +44,9 @@ PAPER_TABLE4 = {
 }
 _PAPER_INDEX = {"pd": 0, "smc": 1, "mpc": 2}
 
-#: Columns of the comparison's results.csv (the sweep's adds member_id and its grid columns).
+#: Columns of the comparison's results.csv (the sweep's adds member_id and its grid columns).  phi_max_deg is
+#: max |roll|; theta_max_deg (max |pitch|) and t_smax_roll_s / t_smax_pitch_s follow among the other metrics
+#: (:data:`~quadload_jax.metrics.METRIC_NAMES` order; new metrics are appended at the end).
 CSV_COLUMNS = ("controller", "load_mass_kg", "load_estimate", "e_max_m", "phi_max_deg", "t_smax_s", "status",
                "status_text") + tuple(m for m in METRIC_NAMES if m not in ("e_max_m", "phi_max_deg", "t_smax_s"))
 
@@ -81,8 +83,10 @@ def _fmt(v, spec):
 
 
 def print_tables(rows, file=None):
-    """Tables 3 and 4, ours beside the paper's (paper values only for the paper's masses).  A '!' marks a
-    run with a fatal status bit (its numbers are not valid)."""
+    """Tables 3 and 4, ours beside the paper's (paper values only for the paper's masses), then our own:
+    altitude error and relative-tilt settling; t_smax per axis and the load-swing metrics.  Table 4 shows
+    both tilt axes (Phi_max roll, Theta_max pitch).  A '!' marks a run with a fatal status bit (its numbers
+    are not valid)."""
     file = sys.stdout if file is None else file
     ctrls = list(dict.fromkeys(r["controller"] for r in rows))
     masses = sorted({r["load_mass_kg"] for r in rows})
@@ -97,24 +101,44 @@ def print_tables(rows, file=None):
             paper = _paper_value(PAPER_TABLE3, m, c)
             cells.append(f"{r['e_max_m'] * 1e3:10.2f}{bad(r)}| {_fmt(paper and paper * 1e3, '6.1f'):>6s}")
         print(f"  {m:8.4g} " + "".join(f"{x:>22s}" for x in cells), file=file)
-    print("\nTable 4: Phi_max (deg) and t_smax (s, paper's definition), ours | paper", file=file)
-    print("  m_L (kg) " + "".join(f"{c + ' Phi_max':>18s}{c + ' t_smax':>18s}" for c in ctrls), file=file)
+    print("\nTable 4: Phi_max = max |roll| and Theta_max = max |pitch| (deg), t_smax (s, paper's definition, the\n"
+          "largest over the roll and the pitch episodes), ours | paper (the paper's Phi_max is roll; no pitch given)",
+          file=file)
+    heads = ("Phi_max (roll)", "Theta_max (pitch)", "t_smax")
+    print("  m_L (kg) " + "".join(f"{c:>54s}" for c in ctrls), file=file)
+    print("           " + "".join(f"{h:>18s}" for _ in ctrls for h in heads), file=file)
     for m in masses:
         cells = []
         for c in ctrls:
             r = by[(c, m)]
             paper = _paper_value(PAPER_TABLE4, m, c)
             cells.append(f"{r['phi_max_deg']:8.3f}{bad(r)}| {_fmt(paper and paper[0], '5.2f'):>5s}")
+            cells.append(f"{r['theta_max_deg']:8.3f}{bad(r)}| {'-':>5s}")
             cells.append(f"{r['t_smax_s']:8.2f}{bad(r)}| {_fmt(paper and paper[1], '5.2f'):>5s}")
         print(f"  {m:8.4g} " + "".join(f"{x:>18s}" for x in cells), file=file)
-    print("\nAlso (ours only): altitude error e_max_z (mm) and t_settle_rel (s, relative-tilt settling, docs/model.md)",
-          file=file)
-    print("  m_L (kg) " + "".join(f"{c + ' e_z':>18s}{c + ' t_rel':>16s}" for c in ctrls), file=file)
+    _ours_table(
+        "Also (ours only): altitude error e_max_z (mm) and t_settle_rel (s, relative-tilt settling, docs/model.md)",
+        (("e_z", "e_max_z_m", 1e3, ".1f"), ("t_rel", "t_settle_rel_s", 1.0, ".2f")), ctrls, masses, by, bad, file)
+    _ours_table(
+        "Per axis and load swing (ours only): t_smax of the roll (t_s roll) and of the pitch (t_s pitch) episodes\n"
+        "(s), swing angle RMS (deg), load-swing settling t_swing (s, docs/model.md)",
+        (("t_s roll", "t_smax_roll_s", 1.0, ".2f"), ("t_s pitch", "t_smax_pitch_s", 1.0, ".2f"),
+         ("swing_rms", "swing_rms_deg", 1.0, ".3f"), ("t_swing", "t_swing_settle_s", 1.0, ".2f")),
+        ctrls, masses, by, bad, file)
+
+
+def _ours_table(title, columns, ctrls, masses, by, bad, file):
+    """One of our own tables: ``columns`` = (label, row key, scale, format) per controller; a row without the
+    key (from an older results file) shows '-'."""
+    print("\n" + title, file=file)
+    print("  m_L (kg) " + "".join(f"{c + ' ' + label:>18s}" for c in ctrls for label, *_ in columns), file=file)
     for m in masses:
         cells = []
         for c in ctrls:
             r = by[(c, m)]
-            cells += [f"{r['e_max_z_m'] * 1e3:17.1f}{bad(r)}", f"{r['t_settle_rel_s']:15.2f}{bad(r)}"]
+            for _, key, scale, spec in columns:
+                v = r.get(key)
+                cells.append(f"{format(v * scale, spec) if v is not None else '-':>17s}{bad(r)}")
         print(f"  {m:8.4g} " + "".join(cells), file=file)
 
 

@@ -51,6 +51,13 @@ class Params(NamedTuple):
       load_mass: m_L, suspended point mass, kg, shape ().
       cable_length: L, massless taut cable attached at the centre of gravity, m, shape ().
       gravity: g, m/s^2, shape ().
+      motor_tau: tau_m, time constant of the first-order lag of each rotor's speed behind its command, s,
+        shape () (0: instant rotors, the paper's model).  Used only with ``PlantModel(motors=True)``.
+      motor_rate_max: largest rate of change of a rotor's speed, rad/s^2, shape () (``inf``: no limit).
+      vehicle_drag: linear (rotor) drag of the vehicle along its body x, y, z axes, N s/m, shape (3,):
+        force ``-R diag(vehicle_drag) R^T (v - wind)``.  Used only with ``PlantModel(aero=True)``.
+      load_drag: quadratic drag of the load, 0.5 rho C_d A, kg/m, shape (): force
+        ``-load_drag |v_L - wind| (v_L - wind)``.  Used only with ``PlantModel(aero=True)``.
     """
 
     quad_mass: jnp.ndarray
@@ -62,6 +69,10 @@ class Params(NamedTuple):
     load_mass: jnp.ndarray
     cable_length: jnp.ndarray
     gravity: jnp.ndarray
+    motor_tau: jnp.ndarray
+    motor_rate_max: jnp.ndarray
+    vehicle_drag: jnp.ndarray
+    load_drag: jnp.ndarray
 
 
 def default_rotor_speed_max(
@@ -95,6 +106,10 @@ def make_params(
     rotor_speed_max: float | None = None,
     max_total_thrust: float | None = None,
     gravity: float = GRAVITY,
+    motor_tau: float = 0.0,
+    motor_rate_max: float = math.inf,
+    vehicle_drag=(0.0, 0.0, 0.0),
+    load_drag: float = 0.0,
     dtype=None,
 ) -> Params:
     """Build validated :class:`Params` with Table 1 defaults.
@@ -105,10 +120,15 @@ def make_params(
       rotor_speed_max: per-rotor speed limit w_max, rad/s; ``math.inf`` for no limit.  Default: the speed
         at which the four rotors give (m_q + M_max) g in total (15.70 N, ~354 rad/s).
       max_total_thrust: alternative to ``rotor_speed_max``: the total thrust 4 b w_max^2, N.
+      motor_tau: rotor speed time constant, s (>= 0; 0: instant rotors).
+      motor_rate_max: rotor speed rate limit, rad/s^2 (> 0, ``inf``: none).
+      vehicle_drag: linear drag along body x, y, z, N s/m (>= 0), a number or three.
+      load_drag: quadratic load drag 0.5 rho C_d A, kg/m (>= 0).
       dtype: floating dtype of the leaves (default: JAX's default float, float32 unless x64 is on).
 
     Raises:
-      ValueError: on non-finite or non-positive masses, lengths, inertia or coefficients.
+      ValueError: on non-finite or non-positive masses, lengths, inertia or coefficients, or negative
+        motor or drag constants.
     """
     _positive("load_mass", load_mass, "kg")
     _positive("cable_length", cable_length, "m")
@@ -120,6 +140,17 @@ def make_params(
     inertia = np.asarray(inertia, dtype=float)
     if inertia.shape != (3,) or not np.all(np.isfinite(inertia)) or np.any(inertia <= 0):
         raise ValueError(f"inertia must be three positive finite numbers (kg m^2), got {inertia.tolist()}")
+    _non_negative("motor_tau", motor_tau, "s")
+    _non_negative("load_drag", load_drag, "kg/m")
+    try:
+        rate = float(motor_rate_max)
+    except (TypeError, ValueError):
+        raise ValueError(f"motor_rate_max must be a number (rad/s^2), got {motor_rate_max!r}") from None
+    if math.isnan(rate) or rate <= 0:
+        raise ValueError(f"motor_rate_max must be > 0 rad/s^2 (or inf), got {motor_rate_max!r}")
+    vehicle_drag = np.broadcast_to(np.asarray(vehicle_drag, dtype=float), (3,))
+    if not np.all(np.isfinite(vehicle_drag)) or np.any(vehicle_drag < 0):
+        raise ValueError(f"vehicle_drag must be three finite numbers >= 0 (N s/m), got {vehicle_drag.tolist()}")
     if rotor_speed_max is not None and max_total_thrust is not None:
         raise ValueError("give rotor_speed_max or max_total_thrust, not both")
     if max_total_thrust is not None:
@@ -141,6 +172,10 @@ def make_params(
         load_mass=f(load_mass),
         cable_length=f(cable_length),
         gravity=f(gravity),
+        motor_tau=f(motor_tau),
+        motor_rate_max=f(rate),
+        vehicle_drag=f(vehicle_drag),
+        load_drag=f(load_drag),
     )
 
 
@@ -174,3 +209,12 @@ def _positive(name: str, value, unit: str) -> None:
         raise ValueError(f"{name} must be a number ({unit}), got {value!r}") from None
     if not math.isfinite(v) or v <= 0:
         raise ValueError(f"{name} must be a positive finite number ({unit}), got {value!r}")
+
+
+def _non_negative(name: str, value, unit: str) -> None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number ({unit}), got {value!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be a finite number >= 0 ({unit}), got {value!r}")

@@ -35,6 +35,8 @@ STATUS_SATURATED = 4  #: at least one rotor was clipped at 0 or w_max
 STATUS_NONFINITE = 8  #: the state became NaN/inf; the run's state was frozen at its last finite value
 STATUS_TILT = 16  #: |roll| or |pitch| exceeded 6 deg (the paper's small-angle range); informational
 STATUS_BELOW_GROUND = 32  #: the vehicle went below z = 0 (the model has no ground); informational
+STATUS_THRUST_GIVEN_UP = 64  #: the attitude-priority mixer changed the collective thrust; informational
+STATUS_TORQUE_GIVEN_UP = 128  #: the priority mixer could not deliver the commanded roll/pitch or yaw torque
 
 STATUS_BITS = {
     STATUS_SLACK: "cable slack (tension < 0)",
@@ -43,6 +45,8 @@ STATUS_BITS = {
     STATUS_NONFINITE: "non-finite state (run diverged)",
     STATUS_TILT: "tilt beyond 6 deg",
     STATUS_BELOW_GROUND: "vehicle below z = 0",
+    STATUS_THRUST_GIVEN_UP: "collective thrust given up for attitude (priority mixer)",
+    STATUS_TORQUE_GIVEN_UP: "torque given up (priority mixer)",
 }
 #: Bits that make a run's results invalid (as opposed to informational ones).
 STATUS_FATAL = STATUS_SLACK | STATUS_LOAD_ABOVE | STATUS_NONFINITE
@@ -94,6 +98,26 @@ class PlantAux(NamedTuple):
     zeta_sq: jnp.ndarray
     quad_acc: jnp.ndarray
     load_acc: jnp.ndarray
+
+
+class External(NamedTuple):
+    """What the air and the experimenter apply at one instant (world frame, z up).
+
+    Attributes:
+      wind: air velocity at the vehicle and the load, m/s, (3,).
+      quad_force: external force on the vehicle's centre of gravity, N, (3,).
+      load_force: external force on the load, N, (3,).
+    """
+
+    wind: jnp.ndarray
+    quad_force: jnp.ndarray
+    load_force: jnp.ndarray
+
+
+def no_external(dtype=None) -> External:
+    """Still air, no external force."""
+    z = jnp.zeros(3, dtype)
+    return External(z, z, z)
 
 
 _ZETA_SQ_FLOOR = 1e-12  # m^2; keeps sqrt and divisions finite if the load reaches the horizontal plane
@@ -167,13 +191,46 @@ def load_velocity(params: Params, state: State):
     return state.vel + cable_vector(params, state)[1]
 
 
-def vector_field(params: Params, state: State, rotor_speeds):
-    """Time derivative of the plant state for held rotor speeds.
+def _safe_norm(v):
+    """|v| with a zero (not NaN) derivative at v = 0."""
+    sq = jnp.sum(v**2)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def body_frame_drag(params: Params, trig, vel, wind):
+    """Linear rotor drag on the vehicle, N, world (3,): -R diag(vehicle_drag) R^T (vel - wind)."""
+    c, s = trig
+    cf, ct, cp = c[0], c[1], c[2]
+    sf, st, sp = s[0], s[1], s[2]
+    rot = jnp.stack([
+        jnp.stack([cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf]),
+        jnp.stack([sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf]),
+        jnp.stack([-st, ct * sf, ct * cf]),
+    ])
+    v_body = rot.T @ (vel - wind)
+    return -(rot @ (params.vehicle_drag * v_body))
+
+
+def load_drag_force(params: Params, load_vel, wind):
+    """Quadratic drag on the load, N, world (3,): -load_drag |v_L - wind| (v_L - wind)."""
+    rel = load_vel - wind
+    return -params.load_drag * _safe_norm(rel) * rel
+
+
+def vector_field(params: Params, state: State, rotor_speeds, external: External | None = None):
+    """Time derivative of the plant state for given rotor speeds.
 
     Args:
       params: plant parameters (scalar leaves; vmap for batches).
       state: current :class:`State`.
       rotor_speeds: (4,) rad/s, already within [0, w_max] (see :func:`quadload_jax.rotors.mix`).
+      external: wind and external forces (:class:`External`); ``None`` is the paper's model: no drag, no
+        external force (the same floating-point operations as without the argument).  With it, the
+        vehicle feels ``quad_force`` and the linear drag :func:`body_frame_drag`, the load ``load_force``
+        and the quadratic drag :func:`load_drag_force`, both relative to ``wind``; the cable tension
+        becomes T = m_q m_L / (M L) (|dv|^2 + d.F_L / m_L - d.(F + F_q) / m_q) (the constraint's second
+        derivative with the extra forces F_q on the vehicle and F_L on the load).
 
     Returns:
       ``(d_state, aux)``: ``d_state`` is a :class:`State` of derivatives, ``aux`` a :class:`PlantAux`.
@@ -189,10 +246,18 @@ def vector_field(params: Params, state: State, rotor_speeds):
 
     # Cable tension and the coupled translational accelerations (closed form, see module docstring).
     d, d_dot, zeta_sq = cable_vector(params, state)
-    tension = m_q * m_l / (total * length) * (jnp.sum(d_dot**2) - jnp.dot(thrust_world, d) / m_q)
     e_z = jnp.array([0.0, 0.0, 1.0], dtype=d.dtype)
-    quad_acc = (thrust_world + tension * d / length) / m_q - g * e_z
-    load_acc = -tension * d / (length * m_l) - g * e_z
+    if external is None:
+        tension = m_q * m_l / (total * length) * (jnp.sum(d_dot**2) - jnp.dot(thrust_world, d) / m_q)
+        quad_acc = (thrust_world + tension * d / length) / m_q - g * e_z
+        load_acc = -tension * d / (length * m_l) - g * e_z
+    else:
+        f_q = thrust_world + external.quad_force + body_frame_drag(params, trig, state.vel, external.wind)
+        f_l = external.load_force + load_drag_force(params, state.vel + d_dot, external.wind)
+        tension = m_q * m_l / (total * length) * (jnp.sum(d_dot**2) + jnp.dot(f_l, d) / m_l
+                                                  - jnp.dot(f_q, d) / m_q)
+        quad_acc = (f_q + tension * d / length) / m_q - g * e_z
+        load_acc = (f_l - tension * d / length) / m_l - g * e_z
     rel_acc = load_acc - quad_acc
 
     # Rotational dynamics, Euler's equations in the body frame: I w' = -w x (I w) + tau.

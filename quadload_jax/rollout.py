@@ -2,7 +2,9 @@
 
 Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 physics steps.  The carry
 holds the plant state, the controller's state, the held rotor speeds, the last velocity (for the measured
-acceleration) and a per-run status bitmask (see :mod:`quadload_jax.plant`).  A run whose state turns
+acceleration), a per-run status bitmask (see :mod:`quadload_jax.plant`) and, for the parts of the real
+vehicle the static :class:`PlantModel` compiles in, the actual rotor speeds (motor lag), the measurement
+delay line and the turbulence filter state.  A run whose state turns
 non-finite is frozen at its last finite state and flagged, so one diverging member of a batch never
 contaminates the others and logs stay plottable.
 """
@@ -20,7 +22,10 @@ from .integrators import rk4_step
 from .mission import Mission, reference
 from .metrics import online_finalize, online_init, online_update
 from .params import SMALL_ANGLE_LIMIT, Params
-from .rotors import mix
+from .environment import Environment, external_at, make_environment
+from .rotors import MIXERS, mix, mix_with, motor_speed
+from .sensing import delay_init, delay_push, measure
+from .wind import turbulence_init, turbulence_step, turbulence_velocity
 from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
 
 #: Default interval between logged samples, s.
@@ -37,6 +42,34 @@ def log_every_steps(dt: float, control_every: int = 1, log_every: int | None = N
     return max(k, (int(n) // k) * k)
 
 
+class PlantModel(NamedTuple):
+    """Which parts of the real vehicle the rollout simulates (static: a change recompiles).
+
+    The default is the paper's ideal model.  Each flag compiles a feature in; its magnitudes are array
+    leaves elsewhere (batchable, differentiable), and a feature compiled in at zero magnitude gives the
+    ideal model's run to the last bit (tested).
+
+    Attributes:
+      mixer: ``'clip'`` (each rotor clipped on its own, the paper's reproduction) or ``'priority'``
+        (attitude first, then yaw, then collective thrust: :func:`quadload_jax.rotors.mix_priority`).
+      motors: rotor speeds follow their commands through the rate-limited first-order lag of
+        ``Params.motor_tau`` / ``Params.motor_rate_max`` (solved exactly within every RK4 stage).
+      aero: wind, drag (``Params.vehicle_drag``, ``Params.load_drag``) and external pushes of the
+        :class:`~quadload_jax.environment.Environment`.
+      sensing: controllers act on noisy measurements (``Environment.sensing``) instead of the true state.
+      latency: measurement delay, whole control periods (>= 0).
+    """
+
+    mixer: str = "clip"
+    motors: bool = False
+    aero: bool = False
+    sensing: bool = False
+    latency: int = 0
+
+    def is_ideal(self) -> bool:
+        return self == PlantModel()
+
+
 class SimConfig(NamedTuple):
     """Static simulation settings (hashable; a jit static argument).
 
@@ -44,11 +77,13 @@ class SimConfig(NamedTuple):
       dt: physics step, s (RK4).  Default 1 ms.
       duration: simulated time, s.  Default 75 s (the square mission).
       log_every: physics steps between logged samples (a multiple of the controller's period).
+      model: :class:`PlantModel` (default: the paper's ideal plant).
     """
 
     dt: float = 1e-3
     duration: float = 75.0
     log_every: int = 10
+    model: PlantModel = PlantModel()
 
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))
@@ -60,9 +95,14 @@ class Log(NamedTuple):
     Attributes:
       t: time, s.  quad_pos, quad_vel: vehicle, world, m and m/s (3,).  euler: (phi, theta, psi) rad.
       body_rates: (p, q, r) rad/s.  cable: (r, s) m.  cable_rate: m/s.  load_pos, load_vel: world, m, m/s.
-      load_mass: kg (constant unless a load schedule is given).  cable_tension: N.  controls: applied (U1 N, U2 N, U3 N, U4 N m) as produced by the clipped rotors.
-      controls_cmd: what the controller commanded.  rotor_speeds: rad/s (4,).  ref_pos, ref_vel, ref_acc:
-      reference, world.  desired_euler: commanded (phi_d, theta_d, psi_d) rad.  status: bitmask so far.
+      load_mass: kg (constant unless a load schedule is given).  cable_tension: N.  controls: applied
+      (U1 N, U2 N, U3 N, U4 N m) as produced by the rotors.  controls_cmd: what the controller commanded.
+      rotor_speeds: rad/s (4,): what the rotors turn at (the mixer's output; with motor dynamics the lagging
+      actual speed).  ref_pos, ref_vel, ref_acc: reference, world.  desired_euler: commanded
+      (phi_d, theta_d, psi_d) rad.  status: bitmask so far.
+      measured_pos, measured_euler: what the controller saw (noisy, late) at the sample, m and rad (3,);
+        None unless ``PlantModel.sensing`` or a latency is on.
+      wind: air velocity at the vehicle, world, m/s (3,); None unless ``PlantModel.aero``.
     """
 
     t: jnp.ndarray
@@ -84,6 +124,9 @@ class Log(NamedTuple):
     ref_acc: jnp.ndarray
     desired_euler: jnp.ndarray
     status: jnp.ndarray
+    measured_pos: jnp.ndarray | None = None
+    measured_euler: jnp.ndarray | None = None
+    wind: jnp.ndarray | None = None
 
 
 class RolloutResult(NamedTuple):
@@ -115,6 +158,17 @@ def _step_status(aux: plant.PlantAux, state: plant.State):
     return s.astype(jnp.int32)
 
 
+def _mix_status(mixer: str, params: Params, cmd):
+    """Mixer output (rotor speeds) and its status bits."""
+    if mixer == "clip":  # the paper's path, op for op
+        speeds, saturated = mix(params, cmd)
+        return speeds, jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
+    speeds, saturated, thrust_up, torque_up = mix_with(mixer, params, cmd)
+    bits = (jnp.where(saturated, plant.STATUS_SATURATED, 0) | jnp.where(thrust_up, plant.STATUS_THRUST_GIVEN_UP, 0)
+            | jnp.where(torque_up, plant.STATUS_TORQUE_GIVEN_UP, 0))
+    return speeds, bits.astype(jnp.int32)
+
+
 def rollout(
     params: Params,
     gains,
@@ -127,12 +181,16 @@ def rollout(
     keep_log: bool = True,
     band_deg: float = 0.2,
     load_schedule: LoadSchedule | None = None,
+    environment: Environment | None = None,
+    key=None,
+    init_rotor_speeds=None,
 ) -> RolloutResult:
     """Simulate the closed loop from ``init_state`` for ``config.duration`` seconds.
 
     Pure and unjitted (jit it, or use :func:`simulate`; vmap it for batches, see
-    :mod:`quadload_jax.batch`).  ``params``/``gains``/``mission``/``init_state``/``load_schedule`` are
-    pytrees of arrays; ``controller``, ``config``, ``episodes``, ``keep_log`` and ``band_deg`` are static.
+    :mod:`quadload_jax.batch`).  ``params``/``gains``/``mission``/``init_state``/``load_schedule``/
+    ``environment``/``key`` are pytrees of arrays; ``controller``, ``config``, ``episodes``, ``keep_log`` and
+    ``band_deg`` are static.
 
     Args:
       episodes: :class:`~quadload_jax.metrics.Episodes` of the mission; when given, the metrics are
@@ -140,15 +198,26 @@ def rollout(
       keep_log: return the logged series (False: only status, final state and online metrics).
       band_deg: stabilisation band of the online metrics, deg.
       load_schedule: time-varying load mass (replaces ``params.load_mass`` in the plant only).
+      environment: sensing noise, wind and pushes (:class:`~quadload_jax.environment.Environment`), used
+        as ``config.model`` says (None: perfect sensing, calm air, no push).
+      key: ``jax.random`` key (``jax.random.PRNGKey(seed)``) of the run's noise and turbulence draws (None:
+        ``PRNGKey(0)``); the draw at a control instant is the key folded with the physics step index.
+      init_rotor_speeds: rotor speeds at t = 0, rad/s (4,), with motor dynamics (None: the speeds that
+        hold vehicle and load in hover, within the speed limit).
 
     Returns:
       :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at
       t = 0, each recorded at the start of its log interval.
     """
     dt = config.dt
+    model = config.model
     k = controller.control_every
     if config.log_every % k != 0:
         raise ValueError(f"log_every ({config.log_every}) must be a multiple of control_every ({k})")
+    if model.mixer not in MIXERS:
+        raise ValueError(f"mixer must be one of {MIXERS}, got {model.mixer!r}")
+    if int(model.latency) != model.latency or model.latency < 0:
+        raise ValueError(f"latency must be a whole number of control periods >= 0, got {model.latency!r}")
     n_ctrl_per_log = config.log_every // k
     n_log = config.n_steps() // config.log_every
     if n_log < 1:
@@ -156,51 +225,88 @@ def rollout(
     dtype = init_state.vel.dtype
     ref_fn = lambda tt: reference(mission, tt)  # noqa: E731
     dt_ctrl = k * dt
+    motors, aero, sensing, latency = model.motors, model.aero, model.sensing, int(model.latency)
+    observed = sensing or latency > 0
+    if (aero or sensing) and environment is None:
+        environment = make_environment(dtype=dtype)
+    if key is None:
+        key = jax.random.PRNGKey(0)
+    key_turb0, key_run = jax.random.split(key)
 
     def plant_params(tt):
         if load_schedule is None:
             return params
         return params._replace(load_mass=load_mass_at(load_schedule, tt).astype(params.load_mass.dtype))
 
+    # The carry's extras (present only for the features compiled in): actual rotor speeds, the delay line,
+    # the turbulence filter state and its held gust velocity.
     def physics_step(carry, _):
-        state, rotor_speeds, status, i = carry
+        state, rotor_cmd, ex, status, i = carry
         t = i * dt
+        if not (motors or aero):  # the paper's path, op for op
 
-        def f(tt, y):
-            return plant.vector_field(plant_params(tt), y, rotor_speeds)
+            def f(tt, y):
+                return plant.vector_field(plant_params(tt), y, rotor_cmd)
 
-        new_state, aux = rk4_step(f, t, state, dt)
+            new_state, aux = rk4_step(f, t, state, dt)
+        else:
+            # Local stage times (0, dt/2, dt): exact in any precision, whatever t is.
+            def f(tl, y):
+                speeds = (motor_speed(ex["w"], rotor_cmd, params.motor_tau, params.motor_rate_max, tl)
+                          if motors else rotor_cmd)
+                ext = external_at(environment, t + tl, ex["gust"]) if aero else None
+                return plant.vector_field(plant_params(t + tl), y, speeds, ext)
+
+            new_state, aux = rk4_step(f, jnp.zeros((), dtype), state, dt)
+            if motors:
+                ex = dict(ex, w=motor_speed(ex["w"], rotor_cmd, params.motor_tau, params.motor_rate_max,
+                                            jnp.asarray(dt, dtype)))
         finite = _all_finite(new_state)
         status = status | _step_status(aux, state) | jnp.where(finite, 0, plant.STATUS_NONFINITE)
         new_state = _tree_where(finite, new_state, state)
-        return (new_state, rotor_speeds, status, i + 1), None
+        return (new_state, rotor_cmd, ex, status, i + 1), None
 
     def control_step(carry, _):
-        state, ctrl_state, prev_vel, status, i = carry
+        state, ctrl_state, prev_vel, ex, status, i = carry
         t = i * dt
         obs = Observation(state=state, accel=(state.vel - prev_vel) / dt)
+        key_i = jax.random.fold_in(key_run, i) if (observed or aero) else None
+        if observed:
+            if sensing:
+                obs = measure(environment.sensing, obs, jax.random.fold_in(key_i, 0))
+            if latency > 0:
+                obs, line = delay_push(ex["line"], obs)
+                ex = dict(ex, line=line)
+        if aero:
+            tstate = turbulence_step(environment.wind, ex["turb"], jax.random.fold_in(key_i, 1), dt_ctrl)
+            ex = dict(ex, turb=tstate, gust=turbulence_velocity(environment.wind, tstate))
         cmd, ctrl_state, info = controller.apply(gains, params, ctrl_state, obs, ref_fn, t, dt_ctrl)
-        rotor_speeds, saturated = mix(params, cmd)
-        status = status | jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
+        rotor_speeds, mix_bits = _mix_status(model.mixer, params, cmd)
+        status = status | mix_bits
         # Velocity one physics step before the end of this control period (for the next measurement).
         if k > 1:
-            (state, _, status, i), _ = jax.lax.scan(
-                physics_step, (state, rotor_speeds, status, i), None, length=k - 1
+            (state, _, ex, status, i), _ = jax.lax.scan(
+                physics_step, (state, rotor_speeds, ex, status, i), None, length=k - 1
             )
         last_vel = state.vel
-        (state, _, status, i), _ = physics_step((state, rotor_speeds, status, i), None)
-        out = (cmd, rotor_speeds, info)
-        return (state, ctrl_state, last_vel, status, i), out
+        (state, _, ex, status, i), _ = physics_step((state, rotor_speeds, ex, status, i), None)
+        seen = (obs.state.pos, obs.state.euler) if observed else None
+        out = (cmd, rotor_speeds, info, seen)
+        return (state, ctrl_state, last_vel, ex, status, i), out
 
     def log_step(outer, _):
         carry, acc = outer
-        state, ctrl_state, prev_vel, status, i = carry
+        state, ctrl_state, prev_vel, ex, status, i = carry
         t = i * dt
-        carry, (cmds, speeds, infos) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
+        w_now, gust_now = ex.get("w"), ex.get("gust")
+        carry, (cmds, speeds, infos, seen) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
         # Sample recorded at the start of the interval, with the control applied during it.
-        rotor_speeds = speeds[0]
+        # (with motors: the speed the first RK4 stage uses, i.e. the command itself when tau = 0)
+        rotor_speeds = (motor_speed(w_now, speeds[0], params.motor_tau, params.motor_rate_max, jnp.zeros((), dtype))
+                        if motors else speeds[0])
         p_t = plant_params(t)
-        _, aux = plant.vector_field(p_t, state, rotor_speeds)
+        ext = external_at(environment, t, gust_now) if aero else None
+        _, aux = plant.vector_field(p_t, state, rotor_speeds, ext)
         ref = ref_fn(t)
         row = Log(
             t=jnp.asarray(t, dtype),
@@ -222,18 +328,31 @@ def rollout(
             ref_acc=ref.acc,
             desired_euler=infos["desired_euler"][0],
             status=status,
+            measured_pos=seen[0][0] if observed else None,
+            measured_euler=seen[1][0] if observed else None,
+            wind=ext.wind if aero else None,
         )
         if episodes is not None:
             acc = online_update(acc, row, episodes, config.log_every * dt, params.cable_length, params.gravity,
                                 band_deg)
         return (carry, acc), (row if keep_log else None)
 
-    ctrl_state = controller.init(
-        gains, params, Observation(init_state, jnp.zeros(3, dtype)), ref_fn, jnp.zeros((), dtype)
-    )
-    carry0 = (init_state, ctrl_state, init_state.vel, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    obs0 = Observation(init_state, jnp.zeros(3, dtype))
+    ctrl_state = controller.init(gains, params, obs0, ref_fn, jnp.zeros((), dtype))
+    ex0 = {}
+    if motors:
+        if init_rotor_speeds is None:
+            init_rotor_speeds = jnp.minimum(plant.hover_rotor_speeds(params), params.rotor_speed_max)
+        ex0["w"] = jnp.asarray(init_rotor_speeds, dtype) * jnp.ones(4, dtype)
+    if latency > 0:
+        ex0["line"] = delay_init(obs0, latency)
+    if aero:
+        tstate = turbulence_init(environment.wind, key_turb0)
+        ex0["turb"] = tstate
+        ex0["gust"] = turbulence_velocity(environment.wind, tstate)
+    carry0 = (init_state, ctrl_state, init_state.vel, ex0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     acc0 = online_init(episodes, dtype) if episodes is not None else None
-    ((state, _, _, status, _), acc), log = jax.lax.scan(log_step, (carry0, acc0), None, length=n_log)
+    ((state, _, _, _, status, _), acc), log = jax.lax.scan(log_step, (carry0, acc0), None, length=n_log)
     metrics = online_finalize(acc, episodes, band_deg) if episodes is not None else None
     return RolloutResult(log=log, final_state=state, status=status, metrics=metrics)
 

@@ -5,12 +5,22 @@
     python sweeps/autotune.py --weights 1,10 --out runs/autotune_emax
     python sweeps/autotune.py --bench               # gradient cost: forward vs reverse mode (subprocesses)
 
+    # do tuned gains survive motor lag and noise? (docs/autotuning.md, 'Realistic preset')
+    python sweeps/autotune.py --validate-plant realistic --validate-seeds 16 --out runs/autotune_paper_on_realistic
+    python sweeps/autotune.py --plant realistic --validate-seeds 16 --out runs/autotune_realistic
+
 For each controller it runs :func:`quadload_jax.tune.tune` (SMC with the boundary layer 'sat'), writes
 ``OUT/<controller>/gains.json`` and ``history.csv``, then simulates the whole mission (75 s, 1 ms) for the
 Table 2 gains and the tuned gains on a grid of load masses (default 101 points over 0.005-0.6 kg, none of
 them a tuning mass except by coincidence) and prints before/after tables of the *true* metrics (worst and
 mean over the grid).  SMC is judged as deployed both with 'sat' and with the paper's 'sign'.  All per-mass
 numbers go to ``OUT/heldout.csv``; the summary to ``OUT/summary.csv``.
+
+``--plant`` tunes on a plant preset (``paper``, the default, or ``realistic``: motor lag, drag, noise,
+latency; mass member i with the fixed noise seed ``--seed + i``); ``--validate-plant`` judges on another
+(default: the tuning plant), over ``--validate-seeds`` held-out seeds ``--seed + 1000 ..`` per mass: the
+tables then hold the mean over the seeds per mass, and the worst over them (``*_worst`` columns,
+``worst_seed`` rows of the summary).  The paper defaults give today's outputs.
 """
 
 from __future__ import annotations
@@ -53,7 +63,12 @@ def _parser():
     p.add_argument("--grid", type=int, default=DEFAULTS["grid"],
                    help=f"held-out grid points over 0.005-0.6 kg ({DEFAULTS['grid']})")
     p.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (0.05)")
-    p.add_argument("--seed", type=int, default=0, help="seed (0)")
+    p.add_argument("--seed", type=int, default=0, help="seed: initial perturbation, tuning noise seed + i (0)")
+    p.add_argument("--plant", default="paper", help="tuning plant preset: paper, realistic (paper)")
+    p.add_argument("--validate-plant", default=None,
+                   help="plant preset of the held-out evaluation (default: the tuning plant)")
+    p.add_argument("--validate-seeds", type=int, default=1,
+                   help="held-out noise seeds per mass, --seed + 1000 .. (1)")
     p.add_argument("--pd-params", default=None, help="tuned PD parameters (default: tune.default_params)")
     p.add_argument("--smc-params", default=None, help="tuned SMC parameters (default: tune.default_params)")
     p.add_argument("--quiet", action="store_true", help="no per-step progress")
@@ -183,8 +198,9 @@ def main(argv=None) -> int:
     from quadload_jax.gains_io import save_gains
     from quadload_jax.mission import mission_duration, square_mission
     from quadload_jax.params import make_params
+    from quadload_jax.presets import params_kwargs, preset
     from quadload_jax.tune import (BEFORE_AFTER_METRICS, before_after_rows, multipliers, print_before_after,
-                                   result_meta, summarize_rows, tune, write_table)
+                                   result_meta, summarize_rows, tune, validation_seeds, write_table)
 
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for c in controllers:
@@ -195,13 +211,28 @@ def main(argv=None) -> int:
     weights = [float(w) for w in args.weights.split(",") if w.strip()]
     tune_masses = _masses(args.tune_masses)
     grid = list(np.linspace(0.005, 0.6, args.grid)) if args.grid > 1 else [0.3]
-    params = make_params(0.3)
+    try:
+        plant = preset(args.plant)
+        vplant = plant if args.validate_plant is None else preset(args.validate_plant)
+        if args.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {args.seed}")
+        vseeds = validation_seeds(args.seed, args.validate_seeds)
+    except ValueError as e:
+        print(f"autotune: {e}", file=sys.stderr)
+        return 2
+    # the paper's path (today's outputs): no environment, one deterministic run per mass
+    paper_eval = vplant.name == "paper" and args.validate_seeds == 1
+    ev = {} if paper_eval else {"plant": vplant, "seeds": vseeds}
+    params = make_params(0.3, **({} if paper_eval else params_kwargs(vplant)))
     mission = square_mission()
     os.makedirs(args.out, exist_ok=True)
     print(f"autotune: {'SMALL (QUADLOAD_SMALL=1) ' if SMALL else ''}steps {args.steps}, tuning masses "
           f"{tune_masses}, horizon {args.horizon:g} s, objectives {objectives} weights {weights} ({args.robust}); "
           f"held-out grid {len(grid)} points {grid[0]:.3f}-{grid[-1]:.3f} kg, full mission "
           f"{mission_duration(mission):g} s")
+    if not (paper_eval and plant.name == "paper"):
+        print(f"autotune: tuning plant {plant.name}, validation plant {vplant.name} over "
+              f"{len(vseeds)} held-out seed(s) {vseeds[0]}..{vseeds[-1]} per mass")
 
     all_rows, all_summary = [], []
     for c in controllers:
@@ -211,25 +242,32 @@ def main(argv=None) -> int:
         res = tune(controller=c, masses=tune_masses, objectives=objectives, weights=weights, steps=args.steps,
                    params=sel,
                    robust=args.robust, lr=args.lr, seed=args.seed, horizon=None if args.horizon == 0 else args.horizon,
-                   progress=None if args.quiet else (lambda line: print(line, flush=True)))
+                   progress=None if args.quiet else (lambda line: print(line, flush=True)),
+                   plant=None if plant.name == "paper" else plant)
         t_tune = time.perf_counter() - t0
         d = os.path.join(args.out, c)
         os.makedirs(d, exist_ok=True)
-        save_gains(os.path.join(d, "gains.json"), c, res.gains, meta=result_meta(res, {"script": "sweeps/autotune.py"}))
+        extra = {"script": "sweeps/autotune.py"}
+        if ev:
+            extra.update({"validate_plant": vplant.name, "validation_seeds": vseeds})
+        save_gains(os.path.join(d, "gains.json"), c, res.gains, meta=result_meta(res, extra))
         write_table(os.path.join(d, "history.csv"), res.history)
         print(f"\n{c}: tuned in {t_tune:.1f} s ({args.steps} steps, compile {res.compile_s:.1f} s); best step "
               f"{res.best_step}; multipliers " + ", ".join(f"{k}={v:.3g}" for k, v in multipliers(c, res.theta, names=res.params).items()))
         t0 = time.perf_counter()
-        rows = before_after_rows(c, res.base_gains, res.gains, grid, params, mission)
+        rows = before_after_rows(c, res.base_gains, res.gains, grid, params, mission, **ev)
         all_rows += rows
         all_summary += summarize_rows(rows)
-        print_before_after(rows, f"{c}: true metrics on the held-out grid ({len(grid)} masses, "
+        on = f" on plant {vplant.name}" if ev else ""
+        print_before_after(rows, f"{c}: true metrics{on} on the held-out grid ({len(grid)} masses, "
                                  f"{grid[0]:.3f}-{grid[-1]:.3f} kg), full mission; Table 2 vs tuned "
                                  f"(evaluation {time.perf_counter() - t0:.1f} s)")
-        tune_rows = before_after_rows(c, res.base_gains, res.gains, tune_masses, params, mission)
+        tune_rows = before_after_rows(c, res.base_gains, res.gains, tune_masses, params, mission, **ev)
         write_table(os.path.join(d, "before_after.csv"), tune_rows)
     cols = ["controller", "switching", "load_mass_kg"] + [f"{k}_{t}" for k in BEFORE_AFTER_METRICS
                                                           for t in ("table2", "tuned")] + ["status_table2", "status_tuned"]
+    if ev:  # the worst over the held-out seeds beside each mean
+        cols += [f"{k}_{t}_worst" for k in BEFORE_AFTER_METRICS for t in ("table2", "tuned")] + ["n_seeds", "seeds"]
     write_table(os.path.join(args.out, "heldout.csv"), all_rows, cols)
     write_table(os.path.join(args.out, "summary.csv"), all_summary)
     print(f"\nwrote {args.out}/heldout.csv, summary.csv and <controller>/gains.json, history.csv, before_after.csv")

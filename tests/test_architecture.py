@@ -23,12 +23,12 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
     ("params",),
-    ("rotors", "integrators", "mission"),
+    ("rotors", "integrators", "mission", "wind"),
     ("plant",),
-    ("controllers.*",),
+    ("controllers.*", "sensing", "environment"),
     ("metrics", "schedules", "surrogates"),
     ("rollout",),
-    ("batch", "io", "plots", "gains_io"),
+    ("presets", "batch", "io", "plots", "gains_io"),
     ("paper",),
     ("sweep.*", "critical_mass.*", "tune.*"),
     ("commands.*",),

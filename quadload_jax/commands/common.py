@@ -22,7 +22,9 @@ from ..gains_io import load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..mission import mission_duration, square_mission
 from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params
+from ..presets import NOISE_KEYS, PRESETS, PlantPreset, environment_of, latency_periods, model_of, params_kwargs, preset
 from ..rollout import SimConfig, log_every_steps
+from ..wind import parse_wind
 from ..sweep.grid import GridError, parse_values
 
 #: Largest accepted physics step, s.  PD is stable up to ~0.1 s (saturates at 0.12 s), but the metrics
@@ -122,6 +124,129 @@ def add_plant_args(p) -> None:
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
     p.add_argument("--switching", choices=("sign", "sat", "tanh"), default=None,
                    help="SMC switching function (default sign)")
+    add_realism_args(p)
+
+
+def add_realism_args(p) -> None:
+    """The plant preset and its per-option overrides (docs/model.md, 'Plant presets')."""
+    g = p.add_argument_group("plant preset (default 'paper': the paper's ideal vehicle)")
+    g.add_argument("--plant", default="paper", help=f"plant preset: {', '.join(PRESETS)} (paper)")
+    g.add_argument("--mixer", default=None, help="'clip' (per-rotor clipping) or 'priority' (attitude first)")
+    g.add_argument("--motor-tau", type=finite_float("--motor-tau"), default=None,
+                   help="rotor speed time constant, s (0: instant rotors)")
+    g.add_argument("--motor-rate-max", type=float, default=None,
+                   help="rotor speed rate limit, rad/s^2 ('inf': none)")
+    g.add_argument("--noise", default=None,
+                   help="measurement noise: a scale of the realistic preset's (1 = 1 mm, 1 cm/s, 0.1 deg, "
+                        "0.01 rad/s, 0.1 m/s^2; 0 = none), or pos=M,vel=M/S,att=DEG,rate=RAD/S,accel=M/S2")
+    g.add_argument("--latency", type=finite_float("--latency"), default=None,
+                   help="measurement latency, s (a whole number of the controller's periods)")
+    g.add_argument("--wind", default=None,
+                   help="wind: calm, SPEED (m/s along +x), const:VX,VY,VZ, step:T,VX,VY,VZ, "
+                        "gust:T0,DUR,VX,VY,VZ, dryden:W20|light|moderate|severe, joined by '+'")
+    g.add_argument("--seed", type=int, default=0, help="seed of the noise and turbulence draws (0)")
+    g.add_argument("--settle-time", type=finite_float("--settle-time"), default=0.0,
+                   help="hover before the mission starts, s, excluded from the metrics (0)")
+
+
+#: ``--noise att=...`` is in degrees; the others in SI.
+_NOISE_ALIASES = {"pos": "pos_std", "vel": "vel_std", "att": "euler_std", "rate": "rate_std", "accel": "accel_std"}
+
+
+def _noise_option(text: str) -> dict:
+    """``--noise``: a scale of the realistic preset's noise, or ``key=value`` standard deviations."""
+    realistic = preset("realistic").noise
+    text = text.strip()
+    if "=" not in text:
+        try:
+            scale = float(text)
+        except ValueError:
+            raise CLIError(f"--noise must be a scale or pos=..,vel=..,att=..,rate=..,accel=.., got {text!r}") from None
+        if not (math.isfinite(scale) and scale >= 0):
+            raise CLIError(f"--noise scale must be finite and >= 0, got {text!r}")
+        return {k: scale * v for k, v in realistic.items()}
+    out = {k: 0.0 for k in NOISE_KEYS}
+    for item in text.split(","):
+        key, _, val = item.partition("=")
+        key = key.strip()
+        if key not in _NOISE_ALIASES:
+            raise CLIError(f"--noise: unknown key {key!r}; use {', '.join(_NOISE_ALIASES)}")
+        try:
+            v = float(val)
+        except ValueError:
+            raise CLIError(f"--noise {key}: expected a number, got {val!r}") from None
+        if not (math.isfinite(v) and v >= 0):
+            raise CLIError(f"--noise {key} must be finite and >= 0, got {val!r}")
+        out[_NOISE_ALIASES[key]] = math.radians(v) if key == "att" else v
+    return out
+
+
+def plant_preset(args) -> PlantPreset:
+    """The validated :class:`~quadload_jax.presets.PlantPreset` of ``--plant`` and its overrides."""
+    try:
+        p = preset(args.plant)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    over = {}
+    if getattr(args, "mixer", None) is not None:
+        if args.mixer not in ("clip", "priority"):
+            raise CLIError(f"--mixer must be 'clip' or 'priority', got {args.mixer!r}")
+        over["mixer"] = args.mixer
+    if getattr(args, "motor_tau", None) is not None:
+        if args.motor_tau < 0:
+            raise CLIError(f"--motor-tau must be >= 0 s, got {args.motor_tau}")
+        over["motor_tau"] = args.motor_tau
+    if getattr(args, "motor_rate_max", None) is not None:
+        if math.isnan(args.motor_rate_max) or args.motor_rate_max <= 0:
+            raise CLIError(f"--motor-rate-max must be > 0 rad/s^2 (or inf), got {args.motor_rate_max}")
+        over["motor_rate_max"] = args.motor_rate_max
+    if getattr(args, "noise", None) is not None:
+        over["noise"] = _noise_option(args.noise)
+    if getattr(args, "latency", None) is not None:
+        if args.latency < 0:
+            raise CLIError(f"--latency must be >= 0 s, got {args.latency}")
+        over["latency"] = args.latency
+    if getattr(args, "wind", None) is not None:
+        try:
+            parse_wind(args.wind)
+        except ValueError as e:
+            raise CLIError(f"--wind: {e}") from None
+        over["wind"] = args.wind
+    if getattr(args, "settle_time", 0.0) < 0:
+        raise CLIError(f"--settle-time must be >= 0 s, got {args.settle_time}")
+    if getattr(args, "seed", 0) < 0:
+        raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    if over:
+        p = p._replace(name=p.name if not over else f"{p.name}+overrides", **over)
+    return p
+
+
+def plant_name(args) -> str:
+    """The preset's name, with ``+overrides`` when options changed it."""
+    return plant_preset(args).name
+
+
+def plant_model(args, controller, **force):
+    """The static :class:`~quadload_jax.rollout.PlantModel` of the options for ``controller`` (its period
+    fixes the latency's whole number of periods)."""
+    try:
+        return model_of(plant_preset(args), controller.control_every * args.dt, **force)
+    except ValueError as e:
+        raise CLIError(f"--latency: {e}") from None
+
+
+def environment(args, dtype):
+    """The :class:`~quadload_jax.environment.Environment` of the options."""
+    try:
+        return environment_of(plant_preset(args), dtype)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+
+
+def measurement_noise(args) -> tuple:
+    """(position std m, attitude std rad) of the options (for the MPC's estimator covariances)."""
+    noise = plant_preset(args).noise
+    return noise["pos_std"], noise["euler_std"]
 
 
 def check_dt(dt: float) -> None:
@@ -172,11 +297,13 @@ def plant_setup(args, load_masses, *, check_lift: bool = True):
     for m in load_masses:
         if not (math.isfinite(m) and m > 0):
             raise CLIError(f"load mass must be a positive finite number of kg, got {m}")
+    plant = plant_preset(args)
     try:
         params = make_params(load_masses[0], cable_length=args.cable_length,
                              rotor_speed_max=math.inf if args.no_thrust_limit else None,
-                             max_total_thrust=args.max_thrust, dtype=dtype)
-        mission = square_mission(edge_length=args.edge_length, dtype=dtype)
+                             max_total_thrust=args.max_thrust, dtype=dtype, **params_kwargs(plant))
+        mission = square_mission(edge_length=args.edge_length, settle_time=getattr(args, "settle_time", 0.0),
+                                 dtype=dtype)
     except ValueError as e:
         raise CLIError(str(e)) from None
     if check_lift:
@@ -195,17 +322,21 @@ def sim_config(args, duration: float, controller) -> SimConfig:
     n_steps = int(round(duration / args.dt))
     if n_steps < log_every:
         raise CLIError(f"--duration {duration} s is shorter than one log interval ({log_every * args.dt} s)")
-    return SimConfig(dt=args.dt, duration=duration, log_every=log_every)
+    model = plant_model(args, controller) if hasattr(args, "plant") else SimConfig().model
+    return SimConfig(dt=args.dt, duration=duration, log_every=log_every, model=model)
 
 
-def build_controller(name: str, *, dt: float, switching: str | None = None, x64: bool = False):
-    """``(controller, default_gains)`` of a registered name, with the options the command line sets."""
+def build_controller(name: str, *, dt: float, switching: str | None = None, x64: bool = False,
+                     measurement_noise: tuple | None = None):
+    """``(controller, default_gains)`` of a registered name, with the options the command line sets
+    (``measurement_noise``: (position std m, attitude std rad) for an estimator's covariances)."""
 
     if name not in controller_names():
         raise CLIError(f"unknown controller {name!r}; choose from {', '.join(controller_names())}")
     try:
         return get_controller(name, dtype=jnp.float64 if x64 else jnp.float32,
-                              **controller_options(name, physics_dt=dt, switching=switching))
+                              **controller_options(name, physics_dt=dt, switching=switching,
+                                                   measurement_noise=measurement_noise))
     except ImportError as e:
         raise CLIError(f"controller {name!r} is not available: {e}") from None
 

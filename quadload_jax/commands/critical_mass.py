@@ -1,5 +1,6 @@
 """``quadload critical-mass``: simulated critical-mass surfaces beside the paper's formula, the Fig. 12
-experiment and, optionally, loads dropped in flight; every input validated here, then
+experiment and, optionally, loads dropped in flight, on a plant preset (``--plant``, default the paper's
+ideal vehicle, and its overrides); every input validated here, then
 :func:`quadload_jax.critical_mass.run_study`."""
 
 from __future__ import annotations
@@ -9,8 +10,8 @@ import os
 import time
 
 from ..critical_mass import DROP_TIMES, Criterion, run_study
-from .common import (DT_MAX, CLIError, build_controller, check_dt, check_liftable, finite_float, names_list,
-                     output_dir, set_precision, values)
+from .common import (DT_MAX, CLIError, add_realism_args, build_controller, check_dt, check_liftable, finite_float,
+                     measurement_noise, names_list, output_dir, plant_model, plant_preset, set_precision, values)
 
 DESCRIPTION = ("critical motion mass: simulated surfaces (thrust limit x mission acceleration) beside the "
                "paper's formula, the Fig. 12 experiment and (optionally) loads dropped in flight")
@@ -57,6 +58,7 @@ def add_parser(subparsers):
     p.add_argument("--switching", choices=("sign", "sat", "tanh"), default=None,
                    help="SMC switching function (default sign, the paper's)")
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    add_realism_args(p)
     return p
 
 
@@ -104,7 +106,12 @@ def run(args) -> int:
             raise CLIError(f"--drop-times must lie inside the {SQUARE_DURATION:g} s square mission")
     out = output_dir(args.out)
     dtype = set_precision(args.x64)
-    controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64) for n in names}
+    plant = plant_preset(args)  # also checks --seed and --settle-time
+    noise = measurement_noise(args)
+    controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
+                                       measurement_noise=noise) for n in names}
+    for ctrl, _ in controllers.values():
+        plant_model(args, ctrl)  # the latency: a whole number of every controller's periods
     if drop_masses is not None:
         try:
             check_liftable(drop_masses, None, " of the default rotors")
@@ -112,13 +119,17 @@ def run(args) -> int:
             raise CLIError(f"--drop-masses: {e}") from None
 
     os.makedirs(out, exist_ok=True)
+    if plant.name != "paper":
+        print(f"plant {plant.name}: mixer {plant.mixer}, motor tau {plant.motor_tau:g} s, rate limit "
+              f"{plant.motor_rate_max:g} rad/s^2, latency {plant.latency:g} s, wind {plant.wind}, seed {args.seed}",
+              flush=True)
     t0 = time.perf_counter()
     written = run_study(controllers, out, thrusts, accels, method=args.method, m_range=m_range,
                         n_mass=args.mass_points, iters=args.iters, n_probe=args.probes, hold_time=args.hold_time,
                         crit=Criterion(e_frac=args.e_frac, arrive_window=args.arrive_window),
                         unlimited=not args.no_unlimited, fig12=not args.no_fig12,
                         fig12_duration=args.fig12_duration, drop_times=drop_times, drop_masses=drop_masses,
-                        dt=args.dt, dtype=dtype)
+                        dt=args.dt, dtype=dtype, plant=plant, seed=args.seed, settle_time=args.settle_time)
     print(f"\n{time.perf_counter() - t0:.1f} s; wrote " + ", ".join(sorted({os.path.basename(w) for w in written}))
           + f" in {out}")
     return 0

@@ -16,8 +16,9 @@ from ..io import atomic_write
 from ..metrics import METRIC_NAMES, episodes
 from ..rollout import simulate
 from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
-from .common import (CLIError, add_plant_args, build_controller, check_switching, finite_float, gains_file,
-                     load_estimate, output_file, plant_setup, set_precision, sim_config)
+from .common import (CLIError, add_plant_args, build_controller, check_switching, environment, finite_float,
+                     gains_file, load_estimate, measurement_noise, output_file, plant_setup, set_precision,
+                     sim_config, plant_name)
 
 
 def add_parser(subparsers):
@@ -45,7 +46,8 @@ def run(args) -> int:
     plot = output_file(args.plot, "plot", (".png", ".pdf", ".svg")) if args.plot else None
     estimate = load_estimate(args.load_estimate)
     check_switching(args.switching, [args.controller])
-    controller, gains = build_controller(args.controller, dt=args.dt, switching=args.switching, x64=args.x64)
+    controller, gains = build_controller(args.controller, dt=args.dt, switching=args.switching, x64=args.x64,
+                                         measurement_noise=measurement_noise(args))
     if args.gains:
         gains = gains_file(args.gains, args.controller, gains.load_mass_estimate.dtype)
     schedule_pts = None
@@ -69,26 +71,31 @@ def run(args) -> int:
     elif estimate != "none":
         gains = with_load_estimate(gains, estimate)
     state0 = plant.hover_state(params, mission.start, math.radians(args.initial_swing))
+    realistic = not config.model.is_ideal()
     res = simulate(params, gains, mission, state0, controller, config, episodes=episodes(mission, config.duration),
-                   band_deg=args.band_deg, load_schedule=schedule)
+                   band_deg=args.band_deg, load_schedule=schedule,
+                   environment=environment(args, dtype) if realistic else None,
+                   key=jax.random.PRNGKey(args.seed) if realistic else None)
     metrics = {k: float(res.metrics[k]) for k in METRIC_NAMES}
     status = int(res.status)
     log = jax.tree_util.tree_map(np.asarray, res.log)
 
     if args.json:
-        print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass,
+        extra = {"plant": plant_name(args), "seed": args.seed} if realistic else {}
+        print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass, **extra,
                           "load_schedule": args.load_schedule, "status": status,
                           "status_text": plant.describe_status(status), **metrics}))
     else:
         load = (f"load schedule {args.load_schedule!r}" if schedule is not None
                 else f"load mass {args.load_mass} kg")
         print(f"controller {args.controller}, {load}, {config.duration} s at dt = "
-              f"{config.dt} s, load estimate {args.load_estimate}")
+              f"{config.dt} s, load estimate {args.load_estimate}"
+              + (f", plant {plant_name(args)}, seed {args.seed}" if realistic else ""))
         for k, v in metrics.items():
             print(f"  {k:<16s} {v:.6g}")
         print(f"  status           {status} ({plant.describe_status(status)})")
     if out:
-        data = dict(log._asdict())
+        data = {k: v for k, v in log._asdict().items() if v is not None}
         data["final_status"] = np.int32(status)
         data["load_mass_kg"] = np.float64(args.load_mass)  # initial; the series is data["load_mass"]
         if schedule is not None:

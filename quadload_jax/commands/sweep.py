@@ -1,10 +1,12 @@
 """``quadload sweep``: the options of a dense sweep, validated into a :class:`~quadload_jax.sweep.SweepSpec`,
-then :func:`quadload_jax.sweep.run_sweep` and its report (Tables 3 and 4 for the paper's masses)."""
+then :func:`quadload_jax.sweep.run_sweep` and its report (Tables 3 and 4 for the paper's masses; with
+``--seeds`` the seed means and the seeds summary)."""
 
 from __future__ import annotations
 
 import math
 import os
+import sys
 
 from ..controllers.registry import controller_family, takes_switching
 from ..gains_io import gains_to_dict, load_gains
@@ -12,13 +14,14 @@ from ..paper import PAPER_MASSES
 from ..params import TABLE1
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
 from ..sweep import ray as sweep_ray
-from ..sweep.grid import check_gain_fields, make_grid, parse_gain_scale
-from ..sweep.store import RESULTS
+from ..sweep.grid import SEED, check_gain_fields, make_grid, parse_gain_scale, parse_nonnegative, seed_values
+from ..sweep.store import RESULTS, SEEDS_SUMMARY
 from .common import (CLIError, add_plant_args, build_controller, check_liftable, finite_float, grid_call,
-                     load_estimate, names_list, output_dir, plant_setup, set_cpu_devices, set_precision, sim_config, thrust_option,
-                     values)
+                     load_estimate, measurement_noise, names_list, output_dir, plant_model, plant_preset, plant_setup,
+                     set_cpu_devices, set_precision, sim_config, thrust_option, values)
 
-HELP = "batched sweeps over grids of load mass, cable length, thrust, gains (Tables 3, 4 for the paper's masses)"
+HELP = ("batched sweeps over grids of load mass, cable length, thrust, gains, motor lag, wind, noise and seeds "
+        "(Tables 3, 4 for the paper's masses)")
 
 
 def add_parser(subparsers):
@@ -45,6 +48,15 @@ def add_arguments(p) -> None:
     g.add_argument("--gain-scales", action="append", default=None, metavar="[[CTRL.]FIELD=]VALUES",
                    help="scale all gains by each value, or one gains field (kp_att=0.5:2:4, pd.kd_att=1,2); "
                         "repeatable")
+    g.add_argument("--motor-taus", default=None, help="rotor time constants, s (>= 0; instead of --motor-tau)")
+    g.add_argument("--wind-speeds", default=None,
+                   help="mean wind speeds, m/s (>= 0), along the horizontal direction of --wind (+x in calm air); "
+                        "needs a plant with drag (--plant realistic)")
+    g.add_argument("--noise-scales", default=None,
+                   help="factors (>= 0) of every measurement noise std of the plant; a plant without noise "
+                        "(--plant paper) scales the realistic preset's (1 mm, 1 cm/s, 0.1 deg, 0.01 rad/s, 0.1 m/s^2)")
+    g.add_argument("--seeds", default=None, metavar="N",
+                   help="N noise and turbulence draws: seeds --seed .. --seed + N - 1 (seeds_summary.csv)")
     r = p.add_argument_group("execution")
     r.add_argument("--chunk-size", type=int, default=None,
                    help="members per batched call (default: sized to the memory available)")
@@ -83,7 +95,9 @@ def spec_from_args(args) -> SweepSpec:
         else:
             speeds = values(args.rotor_speeds_max, "--rotor-speeds-max", positive=True, allow_inf=True)
     gain_axes = [grid_call(parse_gain_scale, t, names) for t in (args.gain_scales or [])]
-    grid = grid_call(make_grid, masses, cable, thrusts, speeds, gain_axes)
+    plant = plant_preset(args)
+    realism = _realism_axes(args, plant)
+    grid = grid_call(make_grid, masses, cable, thrusts, speeds, gain_axes, **realism)
     if args.chunk_size is not None and args.chunk_size < 1:
         raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     if args.memory_limit is not None and not args.memory_limit > 0:
@@ -101,7 +115,13 @@ def spec_from_args(args) -> SweepSpec:
     output_dir(args.out)
 
     set_precision(args.x64)
-    controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64) for n in names}
+    controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
+                                       measurement_noise=measurement_noise(args)) for n in names}
+    for n, (c, _) in controllers.items():
+        try:
+            plant_model(args, c)  # the latency must be a whole number of every controller's period
+        except CLIError as e:
+            raise CLIError(f"{e} ({n})") from None
     grid_call(check_gain_fields, grid, {n: g for n, (_, g) in controllers.items()})
     _, _, duration, _ = plant_setup(args, [min(masses)], check_lift=False)
     estimate = load_estimate(args.load_estimate)
@@ -126,8 +146,32 @@ def spec_from_args(args) -> SweepSpec:
         log_every=log_every, cable_length=float(args.cable_length if cable is None else cable[0]),
         rotor_speed_max=math.inf if args.no_thrust_limit else None, max_total_thrust=args.max_thrust,
         edge_length=float(args.edge_length), band_deg=float(args.band_deg), load_estimate=estimate,
-        x64=bool(args.x64), gains=gains or None,
+        x64=bool(args.x64), gains=gains or None, plant=plant, seed=int(args.seed),
+        settle_time=float(args.settle_time),
     )
+
+
+def _realism_axes(args, plant) -> dict:
+    """The realistic plant's grid axes (:func:`quadload_jax.sweep.grid.make_grid` keywords), validated."""
+    out = {}
+    if args.motor_taus is not None:
+        if args.motor_tau is not None:
+            raise CLIError("give --motor-tau or --motor-taus, not both")
+        out["motor_taus"] = grid_call(parse_nonnegative, args.motor_taus, "--motor-taus")
+    if args.wind_speeds is not None:
+        out["wind_speeds"] = grid_call(parse_nonnegative, args.wind_speeds, "--wind-speeds")
+        if not (any(v > 0 for v in plant.vehicle_drag) or plant.load_drag > 0):
+            raise CLIError(f"--wind-speeds: the {plant.name} plant has no drag, so wind moves nothing "
+                           "(use --plant realistic)")
+    if args.noise_scales is not None:
+        out["noise_scales"] = grid_call(parse_nonnegative, args.noise_scales, "--noise-scales")
+    if args.seeds is not None:
+        out["seeds"] = grid_call(seed_values, args.seeds, args.seed)
+        noisy = any(v > 0 for v in plant.noise.values()) or any(v > 0 for v in out.get("noise_scales", ()))
+        if not noisy and "dryden" not in plant.wind.lower():
+            print(f"quadload: --seeds on the {plant.name} plant without noise or turbulence: every seed gives "
+                  "the same run", file=sys.stderr)
+    return out
 
 
 def _gains_from_files(paths, names) -> dict:
@@ -165,4 +209,6 @@ def run(args) -> int:
         paths = write_figures(spec, out)
         print(f"\nfigures: {', '.join(os.path.basename(p) for p in paths)}")
     print(f"\nwrote {os.path.join(out, RESULTS)} ({len(rows)} rows)")
+    if spec.grid.axis(SEED) is not None:
+        print(f"wrote {os.path.join(out, SEEDS_SUMMARY)}")
     return 0

@@ -1,6 +1,8 @@
 """``quadload tune``: options and their validation; the tuning itself is :func:`quadload_jax.tune.tune`.
 
 Tuning runs in float64 (gradients through tens of thousands of RK4 steps): this command turns it on.
+The plant is a preset (``--plant``, default the paper's ideal vehicle, and its overrides); the before/after
+table is judged on ``--validate-plant`` (default: the tuning plant) over ``--validate-seeds`` held-out seeds.
 """
 
 from __future__ import annotations
@@ -10,9 +12,11 @@ import math
 
 from ..controllers.registry import tunable_families
 from ..paper import PAPER_MASSES
-from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, parameter_names, print_before_after,
-                    print_result, tune, write_run)
-from .common import CLIError, finite_float, names_list, output_dir, plant_setup, values
+from ..presets import PRESETS, preset
+from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, cached_controller, parameter_names,
+                    print_before_after, print_result, tune, validation_seeds, write_run)
+from .common import (CLIError, add_realism_args, finite_float, names_list, output_dir, plant_model, plant_preset,
+                     plant_setup, values)
 
 
 def add_parser(subparsers):
@@ -28,9 +32,8 @@ def add_parser(subparsers):
     p.add_argument("--out", required=True, help="output directory (gains.json, history.csv, before_after.csv)")
     p.add_argument("--robust", choices=("mean", "worst"), default="worst",
                    help="aggregate over the masses: mean or (soft) worst case (worst)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the initial perturbation (0)")
     p.add_argument("--init-scale", type=finite_float("--init-scale"), default=0.0,
-                   help="std of the initial log-gain perturbation (0: start at Table 2)")
+                   help="std of the initial log-gain perturbation, drawn from --seed (0: start at Table 2)")
     p.add_argument("--lr", type=finite_float("--lr"), default=0.05, help="Adam learning rate, log-gain units (0.05)")
     p.add_argument("--clip", type=finite_float("--clip"), default=1.0, help="gradient global-norm clip (1.0)")
     p.add_argument("--bound", type=finite_float("--bound"), default=10.0,
@@ -52,6 +55,11 @@ def add_parser(subparsers):
     p.add_argument("--no-thrust-limit", action="store_true", help="rotors without a speed limit")
     p.add_argument("--edge-length", type=finite_float("--edge-length"), default=1.0, help="square edge, m (1.0)")
     p.add_argument("--quiet", action="store_true", help="no per-step progress lines")
+    add_realism_args(p)  # --plant and its overrides; --seed: also the initial perturbation's
+    p.add_argument("--validate-plant", default=None,
+                   help=f"plant preset of the before/after table: {', '.join(PRESETS)} (default: the tuning plant)")
+    p.add_argument("--validate-seeds", type=int, default=1,
+                   help="held-out noise seeds per mass in the before/after table: --seed + 1000 .. (1)")
     return p
 
 
@@ -99,6 +107,27 @@ def _check_numbers(args) -> None:
         raise CLIError("--rho-tilt and --rho-sat must be >= 0")
 
 
+def _is_paper(p) -> bool:
+    return p.name == "paper"
+
+
+def _plants(args):
+    """``(tuning preset, validation preset, validation overrides of the plant options or None)``."""
+    plant = plant_preset(args)
+    if args.validate_seeds < 1:
+        raise CLIError(f"--validate-seeds must be >= 1, got {args.validate_seeds}")
+    if args.validate_plant is None:
+        return plant, plant, None
+    try:
+        vplant = preset(args.validate_plant)
+    except ValueError as e:
+        raise CLIError(f"--validate-plant: {e}") from None
+    # the named preset as it is: none of the tuning plant's overrides
+    vargs = {"plant": args.validate_plant, "mixer": None, "motor_tau": None, "motor_rate_max": None,
+             "noise": None, "latency": None, "wind": None}
+    return plant, vplant, vargs
+
+
 def run(args) -> int:
     """Run ``quadload tune`` (``args`` from :func:`add_parser`); bad input raises :class:`CLIError`."""
     families = tunable_families()
@@ -115,12 +144,19 @@ def run(args) -> int:
             f"unknown {args.controller} parameter(s) {', '.join(bad)} in --params; choose from {', '.join(known)}"))
     masses = list(values(args.masses, "--masses", paper=PAPER_MASSES))
     out = output_dir(args.out, "--out")
+    plant, vplant, vargs = _plants(args)
+    if len(masses) > 1000:
+        raise CLIError(f"at most 1000 tuning masses (their noise seeds must stay below the validation seeds), "
+                       f"got {len(masses)}")
 
     # float64 (plant_setup turns it on): the gradients run through the whole closed loop
-    setup_args = argparse.Namespace(x64=True, dt=1e-3, cable_length=args.cable_length,
-                                    no_thrust_limit=args.no_thrust_limit, max_thrust=args.max_thrust,
-                                    edge_length=args.edge_length, band_deg=args.band_deg, duration=None)
-    params, mission, duration, _ = plant_setup(setup_args, masses)
+    setup = {**vars(args), "x64": True, "dt": 1e-3, "duration": None}
+    params, mission, duration, _ = plant_setup(argparse.Namespace(**setup), masses)
+    vparams = params if vargs is None else plant_setup(argparse.Namespace(**{**setup, **vargs}), masses)[0]
+    ctrl = cached_controller(args.controller, args.switching)
+    plant_model(argparse.Namespace(**setup), ctrl)  # the latency: a whole number of the controller's periods
+    if vargs is not None:
+        plant_model(argparse.Namespace(**{**setup, **vargs}), ctrl)
     horizon = None if args.horizon == 0 else min(args.horizon, duration)
     if horizon is not None and horizon < 0.01:
         raise CLIError(f"--horizon {args.horizon} s is shorter than one log interval")
@@ -131,15 +167,22 @@ def run(args) -> int:
                    steps=args.steps, robust=args.robust, lr=args.lr, seed=args.seed, init_scale=args.init_scale,
                    horizon=horizon, base_params=params, mission=mission, switching=args.switching,
                    bound=args.bound, clip_norm=args.clip, gradient=args.gradient, band_deg=args.band_deg,
-                   rho_tilt=args.rho_tilt, rho_sat=args.rho_sat, params=params_sel, progress=progress)
+                   rho_tilt=args.rho_tilt, rho_sat=args.rho_sat, params=params_sel, progress=progress,
+                   plant=None if _is_paper(plant) else plant)
     except ValueError as e:
         raise CLIError(str(e)) from None
 
-    rows = before_after_rows(args.controller, res.base_gains, res.gains, masses, params, mission,
-                             band_deg=args.band_deg)
-    path = write_run(out, res, rows, {"seed": args.seed, "lr": args.lr, "gradient": args.gradient})
+    ideal = _is_paper(vplant) and args.validate_seeds == 1
+    seeds = None if ideal else validation_seeds(args.seed, args.validate_seeds)
+    rows = before_after_rows(args.controller, res.base_gains, res.gains, masses, vparams, mission,
+                             band_deg=args.band_deg, plant=None if ideal else vplant, seeds=seeds)
+    extra = {"seed": args.seed, "lr": args.lr, "gradient": args.gradient}
+    if not (ideal and _is_paper(plant)):
+        extra.update({"validate_plant": vplant.name, "validation_seeds": seeds})
+    path = write_run(out, res, rows, extra)
     print_result(res)
-    print_before_after(rows, f"True metrics on the full mission ({duration:g} s) over the tuning masses, "
+    where = "" if ideal and _is_paper(plant) else f" on plant {vplant.name}"
+    print_before_after(rows, f"True metrics on the full mission ({duration:g} s){where} over the tuning masses, "
                              f"Table 2 vs tuned")
     print(f"\nwrote {path}, history.csv, before_after.csv")
     return 0

@@ -313,6 +313,7 @@ def make_mpc(
     precondition: bool = True,
     debug_info: bool = False,
     unroll: int = 1,
+    noise_v_att: float | None = None,
 ) -> Controller:
     """The cascaded MPC as a :class:`Controller` (cached: equal arguments give the identical object).
 
@@ -326,7 +327,9 @@ def make_mpc(
       discretization: ``'euler'`` (Eq. 14/15 as printed, default) or ``'zoh'`` (exact ZOH double
         integrator; with the default weights it reaches the tilt limit at 0.45-0.5 kg).
       physics_dt: the rollout's physics step the controller is built for (``SimConfig.dt``).
-      noise_w, noise_v: W = noise_w I, V = noise_v I of Eq. 17 (paper: 1e-4 both).
+      noise_w, noise_v: W = noise_w I, V = noise_v I of Eq. 17 (paper: 1e-4 both); V is the translational
+        (position) measurement covariance, m^2: with noisy sensing set it to the position noise variance.
+      noise_v_att: V of the rotational predictor (attitude measurement covariance, rad^2); None: ``noise_v``.
       noise_w_dist: W entry of the disturbance states of the offset-free form (default 10, see the module
         docstring; ``None``: ``noise_w``, i.e. the paper's W = 1e-4 I for every state).
       precondition: Jacobi-scale the QPs (``False`` for comparison only).
@@ -336,12 +339,12 @@ def make_mpc(
     return _make_mpc(float(dt_mpc), float(dt_att), int(horizon), int(K), int(K_att), str(estimator),
                      str(discretization), float(physics_dt), float(noise_w), float(noise_v),
                      None if noise_w_dist is None else float(noise_w_dist), bool(precondition),
-                     bool(debug_info), int(unroll))
+                     bool(debug_info), int(unroll), None if noise_v_att is None else float(noise_v_att))
 
 
 @functools.lru_cache(maxsize=None)
 def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretization, physics_dt, noise_w,
-              noise_v, noise_w_dist, precondition, debug_info, unroll) -> Controller:
+              noise_v, noise_w_dist, precondition, debug_info, unroll, noise_v_att=None) -> Controller:
     if estimator not in kalman.ESTIMATORS:
         raise ValueError(f"estimator must be one of {kalman.ESTIMATORS}, got {estimator!r}")
     if horizon < 3:
@@ -357,7 +360,8 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
 
     offset_free = estimator == "offset_free"
     tax = _axis_constants(dt_mpc, horizon, offset_free, discretization, noise_w, noise_v, noise_w_dist)
-    rax = _axis_constants(dt_att, horizon, False, discretization, noise_w, noise_v)
+    rax = _axis_constants(dt_att, horizon, False, discretization, noise_w,
+                          noise_v if noise_v_att is None else noise_v_att)
     n_t = tax.a.shape[0]
     steps = np.arange(1, horizon + 1)
 

@@ -53,6 +53,8 @@ class ControllerEntry(NamedTuple):
       tunable: the :class:`TunableParameter` coordinates of the tuner (empty: not tunable).
       physics_dt_option: the factory takes ``physics_dt`` (its sample times are multiples of the step).
       switching_option: the factory takes ``switching`` (``sign``, ``sat``, ``tanh``).
+      noise_option: the factory takes the measurement-noise variances ``noise_v`` (position, m^2) and
+        ``noise_v_att`` (attitude, rad^2) of its estimator.
     """
 
     family: str
@@ -64,6 +66,7 @@ class ControllerEntry(NamedTuple):
     tunable: tuple = ()
     physics_dt_option: bool = False
     switching_option: bool = False
+    noise_option: bool = False
 
 
 REGISTRY = {
@@ -105,7 +108,7 @@ REGISTRY = {
     ),
     "mpc": ControllerEntry(
         family="mpc", factory=mpc.make_mpc, default_gains=mpc.mpc_gains, gains_type=mpc.MPCGains,
-        file_fields=None, scalable=("y_trans", "y_rot"), physics_dt_option=True,
+        file_fields=None, scalable=("y_trans", "y_rot"), physics_dt_option=True, noise_option=True,
     ),
 }
 
@@ -143,13 +146,22 @@ def takes_switching(name: str) -> bool:
     return name in REGISTRY and REGISTRY[name].switching_option
 
 
-def controller_options(name: str, *, physics_dt: float | None = None, switching: str | None = None) -> dict:
-    """Factory options of ``name``: its variant's, plus ``physics_dt`` where the family takes it and
-    ``switching`` where :func:`takes_switching`."""
+def controller_options(name: str, *, physics_dt: float | None = None, switching: str | None = None,
+                       measurement_noise: tuple | None = None) -> dict:
+    """Factory options of ``name``: its variant's, plus ``physics_dt`` where the family takes it,
+    ``switching`` where :func:`takes_switching`, and where the family has an estimator the measurement
+    noise ``(position std m, attitude std rad)`` as its measurement covariances (a zero std keeps the
+    estimator's default)."""
     family = controller_family(name)
     opts = dict(NAMES[name][1])
     if physics_dt is not None and REGISTRY[family].physics_dt_option:
         opts["physics_dt"] = physics_dt
+    if measurement_noise is not None and REGISTRY[family].noise_option:
+        pos_std, att_std = measurement_noise
+        if pos_std > 0:
+            opts["noise_v"] = float(pos_std) ** 2
+        if att_std > 0:
+            opts["noise_v_att"] = float(att_std) ** 2
     if switching is not None and takes_switching(name):
         opts["switching"] = switching
     return opts

@@ -1,6 +1,7 @@
 """Loads that change in flight (drop or pickup), the controllers not told: the batched schedules of change
 time x carried mass, the recovery metrics of one run after the change, and the sweep that runs them (one
-batched call per controller, a no-change baseline per mass beside it).
+batched call per controller, a no-change baseline per mass beside it), on a plant preset (default the
+paper's ideal vehicle; every run's key ``jax.random.PRNGKey(seed)``).
 """
 
 from __future__ import annotations
@@ -11,13 +12,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import plant
+from .. import plant as plant_mod
 from ..batch import batch_params, hover_states, run_batch, slice_log
 from ..metrics import episodes as mission_episodes
 from ..mission import Mission, mission_duration, quasi_static_tilt, square_mission
 from ..params import GRAVITY, Params, make_params
+from ..presets import PlantPreset, params_kwargs
 from ..rollout import SimConfig, log_every_steps
 from ..schedules import LoadSchedule
+from .evaluate import plant_inputs, plant_of
 
 
 def change_schedules(change_times, masses, residual: float = 0.005, kind: str = "drop", end: float = 75.0,
@@ -134,7 +137,8 @@ DROP_TIMES = (7.5, 13.5, 16.0, 22.0, 62.0)
 def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5),
                residual: float = 0.005, kind: str = "drop", mission: Mission | None = None,
                base_params: Params | None = None, window: float = 10.0, dt: float = 1e-3,
-               log_dt: float = 0.01, band_deg: float = 0.2, dtype=None):
+               log_dt: float = 0.01, band_deg: float = 0.2, dtype=None, plant: PlantPreset | None = None,
+               seed: int = 0):
     """Load changes in flight (the controllers are not told): for every controller one batched call
     (:func:`~quadload_jax.batch.run_batch` with batched schedules) over change time x carried mass, plus a
     no-change baseline per mass; recovery measured by :func:`recovery_metrics` over ``window`` s after
@@ -143,7 +147,11 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
 
     Args:
       controllers: name -> (Controller, gains).
-      mission: default the paper's square (75 s).
+      mission: default the paper's square (75 s).  With a settle hover (``mission.settle_time`` s) the
+        change times are mission time: the change happens ``settle_time`` s later in the run.
+      base_params: default Table 1 with the preset's parameters.
+      plant: the plant preset (None: the paper's ideal vehicle); seed: every run's key is
+        ``jax.random.PRNGKey(seed)``.
 
     Returns:
       (rows, logs, meta): ``rows`` list of dicts (:data:`RECOVERY_COLUMNS`, one per controller x mass x
@@ -152,15 +160,24 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
     """
     mission = mission if mission is not None else square_mission(dtype=dtype)
     end = mission_duration(mission)
-    sched, meta = change_schedules(change_times, masses, residual, kind, end, dtype)
-    base = base_params if base_params is not None else make_params(float(masses[0]), dtype=dtype)
+    settle = float(mission.settle_time)
+    change_times = [float(t) for t in change_times]
+    for t in change_times:
+        if not (math.isfinite(t) and 0 < t < end - settle):
+            raise ValueError(f"change times must lie inside (0, {end - settle:g}) s of mission time, got {t}")
+    sched, meta = change_schedules([t + settle for t in change_times], masses, residual, kind, end, dtype)
+    base = base_params if base_params is not None else make_params(float(masses[0]), dtype=dtype,
+                                                                    **params_kwargs(plant_of(plant)))
     params_b = batch_params(base, load_mass=meta["initial_mass"])
     s0 = hover_states(params_b, mission)
     rows, logs = [], {}
     for name, (ctrl, gains) in controllers.items():
-        cfg = SimConfig(dt=dt, duration=end, log_every=log_every_steps(dt, ctrl.control_every, log_interval=log_dt))
+        model, _, env, key = plant_inputs(plant, ctrl, dt, dtype, seed)
+        cfg = SimConfig(dt=dt, duration=end, log_every=log_every_steps(dt, ctrl.control_every, log_interval=log_dt),
+                        model=model)
         res = run_batch(params_b, gains, mission, s0, ctrl, cfg, episodes=mission_episodes(mission, cfg.duration),
-                        keep_log=True, band_deg=band_deg, load_schedule=sched, batch_schedule=True)
+                        keep_log=True, band_deg=band_deg, load_schedule=sched, batch_schedule=True,
+                        environment=env, key=key)
         log_np = jax.tree_util.tree_map(np.asarray, res.log)
         logs[name] = log_np
         status = np.asarray(res.status)
@@ -174,9 +191,9 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
             rec_b = recovery_metrics(slice_log(log_np, j), tc, window, band_deg, **kw)
             row = {"controller": name, "kind": kind, "load_mass_kg": float(meta["mass"][i]),
                    "residual_kg": float(residual),
-                   "change_time_s": float(tc), "window_s": float(min(window, end - tc)), **rec,
+                   "change_time_s": float(tc - settle), "window_s": float(min(window, end - tc)), **rec,
                    **{f"{k}_base": v for k, v in rec_b.items()}, "status": int(status[i]),
-                   "status_text": plant.describe_status(int(status[i]))}
+                   "status_text": plant_mod.describe_status(int(status[i]))}
             rows.append(row)
     return rows, logs, meta
 

@@ -6,6 +6,14 @@ its profile scaled to a peak acceleration a (edge length 31.25 a m, timing uncha
 cell is one member of one jitted, vmapped :func:`~quadload_jax.batch.batched_rollout` (plant parameters
 and missions batched); each run is reduced in the same call to a few scalars and two pass flags
 (:class:`Criterion`).
+
+The plant is a :class:`~quadload_jax.presets.PlantPreset` (default the paper's ideal one): its static
+:class:`~quadload_jax.rollout.PlantModel` goes into the SimConfig, its parameters into every cell's
+:class:`~quadload_jax.params.Params`, its :class:`~quadload_jax.environment.Environment` is shared by every
+cell, and so is the random key ``jax.random.PRNGKey(seed)``: every cell of a search sees the same noise
+sequence (common random numbers), so pass/fail differences between cells come from the cells, not the draws.
+An optional settle hover (``settle_time`` s at the start, :func:`~quadload_jax.mission.square_mission`)
+shifts the edge and every window of the criterion with it.
 """
 
 from __future__ import annotations
@@ -17,22 +25,39 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import plant
+from .. import plant as plant_mod
 from ..batch import batch_params, batched_rollout, hover_states
 from ..mission import SQUARE_DIRECTIONS, Mission, square_mission
 from ..params import Params, make_params, rotor_speed_for_thrust
-from ..rollout import SimConfig, log_every_steps
+from ..presets import PlantPreset, environment_of, model_of, params_kwargs, preset
+from ..rollout import PlantModel, SimConfig, log_every_steps
 
 #: Edge length per unit peak acceleration with the paper's timing: accel_time (accel_time + cruise), s^2.
 _EDGE_PER_ACCEL = 2.5 * (2.5 + 10.0)
 
 
-def scaled_mission(accel, hold_time: float = 10.0, dtype=None) -> Mission:
+def scaled_mission(accel, hold_time: float = 10.0, dtype=None, settle_time: float = 0.0) -> Mission:
     """The Fig. 12 one-edge mission (+x, 2.5 s accel, 10 s cruise, 2.5 s brake, then ``hold_time`` s of
     hover) with its profile scaled to peak acceleration ``accel`` m/s^2: edge length 31.25 a m (1.0 m at
-    the paper's 0.032 m/s^2), timing unchanged, so arrival windows are the same in every cell."""
+    the paper's 0.032 m/s^2), timing unchanged, so arrival windows are the same in every cell.
+    ``settle_time``: s of hover at the start before the edge (0: none)."""
     return square_mission(edge_length=float(accel) * _EDGE_PER_ACCEL, accel_time=2.5, cruise_time=10.0,
-                          hover_time=hold_time, directions=SQUARE_DIRECTIONS[:1], dtype=dtype)
+                          hover_time=hold_time, directions=SQUARE_DIRECTIONS[:1], dtype=dtype,
+                          settle_time=settle_time)
+
+
+def plant_of(plant: PlantPreset | None) -> PlantPreset:
+    """``plant``, or the paper's preset for None."""
+    return preset("paper") if plant is None else plant
+
+
+def plant_inputs(plant: PlantPreset | None, controller, dt: float, dtype=None, seed: int = 0):
+    """What a rollout of ``controller`` (period ``controller.control_every * dt`` s) needs of a plant
+    preset (None: the paper's): ``(PlantModel, make_params keywords, Environment, key)``, the key
+    ``jax.random.PRNGKey(seed)``.  ValueError when the preset's latency is not a whole number of periods."""
+    p = plant_of(plant)
+    return (model_of(p, controller.control_every * dt), params_kwargs(p), environment_of(p, dtype),
+            jax.random.PRNGKey(int(seed)))
 
 
 class Criterion(NamedTuple):
@@ -53,7 +78,9 @@ class Criterion(NamedTuple):
         <= vz_tol (5 mm/s).  A bounded steady offset (the m_q-only PD's m_L g/(m_q K_pz), 0.49 m per kg)
         passes; sinking (thrust too small to hover, or the Table 2 SMC whose k_z is below the load's
         weight) fails.  The horizontal-only criterion (``pass_xy``) is evaluated from the same runs.
-      Any fatal status bit (slack cable, load above the vehicle, non-finite state) fails both.
+      Any fatal status bit (slack cable, load above the vehicle, non-finite state) fails both; the
+      informational bits (saturation, tilt, below ground, and the priority mixer's 64 'thrust given up'
+      and 128 'torque given up') do not.
     """
 
     e_frac: float = 0.1
@@ -76,7 +103,7 @@ def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion) -
     edge = mission.edge_length
     dest = mission.start + edge * mission.directions[-1]  # one edge: the destination
     dist = jnp.sqrt(jnp.sum((log.quad_pos[:, :2] - dest[:2]) ** 2, axis=-1))
-    t_end_edge = 2.0 * mission.accel_time + mission.cruise_time
+    t_end_edge = (2.0 * mission.accel_time + mission.cruise_time) + mission.settle_time
     radius = jnp.maximum(crit.arrive_abs, crit.arrive_frac * edge)
     outside = dist > radius
     # first time after which it stays inside: one sample after the last outside sample
@@ -87,7 +114,7 @@ def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion) -
     vz_mean = jnp.mean(log.quad_vel[-n_drift:, 2])
     e_max_xy = jnp.max(e_xy)
     e_max_z = jnp.max(jnp.abs(err[:, 2]))
-    ok_status = (status & plant.STATUS_FATAL) == 0
+    ok_status = (status & plant_mod.STATUS_FATAL) == 0
     e_tol = jnp.maximum(crit.e_abs, crit.e_frac * edge)
     ok_xy = ok_status & (e_max_xy <= e_tol) & (arrival <= t_end_edge + crit.arrive_window)
     ok_z = (e_max_z <= crit.z_tol) & (jnp.abs(vz_mean) <= crit.vz_tol)
@@ -104,11 +131,13 @@ def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion) -
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "config", "crit"))
-def _evaluate_batch(params_b: Params, gains, mission_b: Mission, *, controller, config: SimConfig,
-                    crit: Criterion) -> dict:
-    """Hover start, rollout and :func:`run_summary` of every member (params and mission batched)."""
+def _evaluate_batch(params_b: Params, gains, mission_b: Mission, environment, key, *, controller,
+                    config: SimConfig, crit: Criterion) -> dict:
+    """Hover start, rollout and :func:`run_summary` of every member (params and mission batched; the
+    environment and the key shared)."""
     init = hover_states(params_b, mission_b, batch_mission=True)
-    res = batched_rollout(params_b, gains, mission_b, init, controller, config, keep_log=True, batch_mission=True)
+    res = batched_rollout(params_b, gains, mission_b, init, controller, config, keep_log=True, batch_mission=True,
+                          environment=environment, key=key)
     dt_log = config.dt * config.log_every
     return jax.vmap(lambda log, status, m: run_summary(log, status, m, dt_log, crit))(res.log, res.status,
                                                                                       mission_b)
@@ -121,34 +150,43 @@ def cells_params(base: Params, thrusts, masses) -> Params:
     return batch_params(base, rotor_speed_max=w, load_mass=np.asarray(masses, float))
 
 
-def cells_missions(accels, hold_time: float, dtype=None) -> Mission:
+def cells_missions(accels, hold_time: float, dtype=None, settle_time: float = 0.0) -> Mission:
     """:func:`scaled_mission` for every peak acceleration of ``accels`` (m/s^2), stacked (leading axis)."""
     accels = np.asarray(accels, float)
     uniq, inverse = np.unique(accels, return_inverse=True)
-    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[scaled_mission(a, hold_time, dtype) for a in uniq])
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[scaled_mission(a, hold_time, dtype, settle_time)
+                                                                for a in uniq])
     return jax.tree_util.tree_map(lambda x: x[inverse.ravel()], stacked)
 
 
-def surface_config(hold_time: float, controller, dt: float = 1e-3, log_dt: float = 0.05) -> SimConfig:
-    """SimConfig for the one-edge mission: 15 s edge + ``hold_time``, logged about every ``log_dt`` s."""
-    return SimConfig(dt=dt, duration=15.0 + float(hold_time),
-                     log_every=log_every_steps(dt, controller.control_every, log_interval=log_dt))
+def surface_config(hold_time: float, controller, dt: float = 1e-3, log_dt: float = 0.05,
+                   model: PlantModel = PlantModel(), settle_time: float = 0.0) -> SimConfig:
+    """SimConfig for the one-edge mission: ``settle_time`` + 15 s edge + ``hold_time``, logged about every
+    ``log_dt`` s, the plant ``model`` (default the paper's ideal one)."""
+    return SimConfig(dt=dt, duration=15.0 + float(hold_time) + float(settle_time),
+                     log_every=log_every_steps(dt, controller.control_every, log_interval=log_dt), model=model)
 
 
 def evaluate_cells(controller, gains, thrusts, accels, masses, *, base_params: Params | None = None,
                    hold_time: float = 10.0, config: SimConfig | None = None, crit: Criterion = Criterion(),
-                   dtype=None) -> dict:
+                   dtype=None, plant: PlantPreset | None = None, seed: int = 0, settle_time: float = 0.0) -> dict:
     """Run the one-edge mission for every (thrust N, accel m/s^2, load mass kg) triple (1-D arrays of
     one length B) in one jitted, vmapped call; returns the dict of (B,) NumPy arrays of
-    :func:`run_summary` (``pass`` for the default criterion with altitude, ``pass_xy`` horizontal only)."""
+    :func:`run_summary` (``pass`` for the default criterion with altitude, ``pass_xy`` horizontal only).
+
+    ``plant``: the preset (None: the paper's); its parameters go into the default ``base_params`` and its
+    model into the default ``config`` (a given ``config`` keeps its own model).  ``seed``: of the shared
+    key.  ``settle_time``: hover before the edge, s (the default ``config`` lasts that much longer)."""
     dtype = dtype or jnp.result_type(float)
-    base = base_params if base_params is not None else make_params(0.1, dtype=dtype)
-    cfg = config or surface_config(hold_time, controller)
+    model, kw, env, key = plant_inputs(plant, controller, 1e-3 if config is None else config.dt, dtype, seed)
+    base = base_params if base_params is not None else make_params(0.1, dtype=dtype, **kw)
+    cfg = config or surface_config(hold_time, controller, model=model, settle_time=settle_time)
     thrusts, accels, masses = (np.asarray(x, float).ravel() for x in (thrusts, accels, masses))
     if not (thrusts.shape == accels.shape == masses.shape):
         raise ValueError("thrusts, accels and masses must have one common length")
     if np.any(masses <= 0) or np.any(thrusts <= 0) or np.any(accels <= 0):
         raise ValueError("thrusts, accelerations and masses must be positive")
-    out = _evaluate_batch(cells_params(base, thrusts, masses), gains, cells_missions(accels, hold_time, dtype),
+    out = _evaluate_batch(cells_params(base, thrusts, masses), gains,
+                          cells_missions(accels, hold_time, dtype, settle_time), env, key,
                           controller=controller, config=cfg, crit=crit)
     return {k: np.asarray(v) for k, v in out.items()}

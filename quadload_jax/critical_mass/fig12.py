@@ -1,7 +1,8 @@
 """The Fig. 12 experiment: stage 1 of the square only (1 m along +x in 15 s at the paper's 0.032 m/s^2, or
 the edge scaled to another peak acceleration), then hover; loads of 0.5 and 0.55 kg at the thrust limit
 that makes the analytic m_cm 0.5 kg and at the default limit.  Lag of x behind the reference, arrival and
-sink per run, all (thrust limit, mass) pairs of a controller in one batched call.
+sink per run, all (thrust limit, mass) pairs of a controller in one batched call, on a plant preset (default
+the paper's ideal vehicle; every run's key ``jax.random.PRNGKey(seed)``).
 """
 
 from __future__ import annotations
@@ -10,14 +11,15 @@ import math
 
 import numpy as np
 
-from .. import plant
+from .. import plant as plant_mod
 from ..batch import batch_params, hover_states, run_batch, slice_log
 from ..metrics import episodes as mission_episodes
 from ..mission import Mission
 from ..params import DEFAULT_TOTAL_THRUST, make_params, rotor_speed_for_thrust
+from ..presets import PlantPreset, params_kwargs
 from ..rollout import SimConfig, log_every_steps
 from .analytic import PAPER_ACCEL, critical_acceleration, critical_motion_mass, hover_limit, thrust_for_critical_mass
-from .evaluate import scaled_mission
+from .evaluate import plant_inputs, plant_of, scaled_mission
 
 
 def fig12_thrust(m_cm: float = 0.5, accel: float = PAPER_ACCEL) -> float:
@@ -25,12 +27,12 @@ def fig12_thrust(m_cm: float = 0.5, accel: float = PAPER_ACCEL) -> float:
     return float(thrust_for_critical_mass(m_cm, accel))
 
 
-def fig12_mission(duration: float = 75.0, accel: float = PAPER_ACCEL, dtype=None) -> Mission:
+def fig12_mission(duration: float = 75.0, accel: float = PAPER_ACCEL, dtype=None, settle_time: float = 0.0) -> Mission:
     """Stage 1 of the square (1 m along +x in 15 s at the paper's 0.032 m/s^2; scaled to ``accel``:
-    31.25 a m), then hover until ``duration`` s."""
+    31.25 a m), then hover until ``duration`` s of mission time, after ``settle_time`` s of hover."""
     if not duration > 15.0:
         raise ValueError(f"duration must exceed the 15 s edge, got {duration}")
-    return scaled_mission(accel, float(duration) - 15.0, dtype)
+    return scaled_mission(accel, float(duration) - 15.0, dtype, settle_time)
 
 
 FIG12_COLUMNS = ("controller", "accel_mps2", "u1_max_N", "load_mass_kg", "analytic_a_cm_mps2",
@@ -39,19 +41,22 @@ FIG12_COLUMNS = ("controller", "accel_mps2", "u1_max_N", "load_mass_kg", "analyt
                  "status_text")
 
 
-def _lag_summary(log, radius: float):
-    """Fig. 12 numbers of one run (NumPy log): lag of x behind the reference, arrival, sink."""
+def _lag_summary(log, radius: float, settle: float = 0.0):
+    """Fig. 12 numbers of one run (NumPy log): lag of x behind the reference, arrival, sink.  ``settle``:
+    the mission's settle hover, s (the edge ends at ``settle + 15`` s; times are from the run's start)."""
     t = np.asarray(log.t)
     x = np.asarray(log.quad_pos)[:, 0]
     xr = np.asarray(log.ref_pos)[:, 0]
     z_err = np.asarray(log.ref_pos)[:, 2] - np.asarray(log.quad_pos)[:, 2]
     dest = xr[-1]
     dist = np.hypot(x - dest, np.asarray(log.quad_pos)[:, 1] - np.asarray(log.ref_pos)[-1, 1])
-    i15 = int(np.argmin(np.abs(t - 15.0)))
+    t15 = settle + 15.0
+    i15 = int(np.argmin(np.abs(t - t15)))
     lag15 = float(xr[i15] - x[i15])
-    # time lag: how long ago the reference was where the vehicle is at 15 s (reference monotone on [0, 15])
-    m = t <= 15.0
-    t_at = float(np.interp(x[i15], xr[m], t[m])) if x[i15] <= xr[m][-1] else 15.0
+    # time lag: how long ago the reference was where the vehicle is at the edge's end (reference monotone
+    # on the edge [settle, settle + 15])
+    m = (t <= t15) & (t >= settle)
+    t_at = float(np.interp(x[i15], xr[m], t[m])) if x[i15] <= xr[m][-1] else t15
     inside = dist <= radius
     first = float(t[np.argmax(inside)]) if inside.any() else math.inf
     outside = ~inside
@@ -60,7 +65,7 @@ def _lag_summary(log, radius: float):
     else:
         arrival = math.inf
     return {
-        "lag_at_15s_m": lag15, "max_lag_m": float(np.max(xr - x)), "time_lag_at_15s_s": 15.0 - t_at,
+        "lag_at_15s_m": lag15, "max_lag_m": float(np.max(xr - x)), "time_lag_at_15s_s": t15 - t_at,
         "first_reach_s": first, "arrival_s": arrival,
         "e_max_xy_m": float(np.max(np.hypot(xr - x, np.asarray(log.ref_pos)[:, 1] - np.asarray(log.quad_pos)[:, 1]))),
         "max_sink_m": float(np.max(z_err)), "sink_at_end_m": float(z_err[-1]),
@@ -69,7 +74,8 @@ def _lag_summary(log, radius: float):
 
 def fig12_experiment(controllers: dict, masses=(0.5, 0.55), thrusts=None, duration: float = 75.0,
                      dt: float = 1e-3, radius_frac: float = 0.02, accel: float = PAPER_ACCEL, dtype=None,
-                     log_dt: float = 0.02):
+                     log_dt: float = 0.02, plant: PlantPreset | None = None, seed: int = 0,
+                     settle_time: float = 0.0):
     """The Fig. 12 experiment for every controller: all (thrust limit, mass) pairs in one batched call.
 
     Args:
@@ -84,6 +90,9 @@ def fig12_experiment(controllers: dict, masses=(0.5, 0.55), thrusts=None, durati
         19 s").
       accel: peak acceleration of the edge, m/s^2 (the paper's 0.032; larger values scale the edge,
         :func:`scaled_mission`, where the window between hovering and a_cm is wide enough to see a lag).
+      plant: the plant preset (None: the paper's ideal vehicle); seed: every run's key is
+        ``jax.random.PRNGKey(seed)``.  settle_time: hover before the edge, s (the run lasts
+        ``settle_time + duration``; the reported times are from the run's start).
 
     Returns:
       (rows, logs): ``rows`` a list of dicts (keys :data:`FIG12_COLUMNS`), ``logs`` a dict
@@ -93,19 +102,20 @@ def fig12_experiment(controllers: dict, masses=(0.5, 0.55), thrusts=None, durati
         thrusts = (fig12_thrust(0.5, accel), DEFAULT_TOTAL_THRUST)
     thrusts = [float(u) for u in thrusts]
     masses = [float(m) for m in masses]
-    mission = fig12_mission(duration, accel, dtype)
+    mission = fig12_mission(duration, accel, dtype, settle_time)
     radius = radius_frac * float(mission.edge_length)
-    base = make_params(masses[0], dtype=dtype)
+    base = make_params(masses[0], dtype=dtype, **params_kwargs(plant_of(plant)))
     pairs = [(u, m) for u in thrusts for m in masses]
     w = [rotor_speed_for_thrust(u, float(base.thrust_coeff)) for u, _ in pairs]
     params_b = batch_params(base, load_mass=np.array([m for _, m in pairs]), rotor_speed_max=np.array(w))
     s0 = hover_states(params_b, mission)
     rows, logs = [], {}
     for name, (ctrl, gains) in controllers.items():
-        cfg = SimConfig(dt=dt, duration=float(duration),
-                        log_every=log_every_steps(dt, ctrl.control_every, log_interval=log_dt))
+        model, _, env, key = plant_inputs(plant, ctrl, dt, dtype, seed)
+        cfg = SimConfig(dt=dt, duration=float(duration) + float(settle_time),
+                        log_every=log_every_steps(dt, ctrl.control_every, log_interval=log_dt), model=model)
         res = run_batch(params_b, gains, mission, s0, ctrl, cfg, episodes=mission_episodes(mission, cfg.duration),
-                        keep_log=True)
+                        keep_log=True, environment=env, key=key)
         status = np.asarray(res.status)
         for i, (u, m) in enumerate(pairs):
             log = slice_log(res.log, i)
@@ -114,8 +124,8 @@ def fig12_experiment(controllers: dict, masses=(0.5, 0.55), thrusts=None, durati
                    "analytic_a_cm_mps2": float(critical_acceleration(m, u)),
                    "analytic_m_cm_kg": float(critical_motion_mass(u, accel)),
                    "hover_limit_kg": float(hover_limit(u)), "status": int(status[i]),
-                   "status_text": plant.describe_status(int(status[i]))}
-            row.update(_lag_summary(log, radius))
+                   "status_text": plant_mod.describe_status(int(status[i]))}
+            row.update(_lag_summary(log, radius, float(settle_time)))
             rows.append(row)
     return rows, logs
 

@@ -1,10 +1,17 @@
 """The whole critical-mass study into one directory, what ``quadload critical-mass`` runs: the simulated
 surface of every controller (CSV rewritten after each, then both surface figures), the Fig. 12 experiment,
-and optionally the in-flight load drops, each stage's summary printed as it finishes."""
+and optionally the in-flight load drops, each stage's summary printed as it finishes, on a plant preset
+(default the paper's ideal vehicle)."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
+
+from ..io import atomic_write
+from ..mission import square_mission
+from ..presets import PlantPreset
 
 from .drops import RECOVERY_COLUMNS, drop_sweep
 from .evaluate import Criterion
@@ -17,7 +24,8 @@ from .surface import SURFACE_COLUMNS, simulated_surface, surface_rows
 def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect", m_range=None, n_mass: int = 24,
               iters: int = 6, n_probe: int = 10, hold_time: float = 10.0, crit: Criterion = Criterion(),
               unlimited: bool = True, fig12: bool = True, fig12_duration: float = 75.0, drop_times=None,
-              drop_masses=None, dt: float = 1e-3, dtype=None) -> list:
+              drop_masses=None, dt: float = 1e-3, dtype=None, plant: PlantPreset | None = None, seed: int = 0,
+              settle_time: float = 0.0) -> list:
     """Run the study and write its files into the existing directory ``out``.
 
     Args:
@@ -28,29 +36,44 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
       drop_times, drop_masses: with both given, :func:`~quadload_jax.critical_mass.drops.drop_sweep` over
         them (s, kg) on the square mission.
       dt: physics step, s.  dtype: of the plant parameters and missions.
+      plant: the plant preset of every stage (None: the paper's ideal vehicle); another preset is also
+        written to ``plant.json`` (with ``seed`` and ``settle_time``).  seed: every run's key is
+        ``jax.random.PRNGKey(seed)`` (the same noise sequence in every cell and run).
+      settle_time: hover before every mission, s (the surfaces' and Fig. 12's windows and the drop times
+        are mission time).
 
     Returns:
-      the paths written, in order (``critical_mass_surface.csv`` once per controller): the surface CSV and
-      PNGs, ``fig12.csv``/``.png``, ``recovery.csv``/``.png``.
+      the paths written, in order (``critical_mass_surface.csv`` once per controller): ``plant.json`` for
+      a preset other than the paper's, the surface CSV and PNGs, ``fig12.csv``/``.png``,
+      ``recovery.csv``/``.png``.
     """
     written = []
+    if plant is not None and plant.name != "paper":
+        desc = {"plant": plant._asdict(), "seed": int(seed), "settle_time_s": float(settle_time)}
+        desc["plant"]["motor_rate_max"] = None if math.isinf(plant.motor_rate_max) else plant.motor_rate_max
+        written.append(atomic_write(os.path.join(out, "plant.json"), json.dumps(desc, indent=2) + "\n"))
+    pk = dict(plant=plant, seed=seed)
     surfaces = []
     for name, (ctrl, gains) in controllers.items():
         surfaces.append(simulated_surface(ctrl, gains, thrusts, accels, name=name, method=method, m_range=m_range,
                                           n_mass=n_mass, iters=iters, n_probe=n_probe, hold_time=hold_time,
-                                          crit=crit, dt=dt, dtype=dtype, verbose=True, unlimited=unlimited))
+                                          crit=crit, dt=dt, dtype=dtype, verbose=True, unlimited=unlimited,
+                                          settle_time=settle_time, **pk))
         written.append(write_table(os.path.join(out, "critical_mass_surface.csv"), surface_rows(surfaces),
                                    SURFACE_COLUMNS))
     print_surface_summary(surfaces)
     written.append(plot_surfaces(surfaces, os.path.join(out, "critical_mass_surface.png")))
     written.append(plot_surface_lines(surfaces, os.path.join(out, "critical_mass_lines.png")))
     if fig12:
-        rows, logs = fig12_experiment(controllers, duration=fig12_duration, dt=dt, dtype=dtype)
+        rows, logs = fig12_experiment(controllers, duration=fig12_duration, dt=dt, dtype=dtype,
+                                      settle_time=settle_time, **pk)
         written.append(write_table(os.path.join(out, "fig12.csv"), rows, FIG12_COLUMNS))
         written.append(plot_fig12(rows, logs, os.path.join(out, "fig12.png")))
         print_fig12(rows)
     if drop_times is not None and drop_masses is not None:
-        rows, logs, meta = drop_sweep(controllers, drop_times, drop_masses, dt=dt, dtype=dtype)
+        mission = square_mission(dtype=dtype, settle_time=settle_time) if settle_time > 0 else None
+        rows, logs, meta = drop_sweep(controllers, drop_times, drop_masses, mission=mission, dt=dt, dtype=dtype,
+                                      **pk)
         written.append(write_table(os.path.join(out, "recovery.csv"), rows, RECOVERY_COLUMNS))
         written.append(plot_recovery(rows, logs, meta, os.path.join(out, "recovery.png")))
         print_recovery(rows)

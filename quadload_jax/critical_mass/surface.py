@@ -17,8 +17,9 @@ from typing import NamedTuple
 import numpy as np
 
 from ..params import Params, make_params
+from ..presets import PlantPreset
 from .analytic import critical_motion_mass, hover_limit
-from .evaluate import Criterion, evaluate_cells, surface_config
+from .evaluate import Criterion, evaluate_cells, plant_inputs, surface_config
 
 
 class Surface(NamedTuple):
@@ -125,7 +126,8 @@ def _bisect_search(run, tt, aa, m_min, m_max, n_probe, iters, name, verbose):
 def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = None, method: str = "bisect",
                       m_range=None, n_mass: int = 24, iters: int = 6, n_probe: int = 10, hold_time: float = 10.0,
                       crit: Criterion = Criterion(), dt: float = 1e-3, base_params: Params | None = None,
-                      dtype=None, verbose: bool = False, unlimited: bool = True) -> Surface:
+                      dtype=None, verbose: bool = False, unlimited: bool = True, plant: PlantPreset | None = None,
+                      seed: int = 0, settle_time: float = 0.0) -> Surface:
     """Simulated critical motion mass of ``controller`` on the (thrust limit x acceleration) grid.
 
     Args:
@@ -144,6 +146,10 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
       m_range: (m_min, m_max), kg.  Default (0.005, 1.25 x the hover limit of the largest thrust).
       hold_time: hover after the 15 s edge, s.  dt: physics step, s.
       unlimited: also search each acceleration without a thrust limit (one more row of cells, same calls).
+      plant: the plant preset (None: the paper's ideal vehicle): its model, parameters (in the default
+        ``base_params``) and environment in every cell.  seed: every cell's key is
+        ``jax.random.PRNGKey(seed)`` (the same noise sequence in every cell).
+      settle_time: hover before the edge, s (the criterion's windows shift with it).
 
     Returns:
       :class:`Surface`.
@@ -158,14 +164,15 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
         raise ValueError(f"accelerations must be positive and finite (m/s^2), got {accels.tolist()}")
     if method not in ("grid", "bisect"):
         raise ValueError(f"method must be 'grid' or 'bisect', got {method!r}")
-    base = base_params if base_params is not None else make_params(0.1, dtype=dtype)
+    model, kw, _, _ = plant_inputs(plant, controller, dt, dtype, seed)
+    base = base_params if base_params is not None else make_params(0.1, dtype=dtype, **kw)
     g0, mq = float(base.gravity), float(base.quad_mass)
     if m_range is None:
         m_range = (0.005, 1.25 * (float(thrusts.max()) / g0 - mq))
     m_min, m_max = (float(v) for v in m_range)
     if not (0 < m_min < m_max and math.isfinite(m_max)):
         raise ValueError(f"mass range must satisfy 0 < m_min < m_max, got {m_range}")
-    cfg = surface_config(hold_time, controller, dt)
+    cfg = surface_config(hold_time, controller, dt, model=model, settle_time=settle_time)
     t0 = time.perf_counter()
     n_lim = thrusts.size
     if unlimited:
@@ -174,7 +181,7 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
 
     def run(th, ac, ms):
         return evaluate_cells(controller, gains, th, ac, ms, base_params=base, hold_time=hold_time, config=cfg,
-                              crit=crit, dtype=dtype)
+                              crit=crit, dtype=dtype, plant=plant, seed=seed, settle_time=settle_time)
 
     if method == "grid":
         m_cm, m_up, m_xy, m_xy_up, n_runs = _grid_search(run, tt, aa, m_min, m_max, n_mass, name, verbose)

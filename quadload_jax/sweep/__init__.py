@@ -1,5 +1,6 @@
-"""Dense sweeps that scale: any controller over grids of load mass, cable length, thrust limit and gain
-scalings, run as batched chunks that are written as they finish and can be resumed (docs/sweeps.md).
+"""Dense sweeps that scale: any controller over grids of load mass, cable length, thrust limit, gain
+scalings and, on the realistic plant, motor time constant, wind speed, noise scale and seeds, run as
+batched chunks that are written as they finish and can be resumed (docs/sweeps.md).
 
 The modules, in the order a sweep uses them:
 
@@ -9,7 +10,7 @@ The modules, in the order a sweep uses them:
 * :mod:`~quadload_jax.sweep.runner`: chunks sized to the memory and sharded over the local devices, and
   the local runner; :mod:`~quadload_jax.sweep.ray`: the same chunks as Ray tasks;
 * :mod:`~quadload_jax.sweep.progress`: the progress bar; :mod:`~quadload_jax.sweep.driver`:
-  :func:`run_sweep`; :mod:`~quadload_jax.sweep.report`: tables, summary, figures.
+  :func:`run_sweep`; :mod:`~quadload_jax.sweep.report`: tables, summary, the seeds summary, figures.
 
 ``quadload sweep`` (:mod:`quadload_jax.commands.sweep`) builds the spec from the command line;
 ``python -m quadload_jax.sweep`` is the same command.
@@ -23,9 +24,10 @@ from ..batch import BatchResult, batch_params, hover_states, run_batch, slice_lo
 from ..controllers.registry import controller_family, controller_names, get_controller, with_load_estimate
 from ..paper import PAPER_MASSES
 from .driver import run_sweep
-from .grid import Axis, Grid, GridError, make_grid, parse_gain_scale, parse_values
+from .grid import Axis, Grid, GridError, make_grid, parse_gain_scale, parse_nonnegative, parse_values, seed_values
 from .progress import Progress
-from .report import describe, figure_member, is_table_grid, print_report, print_sweep_summary, write_figures
+from .report import (describe, figure_member, is_table_grid, print_report, print_seeds_table, print_sweep_summary,
+                     seeds_summary, write_figures)
 from .runner import ChunkResult, ChunkRunner, auto_batch_shape, local_devices
 from .spec import SweepSpec, columns
 from .store import SweepError, merge, read_manifest
@@ -34,8 +36,8 @@ __all__ = [
     # the sweep
     "Axis", "ChunkResult", "ChunkRunner", "Grid", "GridError", "Progress", "SweepError", "SweepSpec",
     "auto_batch_shape", "columns", "describe", "figure_member", "is_table_grid", "local_devices", "make_grid",
-    "merge", "parse_gain_scale", "parse_values", "print_report", "print_sweep_summary", "read_manifest",
-    "run_sweep", "write_figures",
+    "merge", "parse_gain_scale", "parse_nonnegative", "parse_values", "print_report", "print_seeds_table",
+    "print_sweep_summary", "read_manifest", "run_sweep", "seed_values", "seeds_summary", "write_figures",
     # batch names kept where users import them
     "BatchResult", "PAPER_MASSES", "batch_params", "controller_family", "controller_names", "get_controller",
     "hover_states", "run_batch", "slice_log", "sweep_load_masses", "with_load_estimate",

@@ -1,4 +1,5 @@
-"""Run (or continue) a sweep into a folder: prepare it, run the chunks not done (locally or on Ray), merge.
+"""Run (or continue) a sweep into a folder: prepare it, run the chunks not done (locally or on Ray), merge,
+and with a ``seed`` axis write the seeds summary (``seeds_summary.csv``).
 
 A member that diverges, goes slack or lifts its load is flagged in its ``status``/``status_text`` and keeps
 its row; the rollout freezes its state so the other members of its chunk are unaffected.
@@ -11,7 +12,9 @@ import sys
 
 from . import ray as ray_runner
 from . import store
+from .grid import SEED
 from .progress import Progress
+from .report import seeds_summary
 from .runner import run_local
 from .spec import SweepSpec, columns
 from .store import SweepError
@@ -21,7 +24,8 @@ def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: b
               chunk_size: int | None = None, memory_limit: float | None = None, runner: str = "local",
               ray_address: str | None = None, max_retries: int = 2, progress: bool = True, file=None,
               err=None) -> list:
-    """Run (or continue) a sweep into ``out_dir``; returns the merged rows (typed, as results.csv).
+    """Run (or continue) a sweep into ``out_dir``; returns the merged rows (typed, as results.csv).  With a
+    ``seed`` axis it also writes ``seeds_summary.csv`` (:func:`quadload_jax.sweep.report.seeds_summary`).
 
     Args:
       resume: continue the unfinished sweep of the same spec in ``out_dir``.  restart: discard it.
@@ -57,5 +61,8 @@ def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: b
                       max_retries=max_retries, progress=bar, file=file, err=err)
     finally:
         bar.close()
-    rows = store.merge(out_dir, spec, manifest)
-    return [store.typed_row(r) for r in rows]
+    rows = [store.typed_row(r) for r in store.merge(out_dir, spec, manifest)]
+    if spec.grid.axis(SEED) is not None:
+        summary, summary_cols = seeds_summary(rows, spec)
+        store.write_seeds_summary(out_dir, summary, summary_cols, float_format=spec.metric_format())
+    return rows

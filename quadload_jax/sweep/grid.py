@@ -1,6 +1,7 @@
 """Sweep grids: parse value specs, take the Cartesian product of the axes, number its members stably.
 
-A grid is an ordered list of :class:`Axis` (load mass, cable length, thrust limit, gain scalings).  Its
+A grid is an ordered list of :class:`Axis` (load mass, cable length, thrust limit, the realistic plant's
+motor time constant, mean wind speed and noise scale, gain scalings, seeds).  Its
 members are the Cartesian product in row-major order, the *last* axis varying fastest, so member ``i``
 of a grid is always the same combination (ids are stable across runs, chunkings and machines) and a grid
 that varies only the load mass numbers its members in the order of the masses.  Members are computed on
@@ -27,6 +28,12 @@ Gain scalings (``--gain-scales``, repeatable):
 
 Scalings multiply (``--gain-scales 2 --gain-scales kp_att=0.5`` gives kp_att x 1).  Any finite value is
 accepted: a negative or zero scale gives an unstable loop, which the sweep flags in its status.
+
+Plant axes of the realistic model (values >= 0, :func:`parse_nonnegative`): ``motor_tau_s`` (the rotors'
+time constant, s), ``wind_speed_m_s`` (the mean wind's magnitude along the base wind's horizontal
+direction, +x in calm air, m/s), ``noise_scale`` (multiplies every standard deviation of the measurement
+noise); ``seed`` (``--seeds N``: the seeds base, ..., base + N - 1 of the noise and turbulence draws) is
+the last axis, so the seeds of one combination are consecutive members.
 """
 
 from __future__ import annotations
@@ -46,6 +53,12 @@ CABLE_LENGTH = "cable_length_m"
 MAX_THRUST = "max_thrust_n"
 ROTOR_SPEED_MAX = "rotor_speed_max_rad_s"
 GAIN_SCALE = "gain_scale"
+MOTOR_TAU = "motor_tau_s"
+WIND_SPEED = "wind_speed_m_s"
+NOISE_SCALE = "noise_scale"
+SEED = "seed"
+#: The realistic plant's axes, in grid order (each column only when its axis is in the grid).
+REALISM_COLUMNS = (MOTOR_TAU, WIND_SPEED, NOISE_SCALE)
 #: The plant columns every results.csv row has (the grid's or the base plant's values).
 PLANT_COLUMNS = (LOAD_MASS, CABLE_LENGTH, MAX_THRUST, ROTOR_SPEED_MAX)
 
@@ -106,12 +119,42 @@ def parse_values(text: str, what: str, *, paper=None, positive: bool = False, al
     return tuple(values)
 
 
+def parse_nonnegative(text: str, what: str) -> tuple:
+    """:func:`parse_values` of a spec whose values must be finite and >= 0 (``--motor-taus``, ...)."""
+    values = parse_values(text, what)
+    for v in values:
+        if v < 0:
+            raise GridError(f"{what}: values must be >= 0, got {v:g}")
+    return values
+
+
+def seed_values(count, base: int = 0) -> tuple:
+    """The seeds ``base .. base + count - 1`` of ``--seeds count`` (floats, as every axis holds).
+
+    Raises:
+      GridError: ``count`` not a whole number >= 1, or ``base`` < 0.
+    """
+    text = str(count).strip()
+    try:
+        n = int(text)
+    except ValueError:
+        raise GridError(f"--seeds must be a whole number of seeds >= 1, got {text!r}") from None
+    if n < 1:
+        raise GridError(f"--seeds must be >= 1, got {n}")
+    if int(base) != base or base < 0:
+        raise GridError(f"the base seed must be a whole number >= 0, got {base}")
+    if base + n > 2**31:
+        raise GridError(f"--seeds: seeds up to {base + n - 1} exceed 2^31 - 1")
+    return tuple(float(base + k) for k in range(n))
+
+
 class Axis(NamedTuple):
     """One grid axis.
 
     Attributes:
       name: column name in results.csv (``load_mass_kg``, ``cable_length_m``, ``max_thrust_n``,
-        ``rotor_speed_max_rad_s``, ``gain_scale``, ``gain_scale_<field>``, ``gain_scale_<ctrl>_<field>``).
+        ``rotor_speed_max_rad_s``, ``motor_tau_s``, ``wind_speed_m_s``, ``noise_scale``, ``gain_scale``,
+        ``gain_scale_<field>``, ``gain_scale_<ctrl>_<field>``, ``seed``).
       values: tuple of floats.
       spec: the text it was parsed from (for messages and the manifest).
       controllers: the controllers whose grids have this axis (None: all).
@@ -213,11 +256,13 @@ class Grid(NamedTuple):
         return hashlib.sha256(payload.encode()).hexdigest()
 
 
-def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=None, gain_scales=()) -> Grid:
+def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=None, gain_scales=(), *,
+              motor_taus=None, wind_speeds=None, noise_scales=None, seeds=None) -> Grid:
     """Grid from already parsed values (tuples of floats or None) and gain-scale :class:`Axis` objects.
 
-    Axis order: load mass, cable length, thrust limit (total N or per-rotor rad/s), gain scalings as given.
-    Axes left None are not in the grid (the base parameters apply).
+    Axis order: load mass, cable length, thrust limit (total N or per-rotor rad/s), motor time constant,
+    wind speed, noise scale, gain scalings as given, seed.  Axes left None are not in the grid (the base
+    parameters apply).  Values of the realistic axes must be >= 0 (seeds whole numbers).
     """
     if max_thrusts is not None and rotor_speeds_max is not None:
         raise GridError("give --max-thrusts or --rotor-speeds-max, not both")
@@ -228,12 +273,23 @@ def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=Non
         axes.append(Axis(MAX_THRUST, tuple(max_thrusts)))
     if rotor_speeds_max is not None:
         axes.append(Axis(ROTOR_SPEED_MAX, tuple(rotor_speeds_max)))
+    for name, vals in ((MOTOR_TAU, motor_taus), (WIND_SPEED, wind_speeds), (NOISE_SCALE, noise_scales)):
+        if vals is not None:
+            vals = tuple(float(v) for v in vals)
+            if not vals or any(not (math.isfinite(v) and v >= 0) for v in vals):
+                raise GridError(f"{name}: values must be finite and >= 0, got {list(vals)}")
+            axes.append(Axis(name, vals))
     names = [a.name for a in axes]
     for g in gain_scales:
         if g.name in names:
             raise GridError(f"--gain-scales: {g.spec!r} repeats the axis {g.name}")
         names.append(g.name)
         axes.append(g)
+    if seeds is not None:
+        seeds = tuple(float(v) for v in seeds)
+        if not seeds or any(not (math.isfinite(v) and v >= 0 and v == int(v)) for v in seeds):
+            raise GridError(f"seeds must be whole numbers >= 0, got {list(seeds)}")
+        axes.append(Axis(SEED, seeds))
     return Grid(tuple(axes))
 
 

@@ -1,5 +1,7 @@
 """What a finished sweep prints and draws: the paper's Tables 3 and 4 when only the load mass varies (a few
-masses), else a per-controller summary; the Figs. 5-11 analogues of one member per controller."""
+masses; with a ``seed`` axis each cell is the mean over the seeds), else a per-controller summary; with a
+``seed`` axis the seeds summary (``seeds_summary.csv`` and a mean +- std table); the Figs. 5-11 analogues
+of one member per controller."""
 
 from __future__ import annotations
 
@@ -9,10 +11,11 @@ import numpy as np
 
 from .. import plant
 from ..batch import slice_log
+from ..metrics import METRIC_NAMES
 from ..paper import print_tables
-from .grid import LOAD_MASS
+from .grid import LOAD_MASS, SEED
 from .runner import ChunkRunner, local_devices
-from .spec import SweepSpec
+from .spec import PLANT, SweepSpec, columns
 
 #: Tables are printed when only the load mass varies and there are at most this many masses.
 TABLE_MAX_MASSES = 64
@@ -26,10 +29,97 @@ def describe(spec: SweepSpec) -> str:
 
 
 def is_table_grid(spec: SweepSpec) -> bool:
-    """Only the load mass varies (for every controller) and there are few enough masses for a table."""
+    """Only the load mass (and the seed) varies, for every controller, and there are few enough masses for
+    a table."""
     masses = spec.grid.axis(LOAD_MASS).values
     return len(masses) <= TABLE_MAX_MASSES and all(
-        set(spec.grid.varied(c)) <= {LOAD_MASS} for c in spec.controllers)
+        set(spec.grid.varied(c)) <= {LOAD_MASS, SEED} for c in spec.controllers)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Seeds.
+
+#: Metrics of the printed seeds table: (column, scale, heading).
+SEED_TABLE = (("e_max_m", 1e3, "e_max mm"), ("phi_max_deg", 1.0, "Phi_max deg"),
+              ("theta_max_deg", 1.0, "Theta_max deg"),
+              ("t_smax_s", 1.0, "t_smax s"), ("swing_rms_deg", 1.0, "swing_rms deg"),
+              ("t_swing_settle_s", 1.0, "t_swing s"))
+
+
+def group_columns(spec: SweepSpec) -> tuple:
+    """The columns a seeds summary groups by: controller, ``plant`` (if any) and every grid and plant
+    column of results.csv but ``seed``."""
+    cols = columns(spec)
+    return tuple(c for c in cols[:cols.index("load_estimate")] if c not in ("member_id", SEED))
+
+
+def seeds_summary(rows, spec: SweepSpec):
+    """Statistics over the seeds: one row per controller and combination of the other grid columns.
+
+    Args:
+      rows: typed results rows (:func:`quadload_jax.sweep.store.typed_row`, as :func:`run_sweep` returns).
+
+    Returns:
+      ``(summary_rows, cols)``: the group columns (:func:`group_columns`; grid values as exact reprs), ``n``
+      (seeds), ``fatal_fraction`` (share of seeds with a fatal status bit), then for every metric of
+      :data:`~quadload_jax.metrics.METRIC_NAMES` ``<metric>_mean``, ``_std`` (the sample standard deviation,
+      ddof = 1; 0 for one seed), ``_min``, ``_max`` over all seeds, fatal ones included (a non-finite metric
+      makes its statistics non-finite).
+    """
+    keys = group_columns(spec)
+    groups = {}
+    for r in rows:
+        groups.setdefault(tuple(r.get(k) for k in keys), []).append(r)
+    out = []
+    for key, rs in groups.items():
+        row = {k: (repr(float(v)) if isinstance(v, float) else v) for k, v in zip(keys, key)}
+        row["n"] = len(rs)
+        row["fatal_fraction"] = float(np.mean([bool(r["status"] & plant.STATUS_FATAL) for r in rs]))
+        for m in METRIC_NAMES:
+            v = np.array([np.nan if r[m] is None else r[m] for r in rs], dtype=np.float64)
+            row[f"{m}_mean"] = float(np.mean(v))
+            row[f"{m}_std"] = float(np.std(v, ddof=1)) if v.size > 1 else 0.0
+            row[f"{m}_min"] = float(np.min(v))
+            row[f"{m}_max"] = float(np.max(v))
+        out.append(row)
+    stats = tuple(f"{m}_{s}" for m in METRIC_NAMES for s in ("mean", "std", "min", "max"))
+    cols = keys + ("n", "fatal_fraction") + stats
+    return out, cols
+
+
+def seed_means(rows, spec: SweepSpec) -> list:
+    """Rows of the Tables 3 and 4 with a seed axis: per controller and group (:func:`group_columns`), each
+    metric's mean over the seeds and the OR of their statuses (a '!' in the tables: some seed was fatal)."""
+    keys = group_columns(spec)
+    groups = {}
+    for r in rows:
+        groups.setdefault(tuple(r.get(k) for k in keys), []).append(r)
+    out = []
+    for rs in groups.values():
+        row = dict(rs[0])
+        for m in METRIC_NAMES:
+            row[m] = float(np.mean([r[m] for r in rs]))
+        row["status"] = int(np.bitwise_or.reduce([r["status"] for r in rs]))
+        out.append(row)
+    return out
+
+
+def print_seeds_table(summary, spec: SweepSpec, file=None) -> None:
+    """The seeds summary as mean +- std of e_max (mm), Phi_max, Theta_max (deg), t_smax (s), swing RMS (deg)
+    and t_swing_settle (s), per controller and mass (and the other varied grid columns)."""
+    file = file or sys.stdout
+    n = len(spec.grid.axis(SEED).values)
+    varied = [c for c in group_columns(spec)
+              if c not in ("controller", PLANT, LOAD_MASS) and len({r[c] for r in summary}) > 1]
+    print(f"\nOver {n} seeds: mean +- std (sample std; fatal: share of seeds with a fatal status)", file=file)
+    head = f"  {'ctrl':<9s}{'m_L kg':>8s}" + "".join(f"{c:>16s}" for c in varied)
+    head += "".join(f"{h:>19s}" for _, _, h in SEED_TABLE) + f"{'fatal':>7s}"
+    print(head, file=file)
+    for r in summary:
+        line = f"  {r['controller']:<9s}{float(r[LOAD_MASS]):>8.4g}" + "".join(f"{float(r[c]):>16.4g}" for c in varied)
+        for k, scale, _ in SEED_TABLE:
+            line += f"{format(r[k + '_mean'] * scale, '.4g') + ' +- ' + format(r[k + '_std'] * scale, '.2g'):>19s}"
+        print(line + f"{r['fatal_fraction']:>7.2f}", file=file)
 
 
 def print_sweep_summary(rows, spec: SweepSpec, file=None) -> None:
@@ -49,13 +139,22 @@ def print_sweep_summary(rows, spec: SweepSpec, file=None) -> None:
 
 
 def print_report(rows, spec: SweepSpec, file=None) -> None:
-    """Tables 3 and 4 beside the paper's (:func:`quadload_jax.paper.print_tables`) for a table grid, else
-    :func:`print_sweep_summary`."""
+    """Tables 3 and 4 beside the paper's (:func:`quadload_jax.paper.print_tables`) for a table grid (with a
+    seed axis: of the seed means, :func:`seed_means`), else :func:`print_sweep_summary`; then, with a seed
+    axis, :func:`print_seeds_table`."""
     file = file or sys.stdout
+    seeds = spec.grid.axis(SEED)
     if is_table_grid(spec):
-        print_tables(rows, file=file)
+        if seeds is not None:
+            print(f"\nTables 3 and 4 of the mean over {len(seeds.values)} seeds of each metric ('!': some seed "
+                  f"has a fatal status; spreads below and in seeds_summary.csv)", file=file)
+            print_tables(seed_means(rows, spec), file=file)
+        else:
+            print_tables(rows, file=file)
     else:
         print_sweep_summary(rows, spec, file=file)
+    if seeds is not None:
+        print_seeds_table(seeds_summary(rows, spec)[0], spec, file=file)
 
 
 def figure_member(spec: SweepSpec, controller: str, mass: float = 0.3) -> int:

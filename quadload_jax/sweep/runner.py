@@ -12,6 +12,13 @@ partitioned program needs no communication.
 
 Precision is the spec's: every array is built in :meth:`SweepSpec.dtype`; a float64 spec needs JAX's x64
 mode, which the caller (the command line, or a Ray worker's environment) turns on.
+
+The plant is the spec's preset (:mod:`quadload_jax.presets`): its parameters (``params_kwargs``), its
+static :class:`~quadload_jax.rollout.PlantModel` for the controller's period (a feature compiled in when a
+grid axis reaches it: a motor time constant, wind speed or noise scale > 0) and its
+:class:`~quadload_jax.environment.Environment`, batched over the members only when a wind-speed or
+noise-scale axis varies it.  A model other than the ideal one gets a ``jax.random.PRNGKey(seed)`` per
+member (the member's ``seed``, or the spec's); the ideal model runs exactly the program it always did.
 """
 
 from __future__ import annotations
@@ -33,10 +40,14 @@ from ..metrics import episodes as mission_episodes, online_init
 from ..mission import reference, square_mission
 from ..paper import result_fields
 from ..params import make_params, max_total_thrust, rotor_speed_for_thrust
+from ..presets import environment_of, model_of, params_kwargs
 from ..rollout import SimConfig
+from ..sensing import scale_noise
+from ..wind import with_mean_speed
 from . import store
-from .grid import CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, PLANT_COLUMNS, ROTOR_SPEED_MAX, gain_multipliers
-from .spec import SweepSpec
+from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PLANT_COLUMNS,
+                   REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
+from .spec import PLANT, SweepSpec, plant_to_json
 from .store import SweepError, chunk_id, controller_entry, plan_chunks, write_manifest
 
 #: Default largest batch per device (members in one call).  On CPU the throughput peaks near 256 members
@@ -135,7 +146,8 @@ class ChunkRunner:
       keep_log: keep the logged series (for figures of single members; batch shape 1).
 
     Raises:
-      SweepError: a float64 spec while JAX runs in float32 (its arrays would silently be float32).
+      SweepError: a float64 spec while JAX runs in float32 (its arrays would silently be float32), or a
+        latency that is not a whole number of the controller's periods.
     """
 
     def __init__(self, spec: SweepSpec, controller: str, batch_shape: int | None = None, *, devices=None,
@@ -148,19 +160,39 @@ class ChunkRunner:
         self.dtype = spec.dtype()
         self.devices = list(devices) if devices is not None else local_devices()
         self.n_dev = len(self.devices)
-        # The MPC's sample times are multiples of the physics step: it is built for the spec's dt.
-        options = {**controller_options(controller, physics_dt=spec.dt), **spec.controller_options.get(controller, {})}
-        self.ctrl, self.gains = get_controller(controller, dtype=self.dtype, **options)
+        axes = spec.grid.axes_for(controller)
+        names = {a.name for a in axes}
+        self.preset = preset = spec.preset()
+        noise = spec.noise_base() if NOISE_SCALE in names else dict(preset.noise)
+        # The MPC's sample times are multiples of the physics step: it is built for the spec's dt; its
+        # estimator's measurement covariances are set from the noise of a noise scale of 1.
+        self.options = {**controller_options(controller, physics_dt=spec.dt,
+                                             measurement_noise=(noise["pos_std"], noise["euler_std"])),
+                        **spec.controller_options.get(controller, {})}
+        self.ctrl, self.gains = get_controller(controller, dtype=self.dtype, **self.options)
         fields = (spec.gains or {}).get(controller_family(controller))
         if fields:
             self.gains = dict_to_gains(controller_family(controller), fields, dtype=self.dtype)
-        self.mission = square_mission(edge_length=spec.edge_length, dtype=self.dtype)
+        self.mission = square_mission(edge_length=spec.edge_length, settle_time=spec.settle_time, dtype=self.dtype)
         self.base = make_params(0.3, cable_length=spec.cable_length, rotor_speed_max=spec.rotor_speed_max,
-                                max_total_thrust=spec.max_total_thrust, dtype=self.dtype)
-        self.config = SimConfig(dt=spec.dt, duration=spec.duration, log_every=int(spec.log_every[controller]))
+                                max_total_thrust=spec.max_total_thrust, dtype=self.dtype, **params_kwargs(preset))
+
+        def reaches(name):  # a feature is compiled in when an axis reaches it
+            a = spec.grid.axis(name) if name in names else None
+            return True if a is not None and any(v > 0 for v in a.values) else None
+
+        try:
+            model = model_of(preset, self.ctrl.control_every * spec.dt, motors=reaches(MOTOR_TAU),
+                             aero=reaches(WIND_SPEED), sensing=reaches(NOISE_SCALE))
+        except ValueError as e:
+            raise SweepError(f"{controller}: {e}") from None
+        self.config = SimConfig(dt=spec.dt, duration=spec.duration, log_every=int(spec.log_every[controller]),
+                                model=model)
+        self.ideal = model.is_ideal()
+        self.environment = environment_of(preset._replace(noise=noise), self.dtype)
+        self.batch_environment = bool(names & {WIND_SPEED, NOISE_SCALE}) and not self.ideal
         self.episodes = mission_episodes(self.mission, self.config.duration)
         self.keep_log = keep_log
-        axes = spec.grid.axes_for(controller)
         self.batch_gains = spec.load_estimate == "true" or any(
             a.name == GAIN_SCALE or a.field is not None for a in axes)
         self.n_members = spec.grid.size(controller)
@@ -208,6 +240,8 @@ class ChunkRunner:
         b = float(self.base.thrust_coeff)
         if CABLE_LENGTH not in m:
             m[CABLE_LENGTH] = np.full(n, float(self.base.cable_length))
+        if SEED in m:
+            m[SEED] = m[SEED].astype(np.int64)
         if MAX_THRUST in m:
             m[ROTOR_SPEED_MAX] = rotor_speed_for_thrust(m[MAX_THRUST], b)
         elif ROTOR_SPEED_MAX in m:
@@ -230,8 +264,9 @@ class ChunkRunner:
             return np.concatenate([x, np.repeat(x[-1:], pad)]) if pad else x
 
         masses = padded(vals[LOAD_MASS])
+        extra = {"motor_tau": padded(vals[MOTOR_TAU])} if MOTOR_TAU in vals else {}
         params_b = batch_params(self.base, load_mass=masses, cable_length=padded(vals[CABLE_LENGTH]),
-                                rotor_speed_max=padded(vals[ROTOR_SPEED_MAX]))
+                                rotor_speed_max=padded(vals[ROTOR_SPEED_MAX]), **extra)
         s0 = hover_states(params_b, self.mission)
         gains = self.gains
         if self.batch_gains:
@@ -252,11 +287,46 @@ class ChunkRunner:
             mission = jax.device_put(mission, self._replicated)
         return params_b, gains, mission, s0, vals
 
+    def realism_inputs(self, vals: dict) -> dict:
+        """The rollout's ``environment`` and ``key`` keywords for the members of ``vals``
+        (:meth:`member_values`), padded to the batch shape as :meth:`inputs` pads: a ``PRNGKey(seed)`` per
+        member, the environment per member when an axis varies it.  Empty for the ideal model."""
+        if self.ideal:
+            return {}
+        c = self.batch_shape
+        n = vals["member_id"].shape[0]
+
+        def padded(x):
+            x = np.asarray(x)
+            return np.concatenate([x, np.repeat(x[-1:], c - n)]) if c > n else x
+
+        seeds = padded(vals[SEED]) if SEED in vals else np.full(c, int(self.spec.seed), np.int64)
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.int32))
+        env = self.environment
+        if self.batch_environment:
+            if WIND_SPEED in vals:
+                speeds = jnp.asarray(padded(vals[WIND_SPEED]), self.dtype)
+                wind = jax.vmap(lambda v: with_mean_speed(env.wind, v))(speeds)
+            else:
+                wind = broadcast_tree(env.wind, c)
+            if NOISE_SCALE in vals:
+                scales = jnp.asarray(padded(vals[NOISE_SCALE]), self.dtype)
+                sensing = jax.vmap(lambda k: scale_noise(env.sensing, k))(scales)
+            else:
+                sensing = broadcast_tree(env.sensing, c)
+            env = env._replace(sensing=sensing, wind=wind, push=broadcast_tree(env.push, c))
+        if self.mesh is not None:
+            keys = jax.device_put(keys, self._batched)
+            env = jax.device_put(env, self._batched if self.batch_environment else self._replicated)
+        return {"environment": env, "key": keys}
+
     # -- compile and run -------------------------------------------------------------------------------
-    def _lower(self, args):
+    def _lower(self, args, extra):
         params_b, gains, mission, s0 = args
+        flags = {} if self.ideal else {"batch_environment": self.batch_environment, "batch_key": True}
         return run_batch.lower(params_b, gains, mission, s0, self.ctrl, self.config, episodes=self.episodes,
-                               keep_log=self.keep_log, batch_gains=self.batch_gains, band_deg=self.spec.band_deg)
+                               keep_log=self.keep_log, batch_gains=self.batch_gains, band_deg=self.spec.band_deg,
+                               **flags, **extra)
 
     def compile(self, *, shrink: bool = True) -> float:
         """Compile for the batch shape; with ``shrink``, halve it while the compiled program's memory
@@ -269,7 +339,8 @@ class ChunkRunner:
                 self.memory_bytes = mem
                 break
             n = min(self.batch_shape, max(self.n_members, 1))
-            exe = self._lower(self.inputs(0, n)[:4]).compile()
+            args = self.inputs(0, n)
+            exe = self._lower(args[:4], self.realism_inputs(args[4])).compile()
             mem = None
             try:
                 ma = exe.memory_analysis()
@@ -290,10 +361,12 @@ class ChunkRunner:
         return self.compile_s
 
     def _cache_key(self):
-        opts = tuple(sorted(self.spec.controller_options.get(self.name, {}).items()))
+        opts = tuple(sorted(self.options.items()))
+        # the ideal model's key is what it always was; another's adds the environment's structure
+        plant_key = () if self.ideal else (self.batch_environment, repr(sorted(plant_to_json(self.preset).items())))
         return (self.name, opts, self.config, self.episodes, self.keep_log, self.batch_gains, self.spec.band_deg,
                 self.batch_shape, bool(self.spec.x64), bool(jax.config.jax_enable_x64),
-                tuple(d.id for d in self.devices), self.devices[0].platform)
+                tuple(d.id for d in self.devices), self.devices[0].platform) + plant_key
 
     def run(self, start: int, stop: int):
         """``(metrics, status, values, log)`` of members [start, stop): metric name -> (n,) NumPy, (n,) int
@@ -301,7 +374,7 @@ class ChunkRunner:
         if self.executable is None:
             self.compile()
         params_b, gains, mission, s0, vals = self.inputs(start, stop)
-        res = self.executable(params_b, gains, mission, s0)
+        res = self.executable(params_b, gains, mission, s0, **self.realism_inputs(vals))
         n = stop - start
         metrics = {k: np.asarray(v)[:n] for k, v in res.metrics.items()}
         status = np.asarray(res.status)[:n].astype(np.int64)
@@ -310,12 +383,15 @@ class ChunkRunner:
     def rows(self, start: int, stop: int, index: int = 0) -> ChunkResult:
         """Run members [start, stop) and make their results.csv rows."""
         metrics, status, vals, _ = self.run(start, stop)
-        grid_cols = PLANT_COLUMNS + tuple(c for c in vals if c.startswith(GAIN_SCALE))
+        grid_cols = PLANT_COLUMNS + tuple(c for c in vals if c in REALISM_COLUMNS or c.startswith(GAIN_SCALE))
         fields = result_fields(metrics, status, load_estimate=self.spec.load_estimate)
+        plant_name = {PLANT: self.preset.name} if self.preset.name != "paper" else {}
         rows = []
         for i, f in enumerate(fields):
-            row = {"controller": self.name, "member_id": int(vals["member_id"][i])}
+            row = {"controller": self.name, "member_id": int(vals["member_id"][i]), **plant_name}
             row.update({c: repr(float(vals[c][i])) for c in grid_cols})
+            if SEED in vals:
+                row[SEED] = int(vals[SEED][i])
             row.update(f)
             rows.append(row)
         n_fatal = int(np.sum((status & plant.STATUS_FATAL) != 0))

@@ -10,12 +10,18 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ..paper import CSV_COLUMNS
-from .grid import LOAD_MASS, PLANT_COLUMNS, Grid
+from ..presets import PlantPreset, preset
+from .grid import LOAD_MASS, NOISE_SCALE, PLANT_COLUMNS, Grid
 
 #: Version of the manifest and of the spec digest (a change of either's meaning, or of the results a spec
 #: gives, bumps it, so that --resume never mixes chunks of two versions).  2: a scalar gain scaling of a
-#: variant (smc-sat, ...) scales its family's fields only; the MPC is built for the spec's dt.
-MANIFEST_VERSION = 2
+#: variant (smc-sat, ...) scales its family's fields only; the MPC is built for the spec's dt.  3: the
+#: spec carries the plant preset, seed and settle time; the rows have the swing metrics (swing_rms_deg,
+#: t_swing_settle_s), which the chunks of a version-2 sweep lack.
+MANIFEST_VERSION = 3
+
+#: results.csv column of the plant preset's name (only when the plant is not ``paper``).
+PLANT = "plant"
 
 _FLOAT_FIELDS = ("dt", "duration", "cable_length", "rotor_speed_max", "max_total_thrust", "edge_length", "band_deg")
 
@@ -31,6 +37,10 @@ class SweepSpec(NamedTuple):
       edge_length: m.  band_deg: stabilisation band, deg.  load_estimate: 'none' or 'true'.
       x64: float64 (the process, or a Ray worker, must run JAX with x64 enabled).
       gains: controller family -> gains fields (from gains files); None: the registry's defaults (Table 2).
+      plant: the :class:`~quadload_jax.presets.PlantPreset` (None: ``paper``, the ideal vehicle), in the
+        manifest as plain JSON (:func:`plant_to_json`).
+      seed: base seed of the noise and turbulence draws (a ``seed`` axis runs seed .. seed + N - 1).
+      settle_time: hover before the mission's first edge, s, excluded from the metrics (in ``duration``).
     """
 
     controllers: tuple
@@ -47,6 +57,9 @@ class SweepSpec(NamedTuple):
     load_estimate: str = "none"
     x64: bool = False
     gains: dict | None = None
+    plant: PlantPreset | None = None
+    seed: int = 0
+    settle_time: float = 0.0
 
     def to_json(self) -> dict:
         d = self._asdict()
@@ -54,6 +67,9 @@ class SweepSpec(NamedTuple):
         d["grid"] = self.grid.to_json()
         for k in _FLOAT_FIELDS:
             d[k] = None if d[k] is None else repr(float(d[k]))
+        d["plant"] = None if self.plant is None else plant_to_json(self.plant)
+        d["seed"] = int(self.seed)
+        d["settle_time"] = repr(float(self.settle_time))
         return d
 
     @staticmethod
@@ -63,15 +79,33 @@ class SweepSpec(NamedTuple):
         d["grid"] = Grid.from_json(d["grid"])
         for k in _FLOAT_FIELDS:
             d[k] = None if d[k] is None else float(d[k])
+        d["plant"] = None if d.get("plant") is None else plant_from_json(d["plant"])
+        d["seed"] = int(d.get("seed", 0))
+        d["settle_time"] = float(d.get("settle_time", 0.0))
         return SweepSpec(**d)
 
     def digest(self) -> str:
-        """SHA-256 of everything that changes the results (controller order excluded)."""
+        """SHA-256 of everything that changes the results (controller order excluded; no plant and the
+        ``paper`` preset are the same)."""
         d = self.to_json()
         d["controllers"] = sorted(d["controllers"])
         d["grid"] = self.grid.digest()
+        d["plant"] = plant_to_json(self.preset())
         d["version"] = MANIFEST_VERSION
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+    def preset(self) -> PlantPreset:
+        """The plant preset (``paper`` when none is given)."""
+        return preset("paper") if self.plant is None else self.plant
+
+    def noise_base(self) -> dict:
+        """The measurement noise (standard deviations, :data:`~quadload_jax.presets.NOISE_KEYS`) of a noise
+        scale of 1: the preset's, or the ``realistic`` preset's when the grid has a ``noise_scale`` axis
+        and the preset's noise is zero (the paper preset)."""
+        noise = dict(self.preset().noise)
+        if self.grid.axis(NOISE_SCALE) is not None and not any(v > 0 for v in noise.values()):
+            noise = dict(preset("realistic").noise)
+        return noise
 
     def dtype(self):
         """The dtype every array of the sweep is built in."""
@@ -82,10 +116,30 @@ class SweepSpec(NamedTuple):
         return ".17g" if self.x64 else ".9g"
 
 
+def plant_to_json(p: PlantPreset) -> dict:
+    """A preset as plain JSON (floats as exact Python reprs, ``inf`` included)."""
+    r = lambda v: repr(float(v))  # noqa: E731
+    return {"name": p.name, "mixer": p.mixer, "motor_tau": r(p.motor_tau), "motor_rate_max": r(p.motor_rate_max),
+            "vehicle_drag": [r(v) for v in p.vehicle_drag], "load_drag": r(p.load_drag),
+            "noise": {k: r(v) for k, v in sorted(p.noise.items())}, "latency": r(p.latency), "wind": p.wind}
+
+
+def plant_from_json(d: dict) -> PlantPreset:
+    """Inverse of :func:`plant_to_json`."""
+    return PlantPreset(name=d["name"], mixer=d["mixer"], motor_tau=float(d["motor_tau"]),
+                       motor_rate_max=float(d["motor_rate_max"]),
+                       vehicle_drag=tuple(float(v) for v in d["vehicle_drag"]), load_drag=float(d["load_drag"]),
+                       noise={k: float(v) for k, v in d["noise"].items()}, latency=float(d["latency"]),
+                       wind=d["wind"])
+
+
 def columns(spec: SweepSpec) -> tuple:
-    """results.csv columns: controller, member_id, the plant columns, the gain-scale columns, then
-    :data:`quadload_jax.paper.CSV_COLUMNS` (load_estimate, e_max_m, phi_max_deg, t_smax_s, status, ...)."""
-    gain_cols = tuple(c for c in spec.grid.columns(spec.controllers) if c not in PLANT_COLUMNS)
+    """results.csv columns: controller, member_id, ``plant`` (the preset's name, only when it is not
+    ``paper``), the plant columns, the other grid columns in grid order (realistic plant axes, gain
+    scalings, seed), then :data:`quadload_jax.paper.CSV_COLUMNS` (load_estimate, e_max_m, phi_max_deg,
+    t_smax_s, status, ...)."""
+    grid_cols = tuple(c for c in spec.grid.columns(spec.controllers) if c not in PLANT_COLUMNS)
     rest = tuple(c for c in CSV_COLUMNS if c not in ("controller", LOAD_MASS))
-    return ("controller", "member_id") + PLANT_COLUMNS + gain_cols + rest
+    plant = (PLANT,) if spec.preset().name != "paper" else ()
+    return ("controller", "member_id") + plant + PLANT_COLUMNS + grid_cols + rest
 

@@ -2,9 +2,9 @@
 
 Layout of ``OUT``: ``manifest.json`` (spec, its SHA-256, batch shape and device count per controller, the
 chunk ids done), ``chunks/<controller>-<index>.csv``, and at the end ``results.csv`` (+ ``results.json``
-up to :data:`JSON_MAX_ROWS` rows).  Every file is written atomically (:func:`quadload_jax.io.atomic_write`):
-a chunk file first, then the manifest that lists it, so a kill loses at most the chunk in flight and
-``--resume`` trusts what the manifest lists.
+up to :data:`JSON_MAX_ROWS` rows; + ``seeds_summary.csv`` when the grid has a ``seed`` axis).  Every file
+is written atomically (:func:`quadload_jax.io.atomic_write`): a chunk file first, then the manifest that
+lists it, so a kill loses at most the chunk in flight and ``--resume`` trusts what the manifest lists.
 """
 
 from __future__ import annotations
@@ -20,11 +20,12 @@ MANIFEST = "manifest.json"
 CHUNK_DIR = "chunks"
 RESULTS = "results.csv"
 RESULTS_JSON = "results.json"
+SEEDS_SUMMARY = "seeds_summary.csv"
 #: results.json is written besides results.csv up to this many rows.
 JSON_MAX_ROWS = 100_000
 
-_INT_COLS = ("member_id", "status")
-_STR_COLS = ("controller", "load_estimate", "status_text")
+_INT_COLS = ("member_id", "status", "seed")
+_STR_COLS = ("controller", "plant", "load_estimate", "status_text")
 
 
 class SweepError(Exception):
@@ -125,7 +126,7 @@ def prepare(out_dir: str, spec: SweepSpec, *, resume: bool, restart: bool, err) 
                 os.unlink(p)
         if old.get("complete") is False or restart:
             print(f"quadload: starting over in {out_dir} (the earlier sweep there is discarded)", file=err)
-    for name in (RESULTS, RESULTS_JSON):
+    for name in (RESULTS, RESULTS_JSON, SEEDS_SUMMARY):
         p = os.path.join(out_dir, name)
         if os.path.exists(p):
             os.unlink(p)
@@ -191,3 +192,11 @@ def merge(out_dir: str, spec: SweepSpec, manifest: dict) -> list:
     manifest["complete"] = True
     write_manifest(out_dir, manifest)
     return rows
+
+
+def write_seeds_summary(out_dir: str, rows, cols, *, float_format: str) -> str:
+    """Write the seeds summary (:func:`quadload_jax.sweep.report.seeds_summary`) to ``OUT/seeds_summary.csv``
+    atomically (floats in ``float_format``, :meth:`SweepSpec.metric_format`); returns its path."""
+    path = os.path.join(out_dir, SEEDS_SUMMARY)
+    atomic_write(path, rows_text(rows, cols, float_format=float_format))
+    return path

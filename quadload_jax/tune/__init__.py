@@ -20,12 +20,15 @@ Modules, one concern each:
 * :mod:`.report`: the true metrics of Table 2 vs tuned gains on the full mission, summaries, output files.
 
 Tuning horizon: by default the first two edges of the square plus 2.5 s (:data:`DEFAULT_TUNING_HORIZON_S`);
-the before/after tables are always on the full mission with the true metrics.  The precision is the dtype
+the before/after tables are always on the full mission with the true metrics.  On a plant preset with noise
+(``plant=``, :mod:`quadload_jax.presets`) mass member i is tuned with the fixed key ``PRNGKey(seed + i)``
+and judged over held-out seeds ``seed + 1000 ..`` (:func:`validation_seeds`).  The precision is the dtype
 of the inputs (``quadload tune`` runs in float64: gradients through tens of thousands of RK4 steps).
 Design choices and measurements: ``docs/autotuning.md``.
 """
 
-from .optimise import DEFAULT_TUNING_HORIZON_S, REPORTED, TuneResult, format_progress, tune
+from .optimise import (DEFAULT_TUNING_HORIZON_S, REPORTED, VALIDATION_SEED_OFFSET, TuneResult, format_progress, tune,
+                       tuning_seeds, validation_seeds)
 from .parametrisation import default_params, gains_from_theta, multipliers, parameter_names
 from .problem import OBJECTIVES, Problem, TuneSpec, cached_controller, check_spec, objective_from_surrogates
 from .report import (BEFORE_AFTER_METRICS, before_after_rows, evaluate_gains, flyable, print_before_after,
@@ -36,5 +39,5 @@ __all__ = [
     "TuneSpec", "before_after_rows", "cached_controller", "check_spec", "default_params", "evaluate_gains",
     "flyable", "format_progress", "gains_from_theta", "multipliers", "objective_from_surrogates",
     "parameter_names", "print_before_after", "print_result", "result_meta", "summarize_rows", "tune",
-    "write_run", "write_table",
+    "write_run", "write_table", "VALIDATION_SEED_OFFSET", "tuning_seeds", "validation_seeds",
 ]

@@ -17,17 +17,42 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import plant
+from .. import plant as plant_mod
 from ..mission import Mission, mission_duration, square_mission
 from ..paper import PAPER_MASSES
 from ..params import Params, make_params
+from ..presets import PlantPreset, environment_of, model_of, params_kwargs
 from ..rollout import SimConfig
 from ..surrogates import Temperatures
 from .parametrisation import multipliers
-from .problem import Problem, TuneSpec
+from .problem import Problem, TuneSpec, cached_controller, check_spec
 
 #: True metrics reported in the progress lines and the history (worst case over the masses).
 REPORTED = ("t_smax_s", "e_max_m", "t_settle_rel_s", "t_settle_exit_s", "e_max_z_m", "phi_max_deg", "theta_max_deg")
+
+#: Tuning (noise) seeds are ``seed + i`` for mass member i, at most this many: the held-out validation
+#: seeds start at ``seed + VALIDATION_SEED_OFFSET`` (:func:`validation_seeds`) and never meet them.
+VALIDATION_SEED_OFFSET = 1000
+
+
+def tuning_seeds(seed: int, n_masses: int) -> list:
+    """The noise seeds of the tuning runs: ``seed + i`` for mass member i (ValueError beyond
+    :data:`VALIDATION_SEED_OFFSET` members or for a negative seed)."""
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    if n_masses > VALIDATION_SEED_OFFSET:
+        raise ValueError(f"at most {VALIDATION_SEED_OFFSET} tuning masses on a noisy plant, got {n_masses}")
+    return [int(seed) + i for i in range(n_masses)]
+
+
+def validation_seeds(seed: int, n: int) -> list:
+    """The held-out validation seeds ``seed + 1000 .. seed + 1000 + n - 1`` (ValueError for n < 1)."""
+    if n < 1:
+        raise ValueError(f"need at least one validation seed, got {n}")
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    return [int(seed) + VALIDATION_SEED_OFFSET + j for j in range(n)]
+
 
 #: Default tuning horizon, s: the first two edges of the square mission plus 2.5 s (one x and one y edge,
 #: i.e. two pitch and two roll episodes; the last two edges mirror them).
@@ -44,7 +69,8 @@ class TuneResult(NamedTuple):
       normalisation of each objective (its robust aggregate at the base gains).  spec: the
       :class:`~quadload_jax.tune.problem.TuneSpec`.  masses: tuning masses, kg.  horizon: tuning horizon, s.
       wall_s: total time, s.  compile_s: time of the first (compiling) gradient step, s.  params: the tuned
-      parameter names.
+      parameter names.  plant: the plant preset tuned on (None: the paper's).  seeds: the noise seed of
+      each mass member (() on a noise-free, ideal plant).
     """
 
     controller: str
@@ -61,6 +87,8 @@ class TuneResult(NamedTuple):
     wall_s: float
     compile_s: float
     params: tuple = ()
+    plant: PlantPreset | None = None
+    seeds: tuple = ()
 
 
 def _summary(aux) -> dict:
@@ -70,7 +98,7 @@ def _summary(aux) -> dict:
     out.update({f"{k}_mean": float(np.mean(true[k])) for k in ("t_smax_s", "e_max_m")})
     status = np.asarray(aux["status"])
     out["status_any"] = int(np.bitwise_or.reduce(status))
-    out["n_fatal"] = int(np.sum((status & plant.STATUS_FATAL) != 0))
+    out["n_fatal"] = int(np.sum((status & plant_mod.STATUS_FATAL) != 0))
     return out
 
 
@@ -133,6 +161,7 @@ def tune(
     params=None,
     progress: Callable[[str], None] | None = print,
     dtype=None,
+    plant: PlantPreset | None = None,
 ) -> TuneResult:
     """Tune ``controller``'s gains by Adam on the robust surrogate objective (:mod:`.problem`).
 
@@ -152,6 +181,9 @@ def tune(
       progress: called with one line per step (None: silent).
       dtype: precision when ``base_params`` is not given (default: JAX's default float dtype); otherwise
         the dtype of ``base_params``.
+      plant: the plant preset (:mod:`quadload_jax.presets`; None: the paper's ideal vehicle): its static
+        model in the SimConfig, its environment in every run; a given ``base_params`` must carry its
+        parameters (``make_params(..., **presets.params_kwargs(plant))``), the default one does.
 
     Returns:
       :class:`TuneResult`; ``history`` rows have: step, J, term_<objective>, term_tilt_penalty,
@@ -164,20 +196,31 @@ def tune(
     if not masses or not all(math.isfinite(m) and m > 0 for m in masses):
         raise ValueError(f"masses must be positive and finite, got {masses}")
     if base_params is None:
-        base_params = make_params(masses[0], dtype=jnp.zeros(()).dtype if dtype is None else dtype)
+        base_params = make_params(masses[0], dtype=jnp.zeros(()).dtype if dtype is None else dtype,
+                                  **(params_kwargs(plant) if plant is not None else {}))
     if mission is None:
         mission = square_mission(dtype=base_params.load_mass.dtype)
     full = mission_duration(mission)
     horizon = full if horizon is None else float(horizon)
     if not (horizon > 0):
         raise ValueError(f"horizon must be > 0 s, got {horizon}")
-    config = SimConfig(dt=dt, duration=min(horizon, full), log_every=log_every)
     spec = TuneSpec(controller=controller, objectives=tuple(objectives),
                     weights=tuple(float(w) for w in weights), robust=robust,
                     robust_temperature=float(robust_temperature), bound=float(bound),
                     rho_tilt=float(rho_tilt), rho_sat=float(rho_sat), band_deg=float(band_deg),
                     temps=temps, switching=switching, params=tuple(params or ()))
-    prob = Problem(spec, masses, base_params, mission, config, base_gains)
+    check_spec(spec)
+    environment = keys = None
+    seeds = ()
+    model = SimConfig().model
+    if plant is not None:
+        model = model_of(plant, cached_controller(controller, switching).control_every * dt)
+    if not model.is_ideal():
+        seeds = tuple(tuning_seeds(seed, len(masses)))
+        environment = environment_of(plant, base_params.load_mass.dtype)
+        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    config = SimConfig(dt=dt, duration=min(horizon, full), log_every=log_every, model=model)
+    prob = Problem(spec, masses, base_params, mission, config, base_gains, environment, keys)
     refs = prob.references()  # compiles the value function once; the last iterate reuses it
 
     n = prob.n_theta
@@ -249,4 +292,6 @@ def tune(
         wall_s=time.perf_counter() - t_start,
         compile_s=compile_s,
         params=names,
+        plant=plant,
+        seeds=seeds,
     )

@@ -14,6 +14,10 @@ gradient goes through the whole closed loop: forward mode (``jax.jacfwd``) needs
 with a handful of parameters, costs less than reverse mode (``jax.value_and_grad``), whose memory grows
 linearly with the horizon (measurements in ``docs/autotuning.md``).  The precision is the dtype of the plant
 parameters given.
+
+On a plant with noise or turbulence (``config.model``, an ``environment``) every mass member has its own
+fixed random key (``keys``), the same at every step: the objective stays a deterministic function of theta,
+differentiated through the noisy closed loop as it is.
 """
 
 from __future__ import annotations
@@ -127,12 +131,15 @@ class _Data(NamedTuple):
     params_b: Params
     s0_b: object
     mission: Mission
+    environment: object = None
+    keys: object = None
 
 
 def _evaluate(gains, data: _Data, st: _Static):
     """Per-mass surrogates (dict of (B,)), true metrics (dict of (B,)) and status (B,) of ``gains``."""
     spec = st.spec
-    res = batched_rollout(data.params_b, gains, data.mission, data.s0_b, st.controller, st.config)
+    res = batched_rollout(data.params_b, gains, data.mission, data.s0_b, st.controller, st.config,
+                          environment=data.environment, key=data.keys, batch_key=data.keys is not None)
 
     def judge(log, p):
         sur = surrogate_metrics(log, st.windows, p, spec.band_deg, spec.temps)
@@ -203,12 +210,15 @@ class Problem:
       masses: load masses, kg.
       base_params: plant parameters (the load mass is overridden per run).
       mission: the reference mission.
-      config: :class:`~quadload_jax.rollout.SimConfig` of the tuning horizon.
+      config: :class:`~quadload_jax.rollout.SimConfig` of the tuning horizon (its ``model`` the plant's).
       base_gains: starting gains (default: Table 2 for ``spec.controller``), theta = 0.
+      environment: :class:`~quadload_jax.environment.Environment` shared by the runs (None: perfect
+        sensing, calm air).
+      keys: (B, 2) ``jax.random`` keys, one per mass (None: every run ``PRNGKey(0)``).
     """
 
     def __init__(self, spec: TuneSpec, masses, base_params: Params, mission: Mission, config: SimConfig,
-                 base_gains=None):
+                 base_gains=None, environment=None, keys=None):
         check_spec(spec)
         self.spec = spec
         self.dtype = base_params.load_mass.dtype
@@ -218,6 +228,10 @@ class Problem:
         self.masses = tuple(float(m) for m in masses)
         self.mission = mission
         self.config = config
+        self.environment = environment
+        if keys is not None and np.shape(keys)[0] != len(self.masses):
+            raise ValueError(f"{np.shape(keys)[0]} keys for {len(self.masses)} masses")
+        self.keys = keys
         self.params_b = batch_params(base_params, load_mass=jnp.asarray(self.masses, self.dtype))
         self.s0_b = hover_states(self.params_b, mission)
         episodes = mission_episodes(mission, config.duration)
@@ -229,7 +243,7 @@ class Problem:
 
     def _data(self, refs):
         return _strong(_Data(jnp.asarray(refs, self.dtype), self.base_gains, self.params_b, self.s0_b,
-                             self.mission), self.dtype)
+                             self.mission, self.environment, self.keys), self.dtype)
 
     def gains(self, theta):
         """Gains at ``theta``."""

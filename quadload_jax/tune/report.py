@@ -4,6 +4,11 @@ The before/after rows compare the base (Table 2) gains with the tuned ones per l
 (SMC with its boundary-layer 'sat' law it was tuned with and with the paper's 'sign'); the summaries take
 the worst and mean over the masses the Table 2 gains fly.  Files: ``gains.json`` (the tuned gains and how
 they were tuned), ``history.csv`` (one row per iterate), ``before_after.csv``, all written atomically.
+
+On a noisy plant the judgement is over held-out seeds (:func:`~quadload_jax.tune.optimise.validation_seeds`):
+every mass flies once per seed, and a row holds the mean over the seeds (``<metric>_table2``,
+``<metric>_tuned``), the worst over them (``<metric>_table2_worst``, ``<metric>_tuned_worst``), the status
+bits of all of them together, ``n_seeds`` and ``seeds``.
 """
 
 from __future__ import annotations
@@ -14,14 +19,18 @@ import sys
 
 import numpy as np
 
-from .. import plant
-from ..batch import sweep_load_masses
+from .. import plant as plant_mod
+import jax
+import jax.numpy as jnp
+
+from ..batch import batch_params, hover_states, run_batch, sweep_load_masses
 from ..controllers.registry import REGISTRY
 from ..gains_io import save_gains
 from ..io import write_csv
-from ..metrics import METRIC_NAMES
+from ..metrics import METRIC_NAMES, episodes as mission_episodes
 from ..mission import Mission, mission_duration
 from ..params import Params
+from ..presets import PlantPreset, environment_of, model_of
 from ..rollout import SimConfig
 from .optimise import TuneResult
 from .parametrisation import multipliers
@@ -33,27 +42,69 @@ BEFORE_AFTER_METRICS = ("t_smax_s", "e_max_m", "t_settle_rel_s", "t_settle_exit_
 
 
 def evaluate_gains(controller: str, gains, masses, base_params: Params, mission: Mission,
-                   config: SimConfig | None = None, switching: str = "sat", band_deg: float = 0.2) -> dict:
-    """True metrics of ``gains`` per mass on ``config`` (default: the whole mission at 1 ms, 10 ms logs).
+                   config: SimConfig | None = None, switching: str = "sat", band_deg: float = 0.2,
+                   plant: PlantPreset | None = None, seeds=None) -> dict:
+    """True metrics of ``gains`` per mass on ``config`` (default: the whole mission at 1 ms, 10 ms logs,
+    with the model of ``plant``).
+
+    Args:
+      plant: the plant preset (None: the paper's ideal vehicle): its model (when ``config`` is not given)
+        and its environment; ``base_params`` must carry its parameters.
+      seeds: None: one run per mass (key ``PRNGKey(0)``); a list of N ints: one run per mass and seed,
+        keys ``PRNGKey(seed)``, all B N runs in one batched call.
 
     Returns:
-      dict metric -> (B,) numpy array (keys ``METRIC_NAMES``) plus 'status' (B,) int.
+      dict metric -> numpy array (keys ``METRIC_NAMES``) plus 'status' (int), each (B,) without seeds and
+      (B, N) with them.
     """
-    if config is None:
-        config = SimConfig(duration=mission_duration(mission))
     ctrl = cached_controller(controller, switching)
-    res = sweep_load_masses(masses, ctrl, gains, base_params, mission, config, keep_log=False, band_deg=band_deg)
-    out = {k: np.asarray(res.metrics[k], dtype=float) for k in METRIC_NAMES}
-    out["status"] = np.asarray(res.status, dtype=np.int64)
+    if config is None:
+        model = SimConfig().model if plant is None else model_of(plant, ctrl.control_every * 1e-3)
+        config = SimConfig(duration=mission_duration(mission), model=model)
+    env = None if plant is None else environment_of(plant, base_params.load_mass.dtype)
+    if seeds is None:
+        if config.model.is_ideal():  # the paper's path, call for call (no environment to use)
+            res = sweep_load_masses(masses, ctrl, gains, base_params, mission, config, keep_log=False,
+                                    band_deg=band_deg)
+        else:
+            params_b = batch_params(base_params, load_mass=jnp.asarray(masses, base_params.load_mass.dtype))
+            res = run_batch(params_b, gains, mission, hover_states(params_b, mission), ctrl, config,
+                            episodes=mission_episodes(mission, config.duration), keep_log=False, band_deg=band_deg,
+                            environment=env)
+        out = {k: np.asarray(res.metrics[k], dtype=float) for k in METRIC_NAMES}
+        out["status"] = np.asarray(res.status, dtype=np.int64)
+        return out
+    seeds = [int(x) for x in seeds]
+    n_b, n_s = len(masses), len(seeds)
+    if n_s < 1:
+        raise ValueError("seeds: give at least one")
+    params_b = batch_params(base_params, load_mass=jnp.asarray(np.repeat(np.asarray(masses, float), n_s),
+                                                                  base_params.load_mass.dtype))
+    keys = jnp.stack([jax.random.PRNGKey(x) for x in seeds * n_b])  # mass-major: (mass i, seed j) at i N + j
+    res = run_batch(params_b, gains, mission, hover_states(params_b, mission), ctrl, config,
+                    episodes=mission_episodes(mission, config.duration), keep_log=False, band_deg=band_deg,
+                    environment=env, key=keys, batch_key=True)
+    out = {k: np.asarray(res.metrics[k], dtype=float).reshape(n_b, n_s) for k in METRIC_NAMES}
+    out["status"] = np.asarray(res.status, dtype=np.int64).reshape(n_b, n_s)
     return out
 
 
+def _seed_label(seeds) -> str:
+    """``'1000-1015'`` for consecutive seeds, else ``'1;5;9'``."""
+    seeds = [int(x) for x in seeds]
+    if len(seeds) > 1 and seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ";".join(str(x) for x in seeds)
+
+
 def before_after_rows(controller: str, base_gains, tuned_gains, masses, base_params, mission, config=None,
-                      switchings=None, band_deg: float = 0.2) -> list:
+                      switchings=None, band_deg: float = 0.2, plant: PlantPreset | None = None, seeds=None) -> list:
     """Rows (dicts) of true metrics per mass and deployment: ``<metric>_table2``, ``<metric>_tuned``, status.
 
     ``switchings``: the switching laws to judge a controller that has one (SMC; default ('sat', 'sign'));
-    ignored for the others.
+    ignored for the others.  ``plant``, ``seeds``: as :func:`evaluate_gains`; with seeds a row holds the
+    mean over them (``<metric>_table2``, ``<metric>_tuned``), the worst (``<metric>_table2_worst``,
+    ``<metric>_tuned_worst``), the status bits of all runs OR-ed, ``n_seeds`` and ``seeds``.
     """
     switchable = REGISTRY[controller].switching_option
     if not switchable:
@@ -63,15 +114,29 @@ def before_after_rows(controller: str, base_gains, tuned_gains, masses, base_par
     rows = []
     for sw in switchings:
         kw = {"switching": sw} if switchable else {}
-        before = evaluate_gains(controller, base_gains, masses, base_params, mission, config, band_deg=band_deg, **kw)
-        after = evaluate_gains(controller, tuned_gains, masses, base_params, mission, config, band_deg=band_deg, **kw)
+        before = evaluate_gains(controller, base_gains, masses, base_params, mission, config, band_deg=band_deg,
+                                plant=plant, seeds=seeds, **kw)
+        after = evaluate_gains(controller, tuned_gains, masses, base_params, mission, config, band_deg=band_deg,
+                               plant=plant, seeds=seeds, **kw)
         for i, m in enumerate(masses):
             row = {"controller": controller, "switching": sw, "load_mass_kg": float(m)}
-            for k in BEFORE_AFTER_METRICS:
-                row[f"{k}_table2"] = float(before[k][i])
-                row[f"{k}_tuned"] = float(after[k][i])
-            row["status_table2"] = int(before["status"][i])
-            row["status_tuned"] = int(after["status"][i])
+            if seeds is None:
+                for k in BEFORE_AFTER_METRICS:
+                    row[f"{k}_table2"] = float(before[k][i])
+                    row[f"{k}_tuned"] = float(after[k][i])
+                row["status_table2"] = int(before["status"][i])
+                row["status_tuned"] = int(after["status"][i])
+            else:
+                for k in BEFORE_AFTER_METRICS:
+                    row[f"{k}_table2"] = float(np.mean(before[k][i]))
+                    row[f"{k}_tuned"] = float(np.mean(after[k][i]))
+                for k in BEFORE_AFTER_METRICS:
+                    row[f"{k}_table2_worst"] = float(np.max(before[k][i]))
+                    row[f"{k}_tuned_worst"] = float(np.max(after[k][i]))
+                row["status_table2"] = int(np.bitwise_or.reduce(before["status"][i]))
+                row["status_tuned"] = int(np.bitwise_or.reduce(after["status"][i]))
+                row["n_seeds"] = len(seeds)
+                row["seeds"] = _seed_label(seeds)
             rows.append(row)
     return rows
 
@@ -79,12 +144,13 @@ def before_after_rows(controller: str, base_gains, tuned_gains, masses, base_par
 def flyable(row) -> bool:
     """True where the Table 2 gains fly this mass without rotor saturation or a fatal status (the tuned
     gains are judged on every mass the Table 2 gains can fly, whatever the tuned gains do there)."""
-    return not (row["status_table2"] & (plant.STATUS_SATURATED | plant.STATUS_FATAL))
+    return not (row["status_table2"] & (plant_mod.STATUS_SATURATED | plant_mod.STATUS_FATAL))
 
 
 def summarize_rows(rows, only_flyable: bool = True) -> list:
     """Per deployment (switching): worst and mean over the masses of each metric, Table 2 vs tuned, with
-    the relative change (tuned / table2 - 1), over the masses :func:`flyable` by the Table 2 gains
+    the relative change (tuned / table2 - 1) (rows over held-out seeds: of the per-mass means, and
+    ``agg='worst_seed'`` the worst over masses and seeds), over the masses :func:`flyable` by the Table 2 gains
     (``only_flyable``) or over all.  Also counts (``agg='count'``): masses used, runs of the tuned gains
     with a saturated or fatal status among them.  Returns a list of dicts."""
     out = []
@@ -94,13 +160,17 @@ def summarize_rows(rows, only_flyable: bool = True) -> list:
         ctrl = every[0]["controller"]
         if not sel:
             continue
+        seeded = f"{BEFORE_AFTER_METRICS[0]}_table2_worst" in sel[0]
         for k in BEFORE_AFTER_METRICS:
-            for agg_name, agg in (("worst", np.max), ("mean", np.mean)):
-                b = float(agg([r[f"{k}_table2"] for r in sel]))
-                a = float(agg([r[f"{k}_tuned"] for r in sel]))
+            aggs = [("worst", np.max, ""), ("mean", np.mean, "")]
+            if seeded:  # the worst mass's worst seed
+                aggs.append(("worst_seed", np.max, "_worst"))
+            for agg_name, agg, col in aggs:
+                b = float(agg([r[f"{k}_table2{col}"] for r in sel]))
+                a = float(agg([r[f"{k}_tuned{col}"] for r in sel]))
                 out.append({"controller": ctrl, "switching": sw, "metric": k, "agg": agg_name,
                             "table2": b, "tuned": a, "change": (a / b - 1.0) if b != 0 else math.nan})
-        bad = plant.STATUS_SATURATED | plant.STATUS_FATAL
+        bad = plant_mod.STATUS_SATURATED | plant_mod.STATUS_FATAL
         counts = {
             "n_masses": (len(sel), len(sel)),
             "n_saturated_or_fatal": (sum(bool(r["status_table2"] & bad) for r in sel),
@@ -122,6 +192,11 @@ def print_before_after(rows, title: str, file=None) -> None:
     file = sys.stdout if file is None else file
     summ = summarize_rows(rows)
     print(f"\n{title}", file=file)
+    seeded = bool(rows) and "n_seeds" in rows[0]
+    wa = 10 if seeded else 6
+    if seeded:
+        print(f"  per mass: mean over {rows[0]['n_seeds']} held-out seed(s) ({rows[0]['seeds']}); worst_seed: "
+              "the worst mass and seed", file=file)
     for sw in dict.fromkeys(r["switching"] for r in summ):
         part = [s for s in summ if s["switching"] == sw]
         label = f"deployed with switching '{sw}'" if sw != "-" else ""
@@ -130,7 +205,7 @@ def print_before_after(rows, title: str, file=None) -> None:
         if cnt["n_excluded"]["table2"]:
             print(f"    excluded (Table 2 gains saturate or fail there): {cnt['excluded_masses_kg']['table2']} kg",
                   file=file)
-        print(f"    {'metric':<18s} {'agg':<6s} {'Table 2':>12s} {'tuned':>12s} {'change':>9s}", file=file)
+        print(f"    {'metric':<18s} {'agg':<{wa}s} {'Table 2':>12s} {'tuned':>12s} {'change':>9s}", file=file)
         for s in part:
             if s["agg"] in ("count", "list"):
                 continue
@@ -138,7 +213,7 @@ def print_before_after(rows, title: str, file=None) -> None:
             f = 1e3 if k.endswith("_m") else 1.0
             unit = "mm" if k.endswith("_m") else ("s" if k.endswith("_s") else "deg")
             name = k[:-2] + "_mm" if k.endswith("_m") else k
-            print(f"    {name:<18s} {s['agg']:<6s} {s['table2'] * f:>9.3f} {unit:<2s} {s['tuned'] * f:>9.3f} {unit:<2s}"
+            print(f"    {name:<18s} {s['agg']:<{wa}s} {s['table2'] * f:>9.3f} {unit:<2s} {s['tuned'] * f:>9.3f} {unit:<2s}"
                   f" {s['change'] * 100:>+8.1f}%", file=file)
         sat = cnt["n_saturated_or_fatal"]
         print(f"    runs saturated or failed among them: Table 2 {int(sat['table2'])}, tuned {int(sat['tuned'])}",
@@ -177,6 +252,11 @@ def result_meta(res: TuneResult, extra: dict | None = None) -> dict:
         "refs": res.refs,
         "wall_s": res.wall_s,
     }
+    if res.plant is not None and res.plant.name != "paper":  # (the paper's runs: today's meta, key for key)
+        meta["plant"] = res.plant.name
+        meta["plant_preset"] = {k: (None if isinstance(v, float) and math.isinf(v) else v)
+                                for k, v in res.plant._asdict().items()}
+        meta["tuning_seeds"] = list(res.seeds)
     meta.update(extra or {})
     return meta
 

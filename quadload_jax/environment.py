@@ -1,0 +1,80 @@
+"""The world around the closed loop: sensing noise, wind and external pushes, as one pytree of array
+leaves (:class:`Environment`) the rollout takes beside the plant parameters (docs/model.md, 'Disturbances').
+
+Which of these the rollout uses is static (:class:`~quadload_jax.rollout.PlantModel`); the values here are
+array leaves, so a batch of environments (wind speeds, noise scales) is a vmap like a batch of load masses.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import wind as wind_mod
+from .plant import External
+from .sensing import Sensing, perfect
+
+
+class Push(NamedTuple):
+    """A constant external force on vehicle and load while ``start <= t < stop`` (world frame, z up).
+
+    Attributes:
+      quad_force: on the vehicle's centre of gravity, N, (3,).  load_force: on the load, N, (3,).
+      start, stop: s, () (``stop = inf``: a step that stays).
+    """
+
+    quad_force: jnp.ndarray
+    load_force: jnp.ndarray
+    start: jnp.ndarray
+    stop: jnp.ndarray
+
+
+def make_push(quad_force=(0.0, 0.0, 0.0), load_force=(0.0, 0.0, 0.0), start=0.0, stop=math.inf,
+              dtype=None) -> Push:
+    """:class:`Push` (ValueError on non-finite forces or ``stop < start``)."""
+    qf = np.asarray(quad_force, dtype=float).reshape(3)
+    lf = np.asarray(load_force, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(qf)) and np.all(np.isfinite(lf))):
+        raise ValueError("push forces must be finite")
+    if not (math.isfinite(start) and stop >= start):
+        raise ValueError(f"push needs a finite start <= stop, got {start}, {stop}")
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return Push(f(qf), f(lf), f(start), f(stop))
+
+
+def no_push(dtype=None) -> Push:
+    """No external force."""
+    return make_push(dtype=dtype)
+
+
+class Environment(NamedTuple):
+    """Everything outside the vehicle: ``sensing`` (:class:`~quadload_jax.sensing.Sensing`), ``wind``
+    (:class:`~quadload_jax.wind.Wind`) and ``push`` (:class:`Push`)."""
+
+    sensing: Sensing
+    wind: wind_mod.Wind
+    push: Push
+
+
+def make_environment(sensing: Sensing | None = None, wind=None, push: Push | None = None,
+                     dtype=None) -> Environment:
+    """:class:`Environment`; a part left ``None`` is perfect sensing, calm air, no push."""
+    return Environment(
+        sensing=perfect(dtype) if sensing is None else sensing,
+        wind=wind_mod.calm(dtype) if wind is None else wind,
+        push=no_push(dtype) if push is None else push,
+    )
+
+
+def external_at(env: Environment, t, gust_velocity) -> External:
+    """The :class:`~quadload_jax.plant.External` input at time ``t`` s: the wind field at ``t`` plus the
+    turbulence ``gust_velocity`` (3,) m/s (held over the control period), and the push if active."""
+    on = (t >= env.push.start) & (t < env.push.stop)
+    return External(
+        wind=wind_mod.wind_at(env.wind, t) + gust_velocity,
+        quad_force=jnp.where(on, env.push.quad_force, 0.0),
+        load_force=jnp.where(on, env.push.load_force, 0.0),
+    )

@@ -1,0 +1,126 @@
+"""Plant presets: the paper's ideal vehicle and a realistic 1 kg quadrotor (docs/model.md, 'Plant presets').
+
+A preset is plain data (:class:`PlantPreset`): the mixer, the motor constants, the drag coefficients, the
+sensor noise, the latency and the wind.  :func:`build` turns it into what the rollout takes: the static
+:class:`~quadload_jax.rollout.PlantModel`, the extra :func:`~quadload_jax.params.make_params` keywords and
+the :class:`~quadload_jax.environment.Environment` (array leaves).
+
+``paper`` is every idealisation of the paper: per-rotor clipping, rotors that change speed instantly,
+perfect and immediate state feedback, still air, no drag.  ``realistic`` (values and their sources in
+docs/model.md):
+
+* attitude-priority mixer;
+* motor time constant 30 ms (20-50 ms is typical of the brushless motors and 8-10 inch propellers of a
+  1 kg vehicle) and a speed-rate limit of 2000 rad/s^2 (a full 0 -> w_max spin-up in ~0.18 s);
+* linear rotor drag 0.2, 0.2, 0.05 N s/m along body x, y, z (the order of 4 k_d w_hover with the per-rotor
+  drag coefficient k_d ~ 1e-4 N/(m/s)/(rad/s) used by open quadrotor simulators) and quadratic load drag
+  0.5 rho C_d A = 2.3e-3 kg/m (a 10 cm sphere, C_d = 0.47, rho = 1.225 kg/m^3);
+* motion-capture-grade measurements: position 1 mm, velocity 1 cm/s, attitude 0.1 deg, body rates
+  0.01 rad/s, acceleration 0.1 m/s^2 (one standard deviation, white, per control sample);
+* 10 ms measurement latency (capture, estimation and radio link);
+* calm air (give ``wind`` for a study with wind).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from .environment import Environment, make_environment
+from .rollout import PlantModel
+from .sensing import make_sensing
+from .wind import Wind, calm, parse_wind
+
+PRESETS = ("paper", "realistic")
+
+#: Keys of a preset's ``noise`` mapping (standard deviations; SI, angles in rad).
+NOISE_KEYS = ("pos_std", "vel_std", "euler_std", "rate_std", "accel_std")
+
+
+class PlantPreset(NamedTuple):
+    """A plant preset (plain Python data).
+
+    Attributes:
+      name: ``'paper'``, ``'realistic'`` or ``'custom'`` after overrides.
+      mixer: ``'clip'`` or ``'priority'``.
+      motor_tau: s.  motor_rate_max: rad/s^2 (inf: none).
+      vehicle_drag: (3,) N s/m body frame.  load_drag: kg/m.
+      noise: dict of :data:`NOISE_KEYS` -> standard deviation (0 everywhere: perfect sensing).
+      latency: measurement delay, s (a whole number of every controller's period).
+      wind: wind spec (:func:`quadload_jax.wind.parse_wind`), ``'calm'`` for none.
+    """
+
+    name: str
+    mixer: str
+    motor_tau: float
+    motor_rate_max: float
+    vehicle_drag: tuple
+    load_drag: float
+    noise: dict
+    latency: float
+    wind: str
+
+
+_ZERO_NOISE = {k: 0.0 for k in NOISE_KEYS}
+_PAPER = PlantPreset("paper", "clip", 0.0, math.inf, (0.0, 0.0, 0.0), 0.0, dict(_ZERO_NOISE), 0.0, "calm")
+_REALISTIC = PlantPreset(
+    "realistic", "priority", 0.03, 2000.0, (0.2, 0.2, 0.05), 2.3e-3,
+    {"pos_std": 1e-3, "vel_std": 1e-2, "euler_std": math.radians(0.1), "rate_std": 1e-2, "accel_std": 0.1},
+    0.01, "calm")
+
+
+def preset(name: str) -> PlantPreset:
+    """The preset called ``name`` (ValueError for an unknown name)."""
+    if name == "paper":
+        return _PAPER
+    if name == "realistic":
+        return _REALISTIC
+    raise ValueError(f"unknown plant preset {name!r}; choose from {', '.join(PRESETS)}")
+
+
+def latency_periods(latency: float, control_period: float) -> int:
+    """The latency in whole control periods (ValueError if it is not a whole number of them)."""
+    if not (math.isfinite(latency) and latency >= 0):
+        raise ValueError(f"latency must be a finite number of seconds >= 0, got {latency}")
+    n = round(latency / control_period)
+    if abs(n * control_period - latency) > 1e-9 * max(latency, control_period, 1e-3):
+        raise ValueError(f"latency {latency:g} s is not a whole number of the controller's {control_period:g} s "
+                         "periods")
+    return int(n)
+
+
+def is_calm(wind_spec: str) -> bool:
+    return wind_spec.strip() == "calm"
+
+
+def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, sensing=None) -> PlantModel:
+    """The static :class:`PlantModel` of a preset for a controller of period ``control_period`` s.  A
+    feature is compiled in when the preset uses it; ``motors``/``aero``/``sensing`` force it (a sweep whose
+    axes reach it, e.g. ``--motor-taus 0,0.03``)."""
+    uses_motors = p.motor_tau > 0 or math.isfinite(p.motor_rate_max)
+    uses_aero = any(v > 0 for v in p.vehicle_drag) or p.load_drag > 0 or not is_calm(p.wind)
+    uses_sensing = any(v > 0 for v in p.noise.values())
+    return PlantModel(
+        mixer=p.mixer,
+        motors=bool(uses_motors if motors is None else motors or uses_motors),
+        aero=bool(uses_aero if aero is None else aero or uses_aero),
+        sensing=bool(uses_sensing if sensing is None else sensing or uses_sensing),
+        latency=latency_periods(p.latency, control_period),
+    )
+
+
+def params_kwargs(p: PlantPreset) -> dict:
+    """The :func:`~quadload_jax.params.make_params` keywords of a preset."""
+    return dict(motor_tau=p.motor_tau, motor_rate_max=p.motor_rate_max, vehicle_drag=p.vehicle_drag,
+                load_drag=p.load_drag)
+
+
+def environment_of(p: PlantPreset, dtype=None, *, wind: Wind | None = None) -> Environment:
+    """The :class:`~quadload_jax.environment.Environment` (array leaves) of a preset."""
+    w = wind if wind is not None else (calm(dtype) if is_calm(p.wind) else parse_wind(p.wind, dtype=dtype))
+    return make_environment(sensing=make_sensing(dtype=dtype, **p.noise), wind=w, dtype=dtype)
+
+
+def build(p: PlantPreset, control_period: float, dtype=None):
+    """``(PlantModel, make_params keywords, Environment)`` of a preset."""
+    return model_of(p, control_period), params_kwargs(p), environment_of(p, dtype)

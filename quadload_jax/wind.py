@@ -1,0 +1,468 @@
+"""Wind: a world-frame velocity field in time (world x, y horizontal, **z up**; SI units).
+
+The wind at time ``t`` is the sum of
+
+* a constant **mean** wind, m/s;
+* permanent **steps**: from ``step_time[j]`` on, ``step_velocity[j]`` is added;
+* discrete **gusts** of the MIL-F-8785C "1 - cosine" shape, v = A/2 (1 - cos(2 pi (t - t0)/D)) for
+  t0 <= t <= t0 + D and 0 otherwise (peak A at t0 + D/2, back to zero at the end);
+* **Dryden turbulence** (MIL-F-8785C, MIL-HDBK-1797), a seeded filtered-noise process.
+
+:func:`wind_at` gives the deterministic part (mean + steps + gusts).  Turbulence has a state
+(:class:`TurbulenceState`) that a rollout carries through its ``lax.scan``: :func:`turbulence_init` draws
+it from the stationary distribution, :func:`turbulence_step` advances it by ``dt`` with one
+``jax.random.normal`` draw, :func:`turbulence_velocity` gives the world-frame gust velocity.
+
+Turbulence frame.  u is along the horizontal mean wind (world +x when the horizontal mean wind is 0), v is
+horizontal and 90 deg to the left of u (e_z x u), w is vertical (world +z).  The airspeed in the forming
+filters is V = max(|mean|, airspeed_min): a hovering vehicle's airspeed is the mean wind speed, which may be
+0.  Steps and gusts change neither the frame nor V.
+
+Forming filters (time constants T = L / V)::
+
+    H_u(s) = sigma_u sqrt(2 L_u / (pi V)) / (1 + T_u s)
+    H_v(s) = sigma_v sqrt(L_v / (pi V)) (1 + sqrt(3) T_v s) / (1 + T_v s)^2      (w: the same with L_w)
+
+with stationary variances sigma_u^2, sigma_v^2, sigma_w^2 and autocorrelations exp(-r) (u) and
+exp(-r)(1 - r/2) (v, w), r = tau / T.
+
+Discretisation (exact: the sampled process has the continuous process's covariance at every lag, for any
+``dt``).  The state is dimensionless with unit-variance scaling, so sigma only multiplies the output: zero
+sigma gives exactly zero turbulence, also in gradients.
+
+* u: first-order Gauss-Markov x' = a x + sqrt(1 - a^2) n, a = exp(-h), h = dt / T_u.
+* v, w: the double pole as a cascade z1' = p (-z1 + sqrt(2/p) n(t)), z2' = p (z1 - z2), p = 1/T, output
+  sqrt(3/2) (z1 + (1/sqrt(3) - 1) z2), whose transfer function is the (1 + sqrt(3) T s)/(1 + T s)^2 above
+  and whose stationary covariance is P = [[1, 1/2], [1/2, 1/2]] (output variance 1).  The transition is
+  exp(A dt) = exp(-h) [[1, 0], [h, 1]] in closed form; the discrete noise covariance
+  Q = 2 int_0^h exp(-2s) [[1, s], [s, s^2]] ds = [[P1(x), P2(x)/2], [P2(x)/2, P3(x)/2]], x = 2h, with
+  P_n the regularised lower incomplete gamma function (a power series for x < 1, the closed form above,
+  so no cancellation in float32), and its Cholesky factor in closed form.  Q = P - Phi P Phi^T, so the
+  stationary distribution is preserved exactly.
+
+All functions are pure and unjitted; :class:`Wind` and :class:`TurbulenceState` have array leaves only,
+so a batch of winds is a ``vmap`` and every leaf can be differentiated.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+FT = 0.3048  #: one foot, m
+KNOT = 1852.0 / 3600.0  #: one knot, m/s
+
+#: MIL-F-8785C wind speed at 20 ft (W20) for light, moderate and severe turbulence: 15, 30, 45 kn, m/s.
+W20_LIGHT = 15.0 * KNOT
+W20_MODERATE = 30.0 * KNOT
+W20_SEVERE = 45.0 * KNOT
+W20_LEVELS = {"light": W20_LIGHT, "moderate": W20_MODERATE, "severe": W20_SEVERE}
+
+#: Altitude of the ``dryden:`` terms of :func:`parse_wind`: the paper's 1.5 m hover height, m.
+DRYDEN_ALTITUDE = 1.5
+DEFAULT_AIRSPEED_MIN = 1.0  #: default floor on V in the forming filters, m/s
+_LOW_ALT_MIN_FT, _LOW_ALT_MAX_FT = 10.0, 1000.0
+
+
+class Wind(NamedTuple):
+    """A wind field; every leaf an array (S steps and G gusts are static shapes, possibly 0).
+
+    Attributes:
+      mean: constant wind, world frame, m/s, (3,).
+      step_time: time each step starts, s, (S,).
+      step_velocity: velocity each step adds from its start on, world frame, m/s, (S, 3).
+      gust_start: t0 of each 1 - cosine gust, s, (G,).
+      gust_duration: D of each gust (> 0), s, (G,).
+      gust_velocity: peak velocity A of each gust (reached at t0 + D/2), world frame, m/s, (G, 3).
+      turb_sigma: Dryden intensities (sigma_u, sigma_v, sigma_w) in the turbulence frame, m/s, (3,).
+      turb_length: Dryden scale lengths (L_u, L_v, L_w), m, (3,), > 0.
+      turb_airspeed_min: floor on the airspeed V used in the forming filters, m/s, (), > 0.
+    """
+
+    mean: jnp.ndarray
+    step_time: jnp.ndarray
+    step_velocity: jnp.ndarray
+    gust_start: jnp.ndarray
+    gust_duration: jnp.ndarray
+    gust_velocity: jnp.ndarray
+    turb_sigma: jnp.ndarray
+    turb_length: jnp.ndarray
+    turb_airspeed_min: jnp.ndarray
+
+
+class TurbulenceState(NamedTuple):
+    """Dimensionless Dryden filter states (unit-variance scaling; the output is sigma times them).
+
+    Attributes:
+      u: first-order state of the longitudinal channel, ().
+      v: cascade states (z1, z2) of the lateral channel, (2,).
+      w: cascade states (z1, z2) of the vertical channel, (2,).
+    """
+
+    u: jnp.ndarray
+    v: jnp.ndarray
+    w: jnp.ndarray
+
+
+# --------------------------------------------------------------------------------------------- building
+
+
+def _vector(name: str, value, unit: str) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be three numbers ({unit}), got {value!r}") from None
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be three finite numbers ({unit}), got {value!r}")
+    return v
+
+
+def _number(name: str, value, unit: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number ({unit}), got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number ({unit}), got {value!r}")
+    return v
+
+
+def make_wind(mean=(0.0, 0.0, 0.0), steps=(), gusts=(), turbulence=None, dtype=None) -> Wind:
+    """Build a validated :class:`Wind`.
+
+    Args:
+      mean: constant wind (vx, vy, vz), world frame, m/s.
+      steps: sequence of ``(t, (vx, vy, vz))``: from t s on, the velocity (m/s) is added.
+      gusts: sequence of ``(t0, duration, (vx, vy, vz))``: a 1 - cosine gust from t0 s lasting duration s
+        (> 0), peak velocity (m/s) at t0 + duration/2.
+      turbulence: ``None`` (none) or ``dict(sigma=(3,) m/s >= 0, length=(3,) m > 0, airspeed_min=1.0 m/s > 0)``,
+        e.g. :func:`dryden_low_altitude`'s result.
+      dtype: floating dtype of the leaves (default: JAX's default float).
+
+    Raises:
+      ValueError: (one line) on non-finite values, negative sigma, non-positive length, duration or
+        airspeed_min, malformed entries or unknown turbulence keys.
+    """
+    mean = _vector("mean wind", mean, "m/s")
+    st, sv = [], []
+    for k, entry in enumerate(steps):
+        try:
+            t, vel = entry
+        except (TypeError, ValueError):
+            raise ValueError(f"step {k} must be (t, (vx, vy, vz)), got {entry!r}") from None
+        st.append(_number(f"step {k} time", t, "s"))
+        sv.append(_vector(f"step {k} velocity", vel, "m/s"))
+    g0, gd, gv = [], [], []
+    for k, entry in enumerate(gusts):
+        try:
+            t0, dur, vel = entry
+        except (TypeError, ValueError):
+            raise ValueError(f"gust {k} must be (t0, duration, (vx, vy, vz)), got {entry!r}") from None
+        g0.append(_number(f"gust {k} start", t0, "s"))
+        d = _number(f"gust {k} duration", dur, "s")
+        if d <= 0:
+            raise ValueError(f"gust {k} duration must be > 0 s, got {dur!r}")
+        gd.append(d)
+        gv.append(_vector(f"gust {k} velocity", vel, "m/s"))
+    if turbulence is None:
+        sigma, length, vmin = np.zeros(3), np.ones(3), DEFAULT_AIRSPEED_MIN
+    else:
+        if not isinstance(turbulence, dict):
+            raise ValueError(f"turbulence must be None or dict(sigma=, length=, airspeed_min=), got {turbulence!r}")
+        unknown = set(turbulence) - {"sigma", "length", "airspeed_min"}
+        if unknown or "sigma" not in turbulence or "length" not in turbulence:
+            raise ValueError(f"turbulence needs keys sigma, length (optionally airspeed_min), got {sorted(turbulence)}")
+        sigma = _vector("turbulence sigma", turbulence["sigma"], "m/s")
+        length = _vector("turbulence length", turbulence["length"], "m")
+        vmin = _number("turbulence airspeed_min", turbulence.get("airspeed_min", DEFAULT_AIRSPEED_MIN), "m/s")
+        if np.any(sigma < 0):
+            raise ValueError(f"turbulence sigma must be >= 0 m/s, got {sigma.tolist()}")
+        if np.any(length <= 0):
+            raise ValueError(f"turbulence length must be > 0 m, got {length.tolist()}")
+        if vmin <= 0:
+            raise ValueError(f"turbulence airspeed_min must be > 0 m/s, got {vmin}")
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return Wind(
+        mean=f(mean),
+        step_time=f(np.asarray(st, dtype=float).reshape(len(st))),
+        step_velocity=f(np.asarray(sv, dtype=float).reshape(len(sv), 3)),
+        gust_start=f(np.asarray(g0, dtype=float).reshape(len(g0))),
+        gust_duration=f(np.asarray(gd, dtype=float).reshape(len(gd))),
+        gust_velocity=f(np.asarray(gv, dtype=float).reshape(len(gv), 3)),
+        turb_sigma=f(sigma),
+        turb_length=f(length),
+        turb_airspeed_min=f(vmin),
+    )
+
+
+def calm(dtype=None) -> Wind:
+    """No wind: zero mean, no steps, no gusts, zero turbulence intensities."""
+    return make_wind(dtype=dtype)
+
+
+def dryden_low_altitude(altitude_m, wind_speed_20ft) -> dict:
+    """MIL-F-8785C (MIL-HDBK-1797) low-altitude Dryden parameters, for h < 1000 ft.
+
+    With h the altitude in ft and W20 the wind speed at 20 ft: L_w = h, L_u = L_v = h / (0.177 +
+    0.000823 h)^1.2 (ft, returned in m); sigma_w = 0.1 W20, sigma_u = sigma_v = sigma_w / (0.177 +
+    0.000823 h)^0.4 (the unit of W20).  h is clamped to >= 10 ft (the height of the W20 reference is 20 ft
+    and the scale lengths vanish at the ground; evaluating no lower than 10 ft is the usual practice, so a
+    hovering vehicle at 1.5 m sees the 10 ft values); at 1.5 m this gives
+    L_u = L_v = 23.0 m, L_w = 3.05 m.  (MIL-HDBK-1797 writes the lateral filter with 2 L_v and L_u = 2 L_v;
+    the forms of this module are MIL-F-8785C's, with L_v = L_u.)
+
+    Args:
+      altitude_m: altitude above ground, m (0 <= h <= 304.8 m; floats, NumPy or JAX arrays).
+      wind_speed_20ft: W20, m/s (>= 0); :data:`W20_LIGHT`, :data:`W20_MODERATE`, :data:`W20_SEVERE`.
+
+    Returns:
+      ``dict(sigma=(..., 3) m/s, length=(..., 3) m)`` for (u, v, w): NumPy float64 for Python/NumPy inputs
+      (usable as :func:`make_wind`'s ``turbulence``), JAX arrays (traceable) for JAX inputs.
+
+    Raises:
+      ValueError: for concrete inputs out of range (negative, non-finite, above 1000 ft).
+    """
+    jax_in = isinstance(altitude_m, jax.Array) or isinstance(wind_speed_20ft, jax.Array)
+    xp = jnp if jax_in else np
+    if not jax_in:
+        h, w20 = np.asarray(altitude_m, dtype=float), np.asarray(wind_speed_20ft, dtype=float)
+        if not (np.all(np.isfinite(h)) and np.all(h >= 0) and np.all(h <= _LOW_ALT_MAX_FT * FT)):
+            raise ValueError(f"low-altitude Dryden needs 0 <= altitude <= {_LOW_ALT_MAX_FT * FT:g} m, "
+                             f"got {altitude_m!r}")
+        if not (np.all(np.isfinite(w20)) and np.all(w20 >= 0)):
+            raise ValueError(f"wind speed at 20 ft must be finite and >= 0 m/s, got {wind_speed_20ft!r}")
+    else:
+        h, w20 = jnp.asarray(altitude_m), jnp.asarray(wind_speed_20ft)
+    h_ft = xp.clip(h / FT, _LOW_ALT_MIN_FT, _LOW_ALT_MAX_FT)
+    base = 0.177 + 0.000823 * h_ft
+    l_uv = h_ft / base**1.2 * FT
+    sigma_w = 0.1 * w20 * xp.ones_like(h_ft)
+    sigma_uv = sigma_w / base**0.4
+    return dict(sigma=xp.stack([sigma_uv, sigma_uv, sigma_w], axis=-1),
+                length=xp.stack([l_uv, l_uv, h_ft * FT], axis=-1))
+
+
+# ------------------------------------------------------------------------------------- deterministic part
+
+
+def wind_at(wind: Wind, t):
+    """Deterministic wind (mean + steps + gusts) at time ``t`` s (scalar, may be traced), world, m/s, (3,)."""
+    t = jnp.asarray(t, wind.mean.dtype)
+    on = (t >= wind.step_time).astype(wind.mean.dtype)
+    steps = on @ wind.step_velocity
+    tau = (t - wind.gust_start) / wind.gust_duration
+    inside = (tau >= 0) & (tau <= 1)
+    shape = jnp.where(inside, 0.5 * (1.0 - jnp.cos(2.0 * jnp.pi * tau)), 0.0)
+    return wind.mean + steps + shape @ wind.gust_velocity
+
+
+def _safe_norm(v):
+    """|v| with a zero (not NaN) gradient at v = 0."""
+    n2 = jnp.sum(v * v)
+    pos = n2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
+
+
+def _horizontal_direction(mean):
+    """Unit vector along the horizontal part of ``mean`` (world +x when it is 0), (3,); safe gradients."""
+    horiz = mean * jnp.array([1.0, 1.0, 0.0], mean.dtype)
+    n = _safe_norm(horiz)
+    pos = n > 0
+    ex = jnp.array([1.0, 0.0, 0.0], mean.dtype)
+    return jnp.where(pos, horiz / jnp.where(pos, n, 1.0), ex)
+
+
+def turbulence_frame(wind: Wind):
+    """Rotation from the turbulence frame (u, v, w) to the world frame, (3, 3): columns are u_hat (along
+    the horizontal mean wind, or +x), v_hat = e_z x u_hat, e_z."""
+    u = _horizontal_direction(wind.mean)
+    v = jnp.stack([-u[1], u[0], jnp.zeros((), u.dtype)])
+    return jnp.stack([u, v, jnp.array([0.0, 0.0, 1.0], u.dtype)], axis=1)
+
+
+def airspeed(wind: Wind):
+    """Airspeed V of the forming filters: max(|mean|, turb_airspeed_min), m/s, ()."""
+    return jnp.maximum(_safe_norm(wind.mean), wind.turb_airspeed_min)
+
+
+def time_constants(wind: Wind):
+    """Forming-filter time constants (T_u, T_v, T_w) = L / V, s, (3,)."""
+    return wind.turb_length / airspeed(wind)
+
+
+def with_mean_speed(wind: Wind, speed) -> Wind:
+    """``wind`` with a horizontal mean wind of magnitude ``speed`` m/s (scalar; may be traced, e.g. under
+    ``vmap`` over an array of speeds) along the current horizontal mean's direction (world +x when it is
+    0); the vertical mean is dropped.  A negative traced speed reverses the direction; a concrete negative
+    or non-finite speed is a ValueError."""
+    if isinstance(speed, (int, float)) and not (math.isfinite(speed) and speed >= 0):
+        raise ValueError(f"mean wind speed must be a finite number >= 0 m/s, got {speed!r}")
+    s = jnp.asarray(speed, wind.mean.dtype)
+    return wind._replace(mean=s * _horizontal_direction(wind.mean))
+
+
+# ---------------------------------------------------------------------------------------------- turbulence
+
+_C2 = 1.0 / math.sqrt(3.0) - 1.0  # output weight of z2 in the lateral/vertical cascade
+_GAIN2 = math.sqrt(1.5)  # normalises the cascade output to unit variance
+
+
+def _lower_gamma(n: int, x):
+    """Regularised lower incomplete gamma P(n, x) = 1 - exp(-x) sum_{k<n} x^k/k!, integer n >= 1, for
+    0 <= x <= 100, without cancellation: the series exp(-x) sum_{k>=n} x^k/k! (12 terms) below x = 1."""
+    xs = jnp.minimum(x, 1.0)
+    tail = jnp.ones_like(xs)
+    for k in range(n + 12, n, -1):  # Horner: 1 + x/(n+1) (1 + x/(n+2) (...))
+        tail = 1.0 + xs / k * tail
+    series = jnp.exp(-xs) * xs**n / math.factorial(n) * tail
+    xl = jnp.maximum(x, 1.0)
+    partial = sum(xl**k / math.factorial(k) for k in range(n))
+    closed = 1.0 - jnp.exp(-xl) * partial
+    return jnp.where(x < 1.0, series, closed)
+
+
+def _cascade_factors(h):
+    """Transition (a, a h) and Cholesky factor (l11, l21, l22) of the exact discrete cascade over h = dt/T."""
+    x = 2.0 * jnp.minimum(h, 50.0)
+    q11 = -jnp.expm1(-x)
+    q12 = 0.5 * _lower_gamma(2, x)
+    q22 = 0.5 * _lower_gamma(3, x)
+    l11 = jnp.sqrt(q11)
+    l21 = q12 / l11
+    det = q11 * q22 - q12 * q12
+    l22 = jnp.sqrt(jnp.maximum(det / q11, jnp.finfo(q11.dtype).tiny))
+    a = jnp.exp(-h)
+    return a, l11, l21, l22
+
+
+def turbulence_init(wind: Wind, key) -> TurbulenceState:
+    """Filter states drawn from the stationary distribution (no start-up transient): u ~ N(0, 1), each
+    cascade ~ N(0, [[1, 1/2], [1/2, 1/2]]) (Cholesky [[1, 0], [1/2, 1/2]]).  Independent of the wind's
+    values (only its dtype), so a batch of winds may share one key.  ``key``: a ``jax.random`` key."""
+    n = jax.random.normal(key, (5,), wind.turb_sigma.dtype)
+    return TurbulenceState(u=n[0], v=jnp.stack([n[1], 0.5 * (n[1] + n[2])]),
+                           w=jnp.stack([n[3], 0.5 * (n[3] + n[4])]))
+
+
+def turbulence_step(wind: Wind, state: TurbulenceState, key, dt: float) -> TurbulenceState:
+    """Advance the Dryden filters by ``dt`` s (a static Python float > 0) with one normal draw (5,) from
+    ``key``; exact for any dt (module docstring), differentiable in sigma, L, V."""
+    dt = float(dt)
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"turbulence time step must be > 0 s, got {dt}")
+    n = jax.random.normal(key, (5,), wind.turb_sigma.dtype)
+    h = dt / time_constants(wind)
+    au = jnp.exp(-h[0])
+    u = au * state.u + jnp.sqrt(-jnp.expm1(-2.0 * h[0])) * n[0]
+
+    def cascade(z, hk, n1, n2):
+        a, l11, l21, l22 = _cascade_factors(hk)
+        return jnp.stack([a * z[0] + l11 * n1, a * (hk * z[0] + z[1]) + l21 * n1 + l22 * n2])
+
+    return TurbulenceState(u=u, v=cascade(state.v, h[1], n[1], n[2]), w=cascade(state.w, h[2], n[3], n[4]))
+
+
+def turbulence_body(wind: Wind, state: TurbulenceState):
+    """Turbulence velocity in the turbulence frame (u, v, w), m/s, (3,)."""
+    unit = jnp.stack([state.u, _GAIN2 * (state.v[0] + _C2 * state.v[1]), _GAIN2 * (state.w[0] + _C2 * state.w[1])])
+    return wind.turb_sigma * unit
+
+
+def turbulence_velocity(wind: Wind, state: TurbulenceState):
+    """Turbulence (gust) velocity in the world frame, m/s, (3,): :func:`turbulence_frame` times
+    :func:`turbulence_body`.  Exactly zero when ``turb_sigma`` is zero."""
+    return turbulence_frame(wind) @ turbulence_body(wind, state)
+
+
+def wind_velocity(wind: Wind, t, state: TurbulenceState | None = None):
+    """Total wind at time ``t`` s: :func:`wind_at` plus, when ``state`` is given, the turbulence, world, m/s, (3,)."""
+    v = wind_at(wind, t)
+    return v if state is None else v + turbulence_velocity(wind, state)
+
+
+# ------------------------------------------------------------------------------------------- command line
+
+
+def _floats(term: str, body: str, count: int, form: str) -> list:
+    parts = body.split(",") if body else []
+    if len(parts) != count:
+        raise ValueError(f"bad wind term {term!r}: expected {form}")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"bad wind term {term!r}: expected {form} (numbers)") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"bad wind term {term!r}: values must be finite")
+    return vals
+
+
+def parse_wind(text: str, dtype=None) -> Wind:
+    """Parse a command-line wind description into a :class:`Wind`.
+
+    Terms, joined by ``+``: ``calm`` (alone); ``const:VX,VY,VZ`` or a bare number ``SPEED`` (mean wind SPEED
+    m/s along +x; at most one mean term); ``step:T,VX,VY,VZ``; ``gust:T0,DURATION,VX,VY,VZ``;
+    ``dryden:W20`` (W20 m/s) or ``dryden:light|moderate|severe`` (15/30/45 kn): low-altitude Dryden
+    turbulence at :data:`DRYDEN_ALTITUDE` (1.5 m), with a mean wind of W20 along +x unless a mean term is
+    given (at most one dryden term).  Example: ``const:3,0,0+gust:20,2,2,0,0+dryden:light``.
+
+    Raises:
+      ValueError: one line naming the bad term.
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError(f"wind must be 'calm', SPEED or terms const:/step:/gust:/dryden: joined by '+', got {text!r}")
+    terms = [t.strip() for t in re.split(r"(?<![0-9.][eE])\+", text.strip())]  # not the '+' of 1e+3
+    mean, steps, gusts, dryden = None, [], [], None
+    for term in terms:
+        kind, colon, body = term.partition(":")
+        kind = kind.strip().lower()
+        if kind == "calm" and not body:
+            if len(terms) > 1:
+                raise ValueError(f"bad wind term {term!r}: 'calm' cannot be combined with other terms")
+        elif not colon and _is_number(term):
+            if mean is not None:
+                raise ValueError(f"bad wind term {term!r}: more than one mean-wind term (const: or SPEED)")
+            mean = _floats(term, term, 1, "SPEED") + [0.0, 0.0]
+        elif kind == "const":
+            if mean is not None:
+                raise ValueError(f"bad wind term {term!r}: more than one mean-wind term (const: or SPEED)")
+            mean = _floats(term, body, 3, "const:VX,VY,VZ")
+        elif kind == "step":
+            t, *v = _floats(term, body, 4, "step:T,VX,VY,VZ")
+            steps.append((t, v))
+        elif kind == "gust":
+            t0, dur, *v = _floats(term, body, 5, "gust:T0,DURATION,VX,VY,VZ")
+            if dur <= 0:
+                raise ValueError(f"bad wind term {term!r}: gust duration must be > 0 s")
+            gusts.append((t0, dur, v))
+        elif kind == "dryden":
+            if dryden is not None:
+                raise ValueError(f"bad wind term {term!r}: more than one dryden term")
+            level = body.strip().lower()
+            if level in W20_LEVELS:
+                dryden = W20_LEVELS[level]
+            else:
+                (dryden,) = _floats(term, body, 1, "dryden:W20 (m/s) or dryden:light|moderate|severe")
+                if dryden < 0:
+                    raise ValueError(f"bad wind term {term!r}: W20 must be >= 0 m/s")
+        else:
+            raise ValueError(f"bad wind term {term!r}: expected calm, SPEED, const:, step:, gust: or dryden:")
+    turbulence = None
+    if dryden is not None:
+        turbulence = dryden_low_altitude(DRYDEN_ALTITUDE, dryden)
+        if mean is None:
+            mean = [dryden, 0.0, 0.0]
+    return make_wind(mean=mean if mean is not None else (0.0, 0.0, 0.0), steps=steps, gusts=gusts,
+                     turbulence=turbulence, dtype=dtype)
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
