@@ -33,12 +33,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from . import plant
+from .integrators import rk4_stages
 from .params import Params
 from .plant import PlantAux, State
 from .rotors import rotor_speeds_to_inputs
+from .wind import safe_norm as _norm
 
 DEFAULT_RESTITUTION = 0.0  #: inextensible cable that does not bounce
 #: k = EA / L, N/m: a 0.5 m braided polyester line, EA ~ 1e3-1e4 N, gives k ~ 2e3-2e4 N/m.
@@ -103,44 +104,6 @@ def make_cable_params(restitution=DEFAULT_RESTITUTION, stiffness=DEFAULT_STIFFNE
             raise ValueError(f"{name} must be finite and {text}, got {np.array2string(v, max_line_width=10**6)}")
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     return CableParams(f(restitution), f(stiffness), f(damping), f(friction))
-
-
-def _norm(v, floor=0.0):
-    """|v| over the last axis, with a finite derivative everywhere (``max(|v|, floor)``; 0 at v = 0)."""
-    sq = jnp.sum(v**2, axis=-1)
-    pos = sq > floor**2
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), floor)
-
-
-def _tree_where(cond, a, b):
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
-
-
-def rk4_stages(f, y, h):
-    """One RK4 step of length ``h`` (the arithmetic of :func:`quadload_jax.integrators.rk4_step` at local
-    time 0) that returns the ``aux`` of all four stages: ``(y_next, (aux1, aux2, aux3, aux4))``."""
-    axpy = lambda a, x, y0: jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y0)  # noqa: E731
-    k1, a1 = f(0.0 * h, y)
-    k2, a2 = f(0.5 * h, axpy(0.5 * h, k1, y))
-    k3, a3 = f(0.5 * h, axpy(0.5 * h, k2, y))
-    k4, a4 = f(h, axpy(h, k3, y))
-    y_next = jax.tree_util.tree_map(lambda yi, a, b, c, d: yi + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d),
-                                    y, k1, k2, k3, k4)
-    return y_next, (a1, a2, a3, a4)
-
-
-def rk4_rolled(f, y, h):
-    """:func:`rk4_stages` with the four stages in a ``lax.scan`` (one traced copy of f: smaller programs,
-    faster compilation, the same arithmetic); the stages' aux are stacked on a leading axis of 4."""
-    cs = jnp.array([0.0, 0.5, 0.5, 1.0], jnp.asarray(h).dtype)
-
-    def stage(k_prev, c):
-        k, aux = f(c * h, jax.tree_util.tree_map(lambda yi, ki: yi + (c * h) * ki, y, k_prev))
-        return k, (k, aux)
-
-    _, (ks, auxes) = lax.scan(stage, jax.tree_util.tree_map(jnp.zeros_like, y), cs)
-    y_next = jax.tree_util.tree_map(lambda yi, k: yi + (h / 6.0) * (k[0] + 2.0 * k[1] + 2.0 * k[2] + k[3]), y, ks)
-    return y_next, auxes
 
 
 def cartesian_from_chart(params: Params, state: State):
@@ -370,7 +333,7 @@ def elastic_step(params: Params, state: State, cstate: CableState, rotor_speeds_
         ext = None if external_at is None else external_at(tl)
         return elastic_vector_field(params, s, lp, lv, rotor_speeds_at(tl), stiffness, damping, ext, width)
 
-    (s1, lp, lv), (aux, *_) = rk4_stages(f, (state, cstate.load_pos, cstate.load_vel), h)
+    (s1, lp, lv), (aux, *_) = rk4_stages(f, jnp.zeros((), h.dtype), (state, cstate.load_pos, cstate.load_vel), h)
     if friction is not None:
         lp, lv, _ = ground_contact(lp, lv, h, friction)
     slack = _norm(lp - s1.pos) < params.cable_length

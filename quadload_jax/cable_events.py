@@ -29,7 +29,7 @@ Branches are ``lax.cond`` (only the taken one runs under plain jit; under ``vmap
 selected), iteration counts are static: the step jits, vmaps and differentiates.  Gradients do not go
 through the root iterations: the event time gets the implicit-function derivative ``dtau = -df / f'``
 (:func:`_at_root`).  Every RK4 step and sub-step runs its four stages in a ``lax.scan``
-(:func:`quadload_jax.cable.rk4_rolled`: the arithmetic of ``rk4_step``, one traced copy of the vector
+(:func:`quadload_jax.integrators.rk4_rolled`: the arithmetic of ``rk4_step``, one traced copy of the vector
 field), which keeps the compiled program and its compile time small (about 4x smaller, 2x faster).
 The global error is of fourth order in dt (tests/test_cable.py measures it against an event-driven
 reference: 3.98).
@@ -44,10 +44,12 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import plant
-from .cable import (CableState, _norm, _tree_where, cartesian_from_chart, chart_from_cartesian, free_vector_field,
-                    ground_contact, rk4_rolled, sync_chart, tautening_impulse)
+from .cable import (CableState, cartesian_from_chart, chart_from_cartesian, free_vector_field, ground_contact,
+                    sync_chart, tautening_impulse)
+from .integrators import rk4_rolled, tree_where as _tree_where
 from .params import Params
 from .plant import State
+from .wind import safe_norm as _norm
 
 #: Illinois iterations per located event (static).  The test scenario needs 5 for the full accuracy in
 #: float64 at dt = 4e-3 ... 5e-4 s; 8 leaves room for sharper tension changes within a step.

@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 
 def _axpy(a, x, y):
     return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def rk4_step(f, t, y, dt):
-    """One classical Runge-Kutta-4 step of dy/dt = f(t, y) for a pytree ``y``.
+def tree_where(cond, a, b):
+    """Leafwise ``jnp.where(cond, a, b)`` of two pytrees of the same structure (``cond`` broadcasts)."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def rk4_stages(f, t, y, dt):
+    """One classical Runge-Kutta-4 step of dy/dt = f(t, y) for a pytree ``y``, with every stage's aux.
 
     Args:
       f: ``f(t, y) -> (dy, aux)``; ``dy`` has the structure of ``y``; ``aux`` is any pytree.
@@ -19,13 +25,36 @@ def rk4_step(f, t, y, dt):
       dt: step, s.
 
     Returns:
-      ``(y_next, aux0)`` where ``aux0`` is the ``aux`` of the first stage (evaluated at ``(t, y)``).
+      ``(y_next, (aux1, aux2, aux3, aux4))``, the ``aux`` of the four stages (times t, t + dt/2, t + dt/2,
+      t + dt).
     """
-    k1, aux0 = f(t, y)
-    k2, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
-    k3, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
-    k4, _ = f(t + dt, _axpy(dt, k3, y))
+    k1, a1 = f(t, y)
+    k2, a2 = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
+    k3, a3 = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
+    k4, a4 = f(t + dt, _axpy(dt, k3, y))
     y_next = jax.tree_util.tree_map(
         lambda yi, a, b, c, d: yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4
     )
-    return y_next, aux0
+    return y_next, (a1, a2, a3, a4)
+
+
+def rk4_step(f, t, y, dt):
+    """One classical Runge-Kutta-4 step (:func:`rk4_stages`): ``(y_next, aux0)``, ``aux0`` the ``aux`` of
+    the first stage (evaluated at ``(t, y)``); the other stages' aux are not computed in a jitted program."""
+    y_next, auxes = rk4_stages(f, t, y, dt)
+    return y_next, auxes[0]
+
+
+def rk4_rolled(f, y, h):
+    """:func:`rk4_stages` from local time 0 with the four stages in a ``lax.scan`` (one traced copy of f:
+    smaller programs, faster compilation, the same arithmetic); the stages' aux are stacked on a leading
+    axis of 4."""
+    cs = jnp.array([0.0, 0.5, 0.5, 1.0], jnp.asarray(h).dtype)
+
+    def stage(k_prev, c):
+        k, aux = f(c * h, jax.tree_util.tree_map(lambda yi, ki: yi + (c * h) * ki, y, k_prev))
+        return k, (k, aux)
+
+    _, (ks, auxes) = jax.lax.scan(stage, jax.tree_util.tree_map(jnp.zeros_like, y), cs)
+    y_next = jax.tree_util.tree_map(lambda yi, k: yi + (h / 6.0) * (k[0] + 2.0 * k[1] + 2.0 * k[2] + k[3]), y, ks)
+    return y_next, auxes

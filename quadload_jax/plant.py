@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from .params import Params
 from .rotors import rotor_speeds_to_inputs
+from .wind import safe_norm
 
 # Status bits (per run, OR-accumulated over a rollout; a bitmask instead of exceptions, so that one bad
 # member of a batch never stops the others; docs/model.md, 'Status bits').
@@ -191,13 +192,6 @@ def load_velocity(params: Params, state: State):
     return state.vel + cable_vector(params, state)[1]
 
 
-def _safe_norm(v):
-    """|v| with a zero (not NaN) derivative at v = 0."""
-    sq = jnp.sum(v**2)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
 def body_frame_drag(params: Params, trig, vel, wind):
     """Linear rotor drag on the vehicle, N, world (3,): -R diag(vehicle_drag) R^T (vel - wind)."""
     c, s = trig
@@ -215,7 +209,7 @@ def body_frame_drag(params: Params, trig, vel, wind):
 def load_drag_force(params: Params, load_vel, wind):
     """Quadratic drag on the load, N, world (3,): -load_drag |v_L - wind| (v_L - wind)."""
     rel = load_vel - wind
-    return -params.load_drag * _safe_norm(rel) * rel
+    return -params.load_drag * safe_norm(rel) * rel
 
 
 def vector_field(params: Params, state: State, rotor_speeds, external: External | None = None):

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from . import plant
 from .controllers.common import Controller, Observation
-from .integrators import rk4_step
+from .integrators import rk4_step, tree_where as _tree_where
 from .mission import Mission, reference
 from .metrics import online_finalize, online_init, online_update
 from .params import SMALL_ANGLE_LIMIT, Params
@@ -138,10 +138,6 @@ class RolloutResult(NamedTuple):
     final_state: plant.State
     status: jnp.ndarray
     metrics: dict | None = None
-
-
-def _tree_where(cond, a, b):
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
 def _all_finite(tree):

@@ -261,17 +261,18 @@ def wind_at(wind: Wind, t):
     return wind.mean + steps + shape @ wind.gust_velocity
 
 
-def _safe_norm(v):
-    """|v| with a zero (not NaN) gradient at v = 0."""
-    n2 = jnp.sum(v * v)
-    pos = n2 > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
+def safe_norm(v, floor=0.0):
+    """|v| over the last axis, ``max(|v|, floor)``, with a finite derivative everywhere (zero, not NaN,
+    at v = 0 with the default floor 0)."""
+    sq = jnp.sum(v**2, axis=-1)
+    pos = sq > floor**2
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), floor)
 
 
 def _horizontal_direction(mean):
     """Unit vector along the horizontal part of ``mean`` (world +x when it is 0), (3,); safe gradients."""
     horiz = mean * jnp.array([1.0, 1.0, 0.0], mean.dtype)
-    n = _safe_norm(horiz)
+    n = safe_norm(horiz)
     pos = n > 0
     ex = jnp.array([1.0, 0.0, 0.0], mean.dtype)
     return jnp.where(pos, horiz / jnp.where(pos, n, 1.0), ex)
@@ -287,7 +288,7 @@ def turbulence_frame(wind: Wind):
 
 def airspeed(wind: Wind):
     """Airspeed V of the forming filters: max(|mean|, turb_airspeed_min), m/s, ()."""
-    return jnp.maximum(_safe_norm(wind.mean), wind.turb_airspeed_min)
+    return jnp.maximum(safe_norm(wind.mean), wind.turb_airspeed_min)
 
 
 def time_constants(wind: Wind):
