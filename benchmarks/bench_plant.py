@@ -1,6 +1,7 @@
 """What realism costs: wall time per simulated second of the paper's ideal plant and of the realistic preset
-(priority mixer, motor lag, drag, noise, latency) and of each feature alone, measured side by side in one
-run, per controller, at one batch size; prints each plant's ratio to the paper plant.
+(priority mixer, motor lag, drag, noise, latency), of each feature alone and of the hybrid and elastic cables
+(on the paper plant, a taut hover-and-square run: the cost of the event machinery), measured side by side in
+one run, per controller, at one batch size; prints each plant's ratio to the paper plant.
 
     python benchmarks/bench_plant.py [--controllers pd,mpc] [--batch 64] [--duration 10] [--repeats 2]
 
@@ -33,15 +34,17 @@ PLANTS = (
     ("noise + latency only", {"noise": dict(preset("realistic").noise), "latency": 0.01}),
     ("drag only", {"vehicle_drag": (0.2, 0.2, 0.05), "load_drag": 2.3e-3}),
     ("realistic", None),
+    ("hybrid cable", {"cable": "hybrid"}),
+    ("elastic cable", {"cable": "elastic"}),
 )
 
 
-def bench(controller: str, plant, batch: int, duration: float, repeats: int) -> dict:
+def bench(controller: str, plant, batch: int, duration: float, repeats: int, cable: str = "rigid") -> dict:
     noise = plant.noise
     ctrl, gains = get_controller(controller, **controller_options(
         controller, physics_dt=1e-3, measurement_noise=(noise["pos_std"], noise["euler_std"])))
     mission = square_mission()
-    model = model_of(plant, ctrl.control_every * 1e-3)
+    model = model_of(plant, ctrl.control_every * 1e-3)._replace(cable=cable)
     config = SimConfig(dt=1e-3, duration=duration, log_every=10, model=model)
     base = make_params(0.3, **params_kwargs(plant))
     env = environment_of(plant)
@@ -77,6 +80,7 @@ def main():
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run")
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--plants", default=None, help="comma list of the plant labels to run (default: all)")
     args = ap.parse_args()
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} cores; batch {args.batch}, "
           f"{args.duration:g} s simulated per run, best of {args.repeats}")
@@ -85,8 +89,12 @@ def main():
     for name in [c.strip() for c in args.controllers.split(",") if c.strip()]:
         base_run = None
         for label, over in PLANTS:
+            if args.plants and label != "paper" and label not in args.plants.split(","):
+                continue
+            over = dict(over) if over is not None else None
+            cable = over.pop("cable", "rigid") if over is not None else "rigid"
             plant = preset("realistic") if over is None else preset("paper")._replace(name="custom", **over)
-            r = bench(name, plant, args.batch, args.duration, args.repeats)
+            r = bench(name, plant, args.batch, args.duration, args.repeats, cable)
             base_run = r["run_s"] if base_run is None else base_run
             print(f"{name:>10} {label:>22} {r['compile_s']:>10.2f} {r['ms_per_sim_s']:>16.2f} "
                   f"{r['steps_per_s']:>14.3e} {r['run_s'] / base_run:>15.2f} {r['ok']:>5d}/{args.batch}", flush=True)

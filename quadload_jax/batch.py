@@ -86,25 +86,32 @@ def batched_rollout(
     key=None,
     batch_environment: bool = False,
     batch_key: bool = False,
+    cable_params=None,
+    init_cable=None,
+    release_time=None,
 ) -> BatchResult:
     """vmap of :func:`~quadload_jax.rollout.rollout` over a leading batch axis (pure, unjitted).
 
     ``params`` and ``init_state`` carry the batch axis on every leaf; ``gains``, ``mission``,
     ``load_schedule``, ``environment`` (:class:`~quadload_jax.environment.Environment`) and ``key`` (random
     keys, (B, 2) batched) too when ``batch_gains``, ``batch_mission``, ``batch_schedule``,
-    ``batch_environment``, ``batch_key`` (else they are shared).
+    ``batch_environment``, ``batch_key`` (else they are shared).  With a hybrid or elastic cable
+    (``config.model.cable``) ``init_cable`` (a :class:`~quadload_jax.cable.CableState`, or None: taut)
+    carries the batch axis like ``init_state``; ``cable_params`` and ``release_time`` are shared.
     With ``episodes`` the metrics are accumulated online; with ``keep_log=False`` memory does not grow with
     the number of time steps.
     """
 
-    def one(p, g, m, s0, sched, env, k):
+    def one(p, g, m, s0, sched, env, k, c0):
         res = rollout(p, g, m, s0, controller, config, episodes=episodes, keep_log=keep_log, band_deg=band_deg,
-                      load_schedule=sched, environment=env, key=k)
+                      load_schedule=sched, environment=env, key=k, cable_params=cable_params, init_cable=c0,
+                      release_time=release_time)
         return BatchResult(res.metrics, res.status, res.log)
 
     ax = lambda flag: 0 if flag else None  # noqa: E731
-    axes = (0, ax(batch_gains), ax(batch_mission), 0, ax(batch_schedule), ax(batch_environment), ax(batch_key))
-    return jax.vmap(one, in_axes=axes)(params, gains, mission, init_state, load_schedule, environment, key)
+    axes = (0, ax(batch_gains), ax(batch_mission), 0, ax(batch_schedule), ax(batch_environment), ax(batch_key), 0)
+    return jax.vmap(one, in_axes=axes)(params, gains, mission, init_state, load_schedule, environment, key,
+                                       init_cable)
 
 
 #: :func:`batched_rollout` jitted (``controller``, ``config`` and the keyword options static).

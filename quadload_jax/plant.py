@@ -38,6 +38,8 @@ STATUS_TILT = 16  #: |roll| or |pitch| exceeded 6 deg (the paper's small-angle r
 STATUS_BELOW_GROUND = 32  #: the vehicle went below z = 0 (the model has no ground); informational
 STATUS_THRUST_GIVEN_UP = 64  #: the attitude-priority mixer changed the collective thrust; informational
 STATUS_TORQUE_GIVEN_UP = 128  #: the priority mixer could not deliver the commanded roll/pitch or yaw torque
+STATUS_CABLE_SLACKENED = 256  #: a hybrid or elastic cable was slack at some step; informational
+STATUS_HIT_GROUND = 512  #: the vehicle reached the ground plane (modelled ground only); fatal for a mission
 
 STATUS_BITS = {
     STATUS_SLACK: "cable slack (tension < 0)",
@@ -48,9 +50,11 @@ STATUS_BITS = {
     STATUS_BELOW_GROUND: "vehicle below z = 0",
     STATUS_THRUST_GIVEN_UP: "collective thrust given up for attitude (priority mixer)",
     STATUS_TORQUE_GIVEN_UP: "torque given up (priority mixer)",
+    STATUS_CABLE_SLACKENED: "cable went slack (hybrid/elastic cable)",
+    STATUS_HIT_GROUND: "vehicle hit the ground",
 }
 #: Bits that make a run's results invalid (as opposed to informational ones).
-STATUS_FATAL = STATUS_SLACK | STATUS_LOAD_ABOVE | STATUS_NONFINITE
+STATUS_FATAL = STATUS_SLACK | STATUS_LOAD_ABOVE | STATUS_NONFINITE | STATUS_HIT_GROUND
 
 
 def describe_status(status: int) -> str:

@@ -58,6 +58,37 @@ def plot_runs(logs: dict, path, title: str = "", fmt: str | None = None) -> None
     fig.savefig(path, dpi=110, format=fmt)
 
 
+def plot_scenario(logs: dict, path, title: str = "", fmt: str | None = None) -> None:
+    """A 3x1 figure of a scenario run (pickup, set-down, release) to ``path``: heights of the vehicle, its
+    reference and the load (the ground at z = 0), the cable tension, the cable's angle off the downward
+    vertical.  ``logs`` maps a label to a single-run Log."""
+    fig = new_figure(figsize=(10, 9))
+    axes = fig.subplots(3, 1, sharex=True)
+    for i, (label, log) in enumerate(logs.items()):
+        ls = _STYLES[i % len(_STYLES)]
+        t = np.asarray(log.t)
+        q, lp = np.asarray(log.quad_pos), np.asarray(log.load_pos)
+        if i == 0:
+            axes[0].plot(t, np.asarray(log.ref_pos)[:, 2], "k:", lw=1.5, label="vehicle reference")
+            axes[0].axhline(0.0, color="0.4", lw=2.0)
+        axes[0].plot(t, q[:, 2], ls, color="C0", label=f"vehicle ({label})")
+        axes[0].plot(t, lp[:, 2], ls, color="C3", label=f"load ({label})")
+        axes[1].plot(t, np.asarray(log.cable_tension), ls, label=label)
+        d = lp - q
+        axes[2].plot(t, np.degrees(np.arctan2(np.hypot(d[:, 0], d[:, 1]), -d[:, 2])), ls, label=label)
+    axes[0].set_ylabel("height z (m)")
+    axes[1].set_ylabel("cable tension (N)")
+    axes[2].set_ylabel("cable angle (deg)")
+    axes[2].set_xlabel("t (s)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, format=fmt)
+
+
 def new_figure(**kw):
     """A matplotlib ``Figure`` (object-oriented, no pyplot); matplotlib is imported on the first figure."""
     from matplotlib.figure import Figure

@@ -22,11 +22,20 @@ from .integrators import rk4_step, tree_where as _tree_where
 from .mission import Mission, reference
 from .metrics import online_finalize, online_init, online_update
 from .params import SMALL_ANGLE_LIMIT, Params
+from .cable import (CableParams, CableState, cartesian_from_chart, elastic_step, elastic_vector_field, make_cable_params,
+                    taut_cable_state)
+from .cable_events import hybrid_step
 from .environment import Environment, external_at, make_environment
 from .rotors import MIXERS, mix, mix_with, motor_speed
 from .sensing import delay_init, delay_push, measure
 from .wind import turbulence_init, turbulence_step, turbulence_velocity
 from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
+
+#: The cable models ``PlantModel.cable`` knows (static): the paper's rigid rod, the hybrid taut/slack
+#: cable (:func:`quadload_jax.cable_events.hybrid_step`), the elastic one (:func:`quadload_jax.cable.elastic_step`).
+CABLES = ("rigid", "hybrid", "elastic")
+#: Cable length after a release, m: long enough never to tauten again within any mission.
+DETACHED_LENGTH = 1.0e4
 
 #: Default interval between logged samples, s.
 LOG_INTERVAL = 0.01
@@ -58,6 +67,12 @@ class PlantModel(NamedTuple):
         :class:`~quadload_jax.environment.Environment`.
       sensing: controllers act on noisy measurements (``Environment.sensing``) instead of the true state.
       latency: measurement delay, whole control periods (>= 0).
+      cable: ``'rigid'`` (the paper's taut rod; a negative tension is a fatal fault), ``'hybrid'``
+        (taut/slack with the switches located inside the step and a tautening jerk) or ``'elastic'`` (a
+        unilateral spring-damper); the last two carry a Cartesian load (:class:`~quadload_jax.cable.CableState`)
+        and record slack as an informational status bit.
+      ground: a ground plane z = 0 for the load (contact and Coulomb friction; with a hybrid or elastic
+        cable) and the vehicle (it is stopped there and the run gets the fatal bit 'hit the ground').
     """
 
     mixer: str = "clip"
@@ -65,6 +80,8 @@ class PlantModel(NamedTuple):
     aero: bool = False
     sensing: bool = False
     latency: int = 0
+    cable: str = "rigid"
+    ground: bool = False
 
     def is_ideal(self) -> bool:
         return self == PlantModel()
@@ -180,6 +197,9 @@ def rollout(
     environment: Environment | None = None,
     key=None,
     init_rotor_speeds=None,
+    cable_params: CableParams | None = None,
+    init_cable: CableState | None = None,
+    release_time=None,
 ) -> RolloutResult:
     """Simulate the closed loop from ``init_state`` for ``config.duration`` seconds.
 
@@ -200,6 +220,13 @@ def rollout(
         ``PRNGKey(0)``); the draw at a control instant is the key folded with the physics step index.
       init_rotor_speeds: rotor speeds at t = 0, rad/s (4,), with motor dynamics (None: the speeds that
         hold vehicle and load in hover, within the speed limit).
+      cable_params: restitution, stiffness, damping and ground friction of a hybrid or elastic cable
+        (:func:`~quadload_jax.cable.make_cable_params`; None: its defaults).
+      init_cable: the Cartesian load and mode at t = 0 (:class:`~quadload_jax.cable.CableState`; None: taut,
+        where ``init_state``'s chart puts the load).  A slack start needs ``init_state``'s cable fields
+        synced (:func:`~quadload_jax.cable.slack_cable_state`).
+      release_time: s; with a hybrid or elastic cable the cable is detached from this time on (the load
+        falls freely; None: never).
 
     Returns:
       :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at
@@ -212,6 +239,10 @@ def rollout(
         raise ValueError(f"log_every ({config.log_every}) must be a multiple of control_every ({k})")
     if model.mixer not in MIXERS:
         raise ValueError(f"mixer must be one of {MIXERS}, got {model.mixer!r}")
+    if model.cable not in CABLES:
+        raise ValueError(f"cable must be one of {CABLES}, got {model.cable!r}")
+    if model.cable == "rigid" and (release_time is not None or init_cable is not None):
+        raise ValueError("a release or a slack start needs a hybrid or elastic cable")
     if int(model.latency) != model.latency or model.latency < 0:
         raise ValueError(f"latency must be a whole number of control periods >= 0, got {model.latency!r}")
     n_ctrl_per_log = config.log_every // k
@@ -228,6 +259,9 @@ def rollout(
     if key is None:
         key = jax.random.PRNGKey(0)
     key_turb0, key_run = jax.random.split(key)
+    cable, ground = model.cable, model.ground
+    if cable != "rigid" and cable_params is None:
+        cable_params = make_cable_params(dtype=dtype)
 
     def plant_params(tt):
         if load_schedule is None:
@@ -239,7 +273,11 @@ def rollout(
     def physics_step(carry, _):
         state, rotor_cmd, ex, status, i = carry
         t = i * dt
-        if not (motors or aero):  # the paper's path, op for op
+        old_cable = ex.get("cable")
+        if cable != "rigid":
+            new_state, ex, aux, bits = _cable_step(plant_params(t), state, rotor_cmd, ex, t)
+            status = status | bits
+        elif not (motors or aero):  # the paper's path, op for op
 
             def f(tt, y):
                 return plant.vector_field(plant_params(tt), y, rotor_cmd)
@@ -254,13 +292,47 @@ def rollout(
                 return plant.vector_field(plant_params(t + tl), y, speeds, ext)
 
             new_state, aux = rk4_step(f, jnp.zeros((), dtype), state, dt)
-            if motors:
-                ex = dict(ex, w=motor_speed(ex["w"], rotor_cmd, params.motor_tau, params.motor_rate_max,
-                                            jnp.asarray(dt, dtype)))
+        if motors:
+            ex = dict(ex, w=motor_speed(ex["w"], rotor_cmd, params.motor_tau, params.motor_rate_max,
+                                        jnp.asarray(dt, dtype)))
         finite = _all_finite(new_state)
-        status = status | _step_status(aux, state) | jnp.where(finite, 0, plant.STATUS_NONFINITE)
+        step_bits = _step_status(aux, state)
+        if cable != "rigid":  # the Cartesian load has no chart to leave: only the taut mode's faults count
+            step_bits = step_bits & ~plant.STATUS_LOAD_ABOVE
+            finite = finite & _all_finite(ex["cable"])
+            ex = dict(ex, cable=_tree_where(finite, ex["cable"], old_cable))
+        status = status | step_bits | jnp.where(finite, 0, plant.STATUS_NONFINITE)
         new_state = _tree_where(finite, new_state, state)
         return (new_state, rotor_cmd, ex, status, i + 1), None
+
+    def _cable_step(p, state, rotor_cmd, ex, t):
+        """One physics step with the hybrid or elastic cable (and the ground): (state, ex, aux, status bits)."""
+        cst = ex["cable"]
+        if release_time is not None:  # detached from release_time on: slack, and never taut again
+            detached = t >= release_time
+            lp, lv = cartesian_from_chart(p, state)
+            newly = detached & ~cst.slack
+            cst = CableState(cst.slack | detached, jnp.where(newly, lp, cst.load_pos), jnp.where(newly, lv, cst.load_vel))
+            p = p._replace(cable_length=jnp.where(detached, jnp.asarray(DETACHED_LENGTH, dtype), p.cable_length))
+        w0 = ex.get("w")
+        speeds_at = ((lambda tl: motor_speed(w0, rotor_cmd, params.motor_tau, params.motor_rate_max, tl))
+                     if motors else (lambda tl: rotor_cmd))
+        ext_at = (lambda tl: external_at(environment, t + tl, ex["gust"])) if aero else None
+        friction = cable_params.friction if ground else None
+        if cable == "hybrid":
+            new_state, cst, aux, _ = hybrid_step(p, state, cst, speeds_at, dt, ext_at, cable_params.restitution,
+                                                 friction)
+        else:
+            new_state, cst, aux = elastic_step(p, state, cst, speeds_at, dt, cable_params.stiffness,
+                                               cable_params.damping, ext_at, friction)
+        bits = jnp.where(cst.slack, plant.STATUS_CABLE_SLACKENED, 0)
+        if ground:  # the vehicle stops on the ground: a fatal event for a mission
+            hit = new_state.pos[2] < 0.0
+            new_state = new_state._replace(
+                pos=new_state.pos.at[2].set(jnp.maximum(new_state.pos[2], 0.0)),
+                vel=new_state.vel.at[2].set(jnp.where(hit, jnp.maximum(new_state.vel[2], 0.0), new_state.vel[2])))
+            bits = bits | jnp.where(hit, plant.STATUS_HIT_GROUND, 0)
+        return new_state, dict(ex, cable=cst), aux, bits.astype(jnp.int32)
 
     def control_step(carry, _):
         state, ctrl_state, prev_vel, ex, status, i = carry
@@ -294,7 +366,7 @@ def rollout(
         carry, acc = outer
         state, ctrl_state, prev_vel, ex, status, i = carry
         t = i * dt
-        w_now, gust_now = ex.get("w"), ex.get("gust")
+        w_now, gust_now, cable_now = ex.get("w"), ex.get("gust"), ex.get("cable")
         carry, (cmds, speeds, infos, seen) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
         # Sample recorded at the start of the interval, with the control applied during it.
         # (with motors: the speed the first RK4 stage uses, i.e. the command itself when tau = 0)
@@ -303,6 +375,14 @@ def rollout(
         p_t = plant_params(t)
         ext = external_at(environment, t, gust_now) if aero else None
         _, aux = plant.vector_field(p_t, state, rotor_speeds, ext)
+        load_pos, load_vel, tension = plant.load_position(p_t, state), plant.load_velocity(p_t, state), aux.cable_tension
+        if cable == "hybrid":
+            load_pos, load_vel = cable_now.load_pos, cable_now.load_vel
+            tension = jnp.where(cable_now.slack, 0.0, jnp.maximum(tension, 0.0))
+        elif cable == "elastic":
+            load_pos, load_vel = cable_now.load_pos, cable_now.load_vel
+            tension = elastic_vector_field(p_t, state, load_pos, load_vel, rotor_speeds, cable_params.stiffness,
+                                           cable_params.damping, ext)[1].cable_tension
         ref = ref_fn(t)
         row = Log(
             t=jnp.asarray(t, dtype),
@@ -312,10 +392,10 @@ def rollout(
             body_rates=state.body_rates,
             cable=state.cable,
             cable_rate=state.cable_rate,
-            load_pos=plant.load_position(p_t, state),
-            load_vel=plant.load_velocity(p_t, state),
+            load_pos=load_pos,
+            load_vel=load_vel,
             load_mass=p_t.load_mass,
-            cable_tension=aux.cable_tension,
+            cable_tension=tension,
             controls=aux.inputs,
             controls_cmd=cmds[0],
             rotor_speeds=rotor_speeds,
@@ -342,6 +422,8 @@ def rollout(
         ex0["w"] = jnp.asarray(init_rotor_speeds, dtype) * jnp.ones(4, dtype)
     if latency > 0:
         ex0["line"] = delay_init(obs0, latency)
+    if cable != "rigid":
+        ex0["cable"] = taut_cable_state(params, init_state) if init_cable is None else init_cable
     if aero:
         tstate = turbulence_init(environment.wind, key_turb0)
         ex0["turb"] = tstate

@@ -26,7 +26,7 @@ FLOORS = (
     ("rotors", "integrators", "mission", "wind"),
     ("plant", "cable", "cable_events"),
     ("controllers.*", "sensing", "environment"),
-    ("metrics", "schedules", "surrogates"),
+    ("metrics", "schedules", "surrogates", "scenarios"),
     ("rollout",),
     ("presets", "batch", "io", "plots", "gains_io"),
     ("paper",),

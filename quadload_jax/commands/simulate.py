@@ -1,5 +1,5 @@
-"""``quadload simulate``: one closed loop on the square mission; metrics printed, log (NPZ) and figure (PNG)
-written."""
+"""``quadload simulate``: one closed loop on the square mission (or a pickup, set-down or release scenario with
+a cable that can go slack); metrics printed, log (NPZ) and figure (PNG) written."""
 
 from __future__ import annotations
 
@@ -11,10 +11,13 @@ import jax
 import numpy as np
 
 from .. import plant
+from ..cable import make_cable_params
 from ..controllers.registry import with_load_estimate
 from ..io import atomic_write
 from ..metrics import METRIC_NAMES, episodes
-from ..rollout import simulate
+from ..mission import mission_duration
+from ..rollout import CABLES, simulate
+from ..scenarios import parse_scenario, scenario_metrics, scenario_setup
 from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from .common import (CLIError, add_plant_args, build_controller, check_switching, environment, finite_float,
                      gains_file, load_estimate, measurement_noise, output_file, plant_setup, set_precision,
@@ -34,7 +37,51 @@ def add_parser(subparsers):
     sim.add_argument("--gains", default=None, help="gains file (JSON, as written by quadload tune)")
     sim.add_argument("--load-schedule", default=None, metavar="SPEC", help=SCHEDULE_HELP)
     add_plant_args(sim)
+    c = sim.add_argument_group("cable and ground (default: the paper's rigid cable, no ground)")
+    c.add_argument("--cable", choices=CABLES, default="rigid",
+                   help="rigid (the paper's taut rod), hybrid (taut/slack with jerks) or elastic (spring-damper)")
+    c.add_argument("--restitution", type=finite_float("--restitution"), default=None,
+                   help="coefficient of restitution of the hybrid cable's jerk, in [0, 1] (0)")
+    c.add_argument("--cable-stiffness", type=finite_float("--cable-stiffness"), default=None,
+                   help="elastic cable stiffness EA/L, N/m (> 0; 1e4)")
+    c.add_argument("--cable-damping", type=finite_float("--cable-damping"), default=None,
+                   help="elastic cable damping, N s/m (>= 0; 5)")
+    c.add_argument("--ground", action="store_true", help="a ground plane z = 0 (on with --scenario)")
+    c.add_argument("--ground-friction", type=finite_float("--ground-friction"), default=None,
+                   help="Coulomb friction of the load on the ground (>= 0; 0.5)")
+    c.add_argument("--scenario", default=None, metavar="SPEC",
+                   help="pickup[:rate=M_S,height=M], setdown[:rate=,height=] or release[:time=S] "
+                        "(needs --cable hybrid or elastic)")
     return sim
+
+
+def _cable_setup(args, dtype):
+    """``(cable, ground, CableParams or None, Scenario or None)`` of the cable options, validated."""
+    scenario = None
+    if args.scenario is not None:
+        try:
+            scenario = parse_scenario(args.scenario)
+        except ValueError as e:
+            raise CLIError(f"--scenario: {e}") from None
+        if args.cable == "rigid":
+            raise CLIError("--scenario needs a cable that can go slack: --cable hybrid or --cable elastic")
+        if args.load_schedule is not None or args.initial_swing:
+            raise CLIError("--scenario sets the mission and the start: no --load-schedule or --initial-swing")
+    given = {k: v for k, v in (("restitution", args.restitution), ("stiffness", args.cable_stiffness),
+                               ("damping", args.cable_damping), ("friction", args.ground_friction)) if v is not None}
+    if args.cable == "rigid":
+        if given or args.ground:
+            raise CLIError("--restitution, --cable-stiffness, --cable-damping and the ground need --cable hybrid "
+                           "or elastic")
+        return "rigid", False, None, None
+    try:
+        cable_params = make_cable_params(**given, dtype=dtype)
+    except ValueError as e:
+        name = str(e).split()[0]
+        flag = {"restitution": "--restitution", "stiffness": "--cable-stiffness", "damping": "--cable-damping",
+                "friction": "--ground-friction"}[name]
+        raise CLIError(f"{flag}: {e}") from None
+    return args.cable, bool(args.ground or scenario is not None), cable_params, scenario
 
 
 def run(args) -> int:
@@ -63,25 +110,37 @@ def run(args) -> int:
         args.load_mass = initial_mass(args.load_schedule)
         masses = [args.load_mass] + list(schedule_pts[1])
     params, mission, duration, dtype = plant_setup(args, masses)
+    cable, ground, cable_params, scenario = _cable_setup(args, dtype)
+    state0 = plant.hover_state(params, mission.start, math.radians(args.initial_swing))
+    init_cable = release = None
+    if scenario is not None:
+        mission, state0, init_cable, release = scenario_setup(scenario, params, dtype)
+        if args.duration is None and scenario.name != "release":
+            duration = mission_duration(mission)
     config = sim_config(args, duration, controller)
+    config = config._replace(model=config.model._replace(cable=cable, ground=ground))
 
     schedule = make_load_schedule(*schedule_pts, dtype=dtype) if schedule_pts is not None else None
     if estimate == "true":
         gains = with_load_estimate(gains, args.load_mass)
     elif estimate != "none":
         gains = with_load_estimate(gains, estimate)
-    state0 = plant.hover_state(params, mission.start, math.radians(args.initial_swing))
     realistic = not config.model.is_ideal()
     res = simulate(params, gains, mission, state0, controller, config, episodes=episodes(mission, config.duration),
                    band_deg=args.band_deg, load_schedule=schedule,
                    environment=environment(args, dtype) if realistic else None,
-                   key=jax.random.PRNGKey(args.seed) if realistic else None)
+                   key=jax.random.PRNGKey(args.seed) if realistic else None,
+                   cable_params=cable_params, init_cable=init_cable, release_time=release)
     metrics = {k: float(res.metrics[k]) for k in METRIC_NAMES}
     status = int(res.status)
     log = jax.tree_util.tree_map(np.asarray, res.log)
+    if scenario is not None:
+        metrics.update(scenario_metrics(log))
 
     if args.json:
         extra = {"plant": plant_name(args), "seed": args.seed} if realistic else {}
+        if cable != "rigid":
+            extra.update({"cable": cable, "scenario": args.scenario})
         print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass, **extra,
                           "load_schedule": args.load_schedule, "status": status,
                           "status_text": plant.describe_status(status), **metrics}))
@@ -90,7 +149,8 @@ def run(args) -> int:
                 else f"load mass {args.load_mass} kg")
         print(f"controller {args.controller}, {load}, {config.duration} s at dt = "
               f"{config.dt} s, load estimate {args.load_estimate}"
-              + (f", plant {plant_name(args)}, seed {args.seed}" if realistic else ""))
+              + (f", plant {plant_name(args)}, seed {args.seed}" if realistic else "")
+              + (f", cable {cable}" + (f", scenario {args.scenario}" if scenario else "") if cable != "rigid" else ""))
         for k, v in metrics.items():
             print(f"  {k:<16s} {v:.6g}")
         print(f"  status           {status} ({plant.describe_status(status)})")
@@ -103,11 +163,15 @@ def run(args) -> int:
         data["cable_length"] = np.float64(args.cable_length)
         data["dt"] = np.float64(config.dt)
         data["controller"] = np.array(args.controller)
+        data["cable_model"] = np.array(cable)
+        if scenario is not None:
+            data["scenario"] = np.array(args.scenario)
         data["metrics_json"] = np.array(json.dumps(metrics))
         atomic_write(out, lambda fh: np.savez(fh, **data))
     if plot:
-        from ..plots import plot_runs  # matplotlib, only when a figure is asked for
+        from ..plots import plot_runs, plot_scenario  # matplotlib, only when a figure is asked for
 
-        atomic_write(plot, lambda fh: plot_runs({args.controller: log}, fh, f"{args.controller}, m_L = {args.load_mass} kg",
-                                                fmt=os.path.splitext(plot)[1][1:]))
+        title = f"{args.controller}, m_L = {args.load_mass} kg" + (f", {args.scenario}, {cable} cable" if scenario else "")
+        draw = plot_scenario if scenario is not None else plot_runs
+        atomic_write(plot, lambda fh: draw({args.controller: log}, fh, title, fmt=os.path.splitext(plot)[1][1:]))
     return 0

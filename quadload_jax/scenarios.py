@@ -1,0 +1,143 @@
+"""Slung-load scenarios with a ground and a cable that can go slack: pick a load up, set it down, let it go.
+
+World frame z up, the ground is the plane z = 0, SI units.  Every scenario is a mission (a rest-to-rest
+profile, :func:`quadload_jax.mission.square_mission` with one vertical edge, or the paper's square), an
+initial plant state with its :class:`~quadload_jax.cable.CableState`, and for ``release`` the time the
+cable is detached.  They need a hybrid or elastic cable and the ground
+(``PlantModel(cable='hybrid', ground=True)``).
+
+* ``pickup`` (``rate`` m/s, ``height`` m): the load rests on the ground directly below the vehicle, which
+  hovers with its centre of gravity ``0.8 L`` above the ground (the cable slack by 0.2 L).  After 1 s the
+  vehicle climbs ``height`` at ``rate`` (1 s acceleration and deceleration), then holds for 8 s: the cable
+  tautens with a jerk and the load lifts off.
+* ``setdown`` (``rate``, ``height``): the vehicle hovers at ``0.8 L + height`` with the load hanging taut,
+  then descends ``height`` at ``rate`` and holds at ``0.8 L``: the load touches the ground and the cable
+  slackens (the mirror of ``pickup``).
+* ``release`` (``time`` s): the paper's square mission with the cable detached at ``time`` (default 20 s):
+  the load falls to the ground; the controller is not told.
+
+Spec strings (the command line's ``--scenario``): ``pickup``, ``pickup:rate=0.5,height=1``,
+``setdown:rate=0.3``, ``release:time=20``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import plant
+from .cable import slack_cable_state, taut_cable_state
+from .mission import square_mission
+from .params import Params
+
+SCENARIOS = ("pickup", "setdown", "release")
+_DEFAULTS = {"pickup": {"rate": 0.5, "height": 1.0}, "setdown": {"rate": 0.3, "height": 1.0},
+             "release": {"time": 20.0}}
+#: Vehicle height above the ground at a pickup's start, in cable lengths (the cable slack by the rest).
+PICKUP_HEIGHT = 0.8
+_ACCEL_TIME = 1.0  # s, acceleration and deceleration of the vertical profile
+_SETTLE = 1.0  # s of hover before the vertical edge
+_HOLD = 8.0  # s of hover after it
+
+
+class Scenario(NamedTuple):
+    """A parsed scenario: ``name`` (one of :data:`SCENARIOS`) and its options (rate m/s, height m, time s)."""
+
+    name: str
+    options: dict
+
+
+def parse_scenario(text: str) -> Scenario:
+    """``NAME`` or ``NAME:key=value,...`` -> :class:`Scenario` (ValueError, one line, for a bad spec)."""
+    name, _, body = str(text).strip().partition(":")
+    name = name.strip().lower()
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
+    opts = dict(_DEFAULTS[name])
+    for item in filter(None, (x.strip() for x in body.split(","))):
+        key, eq, value = item.partition("=")
+        key = key.strip()
+        if not eq or key not in opts:
+            raise ValueError(f"scenario {name}: unknown option {item!r}; options: {', '.join(opts)}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise ValueError(f"scenario {name}: {key} must be a number, got {value!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"scenario {name}: {key} must be positive and finite, got {v}")
+        opts[key] = v
+    if name in ("pickup", "setdown") and opts["height"] / opts["rate"] < _ACCEL_TIME:
+        raise ValueError(f"scenario {name}: height/rate must be at least {_ACCEL_TIME:g} s (the profile's "
+                         f"acceleration time), got {opts['height'] / opts['rate']:g} s")
+    return Scenario(name, opts)
+
+
+def _vertical_mission(start_z: float, height: float, rate: float, dtype=None):
+    """Rest-to-rest vertical edge of ``height`` m (sign: direction) at cruise ``rate`` m/s, after a 1 s hover."""
+    cruise = abs(height) / rate - _ACCEL_TIME
+    return square_mission(edge_length=abs(height), accel_time=_ACCEL_TIME, cruise_time=cruise, hover_time=_HOLD,
+                          start=(0.0, 0.0, start_z), directions=((0.0, 0.0, math.copysign(1.0, height)),),
+                          settle_time=_SETTLE, dtype=dtype)
+
+
+def scenario_setup(scenario: Scenario, params: Params, dtype=None):
+    """``(mission, init_state, init_cable, release_time or None)`` of ``scenario`` for ``params`` (concrete,
+    one run): the rollout's ``mission``, ``init_state``, ``init_cable`` and ``release_time`` arguments."""
+    length = float(params.cable_length)
+    o = scenario.options
+    if scenario.name == "pickup":
+        z0 = PICKUP_HEIGHT * length
+        mission = _vertical_mission(z0, o["height"], o["rate"], dtype)
+        s0 = plant.hover_state(params, mission.start, dtype=dtype)
+        zero = jnp.zeros(3, s0.pos.dtype)
+        s0, c0 = slack_cable_state(s0, jnp.zeros(3, s0.pos.dtype), zero)
+        return mission, s0, c0, None
+    if scenario.name == "setdown":
+        mission = _vertical_mission(PICKUP_HEIGHT * length + o["height"], -o["height"], o["rate"], dtype)
+        s0 = plant.hover_state(params, mission.start, dtype=dtype)
+        return mission, s0, taut_cable_state(params, s0), None
+    mission = square_mission(dtype=dtype)
+    s0 = plant.hover_state(params, mission.start, dtype=dtype)
+    return mission, s0, taut_cable_state(params, s0), float(o["time"])
+
+
+#: Columns of :func:`scenario_metrics`.
+SCENARIO_METRICS = ("peak_tension_n", "lift_off_s", "touchdown_s", "peak_swing_deg", "slack_fraction",
+                    "load_height_end_m")
+
+
+def scenario_metrics(log, lift_height: float = 0.01) -> dict:
+    """Metrics of one logged run (NumPy or JAX :class:`~quadload_jax.rollout.Log`, no batch axis):
+
+    * ``peak_tension_n``: the largest logged cable tension, N;
+    * ``lift_off_s``: the first time the load is more than ``lift_height`` m above the ground after resting
+      on it (nan if it never rested or never lifted);
+    * ``touchdown_s``: the first time an airborne load reaches the ground (z <= 1 mm; nan if never);
+    * ``peak_swing_deg``: the largest angle of the cable off the downward vertical (from the Cartesian
+      load), deg;
+    * ``slack_fraction``: the share of samples with zero tension;
+    * ``load_height_end_m``: the load's height at the end, m.
+    """
+    t = np.asarray(log.t)
+    z_l = np.asarray(log.load_pos)[:, 2]
+    d = np.asarray(log.load_pos) - np.asarray(log.quad_pos)
+    tension = np.asarray(log.cable_tension)
+    on_ground = z_l <= 1e-3
+    rested = np.flatnonzero(on_ground)
+    lift = np.nan
+    if rested.size:
+        after = np.flatnonzero((z_l > lift_height) & (np.arange(t.size) > rested[0]))
+        lift = float(t[after[0]]) if after.size else np.nan
+    airborne = np.flatnonzero(~on_ground)
+    touch = np.nan
+    if airborne.size:
+        later = np.flatnonzero(on_ground & (np.arange(t.size) > airborne[0]))
+        touch = float(t[later[0]]) if later.size else np.nan
+    horiz = np.hypot(d[:, 0], d[:, 1])
+    swing = np.degrees(np.arctan2(horiz, -d[:, 2]))
+    return {"peak_tension_n": float(np.max(tension)), "lift_off_s": lift, "touchdown_s": touch,
+            "peak_swing_deg": float(np.max(swing)), "slack_fraction": float(np.mean(tension <= 0.0)),
+            "load_height_end_m": float(z_l[-1])}
