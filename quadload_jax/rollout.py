@@ -22,8 +22,8 @@ from .integrators import rk4_step, tree_where as _tree_where
 from .mission import Mission, reference
 from .metrics import online_finalize, online_init, online_update
 from .params import SMALL_ANGLE_LIMIT, Params
-from .cable import (CableParams, CableState, cartesian_from_chart, elastic_step, elastic_vector_field, make_cable_params,
-                    taut_cable_state)
+from .cable import (CableParams, CableState, cartesian_from_chart, elastic_step, elastic_vector_field,
+                    make_cable_params, taut_cable_state)
 from .cable_events import hybrid_step
 from .environment import Environment, external_at, make_environment
 from .rotors import MIXERS, mix, mix_with, motor_speed
@@ -263,6 +263,13 @@ def rollout(
     if cable != "rigid" and cable_params is None:
         cable_params = make_cable_params(dtype=dtype)
 
+    def attached(p, tt):
+        """``p`` with the cable length of a detached cable from ``release_time`` on."""
+        if release_time is None:
+            return p
+        return p._replace(cable_length=jnp.where(tt >= release_time, jnp.asarray(DETACHED_LENGTH, dtype),
+                                                 p.cable_length))
+
     def plant_params(tt):
         if load_schedule is None:
             return params
@@ -309,11 +316,12 @@ def rollout(
         """One physics step with the hybrid or elastic cable (and the ground): (state, ex, aux, status bits)."""
         cst = ex["cable"]
         if release_time is not None:  # detached from release_time on: slack, and never taut again
-            detached = t >= release_time
             lp, lv = cartesian_from_chart(p, state)
-            newly = detached & ~cst.slack
-            cst = CableState(cst.slack | detached, jnp.where(newly, lp, cst.load_pos), jnp.where(newly, lv, cst.load_vel))
-            p = p._replace(cable_length=jnp.where(detached, jnp.asarray(DETACHED_LENGTH, dtype), p.cable_length))
+            # a taut hybrid cable's load is where the chart says; the elastic one's is always Cartesian
+            newly = (t >= release_time) & ~cst.slack & (cable == "hybrid")
+            cst = CableState(cst.slack | (t >= release_time), jnp.where(newly, lp, cst.load_pos),
+                             jnp.where(newly, lv, cst.load_vel))
+            p = attached(p, t)
         w0 = ex.get("w")
         speeds_at = ((lambda tl: motor_speed(w0, rotor_cmd, params.motor_tau, params.motor_rate_max, tl))
                      if motors else (lambda tl: rotor_cmd))
@@ -375,14 +383,15 @@ def rollout(
         p_t = plant_params(t)
         ext = external_at(environment, t, gust_now) if aero else None
         _, aux = plant.vector_field(p_t, state, rotor_speeds, ext)
-        load_pos, load_vel, tension = plant.load_position(p_t, state), plant.load_velocity(p_t, state), aux.cable_tension
+        load_pos, load_vel = plant.load_position(p_t, state), plant.load_velocity(p_t, state)
+        tension = aux.cable_tension
         if cable == "hybrid":
             load_pos, load_vel = cable_now.load_pos, cable_now.load_vel
             tension = jnp.where(cable_now.slack, 0.0, jnp.maximum(tension, 0.0))
         elif cable == "elastic":
             load_pos, load_vel = cable_now.load_pos, cable_now.load_vel
-            tension = elastic_vector_field(p_t, state, load_pos, load_vel, rotor_speeds, cable_params.stiffness,
-                                           cable_params.damping, ext)[1].cable_tension
+            tension = elastic_vector_field(attached(p_t, t), state, load_pos, load_vel, rotor_speeds,
+                                           cable_params.stiffness, cable_params.damping, ext)[1].cable_tension
         ref = ref_fn(t)
         row = Log(
             t=jnp.asarray(t, dtype),

@@ -76,9 +76,10 @@ def test_pickup_with_pd_lifts_the_load_and_holds_it(cable):
     assert np.all(d <= 0.5 * (1 + (1e-6 if cable == "hybrid" else 1e-2)))
 
 
-def test_a_released_load_falls_freely_and_lands():
+@pytest.mark.parametrize("cable", ["hybrid", "elastic"])
+def test_a_released_load_falls_freely_and_lands(cable):
     t_rel = 3.0
-    _, res = _scenario_run(f"release:time={t_rel}", duration=5.0)
+    _, res = _scenario_run(f"release:time={t_rel}", cable, duration=5.0)
     t, z = res.log.t, res.log.load_pos[:, 2]
     i0 = int(np.searchsorted(t, t_rel))  # first sample at or after the release
     z0, v0 = z[i0], res.log.load_vel[i0, 2]

@@ -171,7 +171,8 @@ def run(args) -> int:
     if plot:
         from ..plots import plot_runs, plot_scenario  # matplotlib, only when a figure is asked for
 
-        title = f"{args.controller}, m_L = {args.load_mass} kg" + (f", {args.scenario}, {cable} cable" if scenario else "")
+        title = f"{args.controller}, m_L = {args.load_mass} kg"
+        title += f", {args.scenario}, {cable} cable" if scenario else ""
         draw = plot_scenario if scenario is not None else plot_runs
         atomic_write(plot, lambda fh: draw({args.controller: log}, fh, title, fmt=os.path.splitext(plot)[1][1:]))
     return 0
