@@ -1,6 +1,7 @@
 """What realism costs: wall time per simulated second of the paper's ideal plant and of the realistic preset
-(priority mixer, motor lag, drag, noise, latency), of each feature alone and of the hybrid and elastic cables
-(on the paper plant, a taut hover-and-square run: the cost of the event machinery), measured side by side in
+(priority mixer, motor lag, drag, noise, latency, hybrid cable and ground), of each feature alone, of the
+realistic plant with the rigid cable, and of the hybrid and elastic cables (on the paper plant, a taut
+hover-and-square run: the cost of the event machinery), measured side by side in
 one run, per controller, at one batch size; prints each plant's ratio to the paper plant.
 
     python benchmarks/bench_plant.py [--controllers pd,mpc] [--batch 64] [--duration 10] [--repeats 2]
@@ -26,25 +27,26 @@ from quadload_jax.plant import STATUS_FATAL
 from quadload_jax.presets import environment_of, model_of, params_kwargs, preset
 from quadload_jax.rollout import SimConfig
 
-#: (label, preset overrides) measured for every controller, the paper plant first.
+#: (label, base preset, overrides) measured for every controller, the paper plant first.
 PLANTS = (
-    ("paper", {}),
-    ("priority mixer only", {"mixer": "priority"}),
-    ("motor lag only", {"motor_tau": 0.03, "motor_rate_max": 2000.0}),
-    ("noise + latency only", {"noise": dict(preset("realistic").noise), "latency": 0.01}),
-    ("drag only", {"vehicle_drag": (0.2, 0.2, 0.05), "load_drag": 2.3e-3}),
-    ("realistic", None),
-    ("hybrid cable", {"cable": "hybrid"}),
-    ("elastic cable", {"cable": "elastic"}),
+    ("paper", "paper", {}),
+    ("priority mixer only", "paper", {"mixer": "priority"}),
+    ("motor lag only", "paper", {"motor_tau": 0.03, "motor_rate_max": 2000.0}),
+    ("noise + latency only", "paper", {"noise": dict(preset("realistic").noise), "latency": 0.01}),
+    ("drag only", "paper", {"vehicle_drag": (0.2, 0.2, 0.05), "load_drag": 2.3e-3}),
+    ("realistic", "realistic", {}),
+    ("realistic, rigid cable", "realistic", {"cable": "rigid", "ground": False}),
+    ("hybrid cable", "paper", {"cable": "hybrid"}),
+    ("elastic cable", "paper", {"cable": "elastic"}),
 )
 
 
-def bench(controller: str, plant, batch: int, duration: float, repeats: int, cable: str = "rigid") -> dict:
+def bench(controller: str, plant, batch: int, duration: float, repeats: int) -> dict:
     noise = plant.noise
     ctrl, gains = get_controller(controller, **controller_options(
         controller, physics_dt=1e-3, measurement_noise=(noise["pos_std"], noise["euler_std"])))
     mission = square_mission()
-    model = model_of(plant, ctrl.control_every * 1e-3)._replace(cable=cable)
+    model = model_of(plant, ctrl.control_every * 1e-3)
     config = SimConfig(dt=1e-3, duration=duration, log_every=10, model=model)
     base = make_params(0.3, **params_kwargs(plant))
     env = environment_of(plant)
@@ -88,13 +90,11 @@ def main():
           f"{'ratio to paper':>15} {'runs ok':>8}")
     for name in [c.strip() for c in args.controllers.split(",") if c.strip()]:
         base_run = None
-        for label, over in PLANTS:
+        for label, base, over in PLANTS:
             if args.plants and label != "paper" and label not in args.plants.split(","):
                 continue
-            over = dict(over) if over is not None else None
-            cable = over.pop("cable", "rigid") if over is not None else "rigid"
-            plant = preset("realistic") if over is None else preset("paper")._replace(name="custom", **over)
-            r = bench(name, plant, args.batch, args.duration, args.repeats, cable)
+            plant = preset(base)._replace(name="custom", **over) if over else preset(base)
+            r = bench(name, plant, args.batch, args.duration, args.repeats)
             base_run = r["run_s"] if base_run is None else base_run
             print(f"{name:>10} {label:>22} {r['compile_s']:>10.2f} {r['ms_per_sim_s']:>16.2f} "
                   f"{r['steps_per_s']:>14.3e} {r['run_s'] / base_run:>15.2f} {r['ok']:>5d}/{args.batch}", flush=True)

@@ -21,6 +21,10 @@ from .mission import Mission
 from .params import Params
 from .rollout import SimConfig, rollout
 
+#: The name of the batch axis of :func:`batched_rollout`'s vmap (the hybrid cable counts its members' events
+#: over it, :func:`quadload_jax.integrators.batch_cond`).
+BATCH_AXIS = "batch"
+
 
 def batch_params(base: Params, **overrides) -> Params:
     """Broadcast ``base`` to a batch: each override (e.g. ``load_mass=array(B)``) is a 1-D array of one
@@ -89,6 +93,7 @@ def batched_rollout(
     cable_params=None,
     init_cable=None,
     release_time=None,
+    batch_release: bool = False,
 ) -> BatchResult:
     """vmap of :func:`~quadload_jax.rollout.rollout` over a leading batch axis (pure, unjitted).
 
@@ -97,27 +102,29 @@ def batched_rollout(
     keys, (B, 2) batched) too when ``batch_gains``, ``batch_mission``, ``batch_schedule``,
     ``batch_environment``, ``batch_key`` (else they are shared).  With a hybrid or elastic cable
     (``config.model.cable``) ``init_cable`` (a :class:`~quadload_jax.cable.CableState`, or None: taut)
-    carries the batch axis like ``init_state``; ``cable_params`` and ``release_time`` are shared.
+    carries the batch axis like ``init_state``; ``cable_params`` is shared, ``release_time`` (s) too unless
+    ``batch_release`` (then a (B,) array: one release time per member; ``inf``: never released).
     With ``episodes`` the metrics are accumulated online; with ``keep_log=False`` memory does not grow with
     the number of time steps.
     """
 
-    def one(p, g, m, s0, sched, env, k, c0):
+    def one(p, g, m, s0, sched, env, k, c0, rel):
         res = rollout(p, g, m, s0, controller, config, episodes=episodes, keep_log=keep_log, band_deg=band_deg,
                       load_schedule=sched, environment=env, key=k, cable_params=cable_params, init_cable=c0,
-                      release_time=release_time)
+                      release_time=rel, batch_axis=BATCH_AXIS)
         return BatchResult(res.metrics, res.status, res.log)
 
     ax = lambda flag: 0 if flag else None  # noqa: E731
-    axes = (0, ax(batch_gains), ax(batch_mission), 0, ax(batch_schedule), ax(batch_environment), ax(batch_key), 0)
-    return jax.vmap(one, in_axes=axes)(params, gains, mission, init_state, load_schedule, environment, key,
-                                       init_cable)
+    axes = (0, ax(batch_gains), ax(batch_mission), 0, ax(batch_schedule), ax(batch_environment), ax(batch_key), 0,
+            ax(batch_release))
+    return jax.vmap(one, in_axes=axes, axis_name=BATCH_AXIS)(params, gains, mission, init_state, load_schedule,
+                                                             environment, key, init_cable, release_time)
 
 
 #: :func:`batched_rollout` jitted (``controller``, ``config`` and the keyword options static).
 run_batch = jax.jit(batched_rollout, static_argnames=(
     "controller", "config", "episodes", "keep_log", "band_deg", "batch_gains", "batch_mission", "batch_schedule",
-    "batch_environment", "batch_key"))
+    "batch_environment", "batch_key", "batch_release"))
 
 
 def sweep_load_masses(

@@ -26,7 +26,8 @@ Frames, units and the two modes: :mod:`quadload_jax.cable`.  One step of length 
   load at the end of the step; a taut load that ends below z = 0 goes slack first.
 
 Branches are ``lax.cond`` (only the taken one runs under plain jit; under ``vmap`` both run and are
-selected), iteration counts are static: the step jits, vmaps and differentiates.  Gradients do not go
+selected, unless ``batch_axis`` names the batch: then a branch runs only in steps where some member takes it,
+:func:`~quadload_jax.integrators.batch_cond`), iteration counts are static: the step jits, vmaps and differentiates.  Gradients do not go
 through the root iterations: the event time gets the implicit-function derivative ``dtau = -df / f'``
 (:func:`_at_root`).  Every RK4 step and sub-step runs its four stages in a ``lax.scan``
 (:func:`quadload_jax.integrators.rk4_rolled`: the arithmetic of ``rk4_step``, one traced copy of the vector
@@ -46,7 +47,7 @@ from jax import lax
 from . import plant
 from .cable import (CableState, cartesian_from_chart, chart_from_cartesian, free_vector_field, ground_contact,
                     sync_chart, tautening_impulse)
-from .integrators import rk4_rolled, tree_where as _tree_where
+from .integrators import batch_cond, rk4_rolled, tree_where as _tree_where
 from .params import Params
 from .plant import State
 from .wind import safe_norm as _norm
@@ -131,7 +132,7 @@ def _project(params: Params, state: State, lp, lv):
 
 
 def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_at, dt, external_at=None,
-                restitution=0.0, friction=None, iterations=ROOT_ITERATIONS):
+                restitution=0.0, friction=None, iterations=ROOT_ITERATIONS, batch_axis=None):
     """One fixed step of the hybrid taut/slack cable (module docstring): ``(state, cstate, aux, events)``.
 
     Args:
@@ -145,6 +146,10 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
       restitution: e in [0, 1] of the tautening jerk, shape () (array leaf: vmap/grad).
       friction: None (no ground) or the load/ground Coulomb coefficient, shape ().
       iterations: Illinois iterations per located event (static int).
+      batch_axis: the axis name of an enclosing ``vmap`` over a batch of runs (static; None: none).  With
+        it the event location, the slack and taut branches and the rest of the step run only in steps
+        where some member of the batch needs them (:func:`~quadload_jax.integrators.batch_cond`); the
+        results are the same.
 
     Returns:
       ``(new_state, new_cstate, aux, events)``: the State and CableState after the step (each mode's
@@ -158,6 +163,9 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
     ext = (lambda tl: None) if external_at is None else external_at
     length, m_q, m_l = params.cable_length, params.quad_mass, params.load_mass
     zero = jnp.zeros((), dtype)
+
+    def cond(pred, true_fn, false_fn, all_branch=False):  # events are rare: no separate all-true branch
+        return batch_cond(pred, true_fn, false_fn, batch_axis, all_branch)
 
     def taut_f(t0):
         return lambda tl, y: plant.vector_field(params, y, rotor_speeds_at(t0 + tl), ext(t0 + tl))
@@ -191,7 +199,7 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
             tau, ya = _at_root(tau0, ya, dya, -auxa.cable_tension, slope, t0 >= 0)
             return (tau, sync_chart(ya, *cartesian_from_chart(params, ya)), *cartesian_from_chart(params, ya))
 
-        tau, y, lp, lv = lax.cond(switch, located, lambda: (h, y1, *cartesian_from_chart(params, y1)))
+        tau, y, lp, lv = cond(switch, located, lambda: (h, y1, *cartesian_from_chart(params, y1)))
         times = jnp.stack([zero, 0.5 * h, 0.5 * h, h])
         peak = jnp.where(switch, jnp.max(jnp.where(times <= tau, t_stage, 0.0)), jnp.maximum(jnp.max(t_stage), t_end))
         return tau, y, lp, lv, ~switch, zero, jnp.maximum(peak, 0.0), aux
@@ -222,9 +230,9 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
             sb = _tree_where(to_taut, chart_from_cartesian(params, sb, lpa, vl), sb)
             return tau, sb, lpa, vl, to_taut, j
 
-        return (*lax.cond(gap(z1) > 0, located, lambda: (h, *z1, jnp.zeros((), bool), zero)), zero, aux)
+        return (*cond(gap(z1) > 0, located, lambda: (h, *z1, jnp.zeros((), bool), zero)), zero, aux)
 
-    tau, y, lp, lv, taut, j, peak, aux = lax.cond(cstate.slack, from_slack, from_taut)
+    tau, y, lp, lv, taut, j, peak, aux = cond(cstate.slack, from_slack, from_taut, all_branch=True)
 
     # The rest of the step, (tau, dt], in the mode after the event (nothing to do without one).
     def rest():
@@ -236,9 +244,9 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
             (s2, lp2, lv2), _ = rk4_rolled(free_f(tau), (y, lp, lv), h - tau)
             return s2, lp2, lv2, peak
 
-        return lax.cond(taut, taut_rest, free_rest)
+        return cond(taut, taut_rest, free_rest, all_branch=True)
 
-    y, lp, lv, peak = lax.cond(tau < h, rest, lambda: (y, lp, lv, peak))
+    y, lp, lv, peak = cond(tau < h, rest, lambda: (y, lp, lv, peak))
     s_p, lp_p, lv_p, j2 = _project(params, y, lp, lv)  # slack: keep |d| <= L (a second crossing)
     new_state = _tree_where(taut, y, sync_chart(s_p, lp_p, lv_p))
     new_c = CableState(~taut, jnp.where(taut, lp, lp_p), jnp.where(taut, lv, lv_p))

@@ -15,6 +15,31 @@ def tree_where(cond, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
 
 
+def batch_cond(pred, true_fn, false_fn, axis_name=None, all_branch=True):
+    """``lax.cond(pred, true_fn, false_fn)`` that stays a branch inside a batch.
+
+    Under ``jax.vmap`` a ``lax.cond`` on a batched predicate becomes a select: both branches run for
+    every member, every step.  With ``axis_name`` (the name the enclosing ``vmap`` was given, e.g.
+    :data:`quadload_jax.batch.BATCH_AXIS`) the members' predicates are counted over the batch
+    (``lax.psum``, an unbatched scalar) and one of three branches really runs: ``false_fn`` only when no
+    member needs ``true_fn``, ``true_fn`` only when all do, and both, selected per member, when the batch
+    is mixed (``all_branch=False``: no separate all-true branch, the mixed one serves; a smaller program
+    for a ``true_fn`` that is rarely taken by the whole batch at once).  Each member's result is the one its own ``pred`` chooses, exactly as ``lax.cond`` (the
+    same arithmetic per member).  ``axis_name=None``: plain ``lax.cond`` (no enclosing named vmap).
+    Both functions take no arguments and return pytrees of one structure; jits, vmaps and differentiates
+    like ``lax.cond``.
+    """
+    if axis_name is None:
+        return jax.lax.cond(pred, true_fn, false_fn)
+    n_true = jax.lax.psum(jnp.asarray(pred, jnp.int32), axis_name)
+    n_all = jax.lax.psum(1, axis_name)
+    mixed = lambda: tree_where(pred, true_fn(), false_fn())  # noqa: E731
+    if not all_branch:
+        return jax.lax.cond(n_true > 0, mixed, false_fn)
+    index = jnp.where(n_true == 0, 0, jnp.where(n_true == n_all, 1, 2))
+    return jax.lax.switch(index, [false_fn, true_fn, mixed])
+
+
 def rk4_stages(f, t, y, dt):
     """One classical Runge-Kutta-4 step of dy/dt = f(t, y) for a pytree ``y``, with every stage's aux.
 

@@ -18,7 +18,11 @@ docs/model.md):
 * motion-capture-grade measurements: position 1 mm, velocity 1 cm/s, attitude 0.1 deg, body rates
   0.01 rad/s, acceleration 0.1 m/s^2 (one standard deviation, white, per control sample);
 * 10 ms measurement latency (capture, estimation and radio link);
-* calm air (give ``wind`` for a study with wind).
+* calm air (give ``wind`` for a study with wind);
+* a cable that can go slack (``cable='hybrid'``: taut/slack with tautening jerks,
+  :mod:`quadload_jax.cable_events`) and a ground at z = 0 (a vehicle that reaches it has crashed: fatal).
+
+The paper's preset keeps the rigid cable (a slack run is flagged fatal, as in the paper's model) and no ground.
 """
 
 from __future__ import annotations
@@ -48,6 +52,8 @@ class PlantPreset(NamedTuple):
       noise: dict of :data:`NOISE_KEYS` -> standard deviation (0 everywhere: perfect sensing).
       latency: measurement delay, s (a whole number of every controller's period).
       wind: wind spec (:func:`quadload_jax.wind.parse_wind`), ``'calm'`` for none.
+      cable: ``'rigid'``, ``'hybrid'`` or ``'elastic'`` (:data:`quadload_jax.rollout.CABLES`).
+      ground: a ground plane z = 0 for the load and the vehicle (needs a hybrid or elastic cable).
     """
 
     name: str
@@ -59,6 +65,8 @@ class PlantPreset(NamedTuple):
     noise: dict
     latency: float
     wind: str
+    cable: str = "rigid"
+    ground: bool = False
 
 
 _ZERO_NOISE = {k: 0.0 for k in NOISE_KEYS}
@@ -66,7 +74,7 @@ _PAPER = PlantPreset("paper", "clip", 0.0, math.inf, (0.0, 0.0, 0.0), 0.0, dict(
 _REALISTIC = PlantPreset(
     "realistic", "priority", 0.03, 2000.0, (0.2, 0.2, 0.05), 2.3e-3,
     {"pos_std": 1e-3, "vel_std": 1e-2, "euler_std": math.radians(0.1), "rate_std": 1e-2, "accel_std": 0.1},
-    0.01, "calm")
+    0.01, "calm", "hybrid", True)
 
 
 def preset(name: str) -> PlantPreset:
@@ -106,6 +114,8 @@ def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, s
         aero=bool(uses_aero if aero is None else aero or uses_aero),
         sensing=bool(uses_sensing if sensing is None else sensing or uses_sensing),
         latency=latency_periods(p.latency, control_period),
+        cable=p.cable,
+        ground=bool(p.ground),
     )
 
 

@@ -120,6 +120,11 @@ class Log(NamedTuple):
       measured_pos, measured_euler: what the controller saw (noisy, late) at the sample, m and rad (3,);
         None unless ``PlantModel.sensing`` or a latency is on.
       wind: air velocity at the vehicle, world, m/s (3,); None unless ``PlantModel.aero``.
+      cable_tension_peak: the largest cable tension within the log interval that starts at the sample
+        (every physics step's, N; the hybrid cable's from its RK4 stages, the elastic one's from each
+        step's start); None with the rigid cable.
+      cable_impulse: the tautening jerks' impulse within that interval, N s (hybrid cable; 0 for the
+        elastic one, whose jerk is a finite tension); None with the rigid cable.
     """
 
     t: jnp.ndarray
@@ -144,6 +149,8 @@ class Log(NamedTuple):
     measured_pos: jnp.ndarray | None = None
     measured_euler: jnp.ndarray | None = None
     wind: jnp.ndarray | None = None
+    cable_tension_peak: jnp.ndarray | None = None
+    cable_impulse: jnp.ndarray | None = None
 
 
 class RolloutResult(NamedTuple):
@@ -200,6 +207,7 @@ def rollout(
     cable_params: CableParams | None = None,
     init_cable: CableState | None = None,
     release_time=None,
+    batch_axis: str | None = None,
 ) -> RolloutResult:
     """Simulate the closed loop from ``init_state`` for ``config.duration`` seconds.
 
@@ -227,6 +235,9 @@ def rollout(
         synced (:func:`~quadload_jax.cable.slack_cable_state`).
       release_time: s; with a hybrid or elastic cable the cable is detached from this time on (the load
         falls freely; None: never).
+      batch_axis: the axis name of an enclosing ``vmap`` over runs (:func:`~quadload_jax.batch.batched_rollout`
+        gives it): the hybrid cable then runs its event machinery only in steps where a member of the
+        batch needs it (same results, :func:`~quadload_jax.integrators.batch_cond`).  None: no named batch.
 
     Returns:
       :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at
@@ -243,6 +254,8 @@ def rollout(
         raise ValueError(f"cable must be one of {CABLES}, got {model.cable!r}")
     if model.cable == "rigid" and (release_time is not None or init_cable is not None):
         raise ValueError("a release or a slack start needs a hybrid or elastic cable")
+    if model.cable == "rigid" and model.ground:
+        raise ValueError("the ground needs a hybrid or elastic cable (a rigid cable cannot rest a load on it)")
     if int(model.latency) != model.latency or model.latency < 0:
         raise ValueError(f"latency must be a whole number of control periods >= 0, got {model.latency!r}")
     n_ctrl_per_log = config.log_every // k
@@ -328,11 +341,12 @@ def rollout(
         ext_at = (lambda tl: external_at(environment, t + tl, ex["gust"])) if aero else None
         friction = cable_params.friction if ground else None
         if cable == "hybrid":
-            new_state, cst, aux, _ = hybrid_step(p, state, cst, speeds_at, dt, ext_at, cable_params.restitution,
-                                                 friction)
+            new_state, cst, aux, events = hybrid_step(p, state, cst, speeds_at, dt, ext_at, cable_params.restitution,
+                                                 friction, batch_axis=batch_axis)
         else:
             new_state, cst, aux = elastic_step(p, state, cst, speeds_at, dt, cable_params.stiffness,
                                                cable_params.damping, ext_at, friction)
+            events = None
         bits = jnp.where(cst.slack, plant.STATUS_CABLE_SLACKENED, 0)
         if ground:  # the vehicle stops on the ground: a fatal event for a mission
             hit = new_state.pos[2] < 0.0
@@ -340,7 +354,11 @@ def rollout(
                 pos=new_state.pos.at[2].set(jnp.maximum(new_state.pos[2], 0.0)),
                 vel=new_state.vel.at[2].set(jnp.where(hit, jnp.maximum(new_state.vel[2], 0.0), new_state.vel[2])))
             bits = bits | jnp.where(hit, plant.STATUS_HIT_GROUND, 0)
-        return new_state, dict(ex, cable=cst), aux, bits.astype(jnp.int32)
+        # the log interval's peak tension and jerk impulse (reset by log_step)
+        peak = events.peak_tension if events is not None else jnp.maximum(aux.cable_tension, 0.0)
+        jerk = events.impulse if events is not None else jnp.zeros((), dtype)
+        ex = dict(ex, cable=cst, tension_peak=jnp.maximum(ex["tension_peak"], peak), impulse=ex["impulse"] + jerk)
+        return new_state, ex, aux, bits.astype(jnp.int32)
 
     def control_step(carry, _):
         state, ctrl_state, prev_vel, ex, status, i = carry
@@ -375,6 +393,9 @@ def rollout(
         state, ctrl_state, prev_vel, ex, status, i = carry
         t = i * dt
         w_now, gust_now, cable_now = ex.get("w"), ex.get("gust"), ex.get("cable")
+        if cable != "rigid":
+            zero = jnp.zeros((), dtype)
+            carry = (state, ctrl_state, prev_vel, dict(ex, tension_peak=zero, impulse=zero), status, i)
         carry, (cmds, speeds, infos, seen) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
         # Sample recorded at the start of the interval, with the control applied during it.
         # (with motors: the speed the first RK4 stage uses, i.e. the command itself when tau = 0)
@@ -416,6 +437,8 @@ def rollout(
             measured_pos=seen[0][0] if observed else None,
             measured_euler=seen[1][0] if observed else None,
             wind=ext.wind if aero else None,
+            cable_tension_peak=carry[3]["tension_peak"] if cable != "rigid" else None,
+            cable_impulse=carry[3]["impulse"] if cable != "rigid" else None,
         )
         if episodes is not None:
             acc = online_update(acc, row, episodes, config.log_every * dt, params.cable_length, params.gravity,
@@ -433,6 +456,7 @@ def rollout(
         ex0["line"] = delay_init(obs0, latency)
     if cable != "rigid":
         ex0["cable"] = taut_cable_state(params, init_state) if init_cable is None else init_cable
+        ex0["tension_peak"] = ex0["impulse"] = jnp.zeros((), dtype)
     if aero:
         tstate = turbulence_init(environment.wind, key_turb0)
         ex0["turb"] = tstate

@@ -26,7 +26,6 @@ import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
-import numpy as np
 
 from . import plant
 from .cable import slack_cable_state, taut_cable_state
@@ -105,39 +104,49 @@ def scenario_setup(scenario: Scenario, params: Params, dtype=None):
 
 
 #: Columns of :func:`scenario_metrics`.
-SCENARIO_METRICS = ("peak_tension_n", "lift_off_s", "touchdown_s", "peak_swing_deg", "slack_fraction",
-                    "load_height_end_m")
+SCENARIO_METRICS = ("peak_tension_n", "peak_impulse_ns", "lift_off_s", "touchdown_s", "peak_swing_deg",
+                    "slack_fraction", "load_height_end_m")
 
 
 def scenario_metrics(log, lift_height: float = 0.01) -> dict:
-    """Metrics of one logged run (NumPy or JAX :class:`~quadload_jax.rollout.Log`, no batch axis):
+    """Metrics of one logged run (a :class:`~quadload_jax.rollout.Log` of NumPy or JAX arrays, no batch axis;
+    pure ``jnp``, so it traces under jit and vmaps over a batch of logs; 0-d arrays):
 
-    * ``peak_tension_n``: the largest logged cable tension, N;
+    * ``peak_tension_n``: the largest cable tension, N: of every physics step where the log has
+      ``cable_tension_peak`` (a hybrid or elastic cable), else of the logged samples;
+    * ``peak_impulse_ns``: the largest tautening-jerk impulse within one log interval, N s (hybrid cable;
+      0 without a ``cable_impulse`` series);
     * ``lift_off_s``: the first time the load is more than ``lift_height`` m above the ground after resting
-      on it (nan if it never rested or never lifted);
+      on it (z <= 1 mm; nan if it never rested or never lifted);
     * ``touchdown_s``: the first time an airborne load reaches the ground (z <= 1 mm; nan if never);
     * ``peak_swing_deg``: the largest angle of the cable off the downward vertical (from the Cartesian
       load), deg;
     * ``slack_fraction``: the share of samples with zero tension;
     * ``load_height_end_m``: the load's height at the end, m.
     """
-    t = np.asarray(log.t)
-    z_l = np.asarray(log.load_pos)[:, 2]
-    d = np.asarray(log.load_pos) - np.asarray(log.quad_pos)
-    tension = np.asarray(log.cable_tension)
+    t = jnp.asarray(log.t)
+    z_l = jnp.asarray(log.load_pos)[:, 2]
+    d = jnp.asarray(log.load_pos) - jnp.asarray(log.quad_pos)
+    tension = jnp.asarray(log.cable_tension)
+    n = t.shape[0]
+    idx = jnp.arange(n)
+    nan = jnp.asarray(jnp.nan, t.dtype)
+
+    def first(mask):  # index of the first True (n if none)
+        return jnp.min(jnp.where(mask, idx, n))
+
+    def time_at(k):
+        return jnp.where(k < n, t[jnp.minimum(k, n - 1)], nan)
+
     on_ground = z_l <= 1e-3
-    rested = np.flatnonzero(on_ground)
-    lift = np.nan
-    if rested.size:
-        after = np.flatnonzero((z_l > lift_height) & (np.arange(t.size) > rested[0]))
-        lift = float(t[after[0]]) if after.size else np.nan
-    airborne = np.flatnonzero(~on_ground)
-    touch = np.nan
-    if airborne.size:
-        later = np.flatnonzero(on_ground & (np.arange(t.size) > airborne[0]))
-        touch = float(t[later[0]]) if later.size else np.nan
-    horiz = np.hypot(d[:, 0], d[:, 1])
-    swing = np.degrees(np.arctan2(horiz, -d[:, 2]))
-    return {"peak_tension_n": float(np.max(tension)), "lift_off_s": lift, "touchdown_s": touch,
-            "peak_swing_deg": float(np.max(swing)), "slack_fraction": float(np.mean(tension <= 0.0)),
-            "load_height_end_m": float(z_l[-1])}
+    rest = first(on_ground)
+    lift = jnp.where(rest < n, time_at(first((z_l > lift_height) & (idx > rest))), nan)
+    air = first(~on_ground)
+    touch = jnp.where(air < n, time_at(first(on_ground & (idx > air))), nan)
+    swing = jnp.degrees(jnp.arctan2(jnp.hypot(d[:, 0], d[:, 1]), -d[:, 2]))
+    peak_series = tension if getattr(log, "cable_tension_peak", None) is None else jnp.asarray(log.cable_tension_peak)
+    impulse = (jnp.zeros((), t.dtype) if getattr(log, "cable_impulse", None) is None
+               else jnp.max(jnp.asarray(log.cable_impulse)))
+    return {"peak_tension_n": jnp.maximum(jnp.max(peak_series), jnp.max(tension)), "peak_impulse_ns": impulse,
+            "lift_off_s": lift, "touchdown_s": touch, "peak_swing_deg": jnp.max(swing),
+            "slack_fraction": jnp.mean((tension <= 0.0).astype(t.dtype)), "load_height_end_m": z_l[-1]}

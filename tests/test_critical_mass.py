@@ -143,8 +143,8 @@ def test_csv_format(tmp_path):
     path = cm.write_table(tmp_path / "t.csv", rows, cm.SURFACE_COLUMNS)
     assert open(path, "rb").read() == (
         b"controller,u1_max_N,accel_mps2,m_cm_sim_kg,m_cm_sim_upper_kg,m_cm_xy_kg,m_cm_xy_upper_kg,"
-        b"m_cm_analytic_kg,hover_limit_kg,method,note\r\n"
-        b'pd,0.333333,2,0,nan,,,,inf,,"a, b"\r\n')
+        b"m_cm_analytic_kg,hover_limit_kg,method,note,direction,slack_share,slack_mass_max_kg\r\n"
+        b'pd,0.333333,2,0,nan,,,,inf,,"a, b",,,\r\n')
     assert [p.name for p in tmp_path.iterdir()] == ["t.csv"]
 
 

@@ -18,12 +18,12 @@ import jax.numpy as jnp
 
 from ..controllers.registry import (REGISTRY, controller_family, controller_names, controller_options,
                                     get_controller, takes_switching)
-from ..gains_io import load_gains
+from ..gains_io import gains_to_dict, load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..mission import mission_duration, square_mission
 from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params
 from ..presets import NOISE_KEYS, PRESETS, PlantPreset, environment_of, latency_periods, model_of, params_kwargs, preset
-from ..rollout import SimConfig, log_every_steps
+from ..rollout import CABLES, SimConfig, log_every_steps
 from ..wind import parse_wind
 from ..sweep.grid import GridError, parse_values
 
@@ -144,6 +144,12 @@ def add_realism_args(p) -> None:
     g.add_argument("--wind", default=None,
                    help="wind: calm, SPEED (m/s along +x), const:VX,VY,VZ, step:T,VX,VY,VZ, "
                         "gust:T0,DUR,VX,VY,VZ, dryden:W20|light|moderate|severe, joined by '+'")
+    g.add_argument("--cable", choices=CABLES, default=None,
+                   help="rigid (the paper's taut rod; slack is fatal), hybrid (taut/slack with jerks) or elastic "
+                        "(spring-damper); default the preset's (paper rigid, realistic hybrid)")
+    g.add_argument("--ground", action=argparse.BooleanOptionalAction, default=None,
+                   help="a ground plane z = 0 for load and vehicle (needs a hybrid or elastic cable); default "
+                        "the preset's (paper none, realistic on)")
     g.add_argument("--seed", type=int, default=0, help="seed of the noise and turbulence draws (0)")
     g.add_argument("--settle-time", type=finite_float("--settle-time"), default=0.0,
                    help="hover before the mission starts, s, excluded from the metrics (0)")
@@ -212,6 +218,14 @@ def plant_preset(args) -> PlantPreset:
         except ValueError as e:
             raise CLIError(f"--wind: {e}") from None
         over["wind"] = args.wind
+    if getattr(args, "cable", None) is not None:
+        over["cable"] = args.cable
+    if getattr(args, "ground", None) is not None:
+        over["ground"] = bool(args.ground)
+        if args.ground and over.get("cable", p.cable) == "rigid":
+            raise CLIError("--ground needs a cable that can go slack: --cable hybrid or --cable elastic")
+    elif over.get("cable") == "rigid":
+        over["ground"] = False  # a preset's ground goes with its slack cable
     if getattr(args, "settle_time", 0.0) < 0:
         raise CLIError(f"--settle-time must be >= 0 s, got {args.settle_time}")
     if getattr(args, "seed", 0) < 0:
@@ -392,3 +406,20 @@ def set_cpu_devices(text) -> int | None:
     except RuntimeError:
         raise CLIError("--cpu-devices must be set before JAX has run anything in this process") from None
     return n
+
+
+def gains_files(paths, names) -> dict:
+    """``--gains`` files -> {controller family: gains fields}; each family once, and one that is swept."""
+    out = {}
+    families = {controller_family(n) for n in names}
+    for path in paths:
+        try:
+            fam, g = load_gains(path)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        if fam in out:
+            raise CLIError(f"--gains gives {fam} gains twice")
+        if fam not in families:
+            raise CLIError(f"--gains {path} holds {fam} gains but no {fam} controller is swept")
+        out[fam] = gains_to_dict(fam, g)
+    return out

@@ -31,6 +31,9 @@ def add_parser(subparsers):
     p.add_argument("--accels", default="0.032,0.5,1,2,3,4",
                    help="peak mission accelerations, m/s^2 (the 1 m / 15 s edge scaled), comma list or "
                         "start:stop:count (0.032,0.5,1,2,3,4)")
+    p.add_argument("--direction", choices=("x", "down", "up"), default="x",
+                   help="the surfaces' edge: x (the paper's, horizontal), down (a descent) or up (a climb); a climb "
+                        "or descent is judged in 3-D (x)")
     p.add_argument("--method", choices=("bisect", "grid"), default="bisect",
                    help="per cell: geometric probe + vectorised bisection (default), or a dense mass grid")
     p.add_argument("--probes", type=int, default=10, help="bisect: probe masses per cell (10)")
@@ -54,6 +57,9 @@ def add_parser(subparsers):
                    help="recovery: drop times, s (7.5,13.5,16,22,62: cruising and braking along x, "
                         "accelerating and cruising along y, hovering)")
     p.add_argument("--drop-masses", default="0.1,0.3,0.5", help="recovery: carried masses, kg")
+    p.add_argument("--drop-kind", choices=("drop", "release"), default="drop",
+                   help="recovery: the mass falls to 5 g (drop, the paper's stand-in) or the cable is detached and "
+                        "the load falls (release: needs --cable hybrid or elastic)")
     p.add_argument("--dt", type=finite_float("--dt"), default=1e-3, help=f"physics step, s (1e-3; <= {DT_MAX})")
     p.add_argument("--switching", choices=("sign", "sat", "tanh"), default=None,
                    help="SMC switching function (default sign, the paper's)")
@@ -107,6 +113,8 @@ def run(args) -> int:
     out = output_dir(args.out)
     dtype = set_precision(args.x64)
     plant = plant_preset(args)  # also checks --seed and --settle-time
+    if args.recovery and args.drop_kind == "release" and plant.cable == "rigid":
+        raise CLIError("--drop-kind release needs a cable that can go slack: --cable hybrid or --cable elastic")
     noise = measurement_noise(args)
     controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
                                        measurement_noise=noise) for n in names}
@@ -129,7 +137,8 @@ def run(args) -> int:
                         crit=Criterion(e_frac=args.e_frac, arrive_window=args.arrive_window),
                         unlimited=not args.no_unlimited, fig12=not args.no_fig12,
                         fig12_duration=args.fig12_duration, drop_times=drop_times, drop_masses=drop_masses,
-                        dt=args.dt, dtype=dtype, plant=plant, seed=args.seed, settle_time=args.settle_time)
+                        dt=args.dt, dtype=dtype, plant=plant, seed=args.seed, settle_time=args.settle_time,
+                        direction=args.direction, drop_kind=args.drop_kind)
     print(f"\n{time.perf_counter() - t0:.1f} s; wrote " + ", ".join(sorted({os.path.basename(w) for w in written}))
           + f" in {out}")
     return 0

@@ -16,12 +16,12 @@ from ..controllers.registry import with_load_estimate
 from ..io import atomic_write
 from ..metrics import METRIC_NAMES, episodes
 from ..mission import mission_duration
-from ..rollout import CABLES, simulate
+from ..rollout import simulate
 from ..scenarios import parse_scenario, scenario_metrics, scenario_setup
 from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from .common import (CLIError, add_plant_args, build_controller, check_switching, environment, finite_float,
                      gains_file, load_estimate, measurement_noise, output_file, plant_setup, set_precision,
-                     sim_config, plant_name)
+                     sim_config, plant_name, plant_preset)
 
 
 def add_parser(subparsers):
@@ -37,42 +37,41 @@ def add_parser(subparsers):
     sim.add_argument("--gains", default=None, help="gains file (JSON, as written by quadload tune)")
     sim.add_argument("--load-schedule", default=None, metavar="SPEC", help=SCHEDULE_HELP)
     add_plant_args(sim)
-    c = sim.add_argument_group("cable and ground (default: the paper's rigid cable, no ground)")
-    c.add_argument("--cable", choices=CABLES, default="rigid",
-                   help="rigid (the paper's taut rod), hybrid (taut/slack with jerks) or elastic (spring-damper)")
+    c = sim.add_argument_group("cable and ground (--cable and --ground: see the plant preset options)")
     c.add_argument("--restitution", type=finite_float("--restitution"), default=None,
                    help="coefficient of restitution of the hybrid cable's jerk, in [0, 1] (0)")
     c.add_argument("--cable-stiffness", type=finite_float("--cable-stiffness"), default=None,
                    help="elastic cable stiffness EA/L, N/m (> 0; 1e4)")
     c.add_argument("--cable-damping", type=finite_float("--cable-damping"), default=None,
                    help="elastic cable damping, N s/m (>= 0; 5)")
-    c.add_argument("--ground", action="store_true", help="a ground plane z = 0 (on with --scenario)")
     c.add_argument("--ground-friction", type=finite_float("--ground-friction"), default=None,
                    help="Coulomb friction of the load on the ground (>= 0; 0.5)")
     c.add_argument("--scenario", default=None, metavar="SPEC",
                    help="pickup[:rate=M_S,height=M], setdown[:rate=,height=] or release[:time=S] "
-                        "(needs --cable hybrid or elastic)")
+                        "(needs --cable hybrid or elastic; the ground is on)")
     return sim
 
 
 def _cable_setup(args, dtype):
     """``(cable, ground, CableParams or None, Scenario or None)`` of the cable options, validated."""
+    preset_ = plant_preset(args)
+    cable = preset_.cable
     scenario = None
     if args.scenario is not None:
         try:
             scenario = parse_scenario(args.scenario)
         except ValueError as e:
             raise CLIError(f"--scenario: {e}") from None
-        if args.cable == "rigid":
+        if cable == "rigid":
             raise CLIError("--scenario needs a cable that can go slack: --cable hybrid or --cable elastic")
         if args.load_schedule is not None or args.initial_swing:
             raise CLIError("--scenario sets the mission and the start: no --load-schedule or --initial-swing")
     given = {k: v for k, v in (("restitution", args.restitution), ("stiffness", args.cable_stiffness),
                                ("damping", args.cable_damping), ("friction", args.ground_friction)) if v is not None}
-    if args.cable == "rigid":
-        if given or args.ground:
-            raise CLIError("--restitution, --cable-stiffness, --cable-damping and the ground need --cable hybrid "
-                           "or elastic")
+    if cable == "rigid":
+        if given:
+            raise CLIError("--restitution, --cable-stiffness, --cable-damping and --ground-friction need --cable "
+                           "hybrid or elastic")
         return "rigid", False, None, None
     try:
         cable_params = make_cable_params(**given, dtype=dtype)
@@ -81,7 +80,9 @@ def _cable_setup(args, dtype):
         flag = {"restitution": "--restitution", "stiffness": "--cable-stiffness", "damping": "--cable-damping",
                 "friction": "--ground-friction"}[name]
         raise CLIError(f"{flag}: {e}") from None
-    return args.cable, bool(args.ground or scenario is not None), cable_params, scenario
+    if scenario is not None and args.ground is False:
+        raise CLIError("--scenario needs the ground: drop --no-ground")
+    return cable, bool(preset_.ground or scenario is not None), cable_params, scenario
 
 
 def run(args) -> int:
@@ -135,7 +136,7 @@ def run(args) -> int:
     status = int(res.status)
     log = jax.tree_util.tree_map(np.asarray, res.log)
     if scenario is not None:
-        metrics.update(scenario_metrics(log))
+        metrics.update({k: float(v) for k, v in scenario_metrics(log).items()})
 
     if args.json:
         extra = {"plant": plant_name(args), "seed": args.seed} if realistic else {}

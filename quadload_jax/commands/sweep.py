@@ -8,15 +8,15 @@ import math
 import os
 import sys
 
-from ..controllers.registry import controller_family, takes_switching
-from ..gains_io import gains_to_dict, load_gains
+from ..controllers.registry import takes_switching
 from ..paper import PAPER_MASSES
 from ..params import TABLE1
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
 from ..sweep import ray as sweep_ray
 from ..sweep.grid import SEED, check_gain_fields, make_grid, parse_gain_scale, parse_nonnegative, seed_values
 from ..sweep.store import RESULTS, SEEDS_SUMMARY
-from .common import (CLIError, add_plant_args, build_controller, check_liftable, finite_float, grid_call,
+from . import scenario_sweep
+from .common import (CLIError, add_plant_args, gains_files, build_controller, check_liftable, finite_float, grid_call,
                      load_estimate, measurement_noise, names_list, output_dir, plant_model, plant_preset, plant_setup,
                      set_cpu_devices, set_precision, sim_config, thrust_option, values)
 
@@ -55,6 +55,13 @@ def add_arguments(p) -> None:
     g.add_argument("--noise-scales", default=None,
                    help="factors (>= 0) of every measurement noise std of the plant; a plant without noise "
                         "(--plant paper) scales the realistic preset's (1 mm, 1 cm/s, 0.1 deg, 0.01 rad/s, 0.1 m/s^2)")
+    g.add_argument("--scenario", default=None, metavar="SPEC",
+                   help="sweep a scenario instead of the square mission: pickup[:rate=,height=], "
+                        "setdown[:rate=,height=] or release[:time=] (needs --cable hybrid or elastic; the ground is "
+                        "on); its axes --masses, --climb-rates or --release-times, --cable-lengths, --seeds")
+    g.add_argument("--climb-rates", default=None,
+                   help="scenario sweep: climb (pickup) or descent (setdown) rates, m/s")
+    g.add_argument("--release-times", default=None, help="scenario sweep: release times on the square mission, s")
     g.add_argument("--seeds", default=None, metavar="N",
                    help="N noise and turbulence draws: seeds --seed .. --seed + N - 1 (seeds_summary.csv)")
     r = p.add_argument_group("execution")
@@ -140,7 +147,7 @@ def spec_from_args(args) -> SweepSpec:
     # --switching goes to the family that takes it, under its own name (a variant fixes its law)
     opts = {n: ({"switching": args.switching} if args.switching is not None and takes_switching(n) else {})
             for n in names}
-    gains = _gains_from_files(args.gains or [], names)
+    gains = gains_files(args.gains or [], names)
     return SweepSpec(
         controllers=tuple(names), controller_options=opts, grid=grid, dt=float(args.dt), duration=float(duration),
         log_every=log_every, cable_length=float(args.cable_length if cable is None else cable[0]),
@@ -174,26 +181,14 @@ def _realism_axes(args, plant) -> dict:
     return out
 
 
-def _gains_from_files(paths, names) -> dict:
-    """``--gains`` files -> {controller family: gains fields}; each family once, and one that is swept."""
-    out = {}
-    families = {controller_family(n) for n in names}
-    for path in paths:
-        try:
-            fam, g = load_gains(path)
-        except ValueError as e:
-            raise CLIError(str(e)) from None
-        if fam in out:
-            raise CLIError(f"--gains gives {fam} gains twice")
-        if fam not in families:
-            raise CLIError(f"--gains {path} holds {fam} gains but no {fam} controller is swept")
-        out[fam] = gains_to_dict(fam, g)
-    return out
-
-
 def run(args) -> int:
     """Validate, run (or resume) the chunked sweep, merge, print the tables or a summary, write figures."""
     set_cpu_devices(args.cpu_devices)
+    if args.scenario is not None:
+        return scenario_sweep.run(args)
+    for flag, given in (("--climb-rates", args.climb_rates), ("--release-times", args.release_times)):
+        if given is not None:
+            raise CLIError(f"{flag} needs --scenario")
     spec = spec_from_args(args)
     out = os.path.abspath(args.out)
     print(describe(spec), flush=True)

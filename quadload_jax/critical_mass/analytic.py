@@ -36,6 +36,18 @@ def critical_motion_mass(u1_max, accel, quad_mass=TABLE1["quad_mass"], gravity=G
     return jnp.where(m >= -tol, jnp.maximum(m, 0.0), jnp.nan)
 
 
+def critical_vertical_mass(u1_max, accel, quad_mass=TABLE1["quad_mass"], gravity=GRAVITY):
+    """The critical mass of a climb or a descent at peak acceleration ``a`` (m/s^2): U1_max / (g + a) - m_q,
+    kg (vectorised): a climb accelerates upward at a and a descent brakes upward at a, both need
+    (m_q + m_L)(g + a) of thrust (the same rigid-body balance as :func:`critical_motion_mass`, along the
+    vertical).  ``nan`` where negative."""
+    u1 = jnp.asarray(u1_max, dtype=jnp.result_type(float))
+    a = jnp.asarray(accel, dtype=u1.dtype)
+    m = u1 / (gravity + a) - quad_mass
+    tol = 8.0 * jnp.finfo(m.dtype).eps * quad_mass
+    return jnp.where(m >= -tol, jnp.maximum(m, 0.0), jnp.nan)
+
+
 def critical_acceleration(load_mass, u1_max, quad_mass=TABLE1["quad_mass"], gravity=GRAVITY):
     """The paper's critical mass-related acceleration a_cm = sqrt(U1_max^2 - (M g)^2)/M, M = m_q + m_L,
     m/s^2 (vectorised): the largest horizontal acceleration vehicle and load can share while holding

@@ -23,20 +23,26 @@ from ..schedules import LoadSchedule
 from .evaluate import plant_inputs, plant_of
 
 
+#: Kinds of in-flight load change: the mass drops to a residual (the paper's stand-in for a drop), a mass is
+#: picked up, or the cable is detached and the load falls (a hybrid or elastic cable only).
+CHANGE_KINDS = ("drop", "pickup", "release")
+
+
 def change_schedules(change_times, masses, residual: float = 0.005, kind: str = "drop", end: float = 75.0,
                      dtype=None):
     """Batched :class:`~quadload_jax.schedules.LoadSchedule` (leaves (B, 4)) for every carried mass: first a
     baseline (no change), then one member per change time.
 
     ``kind='drop'``: ``m`` until t_c, then ``residual`` (kg; the paper's 0.005 kg stands for "no load");
-    ``kind='pickup'``: ``residual`` until t_c, then ``m``.
+    ``kind='pickup'``: ``residual`` until t_c, then ``m``; ``kind='release'``: ``m`` throughout (the cable is
+    detached at t_c instead, :func:`drop_sweep`).
 
     Returns:
       (schedules, meta): meta is a dict of (B,) NumPy arrays ``mass`` (the carried mass), ``t_change``
       (nan for a baseline), ``initial_mass``.
     """
-    if kind not in ("drop", "pickup"):
-        raise ValueError(f"kind must be 'drop' or 'pickup', got {kind!r}")
+    if kind not in CHANGE_KINDS:
+        raise ValueError(f"kind must be one of {', '.join(CHANGE_KINDS)}, got {kind!r}")
     change_times = [float(t) for t in change_times]
     masses = [float(m) for m in masses]
     if not masses or not change_times:
@@ -49,7 +55,7 @@ def change_schedules(change_times, masses, residual: float = 0.005, kind: str = 
             raise ValueError(f"change times must lie inside (0, {end:g}) s, got {t}")
     times, ms, meta = [], [], {"mass": [], "t_change": [], "initial_mass": []}
     for m in masses:
-        before, after = (m, residual) if kind == "drop" else (residual, m)
+        before, after = {"drop": (m, residual), "pickup": (residual, m), "release": (m, m)}[kind]
         times.append((0.0, end, end, end))
         ms.append((before,) * 4)
         meta["mass"].append(m)
@@ -141,7 +147,9 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
                seed: int = 0):
     """Load changes in flight (the controllers are not told): for every controller one batched call
     (:func:`~quadload_jax.batch.run_batch` with batched schedules) over change time x carried mass, plus a
-    no-change baseline per mass; recovery measured by :func:`recovery_metrics` over ``window`` s after
+    no-change baseline per mass; ``kind='release'`` detaches the cable at the change time instead (the load
+    falls freely to the ground; batched release times, ``inf`` for the baselines; needs the plant's cable
+    hybrid or elastic: ValueError for the rigid one, which cannot let go); recovery measured by :func:`recovery_metrics` over ``window`` s after
     the change, the baseline's over the same window beside it (``*_base``: what the mission itself
     causes there).
 
@@ -166,6 +174,12 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
         if not (math.isfinite(t) and 0 < t < end - settle):
             raise ValueError(f"change times must lie inside (0, {end - settle:g}) s of mission time, got {t}")
     sched, meta = change_schedules([t + settle for t in change_times], masses, residual, kind, end, dtype)
+    release = None
+    if kind == "release":
+        if plant_of(plant).cable == "rigid":
+            raise ValueError("a release needs a cable that can go slack (the plant's cable is rigid): "
+                             "use a hybrid or elastic cable")
+        release = jnp.asarray(np.where(np.isnan(meta["t_change"]), np.inf, meta["t_change"]), dtype)
     base = base_params if base_params is not None else make_params(float(masses[0]), dtype=dtype,
                                                                     **params_kwargs(plant_of(plant)))
     params_b = batch_params(base, load_mass=meta["initial_mass"])
@@ -177,7 +191,7 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
                         model=model)
         res = run_batch(params_b, gains, mission, s0, ctrl, cfg, episodes=mission_episodes(mission, cfg.duration),
                         keep_log=True, band_deg=band_deg, load_schedule=sched, batch_schedule=True,
-                        environment=env, key=key)
+                        environment=env, key=key, release_time=release, batch_release=release is not None)
         log_np = jax.tree_util.tree_map(np.asarray, res.log)
         logs[name] = log_np
         status = np.asarray(res.status)

@@ -36,14 +36,27 @@ from ..rollout import PlantModel, SimConfig, log_every_steps
 _EDGE_PER_ACCEL = 2.5 * (2.5 + 10.0)
 
 
-def scaled_mission(accel, hold_time: float = 10.0, dtype=None, settle_time: float = 0.0) -> Mission:
+#: Directions of the one-edge mission: ``'x'`` (+x, the paper's first edge), ``'down'`` (a descent: the
+#: reference accelerates downward, then brakes upward) and ``'up'`` (a climb), world frame z up.
+DIRECTIONS = {"x": SQUARE_DIRECTIONS[0], "down": (0.0, 0.0, -1.0), "up": (0.0, 0.0, 1.0)}
+#: Height the one-edge mission ends at (and starts at, except a descent, which starts its edge higher), m.
+BASE_HEIGHT = 1.5
+
+
+def scaled_mission(accel, hold_time: float = 10.0, dtype=None, settle_time: float = 0.0,
+                   direction: str = "x") -> Mission:
     """The Fig. 12 one-edge mission (+x, 2.5 s accel, 10 s cruise, 2.5 s brake, then ``hold_time`` s of
     hover) with its profile scaled to peak acceleration ``accel`` m/s^2: edge length 31.25 a m (1.0 m at
     the paper's 0.032 m/s^2), timing unchanged, so arrival windows are the same in every cell.
-    ``settle_time``: s of hover at the start before the edge (0: none)."""
-    return square_mission(edge_length=float(accel) * _EDGE_PER_ACCEL, accel_time=2.5, cruise_time=10.0,
-                          hover_time=hold_time, directions=SQUARE_DIRECTIONS[:1], dtype=dtype,
-                          settle_time=settle_time)
+    ``settle_time``: s of hover at the start before the edge (0: none).  ``direction``: a key of
+    :data:`DIRECTIONS` (a descent starts 31.25 a m above :data:`BASE_HEIGHT` and ends there)."""
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction must be one of {', '.join(DIRECTIONS)}, got {direction!r}")
+    edge = float(accel) * _EDGE_PER_ACCEL
+    extra = {} if direction == "x" else {
+        "start": (0.0, 0.0, BASE_HEIGHT + (edge if direction == "down" else 0.0))}
+    return square_mission(edge_length=edge, accel_time=2.5, cruise_time=10.0, hover_time=hold_time,
+                          directions=(DIRECTIONS[direction],), dtype=dtype, settle_time=settle_time, **extra)
 
 
 def plant_of(plant: PlantPreset | None) -> PlantPreset:
@@ -93,16 +106,23 @@ class Criterion(NamedTuple):
     drift_window: float = 2.0
 
 
-def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion) -> dict:
+def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion, vertical: bool = False) -> dict:
     """Scalars of one run from its (coarse) log, traceable: ``e_max_xy_m``, ``e_max_z_m``, ``vz_end_mps``
     (mean vertical speed over the drift window), ``arrival_s``, ``first_reach_s``, ``pass_xy``, ``pass``,
-    ``status``.  ``dt_log``: the log's sample interval, s."""
+    ``slack`` (the cable went slack: status bit 1 or 256), ``status``.  ``dt_log``: the log's sample
+    interval, s.
+
+    ``vertical`` (a climb or descent, static): the tracking error and the arrival distance are measured in
+    3-D (``e_max_xy_m`` holds the 3-D error), ``pass_xy`` is the path criterion (error and arrival) and
+    ``pass`` adds the hold at the end (the drift window's vertical speed); the altitude tolerance ``z_tol``,
+    which a moving altitude reference would make meaningless, is not applied."""
     t = log.t
     err = log.ref_pos - log.quad_pos
-    e_xy = jnp.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
+    axes = 3 if vertical else 2
+    e_xy = jnp.sqrt(jnp.sum(err[:, :axes] ** 2, axis=-1))
     edge = mission.edge_length
     dest = mission.start + edge * mission.directions[-1]  # one edge: the destination
-    dist = jnp.sqrt(jnp.sum((log.quad_pos[:, :2] - dest[:2]) ** 2, axis=-1))
+    dist = jnp.sqrt(jnp.sum((log.quad_pos[:, :axes] - dest[:axes]) ** 2, axis=-1))
     t_end_edge = (2.0 * mission.accel_time + mission.cruise_time) + mission.settle_time
     radius = jnp.maximum(crit.arrive_abs, crit.arrive_frac * edge)
     outside = dist > radius
@@ -117,7 +137,7 @@ def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion) -
     ok_status = (status & plant_mod.STATUS_FATAL) == 0
     e_tol = jnp.maximum(crit.e_abs, crit.e_frac * edge)
     ok_xy = ok_status & (e_max_xy <= e_tol) & (arrival <= t_end_edge + crit.arrive_window)
-    ok_z = (e_max_z <= crit.z_tol) & (jnp.abs(vz_mean) <= crit.vz_tol)
+    ok_z = (jnp.abs(vz_mean) <= crit.vz_tol) & (True if vertical else e_max_z <= crit.z_tol)
     return {
         "e_max_xy_m": e_max_xy,
         "e_max_z_m": e_max_z,
@@ -126,20 +146,21 @@ def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion) -
         "first_reach_s": first_reach,
         "pass_xy": ok_xy,
         "pass": ok_xy & ok_z,
+        "slack": (status & (plant_mod.STATUS_SLACK | plant_mod.STATUS_CABLE_SLACKENED)) != 0,
         "status": status,
     }
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "config", "crit"))
+@functools.partial(jax.jit, static_argnames=("controller", "config", "crit", "vertical"))
 def _evaluate_batch(params_b: Params, gains, mission_b: Mission, environment, key, *, controller,
-                    config: SimConfig, crit: Criterion) -> dict:
+                    config: SimConfig, crit: Criterion, vertical: bool = False) -> dict:
     """Hover start, rollout and :func:`run_summary` of every member (params and mission batched; the
     environment and the key shared)."""
     init = hover_states(params_b, mission_b, batch_mission=True)
     res = batched_rollout(params_b, gains, mission_b, init, controller, config, keep_log=True, batch_mission=True,
                           environment=environment, key=key)
     dt_log = config.dt * config.log_every
-    return jax.vmap(lambda log, status, m: run_summary(log, status, m, dt_log, crit))(res.log, res.status,
+    return jax.vmap(lambda log, status, m: run_summary(log, status, m, dt_log, crit, vertical))(res.log, res.status,
                                                                                       mission_b)
 
 
@@ -150,12 +171,12 @@ def cells_params(base: Params, thrusts, masses) -> Params:
     return batch_params(base, rotor_speed_max=w, load_mass=np.asarray(masses, float))
 
 
-def cells_missions(accels, hold_time: float, dtype=None, settle_time: float = 0.0) -> Mission:
+def cells_missions(accels, hold_time: float, dtype=None, settle_time: float = 0.0, direction: str = "x") -> Mission:
     """:func:`scaled_mission` for every peak acceleration of ``accels`` (m/s^2), stacked (leading axis)."""
     accels = np.asarray(accels, float)
     uniq, inverse = np.unique(accels, return_inverse=True)
-    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[scaled_mission(a, hold_time, dtype, settle_time)
-                                                                for a in uniq])
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[
+        scaled_mission(a, hold_time, dtype, settle_time, direction) for a in uniq])
     return jax.tree_util.tree_map(lambda x: x[inverse.ravel()], stacked)
 
 
@@ -169,14 +190,16 @@ def surface_config(hold_time: float, controller, dt: float = 1e-3, log_dt: float
 
 def evaluate_cells(controller, gains, thrusts, accels, masses, *, base_params: Params | None = None,
                    hold_time: float = 10.0, config: SimConfig | None = None, crit: Criterion = Criterion(),
-                   dtype=None, plant: PlantPreset | None = None, seed: int = 0, settle_time: float = 0.0) -> dict:
+                   dtype=None, plant: PlantPreset | None = None, seed: int = 0, settle_time: float = 0.0,
+                   direction: str = "x") -> dict:
     """Run the one-edge mission for every (thrust N, accel m/s^2, load mass kg) triple (1-D arrays of
     one length B) in one jitted, vmapped call; returns the dict of (B,) NumPy arrays of
     :func:`run_summary` (``pass`` for the default criterion with altitude, ``pass_xy`` horizontal only).
 
     ``plant``: the preset (None: the paper's); its parameters go into the default ``base_params`` and its
     model into the default ``config`` (a given ``config`` keeps its own model).  ``seed``: of the shared
-    key.  ``settle_time``: hover before the edge, s (the default ``config`` lasts that much longer)."""
+    key.  ``settle_time``: hover before the edge, s (the default ``config`` lasts that much longer).
+    ``direction``: of the edge (:data:`DIRECTIONS`; a climb or descent is judged in 3-D, :func:`run_summary`)."""
     dtype = dtype or jnp.result_type(float)
     model, kw, env, key = plant_inputs(plant, controller, 1e-3 if config is None else config.dt, dtype, seed)
     base = base_params if base_params is not None else make_params(0.1, dtype=dtype, **kw)
@@ -187,6 +210,6 @@ def evaluate_cells(controller, gains, thrusts, accels, masses, *, base_params: P
     if np.any(masses <= 0) or np.any(thrusts <= 0) or np.any(accels <= 0):
         raise ValueError("thrusts, accelerations and masses must be positive")
     out = _evaluate_batch(cells_params(base, thrusts, masses), gains,
-                          cells_missions(accels, hold_time, dtype, settle_time), env, key,
-                          controller=controller, config=cfg, crit=crit)
+                          cells_missions(accels, hold_time, dtype, settle_time, direction), env, key,
+                          controller=controller, config=cfg, crit=crit, vertical=direction != "x")
     return {k: np.asarray(v) for k, v in out.items()}

@@ -31,8 +31,9 @@ def plot_surfaces(surfaces, path) -> str:
     m_cm filled (contour, or cells where the grid is too small for contours), the analytic m_cm as
     labelled contour lines."""
     n = len(surfaces)
-    fig = _figure(figsize=(4.6 * n + 1.2, 8.2))
-    axes = fig.subplots(2, n, squeeze=False)
+    slack = any(s.slack_share is not None for s in surfaces)
+    fig = _figure(figsize=(4.6 * n + 1.2, 12.3 if slack else 8.2))
+    axes = fig.subplots(3 if slack else 2, n, squeeze=False)
     vmax = max(max(float(np.nanmax(np.concatenate([s.m_cm.ravel(), s.m_cm_xy.ravel(), s.hover]))) for s in surfaces),
                0.1)
     step = 0.1 if vmax > 0.6 else 0.05
@@ -61,7 +62,24 @@ def plot_surfaces(surfaces, path) -> str:
             for t in leg.get_texts():
                 t.set_color("w")
             fig.colorbar(cf, ax=ax, label="simulated m_cm (kg)")
+        if slack and s.slack_share is not None:
+            _plot_slack(fig, axes[2, c], s)
     return save_figure(fig, path)
+
+
+def _plot_slack(fig, ax, s) -> None:
+    """The slack region of one surface: the share of the probed masses whose cable went slack, per cell,
+    with the simulated m_cm (altitude held) as black lines."""
+    x, y = s.thrusts, s.accels
+    pm = ax.pcolormesh(*_edges(x, y), s.slack_share.T, cmap="magma", vmin=0.0, vmax=1.0, shading="flat")
+    if x.size >= 2 and y.size >= 2 and np.nanmax(s.m_cm) > 0:
+        cs = ax.contour(x, y, s.m_cm.T, levels=6, colors="k", linewidths=0.8)
+        ax.clabel(cs, fmt="%.2f", fontsize=7, inline_spacing=2)
+    ax.set_xlabel("total thrust limit U1_max (N)")
+    ax.set_ylabel("peak mission acceleration a (m/s$^2$)")
+    ax.set_title(f"{s.controller}: share of probed masses whose cable went slack\n(lines: simulated m_cm, kg)",
+                 fontsize=10)
+    fig.colorbar(pm, ax=ax, label="slack share")
 
 
 def _edges(x, y):

@@ -25,7 +25,7 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
               iters: int = 6, n_probe: int = 10, hold_time: float = 10.0, crit: Criterion = Criterion(),
               unlimited: bool = True, fig12: bool = True, fig12_duration: float = 75.0, drop_times=None,
               drop_masses=None, dt: float = 1e-3, dtype=None, plant: PlantPreset | None = None, seed: int = 0,
-              settle_time: float = 0.0) -> list:
+              settle_time: float = 0.0, direction: str = "x", drop_kind: str = "drop") -> list:
     """Run the study and write its files into the existing directory ``out``.
 
     Args:
@@ -41,6 +41,9 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
         ``jax.random.PRNGKey(seed)`` (the same noise sequence in every cell and run).
       settle_time: hover before every mission, s (the surfaces' and Fig. 12's windows and the drop times
         are mission time).
+      direction: of the surfaces' one-edge mission (``'x'``, ``'down'`` or ``'up'``).
+      drop_kind: ``'drop'`` (the mass falls to 5 g) or ``'release'`` (the cable is detached; a hybrid or
+        elastic cable), :func:`~quadload_jax.critical_mass.drops.drop_sweep`'s ``kind``.
 
     Returns:
       the paths written, in order (``critical_mass_surface.csv`` once per controller): ``plant.json`` for
@@ -58,7 +61,7 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
         surfaces.append(simulated_surface(ctrl, gains, thrusts, accels, name=name, method=method, m_range=m_range,
                                           n_mass=n_mass, iters=iters, n_probe=n_probe, hold_time=hold_time,
                                           crit=crit, dt=dt, dtype=dtype, verbose=True, unlimited=unlimited,
-                                          settle_time=settle_time, **pk))
+                                          settle_time=settle_time, direction=direction, **pk))
         written.append(write_table(os.path.join(out, "critical_mass_surface.csv"), surface_rows(surfaces),
                                    SURFACE_COLUMNS))
     print_surface_summary(surfaces)
@@ -73,6 +76,7 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
     if drop_times is not None and drop_masses is not None:
         mission = square_mission(dtype=dtype, settle_time=settle_time) if settle_time > 0 else None
         rows, logs, meta = drop_sweep(controllers, drop_times, drop_masses, mission=mission, dt=dt, dtype=dtype,
+                                      kind=drop_kind,
                                       **pk)
         written.append(write_table(os.path.join(out, "recovery.csv"), rows, RECOVERY_COLUMNS))
         written.append(plot_recovery(rows, logs, meta, os.path.join(out, "recovery.png")))

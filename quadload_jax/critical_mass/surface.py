@@ -18,7 +18,7 @@ import numpy as np
 
 from ..params import Params, make_params
 from ..presets import PlantPreset
-from .analytic import critical_motion_mass, hover_limit
+from .analytic import critical_motion_mass, critical_vertical_mass, hover_limit
 from .evaluate import Criterion, evaluate_cells, plant_inputs, surface_config
 
 
@@ -37,6 +37,14 @@ class Surface(NamedTuple):
       m_cm_unlimited, m_cm_unlimited_upper: (A,) the same search without a thrust limit (rotor speed
         unbounded; nan if not computed): what the controller's own robustness allows, the ceiling the
         thrust-limited surface cannot exceed.
+      slack_share: (T, A) share of the first call's masses per cell (the probe, or the grid) with which the
+        cable went slack at some time (status bit 1 or 256; fatal for the rigid cable, informational for
+        the hybrid and elastic ones; a load too heavy to hold falls with the vehicle and counts too).
+        slack_mass: (T, A) the heaviest of them up to the cell's m_cm (the loads the mission is met with)
+        whose cable went slack, kg (0: none): the light-load slack region is the masses below it.
+      slack_share_unlimited, slack_mass_unlimited: (A,) the same without a thrust limit (nan if not computed).
+      direction: of the one-edge mission (``'x'``, ``'down'``, ``'up'``;
+        :data:`~quadload_jax.critical_mass.evaluate.DIRECTIONS`).
     """
 
     controller: str
@@ -55,6 +63,11 @@ class Surface(NamedTuple):
     criterion: Criterion
     m_cm_unlimited: np.ndarray
     m_cm_unlimited_upper: np.ndarray
+    slack_share: np.ndarray | None = None
+    slack_mass: np.ndarray | None = None
+    slack_share_unlimited: np.ndarray | None = None
+    slack_mass_unlimited: np.ndarray | None = None
+    direction: str = "x"
 
 
 def _grid_result(passed, masses):
@@ -127,7 +140,7 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
                       m_range=None, n_mass: int = 24, iters: int = 6, n_probe: int = 10, hold_time: float = 10.0,
                       crit: Criterion = Criterion(), dt: float = 1e-3, base_params: Params | None = None,
                       dtype=None, verbose: bool = False, unlimited: bool = True, plant: PlantPreset | None = None,
-                      seed: int = 0, settle_time: float = 0.0) -> Surface:
+                      seed: int = 0, settle_time: float = 0.0, direction: str = "x") -> Surface:
     """Simulated critical motion mass of ``controller`` on the (thrust limit x acceleration) grid.
 
     Args:
@@ -150,6 +163,8 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
         ``base_params``) and environment in every cell.  seed: every cell's key is
         ``jax.random.PRNGKey(seed)`` (the same noise sequence in every cell).
       settle_time: hover before the edge, s (the criterion's windows shift with it).
+      direction: of the edge: ``'x'`` (the paper's), ``'down'`` or ``'up'`` (judged in 3-D; the analytic
+        surface is then :func:`~quadload_jax.critical_mass.analytic.critical_vertical_mass`).
 
     Returns:
       :class:`Surface`.
@@ -179,9 +194,14 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
         thrusts = np.concatenate([thrusts, [np.inf]])
     tt, aa = np.meshgrid(thrusts, accels, indexing="ij")  # (T, A)
 
+    first = {}
+
     def run(th, ac, ms):
-        return evaluate_cells(controller, gains, th, ac, ms, base_params=base, hold_time=hold_time, config=cfg,
-                              crit=crit, dtype=dtype, plant=plant, seed=seed, settle_time=settle_time)
+        out = evaluate_cells(controller, gains, th, ac, ms, base_params=base, hold_time=hold_time, config=cfg,
+                             crit=crit, dtype=dtype, plant=plant, seed=seed, settle_time=settle_time,
+                             direction=direction)
+        first.setdefault("slack", (out["slack"], ms))  # the probe (or grid) call: the same masses in every cell
+        return out
 
     if method == "grid":
         m_cm, m_up, m_xy, m_xy_up, n_runs = _grid_search(run, tt, aa, m_min, m_max, n_mass, name, verbose)
@@ -189,23 +209,34 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
         m_cm, m_up, m_xy, m_xy_up, n_runs = _bisect_search(run, tt, aa, m_min, m_max, n_probe, iters, name,
                                                            verbose)
     wall = time.perf_counter() - t0
+    slack, probed = (np.asarray(x).reshape(tt.shape + (-1,)) for x in first["slack"])
+    share = slack.mean(-1)
+    heaviest = np.where(slack & (probed <= m_cm[..., None]), probed, 0.0).max(-1)
     thrusts = thrusts[:n_lim]
     if unlimited:
-        unl, unl_up = m_cm[n_lim], m_up[n_lim]
+        unl, unl_up, unl_share, unl_heavy = m_cm[n_lim], m_up[n_lim], share[n_lim], heaviest[n_lim]
     else:
-        unl = unl_up = np.full(accels.size, np.nan)
-    m_cm, m_up, m_xy, m_xy_up = (x[:n_lim] for x in (m_cm, m_up, m_xy, m_xy_up))
+        unl = unl_up = unl_share = unl_heavy = np.full(accels.size, np.nan)
+    m_cm, m_up, m_xy, m_xy_up, share, heaviest = (x[:n_lim] for x in (m_cm, m_up, m_xy, m_xy_up, share, heaviest))
     tt, aa = tt[:n_lim], aa[:n_lim]
-    analytic = np.asarray(critical_motion_mass(tt, aa, mq, g0))
+    formula = critical_motion_mass if direction == "x" else critical_vertical_mass
+    analytic = np.asarray(formula(tt, aa, mq, g0))
     hover = np.asarray(hover_limit(thrusts, mq, g0))
     if verbose:
         print(f"[{name}] {n_runs} closed loops x {cfg.duration:g} s ({method}) in {wall:.1f} s", flush=True)
     return Surface(name or getattr(controller, "name", "?"), thrusts, accels, m_cm, m_up, m_xy, m_xy_up,
-                   analytic, hover, method, (m_min, m_max), int(n_runs), wall, crit, unl, unl_up)
+                   analytic, hover, method, (m_min, m_max), int(n_runs), wall, crit, unl, unl_up, share, heaviest,
+                   unl_share, unl_heavy, direction)
 
 
 SURFACE_COLUMNS = ("controller", "u1_max_N", "accel_mps2", "m_cm_sim_kg", "m_cm_sim_upper_kg", "m_cm_xy_kg",
-                   "m_cm_xy_upper_kg", "m_cm_analytic_kg", "hover_limit_kg", "method", "note")
+                   "m_cm_xy_upper_kg", "m_cm_analytic_kg", "hover_limit_kg", "method", "note", "direction",
+                   "slack_share", "slack_mass_max_kg")
+
+
+def _slack(s, field, *index):
+    x = getattr(s, field)
+    return math.nan if x is None else float(x[index])
 
 
 def surface_rows(surfaces) -> list:
@@ -224,7 +255,8 @@ def surface_rows(surfaces) -> list:
                     "m_cm_sim_kg": float(s.m_cm[i, j]), "m_cm_sim_upper_kg": float(s.m_cm_upper[i, j]),
                     "m_cm_xy_kg": float(s.m_cm_xy[i, j]), "m_cm_xy_upper_kg": float(s.m_cm_xy_upper[i, j]),
                     "m_cm_analytic_kg": float(s.analytic[i, j]), "hover_limit_kg": float(s.hover[i]),
-                    "method": s.method, "note": "; ".join(notes),
+                    "method": s.method, "note": "; ".join(notes), "direction": s.direction,
+                    "slack_share": _slack(s, "slack_share", i, j), "slack_mass_max_kg": _slack(s, "slack_mass", i, j),
                 })
         if np.any(np.isfinite(s.m_cm_unlimited)):
             for j, a in enumerate(s.accels):
@@ -235,6 +267,8 @@ def surface_rows(surfaces) -> list:
                     "hover_limit_kg": math.inf, "method": s.method,
                     "note": "no thrust limit (robustness ceiling)" + (
                         f"; censored at {s.m_range[1]:.3g} kg" if np.isnan(s.m_cm_unlimited_upper[j]) else ""),
+                    "direction": s.direction, "slack_share": _slack(s, "slack_share_unlimited", j),
+                    "slack_mass_max_kg": _slack(s, "slack_mass_unlimited", j),
                 })
     return rows
 

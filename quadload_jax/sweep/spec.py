@@ -121,16 +121,17 @@ def plant_to_json(p: PlantPreset) -> dict:
     r = lambda v: repr(float(v))  # noqa: E731
     return {"name": p.name, "mixer": p.mixer, "motor_tau": r(p.motor_tau), "motor_rate_max": r(p.motor_rate_max),
             "vehicle_drag": [r(v) for v in p.vehicle_drag], "load_drag": r(p.load_drag),
-            "noise": {k: r(v) for k, v in sorted(p.noise.items())}, "latency": r(p.latency), "wind": p.wind}
+            "noise": {k: r(v) for k, v in sorted(p.noise.items())}, "latency": r(p.latency), "wind": p.wind,
+            "cable": p.cable, "ground": bool(p.ground)}
 
 
 def plant_from_json(d: dict) -> PlantPreset:
-    """Inverse of :func:`plant_to_json`."""
+    """Inverse of :func:`plant_to_json` (a file written before the cable existed: rigid, no ground)."""
     return PlantPreset(name=d["name"], mixer=d["mixer"], motor_tau=float(d["motor_tau"]),
                        motor_rate_max=float(d["motor_rate_max"]),
                        vehicle_drag=tuple(float(v) for v in d["vehicle_drag"]), load_drag=float(d["load_drag"]),
                        noise={k: float(v) for k, v in d["noise"].items()}, latency=float(d["latency"]),
-                       wind=d["wind"])
+                       wind=d["wind"], cable=d.get("cable", "rigid"), ground=bool(d.get("ground", False)))
 
 
 def columns(spec: SweepSpec) -> tuple:

@@ -1,0 +1,127 @@
+"""``quadload sweep --scenario SPEC``: a sweep of the pickup, set-down or release scenario over load mass x
+climb rate (or release time) x cable length (x seeds), validated here, then
+:func:`quadload_jax.sweep.scenarios.run_scenario_sweep`; prints a summary per controller."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from ..paper import PAPER_MASSES
+from ..plant import STATUS_FATAL
+from ..scenarios import parse_scenario
+from ..sweep.grid import seed_values
+from ..sweep.scenarios import RESULTS, SCENARIO_AXIS, ScenarioSweep, run_scenario_sweep
+from ..sweep.store import SweepError
+from .common import (CLIError, build_controller, check_dt, check_liftable, gains_files, grid_call, measurement_noise,
+                     names_list, output_dir, plant_model, plant_preset, set_precision, values)
+
+#: sweep options a scenario sweep does not take (option, its argparse default).
+_NOT_WITH_SCENARIO = (("--max-thrusts", "max_thrusts", None), ("--rotor-speeds-max", "rotor_speeds_max", None),
+                      ("--gain-scales", "gain_scales", None), ("--motor-taus", "motor_taus", None),
+                      ("--wind-speeds", "wind_speeds", None), ("--noise-scales", "noise_scales", None),
+                      ("--figures", "figures", False), ("--max-thrust", "max_thrust", None),
+                      ("--no-thrust-limit", "no_thrust_limit", False), ("--load-schedule", "load_schedule", None),
+                      ("--duration", "duration", None), ("--edge-length", "edge_length", 1.0),
+                      ("--settle-time", "settle_time", 0.0))
+
+
+def scenario_from_args(args) -> ScenarioSweep:
+    """Validate the options of a scenario sweep (CLIError, one line) and build the :class:`ScenarioSweep`."""
+    try:
+        scenario = parse_scenario(args.scenario)
+    except ValueError as e:
+        raise CLIError(f"--scenario: {e}") from None
+    for flag, attr, default in _NOT_WITH_SCENARIO:
+        if getattr(args, attr, default) != default:
+            raise CLIError(f"{flag} does not apply to a scenario sweep (--scenario)")
+    if args.runner != "local":
+        raise CLIError("a scenario sweep runs locally (--runner local)")
+    if args.load_estimate != "none":
+        raise CLIError("a scenario sweep takes --load-estimate none (the controllers know m_q only)")
+    plant = plant_preset(args)
+    if plant.cable == "rigid":
+        raise CLIError("--scenario needs a cable that can go slack: --cable hybrid or --cable elastic "
+                       "(or --plant realistic)")
+    if args.ground is False:
+        raise CLIError("--scenario needs the ground: drop --no-ground")
+    plant = plant._replace(ground=True)
+    names = names_list(args.controllers, "--controllers")
+    masses = values(args.masses, "--masses", paper=PAPER_MASSES, positive=True)
+    key, column = SCENARIO_AXIS[scenario.name]
+    rates = values(args.climb_rates, "--climb-rates", positive=True) if args.climb_rates else None
+    times = values(args.release_times, "--release-times", positive=True) if args.release_times else None
+    if scenario.name == "release":
+        if rates is not None:
+            raise CLIError("--climb-rates applies to pickup and setdown; a release sweeps --release-times")
+        swept = times or (scenario.options["time"],)
+        if max(swept) >= 75.0:
+            raise CLIError("--release-times must lie inside the 75 s square mission")
+    else:
+        if times is not None:
+            raise CLIError("--release-times applies to the release scenario; pickup and setdown sweep --climb-rates")
+        swept = rates or (scenario.options["rate"],)
+        for r in swept:  # the profile's acceleration phase must fit in the height
+            try:
+                parse_scenario(f"{scenario.name}:rate={r:.17g},height={scenario.options['height']:.17g}")
+            except ValueError as e:
+                raise CLIError(f"--climb-rates: {e}") from None
+    lengths = (values(args.cable_lengths, "--cable-lengths", positive=True) if args.cable_lengths is not None
+               else (float(args.cable_length),))
+    if not all(math.isfinite(v) and v > 0 for v in lengths):
+        raise CLIError("cable lengths must be positive and finite (m)")
+    seeds = tuple(int(s) for s in grid_call(seed_values, args.seeds, args.seed)) if args.seeds else (int(args.seed),)
+    check_dt(args.dt)
+    check_liftable(masses, None)
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if args.resume and args.restart:
+        raise CLIError("give --resume or --restart, not both")
+    output_dir(args.out)
+    set_precision(args.x64)
+    for n in names:
+        ctrl, _ = build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
+                                   measurement_noise=measurement_noise(args))
+        plant_model(args, ctrl)  # the latency: a whole number of every controller's periods
+    gains = gains_files(args.gains or [], names) or None
+    options = {k: v for k, v in scenario.options.items() if k != key}
+    return ScenarioSweep(scenario.name, options, tuple(names), tuple(float(m) for m in masses),
+                         tuple(float(v) for v in swept), tuple(float(v) for v in lengths), seeds, plant,
+                         dt=float(args.dt), x64=bool(args.x64), gains=gains)
+
+
+def run(args) -> int:
+    """Validate, run (or resume) the scenario sweep, print a summary per controller and value."""
+    sweep = scenario_from_args(args)
+    out = os.path.abspath(args.out)
+    n = len(sweep.members())
+    _, column = SCENARIO_AXIS[sweep.scenario]
+    print(f"scenario sweep: {sweep.scenario} ({', '.join(f'{k}={v:g}' for k, v in sweep.options.items())}), "
+          f"{len(sweep.controllers)} controller(s) x {len(sweep.masses)} masses x {len(sweep.values)} "
+          f"{column} x {len(sweep.cable_lengths)} cable lengths x {len(sweep.seeds)} seeds = "
+          f"{n * len(sweep.controllers)} runs; plant {sweep.plant.name}, {sweep.plant.cable} cable", flush=True)
+    try:
+        rows = run_scenario_sweep(sweep, out, chunk_size=args.chunk_size or 256, resume=args.resume,
+                                  restart=args.restart, progress=not args.no_progress)
+    except SweepError as e:
+        raise CLIError(str(e)) from None
+    print(f"\n{'controller':<10} {column:>16} {'runs':>5} {'fatal':>5} {'peak T/(m g)':>13} {'impulse N s':>12} "
+          f"{'lift-off s' if sweep.scenario == 'pickup' else 'touchdown s':>12} {'swing deg':>10}")
+    event = "lift_off_s" if sweep.scenario == "pickup" else "touchdown_s"
+    for c in sweep.controllers:
+        for v in sweep.values:
+            sel = [r for r in rows if r["controller"] == c and r[column] == v]
+            ok = [r for r in sel if not int(r["status"]) & STATUS_FATAL]
+            fatal = len(sel) - len(ok)
+
+            def rng(key, rows_=ok):
+                x = np.array([r[key] for r in rows_], float)
+                x = x[np.isfinite(x)]
+                return f"{x.min():.3g}-{x.max():.3g}" if x.size else "-"
+
+            print(f"{c:<10} {v:>16g} {len(sel):>5} {fatal:>5} {rng('tension_ratio'):>13} "
+                  f"{rng('peak_impulse_ns'):>12} {rng(event):>12} {rng('peak_swing_deg'):>10}")
+    print(f"\nwrote {os.path.join(out, RESULTS)} ({len(rows)} rows)")
+    return 0
