@@ -50,7 +50,7 @@ def scenario_from_args(args) -> ScenarioSweep:
     plant = plant._replace(ground=True)
     names = names_list(args.controllers, "--controllers")
     masses = values(args.masses, "--masses", paper=PAPER_MASSES, positive=True)
-    key, column = SCENARIO_AXIS[scenario.name]
+    key, _ = SCENARIO_AXIS[scenario.name]
     rates = values(args.climb_rates, "--climb-rates", positive=True) if args.climb_rates else None
     times = values(args.release_times, "--release-times", positive=True) if args.release_times else None
     if scenario.name == "release":

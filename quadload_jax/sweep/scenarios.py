@@ -141,9 +141,9 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
 
 
-def run_chunk(sweep: ScenarioSweep, controller: str, members, first_id: int, batch_shape: int) -> list:
-    """The result rows (dicts of :data:`SCENARIO_COLUMNS`) of ``members`` (from :meth:`ScenarioSweep.members`),
-    padded to ``batch_shape`` by repeating the last member (one compiled shape for every chunk)."""
+def controller_setup(sweep: ScenarioSweep, controller: str):
+    """``(Controller, gains, SimConfig)`` of one controller of the sweep.  Build it once per sweep: the
+    Controller is a static argument of the jitted call, and a rebuilt one may compile again."""
     dtype = jnp.float64 if sweep.x64 else jnp.float32
     opts = controller_options(controller, physics_dt=sweep.dt,
                               measurement_noise=(sweep.plant.noise["pos_std"], sweep.plant.noise["euler_std"]))
@@ -154,6 +154,16 @@ def run_chunk(sweep: ScenarioSweep, controller: str, members, first_id: int, bat
     model = model_of(sweep.plant, ctrl.control_every * sweep.dt)._replace(ground=True)
     config = SimConfig(dt=sweep.dt, duration=run_duration(sweep),
                        log_every=log_every_steps(sweep.dt, ctrl.control_every, log_interval=sweep.log_dt), model=model)
+    return ctrl, gains, config
+
+
+def run_chunk(sweep: ScenarioSweep, controller: str, members, first_id: int, batch_shape: int,
+              setup=None) -> list:
+    """The result rows (dicts of :data:`SCENARIO_COLUMNS`) of ``members`` (from :meth:`ScenarioSweep.members`),
+    padded to ``batch_shape`` by repeating the last member (one compiled shape for every chunk).  ``setup``:
+    :func:`controller_setup` of ``controller`` (None: built here)."""
+    dtype = jnp.float64 if sweep.x64 else jnp.float32
+    ctrl, gains, config = setup if setup is not None else controller_setup(sweep, controller)
     padded = list(members) + [members[-1]] * (batch_shape - len(members))
     kw = params_kwargs(sweep.plant)
     setups, params = [], []
@@ -168,7 +178,6 @@ def run_chunk(sweep: ScenarioSweep, controller: str, members, first_id: int, bat
                           _stack([s[2] for s in setups]), release_b, environment_of(sweep.plant, dtype), keys, None,
                           controller=ctrl, config=config, batch_release=release)
     out = {k: np.asarray(v) for k, v in out.items()}
-    key, column = SCENARIO_AXIS[sweep.scenario]
     g = float(params[0].gravity)
     rows = []
     for i, (mass, value, length, seed) in enumerate(members):
@@ -234,6 +243,7 @@ def run_scenario_sweep(sweep: ScenarioSweep, out_dir: str, *, chunk_size: int = 
             for k, s in enumerate(range(0, len(members), chunk_size))]
     batch_shape = min(chunk_size, len(members))
     rows = []
+    setups = {}
     t0 = time.perf_counter()
     for n, (controller, k, chunk, first) in enumerate(plan):
         path = chunk_file(out_dir, controller, k)
@@ -241,7 +251,10 @@ def run_scenario_sweep(sweep: ScenarioSweep, out_dir: str, *, chunk_size: int = 
             rows.extend(_typed(r) for r in read_csv(path))
             continue
         t1 = time.perf_counter()
-        text = csv_text(run_chunk(sweep, controller, chunk, first, batch_shape), SCENARIO_COLUMNS, float_format=fmt)
+        if controller not in setups:
+            setups[controller] = controller_setup(sweep, controller)
+        text = csv_text(run_chunk(sweep, controller, chunk, first, batch_shape, setups[controller]),
+                        SCENARIO_COLUMNS, float_format=fmt)
         atomic_write(path, text)
         chunk_rows = [_typed(r) for r in csv.DictReader(io.StringIO(text))]  # as a resumed sweep reads them
         rows.extend(chunk_rows)
