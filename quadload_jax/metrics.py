@@ -45,8 +45,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .mission import (Mission, maneuver_starts, mission_duration, phase_changes, quasi_static_swing,
+from .mission import (Mission, maneuver_starts, phase_changes, quasi_static_swing,
                       quasi_static_tilt)
+from .missions import phase_times, total_duration
 
 METRIC_NAMES = (
     "e_max_m",
@@ -105,8 +106,14 @@ def _union(a, b, tol=1e-9):
 
 def episodes(mission: Mission, duration: float | None = None, swing_band_deg: float = 0.2) -> Episodes:
     """Metric windows of ``mission`` (concrete, unbatched values) over ``duration`` s (default: the
-    mission's); ``start`` is the mission's settle time (its hover before the first edge)."""
-    end = mission_duration(mission) if duration is None else float(duration)
+    mission's); ``start`` is the mission's settle time (its hover before the first edge).  The square's
+    windows start at its edges' phases per axis; a library mission's (:mod:`quadload_jax.missions`) at the
+    times its reference changes phase (:func:`~quadload_jax.missions.phase_times`), the same for both axes."""
+    end = total_duration(mission) if duration is None else float(duration)
+    if not isinstance(mission, Mission):  # the library's missions: windows between the reference's phases
+        w = _windows(phase_times(mission)[:-1], end)
+        return Episodes(roll=w, pitch=w, roll_rel=w, pitch_rel=w, swing=w, start=float(mission.settle_time),
+                        swing_band_deg=float(swing_band_deg))
     return Episodes(
         roll=_windows(maneuver_starts(mission, 1), end),
         pitch=_windows(maneuver_starts(mission, 0), end),

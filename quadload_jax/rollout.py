@@ -19,7 +19,8 @@ import jax.numpy as jnp
 from . import plant
 from .controllers.common import Controller, Observation
 from .integrators import rk4_step, tree_where as _tree_where
-from .mission import Mission, reference
+from .mission import Mission
+from .missions import mission_reference
 from .metrics import online_finalize, online_init, online_update
 from .params import SMALL_ANGLE_LIMIT, Params
 from .cable import (CableParams, CableState, cartesian_from_chart, elastic_step, elastic_vector_field,
@@ -263,7 +264,7 @@ def rollout(
     if n_log < 1:
         raise ValueError("duration shorter than one log interval")
     dtype = init_state.vel.dtype
-    ref_fn = lambda tt: reference(mission, tt)  # noqa: E731
+    ref_fn = lambda tt: mission_reference(mission, tt)  # noqa: E731
     dt_ctrl = k * dt
     motors, aero, sensing, latency = model.motors, model.aero, model.sensing, int(model.latency)
     observed = sensing or latency > 0

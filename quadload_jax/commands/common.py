@@ -20,8 +20,9 @@ from ..controllers.registry import (REGISTRY, controller_family, controller_name
                                     get_controller, takes_switching)
 from ..gains_io import gains_to_dict, load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
-from ..mission import mission_duration, square_mission
-from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params
+from ..mission import Mission, square_mission
+from ..missions import MISSION_HELP, parse_mission, peak_specific_thrust, total_duration
+from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
 from ..presets import NOISE_KEYS, PRESETS, PlantPreset, environment_of, latency_periods, model_of, params_kwargs, preset
 from ..rollout import CABLES, SimConfig, log_every_steps
 from ..wind import parse_wind
@@ -108,6 +109,7 @@ def set_precision(x64: bool):
 def add_plant_args(p) -> None:
     """The plant, mission and run options shared by ``simulate`` and ``sweep``."""
     p.add_argument("--cable-length", type=finite_float("--cable-length"), default=0.5, help="L, m (0.5)")
+    p.add_argument("--mission", default=None, metavar="SPEC", help=MISSION_HELP)
     p.add_argument("--dt", type=finite_float("--dt"), default=1e-3, help=f"physics step, s (1e-3; <= {DT_MAX})")
     p.add_argument("--duration", type=finite_float("--duration"), default=None,
                    help="simulated time, s (default: the mission, 75 s)")
@@ -316,13 +318,26 @@ def plant_setup(args, load_masses, *, check_lift: bool = True):
         params = make_params(load_masses[0], cable_length=args.cable_length,
                              rotor_speed_max=math.inf if args.no_thrust_limit else None,
                              max_total_thrust=args.max_thrust, dtype=dtype, **params_kwargs(plant))
-        mission = square_mission(edge_length=args.edge_length, settle_time=getattr(args, "settle_time", 0.0),
-                                 dtype=dtype)
+        settle = getattr(args, "settle_time", 0.0)
+        mission = square_mission(edge_length=args.edge_length, settle_time=settle, dtype=dtype)
     except ValueError as e:
         raise CLIError(str(e)) from None
+    spec = getattr(args, "mission", None)
+    if spec is not None:
+        try:
+            other = parse_mission(spec, start=tuple(float(v) for v in mission.start), settle_time=settle, dtype=dtype)
+        except ValueError as e:
+            raise CLIError(f"--mission: {e}") from None
+        mission = mission if other is None else other
     if check_lift:
         check_liftable(load_masses, thrust)
-    duration = mission_duration(mission) if args.duration is None else args.duration
+    if not isinstance(mission, Mission):  # the reference must be within the rotors' reach at its worst instant
+        need = peak_specific_thrust(mission) * (float(params.quad_mass) + max(load_masses))
+        limit = float(max_total_thrust(params))
+        if need > limit:
+            raise CLIError(f"--mission demands {need:.3g} N of thrust at its peak acceleration with "
+                           f"{max(load_masses):g} kg, more than the rotors' {limit:.3g} N: slow it down or lighten it")
+    duration = total_duration(mission) if args.duration is None else args.duration
     if not (duration > 0):
         raise CLIError(f"--duration must be > 0 s, got {duration}")
     return params, mission, duration, dtype

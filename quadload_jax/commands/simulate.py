@@ -17,6 +17,7 @@ from ..io import atomic_write
 from ..metrics import METRIC_NAMES, episodes
 from ..mission import mission_duration
 from ..rollout import simulate
+from ..missions import start_point
 from ..scenarios import parse_scenario, scenario_metrics, scenario_setup
 from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from .common import (CLIError, add_plant_args, build_controller, check_switching, environment, finite_float,
@@ -64,8 +65,9 @@ def _cable_setup(args, dtype):
             raise CLIError(f"--scenario: {e}") from None
         if cable == "rigid":
             raise CLIError("--scenario needs a cable that can go slack: --cable hybrid or --cable elastic")
-        if args.load_schedule is not None or args.initial_swing:
-            raise CLIError("--scenario sets the mission and the start: no --load-schedule or --initial-swing")
+        if args.load_schedule is not None or args.initial_swing or args.mission is not None:
+            raise CLIError("--scenario sets the mission and the start: no --mission, --load-schedule or "
+                           "--initial-swing")
     given = {k: v for k, v in (("restitution", args.restitution), ("stiffness", args.cable_stiffness),
                                ("damping", args.cable_damping), ("friction", args.ground_friction)) if v is not None}
     if cable == "rigid":
@@ -112,7 +114,7 @@ def run(args) -> int:
         masses = [args.load_mass] + list(schedule_pts[1])
     params, mission, duration, dtype = plant_setup(args, masses)
     cable, ground, cable_params, scenario = _cable_setup(args, dtype)
-    state0 = plant.hover_state(params, mission.start, math.radians(args.initial_swing))
+    state0 = plant.hover_state(params, start_point(mission), math.radians(args.initial_swing))
     init_cable = release = None
     if scenario is not None:
         mission, state0, init_cable, release = scenario_setup(scenario, params, dtype)

@@ -155,6 +155,7 @@ def spec_from_args(args) -> SweepSpec:
         edge_length=float(args.edge_length), band_deg=float(args.band_deg), load_estimate=estimate,
         x64=bool(args.x64), gains=gains or None, plant=plant, seed=int(args.seed),
         settle_time=float(args.settle_time),
+        mission=None if args.mission is None or args.mission.strip().lower() == "square" else args.mission.strip(),
     )
 
 

@@ -15,6 +15,7 @@ from ..paper import PAPER_MASSES
 from ..presets import PRESETS, preset
 from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, cached_controller, parameter_names,
                     print_before_after, print_result, tune, validation_seeds, write_run)
+from ..missions import MISSION_HELP
 from .common import (CLIError, add_realism_args, finite_float, names_list, output_dir, plant_model, plant_preset,
                      plant_setup, values)
 
@@ -55,6 +56,7 @@ def add_parser(subparsers):
     p.add_argument("--no-thrust-limit", action="store_true", help="rotors without a speed limit")
     p.add_argument("--edge-length", type=finite_float("--edge-length"), default=1.0, help="square edge, m (1.0)")
     p.add_argument("--quiet", action="store_true", help="no per-step progress lines")
+    p.add_argument("--mission", default=None, metavar="SPEC", help=MISSION_HELP)
     add_realism_args(p)  # --plant and its overrides; --seed: also the initial perturbation's
     p.add_argument("--validate-plant", default=None,
                    help=f"plant preset of the before/after table: {', '.join(PRESETS)} (default: the tuning plant)")

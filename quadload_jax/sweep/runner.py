@@ -37,7 +37,8 @@ from ..controllers.common import Observation
 from ..controllers.registry import controller_family, controller_options, get_controller
 from ..gains_io import dict_to_gains
 from ..metrics import episodes as mission_episodes, online_init
-from ..mission import reference, square_mission
+from ..mission import square_mission
+from ..missions import mission_reference, parse_mission, start_point
 from ..paper import result_fields
 from ..params import make_params, max_total_thrust, rotor_speed_for_thrust
 from ..presets import environment_of, model_of, params_kwargs
@@ -174,6 +175,13 @@ class ChunkRunner:
         if fields:
             self.gains = dict_to_gains(controller_family(controller), fields, dtype=self.dtype)
         self.mission = square_mission(edge_length=spec.edge_length, settle_time=spec.settle_time, dtype=self.dtype)
+        if spec.mission is not None:
+            try:
+                other = parse_mission(spec.mission, start=tuple(float(v) for v in self.mission.start),
+                                      settle_time=spec.settle_time, dtype=self.dtype)
+            except ValueError as e:
+                raise SweepError(f"mission: {e}") from None
+            self.mission = self.mission if other is None else other
         self.base = make_params(0.3, cable_length=spec.cable_length, rotor_speed_max=spec.rotor_speed_max,
                                 max_total_thrust=spec.max_total_thrust, dtype=self.dtype, **params_kwargs(preset))
 
@@ -222,9 +230,9 @@ class ChunkRunner:
         the compiled programs' own analysis (PD 1.3 KiB vs 0.6, SMC 1.3 vs 0.7, MPC 62 vs 53 KiB)."""
 
         def carry():
-            s0 = plant.hover_state(self.base, self.mission.start)
+            s0 = plant.hover_state(self.base, start_point(self.mission))
             obs = Observation(s0, jnp.zeros(3, self.dtype))
-            cs = self.ctrl.init(self.gains, self.base, obs, lambda t: reference(self.mission, t),
+            cs = self.ctrl.init(self.gains, self.base, obs, lambda t: mission_reference(self.mission, t),
                                 jnp.zeros((), self.dtype))
             return s0, cs, online_init(self.episodes, self.dtype)
 

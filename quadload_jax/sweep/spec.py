@@ -41,6 +41,8 @@ class SweepSpec(NamedTuple):
         manifest as plain JSON (:func:`plant_to_json`).
       seed: base seed of the noise and turbulence draws (a ``seed`` axis runs seed .. seed + N - 1).
       settle_time: hover before the mission's first edge, s, excluded from the metrics (in ``duration``).
+      mission: a mission spec (:func:`quadload_jax.missions.parse_mission`: circle, lemniscate, climb,
+        waypoints:FILE) or None for the square (absent from the JSON then, so older folders resume).
     """
 
     controllers: tuple
@@ -60,6 +62,7 @@ class SweepSpec(NamedTuple):
     plant: PlantPreset | None = None
     seed: int = 0
     settle_time: float = 0.0
+    mission: str | None = None
 
     def to_json(self) -> dict:
         d = self._asdict()
@@ -70,6 +73,8 @@ class SweepSpec(NamedTuple):
         d["plant"] = None if self.plant is None else plant_to_json(self.plant)
         d["seed"] = int(self.seed)
         d["settle_time"] = repr(float(self.settle_time))
+        if self.mission is None:  # the square: as before the option existed (same digest)
+            del d["mission"]
         return d
 
     @staticmethod
@@ -82,6 +87,7 @@ class SweepSpec(NamedTuple):
         d["plant"] = None if d.get("plant") is None else plant_from_json(d["plant"])
         d["seed"] = int(d.get("seed", 0))
         d["settle_time"] = float(d.get("settle_time", 0.0))
+        d["mission"] = d.get("mission")
         return SweepSpec(**d)
 
     def digest(self) -> str:

@@ -18,7 +18,8 @@ import numpy as np
 import optax
 
 from .. import plant as plant_mod
-from ..mission import Mission, mission_duration, square_mission
+from ..mission import Mission, square_mission
+from ..missions import total_duration
 from ..paper import PAPER_MASSES
 from ..params import Params, make_params
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs
@@ -200,7 +201,7 @@ def tune(
                                   **(params_kwargs(plant) if plant is not None else {}))
     if mission is None:
         mission = square_mission(dtype=base_params.load_mass.dtype)
-    full = mission_duration(mission)
+    full = total_duration(mission)
     horizon = full if horizon is None else float(horizon)
     if not (horizon > 0):
         raise ValueError(f"horizon must be > 0 s, got {horizon}")

@@ -28,7 +28,8 @@ from ..controllers.registry import REGISTRY
 from ..gains_io import save_gains
 from ..io import write_csv
 from ..metrics import METRIC_NAMES, episodes as mission_episodes
-from ..mission import Mission, mission_duration
+from ..mission import Mission
+from ..missions import total_duration
 from ..params import Params
 from ..presets import PlantPreset, environment_of, model_of
 from ..rollout import SimConfig
@@ -60,7 +61,7 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
     ctrl = cached_controller(controller, switching)
     if config is None:
         model = SimConfig().model if plant is None else model_of(plant, ctrl.control_every * 1e-3)
-        config = SimConfig(duration=mission_duration(mission), model=model)
+        config = SimConfig(duration=total_duration(mission), model=model)
     env = None if plant is None else environment_of(plant, base_params.load_mass.dtype)
     if seeds is None:
         if config.model.is_ideal():  # the paper's path, call for call (no environment to use)

@@ -1,0 +1,496 @@
+"""A library of reference missions beyond the paper's square: circle, lemniscate (figure-8), minimum-snap
+polynomials through waypoints (a 3-D climb or descent is one of them) and sampled trajectories read from a
+CSV.  World frame z up, SI units, yaw in rad.
+
+Every mission is a NamedTuple of array leaves, so a batch of missions of one kind (one static shape) is a
+``vmap``, and its parameters can be differentiated; :func:`mission_reference` evaluates any of them (and the
+square, :class:`quadload_jax.mission.Mission`) at time t, traceable.
+
+* :class:`Orbit` (``circle``, ``lemniscate``): a closed curve flown ``laps`` times.  The path parameter
+  (phase, rad) follows a rest-to-rest time warp: the phase rate rises from 0 to 2 pi / period over
+  ``ramp_time`` s with a smoothstep (3u^2 - 2u^3) rate profile, cruises, and falls back the same way, so
+  position, velocity and acceleration are continuous and the mission starts and ends in hover.  Circle:
+  start + R (cos phi - 1, sin phi, 0), radius R through ``start`` with its centre R along -x, flown
+  counter-clockwise seen from above (first towards +y); lemniscate of Gerono: start + (A sin phi,
+  (A/2) sin 2 phi, 0), a figure-8 centred on ``start``.
+* :class:`Polynomial`: piecewise degree-7 polynomials per axis (``coeffs`` (n_seg, 3, 8), ``knots``
+  (n_seg + 1,) s), e.g. the minimum-snap path through waypoints of :func:`min_snap` (rest-to-rest, continuous
+  to the 6th derivative at interior waypoints).
+* :class:`Sampled`: (t, pos, vel, acc) samples, linearly interpolated (``waypoints`` CSVs of sampled
+  trajectories).
+
+A settle hover of ``settle_time`` s at the start comes first, and a hover of ``hover_time`` s at the end.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .mission import Mission, Reference, reference as square_reference
+
+
+class Orbit(NamedTuple):
+    """A circle (``shape = 0``) or a lemniscate of Gerono (``shape = 1``) flown ``laps`` times.
+
+    Attributes (all arrays):
+      start: where the vehicle hovers at t = 0 and ends, world, m, (3,).
+      size: circle radius R, or the lemniscate's half-width A (its half-height A / 2), m, ().
+      period: one lap at cruise rate, s, ().  laps: laps at cruise rate (the ramps add half a lap's time
+        each at half the rate), ().  ramp_time: duration of the rate ramp-up (and -down), s, ().
+      shape: 0 circle, 1 lemniscate (float leaf; a batch holds one shape).  yaw: constant yaw, rad, ().
+      settle_time: hover before, s, ().  hover_time: hover after, s, ().
+    """
+
+    start: jnp.ndarray
+    size: jnp.ndarray
+    period: jnp.ndarray
+    laps: jnp.ndarray
+    ramp_time: jnp.ndarray
+    shape: jnp.ndarray
+    yaw: jnp.ndarray
+    settle_time: jnp.ndarray
+    hover_time: jnp.ndarray
+
+
+class Polynomial(NamedTuple):
+    """Piecewise polynomial reference: ``coeffs`` (n_seg, 3, 8) in powers of the local time (c0 + c1 tau +
+    ... + c7 tau^7, tau s from the segment's start), ``knots`` (n_seg + 1,) s from the end of the settle
+    hover (knots[0] = 0), ``yaw`` rad (), ``settle_time`` s, ``hover_time`` s (after the last knot)."""
+
+    coeffs: jnp.ndarray
+    knots: jnp.ndarray
+    yaw: jnp.ndarray
+    settle_time: jnp.ndarray
+    hover_time: jnp.ndarray
+
+
+class Sampled(NamedTuple):
+    """Sampled reference: ``t`` (n,) s ascending from 0, ``pos``/``vel``/``acc`` (n, 3) world, linear in
+    between, held at the last sample after it; ``yaw`` rad (n,); ``settle_time`` s before t = 0."""
+
+    t: jnp.ndarray
+    pos: jnp.ndarray
+    vel: jnp.ndarray
+    acc: jnp.ndarray
+    yaw: jnp.ndarray
+    settle_time: jnp.ndarray
+
+
+MISSION_KINDS = ("square", "circle", "lemniscate", "waypoints", "sampled")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Orbits
+
+
+def orbit(kind: str = "circle", size: float = 1.0, period: float = 8.0, laps: float = 2.0,
+          ramp_time: float | None = None, start=(0.0, 0.0, 1.5), yaw: float = 0.0, settle_time: float = 0.0,
+          hover_time: float = 10.0, dtype=None) -> Orbit:
+    """A circle or lemniscate mission (class docstring); ``ramp_time`` default: one period.  ValueError for
+    a non-positive size, period or ramp, negative laps or hovers."""
+    if kind not in ("circle", "lemniscate"):
+        raise ValueError(f"orbit kind must be circle or lemniscate, got {kind!r}")
+    ramp_time = float(period) if ramp_time is None else ramp_time
+    for name, v in (("radius" if kind == "circle" else "size", size), ("period", period), ("ramp", ramp_time)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{kind}: {name} must be positive and finite, got {v}")
+    for name, v in (("laps", laps), ("settle_time", settle_time), ("hover_time", hover_time)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{kind}: {name} must be >= 0 and finite, got {v}")
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return Orbit(f(start), f(size), f(period), f(laps), f(ramp_time), f(0.0 if kind == "circle" else 1.0),
+                 f(yaw), f(settle_time), f(hover_time))
+
+
+def _smoothstep_integral(u):
+    """Integral of the smoothstep 3u^2 - 2u^3 from 0 to u (u in [0, 1]): u^3 - u^4 / 2."""
+    return u**3 - 0.5 * u**4
+
+
+def orbit_phase(m: Orbit, t):
+    """(phi, dphi/dt, d2phi/dt2) of the orbit's time warp at mission time t (after the settle hover)."""
+    w = 2.0 * jnp.pi / m.period
+    tr = m.ramp_time
+    tc = m.laps * m.period  # cruise duration
+    t_end = 2.0 * tr + tc
+    tt = jnp.clip(t, 0.0, t_end)
+    # ramp up: rate w s(u), u = tt / tr
+    u1 = jnp.clip(tt / tr, 0.0, 1.0)
+    phi_up = w * tr * _smoothstep_integral(u1)
+    rate_up = w * (3 * u1**2 - 2 * u1**3)
+    acc_up = w * (6 * u1 - 6 * u1**2) / tr
+    phi_r = w * tr * 0.5  # phase covered by one ramp
+    # cruise
+    phi_c = phi_r + w * (tt - tr)
+    # ramp down: mirror
+    u3 = jnp.clip((t_end - tt) / tr, 0.0, 1.0)
+    phi_dn = 2.0 * phi_r + w * tc - w * tr * _smoothstep_integral(u3)
+    rate_dn = w * (3 * u3**2 - 2 * u3**3)
+    acc_dn = -w * (6 * u3 - 6 * u3**2) / tr
+    up, down = tt < tr, tt > tr + tc
+    phi = jnp.where(up, phi_up, jnp.where(down, phi_dn, phi_c))
+    rate = jnp.where(up, rate_up, jnp.where(down, rate_dn, w))
+    acc = jnp.where(up, acc_up, jnp.where(down, acc_dn, 0.0))
+    inside = (t >= 0.0) & (t <= t_end)
+    return phi, jnp.where(inside, rate, 0.0), jnp.where(inside, acc, 0.0)
+
+
+def _orbit_curve(m: Orbit, phi):
+    """Offset from ``start`` and its first two derivatives in phi, (3,) each."""
+    r = m.size
+    s, c = jnp.sin(phi), jnp.cos(phi)
+    s2, c2 = jnp.sin(2 * phi), jnp.cos(2 * phi)
+    z = jnp.zeros_like(phi)
+    circle = (jnp.stack([r * (c - 1.0), r * s, z]), jnp.stack([-r * s, r * c, z]), jnp.stack([-r * c, -r * s, z]))
+    lem = (jnp.stack([r * s, 0.5 * r * s2, z]), jnp.stack([r * c, r * c2, z]), jnp.stack([-r * s, -2 * r * s2, z]))
+    pick = m.shape > 0.5
+    return tuple(jnp.where(pick, b, a) for a, b in zip(circle, lem))
+
+
+def orbit_reference(m: Orbit, t) -> Reference:
+    """Reference of an :class:`Orbit` at time t s (traceable)."""
+    phi, dphi, ddphi = orbit_phase(m, t - m.settle_time)
+    p, dp, ddp = _orbit_curve(m, phi)
+    return Reference(pos=m.start + p, vel=dp * dphi, acc=ddp * dphi**2 + dp * ddphi, yaw=m.yaw)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Piecewise polynomials and minimum snap
+
+_DEG = 7  # degree of each segment (8 coefficients)
+
+
+def _derivative_row(k: int, tau: float, n: int = _DEG + 1) -> np.ndarray:
+    """Row r with r @ c = the k-th derivative at tau of sum_i c_i tau^i."""
+    row = np.zeros(n)
+    for i in range(k, n):
+        row[i] = math.factorial(i) / math.factorial(i - k) * tau ** (i - k)
+    return row
+
+
+def _snap_cost(T: float, n: int = _DEG + 1) -> np.ndarray:
+    """Q with c^T Q c = integral_0^T (d^4 p / dt^4)^2 dt."""
+    q = np.zeros((n, n))
+    for i in range(4, n):
+        for j in range(4, n):
+            ci = math.factorial(i) / math.factorial(i - 4)
+            cj = math.factorial(j) / math.factorial(j - 4)
+            q[i, j] = ci * cj * T ** (i + j - 7) / (i + j - 7)
+    return q
+
+
+def _constraints(n: int, T: np.ndarray, continuity: int):
+    """Rows and right-hand-side waypoint indices (-1: zero) of a rest-to-rest path through n + 1 waypoints:
+    positions at every segment's ends, velocity, acceleration and jerk zero at both ends, derivatives 1 ..
+    ``continuity`` continuous at the interior waypoints."""
+    m = _DEG + 1
+    N = n * m
+    rows, idx = [], []
+
+    def row(seg, k, tau):
+        r = np.zeros(N)
+        r[seg * m:(seg + 1) * m] = _derivative_row(k, tau)
+        return r
+
+    for k in (1, 2, 3):
+        rows.append(row(0, k, 0.0)); idx.append(-1)  # noqa: E702
+        rows.append(row(n - 1, k, T[-1])); idx.append(-1)  # noqa: E702
+    for s in range(n):
+        rows.append(row(s, 0, 0.0)); idx.append(s)  # noqa: E702
+        rows.append(row(s, 0, T[s])); idx.append(s + 1)  # noqa: E702
+        if s < n - 1:
+            for k in range(1, continuity + 1):
+                rows.append(row(s, k, T[s]) - row(s + 1, k, 0.0)); idx.append(-1)  # noqa: E702
+    return np.array(rows), np.array(idx)
+
+
+def snap_optimal(waypoints, durations, continuity: int = 3) -> np.ndarray:
+    """The least-snap path (integral of |d^4 p/dt^4|^2) through ``waypoints`` with segment ``durations``
+    among degree-7 pieces continuous to the ``continuity``-th derivative, rest-to-rest: the equality-
+    constrained quadratic programme solved by its KKT system (NumPy float64).  coeffs (n, 3, 8)."""
+    wp = np.asarray(waypoints, float)
+    T = np.asarray(durations, float).ravel()
+    n, m = T.size, _DEG + 1
+    A, idx = _constraints(n, T, continuity)
+    Q = np.zeros((n * m, n * m))
+    for k in range(n):
+        Q[k * m:(k + 1) * m, k * m:(k + 1) * m] = _snap_cost(T[k])
+    kkt = np.block([[2.0 * Q, A.T], [A, np.zeros((A.shape[0], A.shape[0]))]])
+    out = np.zeros((n, 3, m))
+    for axis in range(3):
+        b = np.where(idx >= 0, wp[np.maximum(idx, 0), axis], 0.0)
+        sol = np.linalg.lstsq(kkt, np.concatenate([np.zeros(n * m), b]), rcond=None)[0]
+        out[:, axis, :] = sol[:n * m].reshape(n, m)
+    return out
+
+
+def min_snap(waypoints, durations) -> np.ndarray:
+    """Minimum-snap coefficients through ``waypoints`` (n + 1, 3) m with segment ``durations`` (n,) s,
+    rest-to-rest (velocity, acceleration and jerk zero at both ends).  With the interior derivatives free,
+    the minimiser of the snap integral satisfies p^(8) = 0 on every segment and is continuous to the 6th
+    derivative at the waypoints (the Euler-Lagrange conditions): the clamped C^6 septic spline, which these
+    conditions determine uniquely; solved as that square linear system (NumPy float64).  Equal to
+    :func:`snap_optimal` with ``continuity=3`` (tested).  Returns coeffs (n, 3, 8)."""
+    wp = np.asarray(waypoints, float)
+    T = np.asarray(durations, float).ravel()
+    n = T.size
+    if wp.ndim != 2 or wp.shape[1] != 3 or wp.shape[0] != n + 1:
+        raise ValueError("waypoints must be (n + 1, 3) for n segment durations")
+    if not np.all(np.isfinite(T)) or np.any(T <= 0):
+        raise ValueError("segment durations must be positive and finite")
+    A, idx = _constraints(n, T, 6)
+    out = np.zeros((n, 3, _DEG + 1))
+    for axis in range(3):
+        b = np.where(idx >= 0, wp[np.maximum(idx, 0), axis], 0.0)
+        out[:, axis, :] = np.linalg.solve(A, b).reshape(n, _DEG + 1)
+    return out
+
+
+def allocate_times(waypoints, speed: float, min_time: float = 1.0) -> np.ndarray:
+    """Segment durations for ``waypoints`` (n + 1, 3): distance / ``speed`` m/s, stretched for the rest-to-
+    rest ends (x 1.5 on the first and last segment), at least ``min_time`` s each."""
+    wp = np.asarray(waypoints, float)
+    d = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    T = np.maximum(d / float(speed), float(min_time))
+    T[0] *= 1.5
+    T[-1] *= 1.5
+    return T
+
+
+def polynomial_mission(waypoints, durations=None, speed: float = 1.0, yaw: float = 0.0, settle_time: float = 0.0,
+                       hover_time: float = 10.0, dtype=None) -> Polynomial:
+    """The minimum-snap :class:`Polynomial` through ``waypoints`` (n + 1, 3) m, the segment ``durations``
+    (s) given or allocated from ``speed`` (:func:`allocate_times`)."""
+    wp = np.asarray(waypoints, float)
+    if wp.ndim != 2 or wp.shape[1] != 3 or wp.shape[0] < 2 or not np.all(np.isfinite(wp)):
+        raise ValueError("waypoints must be at least two finite (x, y, z) points")
+    if not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"speed must be positive and finite, got {speed}")
+    T = allocate_times(wp, speed) if durations is None else np.asarray(durations, float)
+    coeffs = min_snap(wp, T)
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return Polynomial(f(coeffs), f(np.concatenate([[0.0], np.cumsum(T)])), f(yaw), f(settle_time), f(hover_time))
+
+
+def polynomial_reference(m: Polynomial, t) -> Reference:
+    """Reference of a :class:`Polynomial` at time t s (traceable; hover at the ends)."""
+    tm = t - m.settle_time
+    n = m.coeffs.shape[0]
+    tt = jnp.clip(tm, 0.0, m.knots[-1])
+    k = jnp.clip(jnp.searchsorted(m.knots, tt, side="right") - 1, 0, n - 1)
+    tau = tt - m.knots[k]
+    c = m.coeffs[k]  # (3, 8)
+    powers = jnp.arange(_DEG + 1, dtype=c.dtype)
+
+    def horner(a):  # sum_i a[:, i] tau^i (no tau ** 0, whose derivative at tau = 0 is 0 * inf)
+        out = a[:, -1]
+        for i in range(a.shape[1] - 2, -1, -1):
+            out = out * tau + a[:, i]
+        return out
+
+    pos = horner(c)
+    d1 = horner(c[:, 1:] * powers[1:])
+    d2 = horner(c[:, 2:] * (powers[2:] * (powers[2:] - 1)))
+    inside = (tm >= 0.0) & (tm <= m.knots[-1])
+    return Reference(pos=pos, vel=jnp.where(inside, d1, 0.0), acc=jnp.where(inside, d2, 0.0), yaw=m.yaw)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Sampled
+
+
+def sampled_reference(m: Sampled, t) -> Reference:
+    """Reference of a :class:`Sampled` mission at time t s (linear interpolation, held at the ends)."""
+    tm = t - m.settle_time
+
+    def interp(y):
+        return jnp.stack([jnp.interp(tm, m.t, y[:, i]) for i in range(y.shape[1])])
+
+    return Reference(pos=interp(m.pos), vel=interp(m.vel), acc=interp(m.acc), yaw=jnp.interp(tm, m.t, m.yaw))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Any mission
+
+
+def mission_reference(mission, t) -> Reference:
+    """Reference of any mission (the square :class:`~quadload_jax.mission.Mission`, :class:`Orbit`,
+    :class:`Polynomial`, :class:`Sampled`) at time t s; dispatch on the (static) type."""
+    if isinstance(mission, Mission):
+        return square_reference(mission, t)
+    if isinstance(mission, Orbit):
+        return orbit_reference(mission, t)
+    if isinstance(mission, Polynomial):
+        return polynomial_reference(mission, t)
+    if isinstance(mission, Sampled):
+        return sampled_reference(mission, t)
+    raise TypeError(f"not a mission: {type(mission).__name__}")
+
+
+def start_point(mission):
+    """Where the mission starts (hover point at t = 0), world, m, (3,)."""
+    if isinstance(mission, (Mission, Orbit)):
+        return mission.start
+    return mission_reference(mission, jnp.zeros((), _dtype(mission))).pos
+
+
+def _dtype(mission):
+    return jnp.asarray(mission.settle_time).dtype
+
+
+def total_duration(mission) -> float:
+    """The mission's length with its hovers, s (concrete)."""
+    from .mission import mission_duration
+
+    if isinstance(mission, Mission):
+        return mission_duration(mission)
+    if isinstance(mission, Orbit):
+        return float(mission.settle_time + 2 * mission.ramp_time + mission.laps * mission.period
+                     + mission.hover_time)
+    if isinstance(mission, Polynomial):
+        return float(mission.settle_time + mission.knots[-1] + mission.hover_time)
+    return float(mission.settle_time + mission.t[-1])
+
+
+def phase_times(mission) -> np.ndarray:
+    """Times (s, ascending) where the reference's acceleration profile changes character: the orbit's ramp
+    starts and ends, the polynomial's waypoints, the sampled mission's start and end (for the metrics'
+    windows)."""
+    settle = float(mission.settle_time)
+    if isinstance(mission, Orbit):
+        tr, tc = float(mission.ramp_time), float(mission.laps * mission.period)
+        return settle + np.array([0.0, tr, tr + tc, 2 * tr + tc])
+    if isinstance(mission, Polynomial):
+        return settle + np.asarray(mission.knots, float)
+    return settle + np.array([0.0, float(mission.t[-1])])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Spec strings and CSV files
+
+MISSION_HELP = ("square (the paper's), circle[:radius=1,period=8,laps=2,ramp=P], lemniscate[:size=1,period=8,"
+                "laps=2,ramp=P], climb[:height=1,speed=0.5] (negative height: a descent), waypoints:FILE[,speed=1] "
+                "(CSV x,y,z[,t] -> minimum snap; or t,x,y,z,vx,vy,vz,ax,ay,az -> sampled); all take yaw=DEG, "
+                "hover=S")
+
+_ORBIT_OPTS = {"circle": {"radius": 1.0, "period": 8.0, "laps": 2.0, "ramp": None},
+               "lemniscate": {"size": 1.0, "period": 8.0, "laps": 2.0, "ramp": None}}
+_COMMON = {"yaw": 0.0, "hover": 10.0}
+
+
+def _options(name: str, body: str, allowed: dict) -> dict:
+    opts = dict(allowed)
+    for item in filter(None, (x.strip() for x in body.split(","))):
+        key, eq, value = item.partition("=")
+        key = key.strip()
+        if not eq or key not in opts:
+            raise ValueError(f"mission {name}: unknown option {item!r}; options: {', '.join(opts)}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise ValueError(f"mission {name}: {key} must be a number, got {value!r}") from None
+        if not math.isfinite(v):
+            raise ValueError(f"mission {name}: {key} must be finite, got {v}")
+        opts[key] = v
+    return opts
+
+
+def read_mission_csv(path: str, speed: float = 1.0, yaw: float = 0.0, settle_time: float = 0.0,
+                     hover_time: float = 10.0, dtype=None):
+    """A mission from a CSV file with a header: ``x,y,z`` waypoints (m; optional ``t``, the time at each
+    waypoint, s, ascending from 0) -> the minimum-snap :class:`Polynomial`; ``t,x,y,z,vx,vy,vz,ax,ay,az``
+    (optional ``yaw`` rad) samples -> :class:`Sampled`.  ValueError (one line) for an unreadable file,
+    missing columns, non-numbers or times that do not ascend."""
+    import csv
+
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as e:
+        raise ValueError(f"cannot read waypoints file {path!r}: {e.strerror or e}") from None
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise ValueError(f"waypoints file {path!r} is not a CSV text file: {e}") from None
+    if not rows:
+        raise ValueError(f"waypoints file {path!r} has no rows")
+    cols = {c.strip() for c in rows[0] if c is not None}
+
+    def column(name):
+        try:
+            return np.array([float(r[name]) for r in rows])
+        except (TypeError, ValueError, KeyError):
+            raise ValueError(f"waypoints file {path!r}: column {name!r} must hold numbers in every row") from None
+
+    for c in ("x", "y", "z"):
+        if c not in cols:
+            raise ValueError(f"waypoints file {path!r} needs columns x, y, z (got {', '.join(sorted(cols))})")
+    pos = np.stack([column(c) for c in ("x", "y", "z")], axis=1)
+    if not np.all(np.isfinite(pos)):
+        raise ValueError(f"waypoints file {path!r}: positions must be finite")
+    t = column("t") if "t" in cols else None
+    if t is not None and (not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0) or t[0] != 0.0):
+        raise ValueError(f"waypoints file {path!r}: t must start at 0 and increase strictly")
+    sampled = {"vx", "vy", "vz", "ax", "ay", "az"} <= cols
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    if sampled:
+        if t is None:
+            raise ValueError(f"waypoints file {path!r}: a sampled trajectory needs a t column")
+        vel = np.stack([column(c) for c in ("vx", "vy", "vz")], axis=1)
+        acc = np.stack([column(c) for c in ("ax", "ay", "az")], axis=1)
+        yaws = column("yaw") if "yaw" in cols else np.full(t.size, float(yaw))
+        if not (np.all(np.isfinite(vel)) and np.all(np.isfinite(acc)) and np.all(np.isfinite(yaws))):
+            raise ValueError(f"waypoints file {path!r}: velocities, accelerations and yaw must be finite")
+        return Sampled(f(t), f(pos), f(vel), f(acc), f(yaws), f(settle_time))
+    if pos.shape[0] < 2:
+        raise ValueError(f"waypoints file {path!r} needs at least two waypoints")
+    return polynomial_mission(pos, None if t is None else np.diff(t), speed=speed, yaw=yaw, settle_time=settle_time,
+                              hover_time=hover_time, dtype=dtype)
+
+
+def parse_mission(text: str, start=(0.0, 0.0, 1.5), settle_time: float = 0.0, dtype=None):
+    """A mission from its spec (:data:`MISSION_HELP`); ``square`` returns None (the caller's square, built
+    with its own options).  ValueError, one line, for an unknown name, a bad option or a bad file."""
+    name, _, body = str(text).strip().partition(":")
+    name = name.strip().lower()
+    if name not in ("square", "circle", "lemniscate", "climb", "waypoints"):
+        raise ValueError(f"unknown mission {name!r}; choose from square, circle, lemniscate, climb, waypoints")
+    if name == "square":
+        if body.strip():
+            raise ValueError("mission square takes no options (use --edge-length)")
+        return None
+    if name in _ORBIT_OPTS:
+        o = _options(name, body, {**_ORBIT_OPTS[name], **_COMMON})
+        size = o["radius"] if name == "circle" else o["size"]
+        return orbit(name, size=size, period=o["period"], laps=o["laps"], ramp_time=o["ramp"], start=start,
+                     yaw=math.radians(o["yaw"]), settle_time=settle_time, hover_time=o["hover"], dtype=dtype)
+    if name == "climb":
+        o = _options(name, body, {"height": 1.0, "speed": 0.5, **_COMMON})
+        if o["height"] == 0:
+            raise ValueError("mission climb: height must be non-zero (negative: a descent)")
+        if not o["speed"] > 0:
+            raise ValueError(f"mission climb: speed must be positive, got {o['speed']}")
+        p0 = np.asarray(start, float)
+        return polynomial_mission(np.stack([p0, p0 + [0.0, 0.0, o["height"]]]), speed=o["speed"],
+                                  yaw=math.radians(o["yaw"]), settle_time=settle_time, hover_time=o["hover"],
+                                  dtype=dtype)
+    path, _, rest = body.partition(",")
+    if not path.strip():
+        raise ValueError("mission waypoints needs a file: waypoints:FILE[,speed=1]")
+    o = _options(name, rest, {"speed": 1.0, **_COMMON})
+    if not o["speed"] > 0:
+        raise ValueError(f"mission waypoints: speed must be positive, got {o['speed']}")
+    return read_mission_csv(path.strip(), speed=o["speed"], yaw=math.radians(o["yaw"]), settle_time=settle_time,
+                            hover_time=o["hover"], dtype=dtype)
+
+
+def peak_specific_thrust(mission, n: int = 4001) -> float:
+    """max_t |a_ref(t) + g e_z| over the mission, m/s^2 (sampled at ``n`` instants): the thrust per kg of
+    vehicle and load the reference demands at its worst instant (for a reachability check)."""
+    import jax
+
+    ts = jnp.linspace(0.0, total_duration(mission), n)
+    acc = jax.vmap(lambda t: mission_reference(mission, t).acc)(ts)
+    return float(jnp.max(jnp.sqrt(acc[:, 0] ** 2 + acc[:, 1] ** 2 + (acc[:, 2] + 9.81) ** 2)))
