@@ -25,6 +25,7 @@ FLOORS = (
     ("params",),
     ("rotors", "integrators", "mission", "wind"),
     ("missions",),
+    ("mission_spec",),
     ("plant", "cable", "cable_events"),
     ("controllers.*", "sensing", "environment"),
     ("metrics", "schedules", "surrogates", "scenarios"),

@@ -12,10 +12,11 @@ from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.cli import main
 from quadload_jax.controllers.pd import make_pd, pd_gains
 from quadload_jax.mission import reference, square_mission
-from quadload_jax.missions import (min_snap, mission_reference, orbit, parse_mission, polynomial_mission,
-                                   read_mission_csv, snap_optimal, start_point, total_duration)
+from quadload_jax.mission_spec import parse_mission, read_mission_csv
+from quadload_jax.missions import (min_snap, mission_reference, orbit, polynomial_mission, snap_optimal, start_point,
+                                   total_duration)
 from quadload_jax.params import make_params
-from quadload_jax.plant import hover_state
+from quadload_jax.plant import STATUS_FATAL, hover_state
 from quadload_jax.rollout import SimConfig, simulate
 
 WP = np.array([[0.0, 0.0, 1.5], [1.0, 0.0, 2.0], [1.0, 1.0, 1.5], [0.0, 1.0, 1.0]])
@@ -34,17 +35,22 @@ def _missions():
 @pytest.mark.parametrize("name", ["circle", "lemniscate", "snap", "climb"])
 def test_velocity_and_acceleration_are_the_derivatives_of_the_position(name):
     m = _missions()[name]
-    ts = np.linspace(0.0, total_duration(m), 97)[1:-1] + 1e-3
-    for t in ts:
-        t = jnp.asarray(t)
+    ts = jnp.asarray(np.linspace(0.0, total_duration(m), 97)[1:-1] + 1e-3)
+
+    @jax.jit
+    @jax.vmap
+    def check(t):
         ref = mission_reference(m, t)
         _, dpos = jax.jvp(lambda s: mission_reference(m, s).pos, (t,), (jnp.ones(()),))
         _, dvel = jax.jvp(lambda s: mission_reference(m, s).vel, (t,), (jnp.ones(()),))
-        np.testing.assert_allclose(dpos, ref.vel, rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(dvel, ref.acc, rtol=1e-9, atol=1e-9)
         h = 1e-5  # and central differences, independent of autodiff
         fd = (mission_reference(m, t + h).pos - mission_reference(m, t - h).pos) / (2 * h)
-        np.testing.assert_allclose(fd, ref.vel, rtol=1e-6, atol=1e-7)
+        return ref.vel, ref.acc, dpos, dvel, fd
+
+    vel, acc, dpos, dvel, fd = check(ts)
+    np.testing.assert_allclose(dpos, vel, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(dvel, acc, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(fd, vel, rtol=1e-6, atol=1e-7)
     # rest at the start and the end, hover at the start point
     for t in (0.0, total_duration(m)):
         r = mission_reference(m, jnp.asarray(t))
@@ -77,10 +83,11 @@ def test_min_snap_passes_through_the_waypoints_smoothly_and_is_the_least_snap_pa
 
 def test_the_square_through_the_new_interface_is_bit_identical():
     sq = square_mission()
-    for t in np.linspace(0.0, 75.0, 301):
-        a, b = mission_reference(sq, jnp.float32(t)), reference(sq, jnp.float32(t))
-        for x, y in zip(a, b):
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    ts = jnp.asarray(np.linspace(0.0, 75.0, 301), jnp.float32)
+    a = jax.jit(jax.vmap(lambda t: mission_reference(sq, t)))(ts)
+    b = jax.jit(jax.vmap(lambda t: reference(sq, t)))(ts)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_a_batch_of_missions_equals_a_loop():
@@ -96,6 +103,23 @@ def test_a_batch_of_missions_equals_a_loop():
         np.testing.assert_allclose(np.asarray(res.log.quad_pos[i]), np.asarray(one.log.quad_pos), rtol=0,
                                    atol=2e-6)
         assert int(res.status[i]) == int(one.status)
+
+
+@pytest.mark.x64
+def test_scaling_a_mission_scales_its_displacements_velocities_and_accelerations():
+    from quadload_jax.missions import scale_mission
+
+    ms = {**_missions(), "square": square_mission(dtype=jnp.float64)}
+    for name, m in ms.items():
+        k = 2.5
+        sm = scale_mission(m, k)
+        p0 = np.asarray(start_point(m))
+        np.testing.assert_allclose(start_point(sm), p0, atol=1e-12)
+        for t in np.linspace(0.0, total_duration(m), 23):
+            a, b = mission_reference(m, jnp.asarray(t)), mission_reference(sm, jnp.asarray(t))
+            np.testing.assert_allclose(b.pos - p0, k * (np.asarray(a.pos) - p0), atol=1e-9, err_msg=name)
+            np.testing.assert_allclose(b.vel, k * np.asarray(a.vel), atol=1e-9, err_msg=name)
+            np.testing.assert_allclose(b.acc, k * np.asarray(a.acc), atol=1e-9, err_msg=name)
 
 
 def test_mission_csv_files(tmp_path):
@@ -152,14 +176,26 @@ def test_sweep_flies_a_library_mission_and_square_specs_keep_their_digest(tmp_pa
     from quadload_jax.sweep.grid import make_grid
 
     out = tmp_path / "sw"
-    code = main(["sweep", "--controllers", "pd", "--masses", "0.1,0.3", "--mission",
-                 "circle:radius=0.5,period=6,laps=0.5,ramp=3,hover=1", "--out", str(out), "--no-progress"])
+    spec = "circle:radius=0.5,period=6,laps=0.5,ramp=3,hover=1"
+    code = main(["sweep", "--controllers", "pd", "--masses", "0.3", "--mission", spec, "--mission-scales", "1,2",
+                 "--out", str(out), "--no-progress"])
     assert code == 0, capsys.readouterr().err
     import csv
 
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert len(rows) == 2 and all(int(r["status"]) == 0 for r in rows)
-    assert all(0.0 < float(r["e_max_m"]) < 0.05 for r in rows)
+    assert [float(r["mission_scale"]) for r in rows] == [1.0, 2.0]
+    assert all(int(r["status"]) & STATUS_FATAL == 0 for r in rows)
+    # the unscaled member is the single run of the mission; twice the size (and acceleration), about twice
+    # the error of this near-linear loop
+    m = parse_mission(spec)
+    base = make_params(0.3)
+    cfg = SimConfig(dt=1e-3, duration=total_duration(m), log_every=10)
+    from quadload_jax.metrics import episodes
+
+    one = simulate(base, pd_gains(), m, hover_state(base, start_point(m)), make_pd(), cfg,
+                   episodes=episodes(m, cfg.duration))
+    assert float(rows[0]["e_max_m"]) == pytest.approx(float(one.metrics["e_max_m"]), rel=1e-5)
+    assert float(rows[1]["e_max_m"]) / float(rows[0]["e_max_m"]) == pytest.approx(2.0, rel=0.05)
     # the square's spec has no mission key: folders written before the option resume unchanged
     spec = SweepSpec(controllers=("pd",), controller_options={}, grid=make_grid((0.1,)), dt=1e-3, duration=75.0,
                      log_every={"pd": 10})

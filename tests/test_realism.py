@@ -170,7 +170,9 @@ def test_a_batch_of_seeds_equals_a_loop():
 
 @pytest.mark.x64
 def test_gradients_finite_with_every_feature_on_and_match_finite_differences():
-    model, kwargs, _ = build(preset("realistic"), 1e-3)
+    # every actuation, sensing and air feature; the rigid cable: gradients through the hybrid cable's events
+    # are checked in tests/test_cable.py (and cost 4x the compile time here)
+    model, kwargs, _ = build(preset("realistic")._replace(cable="rigid", ground=False), 1e-3)
     model = model._replace(aero=True)
     wind = make_wind(mean=(3.0, 0.0, 0.0), turbulence=dict(sigma=(0.5, 0.5, 0.2), length=(5.0, 5.0, 1.5)))
     mis = square_mission()

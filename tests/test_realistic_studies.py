@@ -82,6 +82,9 @@ def test_a_drop_on_the_realistic_preset(pd):
 
 
 def test_tuning_on_the_realistic_preset_and_held_out_seeds():
+    # the realistic vehicle's actuation and sensing with the rigid cable: the tuner's seeds and validation are
+    # what is tested (reverse mode through the hybrid cable's events: tests/test_cable.py; 3x the time here)
+    REALISTIC = preset("realistic")._replace(cable="rigid", ground=False)
     masses = (0.1, 0.3)
     res = T.tune("pd", masses=masses, steps=2, horizon=1.0, plant=REALISTIC, seed=5, progress=None)
     assert res.seeds == (5, 6)  # one fixed noise seed per mass member

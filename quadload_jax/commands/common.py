@@ -21,7 +21,8 @@ from ..controllers.registry import (REGISTRY, controller_family, controller_name
 from ..gains_io import gains_to_dict, load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..mission import Mission, square_mission
-from ..missions import MISSION_HELP, parse_mission, peak_specific_thrust, total_duration
+from ..mission_spec import MISSION_HELP, parse_mission
+from ..missions import peak_specific_thrust, total_duration
 from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
 from ..presets import NOISE_KEYS, PRESETS, PlantPreset, environment_of, latency_periods, model_of, params_kwargs, preset
 from ..rollout import CABLES, SimConfig, log_every_steps

@@ -25,7 +25,8 @@ _NOT_WITH_SCENARIO = (("--max-thrusts", "max_thrusts", None), ("--rotor-speeds-m
                       ("--figures", "figures", False), ("--max-thrust", "max_thrust", None),
                       ("--no-thrust-limit", "no_thrust_limit", False), ("--load-schedule", "load_schedule", None),
                       ("--duration", "duration", None), ("--edge-length", "edge_length", 1.0),
-                      ("--settle-time", "settle_time", 0.0), ("--mission", "mission", None))
+                      ("--settle-time", "settle_time", 0.0), ("--mission", "mission", None),
+                      ("--mission-scales", "mission_scales", None))
 
 
 def scenario_from_args(args) -> ScenarioSweep:

@@ -48,6 +48,10 @@ def add_arguments(p) -> None:
     g.add_argument("--gain-scales", action="append", default=None, metavar="[[CTRL.]FIELD=]VALUES",
                    help="scale all gains by each value, or one gains field (kp_att=0.5:2:4, pd.kd_att=1,2); "
                         "repeatable")
+    g.add_argument("--mission-scales", default=None,
+                   help="factors (> 0) of the mission's displacements (square: edge length; orbits: size; "
+                        "waypoints: offsets from the start): its velocities and accelerations scale with them, "
+                        "its timing stays")
     g.add_argument("--motor-taus", default=None, help="rotor time constants, s (>= 0; instead of --motor-tau)")
     g.add_argument("--wind-speeds", default=None,
                    help="mean wind speeds, m/s (>= 0), along the horizontal direction of --wind (+x in calm air); "
@@ -173,6 +177,8 @@ def _realism_axes(args, plant) -> dict:
                            "(use --plant realistic)")
     if args.noise_scales is not None:
         out["noise_scales"] = grid_call(parse_nonnegative, args.noise_scales, "--noise-scales")
+    if args.mission_scales is not None:
+        out["mission_scales"] = values(args.mission_scales, "--mission-scales", positive=True)
     if args.seeds is not None:
         out["seeds"] = grid_call(seed_values, args.seeds, args.seed)
         noisy = any(v > 0 for v in plant.noise.values()) or any(v > 0 for v in out.get("noise_scales", ()))

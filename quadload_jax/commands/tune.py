@@ -15,7 +15,7 @@ from ..paper import PAPER_MASSES
 from ..presets import PRESETS, preset
 from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, cached_controller, parameter_names,
                     print_before_after, print_result, tune, validation_seeds, write_run)
-from ..missions import MISSION_HELP
+from ..mission_spec import MISSION_HELP
 from .common import (CLIError, add_realism_args, finite_float, names_list, output_dir, plant_model, plant_preset,
                      plant_setup, values)
 

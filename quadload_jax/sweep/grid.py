@@ -57,6 +57,7 @@ MOTOR_TAU = "motor_tau_s"
 WIND_SPEED = "wind_speed_m_s"
 NOISE_SCALE = "noise_scale"
 SEED = "seed"
+MISSION_SCALE = "mission_scale"
 #: The realistic plant's axes, in grid order (each column only when its axis is in the grid).
 REALISM_COLUMNS = (MOTOR_TAU, WIND_SPEED, NOISE_SCALE)
 #: The plant columns every results.csv row has (the grid's or the base plant's values).
@@ -257,11 +258,11 @@ class Grid(NamedTuple):
 
 
 def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=None, gain_scales=(), *,
-              motor_taus=None, wind_speeds=None, noise_scales=None, seeds=None) -> Grid:
+              motor_taus=None, wind_speeds=None, noise_scales=None, seeds=None, mission_scales=None) -> Grid:
     """Grid from already parsed values (tuples of floats or None) and gain-scale :class:`Axis` objects.
 
-    Axis order: load mass, cable length, thrust limit (total N or per-rotor rad/s), motor time constant,
-    wind speed, noise scale, gain scalings as given, seed.  Axes left None are not in the grid (the base
+    Axis order: load mass, cable length, thrust limit (total N or per-rotor rad/s), mission scale, motor
+    time constant, wind speed, noise scale, gain scalings as given, seed.  Mission scales must be > 0.  Axes left None are not in the grid (the base
     parameters apply).  Values of the realistic axes must be >= 0 (seeds whole numbers).
     """
     if max_thrusts is not None and rotor_speeds_max is not None:
@@ -273,6 +274,11 @@ def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=Non
         axes.append(Axis(MAX_THRUST, tuple(max_thrusts)))
     if rotor_speeds_max is not None:
         axes.append(Axis(ROTOR_SPEED_MAX, tuple(rotor_speeds_max)))
+    if mission_scales is not None:
+        vals = tuple(float(v) for v in mission_scales)
+        if not vals or any(not (math.isfinite(v) and v > 0) for v in vals):
+            raise GridError(f"{MISSION_SCALE}: values must be finite and > 0, got {list(vals)}")
+        axes.append(Axis(MISSION_SCALE, vals))
     for name, vals in ((MOTOR_TAU, motor_taus), (WIND_SPEED, wind_speeds), (NOISE_SCALE, noise_scales)):
         if vals is not None:
             vals = tuple(float(v) for v in vals)

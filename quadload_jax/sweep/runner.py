@@ -38,7 +38,8 @@ from ..controllers.registry import controller_family, controller_options, get_co
 from ..gains_io import dict_to_gains
 from ..metrics import episodes as mission_episodes, online_init
 from ..mission import square_mission
-from ..missions import mission_reference, parse_mission, start_point
+from ..mission_spec import parse_mission
+from ..missions import mission_reference, scale_mission, start_point
 from ..paper import result_fields
 from ..params import make_params, max_total_thrust, rotor_speed_for_thrust
 from ..presets import environment_of, model_of, params_kwargs
@@ -47,7 +48,7 @@ from ..sensing import scale_noise
 from ..wind import with_mean_speed
 from . import store
 from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PLANT_COLUMNS,
-                   REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
+                   MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
 from .spec import PLANT, SweepSpec, plant_to_json
 from .store import SweepError, chunk_id, controller_entry, plan_chunks, write_manifest
 
@@ -203,6 +204,7 @@ class ChunkRunner:
         self.keep_log = keep_log
         self.batch_gains = spec.load_estimate == "true" or any(
             a.name == GAIN_SCALE or a.field is not None for a in axes)
+        self.batch_mission = MISSION_SCALE in names
         self.n_members = spec.grid.size(controller)
         self.memory_budget = (memory_budget if memory_budget is not None
                               else DEFAULT_MEMORY_FRACTION * available_memory_per_device(self.devices))
@@ -275,7 +277,11 @@ class ChunkRunner:
         extra = {"motor_tau": padded(vals[MOTOR_TAU])} if MOTOR_TAU in vals else {}
         params_b = batch_params(self.base, load_mass=masses, cable_length=padded(vals[CABLE_LENGTH]),
                                 rotor_speed_max=padded(vals[ROTOR_SPEED_MAX]), **extra)
-        s0 = hover_states(params_b, self.mission)
+        mission = self.mission
+        if self.batch_mission:  # one scaled copy of the mission per member
+            scales = jnp.asarray(padded(vals[MISSION_SCALE]), self.dtype)
+            mission = jax.vmap(lambda k: scale_mission(self.mission, k))(scales)
+        s0 = hover_states(params_b, mission, batch_mission=self.batch_mission)
         gains = self.gains
         if self.batch_gains:
             c = self.batch_shape
@@ -287,12 +293,11 @@ class ChunkRunner:
             if self.spec.load_estimate == "true":
                 fields["load_mass_estimate"] = jnp.asarray(masses, gains.load_mass_estimate.dtype)
             gains = gains._replace(**fields)
-        mission = self.mission
         if self.mesh is not None:
             params_b = jax.device_put(params_b, self._batched)
             s0 = jax.device_put(s0, self._batched)
             gains = jax.device_put(gains, self._batched if self.batch_gains else self._replicated)
-            mission = jax.device_put(mission, self._replicated)
+            mission = jax.device_put(mission, self._batched if self.batch_mission else self._replicated)
         return params_b, gains, mission, s0, vals
 
     def realism_inputs(self, vals: dict) -> dict:
@@ -334,7 +339,7 @@ class ChunkRunner:
         flags = {} if self.ideal else {"batch_environment": self.batch_environment, "batch_key": True}
         return run_batch.lower(params_b, gains, mission, s0, self.ctrl, self.config, episodes=self.episodes,
                                keep_log=self.keep_log, batch_gains=self.batch_gains, band_deg=self.spec.band_deg,
-                               **flags, **extra)
+                               batch_mission=self.batch_mission, **flags, **extra)
 
     def compile(self, *, shrink: bool = True) -> float:
         """Compile for the batch shape; with ``shrink``, halve it while the compiled program's memory
@@ -374,7 +379,14 @@ class ChunkRunner:
         plant_key = () if self.ideal else (self.batch_environment, repr(sorted(plant_to_json(self.preset).items())))
         return (self.name, opts, self.config, self.episodes, self.keep_log, self.batch_gains, self.spec.band_deg,
                 self.batch_shape, bool(self.spec.x64), bool(jax.config.jax_enable_x64),
-                tuple(d.id for d in self.devices), self.devices[0].platform) + plant_key
+                tuple(d.id for d in self.devices), self.devices[0].platform) + plant_key + self._mission_key()
+
+    def _mission_key(self):
+        """The mission's kind and leaf shapes, and whether it is batched (the square's key adds nothing)."""
+        if self.spec.mission is None and not self.batch_mission:
+            return ()
+        leaves, tree = jax.tree_util.tree_flatten(self.mission)
+        return (str(tree), tuple(np.shape(x) for x in leaves), self.batch_mission)
 
     def run(self, start: int, stop: int):
         """``(metrics, status, values, log)`` of members [start, stop): metric name -> (n,) NumPy, (n,) int
@@ -391,7 +403,8 @@ class ChunkRunner:
     def rows(self, start: int, stop: int, index: int = 0) -> ChunkResult:
         """Run members [start, stop) and make their results.csv rows."""
         metrics, status, vals, _ = self.run(start, stop)
-        grid_cols = PLANT_COLUMNS + tuple(c for c in vals if c in REALISM_COLUMNS or c.startswith(GAIN_SCALE))
+        grid_cols = PLANT_COLUMNS + tuple(c for c in vals if c in REALISM_COLUMNS or c == MISSION_SCALE
+                                          or c.startswith(GAIN_SCALE))
         fields = result_fields(metrics, status, load_estimate=self.spec.load_estimate)
         plant_name = {PLANT: self.preset.name} if self.preset.name != "paper" else {}
         rows = []

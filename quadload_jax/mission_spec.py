@@ -1,0 +1,124 @@
+"""Mission spec strings (the command line's ``--mission``) and mission CSV files, read into the missions of
+:mod:`quadload_jax.missions` (world frame z up, SI units; yaw given in degrees on the command line)."""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from .missions import Sampled, orbit, polynomial_mission
+
+MISSION_HELP = ("square (the paper's), circle[:radius=1,period=8,laps=2,ramp=P], lemniscate[:size=1,period=8,"
+                "laps=2,ramp=P], climb[:height=1,speed=0.5] (negative height: a descent), waypoints:FILE[,speed=1] "
+                "(CSV x,y,z[,t] -> minimum snap; or t,x,y,z,vx,vy,vz,ax,ay,az -> sampled); all take yaw=DEG, "
+                "hover=S")
+
+_ORBIT_OPTS = {"circle": {"radius": 1.0, "period": 8.0, "laps": 2.0, "ramp": None},
+               "lemniscate": {"size": 1.0, "period": 8.0, "laps": 2.0, "ramp": None}}
+_COMMON = {"yaw": 0.0, "hover": 10.0}
+
+
+def _options(name: str, body: str, allowed: dict) -> dict:
+    opts = dict(allowed)
+    for item in filter(None, (x.strip() for x in body.split(","))):
+        key, eq, value = item.partition("=")
+        key = key.strip()
+        if not eq or key not in opts:
+            raise ValueError(f"mission {name}: unknown option {item!r}; options: {', '.join(opts)}")
+        try:
+            v = float(value)
+        except ValueError:
+            raise ValueError(f"mission {name}: {key} must be a number, got {value!r}") from None
+        if not math.isfinite(v):
+            raise ValueError(f"mission {name}: {key} must be finite, got {v}")
+        opts[key] = v
+    return opts
+
+
+def read_mission_csv(path: str, speed: float = 1.0, yaw: float = 0.0, settle_time: float = 0.0,
+                     hover_time: float = 10.0, dtype=None):
+    """A mission from a CSV file with a header: ``x,y,z`` waypoints (m; optional ``t``, the time at each
+    waypoint, s, ascending from 0) -> the minimum-snap :class:`Polynomial`; ``t,x,y,z,vx,vy,vz,ax,ay,az``
+    (optional ``yaw`` rad) samples -> :class:`Sampled`.  ValueError (one line) for an unreadable file,
+    missing columns, non-numbers or times that do not ascend."""
+    import csv
+
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as e:
+        raise ValueError(f"cannot read waypoints file {path!r}: {e.strerror or e}") from None
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise ValueError(f"waypoints file {path!r} is not a CSV text file: {e}") from None
+    if not rows:
+        raise ValueError(f"waypoints file {path!r} has no rows")
+    cols = {c.strip() for c in rows[0] if c is not None}
+
+    def column(name):
+        try:
+            return np.array([float(r[name]) for r in rows])
+        except (TypeError, ValueError, KeyError):
+            raise ValueError(f"waypoints file {path!r}: column {name!r} must hold numbers in every row") from None
+
+    for c in ("x", "y", "z"):
+        if c not in cols:
+            raise ValueError(f"waypoints file {path!r} needs columns x, y, z (got {', '.join(sorted(cols))})")
+    pos = np.stack([column(c) for c in ("x", "y", "z")], axis=1)
+    if not np.all(np.isfinite(pos)):
+        raise ValueError(f"waypoints file {path!r}: positions must be finite")
+    t = column("t") if "t" in cols else None
+    if t is not None and (not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0) or t[0] != 0.0):
+        raise ValueError(f"waypoints file {path!r}: t must start at 0 and increase strictly")
+    sampled = {"vx", "vy", "vz", "ax", "ay", "az"} <= cols
+    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    if sampled:
+        if t is None:
+            raise ValueError(f"waypoints file {path!r}: a sampled trajectory needs a t column")
+        vel = np.stack([column(c) for c in ("vx", "vy", "vz")], axis=1)
+        acc = np.stack([column(c) for c in ("ax", "ay", "az")], axis=1)
+        yaws = column("yaw") if "yaw" in cols else np.full(t.size, float(yaw))
+        if not (np.all(np.isfinite(vel)) and np.all(np.isfinite(acc)) and np.all(np.isfinite(yaws))):
+            raise ValueError(f"waypoints file {path!r}: velocities, accelerations and yaw must be finite")
+        return Sampled(f(t), f(pos), f(vel), f(acc), f(yaws), f(settle_time))
+    if pos.shape[0] < 2:
+        raise ValueError(f"waypoints file {path!r} needs at least two waypoints")
+    return polynomial_mission(pos, None if t is None else np.diff(t), speed=speed, yaw=yaw, settle_time=settle_time,
+                              hover_time=hover_time, dtype=dtype)
+
+
+def parse_mission(text: str, start=(0.0, 0.0, 1.5), settle_time: float = 0.0, dtype=None):
+    """A mission from its spec (:data:`MISSION_HELP`); ``square`` returns None (the caller's square, built
+    with its own options).  ValueError, one line, for an unknown name, a bad option or a bad file."""
+    name, _, body = str(text).strip().partition(":")
+    name = name.strip().lower()
+    if name not in ("square", "circle", "lemniscate", "climb", "waypoints"):
+        raise ValueError(f"unknown mission {name!r}; choose from square, circle, lemniscate, climb, waypoints")
+    if name == "square":
+        if body.strip():
+            raise ValueError("mission square takes no options (use --edge-length)")
+        return None
+    if name in _ORBIT_OPTS:
+        o = _options(name, body, {**_ORBIT_OPTS[name], **_COMMON})
+        size = o["radius"] if name == "circle" else o["size"]
+        return orbit(name, size=size, period=o["period"], laps=o["laps"], ramp_time=o["ramp"], start=start,
+                     yaw=math.radians(o["yaw"]), settle_time=settle_time, hover_time=o["hover"], dtype=dtype)
+    if name == "climb":
+        o = _options(name, body, {"height": 1.0, "speed": 0.5, **_COMMON})
+        if o["height"] == 0:
+            raise ValueError("mission climb: height must be non-zero (negative: a descent)")
+        if not o["speed"] > 0:
+            raise ValueError(f"mission climb: speed must be positive, got {o['speed']}")
+        p0 = np.asarray(start, float)
+        return polynomial_mission(np.stack([p0, p0 + [0.0, 0.0, o["height"]]]), speed=o["speed"],
+                                  yaw=math.radians(o["yaw"]), settle_time=settle_time, hover_time=o["hover"],
+                                  dtype=dtype)
+    path, _, rest = body.partition(",")
+    if not path.strip():
+        raise ValueError("mission waypoints needs a file: waypoints:FILE[,speed=1]")
+    o = _options(name, rest, {"speed": 1.0, **_COMMON})
+    if not o["speed"] > 0:
+        raise ValueError(f"mission waypoints: speed must be positive, got {o['speed']}")
+    return read_mission_csv(path.strip(), speed=o["speed"], yaw=math.radians(o["yaw"]), settle_time=settle_time,
+                            hover_time=o["hover"], dtype=dtype)
