@@ -153,7 +153,9 @@ def test_push_on_the_vehicle_gives_the_pd_offset():
 def test_a_batch_of_seeds_equals_a_loop():
     from quadload_jax.batch import batch_params, hover_states, run_batch
 
-    model, kwargs, env = build(preset("realistic"), 1e-3)
+    # the seeds' noise and the realistic actuation; the rigid cable (a batch of hybrid-cable runs in different
+    # modes equals a loop: tests/test_cable_rollout.py)
+    model, kwargs, env = build(preset("realistic")._replace(cable="rigid", ground=False), 1e-3)
     p = make_params(0.3, **kwargs)
     mis = square_mission()
     cfg = SimConfig(dt=1e-3, duration=1.0, log_every=10, model=model)

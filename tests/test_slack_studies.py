@@ -137,6 +137,7 @@ def _pickup_sweep(**kw):
                          preset("paper")._replace(cable="hybrid", ground=True), **kw)
 
 
+@pytest.mark.slow
 def test_scenario_sweep_rows_equal_single_runs_and_resume_loses_nothing(tmp_path):
     sweep = _pickup_sweep()
     out = str(tmp_path / "sw")
