@@ -80,9 +80,6 @@ class Sampled(NamedTuple):
     settle_time: jnp.ndarray
 
 
-MISSION_KINDS = ("square", "circle", "lemniscate", "waypoints", "sampled")
-
-
 # ---------------------------------------------------------------------------------------------------------
 # Orbits
 
