@@ -7,8 +7,9 @@ Format (``format`` and ``version`` are checked)::
      "meta": {...free-form, e.g. how the gains were tuned...}}
 
 Every field the controller's registry entry lists (:data:`~quadload_jax.controllers.registry.REGISTRY`,
-``file_fields``: PD and SMC) must be present, with its shape, finite, and positive
-(``load_mass_estimate`` and ``rate_filter_tau`` may be 0); unknown fields are refused.  Values are written
+``file_fields``: PD, SMC and the MPC's weights) must be present, with its shape, finite, and positive
+(``load_mass_estimate`` and ``rate_filter_tau`` may be 0; the MPC's ``thrust_margin``, ``thrust_min`` and
+``yaw_share`` are fractions in [0, 1)); unknown fields are refused.  Values are written
 with ``repr`` precision, so a save/load round trip is exact in float64.
 """
 
@@ -62,6 +63,8 @@ def _validate_fields(name: str, fields: dict, where: str) -> dict:
             raise ValueError(f"{where}: {key} must be positive, got {v.tolist()}")
         if kind == "nonneg" and np.any(v < 0):
             raise ValueError(f"{where}: {key} must be >= 0, got {v.tolist()}")
+        if kind == "fraction" and np.any((v < 0) | (v >= 1)):
+            raise ValueError(f"{where}: {key} must be in [0, 1), got {v.tolist()}")
         if key == "tilt_limit" and not float(v) < math.pi / 2:
             raise ValueError(f"{where}: tilt_limit must be below pi/2 rad, got {float(v)}")
         out[key] = v
@@ -83,7 +86,7 @@ def dict_to_gains(controller_name: str, fields: dict, dtype=None, where: str = "
 
 
 def save_gains(path, controller_name: str, gains, meta: dict | None = None) -> str:
-    """Write ``gains`` of ``controller_name`` ('pd' or 'smc') to ``path`` (JSON, atomic replace).
+    """Write ``gains`` of ``controller_name`` ('pd', 'smc' or 'mpc') to ``path`` (JSON, atomic replace).
 
     Raises:
       ValueError: unsupported controller, or gains that would not load back (see module docstring).

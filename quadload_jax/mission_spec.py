@@ -8,25 +8,34 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from .heading import sampled_heading
 from .missions import Sampled, orbit, polynomial_mission
 
 MISSION_HELP = ("square (the paper's), circle[:radius=1,period=8,laps=2,ramp=P], lemniscate[:size=1,period=8,"
                 "laps=2,ramp=P], climb[:height=1,speed=0.5] (negative height: a descent), waypoints:FILE[,speed=1] "
                 "(CSV x,y,z[,t] -> minimum snap; or t,x,y,z,vx,vy,vz,ax,ay,az -> sampled); all take yaw=DEG, "
-                "hover=S")
+                "hover=S; circle, lemniscate and waypoints also yaw=heading (the yaw follows the direction of "
+                "the horizontal reference velocity, held at rest)")
 
 _ORBIT_OPTS = {"circle": {"radius": 1.0, "period": 8.0, "laps": 2.0, "ramp": None},
                "lemniscate": {"size": 1.0, "period": 8.0, "laps": 2.0, "ramp": None}}
 _COMMON = {"yaw": 0.0, "hover": 10.0}
 
 
-def _options(name: str, body: str, allowed: dict) -> dict:
+def _options(name: str, body: str, allowed: dict, heading: bool = False) -> dict:
+    """``key=value`` options of a spec over ``allowed`` (their defaults); numbers, and ``yaw=heading`` where
+    ``heading``."""
     opts = dict(allowed)
     for item in filter(None, (x.strip() for x in body.split(","))):
         key, eq, value = item.partition("=")
         key = key.strip()
         if not eq or key not in opts:
             raise ValueError(f"mission {name}: unknown option {item!r}; options: {', '.join(opts)}")
+        if key == "yaw" and value.strip().lower() == "heading":
+            if not heading:
+                raise ValueError(f"mission {name}: yaw=heading needs horizontal motion (use yaw=DEG)")
+            opts[key] = "heading"
+            continue
         try:
             v = float(value)
         except ValueError:
@@ -37,12 +46,14 @@ def _options(name: str, body: str, allowed: dict) -> dict:
     return opts
 
 
-def read_mission_csv(path: str, speed: float = 1.0, yaw: float = 0.0, settle_time: float = 0.0,
+def read_mission_csv(path: str, speed: float = 1.0, yaw: float | str = 0.0, settle_time: float = 0.0,
                      hover_time: float = 10.0, dtype=None):
     """A mission from a CSV file with a header: ``x,y,z`` waypoints (m; optional ``t``, the time at each
     waypoint, s, ascending from 0) -> the minimum-snap :class:`Polynomial`; ``t,x,y,z,vx,vy,vz,ax,ay,az``
-    (optional ``yaw`` rad) samples -> :class:`Sampled`.  ValueError (one line) for an unreadable file,
-    missing columns, non-numbers or times that do not ascend."""
+    (optional ``yaw`` rad) samples -> :class:`Sampled`.  ``yaw``: rad (a sampled file's column wins), or
+    ``'heading'`` (:mod:`quadload_jax.heading`; the file's column is then ignored).  ValueError (one line)
+    for an unreadable file, missing columns, non-numbers, times that do not ascend, or ``yaw='heading'``
+    on a path without horizontal motion."""
     import csv
 
     try:
@@ -78,14 +89,25 @@ def read_mission_csv(path: str, speed: float = 1.0, yaw: float = 0.0, settle_tim
             raise ValueError(f"waypoints file {path!r}: a sampled trajectory needs a t column")
         vel = np.stack([column(c) for c in ("vx", "vy", "vz")], axis=1)
         acc = np.stack([column(c) for c in ("ax", "ay", "az")], axis=1)
-        yaws = column("yaw") if "yaw" in cols else np.full(t.size, float(yaw))
+        heading = isinstance(yaw, str)
+        if heading and yaw.strip().lower() != "heading":
+            raise ValueError(f"yaw must be an angle (rad) or 'heading', got {yaw!r}")
+        yaws = column("yaw") if "yaw" in cols and not heading else np.full(t.size, 0.0 if heading else float(yaw))
         if not (np.all(np.isfinite(vel)) and np.all(np.isfinite(acc)) and np.all(np.isfinite(yaws))):
             raise ValueError(f"waypoints file {path!r}: velocities, accelerations and yaw must be finite")
-        return Sampled(f(t), f(pos), f(vel), f(acc), f(yaws), f(settle_time))
+        if heading:
+            try:
+                yaws = sampled_heading(t, vel, dtype=dtype)
+            except ValueError as e:
+                raise ValueError(f"waypoints file {path!r}: {e}") from None
+        return Sampled(f(t), f(pos), f(vel), f(acc), yaws if heading else f(yaws), f(settle_time))
     if pos.shape[0] < 2:
         raise ValueError(f"waypoints file {path!r} needs at least two waypoints")
-    return polynomial_mission(pos, None if t is None else np.diff(t), speed=speed, yaw=yaw, settle_time=settle_time,
-                              hover_time=hover_time, dtype=dtype)
+    try:
+        return polynomial_mission(pos, None if t is None else np.diff(t), speed=speed, yaw=yaw,
+                                  settle_time=settle_time, hover_time=hover_time, dtype=dtype)
+    except ValueError as e:
+        raise ValueError(f"waypoints file {path!r}: {e}") from None
 
 
 def parse_mission(text: str, start=(0.0, 0.0, 1.5), settle_time: float = 0.0, dtype=None):
@@ -100,10 +122,10 @@ def parse_mission(text: str, start=(0.0, 0.0, 1.5), settle_time: float = 0.0, dt
             raise ValueError("mission square takes no options (use --edge-length)")
         return None
     if name in _ORBIT_OPTS:
-        o = _options(name, body, {**_ORBIT_OPTS[name], **_COMMON})
+        o = _options(name, body, {**_ORBIT_OPTS[name], **_COMMON}, heading=True)
         size = o["radius"] if name == "circle" else o["size"]
         return orbit(name, size=size, period=o["period"], laps=o["laps"], ramp_time=o["ramp"], start=start,
-                     yaw=math.radians(o["yaw"]), settle_time=settle_time, hover_time=o["hover"], dtype=dtype)
+                     yaw=_yaw(o["yaw"]), settle_time=settle_time, hover_time=o["hover"], dtype=dtype)
     if name == "climb":
         o = _options(name, body, {"height": 1.0, "speed": 0.5, **_COMMON})
         if o["height"] == 0:
@@ -117,8 +139,13 @@ def parse_mission(text: str, start=(0.0, 0.0, 1.5), settle_time: float = 0.0, dt
     path, _, rest = body.partition(",")
     if not path.strip():
         raise ValueError("mission waypoints needs a file: waypoints:FILE[,speed=1]")
-    o = _options(name, rest, {"speed": 1.0, **_COMMON})
+    o = _options(name, rest, {"speed": 1.0, **_COMMON}, heading=True)
     if not o["speed"] > 0:
         raise ValueError(f"mission waypoints: speed must be positive, got {o['speed']}")
-    return read_mission_csv(path.strip(), speed=o["speed"], yaw=math.radians(o["yaw"]), settle_time=settle_time,
+    return read_mission_csv(path.strip(), speed=o["speed"], yaw=_yaw(o["yaw"]), settle_time=settle_time,
                             hover_time=o["hover"], dtype=dtype)
+
+
+def _yaw(value):
+    """An option's yaw: degrees -> rad, ``'heading'`` kept."""
+    return value if isinstance(value, str) else math.radians(value)

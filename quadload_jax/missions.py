@@ -20,6 +20,10 @@ square, :class:`quadload_jax.mission.Mission`) at time t, traceable.
   trajectories).
 
 A settle hover of ``settle_time`` s at the start comes first, and a hover of ``hover_time`` s at the end.
+
+Yaw: a constant (``yaw`` rad; a sampled path's per sample), or a :class:`~quadload_jax.heading.Heading`
+(``yaw="heading"``): the yaw follows the heading of the horizontal reference velocity, continuous and held
+at rest (an orbit's in closed form, the tangent of its curve; :mod:`quadload_jax.heading`).
 """
 
 from __future__ import annotations
@@ -27,10 +31,12 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .mission import Mission, Reference, reference as square_reference
+from .heading import Heading, heading_knots, heading_yaw
+from .mission import Mission, Reference, edge_duration, reference as square_reference
 
 
 class Orbit(NamedTuple):
@@ -41,7 +47,9 @@ class Orbit(NamedTuple):
       size: circle radius R, or the lemniscate's half-width A (its half-height A / 2), m, ().
       period: one lap at cruise rate, s, ().  laps: laps at cruise rate (the ramps add half a lap's time
         each at half the rate), ().  ramp_time: duration of the rate ramp-up (and -down), s, ().
-      shape: 0 circle, 1 lemniscate (float leaf; a batch holds one shape).  yaw: constant yaw, rad, ().
+      shape: 0 circle, 1 lemniscate (float leaf; a batch holds one shape).  yaw: constant yaw, rad, (), or
+        ``Heading()``: the yaw follows the tangent (circle: phi + pi/2; lemniscate: the continuous angle of
+        (cos phi, cos 2 phi)), so it holds the first and last motion's heading in the hovers.
       settle_time: hover before, s, ().  hover_time: hover after, s, ().
     """
 
@@ -59,7 +67,8 @@ class Orbit(NamedTuple):
 class Polynomial(NamedTuple):
     """Piecewise polynomial reference: ``coeffs`` (n_seg, 3, 8) in powers of the local time (c0 + c1 tau +
     ... + c7 tau^7, tau s from the segment's start), ``knots`` (n_seg + 1,) s from the end of the settle
-    hover (knots[0] = 0), ``yaw`` rad (), ``settle_time`` s, ``hover_time`` s (after the last knot)."""
+    hover (knots[0] = 0), ``yaw`` rad () or a :class:`~quadload_jax.heading.Heading`, ``settle_time`` s,
+    ``hover_time`` s (after the last knot)."""
 
     coeffs: jnp.ndarray
     knots: jnp.ndarray
@@ -70,7 +79,8 @@ class Polynomial(NamedTuple):
 
 class Sampled(NamedTuple):
     """Sampled reference: ``t`` (n,) s ascending from 0, ``pos``/``vel``/``acc`` (n, 3) world, linear in
-    between, held at the last sample after it; ``yaw`` rad (n,); ``settle_time`` s before t = 0."""
+    between, held at the last sample after it; ``yaw`` rad (n,) or a :class:`~quadload_jax.heading.Heading`;
+    ``settle_time`` s before t = 0."""
 
     t: jnp.ndarray
     pos: jnp.ndarray
@@ -85,10 +95,10 @@ class Sampled(NamedTuple):
 
 
 def orbit(kind: str = "circle", size: float = 1.0, period: float = 8.0, laps: float = 2.0,
-          ramp_time: float | None = None, start=(0.0, 0.0, 1.5), yaw: float = 0.0, settle_time: float = 0.0,
+          ramp_time: float | None = None, start=(0.0, 0.0, 1.5), yaw: float | str = 0.0, settle_time: float = 0.0,
           hover_time: float = 10.0, dtype=None) -> Orbit:
-    """A circle or lemniscate mission (class docstring); ``ramp_time`` default: one period.  ValueError for
-    a non-positive size, period or ramp, negative laps or hovers."""
+    """A circle or lemniscate mission (class docstring); ``ramp_time`` default: one period; ``yaw`` rad or
+    ``'heading'``.  ValueError for a non-positive size, period or ramp, negative laps or hovers."""
     if kind not in ("circle", "lemniscate"):
         raise ValueError(f"orbit kind must be circle or lemniscate, got {kind!r}")
     ramp_time = float(period) if ramp_time is None else ramp_time
@@ -100,7 +110,14 @@ def orbit(kind: str = "circle", size: float = 1.0, period: float = 8.0, laps: fl
             raise ValueError(f"{kind}: {name} must be >= 0 and finite, got {v}")
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     return Orbit(f(start), f(size), f(period), f(laps), f(ramp_time), f(0.0 if kind == "circle" else 1.0),
-                 f(yaw), f(settle_time), f(hover_time))
+                 Heading() if _is_heading(yaw) else f(yaw), f(settle_time), f(hover_time))
+
+
+def _is_heading(yaw) -> bool:
+    """``yaw`` is ``'heading'`` (ValueError for another string)."""
+    if isinstance(yaw, str) and yaw.strip().lower() != "heading":
+        raise ValueError(f"yaw must be an angle (rad) or 'heading', got {yaw!r}")
+    return isinstance(yaw, str)
 
 
 def _smoothstep_integral(u):
@@ -148,11 +165,21 @@ def _orbit_curve(m: Orbit, phi):
     return tuple(jnp.where(pick, b, a) for a, b in zip(circle, lem))
 
 
+def _orbit_heading(m: Orbit, phi):
+    """Direction of the tangent d(offset)/d(phi), rad, continuous in phi: the circle's phi + pi/2; the
+    lemniscate's tangent (cos phi, cos 2 phi) never points along +y (cos phi = 0 gives cos 2 phi = -1), so
+    its angle measured with the cut of atan2 turned to +y is continuous: atan2(cos phi, -cos 2 phi) - pi/2,
+    within [-5 pi/4, pi/4] (the figure-8's tangent turns back: no net turn per lap)."""
+    lem = jnp.arctan2(jnp.cos(phi), -jnp.cos(2 * phi)) - 0.5 * jnp.pi
+    return jnp.where(m.shape > 0.5, lem, phi + 0.5 * jnp.pi)
+
+
 def orbit_reference(m: Orbit, t) -> Reference:
     """Reference of an :class:`Orbit` at time t s (traceable)."""
     phi, dphi, ddphi = orbit_phase(m, t - m.settle_time)
     p, dp, ddp = _orbit_curve(m, phi)
-    return Reference(pos=m.start + p, vel=dp * dphi, acc=ddp * dphi**2 + dp * ddphi, yaw=m.yaw)
+    yaw = _orbit_heading(m, phi) if isinstance(m.yaw, Heading) else m.yaw
+    return Reference(pos=m.start + p, vel=dp * dphi, acc=ddp * dphi**2 + dp * ddphi, yaw=yaw)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -258,10 +285,11 @@ def allocate_times(waypoints, speed: float, min_time: float = 1.0) -> np.ndarray
     return T
 
 
-def polynomial_mission(waypoints, durations=None, speed: float = 1.0, yaw: float = 0.0, settle_time: float = 0.0,
-                       hover_time: float = 10.0, dtype=None) -> Polynomial:
+def polynomial_mission(waypoints, durations=None, speed: float = 1.0, yaw: float | str = 0.0,
+                       settle_time: float = 0.0, hover_time: float = 10.0, dtype=None) -> Polynomial:
     """The minimum-snap :class:`Polynomial` through ``waypoints`` (n + 1, 3) m, the segment ``durations``
-    (s) given or allocated from ``speed`` (:func:`allocate_times`)."""
+    (s) given or allocated from ``speed`` (:func:`allocate_times`); ``yaw`` rad, or ``'heading'``
+    (:func:`~quadload_jax.heading.heading_knots`; ValueError for a path without horizontal motion)."""
     wp = np.asarray(waypoints, float)
     if wp.ndim != 2 or wp.shape[1] != 3 or wp.shape[0] < 2 or not np.all(np.isfinite(wp)):
         raise ValueError("waypoints must be at least two finite (x, y, z) points")
@@ -269,8 +297,20 @@ def polynomial_mission(waypoints, durations=None, speed: float = 1.0, yaw: float
         raise ValueError(f"speed must be positive and finite, got {speed}")
     T = allocate_times(wp, speed) if durations is None else np.asarray(durations, float)
     coeffs = min_snap(wp, T)
+    knots = np.concatenate([[0.0], np.cumsum(T)])
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
-    return Polynomial(f(coeffs), f(np.concatenate([[0.0], np.cumsum(T)])), f(yaw), f(settle_time), f(hover_time))
+    if _is_heading(yaw):
+        yaw = heading_knots(lambda t: _poly_velocity(coeffs, knots, t), knots[-1], times=knots, dtype=dtype)
+    return Polynomial(f(coeffs), f(knots), yaw if isinstance(yaw, Heading) else f(yaw), f(settle_time),
+                      f(hover_time))
+
+
+def _poly_velocity(coeffs: np.ndarray, knots: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Horizontal velocity (len(t), 2) m/s of the piecewise polynomial at times t in [0, knots[-1]] (NumPy)."""
+    k = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, coeffs.shape[0] - 1)
+    tau = t - knots[k]
+    c = coeffs[k][:, :2, 1:] * np.arange(1, _DEG + 1)  # (len(t), 2, 7): derivative's coefficients
+    return np.sum(c * tau[:, None, None] ** np.arange(_DEG), axis=-1)
 
 
 def polynomial_reference(m: Polynomial, t) -> Reference:
@@ -293,7 +333,9 @@ def polynomial_reference(m: Polynomial, t) -> Reference:
     d1 = horner(c[:, 1:] * powers[1:])
     d2 = horner(c[:, 2:] * (powers[2:] * (powers[2:] - 1)))
     inside = (tm >= 0.0) & (tm <= m.knots[-1])
-    return Reference(pos=pos, vel=jnp.where(inside, d1, 0.0), acc=jnp.where(inside, d2, 0.0), yaw=m.yaw)
+    vel = jnp.where(inside, d1, 0.0)
+    yaw = heading_yaw(m.yaw, tm, vel) if isinstance(m.yaw, Heading) else m.yaw
+    return Reference(pos=pos, vel=vel, acc=jnp.where(inside, d2, 0.0), yaw=yaw)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -307,7 +349,9 @@ def sampled_reference(m: Sampled, t) -> Reference:
     def interp(y):
         return jnp.stack([jnp.interp(tm, m.t, y[:, i]) for i in range(y.shape[1])])
 
-    return Reference(pos=interp(m.pos), vel=interp(m.vel), acc=interp(m.acc), yaw=jnp.interp(tm, m.t, m.yaw))
+    vel = interp(m.vel)
+    yaw = heading_yaw(m.yaw, tm, vel) if isinstance(m.yaw, Heading) else jnp.interp(tm, m.t, m.yaw)
+    return Reference(pos=interp(m.pos), vel=vel, acc=interp(m.acc), yaw=yaw)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -369,11 +413,8 @@ def phase_times(mission) -> np.ndarray:
 def peak_specific_thrust(mission, n: int = 4001) -> float:
     """max_t |a_ref(t) + g e_z| over the mission, m/s^2 (sampled at ``n`` instants): the thrust per kg of
     vehicle and load the reference demands at its worst instant (for a reachability check)."""
-    import jax
-
-    ts = jnp.linspace(0.0, total_duration(mission), n)
-    acc = jax.vmap(lambda t: mission_reference(mission, t).acc)(ts)
-    return float(jnp.max(jnp.sqrt(acc[:, 0] ** 2 + acc[:, 1] ** 2 + (acc[:, 2] + 9.81) ** 2)))
+    acc = reference_samples(mission, n)[2]
+    return float(np.max(np.sqrt(acc[:, 0] ** 2 + acc[:, 1] ** 2 + (acc[:, 2] + 9.81) ** 2)))
 
 
 def scale_mission(mission, k):
@@ -386,9 +427,44 @@ def scale_mission(mission, k):
         return mission._replace(edge_length=mission.edge_length * k)
     if isinstance(mission, Orbit):
         return mission._replace(size=mission.size * k)
+    if isinstance(mission.yaw, Heading):  # the heading is unchanged; the speed scale of its blend scales
+        mission = mission._replace(yaw=mission.yaw._replace(speed=k * mission.yaw.speed))
     if isinstance(mission, Polynomial):
         start = mission.coeffs[0, :, 0]
         c0 = start + k * (mission.coeffs[:, :, 0] - start)
         return mission._replace(coeffs=jnp.concatenate([c0[..., None], k * mission.coeffs[:, :, 1:]], axis=-1))
     p0 = mission.pos[0]
     return mission._replace(pos=p0 + k * (mission.pos - p0), vel=k * mission.vel, acc=k * mission.acc)
+
+
+def reference_samples(mission, n: int = 20001):
+    """The reference at ``n`` instants evenly over the mission (:func:`total_duration`, hovers included):
+    ``(t (n,) s, pos (n, 3) m, acc (n, 3) m/s^2)``, world frame z up, NumPy (e.g. the thrust per kg a copy
+    scaled by k demands: max_t |k acc + g e_z|)."""
+    ts = jnp.linspace(0.0, total_duration(mission), int(n), dtype=_dtype(mission))
+    ref = _references(mission, ts)
+    return np.asarray(ts, float), np.asarray(ref.pos, float), np.asarray(ref.acc, float)
+
+
+#: :func:`mission_reference` at every time of an array (one compilation per kind and shape of mission).
+_references = jax.jit(lambda m, ts: jax.vmap(lambda t: mission_reference(m, t))(ts))
+
+
+def peak_acceleration(mission, n: int = 20001) -> float:
+    """max_t |a_ref(t)| over the mission, m/s^2 (the 3-D norm of the reference acceleration, world frame,
+    sampled at ``n`` instants evenly over :func:`total_duration`, hovers included; concrete).  The square's
+    is its edges' 0.032 m/s^2 per m of edge exactly; an orbit's at least R (2 pi / period)^2 (the cruise).
+    :func:`scale_mission` by k multiplies it by k, so k = a / peak_acceleration gives a peak of a."""
+    return float(np.max(np.linalg.norm(reference_samples(mission, n)[2], axis=1)))
+
+
+def motion_end(mission):
+    """When the reference comes to rest for good (the start of the final hover), s from t = 0 (settle hover
+    included; traceable in the mission's leaves)."""
+    if isinstance(mission, Mission):
+        return mission.settle_time + mission.directions.shape[0] * edge_duration(mission)
+    if isinstance(mission, Orbit):
+        return mission.settle_time + 2.0 * mission.ramp_time + mission.laps * mission.period
+    if isinstance(mission, Polynomial):
+        return mission.settle_time + mission.knots[-1]
+    return mission.settle_time + mission.t[-1]

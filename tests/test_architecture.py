@@ -24,7 +24,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 FLOORS = (
     ("params",),
     ("rotors", "integrators", "mission", "wind"),
-    ("missions",),
+    ("heading", "missions"),
     ("mission_spec",),
     ("plant", "cable", "cable_events"),
     ("controllers.*", "sensing", "environment"),

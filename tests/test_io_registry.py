@@ -88,12 +88,14 @@ def test_every_registered_controller_builds_and_its_entry_matches_its_gains(name
     if e.file_fields is not None:
         assert set(e.file_fields) == fields
         for f, (shape, kind) in e.file_fields.items():
-            assert np.shape(getattr(gains, f)) == shape and kind in ("pos", "nonneg")
+            assert np.shape(getattr(gains, f)) == shape and kind in ("pos", "nonneg", "fraction")
     for p in e.tunable:
         leaf = np.asarray(getattr(gains, p.field))
         assert leaf.ndim == 1 and all(0 <= i < leaf.shape[0] for i in p.indices), p
     names = [p.name for p in e.tunable]
     assert len(set(names)) == len(names)
+    for members in e.param_sets.values():
+        assert set(members) <= set(names)
 
 
 def test_variants_differ_from_their_family_only_in_factory_options():
@@ -104,4 +106,4 @@ def test_variants_differ_from_their_family_only_in_factory_options():
     assert registry.controller_options("mpc-plain", physics_dt=0.002) == {"estimator": "plain", "physics_dt": 0.002}
     with pytest.raises(ValueError, match="unknown controller"):
         registry.controller_family("lqr")
-    assert registry.file_families() == ("pd", "smc") and registry.tunable_families() == ("pd", "smc")
+    assert registry.file_families() == ("pd", "smc", "mpc") and registry.tunable_families() == ("pd", "smc", "mpc")

@@ -176,7 +176,9 @@ def test_default_parameters():
     # SMC: the surface slopes only (the switching gains k set the chattering of the deployed 'sign' law).
     assert T.default_params("smc", ("t_smax",)) == ("lam_att", "lam_xy")
     assert T.default_params("smc", ("t_smax", "e_z")) == ("lam_att", "lam_xy", "lam_z")
-    assert T.default_params("pd", ("t_smax", "e_z")) == T.parameter_names("pd")
+    assert T.default_params("pd", ("t_smax", "e_z")) == T.parameter_names("pd")[:6]
+    assert T.default_params("mpc", ("e_max",)) == ("s_tilt", "s_att", "w_dist_xy")
+    assert T.default_params("mpc", ("e_rms",)) == ("s_tilt", "s_thrust", "s_att", "w_dist_xy", "w_dist_z")
     _, base = get_controller("pd")
     g = T.gains_from_theta("pd", base, jnp.asarray([1.0, -1.0]), 10.0, names=("kd_z", "kp_att"))
     up = math.exp(math.log(10) * math.tanh(1 / math.log(10)))
@@ -184,25 +186,25 @@ def test_default_parameters():
     np.testing.assert_allclose(np.asarray(g.kp_att / base.kp_att), [1 / up, 1 / up, 1], rtol=1e-6)
     with pytest.raises(ValueError, match="unknown pd parameter"):
         T.gains_from_theta("pd", base, jnp.zeros(1), 10.0, names=("k_att",))
-    with pytest.raises(ValueError, match="tuning supports the controllers pd, smc, not 'mpc'"):
-        T.parameter_names("mpc")
+    with pytest.raises(ValueError, match="tuning supports the controllers pd, smc, mpc, not 'lqr'"):
+        T.parameter_names("lqr")
 
 
 def test_the_tuner_reads_its_coordinates_from_the_registry(monkeypatch):
     """A coordinate added to a controller's registry entry (and nothing else) is tunable, tuned by default
     per its flags, and scales the entries it names."""
     pd_entry = registry.REGISTRY["pd"]
-    extra = (TunableParameter("kd_yaw", "kd_att", (2,)), TunableParameter("kp_yaw", "kp_att", (2,), default=False))
+    extra = (TunableParameter("kd_psi", "kd_att", (2,)), TunableParameter("kp_psi", "kp_att", (2,), default=False))
     monkeypatch.setitem(registry.REGISTRY, "pd", pd_entry._replace(tunable=pd_entry.tunable + extra))
-    assert T.parameter_names("pd")[-2:] == ("kd_yaw", "kp_yaw")
-    assert T.default_params("pd", ("t_smax",)) == ("kp_xy", "kd_xy", "kp_att", "kd_att", "kd_yaw")
+    assert T.parameter_names("pd")[-2:] == ("kd_psi", "kp_psi")
+    assert T.default_params("pd", ("t_smax",)) == ("kp_xy", "kd_xy", "kp_att", "kd_att", "kd_psi")
     _, base = get_controller("pd")
-    g = T.gains_from_theta("pd", base, jnp.asarray([1.0]), 10.0, names=("kd_yaw",))
+    g = T.gains_from_theta("pd", base, jnp.asarray([1.0]), 10.0, names=("kd_psi",))
     r = np.asarray(g.kd_att / base.kd_att)
     assert r[0] == r[1] == 1.0 and r[2] > 1.5
-    assert T.TuneSpec(controller="pd", params=("kp_yaw",)).tuned() == ("kp_yaw",)
+    assert T.TuneSpec(controller="pd", params=("kp_psi",)).tuned() == ("kp_psi",)
     monkeypatch.setitem(registry.REGISTRY, "mpc", registry.REGISTRY["mpc"]._replace(tunable=extra))
-    assert "mpc" in registry.tunable_families() and T.parameter_names("mpc") == ("kd_yaw", "kp_yaw")
+    assert "mpc" in registry.tunable_families() and T.parameter_names("mpc") == ("kd_psi", "kp_psi")
 
 
 def test_invalid_specs_are_refused():
@@ -212,8 +214,10 @@ def test_invalid_specs_are_refused():
         _problem(objectives=("t_smax",), weights=(1.0, 2.0))
     with pytest.raises(ValueError, match="zero gradient"):
         _problem(controller="smc", switching="sign")
-    with pytest.raises(ValueError, match="tuning supports"):
-        _problem(controller="mpc")
+    with pytest.raises(ValueError, match="kp_xy and kp_x scale the same gain"):
+        _problem(params=("kp_xy", "kp_x"))
+    with pytest.raises(ValueError, match="kp_xy and kp_x scale the same gain"):
+        _problem(params=("kp_xy", "full"))
     with pytest.raises(ValueError, match="parameters repeat"):
         _problem(params=("kp_xy", "kp_xy"))
     with pytest.raises(ValueError, match="steps"):
@@ -228,10 +232,10 @@ def test_invalid_specs_are_refused():
 
 
 @pytest.mark.x64
-@pytest.mark.parametrize("name", ["pd", "smc"])
+@pytest.mark.parametrize("name", ["pd", "smc", "mpc"])
 def test_gains_file_round_trip(tmp_path, name):
     _, base = get_controller(name, dtype=jnp.float64)
-    gains = T.gains_from_theta(name, base, jnp.asarray(np.linspace(-0.7, 0.9, len(T.parameter_names(name)))), 10.0)
+    gains = T.gains_from_theta(name, base, jnp.asarray(np.linspace(-0.7, 0.9, len(T.coordinate_names(name)))), 10.0)
     path = save_gains(tmp_path / "g.json", name, gains, meta={"note": "test"})
     got_name, got = load_gains(path, expected_controller=name, dtype=jnp.float64)
     assert got_name == name and type(got) is type(gains)
@@ -258,7 +262,8 @@ def test_load_gains_refuses_bad_files(tmp_path):
     cases.append((dict(good, gains=dict(good["gains"], kd_pos=[8.0, "x", 15.0])), "numbers"))
     cases.append((dict(good, format="other"), "not a quadload gains file"))
     cases.append((dict(good, version=99), "version"))
-    cases.append((dict(good, controller="mpc"), "support"))
+    cases.append((dict(good, controller="lqr"), "support"))
+    cases.append((dict(good, controller="mpc"), "missing field"))  # pd fields under the mpc name
     cases.append(("{not json", "not a valid JSON"))
     for doc, needle in cases:
         with pytest.raises(ValueError, match=needle):
@@ -362,7 +367,12 @@ def test_cmd_tune_end_to_end(tmp_path, capsys):
 @pytest.mark.parametrize(
     "argv,needle",
     [
-        (["--controller", "mpc"], "--controller"),
+        (["--controller", "mpc-plain"], "--controller"),
+        (["--params", "kp_xy,kp_x"], "scale the same gain"),
+        (["--randomise", "mass=0.1"], "unknown parameter"),
+        (["--randomise", "cable_length=1.5"], r"in \[0, 1\)"),
+        (["--randomise", "motor_tau=0.2"], "motor dynamics"),
+        (["--draws", "0"], "--draws"),
         (["--objective", "t_smax,foo"], "unknown objective"),
         (["--objective", "t_smax,t_smax"], "repeats"),
         (["--weights", "1,2,3"], "--weights has 3"),
@@ -395,11 +405,11 @@ def test_cmd_tune_refuses_a_file_as_out(tmp_path):
 
 
 def test_python_m_quadload_jax_tune_is_the_command(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "quadload_jax.tune", "--controller", "mpc", "--out",
+    proc = subprocess.run([sys.executable, "-m", "quadload_jax.tune", "--controller", "lqr", "--out",
                            str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.strip().splitlines() == [
-        "quadload: error: --controller must be one of pd, smc for tuning, got 'mpc'"]
+        "quadload: error: --controller must be one of pd, smc, mpc for tuning, got 'lqr'"]
 
 
 # ---------------------------------------------------------------------------------------------------

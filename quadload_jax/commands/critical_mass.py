@@ -9,7 +9,9 @@ import math
 import os
 import time
 
-from ..critical_mass import DROP_TIMES, Criterion, run_study
+from ..critical_mass import DROP_TIMES, Criterion, run_study, surface_mission
+from ..mission import square_mission
+from ..mission_spec import MISSION_HELP, parse_mission
 from .common import (DT_MAX, CLIError, add_realism_args, build_controller, check_dt, check_liftable, finite_float,
                      measurement_noise, names_list, output_dir, plant_model, plant_preset, set_precision, values)
 
@@ -29,11 +31,15 @@ def add_parser(subparsers):
     p.add_argument("--thrusts", default="12:20:5",
                    help="total thrust limits U1_max, N: a comma list or start:stop:count (12:20:5)")
     p.add_argument("--accels", default="0.032,0.5,1,2,3,4",
-                   help="peak mission accelerations, m/s^2 (the 1 m / 15 s edge scaled), comma list or "
-                        "start:stop:count (0.032,0.5,1,2,3,4)")
+                   help="peak mission accelerations, m/s^2 (the 1 m / 15 s edge, or the --mission, scaled), comma "
+                        "list or start:stop:count (0.032,0.5,1,2,3,4)")
     p.add_argument("--direction", choices=("x", "down", "up"), default="x",
                    help="the surfaces' edge: x (the paper's, horizontal), down (a descent) or up (a climb); a climb "
                         "or descent is judged in 3-D (x)")
+    p.add_argument("--mission", default=None, metavar="SPEC",
+                   help="fly this mission instead of the one edge, scaled to each --accels value (its peak "
+                        "reference acceleration), judged relative to its extent and against its end point: "
+                        + MISSION_HELP + " ('square': the whole square; the hold is the mission's hover=S)")
     p.add_argument("--method", choices=("bisect", "grid"), default="bisect",
                    help="per cell: geometric probe + vectorised bisection (default), or a dense mass grid")
     p.add_argument("--probes", type=int, default=10, help="bisect: probe masses per cell (10)")
@@ -41,8 +47,8 @@ def add_parser(subparsers):
     p.add_argument("--mass-points", type=int, default=24, help="grid: masses per cell (24)")
     p.add_argument("--mass-range", default=None,
                    help="MIN:MAX kg searched (default 0.005 : 1.25 x the hover limit of the largest thrust)")
-    p.add_argument("--hold-time", type=finite_float("--hold-time"), default=10.0,
-                   help="hover after the 15 s edge, s (10)")
+    p.add_argument("--hold-time", type=finite_float("--hold-time"), default=None,
+                   help="hover after the 15 s edge, s (10; not with --mission, whose hover=S sets it)")
     p.add_argument("--arrive-window", type=finite_float("--arrive-window"), default=2.0,
                    help="arrival no later than this after the reference arrives, s (2)")
     p.add_argument("--e-frac", type=finite_float("--e-frac"), default=0.1,
@@ -86,6 +92,17 @@ def _mass_range(text: str | None):
     return lo, hi
 
 
+def _mission(text: str, settle_time: float, dtype):
+    """``--mission``: the :class:`~quadload_jax.critical_mass.SurfaceMission` of a spec (``square``: the whole
+    square), its settle hover ``settle_time`` s; CLIError, one line, for a bad spec."""
+    try:
+        m = parse_mission(text, settle_time=settle_time, dtype=dtype)
+        m = square_mission(settle_time=settle_time, dtype=dtype) if m is None else m
+        return surface_mission(m, text.strip())
+    except ValueError as e:
+        raise CLIError(f"--mission: {e}") from None
+
+
 def run(args) -> int:
     """Validate the options, build the controllers, run the study into ``--out`` (created) and print where
     the files went."""
@@ -93,7 +110,12 @@ def run(args) -> int:
     thrusts = _positive_values(args.thrusts, "--thrusts")
     accels = _positive_values(args.accels, "--accels")
     check_dt(args.dt)
-    if not (args.hold_time > 0):
+    if args.mission is not None and args.hold_time is not None:
+        raise CLIError("--hold-time applies to the one-edge mission; with --mission give its hover=S")
+    if args.mission is not None and args.direction != "x":
+        raise CLIError("--direction applies to the one-edge mission, not to --mission")
+    hold_time = 10.0 if args.hold_time is None else args.hold_time
+    if not (hold_time > 0):
         raise CLIError(f"--hold-time must be > 0 s, got {args.hold_time}")
     if not (args.arrive_window >= 0):
         raise CLIError(f"--arrive-window must be >= 0 s, got {args.arrive_window}")
@@ -113,6 +135,7 @@ def run(args) -> int:
     out = output_dir(args.out)
     dtype = set_precision(args.x64)
     plant = plant_preset(args)  # also checks --seed and --settle-time
+    mission = None if args.mission is None else _mission(args.mission, args.settle_time, dtype)
     if args.recovery and args.drop_kind == "release" and plant.cable == "rigid":
         raise CLIError("--drop-kind release needs a cable that can go slack: --cable hybrid or --cable elastic")
     noise = measurement_noise(args)
@@ -133,12 +156,12 @@ def run(args) -> int:
               flush=True)
     t0 = time.perf_counter()
     written = run_study(controllers, out, thrusts, accels, method=args.method, m_range=m_range,
-                        n_mass=args.mass_points, iters=args.iters, n_probe=args.probes, hold_time=args.hold_time,
+                        n_mass=args.mass_points, iters=args.iters, n_probe=args.probes, hold_time=hold_time,
                         crit=Criterion(e_frac=args.e_frac, arrive_window=args.arrive_window),
                         unlimited=not args.no_unlimited, fig12=not args.no_fig12,
                         fig12_duration=args.fig12_duration, drop_times=drop_times, drop_masses=drop_masses,
                         dt=args.dt, dtype=dtype, plant=plant, seed=args.seed, settle_time=args.settle_time,
-                        direction=args.direction, drop_kind=args.drop_kind)
+                        direction=args.direction, drop_kind=args.drop_kind, mission=mission)
     print(f"\n{time.perf_counter() - t0:.1f} s; wrote " + ", ".join(sorted({os.path.basename(w) for w in written}))
           + f" in {out}")
     return 0

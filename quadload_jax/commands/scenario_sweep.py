@@ -26,7 +26,7 @@ _NOT_WITH_SCENARIO = (("--max-thrusts", "max_thrusts", None), ("--rotor-speeds-m
                       ("--no-thrust-limit", "no_thrust_limit", False), ("--load-schedule", "load_schedule", None),
                       ("--duration", "duration", None), ("--edge-length", "edge_length", 1.0),
                       ("--settle-time", "settle_time", 0.0), ("--mission", "mission", None),
-                      ("--mission-scales", "mission_scales", None))
+                      ("--mission-scales", "mission_scales", None), ("--peak-accels", "peak_accels", None))
 
 
 def scenario_from_args(args) -> ScenarioSweep:

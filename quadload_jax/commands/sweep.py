@@ -8,9 +8,12 @@ import math
 import os
 import sys
 
+import numpy as np
+
 from ..controllers.registry import takes_switching
 from ..paper import PAPER_MASSES
-from ..params import TABLE1
+from ..missions import reference_samples
+from ..params import DEFAULT_TOTAL_THRUST, GRAVITY, TABLE1
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
 from ..sweep import ray as sweep_ray
 from ..sweep.grid import SEED, check_gain_fields, make_grid, parse_gain_scale, parse_nonnegative, seed_values
@@ -52,6 +55,9 @@ def add_arguments(p) -> None:
                    help="factors (> 0) of the mission's displacements (square: edge length; orbits: size; "
                         "waypoints: offsets from the start): its velocities and accelerations scale with them, "
                         "its timing stays")
+    g.add_argument("--peak-accels", default=None,
+                   help="peak reference accelerations, m/s^2 (> 0): each member flies the mission scaled to that "
+                        "peak (column peak_accel, beside its mission_scale); not with --mission-scales")
     g.add_argument("--motor-taus", default=None, help="rotor time constants, s (>= 0; instead of --motor-tau)")
     g.add_argument("--wind-speeds", default=None,
                    help="mean wind speeds, m/s (>= 0), along the horizontal direction of --wind (+x in calm air); "
@@ -134,7 +140,7 @@ def spec_from_args(args) -> SweepSpec:
         except CLIError as e:
             raise CLIError(f"{e} ({n})") from None
     grid_call(check_gain_fields, grid, {n: g for n, (_, g) in controllers.items()})
-    _, _, duration, _ = plant_setup(args, [min(masses)], check_lift=False)
+    _, mission, duration, _ = plant_setup(args, [min(masses)], check_lift=False)
     estimate = load_estimate(args.load_estimate)
     if estimate not in ("none", "true"):
         raise CLIError("sweep takes --load-estimate none or true")
@@ -147,6 +153,8 @@ def spec_from_args(args) -> SweepSpec:
     else:
         top = thrust_option(args)
     check_liftable(masses, top, " (the largest of the grid)" if (thrusts or speeds) else "")
+    if realism.get("peak_accels") is not None:
+        _check_peak_accels(realism["peak_accels"], mission, min(masses), top)
     log_every = {n: sim_config(args, duration, c).log_every for n, (c, _) in controllers.items()}
     # --switching goes to the family that takes it, under its own name (a variant fixes its law)
     opts = {n: ({"switching": args.switching} if args.switching is not None and takes_switching(n) else {})
@@ -177,8 +185,12 @@ def _realism_axes(args, plant) -> dict:
                            "(use --plant realistic)")
     if args.noise_scales is not None:
         out["noise_scales"] = grid_call(parse_nonnegative, args.noise_scales, "--noise-scales")
+    if args.mission_scales is not None and args.peak_accels is not None:
+        raise CLIError("give --mission-scales or --peak-accels, not both")
     if args.mission_scales is not None:
         out["mission_scales"] = values(args.mission_scales, "--mission-scales", positive=True)
+    if args.peak_accels is not None:
+        out["peak_accels"] = values(args.peak_accels, "--peak-accels", positive=True)
     if args.seeds is not None:
         out["seeds"] = grid_call(seed_values, args.seeds, args.seed)
         noisy = any(v > 0 for v in plant.noise.values()) or any(v > 0 for v in out.get("noise_scales", ()))
@@ -186,6 +198,24 @@ def _realism_axes(args, plant) -> dict:
             print(f"quadload: --seeds on the {plant.name} plant without noise or turbulence: every seed gives "
                   "the same run", file=sys.stderr)
     return out
+
+
+def _check_peak_accels(accels, mission, mass: float, thrust) -> None:
+    """Refuse (CLIError, one line) a ``--peak-accels`` value beyond the rotors' reach: the mission scaled to
+    peak reference acceleration a asks max_t |k a_ref(t) + g e_z| (m_q + m) of thrust, k = a / its peak,
+    here with the lightest load ``mass`` (kg) at the largest thrust limit ``thrust`` (N; None: the default),
+    as the unscaled mission's own check does."""
+    unit = reference_samples(mission)[2]
+    peak = float(np.max(np.linalg.norm(unit, axis=1)))
+    if not peak > 0:
+        raise CLIError("--peak-accels: the mission's reference does not accelerate")
+    limit = DEFAULT_TOTAL_THRUST if thrust is None else thrust
+    for a in accels:
+        need = float(np.max(np.linalg.norm(unit * (a / peak) + [0.0, 0.0, GRAVITY], axis=1))) * (
+            TABLE1["quad_mass"] + mass)
+        if need > limit:
+            raise CLIError(f"--peak-accels {a:g}: the mission then demands {need:.3g} N of thrust at its peak with "
+                           f"{mass:g} kg, more than the rotors' {limit:.3g} N")
 
 
 def run(args) -> int:

@@ -13,17 +13,20 @@ import math
 from ..controllers.registry import tunable_families
 from ..paper import PAPER_MASSES
 from ..presets import PRESETS, preset
-from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, cached_controller, parameter_names,
+from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, cached_controller, param_sets, parameter_names,
                     print_before_after, print_result, tune, validation_seeds, write_run)
 from ..mission_spec import MISSION_HELP
+from ..presets import model_of
+from ..tune.robust import RANDOMISABLE, check_model, parse_randomise
 from .common import (CLIError, add_realism_args, finite_float, names_list, output_dir, plant_model, plant_preset,
                      plant_setup, values)
 
 
 def add_parser(subparsers):
     """Add the ``tune`` sub-command to ``subparsers`` (an ``argparse`` subparsers object)."""
-    p = subparsers.add_parser("tune", help="tune PD or SMC gains by gradient descent through the mission")
-    p.add_argument("--controller", default="pd", help="pd or smc")
+    p = subparsers.add_parser("tune", help="tune PD or SMC gains or the MPC's weights by gradient descent through "
+                                           "the mission")
+    p.add_argument("--controller", default="pd", help="pd, smc or mpc (its QP weights and estimator covariance)")
     p.add_argument("--masses", default="paper",
                    help="tuning load masses: 'paper' (0.005, 0.05, ..., 0.5), a comma list, or start:stop:count")
     p.add_argument("--objective", default="t_smax,e_max",
@@ -42,8 +45,8 @@ def add_parser(subparsers):
     p.add_argument("--horizon", type=finite_float("--horizon"), default=DEFAULT_TUNING_HORIZON_S,
                    help=f"tuning horizon, s ({DEFAULT_TUNING_HORIZON_S}: two edges; 0 = whole mission)")
     p.add_argument("--params", default=None,
-                   help="comma list of the tuned parameters (default: all but the altitude loop's unless the "
-                        "objectives include e_z); "
+                   help="comma list of the tuned parameters, or 'full' (every gain on its own: PD's 12) (default: "
+                        "the tied ones but the altitude loop's unless the objectives include e_z or e_rms); "
                         + "; ".join(f"{c}: " + ",".join(parameter_names(c)) for c in tunable_families()))
     p.add_argument("--gradient", choices=("forward", "reverse"), default="forward", help="AD mode (forward)")
     p.add_argument("--switching", choices=("sat", "tanh"), default="sat", help="SMC switching while tuning (sat)")
@@ -61,7 +64,13 @@ def add_parser(subparsers):
     p.add_argument("--validate-plant", default=None,
                    help=f"plant preset of the before/after table: {', '.join(PRESETS)} (default: the tuning plant)")
     p.add_argument("--validate-seeds", type=int, default=1,
-                   help="held-out noise seeds per mass in the before/after table: --seed + 1000 .. (1)")
+                   help="held-out noise seeds (and plant draws) per mass in the before/after table: --seed + 1000 .. (1)")
+    p.add_argument("--randomise", default=None, metavar="NAME=SPREAD,...",
+                   help="robust tuning over randomised plants: relative spreads of " + ", ".join(RANDOMISABLE)
+                        + " (e.g. cable_length=0.2,inertia=0.1); each member draws its own plant, the "
+                          "before/after table new ones")
+    p.add_argument("--draws", type=int, default=1,
+                   help="plant draws (and noise seeds) per tuning mass: the batch is masses x draws (1)")
     return p
 
 
@@ -141,15 +150,25 @@ def run(args) -> int:
     _check_numbers(args)
     params_sel = None
     if args.params is not None:
-        known = parameter_names(args.controller)
+        known = parameter_names(args.controller) + tuple(param_sets(args.controller))
         params_sel = _names(args.params, "--params", known, lambda bad: (
             f"unknown {args.controller} parameter(s) {', '.join(bad)} in --params; choose from {', '.join(known)}"))
     masses = list(values(args.masses, "--masses", paper=PAPER_MASSES))
+    try:
+        randomise = parse_randomise(args.randomise)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    if args.draws < 1:
+        raise CLIError(f"--draws must be >= 1, got {args.draws}")
     out = output_dir(args.out, "--out")
     plant, vplant, vargs = _plants(args)
-    if len(masses) > 1000:
-        raise CLIError(f"at most 1000 tuning masses (their noise seeds must stay below the validation seeds), "
-                       f"got {len(masses)}")
+    try:
+        check_model(randomise, model_of(plant, cached_controller(args.controller, args.switching).control_every * 1e-3))
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    if len(masses) * args.draws > 1000:
+        raise CLIError(f"at most 1000 tuning members, masses x draws (their noise seeds must stay below the "
+                       f"validation seeds), got {len(masses) * args.draws}")
 
     # float64 (plant_setup turns it on): the gradients run through the whole closed loop
     setup = {**vars(args), "x64": True, "dt": 1e-3, "duration": None}
@@ -170,20 +189,22 @@ def run(args) -> int:
                    horizon=horizon, base_params=params, mission=mission, switching=args.switching,
                    bound=args.bound, clip_norm=args.clip, gradient=args.gradient, band_deg=args.band_deg,
                    rho_tilt=args.rho_tilt, rho_sat=args.rho_sat, params=params_sel, progress=progress,
-                   plant=None if _is_paper(plant) else plant)
+                   plant=None if _is_paper(plant) else plant, randomise=randomise, draws=args.draws)
     except ValueError as e:
         raise CLIError(str(e)) from None
 
-    ideal = _is_paper(vplant) and args.validate_seeds == 1
+    ideal = _is_paper(vplant) and args.validate_seeds == 1 and not randomise
     seeds = None if ideal else validation_seeds(args.seed, args.validate_seeds)
     rows = before_after_rows(args.controller, res.base_gains, res.gains, masses, vparams, mission,
-                             band_deg=args.band_deg, plant=None if ideal else vplant, seeds=seeds)
+                             band_deg=args.band_deg, plant=None if _is_paper(vplant) and ideal else vplant,
+                             seeds=seeds, randomise=randomise)
     extra = {"seed": args.seed, "lr": args.lr, "gradient": args.gradient}
     if not (ideal and _is_paper(plant)):
         extra.update({"validate_plant": vplant.name, "validation_seeds": seeds})
     path = write_run(out, res, rows, extra)
     print_result(res)
     where = "" if ideal and _is_paper(plant) else f" on plant {vplant.name}"
+    where += f", held-out draws of {', '.join(f'{k} +-{v:g}' for k, v in randomise.items())}" if randomise else ""
     print_before_after(rows, f"True metrics on the full mission ({duration:g} s){where} over the tuning masses, "
                              f"Table 2 vs tuned")
     print(f"\nwrote {path}, history.csv, before_after.csv")

@@ -8,8 +8,9 @@ Eq. 17 is the one-step *predictor* form
 
 whose P is the solution of the filtering DARE, i.e. of the control DARE for the dual pair (A', C'):
 ``P = scipy.linalg.solve_discrete_are(A.T, C.T, W, V, s=Z)``.  The gain depends only on (A, C, W, V, Z),
-never on B, so it is solved ONCE, offline, in float64 with SciPy, at controller-construction time; the
-closed loop only applies the constant gain (pure ``jnp``).  Paper defaults: W = V = 1e-4 I, Z = 0.
+never on B, so it is solved in float64 with SciPy, outside the closed loop, which only applies the
+constant gain (pure ``jnp``); where the disturbance covariance is a (tunable) array leaf,
+:func:`disturbance_gains` solves it on the host once per rollout and differentiates it implicitly.  Paper defaults: W = V = 1e-4 I, Z = 0.
 
 Two model forms (z up; docs/model.md, 'Controllers'):
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
@@ -177,11 +179,74 @@ def riccati_residual(g: PredictorGain) -> float:
     return float(np.max(np.abs(rhs - pm)) / np.max(np.abs(pm)))
 
 
+def _gains_numpy(a, c, w, v, w_dist):
+    """Host side of :func:`disturbance_gains`: SciPy DAREs for every distinct disturbance covariance."""
+    wd = np.asarray(w_dist, dtype=np.float64)
+    n = a.shape[0]
+    uniq, inv = np.unique(wd.reshape(-1), return_inverse=True)
+    ks = np.empty((uniq.size, n))
+    ps = np.empty((uniq.size, n, n))
+    for j, x in enumerate(uniq):
+        g = predictor_gain(a, c, np.array([w] * (n - 1) + [x]), v)
+        ks[j], ps[j] = g.K[:, 0], g.P
+    dtype = np.asarray(w_dist).dtype
+    return (ks[inv].reshape(wd.shape + (n,)).astype(dtype), ps[inv].reshape(wd.shape + (n, n)).astype(dtype))
+
+
+def disturbance_gains(a, c, w: float, v: float, w_dist):
+    """Steady-state predictor gains of the offset-free axis model as a differentiable function of the
+    disturbance state's covariance (``jnp``; jit, vmap, forward and reverse mode).
+
+    The model states are (p, v, d) (:func:`axis_model` with ``disturbance=True``); W = diag(w, w, w_dist),
+    V = v.  The DARE is solved in float64 by SciPy on the host (``jax.pure_callback``, once per distinct
+    value: the same numbers as :func:`predictor_gain`, so a constant covariance gives the constant gain
+    bit for bit), and the derivative comes from the implicit function theorem: differentiating
+
+        P = A P A' + W - A P c (c'P c + v)^-1 c'P A'
+
+    gives the discrete Lyapunov equation dP = A_cl dP A_cl' + dW with A_cl = A - K c', and
+    dK = A_cl dP c / (c'P c + v); it is solved as a (n^2, n^2) linear system.
+
+    Args:
+      a: (n, n) and c: (n,) NumPy, the axis model (disturbance state last).  w, v: the model states' and the
+        measurement's covariances (floats).  w_dist: (...) the disturbance states' covariance, (m/s^2)^2
+        per step, > 0 (one entry per axis, any leading shape).
+
+    Returns:
+      ``(K (..., n), P (..., n, n))`` in the dtype of ``w_dist``.
+    """
+    a = np.asarray(a, dtype=float)
+    c = np.asarray(c, dtype=float)
+    n = a.shape[0]
+
+    @jax.custom_jvp
+    def solve(wd):
+        shapes = (jax.ShapeDtypeStruct(wd.shape + (n,), wd.dtype), jax.ShapeDtypeStruct(wd.shape + (n, n), wd.dtype))
+        return jax.pure_callback(lambda x: _gains_numpy(a, c, w, v, x), shapes, wd, vmap_method="broadcast_all")
+
+    @solve.defjvp
+    def solve_jvp(primals, tangents):
+        (wd,), (dwd,) = primals, tangents
+        k, pm = solve(wd)
+        dtype = wd.dtype
+        aj, cj = jnp.asarray(a, dtype), jnp.asarray(c, dtype)
+        acl = aj - k[..., :, None] * cj[None, :]  # (..., n, n)
+        kron = jnp.einsum("...ij,...kl->...ikjl", acl, acl).reshape(wd.shape + (n * n, n * n))
+        rhs = jnp.zeros(wd.shape + (n, n), dtype).at[..., n - 1, n - 1].set(dwd).reshape(wd.shape + (n * n,))
+        dp = jnp.linalg.solve(jnp.eye(n * n, dtype=dtype) - kron, rhs[..., None])[..., 0].reshape(wd.shape + (n, n))
+        s = jnp.einsum("i,...ij,j->...", cj, pm, cj) + v
+        dk = jnp.einsum("...ij,...jk,k->...i", acl, dp, cj) / s[..., None]
+        return (k, pm), (dk, dp)
+
+    return solve(jnp.asarray(w_dist))
+
+
 def predict_axes(a, b, c, k, xhat, gain, u, y):
     """One Eq. 17 step for several identical decoupled axes at once (``jnp``).
 
     Args:
-      a (n, n), b (n,), c (n,), k (n,): the per-axis model and predictor gain (NumPy constants).
+      a (n, n), b (n,), c (n,): the per-axis model (NumPy constants); k: the predictor gain, (n,) shared by
+        the axes or (n_axes, n) one per axis (e.g. from :func:`disturbance_gains`).
       xhat: (n_axes, n) x(k|k-1); gain: (n_axes,) input gains b_j; u: (n_axes,) inputs; y: (n_axes,).
 
     Returns:
@@ -190,7 +255,8 @@ def predict_axes(a, b, c, k, xhat, gain, u, y):
     dtype = xhat.dtype
     a, b, c, k = (jnp.asarray(m, dtype) for m in (a, b, c, k))
     innov = y - xhat @ c
-    return xhat @ a.T + (gain * u)[:, None] * b[None, :] + innov[:, None] * k[None, :]
+    k = k if k.ndim == 2 else k[None, :]
+    return xhat @ a.T + (gain * u)[:, None] * b[None, :] + innov[:, None] * k
 
 
 def predict(a, b, c, k, xhat, u, y):

@@ -151,6 +151,10 @@ class MPCGains(NamedTuple):
       thrust_margin: fraction of the rotors' total thrust kept free for the torques, ().
       thrust_min: lowest thrust as a fraction of the model's hover thrust m g, ().
       yaw_share: fraction of each rotor's headroom given to the yaw torque U4, ().
+      disturbance_cov_scale: multiplier of the offset-free estimator's disturbance covariance W_d
+        (``make_mpc(noise_w_dist=...)``) per translational axis (x, y, z), (3,) (1: the factory's value).
+        The predictor gain is solved from it once per rollout and differentiated implicitly
+        (:func:`quadload_jax.controllers.kalman.disturbance_gains`); unused by the plain estimator.
     """
 
     y_trans: jnp.ndarray
@@ -162,6 +166,7 @@ class MPCGains(NamedTuple):
     thrust_margin: jnp.ndarray
     thrust_min: jnp.ndarray
     yaw_share: jnp.ndarray
+    disturbance_cov_scale: jnp.ndarray = jnp.ones(3)
 
 
 def move_weight(ratio: float, gain: float, dt: float, y: float = 1.0) -> float:
@@ -192,12 +197,13 @@ def mpc_gains(
     thrust_margin=0.03,
     thrust_min=0.2,
     yaw_share=0.2,
+    disturbance_cov_scale=(1.0, 1.0, 1.0),
     dtype=None,
 ) -> MPCGains:
     """Default MPC gains as a pytree (tuned for dT = 0.05 s and dT_att = 0.01 s; see module docstring)."""
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     return MPCGains(f(y_trans), f(s_trans), f(y_rot), f(s_rot), f(load_mass_estimate), f(tilt_limit),
-                    f(thrust_margin), f(thrust_min), f(yaw_share))
+                    f(thrust_margin), f(thrust_min), f(yaw_share), f(disturbance_cov_scale))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -215,6 +221,8 @@ class MPCState(NamedTuple):
       trans_plan: last solution U per axis, (3, N): ``trans_plan[:, 0]`` is applied at the next instant.
       rot_xhat: x(n+1|n) per rotational axis (angle, rate), (3, 2).
       rot_plan: last rotational solution, (3, N) ((U2, U3, U4) over the horizon).
+      trans_gain: the translational predictor gain per axis, (3, 2) or (3, 3) (from the gains'
+        ``disturbance_cov_scale`` with the offset-free estimator), built in ``init``.
     """
 
     trans_qp: qp.BoxQP
@@ -224,6 +232,7 @@ class MPCState(NamedTuple):
     trans_plan: jnp.ndarray
     rot_xhat: jnp.ndarray
     rot_plan: jnp.ndarray
+    trans_gain: jnp.ndarray
 
 
 def _model_mass(gains, params):
@@ -363,6 +372,7 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
     rax = _axis_constants(dt_att, horizon, False, discretization, noise_w,
                           noise_v if noise_v_att is None else noise_v_att)
     n_t = tax.a.shape[0]
+    w_dist = noise_w if noise_w_dist is None else noise_w_dist
     steps = np.arange(1, horizon + 1)
 
     def init(gains, params, obs: Observation, reference_fn, t):
@@ -375,8 +385,13 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         xt = jnp.stack([st.pos, st.vel] + ([jnp.zeros(3, dtype)] if offset_free else []), axis=1)
         xr = jnp.stack([st.euler, euler_rates(st.euler, st.body_rates)], axis=1)
         z = jnp.zeros((3, horizon), dtype)
+        if offset_free:
+            w_d = jnp.asarray(w_dist, dtype) * gains.disturbance_cov_scale.astype(dtype)
+            k_t = kalman.disturbance_gains(tax.a, tax.c, noise_w, noise_v, w_d)[0]
+        else:
+            k_t = jnp.broadcast_to(jnp.asarray(tax.k, dtype), (3, n_t))
         return MPCState(trans_qp=prep(h_t), rot_qp=prep(h_r), trans_xhat=xt, trans_now=jnp.zeros(3, dtype),
-                        trans_plan=z, rot_xhat=xr, rot_plan=z)
+                        trans_plan=z, rot_xhat=xr, rot_plan=z, trans_gain=k_t)
 
     solve_t = jax.vmap(lambda q, f, lo, hi, u0: qp.solve(q, f, lo, hi, u0, iters, unroll))
     solve_r = jax.vmap(lambda q, f, lo, hi, u0: qp.solve(q, f, lo, hi, u0, iters_att, unroll))
@@ -399,7 +414,7 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         # --- translational MPC (every dt_mpc) --------------------------------------------------------
         def trans_update(cs):
             u_k = cs.trans_plan[:, 0]
-            xhat = kalman.predict_axes(tax.a, tax.b, tax.c, tax.k, cs.trans_xhat, bt, u_k, st.pos)
+            xhat = kalman.predict_axes(tax.a, tax.b, tax.c, cs.trans_gain, cs.trans_xhat, bt, u_k, st.pos)
             ref = jax.vmap(reference_fn)(t + dt_mpc * jnp.asarray(steps, dtype)).pos.T.astype(dtype)  # (3, N)
             f = axis_linear_terms(tax, y_t, s_t, bt, xhat, ref, u_k)
             lo, hi = (v.astype(dtype) for v in trans_bounds(gains, params, horizon))

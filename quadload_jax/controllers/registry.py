@@ -29,6 +29,8 @@ class TunableParameter(NamedTuple):
       name: parameter name (``kp_xy``).  field: gains field.  indices: entries of the field it scales.
       altitude: belongs to the altitude loop (tuned by default only when the altitude error is an objective).
       default: tuned when the caller does not choose the parameters.
+      single: one gain entry on its own, an alternative to a tied coordinate that covers it (``kp_x`` beside
+        ``kp_xy``); never tuned together with it (the tuner refuses overlaps).
     """
 
     name: str
@@ -36,6 +38,7 @@ class TunableParameter(NamedTuple):
     indices: tuple
     altitude: bool = False
     default: bool = True
+    single: bool = False
 
 
 class ControllerEntry(NamedTuple):
@@ -46,8 +49,8 @@ class ControllerEntry(NamedTuple):
       factory: ``factory(**options) -> Controller``.
       default_gains: ``default_gains(dtype=None) -> gains`` (Table 2, or the MPC's documented defaults).
       gains_type: the gains NamedTuple class.
-      file_fields: ``{field: (shape, kind)}`` a gains file must hold, kind ``'pos'`` (> 0) or ``'nonneg'``
-        (>= 0); None: this family's gains are not saved to files.
+      file_fields: ``{field: (shape, kind)}`` a gains file must hold, kind ``'pos'`` (> 0), ``'nonneg'``
+        (>= 0) or ``'fraction'`` (in [0, 1)); None: this family's gains are not saved to files.
       scalable: the fields a scalar ``--gain-scales`` multiplies (for the MPC the output weights, i.e. the
         move weights relative to them: a uniform scaling of every weight would change nothing).
       tunable: the :class:`TunableParameter` coordinates of the tuner (empty: not tunable).
@@ -55,6 +58,7 @@ class ControllerEntry(NamedTuple):
       switching_option: the factory takes ``switching`` (``sign``, ``sat``, ``tanh``).
       noise_option: the factory takes the measurement-noise variances ``noise_v`` (position, m^2) and
         ``noise_v_att`` (attitude, rad^2) of its estimator.
+      param_sets: named sets of tunable parameters (``--params full``).
     """
 
     family: str
@@ -67,6 +71,7 @@ class ControllerEntry(NamedTuple):
     physics_dt_option: bool = False
     switching_option: bool = False
     noise_option: bool = False
+    param_sets: dict = {}
 
 
 REGISTRY = {
@@ -84,7 +89,14 @@ REGISTRY = {
             TunableParameter("kd_z", "kd_pos", (2,), altitude=True),
             TunableParameter("kp_att", "kp_att", (0, 1)),
             TunableParameter("kd_att", "kd_att", (0, 1)),
+            # one gain each (the 12 of --params full): a mission without the square's x/y symmetry
+            *(TunableParameter(f"{k}_{ax}", f, (i,), default=False, single=True)
+              for k, f, axes in (("kp", "kp_pos", "xy"), ("kd", "kd_pos", "xy")) for i, ax in enumerate(axes)),
+            *(TunableParameter(f"{k}_{ax}", f, (i,), default=False, single=True)
+              for k, f in (("kp", "kp_att"), ("kd", "kd_att")) for i, ax in enumerate(("roll", "pitch", "yaw"))),
         ),
+        param_sets={"full": ("kp_x", "kp_y", "kp_z", "kd_x", "kd_y", "kd_z", "kp_roll", "kp_pitch", "kp_yaw",
+                             "kd_roll", "kd_pitch", "kd_yaw")},
     ),
     "smc": ControllerEntry(
         family="smc", factory=smc.make_smc, default_gains=smc.smc_gains, gains_type=smc.SMCGains,
@@ -105,10 +117,31 @@ REGISTRY = {
             TunableParameter("lam_z", "lam", (5,), altitude=True),
         ),
         switching_option=True,
+        param_sets={"full": ("k_att", "lam_att", "k_xy", "lam_xy", "k_z", "lam_z")},
     ),
     "mpc": ControllerEntry(
         family="mpc", factory=mpc.make_mpc, default_gains=mpc.mpc_gains, gains_type=mpc.MPCGains,
-        file_fields=None, scalable=("y_trans", "y_rot"), physics_dt_option=True, noise_option=True,
+        file_fields={
+            "y_trans": ((3,), "pos"), "s_trans": ((3,), "pos"), "y_rot": ((3,), "pos"), "s_rot": ((3,), "pos"),
+            "load_mass_estimate": ((), "nonneg"), "tilt_limit": ((), "pos"), "thrust_margin": ((), "fraction"),
+            "thrust_min": ((), "fraction"), "yaw_share": ((), "fraction"), "disturbance_cov_scale": ((3,), "pos"),
+        },
+        scalable=("y_trans", "y_rot"), physics_dt_option=True, noise_option=True,
+        # Per axis only the ratio S / Y shapes the QP's solution (and, with the Jacobi scaling, its
+        # iterates), so the move weights are tuned against Y = 1; the y_* coordinates exist for --params.
+        tunable=(
+            TunableParameter("s_tilt", "s_trans", (0, 1)),
+            TunableParameter("s_thrust", "s_trans", (2,), altitude=True),
+            TunableParameter("s_att", "s_rot", (0, 1)),
+            TunableParameter("s_yaw", "s_rot", (2,), altitude=True, default=False),
+            TunableParameter("w_dist_xy", "disturbance_cov_scale", (0, 1)),
+            TunableParameter("w_dist_z", "disturbance_cov_scale", (2,), altitude=True),
+            TunableParameter("y_xy", "y_trans", (0, 1), default=False),
+            TunableParameter("y_z", "y_trans", (2,), altitude=True, default=False),
+            TunableParameter("y_att", "y_rot", (0, 1), default=False),
+            TunableParameter("y_yaw", "y_rot", (2,), altitude=True, default=False),
+        ),
+        param_sets={"full": ("s_tilt", "s_thrust", "s_att", "s_yaw", "w_dist_xy", "w_dist_z")},
     ),
 }
 

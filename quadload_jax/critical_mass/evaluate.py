@@ -14,6 +14,11 @@ cell, and so is the random key ``jax.random.PRNGKey(seed)``: every cell of a sea
 sequence (common random numbers), so pass/fail differences between cells come from the cells, not the draws.
 An optional settle hover (``settle_time`` s at the start, :func:`~quadload_jax.mission.square_mission`)
 shifts the edge and every window of the criterion with it.
+
+Any mission of the library instead (``quadload critical-mass --mission SPEC``; :class:`SurfaceMission`):
+each cell flies its copy scaled (:func:`~quadload_jax.missions.scale_mission`, timing unchanged) to the
+cell's peak reference acceleration, and the criterion is judged relative to the scaled mission's extent
+and against its end point (:func:`run_summary`).
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ import numpy as np
 from .. import plant as plant_mod
 from ..batch import batch_params, batched_rollout, hover_states
 from ..mission import SQUARE_DIRECTIONS, Mission, square_mission
+from ..missions import (mission_reference, motion_end, peak_acceleration, reference_samples, scale_mission,
+                        start_point, total_duration)
 from ..params import Params, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs, preset
 from ..rollout import PlantModel, SimConfig, log_every_steps
@@ -57,6 +64,42 @@ def scaled_mission(accel, hold_time: float = 10.0, dtype=None, settle_time: floa
         "start": (0.0, 0.0, BASE_HEIGHT + (edge if direction == "down" else 0.0))}
     return square_mission(edge_length=edge, accel_time=2.5, cruise_time=10.0, hover_time=hold_time,
                           directions=(DIRECTIONS[direction],), dtype=dtype, settle_time=settle_time, **extra)
+
+
+class SurfaceMission(NamedTuple):
+    """A library mission the surfaces fly scaled (:func:`surface_mission`), with what the search needs of
+    it once.
+
+    Attributes:
+      mission: the unscaled mission (:mod:`quadload_jax.missions`; the square's
+        :class:`~quadload_jax.mission.Mission` too), settle hover included.  spec: its spec text (CSV column
+        ``mission``).  peak_accel: its peak reference acceleration, m/s^2
+        (:func:`~quadload_jax.missions.peak_acceleration`): a cell at acceleration a flies it scaled by
+        a / peak_accel.  vertical: its altitude reference moves (by more than 1 mm per m of its extent):
+        judged in 3-D, as a climb (:func:`run_summary`).  acc: (n, 3) its reference acceleration at n
+        instants, m/s^2 (the thrust bound of :func:`~quadload_jax.critical_mass.surface.simulated_surface`).
+    """
+
+    mission: object
+    spec: str
+    peak_accel: float
+    vertical: bool
+    acc: np.ndarray
+
+
+def surface_mission(mission, spec: str = "") -> SurfaceMission:
+    """:class:`SurfaceMission` of ``mission`` (its reference sampled once).  ValueError for a mission
+    whose reference does not accelerate."""
+    if isinstance(mission, SurfaceMission):
+        return mission
+    _, pos, acc = reference_samples(mission)
+    peak = peak_acceleration(mission)
+    if not (np.isfinite(peak) and peak > 0):
+        raise ValueError("the mission's reference does not accelerate: nothing to scale")
+    off = pos - pos[0]
+    extent = float(np.max(np.linalg.norm(off, axis=1)))
+    vertical = bool(np.max(np.abs(off[:, 2])) > 1e-3 * extent)
+    return SurfaceMission(mission, str(spec), peak, vertical, acc)
 
 
 def plant_of(plant: PlantPreset | None) -> PlantPreset:
@@ -94,6 +137,10 @@ class Criterion(NamedTuple):
       Any fatal status bit (slack cable, load above the vehicle, non-finite state) fails both; the
       informational bits (saturation, tilt, below ground, and the priority mixer's 64 'thrust given up'
       and 128 'torque given up') do not.
+      A library mission (:class:`SurfaceMission`) is judged alike with D its extent (the largest distance
+      of its reference from the start point: an edge's length, a circle's diameter), the destination its
+      end point and the reference's arrival the end of its motion (the start of its final hover); a
+      mission whose altitude reference moves is judged in 3-D (``vertical``).
     """
 
     e_frac: float = 0.1
@@ -106,7 +153,8 @@ class Criterion(NamedTuple):
     drift_window: float = 2.0
 
 
-def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion, vertical: bool = False) -> dict:
+def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion, vertical: bool = False,
+                library: bool = False) -> dict:
     """Scalars of one run from its (coarse) log, traceable: ``e_max_xy_m``, ``e_max_z_m``, ``vz_end_mps``
     (mean vertical speed over the drift window), ``arrival_s``, ``first_reach_s``, ``pass_xy``, ``pass``,
     ``slack`` (the cable went slack: status bit 1 or 256), ``status``.  ``dt_log``: the log's sample
@@ -115,15 +163,24 @@ def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion, v
     ``vertical`` (a climb or descent, static): the tracking error and the arrival distance are measured in
     3-D (``e_max_xy_m`` holds the 3-D error), ``pass_xy`` is the path criterion (error and arrival) and
     ``pass`` adds the hold at the end (the drift window's vertical speed); the altitude tolerance ``z_tol``,
-    which a moving altitude reference would make meaningless, is not applied."""
+    which a moving altitude reference would make meaningless, is not applied.
+
+    ``library`` (static): ``mission`` is any mission of the library (:class:`SurfaceMission`), its size D
+    the largest distance of the logged reference from its start point, the destination its end point, the
+    reference's arrival the end of its motion (:func:`~quadload_jax.missions.motion_end`)."""
     t = log.t
     err = log.ref_pos - log.quad_pos
     axes = 3 if vertical else 2
     e_xy = jnp.sqrt(jnp.sum(err[:, :axes] ** 2, axis=-1))
-    edge = mission.edge_length
-    dest = mission.start + edge * mission.directions[-1]  # one edge: the destination
+    if library:
+        edge = jnp.max(jnp.sqrt(jnp.sum((log.ref_pos - start_point(mission)) ** 2, axis=-1)))
+        t_end_edge = motion_end(mission)
+        dest = mission_reference(mission, t_end_edge).pos
+    else:
+        edge = mission.edge_length
+        dest = mission.start + edge * mission.directions[-1]  # one edge: the destination
+        t_end_edge = (2.0 * mission.accel_time + mission.cruise_time) + mission.settle_time
     dist = jnp.sqrt(jnp.sum((log.quad_pos[:, :axes] - dest[:axes]) ** 2, axis=-1))
-    t_end_edge = (2.0 * mission.accel_time + mission.cruise_time) + mission.settle_time
     radius = jnp.maximum(crit.arrive_abs, crit.arrive_frac * edge)
     outside = dist > radius
     # first time after which it stays inside: one sample after the last outside sample
@@ -151,17 +208,17 @@ def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion, v
     }
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "config", "crit", "vertical"))
+@functools.partial(jax.jit, static_argnames=("controller", "config", "crit", "vertical", "library"))
 def _evaluate_batch(params_b: Params, gains, mission_b: Mission, environment, key, *, controller,
-                    config: SimConfig, crit: Criterion, vertical: bool = False) -> dict:
+                    config: SimConfig, crit: Criterion, vertical: bool = False, library: bool = False) -> dict:
     """Hover start, rollout and :func:`run_summary` of every member (params and mission batched; the
     environment and the key shared)."""
     init = hover_states(params_b, mission_b, batch_mission=True)
     res = batched_rollout(params_b, gains, mission_b, init, controller, config, keep_log=True, batch_mission=True,
                           environment=environment, key=key)
     dt_log = config.dt * config.log_every
-    return jax.vmap(lambda log, status, m: run_summary(log, status, m, dt_log, crit, vertical))(res.log, res.status,
-                                                                                      mission_b)
+    return jax.vmap(lambda log, status, m: run_summary(log, status, m, dt_log, crit, vertical, library))(
+        res.log, res.status, mission_b)
 
 
 def cells_params(base: Params, thrusts, masses) -> Params:
@@ -171,12 +228,19 @@ def cells_params(base: Params, thrusts, masses) -> Params:
     return batch_params(base, rotor_speed_max=w, load_mass=np.asarray(masses, float))
 
 
-def cells_missions(accels, hold_time: float, dtype=None, settle_time: float = 0.0, direction: str = "x") -> Mission:
-    """:func:`scaled_mission` for every peak acceleration of ``accels`` (m/s^2), stacked (leading axis)."""
+def cells_missions(accels, hold_time: float, dtype=None, settle_time: float = 0.0, direction: str = "x",
+                   mission: SurfaceMission | None = None):
+    """:func:`scaled_mission` for every peak acceleration of ``accels`` (m/s^2), stacked (leading axis); with
+    ``mission``, its mission scaled by a / its peak acceleration for every a (``hold_time``, ``settle_time``,
+    ``direction`` unused: the mission's own)."""
     accels = np.asarray(accels, float)
     uniq, inverse = np.unique(accels, return_inverse=True)
-    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[
-        scaled_mission(a, hold_time, dtype, settle_time, direction) for a in uniq])
+    if mission is not None:
+        scales = jnp.asarray(uniq / mission.peak_accel, jnp.asarray(mission.mission.settle_time).dtype)
+        stacked = jax.vmap(lambda k: scale_mission(mission.mission, k))(scales)
+    else:
+        stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[
+            scaled_mission(a, hold_time, dtype, settle_time, direction) for a in uniq])
     return jax.tree_util.tree_map(lambda x: x[inverse.ravel()], stacked)
 
 
@@ -188,10 +252,18 @@ def surface_config(hold_time: float, controller, dt: float = 1e-3, log_dt: float
                      log_every=log_every_steps(dt, controller.control_every, log_interval=log_dt), model=model)
 
 
+def mission_config(mission, controller, dt: float = 1e-3, log_dt: float = 0.05,
+                   model: PlantModel = PlantModel()) -> SimConfig:
+    """SimConfig for a library mission (its :func:`~quadload_jax.missions.total_duration`, hovers
+    included), logged about every ``log_dt`` s, the plant ``model``."""
+    return SimConfig(dt=dt, duration=total_duration(mission),
+                     log_every=log_every_steps(dt, controller.control_every, log_interval=log_dt), model=model)
+
+
 def evaluate_cells(controller, gains, thrusts, accels, masses, *, base_params: Params | None = None,
                    hold_time: float = 10.0, config: SimConfig | None = None, crit: Criterion = Criterion(),
                    dtype=None, plant: PlantPreset | None = None, seed: int = 0, settle_time: float = 0.0,
-                   direction: str = "x") -> dict:
+                   direction: str = "x", mission=None) -> dict:
     """Run the one-edge mission for every (thrust N, accel m/s^2, load mass kg) triple (1-D arrays of
     one length B) in one jitted, vmapped call; returns the dict of (B,) NumPy arrays of
     :func:`run_summary` (``pass`` for the default criterion with altitude, ``pass_xy`` horizontal only).
@@ -199,17 +271,25 @@ def evaluate_cells(controller, gains, thrusts, accels, masses, *, base_params: P
     ``plant``: the preset (None: the paper's); its parameters go into the default ``base_params`` and its
     model into the default ``config`` (a given ``config`` keeps its own model).  ``seed``: of the shared
     key.  ``settle_time``: hover before the edge, s (the default ``config`` lasts that much longer).
-    ``direction``: of the edge (:data:`DIRECTIONS`; a climb or descent is judged in 3-D, :func:`run_summary`)."""
+    ``direction``: of the edge (:data:`DIRECTIONS`; a climb or descent is judged in 3-D, :func:`run_summary`).
+    ``mission``: fly this library mission (or :class:`SurfaceMission`) scaled to each cell's acceleration
+    instead of the one edge (``hold_time``, ``settle_time`` and ``direction`` unused; the default ``config``
+    lasts the mission)."""
     dtype = dtype or jnp.result_type(float)
     model, kw, env, key = plant_inputs(plant, controller, 1e-3 if config is None else config.dt, dtype, seed)
     base = base_params if base_params is not None else make_params(0.1, dtype=dtype, **kw)
-    cfg = config or surface_config(hold_time, controller, model=model, settle_time=settle_time)
+    sm = None if mission is None else surface_mission(mission)
+    if sm is None:
+        cfg = config or surface_config(hold_time, controller, model=model, settle_time=settle_time)
+    else:
+        cfg = config or mission_config(sm.mission, controller, model=model)
     thrusts, accels, masses = (np.asarray(x, float).ravel() for x in (thrusts, accels, masses))
     if not (thrusts.shape == accels.shape == masses.shape):
         raise ValueError("thrusts, accels and masses must have one common length")
     if np.any(masses <= 0) or np.any(thrusts <= 0) or np.any(accels <= 0):
         raise ValueError("thrusts, accelerations and masses must be positive")
     out = _evaluate_batch(cells_params(base, thrusts, masses), gains,
-                          cells_missions(accels, hold_time, dtype, settle_time, direction), env, key,
-                          controller=controller, config=cfg, crit=crit, vertical=direction != "x")
+                          cells_missions(accels, hold_time, dtype, settle_time, direction, sm), env, key,
+                          controller=controller, config=cfg, crit=crit,
+                          vertical=direction != "x" if sm is None else sm.vertical, library=sm is not None)
     return {k: np.asarray(v) for k, v in out.items()}

@@ -23,10 +23,11 @@ def print_surface_summary(surfaces, file=None):
     """Text table: simulated m_cm (altitude held) | horizontal only | analytic, per cell."""
     file = file or sys.stdout
     for s in surfaces:
-        path = "horizontal only" if s.direction == "x" else "path only (3-D)"
+        path = "horizontal only" if s.direction in ("x", "xy") else "path only (3-D)"
+        where = (f"; mission {s.mission} (peak reference acceleration a; analytic: the rigid-body thrust bound)"
+                 if s.mission is not None else "" if s.direction == "x" else f"; {s.direction} edge")
         print(f"\n[{s.controller}] critical motion mass (kg): simulated (altitude held) / {path} / "
-              f"analytic; {s.method}, {s.n_runs} runs, {s.wall_s:.1f} s"
-              + ("" if s.direction == "x" else f"; {s.direction} edge"), file=file)
+              f"analytic; {s.method}, {s.n_runs} runs, {s.wall_s:.1f} s" + where, file=file)
         print("  U1_max (N) " + "".join(f"{'a = %g' % a:>22s}" for a in s.accels) + f"{'hover':>8s}", file=file)
         for i, u in enumerate(s.thrusts):
             cells = "".join(f"{s.m_cm[i, j]:7.3f}/{s.m_cm_xy[i, j]:6.3f}/{s.analytic[i, j]:6.3f}"
@@ -37,7 +38,8 @@ def print_surface_summary(surfaces, file=None):
                             f"{'':14s}" for j in range(s.accels.size))
             print(f"  {'no limit':>10s} {cells}   ('+': censored at {s.m_range[1]:.3g} kg)", file=file)
         if s.slack_share is not None and np.any(s.slack_share > 0):
-            print(f"  cable went slack (share of probed masses / heaviest such mass, kg; {s.direction} edge):",
+            print(f"  cable went slack (share of probed masses / heaviest such mass, kg; "
+                  f"{s.direction if s.mission is None else 'the'} {'edge' if s.mission is None else 'mission'}):",
                   file=file)
             for i, u in enumerate(s.thrusts):
                 cells = "".join(f"{s.slack_share[i, j]:13.2f}/{s.slack_mass[i, j]:8.3f}" for j in range(s.accels.size))

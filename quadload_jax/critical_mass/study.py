@@ -18,14 +18,14 @@ from .evaluate import Criterion
 from .fig12 import FIG12_COLUMNS, fig12_experiment
 from .plots import plot_fig12, plot_recovery, plot_surface_lines, plot_surfaces
 from .report import print_fig12, print_recovery, print_surface_summary, write_table
-from .surface import SURFACE_COLUMNS, simulated_surface, surface_rows
+from .surface import MISSION_COLUMNS, SURFACE_COLUMNS, simulated_surface, surface_rows
 
 
 def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect", m_range=None, n_mass: int = 24,
               iters: int = 6, n_probe: int = 10, hold_time: float = 10.0, crit: Criterion = Criterion(),
               unlimited: bool = True, fig12: bool = True, fig12_duration: float = 75.0, drop_times=None,
               drop_masses=None, dt: float = 1e-3, dtype=None, plant: PlantPreset | None = None, seed: int = 0,
-              settle_time: float = 0.0, direction: str = "x", drop_kind: str = "drop") -> list:
+              settle_time: float = 0.0, direction: str = "x", drop_kind: str = "drop", mission=None) -> list:
     """Run the study and write its files into the existing directory ``out``.
 
     Args:
@@ -44,6 +44,9 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
       direction: of the surfaces' one-edge mission (``'x'``, ``'down'`` or ``'up'``).
       drop_kind: ``'drop'`` (the mass falls to 5 g) or ``'release'`` (the cable is detached; a hybrid or
         elastic cable), :func:`~quadload_jax.critical_mass.drops.drop_sweep`'s ``kind``.
+      mission: a :class:`~quadload_jax.critical_mass.evaluate.SurfaceMission`: the surfaces fly it scaled to
+        each acceleration instead of the one edge (columns ``mission``, ``mission_scale`` added); Fig. 12
+        and the drops fly their own missions.
 
     Returns:
       the paths written, in order (``critical_mass_surface.csv`` once per controller): ``plant.json`` for
@@ -61,9 +64,9 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
         surfaces.append(simulated_surface(ctrl, gains, thrusts, accels, name=name, method=method, m_range=m_range,
                                           n_mass=n_mass, iters=iters, n_probe=n_probe, hold_time=hold_time,
                                           crit=crit, dt=dt, dtype=dtype, verbose=True, unlimited=unlimited,
-                                          settle_time=settle_time, direction=direction, **pk))
+                                          settle_time=settle_time, direction=direction, mission=mission, **pk))
         written.append(write_table(os.path.join(out, "critical_mass_surface.csv"), surface_rows(surfaces),
-                                   SURFACE_COLUMNS))
+                                   SURFACE_COLUMNS + (MISSION_COLUMNS if mission is not None else ())))
     print_surface_summary(surfaces)
     written.append(plot_surfaces(surfaces, os.path.join(out, "critical_mass_surface.png")))
     written.append(plot_surface_lines(surfaces, os.path.join(out, "critical_mass_lines.png")))

@@ -19,7 +19,7 @@ import numpy as np
 from ..params import Params, make_params
 from ..presets import PlantPreset
 from .analytic import critical_motion_mass, critical_vertical_mass, hover_limit
-from .evaluate import Criterion, evaluate_cells, plant_inputs, surface_config
+from .evaluate import Criterion, evaluate_cells, mission_config, plant_inputs, surface_config, surface_mission
 
 
 class Surface(NamedTuple):
@@ -44,7 +44,10 @@ class Surface(NamedTuple):
         whose cable went slack, kg (0: none): the light-load slack region is the masses below it.
       slack_share_unlimited, slack_mass_unlimited: (A,) the same without a thrust limit (nan if not computed).
       direction: of the one-edge mission (``'x'``, ``'down'``, ``'up'``;
-        :data:`~quadload_jax.critical_mass.evaluate.DIRECTIONS`).
+        :data:`~quadload_jax.critical_mass.evaluate.DIRECTIONS`); for a library mission how it is judged:
+        ``'xy'`` (horizontal, altitude held) or ``'3d'`` (its altitude reference moves).
+      mission: the library mission's spec (None: the one edge).  mission_scale: (A,) the factor each
+        acceleration scales it by (a / its peak reference acceleration; None: the one edge).
     """
 
     controller: str
@@ -68,6 +71,8 @@ class Surface(NamedTuple):
     slack_share_unlimited: np.ndarray | None = None
     slack_mass_unlimited: np.ndarray | None = None
     direction: str = "x"
+    mission: str | None = None
+    mission_scale: np.ndarray | None = None
 
 
 def _grid_result(passed, masses):
@@ -140,7 +145,7 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
                       m_range=None, n_mass: int = 24, iters: int = 6, n_probe: int = 10, hold_time: float = 10.0,
                       crit: Criterion = Criterion(), dt: float = 1e-3, base_params: Params | None = None,
                       dtype=None, verbose: bool = False, unlimited: bool = True, plant: PlantPreset | None = None,
-                      seed: int = 0, settle_time: float = 0.0, direction: str = "x") -> Surface:
+                      seed: int = 0, settle_time: float = 0.0, direction: str = "x", mission=None) -> Surface:
     """Simulated critical motion mass of ``controller`` on the (thrust limit x acceleration) grid.
 
     Args:
@@ -165,6 +170,10 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
       settle_time: hover before the edge, s (the criterion's windows shift with it).
       direction: of the edge: ``'x'`` (the paper's), ``'down'`` or ``'up'`` (judged in 3-D; the analytic
         surface is then :func:`~quadload_jax.critical_mass.analytic.critical_vertical_mass`).
+      mission: a library mission (or :class:`~quadload_jax.critical_mass.evaluate.SurfaceMission`) flown
+        instead of the edge, scaled to each acceleration (``hold_time``, ``settle_time``, ``direction``
+        unused); the analytic surface is then the rigid-body thrust bound U1_max / max_t |k a_ref(t) + g e_z|
+        - m_q of each scaled copy (:func:`mission_bound`; the paper's formula for the edge).
 
     Returns:
       :class:`Surface`.
@@ -187,7 +196,11 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
     m_min, m_max = (float(v) for v in m_range)
     if not (0 < m_min < m_max and math.isfinite(m_max)):
         raise ValueError(f"mass range must satisfy 0 < m_min < m_max, got {m_range}")
-    cfg = surface_config(hold_time, controller, dt, model=model, settle_time=settle_time)
+    sm = None if mission is None else surface_mission(mission)
+    if sm is None:
+        cfg = surface_config(hold_time, controller, dt, model=model, settle_time=settle_time)
+    else:
+        cfg = mission_config(sm.mission, controller, dt, model=model)
     t0 = time.perf_counter()
     n_lim = thrusts.size
     if unlimited:
@@ -199,7 +212,7 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
     def run(th, ac, ms):
         out = evaluate_cells(controller, gains, th, ac, ms, base_params=base, hold_time=hold_time, config=cfg,
                              crit=crit, dtype=dtype, plant=plant, seed=seed, settle_time=settle_time,
-                             direction=direction)
+                             direction=direction, mission=sm)
         first.setdefault("slack", (out["slack"], ms))  # the probe (or grid) call: the same masses in every cell
         return out
 
@@ -219,19 +232,44 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
         unl = unl_up = unl_share = unl_heavy = np.full(accels.size, np.nan)
     m_cm, m_up, m_xy, m_xy_up, share, heaviest = (x[:n_lim] for x in (m_cm, m_up, m_xy, m_xy_up, share, heaviest))
     tt, aa = tt[:n_lim], aa[:n_lim]
-    formula = critical_motion_mass if direction == "x" else critical_vertical_mass
-    analytic = np.asarray(formula(tt, aa, mq, g0))
+    if sm is None:
+        formula = critical_motion_mass if direction == "x" else critical_vertical_mass
+        analytic = np.asarray(formula(tt, aa, mq, g0))
+    else:
+        analytic = mission_bound(tt, aa, sm.acc / sm.peak_accel, mq, g0)
+        direction = "3d" if sm.vertical else "xy"
     hover = np.asarray(hover_limit(thrusts, mq, g0))
     if verbose:
         print(f"[{name}] {n_runs} closed loops x {cfg.duration:g} s ({method}) in {wall:.1f} s", flush=True)
     return Surface(name or getattr(controller, "name", "?"), thrusts, accels, m_cm, m_up, m_xy, m_xy_up,
                    analytic, hover, method, (m_min, m_max), int(n_runs), wall, crit, unl, unl_up, share, heaviest,
-                   unl_share, unl_heavy, direction)
+                   unl_share, unl_heavy, direction, None if sm is None else sm.spec,
+                   None if sm is None else accels / sm.peak_accel)
+
+
+def mission_bound(u1_max, accel, unit_acc, quad_mass: float, gravity: float) -> np.ndarray:
+    """The rigid-body critical mass of a mission scaled to peak acceleration ``accel`` (m/s^2):
+    U1_max / max_t |accel a_1(t) + g e_z| - m_q, kg, where ``unit_acc`` (n, 3) are samples of the mission's
+    reference acceleration per m/s^2 of its peak (world, z up): the heaviest load vehicle and load, moving
+    as one body along the reference, can carry at its most demanding instant; ``nan`` where negative.  For
+    the one horizontal edge it is the paper's m_cm, for a climb or descent the vertical one.  ``u1_max``
+    (N) and ``accel`` broadcast (NumPy)."""
+    a = np.asarray(accel, float)
+    uniq, inverse = np.unique(a, return_inverse=True)
+    need = np.array([np.max(np.linalg.norm(k * unit_acc + [0.0, 0.0, gravity], axis=-1)) for k in uniq])
+    m = np.asarray(u1_max, float) / need[inverse.reshape(a.shape)] - quad_mass
+    return np.where(m >= -1e-12, np.maximum(m, 0.0), np.nan)
 
 
 SURFACE_COLUMNS = ("controller", "u1_max_N", "accel_mps2", "m_cm_sim_kg", "m_cm_sim_upper_kg", "m_cm_xy_kg",
                    "m_cm_xy_upper_kg", "m_cm_analytic_kg", "hover_limit_kg", "method", "note", "direction",
                    "slack_share", "slack_mass_max_kg")
+#: Columns added after :data:`SURFACE_COLUMNS` for a library mission: its spec and each row's scale factor.
+MISSION_COLUMNS = ("mission", "mission_scale")
+
+
+def _mission_cells(s, j) -> dict:
+    return {} if s.mission is None else {"mission": s.mission, "mission_scale": float(s.mission_scale[j])}
 
 
 def _slack(s, field, *index):
@@ -257,6 +295,7 @@ def surface_rows(surfaces) -> list:
                     "m_cm_analytic_kg": float(s.analytic[i, j]), "hover_limit_kg": float(s.hover[i]),
                     "method": s.method, "note": "; ".join(notes), "direction": s.direction,
                     "slack_share": _slack(s, "slack_share", i, j), "slack_mass_max_kg": _slack(s, "slack_mass", i, j),
+                    **_mission_cells(s, j),
                 })
         if np.any(np.isfinite(s.m_cm_unlimited)):
             for j, a in enumerate(s.accels):
@@ -268,7 +307,7 @@ def surface_rows(surfaces) -> list:
                     "note": "no thrust limit (robustness ceiling)" + (
                         f"; censored at {s.m_range[1]:.3g} kg" if np.isnan(s.m_cm_unlimited_upper[j]) else ""),
                     "direction": s.direction, "slack_share": _slack(s, "slack_share_unlimited", j),
-                    "slack_mass_max_kg": _slack(s, "slack_mass_unlimited", j),
+                    "slack_mass_max_kg": _slack(s, "slack_mass_unlimited", j), **_mission_cells(s, j),
                 })
     return rows
 

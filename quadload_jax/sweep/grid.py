@@ -34,6 +34,10 @@ time constant, s), ``wind_speed_m_s`` (the mean wind's magnitude along the base 
 direction, +x in calm air, m/s), ``noise_scale`` (multiplies every standard deviation of the measurement
 noise); ``seed`` (``--seeds N``: the seeds base, ..., base + N - 1 of the noise and turbulence draws) is
 the last axis, so the seeds of one combination are consecutive members.
+
+Mission axes (values > 0, at most one of them): ``mission_scale`` (``--mission-scales``: factors of the
+mission's displacements) or ``peak_accel`` (``--peak-accels``: the peak reference acceleration, m/s^2, that
+each member's scaled copy of the mission has; its scale is a / the mission's peak acceleration).
 """
 
 from __future__ import annotations
@@ -58,6 +62,9 @@ WIND_SPEED = "wind_speed_m_s"
 NOISE_SCALE = "noise_scale"
 SEED = "seed"
 MISSION_SCALE = "mission_scale"
+#: Peak reference acceleration of a member's scaled mission, m/s^2 (the axis of ``--peak-accels``; the
+#: runner turns it into the member's ``mission_scale``).
+PEAK_ACCEL = "peak_accel"
 #: The realistic plant's axes, in grid order (each column only when its axis is in the grid).
 REALISM_COLUMNS = (MOTOR_TAU, WIND_SPEED, NOISE_SCALE)
 #: The plant columns every results.csv row has (the grid's or the base plant's values).
@@ -258,15 +265,19 @@ class Grid(NamedTuple):
 
 
 def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=None, gain_scales=(), *,
-              motor_taus=None, wind_speeds=None, noise_scales=None, seeds=None, mission_scales=None) -> Grid:
+              motor_taus=None, wind_speeds=None, noise_scales=None, seeds=None, mission_scales=None,
+              peak_accels=None) -> Grid:
     """Grid from already parsed values (tuples of floats or None) and gain-scale :class:`Axis` objects.
 
-    Axis order: load mass, cable length, thrust limit (total N or per-rotor rad/s), mission scale, motor
-    time constant, wind speed, noise scale, gain scalings as given, seed.  Mission scales must be > 0.  Axes left None are not in the grid (the base
-    parameters apply).  Values of the realistic axes must be >= 0 (seeds whole numbers).
+    Axis order: load mass, cable length, thrust limit (total N or per-rotor rad/s), mission scale or peak
+    acceleration (m/s^2; not both), motor time constant, wind speed, noise scale, gain scalings as given,
+    seed.  Mission scales and peak accelerations must be finite and > 0.  Axes left None are not in the grid
+    (the base parameters apply).  Values of the realistic axes must be >= 0 (seeds whole numbers).
     """
     if max_thrusts is not None and rotor_speeds_max is not None:
         raise GridError("give --max-thrusts or --rotor-speeds-max, not both")
+    if mission_scales is not None and peak_accels is not None:
+        raise GridError("give --mission-scales or --peak-accels, not both")
     axes = [Axis(LOAD_MASS, tuple(float(m) for m in masses))]
     if cable_lengths is not None:
         axes.append(Axis(CABLE_LENGTH, tuple(cable_lengths)))
@@ -274,11 +285,12 @@ def make_grid(masses, cable_lengths=None, max_thrusts=None, rotor_speeds_max=Non
         axes.append(Axis(MAX_THRUST, tuple(max_thrusts)))
     if rotor_speeds_max is not None:
         axes.append(Axis(ROTOR_SPEED_MAX, tuple(rotor_speeds_max)))
-    if mission_scales is not None:
-        vals = tuple(float(v) for v in mission_scales)
-        if not vals or any(not (math.isfinite(v) and v > 0) for v in vals):
-            raise GridError(f"{MISSION_SCALE}: values must be finite and > 0, got {list(vals)}")
-        axes.append(Axis(MISSION_SCALE, vals))
+    for name, vals in ((MISSION_SCALE, mission_scales), (PEAK_ACCEL, peak_accels)):
+        if vals is not None:
+            vals = tuple(float(v) for v in vals)
+            if not vals or any(not (math.isfinite(v) and v > 0) for v in vals):
+                raise GridError(f"{name}: values must be finite and > 0, got {list(vals)}")
+            axes.append(Axis(name, vals))
     for name, vals in ((MOTOR_TAU, motor_taus), (WIND_SPEED, wind_speeds), (NOISE_SCALE, noise_scales)):
         if vals is not None:
             vals = tuple(float(v) for v in vals)

@@ -39,7 +39,7 @@ from ..gains_io import dict_to_gains
 from ..metrics import episodes as mission_episodes, online_init
 from ..mission import square_mission
 from ..mission_spec import parse_mission
-from ..missions import mission_reference, scale_mission, start_point
+from ..missions import mission_reference, peak_acceleration, scale_mission, start_point
 from ..paper import result_fields
 from ..params import make_params, max_total_thrust, rotor_speed_for_thrust
 from ..presets import environment_of, model_of, params_kwargs
@@ -47,8 +47,8 @@ from ..rollout import SimConfig
 from ..sensing import scale_noise
 from ..wind import with_mean_speed
 from . import store
-from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PLANT_COLUMNS,
-                   MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
+from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PEAK_ACCEL,
+                   PLANT_COLUMNS, MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
 from .spec import PLANT, SweepSpec, plant_to_json
 from .store import SweepError, chunk_id, controller_entry, plan_chunks, write_manifest
 
@@ -204,7 +204,9 @@ class ChunkRunner:
         self.keep_log = keep_log
         self.batch_gains = spec.load_estimate == "true" or any(
             a.name == GAIN_SCALE or a.field is not None for a in axes)
-        self.batch_mission = MISSION_SCALE in names
+        self.batch_mission = bool(names & {MISSION_SCALE, PEAK_ACCEL})
+        # a peak_accel axis: the member's scale is a / the mission's peak reference acceleration (m/s^2)
+        self.peak_accel = peak_acceleration(self.mission) if PEAK_ACCEL in names else None
         self.n_members = spec.grid.size(controller)
         self.memory_budget = (memory_budget if memory_budget is not None
                               else DEFAULT_MEMORY_FRACTION * available_memory_per_device(self.devices))
@@ -252,6 +254,8 @@ class ChunkRunner:
             m[CABLE_LENGTH] = np.full(n, float(self.base.cable_length))
         if SEED in m:
             m[SEED] = m[SEED].astype(np.int64)
+        if PEAK_ACCEL in m:
+            m[MISSION_SCALE] = m[PEAK_ACCEL] / self.peak_accel
         if MAX_THRUST in m:
             m[ROTOR_SPEED_MAX] = rotor_speed_for_thrust(m[MAX_THRUST], b)
         elif ROTOR_SPEED_MAX in m:
@@ -403,7 +407,7 @@ class ChunkRunner:
     def rows(self, start: int, stop: int, index: int = 0) -> ChunkResult:
         """Run members [start, stop) and make their results.csv rows."""
         metrics, status, vals, _ = self.run(start, stop)
-        grid_cols = PLANT_COLUMNS + tuple(c for c in vals if c in REALISM_COLUMNS or c == MISSION_SCALE
+        grid_cols = PLANT_COLUMNS + tuple(c for c in vals if c in REALISM_COLUMNS or c in (MISSION_SCALE, PEAK_ACCEL)
                                           or c.startswith(GAIN_SCALE))
         fields = result_fields(metrics, status, load_estimate=self.spec.load_estimate)
         plant_name = {PLANT: self.preset.name} if self.preset.name != "paper" else {}

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from ..paper import CSV_COLUMNS
 from ..presets import PlantPreset, preset
-from .grid import LOAD_MASS, NOISE_SCALE, PLANT_COLUMNS, Grid
+from .grid import LOAD_MASS, MISSION_SCALE, NOISE_SCALE, PEAK_ACCEL, PLANT_COLUMNS, Grid
 
 #: Version of the manifest and of the spec digest (a change of either's meaning, or of the results a spec
 #: gives, bumps it, so that --resume never mixes chunks of two versions).  2: a scalar gain scaling of a
@@ -142,10 +142,14 @@ def plant_from_json(d: dict) -> PlantPreset:
 
 def columns(spec: SweepSpec) -> tuple:
     """results.csv columns: controller, member_id, ``plant`` (the preset's name, only when it is not
-    ``paper``), the plant columns, the other grid columns in grid order (realistic plant axes, gain
-    scalings, seed), then :data:`quadload_jax.paper.CSV_COLUMNS` (load_estimate, e_max_m, phi_max_deg,
-    t_smax_s, status, ...)."""
+    ``paper``), the plant columns, the other grid columns in grid order (mission scale, realistic plant
+    axes, gain scalings, seed; a ``peak_accel`` axis comes with the member's ``mission_scale`` before it),
+    then :data:`quadload_jax.paper.CSV_COLUMNS` (load_estimate, e_max_m, phi_max_deg, t_smax_s, status,
+    ...)."""
     grid_cols = tuple(c for c in spec.grid.columns(spec.controllers) if c not in PLANT_COLUMNS)
+    if PEAK_ACCEL in grid_cols:
+        i = grid_cols.index(PEAK_ACCEL)
+        grid_cols = grid_cols[:i] + (MISSION_SCALE,) + grid_cols[i:]
     rest = tuple(c for c in CSV_COLUMNS if c not in ("controller", LOAD_MASS))
     plant = (PLANT,) if spec.preset().name != "paper" else ()
     return ("controller", "member_id") + plant + PLANT_COLUMNS + grid_cols + rest

@@ -2,8 +2,8 @@
 keeping the best iterate and stepping back from non-finite evaluations.
 
 Everything is deterministic for a fixed ``seed`` (the seed draws the initial theta when ``init_scale > 0``).
-A non-finite value or gradient (a diverging loop) is never applied: theta goes back to the best iterate and
-the learning rate is halved.
+A non-finite value or gradient (a diverging loop) is never applied: theta goes back to the best iterate, the
+learning rate is halved and Adam's moments restart (their momentum led there).
 """
 
 from __future__ import annotations
@@ -27,9 +27,11 @@ from ..rollout import SimConfig
 from ..surrogates import Temperatures
 from .parametrisation import multipliers
 from .problem import Problem, TuneSpec, cached_controller, check_spec
+from .robust import check_model, member_overrides, tuning_sequences
 
 #: True metrics reported in the progress lines and the history (worst case over the masses).
-REPORTED = ("t_smax_s", "e_max_m", "t_settle_rel_s", "t_settle_exit_s", "e_max_z_m", "phi_max_deg", "theta_max_deg")
+REPORTED = ("t_smax_s", "e_max_m", "t_settle_rel_s", "t_settle_exit_s", "e_max_z_m", "phi_max_deg", "theta_max_deg",
+            "e_rms_m", "swing_rms_deg")
 
 #: Tuning (noise) seeds are ``seed + i`` for mass member i, at most this many: the held-out validation
 #: seeds start at ``seed + VALIDATION_SEED_OFFSET`` (:func:`validation_seeds`) and never meet them.
@@ -71,7 +73,9 @@ class TuneResult(NamedTuple):
       :class:`~quadload_jax.tune.problem.TuneSpec`.  masses: tuning masses, kg.  horizon: tuning horizon, s.
       wall_s: total time, s.  compile_s: time of the first (compiling) gradient step, s.  params: the tuned
       parameter names.  plant: the plant preset tuned on (None: the paper's).  seeds: the noise seed of
-      each mass member (() on a noise-free, ideal plant).
+      each mass member (() on a noise-free, ideal plant without randomisation).  randomise: the relative
+      spreads of the randomised plant parameters ({}: none).  draws: plant draws per mass (the batch is
+      masses x draws, mass-major).
     """
 
     controller: str
@@ -90,6 +94,8 @@ class TuneResult(NamedTuple):
     params: tuple = ()
     plant: PlantPreset | None = None
     seeds: tuple = ()
+    randomise: dict = {}
+    draws: int = 1
 
 
 def _summary(aux) -> dict:
@@ -111,7 +117,7 @@ def format_progress(row: dict, steps: int, objectives) -> str:
     tilt = max(row["phi_max_deg_worst"], row["theta_max_deg_worst"])
     return (f"[{bar:<20s}] {row['step']:>4d}/{steps} J={row['J']:.5f} ({terms}) | true worst: "
             f"t_smax={row['t_smax_s_worst']:.2f} s e_max={row['e_max_m_worst'] * 1e3:.2f} mm "
-            f"t_rel={row['t_settle_rel_s_worst']:.2f} s tilt={tilt:.2f} deg"
+            f"e_rms={row['e_rms_m_worst'] * 1e3:.2f} mm tilt={tilt:.2f} deg"
             f"{' status=' + str(row['status_any']) if row['status_any'] else ''} | {row['time_s']:.1f} s")
 
 
@@ -163,6 +169,8 @@ def tune(
     progress: Callable[[str], None] | None = print,
     dtype=None,
     plant: PlantPreset | None = None,
+    randomise: dict | None = None,
+    draws: int = 1,
 ) -> TuneResult:
     """Tune ``controller``'s gains by Adam on the robust surrogate objective (:mod:`.problem`).
 
@@ -185,6 +193,9 @@ def tune(
       plant: the plant preset (:mod:`quadload_jax.presets`; None: the paper's ideal vehicle): its static
         model in the SimConfig, its environment in every run; a given ``base_params`` must carry its
         parameters (``make_params(..., **presets.params_kwargs(plant))``), the default one does.
+      randomise: ``{parameter: relative spread}`` (:mod:`.robust`): robust tuning over randomised plants;
+        each of the ``draws`` members per mass flies its own draw (member i: seed ``seed + i``).
+      draws: plant draws (and noise seeds) per tuning mass (>= 1).
 
     Returns:
       :class:`TuneResult`; ``history`` rows have: step, J, term_<objective>, term_tilt_penalty,
@@ -216,12 +227,19 @@ def tune(
     model = SimConfig().model
     if plant is not None:
         model = model_of(plant, cached_controller(controller, switching).control_every * dt)
+    randomise = dict(randomise or {})
+    check_model(randomise, model)
+    if not (isinstance(draws, int) and draws >= 1):
+        raise ValueError(f"draws must be an integer >= 1, got {draws!r}")
+    members = tuple(m for m in masses for _ in range(draws))  # mass-major
+    if randomise or not model.is_ideal() or draws > 1:
+        seeds = tuple(tuning_seeds(seed, len(members)))
     if not model.is_ideal():
-        seeds = tuple(tuning_seeds(seed, len(masses)))
         environment = environment_of(plant, base_params.load_mass.dtype)
         keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    overrides = member_overrides(base_params, randomise, tuning_sequences(seeds)) if randomise else None
     config = SimConfig(dt=dt, duration=min(horizon, full), log_every=log_every, model=model)
-    prob = Problem(spec, masses, base_params, mission, config, base_gains, environment, keys)
+    prob = Problem(spec, members, base_params, mission, config, base_gains, environment, keys, overrides)
     refs = prob.references()  # compiles the value function once; the last iterate reuses it
 
     n = prob.n_theta
@@ -269,9 +287,10 @@ def tune(
             best = (J, step, theta)
         if step == steps:
             break
-        if not finite:
+        if not finite:  # back to the best iterate, with a fresh Adam state (its momentum led here)
             theta = best[2]
             lr_scale *= 0.5
+            opt_state = opt.init(theta)
             continue
         opt_state[1].hyperparams["learning_rate"] = jnp.asarray(cur_lr, prob.dtype)
         updates, opt_state = opt.update(grad, opt_state, theta)
@@ -295,4 +314,6 @@ def tune(
         params=names,
         plant=plant,
         seeds=seeds,
+        randomise=randomise,
+        draws=draws,
     )

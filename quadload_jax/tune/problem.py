@@ -4,6 +4,7 @@ and its value and gradient, jitted once per static setting.
     J(theta) = sum_k w_k R_k( f_k(theta, m_i) / ref_k )  +  rho_tilt mean_i P_tilt  +  rho_sat mean_i P_sat
 
 ``f_k`` the surrogate (:mod:`quadload_jax.surrogates`) of objective k on the run with load mass m_i;
+(the RMS objectives ``e_rms``, ``swing`` and ``effort`` are smooth already: :mod:`.objectives`);
 ``ref_k`` its robust aggregate at theta = 0, so J = sum w_k at the base gains (up to the soft-max bias) and
 the weights are dimensionless; ``R_k`` the aggregate over the masses, 'mean' or 'worst' (a soft maximum at
 relative temperature ``robust_temperature``, bias <= T log n).  The penalties keep the constraints: tilt
@@ -37,7 +38,8 @@ from ..mission import Mission
 from ..params import Params
 from ..rollout import SimConfig
 from ..surrogates import SurrogateWindows, Temperatures, soft_max, surrogate_metrics, windows_for
-from .parametrisation import default_params, gains_from_theta, parameter_names
+from .objectives import smooth_objectives
+from .parametrisation import default_params, expand_params, gains_from_theta, overlapping, param_sets, parameter_names
 
 #: objective -> (surrogate key, true metric key, floor of the normalisation in the metric's unit).
 OBJECTIVES = {
@@ -46,6 +48,9 @@ OBJECTIVES = {
     "t_settle_rel": ("t_settle_rel", "t_settle_rel_s", 0.05),
     "t_settle_exit": ("t_settle_exit", "t_settle_exit_s", 0.05),
     "e_z": ("e_z_max", "e_max_z_m", 1e-3),
+    "e_rms": ("e_rms", "e_rms_m", 1e-4),
+    "swing": ("swing_rms", "swing_rms_deg", 0.01),
+    "effort": ("effort", "effort", 1e-6),
 }
 
 
@@ -66,18 +71,25 @@ class TuneSpec(NamedTuple):
     params: tuple = ()  #: tuned parameter names; () = default_params(controller, objectives)
 
     def tuned(self) -> tuple:
-        """The tuned parameter names (theta's entries, in order)."""
-        return tuple(self.params) if self.params else default_params(self.controller, self.objectives)
+        """The tuned parameter names (theta's entries, in order; set names such as 'full' expanded)."""
+        if self.params:
+            return expand_params(self.controller, self.params)
+        return default_params(self.controller, self.objectives)
 
 
 def check_spec(spec: TuneSpec) -> None:
     """Refuse an inconsistent :class:`TuneSpec` (ValueError naming the bad field)."""
     all_names = parameter_names(spec.controller)
-    bad = [n for n in spec.params if n not in all_names]
+    names = expand_params(spec.controller, spec.params)
+    bad = [n for n in names if n not in all_names]
     if bad:
-        raise ValueError(f"unknown {spec.controller} parameter(s) {', '.join(bad)}; choose from {', '.join(all_names)}")
-    if len(set(spec.params)) != len(spec.params):
-        raise ValueError(f"parameters repeat: {','.join(spec.params)}")
+        raise ValueError(f"unknown {spec.controller} parameter(s) {', '.join(bad)}; choose from "
+                         f"{', '.join(all_names + tuple(param_sets(spec.controller)))}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"parameters repeat: {','.join(names)}")
+    clash = overlapping(spec.controller, names)
+    if clash:
+        raise ValueError(f"parameters {clash[0][0]} and {clash[0][1]} scale the same gain; choose one")
     if not spec.objectives:
         raise ValueError("give at least one objective")
     for o in spec.objectives:
@@ -121,6 +133,7 @@ class _Static(NamedTuple):
     config: SimConfig
     episodes: Episodes
     windows: SurrogateWindows
+    start: int = 0  #: first log sample the metrics count (after the mission's settle hover)
 
 
 class _Data(NamedTuple):
@@ -143,7 +156,10 @@ def _evaluate(gains, data: _Data, st: _Static):
 
     def judge(log, p):
         sur = surrogate_metrics(log, st.windows, p, spec.band_deg, spec.temps)
+        sur.update(smooth_objectives(log, p, st.start))
         true = compute_metrics(log, st.episodes, p.cable_length, p.gravity, spec.band_deg)
+        true["e_rms_m"] = jnp.sqrt(true["rms_xy_m"] ** 2 + true["rms_z_m"] ** 2)
+        true["effort"] = sur["effort"]
         return sur, true
 
     sur, true = jax.vmap(judge)(res.log, data.params_b)
@@ -215,10 +231,12 @@ class Problem:
       environment: :class:`~quadload_jax.environment.Environment` shared by the runs (None: perfect
         sensing, calm air).
       keys: (B, 2) ``jax.random`` keys, one per mass (None: every run ``PRNGKey(0)``).
+      overrides: per-member plant parameters ``{name: (B, ...) array}`` (a randomised plant,
+        :func:`quadload_jax.tune.robust.member_overrides`; None: every member flies ``base_params``).
     """
 
     def __init__(self, spec: TuneSpec, masses, base_params: Params, mission: Mission, config: SimConfig,
-                 base_gains=None, environment=None, keys=None):
+                 base_gains=None, environment=None, keys=None, overrides=None):
         check_spec(spec)
         self.spec = spec
         self.dtype = base_params.load_mass.dtype
@@ -232,12 +250,17 @@ class Problem:
         if keys is not None and np.shape(keys)[0] != len(self.masses):
             raise ValueError(f"{np.shape(keys)[0]} keys for {len(self.masses)} masses")
         self.keys = keys
-        self.params_b = batch_params(base_params, load_mass=jnp.asarray(self.masses, self.dtype))
+        overrides = dict(overrides or {})
+        for name, v in overrides.items():
+            if np.shape(v)[0] != len(self.masses):
+                raise ValueError(f"override {name}: {np.shape(v)[0]} rows for {len(self.masses)} members")
+        self.params_b = batch_params(base_params, load_mass=jnp.asarray(self.masses, self.dtype), **overrides)
         self.s0_b = hover_states(self.params_b, mission)
         episodes = mission_episodes(mission, config.duration)
         n_log = config.n_steps() // config.log_every
         windows = windows_for(mission, n_log, config.dt, config.log_every, config.duration)
-        self.static = _Static(spec, self.controller, config, episodes, windows)
+        start = int(math.ceil(episodes.start / (config.dt * config.log_every) - 1e-9)) if episodes.start > 0 else 0
+        self.static = _Static(spec, self.controller, config, episodes, windows, start)
         self.names = spec.tuned()
         self.n_theta = len(self.names)
 

@@ -36,15 +36,16 @@ from ..rollout import SimConfig
 from .optimise import TuneResult
 from .parametrisation import multipliers
 from .problem import cached_controller
+from .robust import member_overrides, validation_sequences
 
 #: Columns of ``before_after.csv`` (besides controller, switching, load_mass_kg).
 BEFORE_AFTER_METRICS = ("t_smax_s", "e_max_m", "t_settle_rel_s", "t_settle_exit_s", "e_max_z_m", "phi_max_deg",
-                        "theta_max_deg", "swing_max_deg")
+                        "theta_max_deg", "swing_max_deg", "e_rms_m", "swing_rms_deg")
 
 
 def evaluate_gains(controller: str, gains, masses, base_params: Params, mission: Mission,
                    config: SimConfig | None = None, switching: str = "sat", band_deg: float = 0.2,
-                   plant: PlantPreset | None = None, seeds=None) -> dict:
+                   plant: PlantPreset | None = None, seeds=None, randomise: dict | None = None) -> dict:
     """True metrics of ``gains`` per mass on ``config`` (default: the whole mission at 1 ms, 10 ms logs,
     with the model of ``plant``).
 
@@ -53,11 +54,15 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
         and its environment; ``base_params`` must carry its parameters.
       seeds: None: one run per mass (key ``PRNGKey(0)``); a list of N ints: one run per mass and seed,
         keys ``PRNGKey(seed)``, all B N runs in one batched call.
+      randomise: relative spreads of randomised plant parameters (:mod:`.robust`; needs ``seeds``): run
+        (mass k, seed v) flies the held-out draw ``[DRAW_STREAM, v, k]``.
 
     Returns:
-      dict metric -> numpy array (keys ``METRIC_NAMES``) plus 'status' (int), each (B,) without seeds and
-      (B, N) with them.
+      dict metric -> numpy array (keys ``METRIC_NAMES`` and ``e_rms_m``, the 3-D RMS tracking error) plus
+      'status' (int), each (B,) without seeds and (B, N) with them.
     """
+    if randomise and seeds is None:
+        raise ValueError("a randomised plant is judged over seeds: give seeds")
     ctrl = cached_controller(controller, switching)
     if config is None:
         model = SimConfig().model if plant is None else model_of(plant, ctrl.control_every * 1e-3)
@@ -73,19 +78,22 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
                             episodes=mission_episodes(mission, config.duration), keep_log=False, band_deg=band_deg,
                             environment=env)
         out = {k: np.asarray(res.metrics[k], dtype=float) for k in METRIC_NAMES}
+        out["e_rms_m"] = np.hypot(out["rms_xy_m"], out["rms_z_m"])
         out["status"] = np.asarray(res.status, dtype=np.int64)
         return out
     seeds = [int(x) for x in seeds]
     n_b, n_s = len(masses), len(seeds)
     if n_s < 1:
         raise ValueError("seeds: give at least one")
+    over = member_overrides(base_params, randomise, validation_sequences(masses, seeds)) if randomise else {}
     params_b = batch_params(base_params, load_mass=jnp.asarray(np.repeat(np.asarray(masses, float), n_s),
-                                                                  base_params.load_mass.dtype))
+                                                                  base_params.load_mass.dtype), **over)
     keys = jnp.stack([jax.random.PRNGKey(x) for x in seeds * n_b])  # mass-major: (mass i, seed j) at i N + j
     res = run_batch(params_b, gains, mission, hover_states(params_b, mission), ctrl, config,
                     episodes=mission_episodes(mission, config.duration), keep_log=False, band_deg=band_deg,
                     environment=env, key=keys, batch_key=True)
     out = {k: np.asarray(res.metrics[k], dtype=float).reshape(n_b, n_s) for k in METRIC_NAMES}
+    out["e_rms_m"] = np.hypot(out["rms_xy_m"], out["rms_z_m"])
     out["status"] = np.asarray(res.status, dtype=np.int64).reshape(n_b, n_s)
     return out
 
@@ -99,13 +107,15 @@ def _seed_label(seeds) -> str:
 
 
 def before_after_rows(controller: str, base_gains, tuned_gains, masses, base_params, mission, config=None,
-                      switchings=None, band_deg: float = 0.2, plant: PlantPreset | None = None, seeds=None) -> list:
+                      switchings=None, band_deg: float = 0.2, plant: PlantPreset | None = None, seeds=None,
+                      randomise: dict | None = None) -> list:
     """Rows (dicts) of true metrics per mass and deployment: ``<metric>_table2``, ``<metric>_tuned``, status.
 
     ``switchings``: the switching laws to judge a controller that has one (SMC; default ('sat', 'sign'));
     ignored for the others.  ``plant``, ``seeds``: as :func:`evaluate_gains`; with seeds a row holds the
     mean over them (``<metric>_table2``, ``<metric>_tuned``), the worst (``<metric>_table2_worst``,
     ``<metric>_tuned_worst``), the status bits of all runs OR-ed, ``n_seeds`` and ``seeds``.
+    ``randomise``: the held-out randomised plants (:func:`evaluate_gains`).
     """
     switchable = REGISTRY[controller].switching_option
     if not switchable:
@@ -116,9 +126,9 @@ def before_after_rows(controller: str, base_gains, tuned_gains, masses, base_par
     for sw in switchings:
         kw = {"switching": sw} if switchable else {}
         before = evaluate_gains(controller, base_gains, masses, base_params, mission, config, band_deg=band_deg,
-                                plant=plant, seeds=seeds, **kw)
+                                plant=plant, seeds=seeds, randomise=randomise, **kw)
         after = evaluate_gains(controller, tuned_gains, masses, base_params, mission, config, band_deg=band_deg,
-                               plant=plant, seeds=seeds, **kw)
+                               plant=plant, seeds=seeds, randomise=randomise, **kw)
         for i, m in enumerate(masses):
             row = {"controller": controller, "switching": sw, "load_mass_kg": float(m)}
             if seeds is None:
@@ -257,6 +267,10 @@ def result_meta(res: TuneResult, extra: dict | None = None) -> dict:
         meta["plant"] = res.plant.name
         meta["plant_preset"] = {k: (None if isinstance(v, float) and math.isinf(v) else v)
                                 for k, v in res.plant._asdict().items()}
+        meta["tuning_seeds"] = list(res.seeds)
+    if res.randomise or res.draws > 1:
+        meta["randomise"] = dict(res.randomise)
+        meta["draws"] = res.draws
         meta["tuning_seeds"] = list(res.seeds)
     meta.update(extra or {})
     return meta

@@ -1,0 +1,138 @@
+"""``yaw=heading`` (quadload_jax.heading): the reference yaw is the direction of the horizontal reference
+velocity wherever the path moves, continuous (unwrapped), held at rest, with finite derivatives everywhere;
+orbits in closed form, waypoint and sampled paths through knots."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadload_jax.cli import main
+from quadload_jax.heading import Heading
+from quadload_jax.mission_spec import parse_mission
+from quadload_jax.missions import mission_reference, scale_mission, total_duration
+from quadload_jax.plant import STATUS_FATAL
+
+
+def _files(tmp_path):
+    wp = tmp_path / "wp.csv"  # a 3-D path that turns left and right, through more than a full turn
+    wp.write_text("x,y,z\n0,0,1.5\n1,0,2\n1,1,1.5\n0,1,1\n1,0,1.5\n")
+    back = tmp_path / "back.csv"  # out and back: the path stops and reverses
+    back.write_text("x,y,z\n0,0,1.5\n1,0,1.5\n0,0,1.5\n")
+    ts = np.linspace(0.0, 6.0, 61)
+    ramp = np.minimum(ts, 1.0) * np.minimum(6.0 - ts, 1.0)
+    rows = ["t,x,y,z,vx,vy,vz,ax,ay,az"] + [
+        f"{t},{np.cos(t)},{np.sin(t)},1.5,{-np.sin(t) * r},{np.cos(t) * r},0,0,0,0" for t, r in zip(ts, ramp)]
+    sampled = tmp_path / "s.csv"
+    sampled.write_text("\n".join(rows) + "\n")
+    return {"circle": "circle:radius=1,period=8,yaw=heading",
+            "lemniscate": "lemniscate:size=1,period=6,laps=1,ramp=3,yaw=heading",
+            "waypoints": f"waypoints:{wp},yaw=heading,hover=2",
+            "reversal": f"waypoints:{back},yaw=heading,hover=2",
+            "sampled": f"waypoints:{sampled},yaw=heading"}
+
+
+@jax.jit
+def _trace(m, ts):
+    """yaw, velocity and the yaw's time derivative (jvp) of mission ``m`` at times ``ts``."""
+    def at(t):
+        ref = mission_reference(m, t)
+        _, rate = jax.jvp(lambda s: mission_reference(m, s).yaw, (t,), (jnp.ones(()),))
+        return ref.yaw, ref.vel, rate
+
+    return jax.vmap(at)(ts)
+
+
+@pytest.mark.x64
+@pytest.mark.parametrize("name", ["circle", "lemniscate", "waypoints", "reversal", "sampled"])
+def test_yaw_is_the_heading_of_the_velocity_continuous_and_held_at_rest(tmp_path, name):
+    m = parse_mission(_files(tmp_path)[name], settle_time=1.0, dtype=jnp.float64)
+    assert isinstance(m.yaw, Heading)
+    ts = jnp.linspace(0.0, total_duration(m), 20001)
+    yaw, vel, rate = (np.asarray(x) for x in _trace(m, ts))
+    assert np.all(np.isfinite(yaw)) and np.all(np.isfinite(rate))
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    fast = speed > 0.01 * speed.max()
+    wrapped = np.angle(np.exp(1j * (yaw - np.arctan2(vel[:, 1], vel[:, 0]))))
+    np.testing.assert_allclose(wrapped[fast], 0.0, atol=1e-9)
+    # continuous: no 2 pi jumps; where the path moves, steps as small as the heading rate allows
+    steps = np.abs(np.diff(yaw))
+    assert steps.max() < 1.0, steps.max()
+    dt = float(ts[1] - ts[0])
+    both = fast[1:] & fast[:-1]
+    assert np.all(steps[both] <= 1.01 * np.maximum(np.abs(rate[1:]), np.abs(rate[:-1]))[both] * dt + 1e-9)
+    # held at rest: before the first and after the last motion, the heading of that motion
+    first, last = np.argmax(fast), fast.size - 1 - np.argmax(fast[::-1])
+    np.testing.assert_allclose(yaw[:first], yaw[first], atol=0.05)
+    np.testing.assert_allclose(yaw[last:], yaw[last], atol=0.05)
+    assert np.ptp(yaw[ts < 1.0]) < 1e-12 and np.ptp(yaw[-50:]) < 1e-12  # settle and final hover: constant
+    # the rate is the derivative: central differences where the path moves (a sampled path's velocity is
+    # linear between its samples, so its heading rate jumps there: away from them)
+    fd = (yaw[2:] - yaw[:-2]) / (2 * dt)
+    inner = fast[2:] & fast[1:-1] & fast[:-2]
+    if name == "sampled":
+        tm = np.asarray(ts)[1:-1] - 1.0
+        inner &= np.abs(tm - np.round(tm, 1)) > 2 * dt
+    np.testing.assert_allclose(fd[inner], rate[1:-1][inner], rtol=1e-3, atol=1e-3 * np.abs(rate).max())
+    if name == "reversal":  # the out-and-back path turns round where it stops
+        assert abs(abs(yaw[-1] - yaw[0]) - np.pi) < 1e-9
+    if name == "circle":  # counter-clockwise, first towards +y: phi + pi/2, three laps in all
+        assert yaw[0] == pytest.approx(np.pi / 2) and yaw[-1] == pytest.approx(np.pi / 2 + 6 * np.pi)
+
+
+def test_heading_is_unchanged_by_scaling_and_its_gradients_are_finite_in_float32(tmp_path):
+    m = parse_mission(_files(tmp_path)["waypoints"])
+    ts = jnp.linspace(0.0, total_duration(m), 4001)
+    ks = jnp.asarray([0.5, 1.0, 3.0])
+
+    @jax.jit
+    def yaws(ks):
+        def one(k):
+            sm = scale_mission(m, k)
+            yaw = lambda s: mission_reference(sm, s).yaw  # noqa: E731
+            return jax.vmap(lambda t: (yaw(t), jax.grad(yaw)(t)))(ts)
+        return jax.vmap(one)(ks)
+
+    yaw, grad = (np.asarray(x) for x in yaws(ks))
+    assert np.all(np.isfinite(yaw)) and np.all(np.isfinite(grad))
+    # float32 rounding of the slow velocities near rest turns their direction by up to ~1e-4 rad
+    np.testing.assert_allclose(yaw[0], yaw[1], atol=5e-4)
+    np.testing.assert_allclose(yaw[2], yaw[1], atol=5e-4)
+    # and an orbit's, through the size as well (reverse mode, as tuning differentiates)
+    c = parse_mission("lemniscate:size=1,period=6,laps=1,yaw=heading")
+    g = jax.jit(jax.vmap(jax.grad(lambda t, k: mission_reference(scale_mission(c, k), t).yaw, argnums=(0, 1)),
+                         in_axes=(0, None)))(ts * 2.0, 1.0)
+    assert np.all(np.isfinite(np.asarray(g[0]))) and np.all(np.asarray(g[1]) == 0.0)
+
+
+@pytest.mark.parametrize("spec, needle", [
+    ("climb:height=1,yaw=heading", "needs horizontal motion"),
+    ("circle:yaw=north", "must be a number"),
+    ("waypoints:VERTICAL,yaw=heading", "needs horizontal motion"),
+])
+def test_bad_heading_specs_are_refused_in_one_line(tmp_path, capsys, spec, needle):
+    up = tmp_path / "up.csv"
+    up.write_text("x,y,z\n0,0,1.5\n0,0,2.5\n")
+    code = main(["simulate", "--duration", "0.1", "--mission", spec.replace("VERTICAL", str(up))])
+    err = capsys.readouterr().err
+    assert code == 2 and needle in err, err
+    assert err.count("\n") == 1, err
+
+
+@pytest.mark.slow
+def test_simulate_hands_the_heading_to_the_controller(tmp_path):
+    # the command path: parsed by simulate, read by PD as reference_fn(t).yaw (the desired yaw it logs), and
+    # the vehicle turns to it.  (A full run diverges: the controllers' tilt command ignores the yaw, see
+    # docs/model.md, "Other missions".)
+    out = tmp_path / "y.npz"
+    spec = "circle:radius=1,period=8,yaw=heading"
+    assert main(["simulate", "--controller", "pd", "--mission", spec, "--duration", "2", "--out", str(out)]) == 0
+    log = np.load(out)
+    m = parse_mission(spec)
+    ref = np.asarray(jax.vmap(lambda t: mission_reference(m, t).yaw)(jnp.asarray(log["t"])))
+    np.testing.assert_allclose(log["desired_euler"][:, 2], ref, atol=1e-6)
+    assert ref[0] == pytest.approx(np.pi / 2)
+    assert abs(log["euler"][-1, 2] - ref[-1]) < 0.2 < 1.5 < abs(log["euler"][0, 2] - ref[0])
+    assert int(log["final_status"]) & STATUS_FATAL == 0  # within these 2 s
