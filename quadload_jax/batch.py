@@ -18,7 +18,7 @@ from . import plant
 from .controllers.registry import with_load_estimate
 from .metrics import Episodes, episodes as mission_episodes
 from .mission import Mission
-from .missions import start_point
+from .missions import start_point, start_yaw
 from .params import Params
 from .rollout import SimConfig, rollout
 
@@ -53,9 +53,10 @@ def broadcast_tree(tree, size: int):
 
 
 def hover_states(params_b: Params, mission: Mission, swing_angle=0.0, *, batch_mission: bool = False) -> plant.State:
-    """Batched initial states: hover at the mission's start, load ``swing_angle`` rad off vertical (x-z).
+    """Batched initial states: hover at the mission's start, heading its initial yaw, load ``swing_angle``
+    rad off vertical (x-z).
     ``mission`` is shared, or batched along the leading axis with ``batch_mission``."""
-    return jax.vmap(lambda p, m: plant.hover_state(p, start_point(m), swing_angle),
+    return jax.vmap(lambda p, m: plant.hover_state(p, start_point(m), swing_angle, yaw=start_yaw(m)),
                     in_axes=(0, 0 if batch_mission else None))(params_b, mission)
 
 

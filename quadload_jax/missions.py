@@ -372,6 +372,11 @@ def mission_reference(mission, t) -> Reference:
     raise TypeError(f"not a mission: {type(mission).__name__}")
 
 
+def start_yaw(mission):
+    """The reference yaw at t = 0, rad (0 for the paper's square; a heading mission's first direction)."""
+    return mission_reference(mission, jnp.zeros((), _dtype(mission))).yaw
+
+
 def start_point(mission):
     """Where the mission starts (hover point at t = 0), world, m, (3,)."""
     if isinstance(mission, (Mission, Orbit)):

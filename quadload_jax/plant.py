@@ -283,16 +283,18 @@ def vector_field(params: Params, state: State, rotor_speeds, external: External 
     return d_state, aux
 
 
-def hover_state(params: Params, pos=(0.0, 0.0, 1.5), swing_angle=0.0, dtype=None) -> State:
-    """Vehicle at rest at ``pos`` (m, world), level, the load at rest ``swing_angle`` rad off the vertical
-    in the x-z plane (0: straight down)."""
+def hover_state(params: Params, pos=(0.0, 0.0, 1.5), swing_angle=0.0, dtype=None, yaw=0.0) -> State:
+    """Vehicle at rest at ``pos`` (m, world), level, heading ``yaw`` rad (a mission's initial yaw,
+    :func:`quadload_jax.missions.start_yaw`), the load at rest ``swing_angle`` rad off the vertical in the
+    world x-z plane (0: straight down)."""
     dtype = dtype or jnp.asarray(params.cable_length).dtype
     z3 = jnp.zeros(3, dtype)
+    euler = z3.at[2].set(jnp.asarray(yaw, dtype))
     r = params.cable_length * jnp.sin(jnp.asarray(swing_angle, dtype))
     return State(
         pos=jnp.asarray(pos, dtype),
         vel=z3,
-        euler=z3,
+        euler=euler,
         body_rates=z3,
         cable=jnp.stack([r, jnp.zeros((), dtype)]).astype(dtype),
         cable_rate=jnp.zeros(2, dtype),

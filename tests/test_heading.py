@@ -13,7 +13,8 @@ from quadload_jax.cli import main
 from quadload_jax.heading import Heading
 from quadload_jax.mission_spec import parse_mission
 from quadload_jax.missions import mission_reference, scale_mission, total_duration
-from quadload_jax.plant import STATUS_FATAL
+from quadload_jax.controllers.common import tilt_command
+from quadload_jax.plant import rotation_matrix
 
 
 def _files(tmp_path):
@@ -121,18 +122,41 @@ def test_bad_heading_specs_are_refused_in_one_line(tmp_path, capsys, spec, needl
     assert err.count("\n") == 1, err
 
 
+@pytest.mark.x64
+def test_the_tilt_command_points_the_thrust_along_the_demand_at_any_heading():
+    """(phi_d, theta_d, psi_d) from tilt_command(..., yaw=psi_d), at the attitude it commands (Eq. 13 divides
+    by the measured cos phi cos theta: its fixed point): U1 R(phi_d, theta_d, psi_d) e_3 = m (a + g e_3)
+    (Z-Y-X Euler angles), for random demands and headings; yaw=0 is the paper's Eq. 13 to the bit."""
+    rng = np.random.default_rng(3)
+    level = jnp.zeros(3)
+    for _ in range(20):
+        a = jnp.asarray(rng.uniform(-3, 3, 3))
+        psi = float(rng.uniform(-np.pi, np.pi))
+        euler = level
+        for _ in range(60):
+            u1, phi, theta = tilt_command(a, euler, 1.2, 9.81, jnp.asarray(1.2), yaw=psi)
+            euler = jnp.stack([phi, theta, jnp.asarray(psi)])
+        thrust = float(u1) * np.asarray(rotation_matrix(euler)[:, 2])
+        np.testing.assert_allclose(thrust, 1.2 * np.asarray(a + jnp.asarray([0.0, 0.0, 9.81])), atol=1e-9)
+    a = jnp.asarray([1.0, -2.0, 0.5])
+    assert [float(v) for v in tilt_command(a, level, 1.2, 9.81, 0.5, yaw=0.0)] == \
+        [float(v) for v in tilt_command(a, level, 1.2, 9.81, 0.5)]
+
+
 @pytest.mark.slow
-def test_simulate_hands_the_heading_to_the_controller(tmp_path):
-    # the command path: parsed by simulate, read by PD as reference_fn(t).yaw (the desired yaw it logs), and
-    # the vehicle turns to it.  (A full run diverges: the controllers' tilt command ignores the yaw, see
-    # docs/model.md, "Other missions".)
+def test_simulate_flies_a_heading_circle(tmp_path):
+    # the command path: parsed by simulate, read by PD as reference_fn(t).yaw (the desired yaw it logs), the
+    # vehicle starts on the first heading and flies the whole circle with its yaw on the tangent.
     out = tmp_path / "y.npz"
-    spec = "circle:radius=1,period=8,yaw=heading"
-    assert main(["simulate", "--controller", "pd", "--mission", spec, "--duration", "2", "--out", str(out)]) == 0
+    spec = "circle:radius=1,period=8,laps=1,hover=1,yaw=heading"
+    assert main(["simulate", "--controller", "pd", "--mission", spec, "--out", str(out)]) == 0
     log = np.load(out)
     m = parse_mission(spec)
     ref = np.asarray(jax.vmap(lambda t: mission_reference(m, t).yaw)(jnp.asarray(log["t"])))
     np.testing.assert_allclose(log["desired_euler"][:, 2], ref, atol=1e-6)
-    assert ref[0] == pytest.approx(np.pi / 2)
-    assert abs(log["euler"][-1, 2] - ref[-1]) < 0.2 < 1.5 < abs(log["euler"][0, 2] - ref[0])
-    assert int(log["final_status"]) & STATUS_FATAL == 0  # within these 2 s
+    assert ref[0] == pytest.approx(np.pi / 2) and log["euler"][0, 2] == pytest.approx(np.pi / 2)
+    err = (log["euler"][:, 2] - ref + np.pi) % (2 * np.pi) - np.pi
+    assert np.max(np.abs(err)) < 0.02
+    assert int(log["final_status"]) == 0
+    e_xy = np.hypot(*(log["ref_pos"][:, :2] - log["quad_pos"][:, :2]).T)
+    assert np.max(e_xy) < 0.03

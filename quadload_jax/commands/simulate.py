@@ -17,7 +17,7 @@ from ..io import atomic_write
 from ..metrics import METRIC_NAMES, episodes
 from ..mission import mission_duration
 from ..rollout import simulate
-from ..missions import start_point
+from ..missions import start_point, start_yaw
 from ..scenarios import parse_scenario, scenario_metrics, scenario_setup
 from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from .common import (CLIError, add_plant_args, build_controller, check_switching, environment, finite_float,
@@ -114,7 +114,7 @@ def run(args) -> int:
         masses = [args.load_mass] + list(schedule_pts[1])
     params, mission, duration, dtype = plant_setup(args, masses)
     cable, ground, cable_params, scenario = _cable_setup(args, dtype)
-    state0 = plant.hover_state(params, start_point(mission), math.radians(args.initial_swing))
+    state0 = plant.hover_state(params, start_point(mission), math.radians(args.initial_swing), yaw=start_yaw(mission))
     init_cable = release = None
     if scenario is not None:
         mission, state0, init_cable, release = scenario_setup(scenario, params, dtype)

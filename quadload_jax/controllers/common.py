@@ -43,14 +43,27 @@ class Controller(NamedTuple):
     control_every: int = 1  #: physics steps per controller update (zero-order hold in between)
 
 
-def tilt_command(accel_des, euler, mass_model, gravity, tilt_limit):
+def yaw_frame(vec_xy, yaw):
+    """World horizontal components (x, y) expressed in the frame turned by ``yaw`` (rad) about world z:
+    ``(c x + s y, -s x + c y)``.  Exact identity at yaw = 0 (the paper's missions)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return c * vec_xy[0] + s * vec_xy[1], -s * vec_xy[0] + c * vec_xy[1]
+
+
+def tilt_command(accel_des, euler, mass_model, gravity, tilt_limit, yaw=None):
     """Eq. 13 written for z up: desired world acceleration -> (U1, phi_d, theta_d).
 
-    U1 = m (g + a_z) / (cos phi cos theta), phi_d = asin(-m a_y / U1), theta_d = asin(m a_x / (U1 cos phi_d)).
+    U1 = m (g + a_z) / (cos phi cos theta), phi_d = asin(-m a_y' / U1), theta_d = asin(m a_x' / (U1 cos phi_d))
+    with (a_x', a_y') the horizontal demand in the frame of the desired yaw ``yaw`` (rad; None: 0, the
+    paper's Eq. 13): for Z-Y-X Euler angles the thrust axis R e_3 = Rz(psi) (cos phi sin theta, -sin phi,
+    cos phi cos theta), so (phi_d, theta_d, psi_d) point the thrust along the demand at any heading.
     ``mass_model`` is the mass the controller believes it carries (kg); ``tilt_limit`` (rad) clips both
     commanded angles.  U1 is floored at 0.1 m g so that the angles stay defined when the demand asks for
     free fall.
     """
+    if yaw is not None:
+        ax, ay = yaw_frame(accel_des[:2], yaw)
+        accel_des = jnp.stack([ax, ay, accel_des[2]])
     cf, ct = jnp.cos(euler[0]), jnp.cos(euler[1])
     u1 = mass_model * (gravity + accel_des[2]) / (cf * ct)
     u1 = jnp.maximum(u1, 0.1 * mass_model * gravity)

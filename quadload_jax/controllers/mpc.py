@@ -61,7 +61,7 @@ import numpy as np
 from ..params import GRAVITY, SMALL_ANGLE_LIMIT, TABLE1, max_total_thrust
 from ..plant import euler_rates
 from . import kalman, qp
-from .common import Controller, Observation
+from .common import Controller, Observation, yaw_frame
 
 DEFAULT_DT_MPC = 0.05
 DEFAULT_DT_ATT = 0.01
@@ -440,7 +440,9 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         idx = jnp.minimum((phase + jnp.asarray(steps)) // ratio, horizon)
         tilt = sched[:, idx]  # (2, N): theta, phi
         psi_ref = jax.vmap(reference_fn)(t + dt_att * jnp.asarray(steps, dtype)).yaw.astype(dtype)
-        ref_r = jnp.stack([tilt[1], tilt[0], psi_ref])  # (3, N)
+        # World-frame tilts (a_x = g theta, a_y = -g phi) -> the frame of the desired yaw (exact at yaw 0).
+        theta_b, minus_phi_b = yaw_frame(jnp.stack([tilt[0], -tilt[1]]), psi_ref)
+        ref_r = jnp.stack([-minus_phi_b, theta_b, psi_ref])  # (3, N)
         lo_u, hi_u = torque_bounds(gains, params, u1)
         u_n = jnp.clip(cs.rot_plan[:, 0], lo_u, hi_u)
         xr = kalman.predict_axes(rax.a, rax.b, rax.c, rax.k, cs.rot_xhat, br, u_n, st.euler)
@@ -453,8 +455,9 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
 
         inputs = jnp.concatenate([u1[None], u_n])
         psi_d = reference_fn(t).yaw
+        theta_now, minus_phi_now = yaw_frame(jnp.stack([cs.trans_now[0], -cs.trans_now[1]]), psi_d)
         info = {
-            "desired_euler": jnp.stack([cs.trans_now[1], cs.trans_now[0], psi_d]),
+            "desired_euler": jnp.stack([-minus_phi_now, theta_now, psi_d]),
             "mpc_trans_input": cs.trans_now,
             "mpc_disturbance": cs.trans_xhat[:, 2] if offset_free else jnp.zeros(3, dtype),
         }

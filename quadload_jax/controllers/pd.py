@@ -82,7 +82,7 @@ def make_pd(feedforward: bool = True, attitude_rate_ff: bool = True) -> Controll
 
         def command(pos, vel, euler, ref):
             a = _accel_demand(gains, pos, vel, ref, feedforward)
-            u1, phi_d, theta_d = tilt_command(a, euler, mass_model, params.gravity, gains.tilt_limit)
+            u1, phi_d, theta_d = tilt_command(a, euler, mass_model, params.gravity, gains.tilt_limit, ref.yaw)
             return u1, jnp.stack([phi_d, theta_d, ref.yaw])
 
         if attitude_rate_ff:

@@ -215,7 +215,7 @@ def make_smc(switching: str = "sign", feedforward: bool = True) -> Controller:
 
         def command(pos, vel, euler, ref):
             a, s = position_demand(gains, pos, vel, ref, sw, feedforward)
-            u1, phi_d, theta_d = tilt_command(a, euler, mass_model, params.gravity, gains.tilt_limit)
+            u1, phi_d, theta_d = tilt_command(a, euler, mass_model, params.gravity, gains.tilt_limit, ref.yaw)
             return u1, jnp.stack([phi_d, theta_d, ref.yaw]), s
 
         return command

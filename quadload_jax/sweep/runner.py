@@ -39,7 +39,7 @@ from ..gains_io import dict_to_gains
 from ..metrics import episodes as mission_episodes, online_init
 from ..mission import square_mission
 from ..mission_spec import parse_mission
-from ..missions import mission_reference, peak_acceleration, scale_mission, start_point
+from ..missions import mission_reference, peak_acceleration, scale_mission, start_point, start_yaw
 from ..paper import result_fields
 from ..params import make_params, max_total_thrust, rotor_speed_for_thrust
 from ..presets import environment_of, model_of, params_kwargs
@@ -234,7 +234,7 @@ class ChunkRunner:
         the compiled programs' own analysis (PD 1.3 KiB vs 0.6, SMC 1.3 vs 0.7, MPC 62 vs 53 KiB)."""
 
         def carry():
-            s0 = plant.hover_state(self.base, start_point(self.mission))
+            s0 = plant.hover_state(self.base, start_point(self.mission), yaw=start_yaw(self.mission))
             obs = Observation(s0, jnp.zeros(3, self.dtype))
             cs = self.ctrl.init(self.gains, self.base, obs, lambda t: mission_reference(self.mission, t),
                                 jnp.zeros((), self.dtype))
