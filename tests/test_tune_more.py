@@ -96,7 +96,7 @@ def test_mpc_weight_gradient_matches_central_differences():
     J, g, _ = prob.value_and_grad(theta, refs, "forward")
     g = np.asarray(g)
     h = 1e-5
-    f = lambda th: float(prob.value(th, refs)[0])  # noqa: E731
+    f = lambda th: float(prob.value_and_grad(th, refs, "forward")[0])  # noqa: E731  (one compiled program)
     fd = np.array([(f(theta + h * e) - f(theta - h * e)) / (2 * h) for e in np.eye(len(names))])
     assert np.all(np.isfinite(g)) and np.all(np.abs(fd) > 0), (g, fd)
     rel = np.linalg.norm(g - fd) / np.linalg.norm(fd)
