@@ -108,20 +108,6 @@ def test_heading_is_unchanged_by_scaling_and_its_gradients_are_finite_in_float32
     assert np.all(np.isfinite(np.asarray(g[0]))) and np.all(np.asarray(g[1]) == 0.0)
 
 
-@pytest.mark.parametrize("spec, needle", [
-    ("climb:height=1,yaw=heading", "needs horizontal motion"),
-    ("circle:yaw=north", "must be a number"),
-    ("waypoints:VERTICAL,yaw=heading", "needs horizontal motion"),
-])
-def test_bad_heading_specs_are_refused_in_one_line(tmp_path, capsys, spec, needle):
-    up = tmp_path / "up.csv"
-    up.write_text("x,y,z\n0,0,1.5\n0,0,2.5\n")
-    code = main(["simulate", "--duration", "0.1", "--mission", spec.replace("VERTICAL", str(up))])
-    err = capsys.readouterr().err
-    assert code == 2 and needle in err, err
-    assert err.count("\n") == 1, err
-
-
 @pytest.mark.x64
 def test_the_tilt_command_points_the_thrust_along_the_demand_at_any_heading():
     """(phi_d, theta_d, psi_d) from tilt_command(..., yaw=psi_d), at the attitude it commands (Eq. 13 divides

@@ -148,11 +148,17 @@ def test_mission_csv_files(tmp_path):
     ("waypoints:UNSORTED", "increase"),
     ("waypoints:", "needs a file"),
     ("circle:radius=3,period=2", "demands"),
+    ("climb:height=1,yaw=heading", "needs horizontal motion"),
+    ("circle:yaw=north", "must be a number"),
+    ("waypoints:VERTICAL,yaw=heading", "needs horizontal motion"),
 ])
 def test_bad_missions_get_one_line_and_exit_2(tmp_path, capsys, spec, needle):
     bad = tmp_path / "u.csv"
     bad.write_text("t,x,y,z\n0,0,0,1.5\n2,1,0,1.5\n1,2,0,1.5\n")
-    code = main(["simulate", "--duration", "0.1", "--mission", spec.replace("UNSORTED", str(bad))])
+    up = tmp_path / "up.csv"  # waypoints straight up: no heading to follow
+    up.write_text("x,y,z\n0,0,1.5\n0,0,2.5\n")
+    spec = spec.replace("UNSORTED", str(bad)).replace("VERTICAL", str(up))
+    code = main(["simulate", "--duration", "0.1", "--mission", spec])
     err = capsys.readouterr().err
     assert code == 2 and needle in err, err
     assert err.count("\n") == 1, err

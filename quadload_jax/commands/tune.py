@@ -16,8 +16,7 @@ from ..presets import PRESETS, preset
 from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, cached_controller, param_sets, parameter_names,
                     print_before_after, print_result, tune, validation_seeds, write_run)
 from ..mission_spec import MISSION_HELP
-from ..presets import model_of
-from ..tune.robust import RANDOMISABLE, check_model, parse_randomise
+from ..tune.robust import RANDOMISABLE, parse_randomise
 from .common import (CLIError, add_realism_args, finite_float, names_list, output_dir, plant_model, plant_preset,
                      plant_setup, values)
 
@@ -162,10 +161,6 @@ def run(args) -> int:
         raise CLIError(f"--draws must be >= 1, got {args.draws}")
     out = output_dir(args.out, "--out")
     plant, vplant, vargs = _plants(args)
-    try:
-        check_model(randomise, model_of(plant, cached_controller(args.controller, args.switching).control_every * 1e-3))
-    except ValueError as e:
-        raise CLIError(str(e)) from None
     if len(masses) * args.draws > 1000:
         raise CLIError(f"at most 1000 tuning members, masses x draws (their noise seeds must stay below the "
                        f"validation seeds), got {len(masses) * args.draws}")

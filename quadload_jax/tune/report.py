@@ -78,9 +78,8 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
                             episodes=mission_episodes(mission, config.duration), keep_log=False, band_deg=band_deg,
                             environment=env)
         out = {k: np.asarray(res.metrics[k], dtype=float) for k in METRIC_NAMES}
-        out["e_rms_m"] = np.hypot(out["rms_xy_m"], out["rms_z_m"])
         out["status"] = np.asarray(res.status, dtype=np.int64)
-        return out
+        return _with_rms(out)
     seeds = [int(x) for x in seeds]
     n_b, n_s = len(masses), len(seeds)
     if n_s < 1:
@@ -93,9 +92,14 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
                     episodes=mission_episodes(mission, config.duration), keep_log=False, band_deg=band_deg,
                     environment=env, key=keys, batch_key=True)
     out = {k: np.asarray(res.metrics[k], dtype=float).reshape(n_b, n_s) for k in METRIC_NAMES}
-    out["e_rms_m"] = np.hypot(out["rms_xy_m"], out["rms_z_m"])
     out["status"] = np.asarray(res.status, dtype=np.int64).reshape(n_b, n_s)
-    return out
+    return _with_rms(out)
+
+
+def _with_rms(metrics: dict) -> dict:
+    """``metrics`` plus ``e_rms_m``, the 3-D RMS tracking error, m (from ``rms_xy_m`` and ``rms_z_m``)."""
+    metrics["e_rms_m"] = np.hypot(metrics["rms_xy_m"], metrics["rms_z_m"])
+    return metrics
 
 
 def _seed_label(seeds) -> str:
