@@ -10,6 +10,7 @@ import numpy as np
 
 from .heading import sampled_heading
 from .missions import Sampled, orbit, polynomial_mission
+from .options import parse_options
 
 MISSION_HELP = ("square (the paper's), circle[:radius=1,period=8,laps=2,ramp=P], lemniscate[:size=1,period=8,"
                 "laps=2,ramp=P], climb[:height=1,speed=0.5] (negative height: a descent), waypoints:FILE[,speed=1] "
@@ -25,25 +26,10 @@ _COMMON = {"yaw": 0.0, "hover": 10.0}
 def _options(name: str, body: str, allowed: dict, heading: bool = False) -> dict:
     """``key=value`` options of a spec over ``allowed`` (their defaults); numbers, and ``yaw=heading`` where
     ``heading``."""
-    opts = dict(allowed)
-    for item in filter(None, (x.strip() for x in body.split(","))):
-        key, eq, value = item.partition("=")
-        key = key.strip()
-        if not eq or key not in opts:
-            raise ValueError(f"mission {name}: unknown option {item!r}; options: {', '.join(opts)}")
-        if key == "yaw" and value.strip().lower() == "heading":
-            if not heading:
-                raise ValueError(f"mission {name}: yaw=heading needs horizontal motion (use yaw=DEG)")
-            opts[key] = "heading"
-            continue
-        try:
-            v = float(value)
-        except ValueError:
-            raise ValueError(f"mission {name}: {key} must be a number, got {value!r}") from None
-        if not math.isfinite(v):
-            raise ValueError(f"mission {name}: {key} must be finite, got {v}")
-        opts[key] = v
-    return opts
+    given = parse_options(body, f"mission {name}", allowed, words={"yaw": ("heading",)})
+    if given.get("yaw") == "heading" and not heading:
+        raise ValueError(f"mission {name}: yaw=heading needs horizontal motion (use yaw=DEG)")
+    return {**allowed, **given}
 
 
 def read_mission_csv(path: str, speed: float = 1.0, yaw: float | str = 0.0, settle_time: float = 0.0,

@@ -30,6 +30,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
 from .environment import Environment, make_environment
 from .rollout import PlantModel
 from .sensing import make_sensing
@@ -99,6 +101,19 @@ def latency_periods(latency: float, control_period: float) -> int:
 
 def is_calm(wind_spec: str) -> bool:
     return wind_spec.strip() == "calm"
+
+
+def measurement_stds(p: PlantPreset) -> tuple:
+    """``(position std m, attitude std rad)`` of the preset's sensors: an estimator's measurement covariances
+    (:func:`quadload_jax.controllers.registry.controller_options`; a zero keeps the estimator's default)."""
+    return float(p.noise["pos_std"]), float(p.noise["euler_std"])
+
+
+def is_stochastic(p: PlantPreset) -> bool:
+    """Whether runs of preset ``p`` depend on their seed: measurement noise or Dryden turbulence."""
+    if any(v > 0 for v in p.noise.values()):
+        return True
+    return not is_calm(p.wind) and bool(np.any(np.asarray(parse_wind(p.wind).turb_sigma) > 0))
 
 
 def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, sensing=None) -> PlantModel:

@@ -96,12 +96,16 @@ class SimConfig(NamedTuple):
       duration: simulated time, s.  Default 75 s (the square mission).
       log_every: physics steps between logged samples (a multiple of the controller's period).
       model: :class:`PlantModel` (default: the paper's ideal plant).
+      checkpoint: recompute each log interval's physics steps in reverse-mode differentiation instead of
+        storing them (``jax.checkpoint`` of the log step): the memory of a reverse gradient then grows with
+        the log samples, not the physics steps, for about one more forward pass.  Values are unchanged.
     """
 
     dt: float = 1e-3
     duration: float = 75.0
     log_every: int = 10
     model: PlantModel = PlantModel()
+    checkpoint: bool = False
 
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))
@@ -464,7 +468,8 @@ def rollout(
         ex0["gust"] = turbulence_velocity(environment.wind, tstate)
     carry0 = (init_state, ctrl_state, init_state.vel, ex0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     acc0 = online_init(episodes, dtype) if episodes is not None else None
-    ((state, _, _, _, status, _), acc), log = jax.lax.scan(log_step, (carry0, acc0), None, length=n_log)
+    body = jax.checkpoint(log_step, prevent_cse=False) if config.checkpoint else log_step
+    ((state, _, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None, length=n_log)
     metrics = online_finalize(acc, episodes, band_deg) if episodes is not None else None
     return RolloutResult(log=log, final_state=state, status=status, metrics=metrics)
 

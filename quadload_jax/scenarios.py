@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from . import plant
 from .cable import slack_cable_state, taut_cable_state
 from .mission import square_mission
+from .options import parse_options
 from .params import Params
 
 SCENARIOS = ("pickup", "setdown", "release")
@@ -55,19 +56,8 @@ def parse_scenario(text: str) -> Scenario:
     name = name.strip().lower()
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
-    opts = dict(_DEFAULTS[name])
-    for item in filter(None, (x.strip() for x in body.split(","))):
-        key, eq, value = item.partition("=")
-        key = key.strip()
-        if not eq or key not in opts:
-            raise ValueError(f"scenario {name}: unknown option {item!r}; options: {', '.join(opts)}")
-        try:
-            v = float(value)
-        except ValueError:
-            raise ValueError(f"scenario {name}: {key} must be a number, got {value!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"scenario {name}: {key} must be positive and finite, got {v}")
-        opts[key] = v
+    opts = {**_DEFAULTS[name], **parse_options(body, f"scenario {name}", _DEFAULTS[name],
+                                               check=lambda v: v > 0, requirement="must be positive")}
     if name in ("pickup", "setdown") and opts["height"] / opts["rate"] < _ACCEL_TIME:
         raise ValueError(f"scenario {name}: height/rate must be at least {_ACCEL_TIME:g} s (the profile's "
                          f"acceleration time), got {opts['height'] / opts['rate']:g} s")

@@ -23,11 +23,12 @@ mass).  Any other text raises ``ValueError`` with a message that says what is wr
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+
+from .options import finite_number
 
 #: One-line summary for the CLI's --help.
 SCHEDULE_HELP = ("load mass against time, the controller not told (overrides --load-mass): 'M' constant kg; "
@@ -80,13 +81,7 @@ def load_mass_at(schedule: LoadSchedule, t):
 
 
 def _number(text: str, what: str, spec: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise ValueError(f"load schedule {spec!r}: {what} {text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise ValueError(f"load schedule {spec!r}: {what} {text!r} is not finite")
-    return v
+    return finite_number(text, f"load schedule {spec!r}: {what}")
 
 
 def _mass(text: str, spec: str) -> float:

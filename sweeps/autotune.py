@@ -3,7 +3,7 @@
     python sweeps/autotune.py                       # full: 200 steps on the 11 paper masses, 101-point grid
     QUADLOAD_SMALL=1 python sweeps/autotune.py      # CI-sized: a few steps, 2 masses, short horizon, 11 points
     python sweeps/autotune.py --weights 1,10 --out runs/autotune_emax
-    python sweeps/autotune.py --bench               # gradient cost: forward vs reverse mode (subprocesses)
+    python sweeps/autotune.py --bench               # gradient cost: forward, reverse and checkpointed reverse mode
 
     # do tuned gains survive motor lag and noise? (docs/autotuning.md, 'Realistic preset')
     python sweeps/autotune.py --validate-plant realistic --validate-seeds 16 --out runs/autotune_paper_on_realistic
@@ -77,8 +77,9 @@ def _parser():
     p.add_argument("--bench-horizon", type=float, default=75.0, help="horizon of --bench, s (75)")
     p.add_argument("--bench-masses", type=int, default=1, help="number of masses in --bench (1)")
     p.add_argument("--bench-controller", default="pd", help="controller of --bench (pd)")
-    p.add_argument("--bench-params", choices=("default", "all"), default="default",
-                   help="tuned parameters in --bench: the tuner's default set or all six")
+    p.add_argument("--bench-params", choices=("default", "all", "full"), default="default",
+                   help="tuned parameters in --bench: the tuner's default set, all of them, or 'full' (PD's 12 "
+                        "gains, SMC's full set)")
     p.add_argument("--bench-one", default=None, help=argparse.SUPPRESS)
     return p
 
@@ -92,7 +93,8 @@ def _masses(text):
 
 
 def bench_one(mode: str, controller: str, horizon: float, n_masses: int, params: str = "default") -> dict:
-    """Time one gradient mode in this process (value, forward, reverse): compile, steady, peak RSS."""
+    """Time one gradient mode in this process (value, forward, reverse, checkpoint): compile, steady, peak
+    RSS."""
     import resource
 
     import jax
@@ -107,10 +109,11 @@ def bench_one(mode: str, controller: str, horizon: float, n_masses: int, params:
     from quadload_jax.paper import PAPER_MASSES
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
-    from quadload_jax.tune import Problem, TuneSpec, parameter_names
+    from quadload_jax.tune import Problem, TuneSpec
+    from quadload_jax.tune.parametrisation import coordinate_names
 
     masses = PAPER_MASSES[-n_masses:]
-    sel = parameter_names(controller) if params == "all" else ()
+    sel = coordinate_names(controller) if params == "all" else (("full",) if params == "full" else ())
     prob = Problem(TuneSpec(controller=controller, params=sel), masses, make_params(0.3), square_mission(),
                    SimConfig(duration=horizon))
     refs = np.ones(2)
@@ -149,10 +152,11 @@ def bench(args) -> int:
     """Each mode in its own process (clean peak RSS); prints CPU times as multiples of the bare rollout.
 
     Modes: 'rollout' (the jitted, vmapped closed loop alone), 'value' (rollout + surrogates + true metrics +
-    objective), 'forward' (value and jacfwd gradient), 'reverse' (value_and_grad).
+    objective), 'forward' (value and jacfwd gradient), 'reverse' (value_and_grad), 'checkpoint' (reverse mode
+    recomputing each log interval, ``SimConfig.checkpoint``).
     """
     rows = []
-    for mode in ("rollout", "value", "forward", "reverse"):
+    for mode in ("rollout", "value", "forward", "reverse", "checkpoint"):
         cmd = [sys.executable, os.path.abspath(__file__), "--bench-one", mode, "--bench-controller",
                args.bench_controller, "--bench-horizon", str(args.bench_horizon), "--bench-masses",
                str(args.bench_masses), "--bench-params", args.bench_params]

@@ -147,6 +147,8 @@ def test_peak_accels_become_each_members_mission_scale(tmp_path):
     (["--peak-accels", "20"], "--peak-accels 20: the mission then demands"),
     (["--peak-accels", "5", "--mission", "circle:radius=1,period=8", "--max-thrusts", "11,12"], "rotors' 12 N"),
     (["--peak-accels", "1", "--scenario", "pickup", "--cable", "hybrid"], "scenario"),
+    (["--mission-scales", "0.5,2000"], "--mission-scales 2000: the mission then demands"),
+    (["--mission", "circle:radius=1,period=1"], "--mission demands"),
 ])
 def test_sweep_refuses_bad_peak_accels_in_one_line(tmp_path, capsys, extra, needle):
     code = main(["sweep", "--controllers", "pd", "--masses", "0.1", "--out", str(tmp_path / "o"), *extra])
@@ -154,6 +156,14 @@ def test_sweep_refuses_bad_peak_accels_in_one_line(tmp_path, capsys, extra, need
     lines = [x for x in err.splitlines() if x.strip()]
     assert code == 2 and len(lines) == 1 and needle in lines[0], err
     assert not (tmp_path / "o").exists()
+
+
+def test_a_mission_axis_checks_its_scaled_copies_not_the_mission_as_given(tmp_path):
+    """A circle too fast for the rotors as given (39 m/s^2) is fine when the sweep flies it scaled down to
+    reachable peak accelerations or sizes."""
+    fast = "circle:radius=1,period=1"
+    assert _sweep_spec(tmp_path, "--mission", fast, "--peak-accels", "1,2").grid.axis("peak_accel") is not None
+    assert _sweep_spec(tmp_path, "--mission", fast, "--mission-scales", "0.05").grid.axis("mission_scale") is not None
 
 
 @pytest.mark.slow

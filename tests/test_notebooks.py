@@ -1,7 +1,8 @@
 """The three notebooks in ``notebooks/`` run top to bottom in their small setting (QUADLOAD_NOTEBOOK_SMALL=1),
 executed with nbclient as CI does; they are stored without outputs.
 
-Each takes about a minute on two CPU cores (mostly compilation).  Set QUADLOAD_SKIP_NOTEBOOKS=1 to skip them
+Each takes about a minute on two CPU cores (mostly compilation); the default run executes the paper
+reproduction, the other two are ``slow``.  Set QUADLOAD_SKIP_NOTEBOOKS=1 to skip them
 locally.
 """
 
@@ -39,6 +40,15 @@ def _needs(name):
     return []
 
 
+#: Run by default (the notebook machinery, on the paper's study); the others are ``slow`` (a minute each).
+DEFAULT_RUN = "paper_reproduction.ipynb"
+
+
+def _run_marks(name):
+    marks = _needs(name)
+    return marks if name == DEFAULT_RUN else [*([marks] if marks else []), pytest.mark.slow]
+
+
 @pytest.mark.parametrize("name", [pytest.param(n, marks=_needs(n)) for n in EXPECTED])
 def test_notebook_is_stored_clean(name):
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
@@ -51,7 +61,7 @@ def test_notebook_is_stored_clean(name):
 
 
 @skip_all
-@pytest.mark.parametrize("name", [pytest.param(n, marks=_needs(n)) for n in EXPECTED])
+@pytest.mark.parametrize("name", [pytest.param(n, marks=_run_marks(n)) for n in EXPECTED])
 def test_notebook_runs_small(name, tmp_path, monkeypatch):
     out = tmp_path / "out"
     monkeypatch.setenv("QUADLOAD_NOTEBOOK_SMALL", "1")

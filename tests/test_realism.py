@@ -226,7 +226,7 @@ def test_bad_values_refused_by_the_constructors():
     (["--plant", "nope"], "unknown plant preset"),
     (["--motor-tau", "-0.01"], "--motor-tau"),
     (["--noise", "-1"], "--noise"),
-    (["--noise", "pos=-0.1"], "--noise pos"),
+    (["--noise", "pos=-0.1"], "--noise: pos must be >= 0"),
     (["--noise", "foo=1"], "unknown key"),
     (["--latency", "0.0015"], "whole number"),
     (["--latency", "-0.01"], "--latency"),

@@ -81,6 +81,7 @@ def test_a_drop_on_the_realistic_preset(pd):
     assert np.all(np.isfinite(logs["pd"].quad_pos))
 
 
+@pytest.mark.slow  # the seeds and held-out draws of tuning: also tests/test_tune_more.py (robust tuning)
 def test_tuning_on_the_realistic_preset_and_held_out_seeds():
     # the realistic vehicle's actuation and sensing with the rigid cable: the tuner's seeds and validation are
     # what is tested (reverse mode through the hybrid cable's events: tests/test_cable.py; 3x the time here)

@@ -373,6 +373,7 @@ def test_cmd_tune_end_to_end(tmp_path, capsys):
         (["--randomise", "cable_length=1.5"], r"in \[0, 1\)"),
         (["--randomise", "motor_tau=0.2"], "motor dynamics"),
         (["--draws", "0"], "--draws"),
+        (["--draws", "2"], "identical copies"),
         (["--objective", "t_smax,foo"], "unknown objective"),
         (["--objective", "t_smax,t_smax"], "repeats"),
         (["--weights", "1,2,3"], "--weights has 3"),
@@ -389,6 +390,7 @@ def test_cmd_tune_end_to_end(tmp_path, capsys):
         (["--params", "kp_xy,kp_xy"], "repeats"),
         (["--controller", "smc", "--params", "kp_xy"], "unknown smc parameter"),
         (["--lr", "nan"], "finite"),
+        (["--reject-ratio", "0.5"], "--reject-ratio"),
     ],
 )
 def test_cmd_tune_refuses_bad_input(tmp_path, argv, needle):
@@ -431,8 +433,9 @@ def test_reverse_mode_equals_forward_mode():
     refs = prob.references()
     theta = jnp.asarray(np.random.default_rng(2).normal(size=prob.n_theta) * 0.2)
     _, gf, _ = prob.value_and_grad(theta, refs, "forward")
-    _, gr, _ = prob.value_and_grad(theta, refs, "reverse")
-    np.testing.assert_allclose(np.asarray(gr), np.asarray(gf), rtol=1e-9, atol=1e-12)
+    for mode in ("reverse", "checkpoint"):
+        _, gr, _ = prob.value_and_grad(theta, refs, mode)
+        np.testing.assert_allclose(np.asarray(gr), np.asarray(gf), rtol=1e-9, atol=1e-12, err_msg=mode)
 
 
 @pytest.mark.slow

@@ -25,6 +25,7 @@ from quadload_jax.params import make_params
 from quadload_jax.plant import hover_state
 from quadload_jax.surrogates import rotor_forces_cmd
 from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax import presets
 from quadload_jax.tune import objectives, robust
 
 F64 = jnp.float64
@@ -104,6 +105,30 @@ def test_mpc_weight_gradient_matches_central_differences():
     assert abs(float(J) - f(theta)) <= 1e-12 * abs(float(J))
 
 
+@pytest.mark.slow
+def test_a_checkpointed_rollout_gives_the_same_values_and_reverse_gradient():
+    """SimConfig(checkpoint=True) recomputes each log interval in the backward pass: the run is the same
+    to the bit and the reverse-mode gradient (w.r.t. the load mass and a gain) the same to rounding."""
+    params = make_params(0.3)
+    mission = orbit("circle", size=0.5, period=4.0, ramp_time=0.1)
+    ctrl, gains = get_controller("pd")
+    s0 = hover_state(params, mission.start)
+    plain = SimConfig(duration=0.3, log_every=10)
+    ckpt = plain._replace(checkpoint=True)
+
+    def loss(x, config):
+        p = params._replace(load_mass=x[0])
+        g = gains._replace(kp_pos=gains.kp_pos * x[1])
+        log = simulate(p, g, mission, s0, ctrl, config).log
+        return jnp.sum((log.quad_pos - log.ref_pos) ** 2) + jnp.sum(log.cable ** 2)
+
+    x = jnp.asarray([0.3, 1.2])
+    (v_plain, g_plain), (v_ckpt, g_ckpt) = (jax.value_and_grad(loss)(x, c) for c in (plain, ckpt))
+    assert float(v_ckpt) == float(v_plain)
+    assert np.all(np.isfinite(np.asarray(g_plain))) and np.all(np.asarray(g_plain) != 0)
+    np.testing.assert_allclose(np.asarray(g_ckpt), np.asarray(g_plain), rtol=1e-5)
+
+
 # ---------------------------------------------------------------------------------------------------
 # PD's 12 gains, objectives
 # ---------------------------------------------------------------------------------------------------
@@ -175,6 +200,19 @@ def test_plant_draws_are_reproducible_bounded_and_held_out_draws_differ():
     np.testing.assert_array_equal(more["cable_length"], tr["cable_length"])
 
 
+def test_the_tuner_builds_a_noisy_plants_estimator_as_simulate_does():
+    """On a plant with noisy sensors the tuned MPC's estimator takes their covariances (as simulate and
+    sweep build it); a controller without an estimator stays one object whatever the noise."""
+    noise = presets.measurement_stds(presets.preset("realistic"))
+    expected, _ = get_controller("mpc", noise_v=noise[0] ** 2, noise_v_att=noise[1] ** 2)
+    assert T.cached_controller("mpc", "sat", noise) is expected
+    assert T.cached_controller("mpc") is not expected
+    assert T.cached_controller("pd", "sat", noise) is T.cached_controller("pd")
+    spec = T.TuneSpec(controller="mpc", objectives=("e_rms",), weights=(1.0,), measurement_noise=noise)
+    prob = T.Problem(spec, (0.1,), make_params(0.1), square_mission(), SimConfig(duration=0.2))
+    assert prob.controller is expected
+
+
 @pytest.mark.x64
 def test_robust_tuning_improves_the_held_out_objective():
     """Tuned over 2 masses x 2 randomised plants, judged on 3 new draws per mass: the held-out RMS error
@@ -235,3 +273,40 @@ def test_difftune_benchmark_small_mode(tmp_path):
     assert "wall time per step at B = 4" in proc.stdout
     rows = list(csv.DictReader(open(tmp_path / "b" / "summary.csv")))
     assert len(rows) == 2 and float(rows[1]["reduction"]) > 1.0
+
+
+def test_a_step_that_blows_up_the_objective_is_undone(monkeypatch):
+    """reject_ratio: a step whose J exceeds 2x the best so far sends the tuner back to the best iterate with
+    half the learning rate and a fresh Adam state (scripted objective values, no rollouts)."""
+    script = iter([1.0, 0.8, 2.0, 0.7, 0.75])
+    seen = []
+
+    def aux(J):
+        true = {k: np.zeros(1) for k in T.REPORTED}
+        return {"J": J, "terms": {"e_rms": J}, "true": true, "status": np.zeros(1, np.int32)}
+
+    def value_and_grad(self, theta, refs, mode="forward"):
+        seen.append(np.asarray(theta))
+        J = next(script)
+        return J, jnp.ones_like(theta), aux(J)
+
+    def value(self, theta, refs):
+        seen.append(np.asarray(theta))
+        J = next(script)
+        return J, aux(J)
+
+    monkeypatch.setattr(T.Problem, "references", lambda self, aux=None: np.ones(1))
+    monkeypatch.setattr(T.Problem, "value_and_grad", value_and_grad)
+    monkeypatch.setattr(T.Problem, "value", value)
+    res = T.tune("pd", masses=[0.1], objectives=("e_rms",), weights=(1.0,), steps=4, horizon=0.1,
+                 schedule="constant", lr=0.1, progress=None)
+    assert [r["rejected"] for r in res.history] == [0, 0, 1, 0, 0]
+    np.testing.assert_array_equal(seen[3], seen[1])  # step 3 restarts from step 1, the best before step 2
+    assert [r["lr"] for r in res.history] == pytest.approx([0.1, 0.1, 0.1, 0.05, 0.05])
+    assert res.best_step == 3
+    off = iter([1.0, 0.8, 2.0, 0.7, 0.75])
+    script = off
+    seen.clear()
+    res = T.tune("pd", masses=[0.1], objectives=("e_rms",), weights=(1.0,), steps=4, horizon=0.1,
+                 schedule="constant", lr=0.1, progress=None, reject_ratio=0)
+    assert [r["rejected"] for r in res.history] == [0] * 5 and not np.array_equal(seen[3], seen[1])

@@ -22,9 +22,11 @@ from ..gains_io import gains_to_dict, load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..mission import Mission, square_mission
 from ..mission_spec import MISSION_HELP, parse_mission
+from ..options import parse_options
 from ..missions import peak_specific_thrust, total_duration
 from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
-from ..presets import NOISE_KEYS, PRESETS, PlantPreset, environment_of, latency_periods, model_of, params_kwargs, preset
+from ..presets import (NOISE_KEYS, PRESETS, PlantPreset, environment_of, latency_periods, measurement_stds, model_of,
+                       params_kwargs, preset)
 from ..rollout import CABLES, SimConfig, log_every_steps
 from ..wind import parse_wind
 from ..sweep.grid import GridError, parse_values
@@ -174,18 +176,13 @@ def _noise_option(text: str) -> dict:
         if not (math.isfinite(scale) and scale >= 0):
             raise CLIError(f"--noise scale must be finite and >= 0, got {text!r}")
         return {k: scale * v for k, v in realistic.items()}
+    try:
+        given = parse_options(text, "--noise", _NOISE_ALIASES, noun="key", check=lambda v: v >= 0,
+                              requirement="must be >= 0")
+    except ValueError as e:
+        raise CLIError(str(e)) from None
     out = {k: 0.0 for k in NOISE_KEYS}
-    for item in text.split(","):
-        key, _, val = item.partition("=")
-        key = key.strip()
-        if key not in _NOISE_ALIASES:
-            raise CLIError(f"--noise: unknown key {key!r}; use {', '.join(_NOISE_ALIASES)}")
-        try:
-            v = float(val)
-        except ValueError:
-            raise CLIError(f"--noise {key}: expected a number, got {val!r}") from None
-        if not (math.isfinite(v) and v >= 0):
-            raise CLIError(f"--noise {key} must be finite and >= 0, got {val!r}")
+    for key, v in given.items():
         out[_NOISE_ALIASES[key]] = math.radians(v) if key == "att" else v
     return out
 
@@ -262,8 +259,7 @@ def environment(args, dtype):
 
 def measurement_noise(args) -> tuple:
     """(position std m, attitude std rad) of the options (for the MPC's estimator covariances)."""
-    noise = plant_preset(args).noise
-    return noise["pos_std"], noise["euler_std"]
+    return measurement_stds(plant_preset(args))
 
 
 def check_dt(dt: float) -> None:
@@ -295,12 +291,13 @@ def thrust_option(args) -> float | None:
     return math.inf if args.no_thrust_limit else args.max_thrust
 
 
-def plant_setup(args, load_masses, *, check_lift: bool = True):
+def plant_setup(args, load_masses, *, check_lift: bool = True, check_reach: bool = True):
     """Validate the plant options (:func:`add_plant_args`) and build ``(params, mission, duration, dtype)``.
 
     ``load_masses``: every load mass the command will fly (kg); with ``check_lift`` the heaviest must be
-    liftable at the thrust limit of the options (a command with a grid of limits checks it itself).  Sets
-    float64 on with ``args.x64``.
+    liftable at the thrust limit of the options (a command with a grid of limits checks it itself), with
+    ``check_reach`` the mission's peak thrust within the rotors' reach with the heaviest (a command that
+    flies scaled copies of the mission checks those instead).  Sets float64 on with ``args.x64``.
     """
     dtype = set_precision(args.x64)
     check_dt(args.dt)
@@ -332,7 +329,7 @@ def plant_setup(args, load_masses, *, check_lift: bool = True):
         mission = mission if other is None else other
     if check_lift:
         check_liftable(load_masses, thrust)
-    if not isinstance(mission, Mission):  # the reference must be within the rotors' reach at its worst instant
+    if check_reach and not isinstance(mission, Mission):  # within the rotors' reach at its worst instant
         need = peak_specific_thrust(mission) * (float(params.quad_mass) + max(load_masses))
         limit = float(max_total_thrust(params))
         if need > limit:

@@ -140,7 +140,8 @@ def spec_from_args(args) -> SweepSpec:
         except CLIError as e:
             raise CLIError(f"{e} ({n})") from None
     grid_call(check_gain_fields, grid, {n: g for n, (_, g) in controllers.items()})
-    _, mission, duration, _ = plant_setup(args, [min(masses)], check_lift=False)
+    scaled = realism.get("peak_accels") is not None or realism.get("mission_scales") is not None
+    _, mission, duration, _ = plant_setup(args, [min(masses)], check_lift=False, check_reach=not scaled)
     estimate = load_estimate(args.load_estimate)
     if estimate not in ("none", "true"):
         raise CLIError("sweep takes --load-estimate none or true")
@@ -153,8 +154,8 @@ def spec_from_args(args) -> SweepSpec:
     else:
         top = thrust_option(args)
     check_liftable(masses, top, " (the largest of the grid)" if (thrusts or speeds) else "")
-    if realism.get("peak_accels") is not None:
-        _check_peak_accels(realism["peak_accels"], mission, min(masses), top)
+    if scaled:  # each scaled copy within reach, not the mission as given
+        _check_mission_axis(realism, mission, min(masses), top)
     log_every = {n: sim_config(args, duration, c).log_every for n, (c, _) in controllers.items()}
     # --switching goes to the family that takes it, under its own name (a variant fixes its law)
     opts = {n: ({"switching": args.switching} if args.switching is not None and takes_switching(n) else {})
@@ -200,21 +201,26 @@ def _realism_axes(args, plant) -> dict:
     return out
 
 
-def _check_peak_accels(accels, mission, mass: float, thrust) -> None:
-    """Refuse (CLIError, one line) a ``--peak-accels`` value beyond the rotors' reach: the mission scaled to
-    peak reference acceleration a asks max_t |k a_ref(t) + g e_z| (m_q + m) of thrust, k = a / its peak,
-    here with the lightest load ``mass`` (kg) at the largest thrust limit ``thrust`` (N; None: the default),
-    as the unscaled mission's own check does."""
+def _check_mission_axis(realism: dict, mission, mass: float, thrust) -> None:
+    """Refuse (CLIError, one line) a ``--peak-accels`` or ``--mission-scales`` value beyond the rotors'
+    reach: the mission scaled by k (a ``--mission-scales`` factor, or a / its peak for a peak acceleration
+    a) asks max_t |k a_ref(t) + g e_z| (m_q + m) of thrust, here with the lightest load ``mass`` (kg) at the
+    largest thrust limit ``thrust`` (N; None: the default), as the unscaled mission's own check does."""
     unit = reference_samples(mission)[2]
     peak = float(np.max(np.linalg.norm(unit, axis=1)))
-    if not peak > 0:
-        raise CLIError("--peak-accels: the mission's reference does not accelerate")
+    if realism.get("peak_accels") is not None:
+        option, values = "--peak-accels", realism["peak_accels"]
+        if not peak > 0:
+            raise CLIError("--peak-accels: the mission's reference does not accelerate")
+        factors = [a / peak for a in values]
+    else:
+        option, values = "--mission-scales", realism["mission_scales"]
+        factors = list(values)
     limit = DEFAULT_TOTAL_THRUST if thrust is None else thrust
-    for a in accels:
-        need = float(np.max(np.linalg.norm(unit * (a / peak) + [0.0, 0.0, GRAVITY], axis=1))) * (
-            TABLE1["quad_mass"] + mass)
+    for v, k in zip(values, factors):
+        need = float(np.max(np.linalg.norm(unit * k + [0.0, 0.0, GRAVITY], axis=1))) * (TABLE1["quad_mass"] + mass)
         if need > limit:
-            raise CLIError(f"--peak-accels {a:g}: the mission then demands {need:.3g} N of thrust at its peak with "
+            raise CLIError(f"{option} {v:g}: the mission then demands {need:.3g} N of thrust at its peak with "
                            f"{mass:g} kg, more than the rotors' {limit:.3g} N")
 
 

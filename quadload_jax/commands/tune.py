@@ -13,7 +13,7 @@ import math
 from ..controllers.registry import tunable_families
 from ..paper import PAPER_MASSES
 from ..presets import PRESETS, preset
-from ..tune import (DEFAULT_TUNING_HORIZON_S, OBJECTIVES, before_after_rows, cached_controller, param_sets, parameter_names,
+from ..tune import (DEFAULT_TUNING_HORIZON_S, GRADIENT_MODES, OBJECTIVES, before_after_rows, cached_controller, param_sets, parameter_names,
                     print_before_after, print_result, tune, validation_seeds, write_run)
 from ..mission_spec import MISSION_HELP
 from ..tune.robust import RANDOMISABLE, parse_randomise
@@ -39,6 +39,9 @@ def add_parser(subparsers):
                    help="std of the initial log-gain perturbation, drawn from --seed (0: start at Table 2)")
     p.add_argument("--lr", type=finite_float("--lr"), default=0.05, help="Adam learning rate, log-gain units (0.05)")
     p.add_argument("--clip", type=finite_float("--clip"), default=1.0, help="gradient global-norm clip (1.0)")
+    p.add_argument("--reject-ratio", type=finite_float("--reject-ratio"), default=2.0,
+                   help="a step whose objective exceeds this multiple of the best so far is undone: back to the "
+                        "best gains, learning rate halved, Adam restarted (2; 0: off)")
     p.add_argument("--bound", type=finite_float("--bound"), default=10.0,
                    help="gains stay within Table 2 / bound .. Table 2 * bound (10)")
     p.add_argument("--horizon", type=finite_float("--horizon"), default=DEFAULT_TUNING_HORIZON_S,
@@ -47,7 +50,9 @@ def add_parser(subparsers):
                    help="comma list of the tuned parameters, or 'full' (every gain on its own: PD's 12) (default: "
                         "the tied ones but the altitude loop's unless the objectives include e_z or e_rms); "
                         + "; ".join(f"{c}: " + ",".join(parameter_names(c)) for c in tunable_families()))
-    p.add_argument("--gradient", choices=("forward", "reverse"), default="forward", help="AD mode (forward)")
+    p.add_argument("--gradient", choices=GRADIENT_MODES, default="forward",
+                   help="AD mode: forward (jacfwd), reverse, or checkpoint (reverse mode recomputing each log "
+                        "interval: memory ~ log samples instead of physics steps) (forward)")
     p.add_argument("--switching", choices=("sat", "tanh"), default="sat", help="SMC switching while tuning (sat)")
     p.add_argument("--rho-tilt", type=finite_float("--rho-tilt"), default=1e3, help="tilt penalty weight")
     p.add_argument("--rho-sat", type=finite_float("--rho-sat"), default=1e4, help="saturation penalty weight")
@@ -115,6 +120,8 @@ def _check_numbers(args) -> None:
         raise CLIError(f"--horizon must be >= 0 s, got {args.horizon}")
     if args.rho_tilt < 0 or args.rho_sat < 0:
         raise CLIError("--rho-tilt and --rho-sat must be >= 0")
+    if not (args.reject_ratio == 0 or args.reject_ratio > 1):
+        raise CLIError(f"--reject-ratio must be 0 (off) or > 1, got {args.reject_ratio}")
 
 
 def _is_paper(p) -> bool:
@@ -182,7 +189,7 @@ def run(args) -> int:
         res = tune(controller=args.controller, masses=masses, objectives=objectives, weights=weights,
                    steps=args.steps, robust=args.robust, lr=args.lr, seed=args.seed, init_scale=args.init_scale,
                    horizon=horizon, base_params=params, mission=mission, switching=args.switching,
-                   bound=args.bound, clip_norm=args.clip, gradient=args.gradient, band_deg=args.band_deg,
+                   bound=args.bound, clip_norm=args.clip, reject_ratio=args.reject_ratio, gradient=args.gradient, band_deg=args.band_deg,
                    rho_tilt=args.rho_tilt, rho_sat=args.rho_sat, params=params_sel, progress=progress,
                    plant=None if _is_paper(plant) else plant, randomise=randomise, draws=args.draws)
     except ValueError as e:

@@ -22,11 +22,11 @@ from ..mission import Mission, square_mission
 from ..missions import total_duration
 from ..paper import PAPER_MASSES
 from ..params import Params, make_params
-from ..presets import PlantPreset, environment_of, model_of, params_kwargs
+from ..presets import PlantPreset, environment_of, is_stochastic, measurement_stds, model_of, params_kwargs
 from ..rollout import SimConfig
 from ..surrogates import Temperatures
 from .parametrisation import multipliers
-from .problem import Problem, TuneSpec, cached_controller, check_spec
+from .problem import GRADIENT_MODES, Problem, TuneSpec, cached_controller, check_spec
 from .robust import check_model, member_overrides, tuning_sequences
 
 #: True metrics reported in the progress lines and the history (worst case over the masses).
@@ -118,10 +118,11 @@ def format_progress(row: dict, steps: int, objectives) -> str:
     return (f"[{bar:<20s}] {row['step']:>4d}/{steps} J={row['J']:.5f} ({terms}) | true worst: "
             f"t_smax={row['t_smax_s_worst']:.2f} s e_max={row['e_max_m_worst'] * 1e3:.2f} mm "
             f"e_rms={row['e_rms_m_worst'] * 1e3:.2f} mm tilt={tilt:.2f} deg"
-            f"{' status=' + str(row['status_any']) if row['status_any'] else ''} | {row['time_s']:.1f} s")
+            f"{' status=' + str(row['status_any']) if row['status_any'] else ''}"
+            f"{' rejected: back to the best, lr halved' if row.get('rejected') else ''} | {row['time_s']:.1f} s")
 
 
-def _check_options(steps, lr, clip_norm, init_scale, schedule, lr_final_frac, gradient) -> None:
+def _check_options(steps, lr, clip_norm, init_scale, schedule, lr_final_frac, gradient, reject_ratio) -> None:
     if not (isinstance(steps, int) and steps >= 0):
         raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
     if not (math.isfinite(lr) and lr > 0):
@@ -134,8 +135,10 @@ def _check_options(steps, lr, clip_norm, init_scale, schedule, lr_final_frac, gr
         raise ValueError(f"schedule must be 'cosine' or 'constant', got {schedule!r}")
     if not (math.isfinite(lr_final_frac) and 0 <= lr_final_frac <= 1):
         raise ValueError(f"lr_final_frac must be in [0, 1], got {lr_final_frac}")
-    if gradient not in ("forward", "reverse"):
-        raise ValueError(f"gradient must be 'forward' or 'reverse', got {gradient!r}")
+    if gradient not in GRADIENT_MODES:
+        raise ValueError(f"gradient must be one of {', '.join(GRADIENT_MODES)}, got {gradient!r}")
+    if not (reject_ratio == 0 or reject_ratio > 1):
+        raise ValueError(f"reject_ratio must be 0 (off) or > 1, got {reject_ratio}")
 
 
 def tune(
@@ -171,6 +174,7 @@ def tune(
     plant: PlantPreset | None = None,
     randomise: dict | None = None,
     draws: int = 1,
+    reject_ratio: float = 2.0,
 ) -> TuneResult:
     """Tune ``controller``'s gains by Adam on the robust surrogate objective (:mod:`.problem`).
 
@@ -183,7 +187,7 @@ def tune(
         square mission in ``dtype``.
       switching: SMC switching during tuning ('sat' or 'tanh').  bound: gains stay within
         [base / bound, base * bound].  clip_norm: global-norm clip of the gradient on theta.
-      gradient: 'forward' (jacfwd) or 'reverse'.  schedule: 'cosine' (decay from lr to lr_final_frac * lr
+      gradient: 'forward' (jacfwd), 'reverse' or 'checkpoint' (reverse, recomputing each log interval).  schedule: 'cosine' (decay from lr to lr_final_frac * lr
         over the run) or 'constant'.  temps, band_deg: surrogate temperatures and band (deg).
       params: names of the tuned parameters (default :func:`.parametrisation.default_params`).
       rho_tilt, rho_sat: penalty weights.  robust_temperature: soft worst case temperature (relative).
@@ -196,14 +200,18 @@ def tune(
       randomise: ``{parameter: relative spread}`` (:mod:`.robust`): robust tuning over randomised plants;
         each of the ``draws`` members per mass flies its own draw (member i: seed ``seed + i``).
       draws: plant draws (and noise seeds) per tuning mass (>= 1).
+      reject_ratio: a step whose objective exceeds ``reject_ratio`` times the best so far is rejected like a
+        non-finite one (back to the best iterate, learning rate halved, Adam's moments reset): momentum that
+        carried the gains past a stability edge does not keep pushing (0: off).
 
     Returns:
       :class:`TuneResult`; ``history`` rows have: step, J, term_<objective>, term_tilt_penalty,
       term_saturation_penalty, <metric>_worst for :data:`REPORTED`, t_smax_s_mean, e_max_m_mean, status_any,
-      n_fatal, grad_norm, lr, finite, x_<parameter> (gain / base gain), time_s.
+      n_fatal, grad_norm, lr, finite, rejected (1: the step back to the best iterate, see ``reject_ratio``),
+      x_<parameter> (gain / base gain), time_s.
     """
     t_start = time.perf_counter()
-    _check_options(steps, lr, clip_norm, init_scale, schedule, lr_final_frac, gradient)
+    _check_options(steps, lr, clip_norm, init_scale, schedule, lr_final_frac, gradient, reject_ratio)
     masses = tuple(float(m) for m in masses)
     if not masses or not all(math.isfinite(m) and m > 0 for m in masses):
         raise ValueError(f"masses must be positive and finite, got {masses}")
@@ -220,7 +228,8 @@ def tune(
                     weights=tuple(float(w) for w in weights), robust=robust,
                     robust_temperature=float(robust_temperature), bound=float(bound),
                     rho_tilt=float(rho_tilt), rho_sat=float(rho_sat), band_deg=float(band_deg),
-                    temps=temps, switching=switching, params=tuple(params or ()))
+                    temps=temps, switching=switching, params=tuple(params or ()),
+                    measurement_noise=() if plant is None else measurement_stds(plant))
     check_spec(spec)
     environment = keys = None
     seeds = ()
@@ -231,6 +240,9 @@ def tune(
     check_model(randomise, model)
     if not (isinstance(draws, int) and draws >= 1):
         raise ValueError(f"draws must be an integer >= 1, got {draws!r}")
+    if draws > 1 and not randomise and not (plant is not None and is_stochastic(plant)):
+        raise ValueError(f"draws={draws} would fly {draws} identical copies of each mass: the plant has no "
+                         "measurement noise or turbulence and nothing is randomised (--randomise)")
     members = tuple(m for m in masses for _ in range(draws))  # mass-major
     if randomise or not model.is_ideal() or draws > 1:
         seeds = tuple(tuning_seeds(seed, len(members)))
@@ -253,7 +265,7 @@ def tune(
         sched = optax.cosine_decay_schedule(lr, max(steps, 1), alpha=lr_final_frac)
     else:
         sched = optax.constant_schedule(lr)
-    lr_scale = 1.0  # halved after every non-finite step
+    lr_scale = 1.0  # halved after every non-finite or rejected step
     names = prob.names
 
     history = []
@@ -269,6 +281,7 @@ def tune(
         J = float(J)
         grad_np = np.asarray(grad, dtype=float)
         finite = math.isfinite(J) and bool(np.all(np.isfinite(grad_np)))
+        rejected = finite and reject_ratio > 0 and J > reject_ratio * best[0]  # best[0] = inf at step 0
         if step == 0:
             compile_s = time.perf_counter() - t0
         row = {"step": step, "J": J}
@@ -278,6 +291,7 @@ def tune(
         cur_lr = float(sched(step)) * lr_scale
         row["lr"] = cur_lr
         row["finite"] = int(finite)
+        row["rejected"] = int(rejected)
         row.update({f"x_{k}": v for k, v in multipliers(controller, theta, bound, names).items()})
         row["time_s"] = time.perf_counter() - t_start
         history.append(row)
@@ -287,7 +301,7 @@ def tune(
             best = (J, step, theta)
         if step == steps:
             break
-        if not finite:  # back to the best iterate, with a fresh Adam state (its momentum led here)
+        if not finite or rejected:  # back to the best iterate, with a fresh Adam state (its momentum led here)
             theta = best[2]
             lr_scale *= 0.5
             opt_state = opt.init(theta)

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..batch import batch_params, batched_rollout, hover_states
-from ..controllers.registry import REGISTRY, controller_options, get_controller
+from ..controllers.registry import REGISTRY, controller_family, controller_options, get_controller
 from ..metrics import Episodes, compute_metrics, episodes as mission_episodes
 from ..mission import Mission
 from ..params import Params
@@ -54,6 +54,11 @@ OBJECTIVES = {
 }
 
 
+#: Gradient modes of :meth:`Problem.value_and_grad`: forward (``jax.jacfwd``), reverse (``jax.grad``) and
+#: checkpoint (reverse mode recomputing each log interval: :attr:`~quadload_jax.rollout.SimConfig.checkpoint`).
+GRADIENT_MODES = ("forward", "reverse", "checkpoint")
+
+
 class TuneSpec(NamedTuple):
     """Static description of a tuning problem (hashable)."""
 
@@ -69,6 +74,9 @@ class TuneSpec(NamedTuple):
     temps: Temperatures = Temperatures()
     switching: str = "sat"
     params: tuple = ()  #: tuned parameter names; () = default_params(controller, objectives)
+    #: (position std m, attitude std rad) of the plant's sensors, for an estimator's covariances; () = the
+    #: estimator's defaults (the paper's plant)
+    measurement_noise: tuple = ()
 
     def tuned(self) -> tuple:
         """The tuned parameter names (theta's entries, in order; set names such as 'full' expanded)."""
@@ -116,12 +124,20 @@ def check_spec(spec: TuneSpec) -> None:
             raise ValueError(f"{name} must be finite and >= 0, got {v}")
 
 
+def cached_controller(name: str, switching: str = "sat", measurement_noise: tuple | None = None):
+    """The controller object for ``name`` (with ``switching`` where the family takes it, and an estimator's
+    measurement covariances from ``measurement_noise``, (position std m, attitude std rad), as
+    ``simulate`` and ``sweep`` build it for a noisy plant), cached: the same object on every call, so that
+    compiled code (it is a jit static argument) is reused across problems and evaluations."""
+    if measurement_noise is not None and not REGISTRY[controller_family(name)].noise_option:
+        measurement_noise = None  # one object per controller that has no estimator
+    return _controller(name, switching, None if measurement_noise is None else tuple(measurement_noise))
+
+
 @functools.lru_cache(maxsize=None)
-def cached_controller(name: str, switching: str = "sat"):
-    """The controller object for ``name`` (with ``switching`` where the family takes it), cached: the same
-    object on every call, so that compiled code (it is a jit static argument) is reused across problems
-    and evaluations."""
-    ctrl, _ = get_controller(name, **controller_options(name, switching=switching))
+def _controller(name: str, switching: str, measurement_noise: tuple | None):
+    ctrl, _ = get_controller(name, **controller_options(name, switching=switching,
+                                                        measurement_noise=measurement_noise))
     return ctrl
 
 
@@ -240,7 +256,7 @@ class Problem:
         check_spec(spec)
         self.spec = spec
         self.dtype = base_params.load_mass.dtype
-        self.controller = cached_controller(spec.controller, spec.switching)
+        self.controller = cached_controller(spec.controller, spec.switching, spec.measurement_noise or None)
         _, table2 = get_controller(spec.controller, dtype=self.dtype)
         self.base_gains = table2 if base_gains is None else base_gains
         self.masses = tuple(float(m) for m in masses)
@@ -293,12 +309,16 @@ class Problem:
         return _value_jit(jnp.asarray(theta, self.dtype), self._data(refs), st=self.static)
 
     def value_and_grad(self, theta, refs, mode: str = "forward"):
-        """``(J, grad (n_theta,), aux)`` by forward (``jax.jacfwd``) or reverse mode (``jax.grad``)."""
+        """``(J, grad (n_theta,), aux)`` by forward (``jax.jacfwd``) or reverse mode (``jax.grad``);
+        ``'checkpoint'``: reverse mode recomputing each log interval (:attr:`SimConfig.checkpoint`)."""
         theta = jnp.asarray(theta, self.dtype)
         if mode == "forward":
             grad, aux = _fwd_jit(theta, self._data(refs), st=self.static)
-        elif mode == "reverse":
-            (_, aux), grad = _rev_jit(theta, self._data(refs), st=self.static)
+        elif mode in ("reverse", "checkpoint"):
+            st = self.static
+            if mode == "checkpoint":
+                st = st._replace(config=st.config._replace(checkpoint=True))
+            (_, aux), grad = _rev_jit(theta, self._data(refs), st=st)
         else:
-            raise ValueError(f"gradient mode must be 'forward' or 'reverse', got {mode!r}")
+            raise ValueError(f"gradient mode must be 'forward', 'reverse' or 'checkpoint', got {mode!r}")
         return aux["J"], grad, aux

@@ -31,7 +31,7 @@ from ..metrics import METRIC_NAMES, episodes as mission_episodes
 from ..mission import Mission
 from ..missions import total_duration
 from ..params import Params
-from ..presets import PlantPreset, environment_of, model_of
+from ..presets import PlantPreset, environment_of, measurement_stds, model_of
 from ..rollout import SimConfig
 from .optimise import TuneResult
 from .parametrisation import multipliers
@@ -63,7 +63,7 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
     """
     if randomise and seeds is None:
         raise ValueError("a randomised plant is judged over seeds: give seeds")
-    ctrl = cached_controller(controller, switching)
+    ctrl = cached_controller(controller, switching, None if plant is None else measurement_stds(plant))
     if config is None:
         model = SimConfig().model if plant is None else model_of(plant, ctrl.control_every * 1e-3)
         config = SimConfig(duration=total_duration(mission), model=model)

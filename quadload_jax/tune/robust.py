@@ -12,10 +12,10 @@ of a member come from ``jax.random.PRNGKey(seed_i)`` as before.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
+from ..options import parse_options
 from ..params import Params
 
 #: Parameters a spread may randomise: name -> (what it is, whether the plant model must enable it).
@@ -34,23 +34,8 @@ def parse_randomise(text: str | None) -> dict:
 
     ValueError (one line) for an unknown name, a repeated name, a non-number or a spread outside [0, 1).
     """
-    out = {}
-    for item in filter(None, (x.strip() for x in str(text or "").split(","))):
-        key, eq, value = item.partition("=")
-        key = key.strip()
-        if not eq or key not in RANDOMISABLE:
-            raise ValueError(f"--randomise: unknown parameter {item!r}; use name=spread with name in "
-                             f"{', '.join(RANDOMISABLE)}")
-        if key in out:
-            raise ValueError(f"--randomise gives {key} twice")
-        try:
-            s = float(value)
-        except ValueError:
-            raise ValueError(f"--randomise {key}: the spread must be a number, got {value!r}") from None
-        if not (math.isfinite(s) and 0 <= s < 1):
-            raise ValueError(f"--randomise {key}: the spread must be in [0, 1), got {s}")
-        out[key] = s
-    return out
+    return parse_options(text, "--randomise", RANDOMISABLE, noun="parameter", check=lambda s: 0 <= s < 1,
+                         requirement="must be a spread in [0, 1)")
 
 
 def draw_factors(spreads: dict, seed_sequence, shapes: dict) -> dict:
