@@ -5,6 +5,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .fusion import computed_once
+
 
 def _axpy(a, x, y):
     return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
@@ -53,10 +55,14 @@ def rk4_stages(f, t, y, dt):
       ``(y_next, (aux1, aux2, aux3, aux4))``, the ``aux`` of the four stages (times t, t + dt/2, t + dt/2,
       t + dt).
     """
-    k1, a1 = f(t, y)
-    k2, a2 = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
-    k3, a3 = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
-    k4, a4 = f(t + dt, _axpy(dt, k3, y))
+    def stage(tt, yy):  # each stage's derivative computed once, read by the next stage and the sum
+        k, aux = f(tt, yy)
+        return computed_once(k), aux
+
+    k1, a1 = stage(t, y)
+    k2, a2 = stage(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
+    k3, a3 = stage(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
+    k4, a4 = stage(t + dt, _axpy(dt, k3, y))
     y_next = jax.tree_util.tree_map(
         lambda yi, a, b, c, d: yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4
     )

@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from .fusion import computed_once
 from .params import Params
 from .rotors import rotor_speeds_to_inputs
 from .wind import safe_norm
@@ -144,9 +145,10 @@ def rotation_matrix(euler):
 
 
 def _trig(euler):
-    """(cos, sin) of the three Euler angles, each (3,): computed once per evaluation (transcendentals
-    dominate the cost of the vector field on CPU)."""
-    return jnp.cos(euler), jnp.sin(euler)
+    """(cos, sin) of the three Euler angles, each (3,): computed once per evaluation and shared
+    (:func:`~quadload_jax.fusion.computed_once`), not recomputed by every consumer."""
+    cs = computed_once(jnp.concatenate([jnp.cos(euler), jnp.sin(euler)]))
+    return cs[:3], cs[3:]
 
 
 def thrust_direction(euler, trig=None):
@@ -238,9 +240,9 @@ def vector_field(params: Params, state: State, rotor_speeds, external: External 
     total = m_q + m_l
     length = params.cable_length
 
-    inputs = rotor_speeds_to_inputs(params, rotor_speeds)
+    inputs = computed_once(rotor_speeds_to_inputs(params, rotor_speeds))
     trig = _trig(state.euler)
-    thrust_world = inputs[0] * thrust_direction(state.euler, trig)
+    thrust_world = inputs[0] * computed_once(thrust_direction(state.euler, trig))
 
     # Cable tension and the coupled translational accelerations (closed form, see module docstring).
     d, d_dot, zeta_sq = cable_vector(params, state)

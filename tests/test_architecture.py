@@ -22,7 +22,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: Floors, lowest first.  A module may import modules of its own floor or below; a name ending in '.*'
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
-    ("params", "options"),
+    ("params", "options", "fusion"),
     ("rotors", "integrators", "mission", "wind"),
     ("heading", "missions"),
     ("mission_spec",),

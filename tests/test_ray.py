@@ -42,7 +42,9 @@ def test_ray_runner_retries_and_equals_local(local_ray, tmp_path, capsys):
     env = dict(os.environ)
     env.pop(ray_runner.FAIL_ONCE_ENV, None)
     env.pop("XLA_FLAGS", None)
-    local = subprocess.Popen([sys.executable, "-m", "quadload_jax.sweep", *ARGS, "--out", str(tmp_path / "local")],
+    # one device, as the Ray workers have (the command's default is one per core)
+    local = subprocess.Popen([sys.executable, "-m", "quadload_jax.sweep", *ARGS, "--cpu-devices", "1", "--out",
+                              str(tmp_path / "local")],
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out = tmp_path / "ray"
     # No retries: every task's first attempt fails (the hook), the sweep reports it and keeps nothing half-done.

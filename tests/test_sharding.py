@@ -59,7 +59,7 @@ def _load(out):
 
 
 def test_four_devices_equal_one(tmp_path):
-    runs = {d: _run(tmp_path, f"d{d}", d) for d in (1, 4)}
+    runs = {d: _run(tmp_path, f"d{d}", d, ["--cpu-devices", "1"] if d == 1 else []) for d in (1, 4)}
     infos = {}
     for key, (out, proc) in runs.items():
         stdout, stderr = proc.communicate(timeout=300)
@@ -75,3 +75,35 @@ def test_four_devices_equal_one(tmp_path):
     np.testing.assert_allclose(four, one, rtol=1e-4, atol=1e-5)
     man = json.loads((runs[4][0] / "manifest.json").read_text())
     assert man["controllers"]["pd"]["devices"] == 4 and man["controllers"]["pd"]["batch_shape"] == 16
+
+
+def test_commands_default_to_one_cpu_device_per_core():
+    """The command boundary's default: one JAX CPU device per usable core in a fresh process; quietly the
+    devices JAX already has once it has run (a command called from Python); an explicit count then refused."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    probe = ("import jax\nfrom quadload_jax.commands.common import set_cpu_devices, usable_cores\n"
+             "n = set_cpu_devices(None)\nprint(n, len(jax.devices()), usable_cores())\n"
+             "print(set_cpu_devices(None))\n"
+             "try:\n    set_cpu_devices('1')\nexcept Exception as e:\n    print(type(e).__name__, e)\n")
+    res = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    first, again, explicit = res.stdout.strip().splitlines()
+    n, devices, cores = (None if v == "None" else int(v) for v in first.split())
+    if cores >= 2:
+        assert n == cores and devices == cores
+    else:
+        assert n is None and devices == 1
+    assert again in ("None", str(n))  # JAX has run: the default keeps its devices, never an error
+    assert explicit.startswith("CLIError") and "before JAX" in explicit
+
+
+def test_importing_the_command_line_starts_no_jax_backend():
+    """The device count can only be set before JAX's backends start: no module may run a JAX operation at
+    import (e.g. a jnp array as a NamedTuple default), or ``--cpu-devices`` could never be applied."""
+    probe = ("import jax\nimport quadload_jax.cli, quadload_jax.tune, quadload_jax.sweep, quadload_jax.critical_mass\n"
+             "jax.config.update('jax_num_cpu_devices', 3)\nprint(len(jax.devices()))\n")
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    res = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "3", res.stderr[-500:]

@@ -400,12 +400,32 @@ def load_estimate(text: str):
     return v
 
 
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask; ``os.cpu_count()`` where there is none)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def set_cpu_devices(text) -> int | None:
-    """Apply ``--cpu-devices N|auto`` (``jax_num_cpu_devices``); must run before JAX executes anything."""
+    """Apply ``--cpu-devices N|auto`` (``jax_num_cpu_devices``); must run before JAX executes anything.
+
+    ``None`` (the option not given) is the default, one CPU device per usable core (:func:`usable_cores`),
+    so a sharded batch uses every core; it quietly keeps the devices JAX already has when JAX has already
+    run in this process (a command called from Python) or ``XLA_FLAGS`` sets the host device count.
+    Returns the count set, or None where nothing was set."""
     if text is None:
-        return None
+        n = usable_cores()
+        if n < 2 or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+            return None
+        try:
+            jax.config.update("jax_num_cpu_devices", n)
+        except RuntimeError:  # JAX already started in this process: keep its devices
+            return None
+        return n
     if text == "auto":
-        n = os.cpu_count() or 1
+        n = usable_cores()
     else:
         try:
             n = int(text)

@@ -86,8 +86,8 @@ def add_arguments(p) -> None:
     r.add_argument("--ray-address", default=None, help="Ray cluster address (default: start or join a local one)")
     r.add_argument("--max-retries", type=int, default=2, help="retries of a failed chunk (2)")
     r.add_argument("--cpu-devices", default=None, metavar="N|auto",
-                   help="on a CPU-only host, split it into N JAX devices (auto: one per core) so the sharded "
-                        "batch uses every core (default: 1 device; results differ in the last digits)")
+                   help="on a CPU host, split it into N JAX devices so the sharded batch uses N cores (default and "
+                        "auto: one per usable core; results of different counts differ in the last digits)")
 
 
 def spec_from_args(args) -> SweepSpec:

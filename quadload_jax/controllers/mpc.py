@@ -166,7 +166,7 @@ class MPCGains(NamedTuple):
     thrust_margin: jnp.ndarray
     thrust_min: jnp.ndarray
     yaw_share: jnp.ndarray
-    disturbance_cov_scale: jnp.ndarray = jnp.ones(3)
+    disturbance_cov_scale: jnp.ndarray = np.ones(3)  # NumPy: importing the module starts no JAX backend
 
 
 def move_weight(ratio: float, gain: float, dt: float, y: float = 1.0) -> float:

@@ -1,0 +1,24 @@
+"""Keeping XLA's CPU fusion from recomputing shared values (a performance device, exact in value).
+
+XLA fuses elementwise producers into their consumers, and a fused kernel has one output: a cheap value
+used by several kernels is copied into each of them and computed again there.  In the rollout this
+recomputed the attitude's sines and cosines, the rotor inputs and every RK4 stage's derivatives many
+times per step.  XLA does not duplicate an *expensive* producer, and a floating-point divide counts as
+one, so dividing a value by a runtime one, ``x / (1 + 0 x)``, makes it computed once and read by its
+consumers.  ``jax.lax.optimization_barrier`` does not do this (it is removed before fusion).
+
+The divide is exact: ``1 + 0 x`` is 1 for every finite x and ``x / 1 == x`` bit for bit, so results and
+derivatives (``d/dx = 1``) are those of ``x``; a non-finite ``x`` stays non-finite (NaN), which the
+rollout flags as it does any non-finite state.  This depends on XLA's fusion rules, not on JAX's
+semantics: ``tests/test_fusion.py`` guards it on the compiled program.
+"""
+
+from __future__ import annotations
+
+import jax
+
+
+def computed_once(x):
+    """``x`` (an array or a pytree of arrays), unchanged in value, marked for XLA to compute once and share
+    instead of recomputing it in every fused consumer (module docstring)."""
+    return jax.tree_util.tree_map(lambda v: v / (1.0 + 0.0 * v), x)
