@@ -378,6 +378,7 @@ def test_multirate_cond_stays_a_branch_under_vmap(piece_runs):
     assert changes.size > 10 and np.all(changes % 5 == 0)
 
 
+@pytest.mark.slow  # the default run checks the weights' gradient against differences (tests/test_tune_more.py)
 @pytest.mark.x64
 def test_gradient_wrt_weight_is_finite():
     """Reverse mode through the whole closed loop (scan, cond, K-iteration QPs, Kalman, RK4) is finite and

@@ -355,6 +355,7 @@ def test_command_rate_is_exact_and_ignores_sign_jumps():
     assert np.max(np.abs(rates)) < 0.5
 
 
+@pytest.mark.slow  # the default run checks sat's gradient against differences (tests/test_tune.py)
 def test_sat_mode_gradient_wrt_switching_gains_is_finite():
     params = make_params(0.3)
     mission = square_mission()

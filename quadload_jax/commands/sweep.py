@@ -14,6 +14,7 @@ from ..controllers.registry import takes_switching
 from ..paper import PAPER_MASSES
 from ..missions import reference_samples
 from ..params import DEFAULT_TOTAL_THRUST, GRAVITY, TABLE1
+from ..presets import is_stochastic
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
 from ..sweep import ray as sweep_ray
 from ..sweep.grid import SEED, check_gain_fields, make_grid, parse_gain_scale, parse_nonnegative, seed_values
@@ -194,8 +195,8 @@ def _realism_axes(args, plant) -> dict:
         out["peak_accels"] = values(args.peak_accels, "--peak-accels", positive=True)
     if args.seeds is not None:
         out["seeds"] = grid_call(seed_values, args.seeds, args.seed)
-        noisy = any(v > 0 for v in plant.noise.values()) or any(v > 0 for v in out.get("noise_scales", ()))
-        if not noisy and "dryden" not in plant.wind.lower():
+        noisy = is_stochastic(plant) or any(v > 0 for v in out.get("noise_scales", ()))
+        if not noisy:
             print(f"quadload: --seeds on the {plant.name} plant without noise or turbulence: every seed gives "
                   "the same run", file=sys.stderr)
     return out

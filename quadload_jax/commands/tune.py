@@ -13,8 +13,8 @@ import math
 from ..controllers.registry import tunable_families
 from ..paper import PAPER_MASSES
 from ..presets import PRESETS, preset
-from ..tune import (DEFAULT_TUNING_HORIZON_S, GRADIENT_MODES, OBJECTIVES, before_after_rows, cached_controller, param_sets, parameter_names,
-                    print_before_after, print_result, tune, validation_seeds, write_run)
+from ..tune import (DEFAULT_TUNING_HORIZON_S, GRADIENT_MODES, OBJECTIVES, before_after_rows, cached_controller,
+                    param_sets, parameter_names, print_before_after, print_result, tune, validation_seeds, write_run)
 from ..mission_spec import MISSION_HELP
 from ..tune.robust import RANDOMISABLE, parse_randomise
 from .common import (CLIError, add_realism_args, finite_float, names_list, output_dir, plant_model, plant_preset,
@@ -189,7 +189,8 @@ def run(args) -> int:
         res = tune(controller=args.controller, masses=masses, objectives=objectives, weights=weights,
                    steps=args.steps, robust=args.robust, lr=args.lr, seed=args.seed, init_scale=args.init_scale,
                    horizon=horizon, base_params=params, mission=mission, switching=args.switching,
-                   bound=args.bound, clip_norm=args.clip, reject_ratio=args.reject_ratio, gradient=args.gradient, band_deg=args.band_deg,
+                   bound=args.bound, clip_norm=args.clip, reject_ratio=args.reject_ratio, gradient=args.gradient,
+                   band_deg=args.band_deg,
                    rho_tilt=args.rho_tilt, rho_sat=args.rho_sat, params=params_sel, progress=progress,
                    plant=None if _is_paper(plant) else plant, randomise=randomise, draws=args.draws)
     except ValueError as e:

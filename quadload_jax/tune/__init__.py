@@ -38,13 +38,15 @@ from .optimise import (DEFAULT_TUNING_HORIZON_S, REPORTED, VALIDATION_SEED_OFFSE
                        tuning_seeds, validation_seeds)
 from .parametrisation import (coordinate_names, default_params, expand_params, gains_from_multipliers, gains_from_theta, multipliers,
                               param_sets, parameter_names)
-from .problem import GRADIENT_MODES, OBJECTIVES, Problem, TuneSpec, cached_controller, check_spec, objective_from_surrogates
+from .problem import (GRADIENT_MODES, OBJECTIVES, Problem, TuneSpec, cached_controller, check_spec,
+                      objective_from_surrogates)
 from .robust import RANDOMISABLE, member_overrides, parse_randomise
 from .report import (BEFORE_AFTER_METRICS, before_after_rows, evaluate_gains, flyable, print_before_after,
                      print_result, result_meta, summarize_rows, write_run, write_table)
 
 __all__ = [
-    "BEFORE_AFTER_METRICS", "DEFAULT_TUNING_HORIZON_S", "GRADIENT_MODES", "OBJECTIVES", "REPORTED", "Problem", "TuneResult",
+    "BEFORE_AFTER_METRICS", "DEFAULT_TUNING_HORIZON_S", "GRADIENT_MODES", "OBJECTIVES", "REPORTED", "Problem",
+    "TuneResult",
     "TuneSpec", "before_after_rows", "cached_controller", "check_spec", "default_params", "evaluate_gains",
     "flyable", "format_progress", "gains_from_theta", "multipliers", "objective_from_surrogates",
     "parameter_names", "print_before_after", "print_result", "result_meta", "summarize_rows", "tune",

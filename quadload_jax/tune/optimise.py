@@ -187,8 +187,8 @@ def tune(
         square mission in ``dtype``.
       switching: SMC switching during tuning ('sat' or 'tanh').  bound: gains stay within
         [base / bound, base * bound].  clip_norm: global-norm clip of the gradient on theta.
-      gradient: 'forward' (jacfwd), 'reverse' or 'checkpoint' (reverse, recomputing each log interval).  schedule: 'cosine' (decay from lr to lr_final_frac * lr
-        over the run) or 'constant'.  temps, band_deg: surrogate temperatures and band (deg).
+      gradient: 'forward' (jacfwd), 'reverse' or 'checkpoint' (reverse, recomputing each log interval).
+        schedule: 'cosine' (decay from lr to lr_final_frac * lr over the run) or 'constant'.  temps, band_deg: surrogate temperatures and band (deg).
       params: names of the tuned parameters (default :func:`.parametrisation.default_params`).
       rho_tilt, rho_sat: penalty weights.  robust_temperature: soft worst case temperature (relative).
       progress: called with one line per step (None: silent).
