@@ -14,7 +14,7 @@ updates <- RK4 physics steps -- with the hot loop reformulated for throughput:
 - per-run constants of the vector field are computed once (:class:`~quadload_jax.flat_plant.FlatConstants`).
 
 Covered: rigid cable, clipping mixer, no motor dynamics, air, sensing or latency, no load schedule, release or
-slack start, a controller with a ``flat`` form.  A log sample is computed as the reference path computes it
+slack start, a controller with a ``flat`` form (or ``VIA_APPLY``: its own ``apply``, the MPC).  A log sample is computed as the reference path computes it
 (from the sample's state, with the reference vector field), so logs and metrics mean the same things.
 """
 
@@ -25,9 +25,9 @@ import jax.numpy as jnp
 
 from . import plant
 from .controllers.common import Observation
-from .controllers.flat import FlatObservation
+from .controllers.flat import VIA_APPLY, FlatObservation
 from .fusion import computed_once
-from .flat_plant import (attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
+from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
                          forces_to_speeds, mix_clip, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
 from .missions import mission_reference
@@ -52,9 +52,11 @@ def _finite(y) -> jnp.ndarray:
 
 
 def fast_rollout(params, gains, mission, init_state: plant.State, controller, config: SimConfig, *,
-                 episodes=None, keep_log: bool = True, band_deg: float = 0.2) -> RolloutResult:
+                 episodes=None, keep_log: bool = True, band_deg: float = 0.2, batch_axis=None) -> RolloutResult:
     """:func:`quadload_jax.rollout.rollout` for a configuration the fast path :func:`covers` (pure, unjitted;
-    the same arguments, result and semantics).  ``init_state`` is one run's :class:`~quadload_jax.plant.State`."""
+    the same arguments, result and semantics).  ``init_state`` is one run's :class:`~quadload_jax.plant.State`.
+    A controller whose ``flat`` is :data:`~quadload_jax.controllers.flat.VIA_APPLY` is called through its own
+    ``apply`` on the unflattened state (with ``batch_axis`` where it takes one)."""
     dt = config.dt
     k = controller.control_every
     flat = controller.flat
@@ -63,6 +65,8 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     dtype = init_state.vel.dtype
     dt_ctrl = k * dt
     const = flat_constants(params)
+    via_apply = flat == VIA_APPLY
+    batch_kw = {"batch_axis": batch_axis} if controller.takes_batch_axis else {}
 
     def ref_fn(tt):
         return mission_reference(mission, tt)
@@ -84,9 +88,14 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
         t = i * dt
         trig = attitude_trig(y)
         accel = ((y.vx - prev_vel[0]) / dt, (y.vy - prev_vel[1]) / dt, (y.vz - prev_vel[2]) / dt)
-        ref, dref = reference_with_rate(t)
-        cmd, ctrl_state, euler_d = flat.apply(gains, params, ctrl_state, FlatObservation(y, accel, trig), ref, dref,
-                                              dt_ctrl)
+        if via_apply:
+            obs = Observation(state=unflatten_state(y), accel=jnp.stack(accel))
+            u, ctrl_state, info = controller.apply(gains, params, ctrl_state, obs, ref_fn, t, dt_ctrl, **batch_kw)
+            cmd, euler_d = Inputs(*[u[j] for j in range(4)]), tuple(info["desired_euler"][j] for j in range(3))
+        else:
+            ref, dref = reference_with_rate(t)
+            cmd, ctrl_state, euler_d = flat.apply(gains, params, ctrl_state, FlatObservation(y, accel, trig), ref,
+                                                  dref, dt_ctrl)
         forces, saturated = mix_clip(params, cmd)
         status = status | jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
         inputs = computed_once(forces_to_inputs(params, forces))
@@ -131,7 +140,8 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     ref_ctrl0 = controller.init(gains, params, Observation(init_state, jnp.zeros(3, dtype)), ref_fn,
                                 jnp.zeros((), dtype))
     y0 = flatten_state(init_state)
-    carry0 = (y0, flat.init(gains, params, ref_ctrl0), (y0.vx, y0.vy, y0.vz), jnp.zeros((), jnp.int32),
+    carry0 = (y0, ref_ctrl0 if via_apply else flat.init(gains, params, ref_ctrl0), (y0.vx, y0.vy, y0.vz),
+              jnp.zeros((), jnp.int32),
               jnp.zeros((), jnp.int32))
     acc0 = online_init(episodes, dtype) if episodes is not None else None
     body = jax.checkpoint(log_step, prevent_cse=False) if config.checkpoint else log_step

@@ -134,7 +134,7 @@ def rollout(
         raise ValueError("duration shorter than one log interval")
     if covers(controller, config, load_schedule=load_schedule, init_cable=init_cable, release_time=release_time):
         return fast_rollout(params, gains, mission, init_state, controller, config, episodes=episodes,
-                            keep_log=keep_log, band_deg=band_deg)
+                            keep_log=keep_log, band_deg=band_deg, batch_axis=batch_axis)
     dtype = init_state.vel.dtype
     ref_fn = lambda tt: mission_reference(mission, tt)  # noqa: E731
     dt_ctrl = k * dt
@@ -160,6 +160,8 @@ def rollout(
         if load_schedule is None:
             return params
         return params._replace(load_mass=load_mass_at(load_schedule, tt).astype(params.load_mass.dtype))
+
+    batch_kw = {"batch_axis": batch_axis} if controller.takes_batch_axis else {}
 
     # The carry's extras (present only for the features compiled in): actual rotor speeds, the delay line,
     # the turbulence filter state and its held gust velocity.
@@ -247,7 +249,7 @@ def rollout(
         if aero:
             tstate = turbulence_step(environment.wind, ex["turb"], jax.random.fold_in(key_i, 1), dt_ctrl)
             ex = dict(ex, turb=tstate, gust=turbulence_velocity(environment.wind, tstate))
-        cmd, ctrl_state, info = controller.apply(gains, params, ctrl_state, obs, ref_fn, t, dt_ctrl)
+        cmd, ctrl_state, info = controller.apply(gains, params, ctrl_state, obs, ref_fn, t, dt_ctrl, **batch_kw)
         rotor_speeds, mix_bits = _mix_status(model.mixer, params, cmd)
         status = status | mix_bits
         # Velocity one physics step before the end of this control period (for the next measurement).

@@ -148,7 +148,8 @@ MASSES = [0.001, 0.1, 0.3, 0.5, 0.9, 1.5]  # the last two beyond the thrust limi
 
 
 @pytest.mark.x64
-@pytest.mark.parametrize("name", ["pd", pytest.param("smc-sat", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("name", ["pd", pytest.param("smc-sat", marks=pytest.mark.slow),
+                                  pytest.param("mpc", marks=pytest.mark.slow)])
 def test_fast_rollout_agrees_with_the_reference_over_ten_seconds_in_float32(name):
     """The issue's criterion: final states within 1e-5 (relative to the state's norm) over a 10 s mission in
     float32 for normal runs; saturating runs within the float32-vs-float64 difference; statuses identical."""
@@ -169,17 +170,28 @@ def test_fast_rollout_agrees_with_the_reference_over_ten_seconds_in_float32(name
     d_fast = np.linalg.norm(finals["fast"] - finals["ref"], axis=1) / norm
     d_f32 = np.linalg.norm(finals["ref"] - finals["ref64"], axis=1) / norm
     normal = statuses["ref"] & plant.STATUS_SATURATED == 0
-    assert normal.sum() >= 3 and (~normal).sum() >= 1
+    # (the MPC's bounds keep its mixer out of saturation even at 1.5 kg)
+    assert normal.sum() >= 3 and ((~normal).sum() >= 1 or name == "mpc")
+    d_fast64 = np.linalg.norm(finals["fast"] - finals["ref64"], axis=1) / norm
+    if name == "mpc":
+        # The MPC's closed loop amplifies rounding (its predictor's high-gain disturbance state): over 10 s in
+        # float32 any two evaluations differ by ~1e-4 of the state (the reference's own float32 error 2e-5 to
+        # 1.1e-4; fast vs reference 4e-7 to 4.7e-4, at 0.001 kg).  Held: the fast path's float32 run is as close
+        # to float64 as the reference's (within 5x; measured 3.6e-4 against 1.1e-4 at 0.001 kg, <= 1.7x elsewhere);
+        # the equations themselves agree to 1e-9 in float64 (test_fast_rollout_equals_the_reference_in_float64).
+        assert np.all(d_fast64 <= 5.0 * d_f32 + 1e-6), (d_fast64, d_f32)
+        return
     # PD: <= 2e-7 measured; SMC-sat: <= 1.0e-5, a twentieth of the reference's own float32 error there
     assert np.all(d_fast[normal] <= np.maximum(1e-5, 0.1 * d_f32[normal])), (d_fast, d_f32)
     assert np.all(d_fast[~normal] <= 3.0 * d_f32[~normal] + 1e-6), (d_fast, d_f32)
 
 
 @pytest.mark.x64
-@pytest.mark.parametrize("name", ["pd", "smc-sat", "pd-every-5"])
+@pytest.mark.parametrize("name", ["pd", "smc-sat", "pd-every-5", "mpc"])
 def test_fast_rollout_equals_the_reference_in_float64(name):
     """Same equations: in float64 the two paths agree to ~1e-12 over 2 s, metrics and log included (also a PD
-    updated every 5 physics steps: the held command).  Not the paper's sign-SMC: at hover its S = 0 exactly
+    updated every 5 physics steps: the held command, and the MPC, run through its own apply every 10 steps;
+    at 0.6 kg its altitude QP's thrust bound binds, so both of its solver's branches run).  Not the paper's sign-SMC: at hover its S = 0 exactly
     on one path and 1e-16 on the other switches sign(S) by k, a limit cycle that grows any rounding
     difference to centimetres (its law is compared step by step above)."""
     ctrl, gains = get_controller(name.replace("-every-5", ""), dtype=f64)
@@ -221,7 +233,8 @@ def test_fast_path_covers_only_what_it_implements():
     mpc, _ = get_controller("mpc")
     assert covers(pd, SimConfig())
     assert not covers(pd, SimConfig(fast=False))
-    assert not covers(mpc, SimConfig())
+    assert covers(mpc, SimConfig())  # through its own apply (controllers.flat.VIA_APPLY)
+    assert not covers(mpc, SimConfig(fast=False))
     for model in (PlantModel(mixer="priority"), PlantModel(motors=True), PlantModel(aero=True),
                   PlantModel(sensing=True), PlantModel(latency=1), PlantModel(cable="hybrid")):
         assert not covers(pd, SimConfig(model=model)), model

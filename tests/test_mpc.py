@@ -1,10 +1,11 @@
 """MPC (Sec. 3.3): condensed prediction, QP solver, Kalman predictor, closed loop, vmap, gradients.
 
-K (the fixed number of accelerated projected-gradient iterations) was chosen on QPs captured from the
-square mission (``capture_qps`` below, with the warm start the controller really uses); the relative
-suboptimality (J_K - J*)/|J*| against the exact solution (tests/qp_reference.py) is held to the bounds
-documented in docs/model.md, 'Controllers' by ``test_captured_mission_qps_suboptimality`` (run with -s to
-see the quantiles).  QP, conditioning and gradient checks run in float64 (``x64``); the closed loops run
+The MPC solves each per-axis QP exactly where no bound binds and by K accelerated projected-gradient
+iterations where one does (``qp.solve_box``; K chosen on QPs captured in closed loop,
+``benchmarks/bench_mpc.py``); the relative suboptimality (J - J*)/|J*| of the solves on QPs captured from
+the square mission (``capture_qps`` below, with the warm start the controller really uses) against the exact
+solution (tests/qp_reference.py) is held to the bounds documented in docs/model.md, 'Controllers' by
+``test_captured_mission_qps_suboptimality`` (run with -s to see the quantiles).  QP, conditioning and gradient checks run in float64 (``x64``); the closed loops run
 in the float32 default.
 """
 
@@ -32,10 +33,11 @@ F64 = jnp.float64
 PIECE = SimConfig(duration=20.0)
 ATOL = 1e-4  # m: batched against single runs in float32 (the QPs amplify rounding to ~2e-5 m over 20 s)
 
-#: Documented relative suboptimality of the K = 60 solves on the mission's QPs (docs/model.md,
-#: 'Controllers'): 99th percentile and maximum, translation and attitude.
-SUBOPT_P99 = {"trans": 6.4e-5, "rot": 1.0e-4}
-SUBOPT_MAX = {"trans": 1.0e-3, "rot": 2.3e-4}
+#: Relative suboptimality of the MPC's solves on the mission's QPs at 0.3 kg in float64 (docs/model.md,
+#: 'Controllers'): no bound binds there, so the solver returns the exact minimiser (measured <= 8.2e-16;
+#: the K = 60 iterations alone had 99th percentiles of 6.4e-5 / 1.0e-4): 90th percentile and maximum.
+SUBOPT_P99 = {"trans": 1e-12, "rot": 1e-12}
+SUBOPT_MAX = {"trans": 1e-11, "rot": 1e-11}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -219,6 +221,74 @@ def test_qp_jit_vmap_and_gradient():
     expect = np.zeros(12)
     expect[free] = -np.linalg.solve(hf, np.asarray(w)[free])
     np.testing.assert_allclose(np.asarray(grad), expect, atol=1e-6)
+
+
+@pytest.mark.x64
+def test_prepare_inverse_and_its_derivative_are_exact():
+    """``inverse_scaled`` (eigen-decomposition + one Newton-Schulz step, no LU) is Hs^-1 to rounding and its
+    derivative is the inverse's, -X dHs X (against central differences)."""
+    rng = np.random.default_rng(7)
+    h, _, _, _ = random_box_qp(rng, 25, 300.0)
+    d = rng.standard_normal((25, 25))
+    d = jnp.asarray(d + d.T)
+    q = qp.prepare(jnp.asarray(h))
+    np.testing.assert_allclose(np.asarray(q.inverse_scaled @ q.hessian_scaled), np.eye(25), atol=1e-12)
+    probe = jnp.asarray(rng.standard_normal((25, 25)))
+    fn = lambda e: jnp.sum(probe * qp.prepare(jnp.asarray(h) + e * d).inverse_scaled)  # noqa: E731
+    grad = jax.grad(fn)(0.0)
+    eps = 1e-6
+    np.testing.assert_allclose(float(grad), float((fn(eps) - fn(-eps)) / (2 * eps)), rtol=1e-6)
+
+
+@pytest.mark.x64
+def test_solve_box_is_exact_where_no_bound_binds_and_iterates_where_one_does():
+    """Inside the box the unconstrained minimiser -H^-1 f is returned (exact, better than K iterations); with a
+    binding bound the K iterations, the same arithmetic as ``solve``.  In a named batch each member gets its own
+    branch's result whatever the others need, and the iterations are skipped when no member needs them."""
+    rng = np.random.default_rng(8)
+    h, f, _, _ = random_box_qp(rng, 25, 200.0)
+    q = qp.prepare(jnp.asarray(h))
+    u_star = -np.linalg.solve(h, f)
+    wide = (jnp.full(25, -10.0 * np.abs(u_star).max()), jnp.full(25, 10.0 * np.abs(u_star).max()))
+    tight = (jnp.full(25, -0.5 * np.abs(u_star).max()), jnp.full(25, 0.5 * np.abs(u_star).max()))
+    f = jnp.asarray(f)
+    u_free = qp.solve_box(q, f, *wide, iters=5)
+    np.testing.assert_allclose(np.asarray(u_free), u_star, rtol=1e-10, atol=1e-12)
+    assert not np.allclose(np.asarray(qp.solve(q, f, *wide, iters=5)), u_star, atol=1e-6)  # 5 iterations are not
+    u_bound = qp.solve_box(q, f, *tight, iters=60)
+    np.testing.assert_array_equal(np.asarray(u_bound), np.asarray(qp.solve(q, f, *tight, iters=60)))
+    # a named batch: one member unconstrained, one bound
+    lo = jnp.stack([wide[0], tight[0]])
+    hi = jnp.stack([wide[1], tight[1]])
+    batched = jax.jit(jax.vmap(lambda lo, hi: qp.solve_box(q, f, lo, hi, iters=60, batch_axis="runs"),
+                               axis_name="runs"))
+    out = np.asarray(batched(lo, hi))
+    np.testing.assert_allclose(out[0], np.asarray(u_free), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(out[1], np.asarray(u_bound), rtol=1e-12, atol=1e-14)
+    both_free = np.asarray(batched(jnp.stack([wide[0]] * 2), jnp.stack([wide[1]] * 2)))
+    np.testing.assert_allclose(both_free, np.stack([u_free] * 2), rtol=1e-12, atol=1e-14)
+    hlo = batched.lower(lo, hi).as_text()
+    assert "stablehlo.case" in hlo or "stablehlo.if" in hlo  # a real branch, not a select of both
+    # the unconstrained branch differentiates exactly: d(w'u)/df = -H^-1 w
+    w = jnp.asarray(rng.standard_normal(25))
+    g = jax.grad(lambda ff: w @ qp.solve_box(q, ff, *wide, iters=5))(f)
+    np.testing.assert_allclose(np.asarray(g), -np.linalg.solve(h, np.asarray(w)), rtol=1e-9, atol=1e-12)
+
+
+def test_mpc_member_result_does_not_depend_on_the_batch():
+    """A light-load member's MPC run is the same beside a member whose altitude QP binds (0.6 kg: its QPs
+    iterate) as beside another light one (the iterations skipped): the branch is each member's own."""
+    from quadload_jax.batch import batch_params, hover_states, run_batch
+
+    ctrl, gains = mpc.make_mpc(), mpc.mpc_gains()
+    m = square_mission()
+    cfg = SimConfig(duration=3.0)
+    out = []
+    for masses in ([0.05, 0.6], [0.05, 0.2]):
+        pb = batch_params(make_params(), load_mass=jnp.asarray(masses, jnp.float32))
+        res = run_batch(pb, gains, m, hover_states(pb, m), ctrl, cfg, keep_log=True)
+        out.append(np.asarray(res.log.quad_pos[0]))
+    np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-6)
 
 
 @pytest.fixture(scope="module")

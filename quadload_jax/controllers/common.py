@@ -44,6 +44,10 @@ class Controller(NamedTuple):
     #: the same law on scalars for the rollout's fast path (:class:`~quadload_jax.controllers.flat.FlatController`),
     #: or None (the rollout then takes its reference path)
     flat: Any = None
+    #: ``apply`` takes a keyword ``batch_axis``: the axis name of the rollout's enclosing ``vmap`` over runs
+    #: (None outside one), for branches that run only when some member of the batch needs them
+    #: (:func:`quadload_jax.integrators.batch_cond`); False: ``apply`` is called without it
+    takes_batch_axis: bool = False
 
 
 def yaw_frame(vec_xy, yaw):

@@ -43,6 +43,13 @@ class FlatController(NamedTuple):
     apply: Callable[..., Any]
 
 
+#: ``Controller.flat`` of a controller the fast path runs through its own ``apply``: the fast plant, mixer and
+#: loop, with the controller's reference implementation called once per control instant on the state
+#: unflattened (worth it for a controller that updates every several physics steps and costs more than the
+#: conversion, e.g. the MPC every 10 ms).
+VIA_APPLY = FlatController(init=None, apply=None)
+
+
 def tilt_command_with_rate(a, da, obs: FlatObservation, mass_model, gravity, tilt_limit, yaw, dyaw):
     """Eq. 13 (:func:`quadload_jax.controllers.common.tilt_command`) and its time derivative along the motion.
 

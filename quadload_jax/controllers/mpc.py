@@ -43,7 +43,12 @@ Offset-free estimator: W = V = 1e-4 I on the model states as in Eq. 17; the dist
 ``noise_w_dist`` (default 10), because with the paper's 1e-4 for them too the disturbance estimate is too
 slow for the load's weight.  The plain form (the Eq. 16 state only) has no integral action.
 
-Iterations: K = K_att = 60 by default, chosen on QPs captured in closed loop against an exact solver.
+Solver: each per-axis QP is solved exactly by its unconstrained minimiser -H^-1 f where that lies inside the
+box, by K (K_att) = 60 accelerated projected-gradient iterations from the shifted warm start only where a bound
+binds (:func:`quadload_jax.controllers.qp.solve_box`; per axis, and in a batch only when some member needs
+them); ``unconstrained_first=False`` iterates always (the solver before).  K was chosen on QPs captured in
+closed loop against an exact solver (``benchmarks/bench_mpc.py``).  The fast path runs this controller through
+its own ``apply`` (``flat=VIA_APPLY``) on the fast plant.
 
 The choices above, their measured conditioning, closed-loop comparisons and QP suboptimality are in
 docs/model.md, 'Controllers'.
@@ -62,6 +67,7 @@ from ..params import GRAVITY, SMALL_ANGLE_LIMIT, TABLE1, max_total_thrust
 from ..plant import euler_rates
 from . import kalman, qp
 from .common import Controller, Observation, yaw_frame
+from .flat import VIA_APPLY
 
 DEFAULT_DT_MPC = 0.05
 DEFAULT_DT_ATT = 0.01
@@ -323,6 +329,7 @@ def make_mpc(
     debug_info: bool = False,
     unroll: int = 1,
     noise_v_att: float | None = None,
+    unconstrained_first: bool = True,
 ) -> Controller:
     """The cascaded MPC as a :class:`Controller` (cached: equal arguments give the identical object).
 
@@ -344,16 +351,35 @@ def make_mpc(
       precondition: Jacobi-scale the QPs (``False`` for comparison only).
       debug_info: add the QP data (f, bounds, warm start, solution) to the info dict.
       unroll: unroll factor of the QP iteration scan (speed knob).
+      unconstrained_first: solve each per-axis QP exactly by its unconstrained minimiser -H^-1 f where
+        that lies inside the box, and by the K iterations only where a bound binds
+        (:func:`quadload_jax.controllers.qp.solve_box`; in a batch the iterations run only when some
+        member needs them).  ``False``: the K iterations always (the solver before; for comparison).
     """
     return _make_mpc(float(dt_mpc), float(dt_att), int(horizon), int(K), int(K_att), str(estimator),
                      str(discretization), float(physics_dt), float(noise_w), float(noise_v),
                      None if noise_w_dist is None else float(noise_w_dist), bool(precondition),
-                     bool(debug_info), int(unroll), None if noise_v_att is None else float(noise_v_att))
+                     bool(debug_info), int(unroll), None if noise_v_att is None else float(noise_v_att),
+                     bool(unconstrained_first))
+
+
+def solve_axes(qp3: qp.BoxQP, f, lo, hi, u0, iters: int, unroll: int = 1, unconstrained_first: bool = True,
+               batch_axis=None):
+    """The three per-axis box QPs of one subsystem (every argument with a leading axis 3), (3, N).
+
+    With ``unconstrained_first`` each axis is :func:`~quadload_jax.controllers.qp.solve_box` on its own:
+    one axis whose bound binds (the altitude axis at the thrust ceiling) iterates without making the
+    others do so.  Otherwise the three :func:`~quadload_jax.controllers.qp.solve` run vmapped."""
+    if not unconstrained_first:
+        return jax.vmap(lambda q, f, lo, hi, u0: qp.solve(q, f, lo, hi, u0, iters, unroll))(qp3, f, lo, hi, u0)
+    return jnp.stack([qp.solve_box(jax.tree_util.tree_map(lambda x: x[j], qp3), f[j], lo[j], hi[j], u0[j], iters,
+                                   unroll, batch_axis) for j in range(3)])
 
 
 @functools.lru_cache(maxsize=None)
 def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretization, physics_dt, noise_w,
-              noise_v, noise_w_dist, precondition, debug_info, unroll, noise_v_att=None) -> Controller:
+              noise_v, noise_w_dist, precondition, debug_info, unroll, noise_v_att=None,
+              unconstrained_first=True) -> Controller:
     if estimator not in kalman.ESTIMATORS:
         raise ValueError(f"estimator must be one of {kalman.ESTIMATORS}, got {estimator!r}")
     if horizon < 3:
@@ -393,10 +419,7 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         return MPCState(trans_qp=prep(h_t), rot_qp=prep(h_r), trans_xhat=xt, trans_now=jnp.zeros(3, dtype),
                         trans_plan=z, rot_xhat=xr, rot_plan=z, trans_gain=k_t)
 
-    solve_t = jax.vmap(lambda q, f, lo, hi, u0: qp.solve(q, f, lo, hi, u0, iters, unroll))
-    solve_r = jax.vmap(lambda q, f, lo, hi, u0: qp.solve(q, f, lo, hi, u0, iters_att, unroll))
-
-    def apply(gains, params, cs: MPCState, obs: Observation, reference_fn, t, dt):
+    def apply(gains, params, cs: MPCState, obs: Observation, reference_fn, t, dt, batch_axis=None):
         if abs(dt - dt_att) > 1e-9 * max(dt_att, 1.0):
             raise ValueError(f"MPC built for a controller period of {dt_att} s (dt_att) but called every "
                              f"{dt} s: build it with make_mpc(physics_dt=SimConfig.dt)")
@@ -419,7 +442,7 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
             f = axis_linear_terms(tax, y_t, s_t, bt, xhat, ref, u_k)
             lo, hi = (v.astype(dtype) for v in trans_bounds(gains, params, horizon))
             u0 = _shift(cs.trans_plan)
-            plan = solve_t(cs.trans_qp, f, lo, hi, u0)
+            plan = solve_axes(cs.trans_qp, f, lo, hi, u0, iters, unroll, unconstrained_first, batch_axis)
             dbg = dict(f=f, lo=lo, hi=hi, u0=u0, u=plan, updated=jnp.ones((), bool))
             return cs._replace(trans_xhat=xhat, trans_now=u_k, trans_plan=plan), dbg
 
@@ -450,7 +473,7 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         lo_r = jnp.broadcast_to(lo_u[:, None], (3, horizon))
         hi_r = jnp.broadcast_to(hi_u[:, None], (3, horizon))
         u0_r = _shift(cs.rot_plan)
-        plan_r = solve_r(cs.rot_qp, f_r, lo_r, hi_r, u0_r)
+        plan_r = solve_axes(cs.rot_qp, f_r, lo_r, hi_r, u0_r, iters_att, unroll, unconstrained_first, batch_axis)
         cs = cs._replace(rot_xhat=xr, rot_plan=plan_r)
 
         inputs = jnp.concatenate([u1[None], u_n])
@@ -467,4 +490,5 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         return inputs, cs, info
 
     name = "mpc" if (estimator == "offset_free") else f"mpc({estimator})"
-    return Controller(name=name, init=init, apply=apply, control_every=every)
+    # the fast path runs it through this apply (flat.VIA_APPLY): its plant and loop, this law every dt_att
+    return Controller(name=name, init=init, apply=apply, control_every=every, flat=VIA_APPLY, takes_batch_axis=True)

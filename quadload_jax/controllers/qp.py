@@ -31,6 +31,15 @@ solution on the active set).  Convergence: for this constant-momentum method the
 
 (tested on random problems); a warm start (the previous MPC solution shifted by one step) makes the
 initial gap small in closed loop.  Measured suboptimality of the MPC's QPs: docs/model.md, 'Controllers'.
+
+Exact where no bound binds (:func:`solve_box`, what the MPC uses): the unconstrained minimiser
+-H^-1 f (one product with the inverse :func:`prepare` computed) is the box QP's solution whenever it lies
+inside the box; only otherwise do the iterations run, and in a named batch only when some member needs
+them.  In the MPC's closed loop the attitude QPs never bind and the translational ones only at the thrust
+ceiling with heavy loads, so this is both exact and far cheaper than K iterations.
+
+:func:`prepare` uses no LAPACK (:func:`jacobi_eigh`): jax's batched LAPACK kernels on the CPU re-enter the
+runtime's thread pool and intermittently deadlocked a rollout that held them.
 """
 
 from __future__ import annotations
@@ -39,6 +48,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from ..integrators import batch_cond
 
 
 class BoxQP(NamedTuple):
@@ -51,6 +63,8 @@ class BoxQP(NamedTuple):
       step: 1 / lambda_max(Hs), ().
       momentum: (sqrt(kappa) - 1) / (sqrt(kappa) + 1), ().
       kappa: condition number lambda_max(Hs) / lambda_min(Hs) actually used, ().
+      inverse_scaled: Hs^-1, (n, n), for the exact unconstrained minimiser (:func:`solve_unconstrained`);
+        None in a BoxQP built by hand without it.
     """
 
     hessian: jnp.ndarray
@@ -59,6 +73,7 @@ class BoxQP(NamedTuple):
     step: jnp.ndarray
     momentum: jnp.ndarray
     kappa: jnp.ndarray
+    inverse_scaled: jnp.ndarray | None = None
 
 
 def condition_number(h):
@@ -70,6 +85,49 @@ def condition_number(h):
 def jacobi_scale(h):
     """Diagonal scaling s = 1/sqrt(diag(H)), (..., n): ``diag(s) H diag(s)`` has a unit diagonal."""
     return 1.0 / jnp.sqrt(jnp.diagonal(h, axis1=-2, axis2=-1))
+
+
+def jacobi_eigh(a, sweeps: int = 10):
+    """Eigen-decomposition of a symmetric matrix by cyclic Jacobi rotations, in pure ``jnp`` (no LAPACK).
+
+    ``sweeps`` passes over the n (n - 1) / 2 off-diagonal pairs (static); the method converges
+    quadratically, to rounding in 6-8 sweeps for n = 25 (tested against NumPy).  Written out instead of
+    ``jnp.linalg.eigh`` because jax's batched LAPACK kernels fan out into the CPU runtime's thread pool and
+    can wait on it from inside it: a rollout whose program held them deadlocked intermittently (two hung
+    ``syevd``/``getrf`` calls, every pool thread waiting).  Not differentiated (callers stop its gradient).
+
+    Args:
+      a: (n, n) symmetric (vmap for batches).
+
+    Returns:
+      ``(w (n,) ascending, v (n, n))`` with ``a = v diag(w) v'``, the columns of ``v`` orthonormal.
+    """
+    n = a.shape[-1]
+    pairs = np.array([(p, q) for p in range(n - 1) for q in range(p + 1, n)] * sweeps, dtype=np.int32)
+    tiny = jnp.finfo(a.dtype).tiny
+
+    def rotate(carry, pq):
+        m, v = carry
+        p, q = pq[0], pq[1]
+        app, aqq, apq = m[p, p], m[q, q], m[p, q]
+        skip = jnp.abs(apq) <= tiny
+        theta = (aqq - app) / (2.0 * jnp.where(skip, 1.0, apq))
+        t = jnp.sign(theta) / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1.0))
+        t = jnp.where(skip, 0.0, jnp.where(theta == 0.0, 1.0, t))
+        c = 1.0 / jnp.sqrt(t * t + 1.0)
+        s = t * c
+        rp, rq = m[p], m[q]
+        m = m.at[p].set(c * rp - s * rq).at[q].set(s * rp + c * rq)
+        cp, cq = m[:, p], m[:, q]
+        m = m.at[:, p].set(c * cp - s * cq).at[:, q].set(s * cp + c * cq)
+        vp, vq = v[:, p], v[:, q]
+        v = v.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
+        return (m, v), None
+
+    (m, v), _ = jax.lax.scan(rotate, (a, jnp.eye(n, dtype=a.dtype)), jnp.asarray(pairs))
+    w = jnp.diagonal(m)
+    order = jnp.argsort(w)
+    return w[order], v[:, order]
 
 
 def prepare(h, precondition: bool = True) -> BoxQP:
@@ -85,14 +143,20 @@ def prepare(h, precondition: bool = True) -> BoxQP:
     # Extreme eigenvalues as Rayleigh quotients of the (gradient-stopped) eigenvectors: the same values,
     # and their derivative v'dHs v is the exact derivative of a simple eigenvalue, finite even where
     # eigenvalues coincide (differentiating eigh itself would divide by their differences).
-    _, vec = jnp.linalg.eigh(jax.lax.stop_gradient(hs))
-    vec = jax.lax.stop_gradient(vec)
+    w, vec = jax.lax.stop_gradient(jnp.vectorize(jacobi_eigh, signature="(n,n)->(n),(n,n)")(
+        jax.lax.stop_gradient(hs)))
     v_max, v_min = vec[..., :, -1], vec[..., :, 0]
     lmax = jnp.einsum("...i,...ij,...j->...", v_max, hs, v_max)
     lmin = jnp.einsum("...i,...ij,...j->...", v_min, hs, v_min)
     lmin = jnp.maximum(lmin, lmax * jnp.finfo(h.dtype).eps)
     kappa = lmax / lmin
     rk = jnp.sqrt(kappa)
+    # Hs^-1 from the same eigen-decomposition, then one Newton-Schulz step X (2 I - Hs X): its value is the
+    # inverse to rounding (the step squares the residual) and its derivative -X dHs X is the inverse's, exact
+    # (no LAPACK in the rollout's program: see jacobi_eigh)
+    x0 = jax.lax.stop_gradient(jnp.einsum("...ik,...k,...jk->...ij", vec, 1.0 / w, vec))
+    eye = jnp.eye(h.shape[-1], dtype=h.dtype)
+    inverse = x0 @ (2.0 * eye - hs @ x0)
     return BoxQP(
         hessian=h,
         scale=s,
@@ -100,6 +164,7 @@ def prepare(h, precondition: bool = True) -> BoxQP:
         step=1.0 / lmax,
         momentum=(rk - 1.0) / (rk + 1.0),
         kappa=kappa,
+        inverse_scaled=inverse,
     )
 
 
@@ -139,6 +204,41 @@ def solve(qp: BoxQP, f, lo, hi, u0=None, iters: int = 60, unroll: int = 1):
 
     (z, _), _ = jax.lax.scan(body, (z0, z0), None, length=iters, unroll=unroll)
     return s * z
+
+
+def solve_unconstrained(qp: BoxQP, f):
+    """The minimiser of 0.5 u' H u + f' u without bounds: u = -H^-1 f = -s * (Hs^-1 (s * f)), (n,).
+
+    One matrix-vector product with the inverse :func:`prepare` computed once (unbatched; vmap for
+    batches).  It is the box QP's exact solution whenever it lies inside the box."""
+    s = qp.scale
+    return -s * (qp.inverse_scaled @ (f * s))
+
+
+def solve_box(qp: BoxQP, f, lo, hi, u0=None, iters: int = 60, unroll: int = 1, batch_axis=None):
+    """The box QP solved exactly where no bound binds, by :func:`solve`'s iterations where one does.
+
+    The unconstrained minimiser (:func:`solve_unconstrained`) is computed first; if it lies inside the
+    box it *is* the solution (the KKT conditions hold with every multiplier zero) and is returned, exact
+    to rounding -- better than any fixed number of iterations.  Otherwise the result is
+    ``solve(qp, f, lo, hi, u0, iters, unroll)``, the same arithmetic as before.  With ``batch_axis`` (the
+    name of an enclosing ``vmap`` over runs) the iterations run only in calls where some member of the
+    batch needs them (:func:`quadload_jax.integrators.batch_cond`); each member's result is the one its
+    own test chooses, whatever the others do.  Differentiable: the unconstrained branch's derivative is
+    that of -H^-1 f, exact.
+
+    Args:
+      qp: from :func:`prepare` (with ``inverse_scaled``; unbatched, vmap for batches).
+      f, lo, hi, u0, iters, unroll: as :func:`solve`.
+      batch_axis: axis name of an enclosing named ``vmap`` (static), or None.
+
+    Returns:
+      u (n,), inside the box.
+    """
+    u_free = solve_unconstrained(qp, f)
+    bound = jnp.any((u_free < lo) | (u_free > hi))
+    return batch_cond(bound, lambda: solve(qp, f, lo, hi, u0, iters, unroll), lambda: u_free, batch_axis,
+                      all_branch=False)
 
 
 def projected_gradient_residual(h, f, lo, hi, u):

@@ -17,8 +17,9 @@ from .grid import LOAD_MASS, MISSION_SCALE, NOISE_SCALE, PEAK_ACCEL, PLANT_COLUM
 #: gives, bumps it, so that --resume never mixes chunks of two versions).  2: a scalar gain scaling of a
 #: variant (smc-sat, ...) scales its family's fields only; the MPC is built for the spec's dt.  3: the
 #: spec carries the plant preset, seed and settle time; the rows have the swing metrics (swing_rms_deg,
-#: t_swing_settle_s), which the chunks of a version-2 sweep lack.
-MANIFEST_VERSION = 3
+#: t_swing_settle_s), which the chunks of a version-2 sweep lack.  4: the MPC solves its QPs exactly where no
+#: bound binds (its rows move by up to the old solver's error) and runs on the fast plant.
+MANIFEST_VERSION = 4
 
 #: results.csv column of the plant preset's name (only when the plant is not ``paper``).
 PLANT = "plant"
