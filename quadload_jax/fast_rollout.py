@@ -14,8 +14,9 @@ updates <- RK4 physics steps -- with the hot loop reformulated for throughput:
 - per-run constants of the vector field are computed once (:class:`~quadload_jax.flat_plant.FlatConstants`).
 
 Covered: rigid cable, clipping mixer, no motor dynamics, air, sensing or latency, no load schedule, release or
-slack start, a controller with a ``flat`` form (or ``VIA_APPLY``: its own ``apply``, the MPC).  A log sample is computed as the reference path computes it
-(from the sample's state, with the reference vector field), so logs and metrics mean the same things.
+slack start, a controller with a ``flat`` form (or ``VIA_APPLY``: its own ``apply``, the MPC).  A log sample is
+computed as the reference path computes it (from the sample's state, with the reference vector field), so logs
+and metrics mean the same things.
 """
 
 from __future__ import annotations
@@ -141,8 +142,7 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
                                 jnp.zeros((), dtype))
     y0 = flatten_state(init_state)
     carry0 = (y0, ref_ctrl0 if via_apply else flat.init(gains, params, ref_ctrl0), (y0.vx, y0.vy, y0.vz),
-              jnp.zeros((), jnp.int32),
-              jnp.zeros((), jnp.int32))
+              jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     acc0 = online_init(episodes, dtype) if episodes is not None else None
     body = jax.checkpoint(log_step, prevent_cse=False) if config.checkpoint else log_step
     ((y, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None, length=n_log)
