@@ -7,7 +7,7 @@ Sections:
           at several load masses): how often a bound binds, the suboptimality (J - J*)/|J*| of the solver
           the MPC uses (exact where no bound binds, K iterations where one does) and of K = 5 ... 120
           iterations alone, warm and cold started, against an exact float64 solver (tests/qp_reference.py,
-          an active-set polish of L-BFGS-B).
+          an active-set polish of L-BFGS-B; the capture: tests/mpc_capture.py).
   speed   PD, the MPC as before (K iterations for every QP) and the MPC solving unconstrained QPs exactly,
           per simulated second at B = 1024 (load masses 0.005 ... 0.6 kg), one compiled program each,
           sharded over every core as `quadload sweep` does; target: MPC <= 3 x PD.
@@ -41,42 +41,17 @@ ITERS = (5, 10, 20, 30, 45, 60, 90, 120)
 def capture(mass: float, duration: float):
     """(infos, final controller state) of ``duration`` s of the square at ``mass`` (float32, debug_info)."""
     import jax
-    import jax.numpy as jnp
 
+    from mpc_capture import capture_qps
     from quadload_jax import plant
     from quadload_jax.controllers import mpc
-    from quadload_jax.controllers.common import Observation
-    from quadload_jax.integrators import rk4_step
-    from quadload_jax.mission import reference, square_mission
+    from quadload_jax.mission import square_mission
     from quadload_jax.params import make_params
-    from quadload_jax.rotors import mix
 
     p = make_params(mass)
     ctrl = mpc.make_mpc(debug_info=True)
-    g = mpc.mpc_gains()
-    m = square_mission()
-    s0 = plant.hover_state(p)
-    k, dt = ctrl.control_every, 1e-3
-    ref_fn = lambda tt: reference(m, tt)  # noqa: E731
-
-    def physics(carry, _):
-        state, speeds = carry
-        new, _ = rk4_step(lambda tt, y: plant.vector_field(p, y, speeds), 0.0, state, dt)
-        return (new, speeds), None
-
-    def ctrl_step(carry, _):
-        state, cs, prev_vel, i = carry
-        obs = Observation(state=state, accel=(state.vel - prev_vel) / dt)
-        cmd, cs, info = ctrl.apply(g, p, cs, obs, ref_fn, i * dt, k * dt)
-        speeds, _ = mix(p, cmd)
-        (state, _), _ = jax.lax.scan(physics, (state, speeds), None, length=k - 1)
-        last_vel = state.vel
-        (state, _), _ = physics((state, speeds), None)
-        return (state, cs, last_vel, i + k), info
-
-    cs0 = ctrl.init(g, p, Observation(s0, jnp.zeros(3)), ref_fn, 0.0)
-    n = int(round(duration / (k * dt)))
-    (_, cs, _, _), infos = jax.jit(lambda c: jax.lax.scan(ctrl_step, c, None, length=n))((s0, cs0, s0.vel, 0))
+    n = int(round(duration / (ctrl.control_every * 1e-3)))
+    infos, cs = capture_qps(p, mpc.mpc_gains(), square_mission(), plant.hover_state(p), ctrl, n_ctrl=n)
     return jax.device_get(infos), jax.device_get(cs)
 
 

@@ -3,7 +3,7 @@
 The MPC solves each per-axis QP exactly where no bound binds and by K accelerated projected-gradient
 iterations where one does (``qp.solve_box``; K chosen on QPs captured in closed loop,
 ``benchmarks/bench_mpc.py``); the relative suboptimality (J - J*)/|J*| of the solves on QPs captured from
-the square mission (``capture_qps`` below, with the warm start the controller really uses) against the exact
+the square mission (``mpc_capture.capture_qps``, with the warm start the controller really uses) against the exact
 solution (tests/qp_reference.py) is held to the bounds documented in docs/model.md, 'Controllers' by
 ``test_captured_mission_qps_suboptimality`` (run with -s to see the quantiles).  QP, conditioning and gradient checks run in float64 (``x64``); the closed loops run
 in the float32 default.
@@ -21,12 +21,12 @@ import pytest
 from quadload_jax import plant
 from quadload_jax.controllers import kalman, mpc, qp
 from quadload_jax.controllers.common import Observation
-from quadload_jax.integrators import rk4_step
 from quadload_jax.mission import reference, square_mission
 from quadload_jax.params import make_params
 from quadload_jax.rollout import SimConfig, rollout, simulate
 from quadload_jax.rotors import mix
 
+from mpc_capture import capture_qps
 from qp_reference import random_box_qp, solve_box_qp
 
 F64 = jnp.float64
@@ -44,36 +44,6 @@ SUBOPT_MAX = {"trans": 1e-11, "rot": 1e-11}
 # Helpers
 
 
-def capture_qps(params, gains, mission, init_state, controller, n_ctrl, physics_dt=1e-3):
-    """Closed loop (same ZOH scheme as rollout.py) returning the controller's info at every control step.
-
-    Needs a controller built with ``debug_info=True``.  Returns ``(infos, ctrl_state_final)`` with infos
-    stacked over the ``n_ctrl`` control steps.
-    """
-    k = controller.control_every
-    dt_ctrl = k * physics_dt
-    ref_fn = lambda tt: reference(mission, tt)  # noqa: E731
-
-    def physics(carry, _):
-        state, speeds = carry
-        new, _ = rk4_step(lambda tt, y: plant.vector_field(params, y, speeds), 0.0, state, physics_dt)
-        return (new, speeds), None
-
-    def ctrl(carry, _):
-        state, cs, prev_vel, i = carry
-        t = i * physics_dt
-        obs = Observation(state=state, accel=(state.vel - prev_vel) / physics_dt)
-        cmd, cs, info = controller.apply(gains, params, cs, obs, ref_fn, t, dt_ctrl)
-        speeds, _ = mix(params, cmd)
-        (state, _), _ = jax.lax.scan(physics, (state, speeds), None, length=k - 1)
-        last_vel = state.vel
-        (state, _), _ = physics((state, speeds), None)
-        return (state, cs, last_vel, i + k), info
-
-    cs0 = controller.init(gains, params, Observation(init_state, jnp.zeros(3)), ref_fn, 0.0)
-    (_, cs, _, _), infos = jax.jit(
-        lambda c: jax.lax.scan(ctrl, c, None, length=n_ctrl))((init_state, cs0, init_state.vel, 0))
-    return infos, cs
 
 
 def _errors(res):
