@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 
 from .commands import critical_mass, simulate, sweep, tune
+from .commands.compile_cache import set_compile_cache
 from .commands.common import CLIError, Parser
 
 #: subcommand -> its module in :mod:`quadload_jax.commands` (``add_parser``, ``run``).
@@ -22,6 +23,11 @@ def build_parser() -> Parser:
     sub = parser.add_subparsers(dest="command", parser_class=Parser)
     for module in COMMANDS.values():
         module.add_parser(sub)
+    for command in sub.choices.values():
+        command.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                             help="directory of the on-disk cache of compiled programs, or 'off' (default: "
+                                  "$QUADLOAD_COMPILE_CACHE, else ~/.cache/quadload_jax/xla): a later run of "
+                                  "the same programs loads them instead of compiling")
     return parser
 
 
@@ -34,6 +40,7 @@ def main(argv=None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
+        set_compile_cache(args.compile_cache)
         return COMMANDS[args.command].run(args)
     except CLIError as e:
         print(f"quadload: error: {e}", file=sys.stderr)

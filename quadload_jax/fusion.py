@@ -18,7 +18,22 @@ from __future__ import annotations
 import jax
 
 
+@jax.custom_jvp
+def _once(v):
+    return v / (1.0 + 0.0 * v)
+
+
+@_once.defjvp
+def _once_jvp(primals, tangents):
+    (v,), (dv,) = primals, tangents
+    # the tangent marked the same way (a divide by the primal's runtime one: linear in dv, so reverse mode
+    # transposes it); the default rule's ``dv / y - v dy / y**2`` ends in a cheap add that XLA copied into
+    # every consumer: the forward-mode program of the fast PD rollout (float64, 1.5 s) was 23.5 MB of optimised
+    # HLO and compiled in 63 s, against 3.0 MB and 6.5 s with this rule
+    return _once(v), dv / (1.0 + 0.0 * v)
+
+
 def computed_once(x):
     """``x`` (an array or a pytree of arrays), unchanged in value, marked for XLA to compute once and share
-    instead of recomputing it in every fused consumer (module docstring)."""
-    return jax.tree_util.tree_map(lambda v: v / (1.0 + 0.0 * v), x)
+    instead of recomputing it in every fused consumer (module docstring); its tangent is marked too."""
+    return jax.tree_util.tree_map(_once, x)

@@ -5,6 +5,8 @@ command run in-process with ``--x64`` does not leak into the next test.  A modul
 fixture is built before this per-test switch: one that needs float64 builds its inputs inside
 ``with jax.enable_x64(True):``."""
 
+import os
+
 import jax
 import pytest
 
@@ -12,6 +14,9 @@ import pytest
 def pytest_configure(config):
     config.addinivalue_line("markers", "x64: run this test with jax_enable_x64 on (float64)")
     jax.config.update("jax_enable_x64", False)  # whatever JAX_ENABLE_X64 says: module fixtures too
+    # commands run in-process (and the CLI subprocesses the tests start) compile afresh and write no cache,
+    # unless a test names one (tests/test_compile_cache.py)
+    os.environ["QUADLOAD_COMPILE_CACHE"] = "off"
 
 
 @pytest.fixture(autouse=True)

@@ -95,6 +95,7 @@ def test_a_released_load_falls_freely_and_lands(cable):
     assert int(res.status) & plant.STATUS_FATAL == 0
 
 
+@pytest.mark.slow  # CI time (54 s); vmap over members in different cable modes equals a loop: tests/test_cable.py
 def test_a_batch_with_members_in_different_modes_equals_a_loop():
     sc = parse_scenario("pickup:rate=0.5,height=1")
     base = make_params(0.3)

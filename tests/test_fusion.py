@@ -53,3 +53,38 @@ def test_the_attitude_trig_is_computed_once_per_rk4_stage(monkeypatch):
     if unmarked["sine"] <= 4:
         pytest.skip(f"this XLA no longer duplicates the unmarked trig ({unmarked}): the marks may be removable")
     assert unmarked["sine"] > 4 and unmarked["cosine"] > 4
+
+
+def _tangent_multiplies(mark) -> int:
+    """Multiply instructions in the compiled forward-mode derivative (d/d load_mass, vmapped over 64 members)
+    of two RK4 steps of the vector field, with ``mark`` as the sharing device."""
+    p1 = make_params(0.3)
+    p = batch_params(p1, load_mass=jnp.linspace(0.1, 0.5, 64))
+    s = jax.vmap(plant.hover_state)(p)
+    s = s._replace(euler=s.euler + jnp.asarray([0.01, -0.02, 0.3]))
+    w = jax.vmap(plant.hover_rotor_speeds)(p)
+
+    def steps(m, ss, ww):
+        y = ss
+        for _ in range(2):
+            y = rk4_step(lambda t, yy: plant.vector_field(p1._replace(load_mass=m), yy, ww), 0.0, y, 1e-3)[0]
+        return y
+
+    def value_and_tangent(m, ss, ww):
+        return jax.jvp(lambda mm: steps(mm, ss, ww), (m,), (jnp.ones_like(m),))
+
+    import unittest.mock as mock
+    with mock.patch.object(plant, "computed_once", mark), mock.patch.object(integrators, "computed_once", mark):
+        text = jax.jit(jax.vmap(value_and_tangent)).lower(p.load_mass, s, w).compile().as_text()
+    return len(re.findall(r"= \S+ multiply\(", text))
+
+
+def test_the_tangents_of_marked_values_are_computed_once_too():
+    """Forward mode (jacfwd: tuning, the FD checks) through marked values: the tangent is marked as well. With
+    the default divide rule (``dv / y - v dy / y**2``, ending in a cheap add that XLA copies into every consumer)
+    the derivative program of the rollout grew ~8x (23.5 MB of HLO, a minute to compile, measured)."""
+    def default_rule(x):
+        return jax.tree_util.tree_map(lambda v: v / (1.0 + 0.0 * v), x)
+
+    marked, unmarked = _tangent_multiplies(fusion.computed_once), _tangent_multiplies(default_rule)
+    assert marked < 0.5 * unmarked, (marked, unmarked)

@@ -66,6 +66,7 @@ def test_ray_runner_retries_and_equals_local(local_ray, tmp_path, capsys):
     assert "pd: 80 members" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # CI time (40 s); the default run checks the Ray runner's retries and rows against local
 def test_ray_float64_sweep_runs_in_float64(local_ray, tmp_path, capsys):
     # x64: the tasks' runtime_env turns x64 on in the workers; the rows equal the local float64 run's
     for f in os.listdir(local_ray):

@@ -284,6 +284,7 @@ def test_load_gains_refuses_bad_files(tmp_path):
         load_gains(_write(tmp_path, dict(good, gains=dict(good["gains"], load_mass_estimate=-0.1))))
 
 
+@pytest.mark.slow  # CI time (37 s); a gains file driving simulate and sweep: tests/test_cli.py, by default
 @pytest.mark.x64
 def test_tuned_gains_drive_simulate(tmp_path):
     """A gains file reproduces the run of the gains it holds: through load_gains + simulate, and through
@@ -420,6 +421,7 @@ def test_python_m_quadload_jax_tune_is_the_command(tmp_path):
 # ---------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # CI time (50 s); the default run checks the forward gradient against differences for PD
 @pytest.mark.x64
 def test_smc_sat_gradient_matches_central_differences():
     prob = _problem("smc")

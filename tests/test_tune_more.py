@@ -214,6 +214,7 @@ def test_the_tuner_builds_a_noisy_plants_estimator_as_simulate_does():
 
 
 @pytest.mark.x64
+@pytest.mark.slow  # CI time (63 s); the default run checks the draws and that a tuning run improves its objective
 def test_robust_tuning_improves_the_held_out_objective():
     """Tuned over 2 masses x 2 randomised plants, judged on 3 new draws per mass: the held-out RMS error
     falls (the unknown load sags the altitude loop; the tuner stiffens it)."""

@@ -1,0 +1,55 @@
+"""``--compile-cache``: where the cache goes, that a later process loads what an earlier one compiled (the
+same results bit for bit), and that ``off`` writes nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from quadload_jax.commands import compile_cache
+
+
+def test_the_directory_is_chosen_in_order_option_env_jax_default(monkeypatch, tmp_path):
+    monkeypatch.delenv(compile_cache.ENV, raising=False)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert compile_cache.resolve(None) == str(tmp_path / "xdg" / "quadload_jax" / "xla")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
+    assert compile_cache.resolve(None) == str(tmp_path / "jax")
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "env"))
+    assert compile_cache.resolve(None) == str(tmp_path / "env")
+    assert compile_cache.resolve(str(tmp_path / "opt")) == str(tmp_path / "opt")
+    monkeypatch.setenv(compile_cache.ENV, "off")
+    assert compile_cache.resolve(None) is None
+    assert compile_cache.resolve("OFF") is None and compile_cache.resolve("none") is None
+
+
+def _simulate(cache: str, env_cache: str | None = None) -> tuple:
+    """``quadload simulate`` (PD, 2 s) in a fresh process with ``--compile-cache cache``; its metrics and
+    the names of the cache's entries after it."""
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", compile_cache.ENV)}
+    if env_cache is not None:
+        env[compile_cache.ENV] = env_cache
+    proc = subprocess.run([sys.executable, "-m", "quadload_jax.cli", "simulate", "--duration", "2", "--json",
+                           "--compile-cache", cache], capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    entries = sorted(os.listdir(cache)) if os.path.isdir(cache) else []
+    return json.loads(proc.stdout), entries
+
+
+def test_a_second_process_loads_the_programs_the_first_compiled(tmp_path):
+    cache = str(tmp_path / "cache")
+    first, after_first = _simulate(cache)
+    assert after_first, "the first run wrote no compiled program"
+    second, after_second = _simulate(cache)
+    assert second == first  # the cached executable is the compiled one: the same numbers
+    assert after_second == after_first  # every program was found: nothing new compiled and written
+
+
+def test_off_writes_nothing(tmp_path):
+    env_dir = tmp_path / "from_env"
+    metrics, _ = _simulate("off", env_cache=str(env_dir))
+    assert "e_max_m" in metrics
+    assert not env_dir.exists()
