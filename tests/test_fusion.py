@@ -5,6 +5,7 @@ so it is checked on the optimised HLO of one RK4 step of the vector field)."""
 from __future__ import annotations
 
 import re
+import unittest.mock as mock
 
 import jax
 import jax.numpy as jnp
@@ -28,12 +29,18 @@ def test_computed_once_is_the_identity_in_value_and_derivative():
     assert np.isnan(float(fusion.computed_once(jnp.asarray(jnp.inf))))  # non-finite stays non-finite
 
 
-def _op_counts() -> dict:
-    """Counts of sine and cosine instructions in the compiled, vmapped RK4 step of the vector field."""
+def _batch():
+    """64 hovering members (load masses 0.1-0.5 kg), tilted and yawed off the hover: (params, state, rotor
+    speeds), batched."""
     p = batch_params(make_params(0.3), load_mass=jnp.linspace(0.1, 0.5, 64))
     s = jax.vmap(plant.hover_state)(p)
     s = s._replace(euler=s.euler + jnp.asarray([0.01, -0.02, 0.3]))
-    w = jax.vmap(plant.hover_rotor_speeds)(p)
+    return p, s, jax.vmap(plant.hover_rotor_speeds)(p)
+
+
+def _op_counts() -> dict:
+    """Counts of sine and cosine instructions in the compiled, vmapped RK4 step of the vector field."""
+    p, s, w = _batch()
 
     def step(pp, ss, ww):
         return rk4_step(lambda t, y: plant.vector_field(pp, y, ww), 0.0, ss, 1e-3)[0]
@@ -59,10 +66,7 @@ def _tangent_multiplies(mark) -> int:
     """Multiply instructions in the compiled forward-mode derivative (d/d load_mass, vmapped over 64 members)
     of two RK4 steps of the vector field, with ``mark`` as the sharing device."""
     p1 = make_params(0.3)
-    p = batch_params(p1, load_mass=jnp.linspace(0.1, 0.5, 64))
-    s = jax.vmap(plant.hover_state)(p)
-    s = s._replace(euler=s.euler + jnp.asarray([0.01, -0.02, 0.3]))
-    w = jax.vmap(plant.hover_rotor_speeds)(p)
+    p, s, w = _batch()
 
     def steps(m, ss, ww):
         y = ss
@@ -73,7 +77,6 @@ def _tangent_multiplies(mark) -> int:
     def value_and_tangent(m, ss, ww):
         return jax.jvp(lambda mm: steps(mm, ss, ww), (m,), (jnp.ones_like(m),))
 
-    import unittest.mock as mock
     with mock.patch.object(plant, "computed_once", mark), mock.patch.object(integrators, "computed_once", mark):
         text = jax.jit(jax.vmap(value_and_tangent)).lower(p.load_mass, s, w).compile().as_text()
     return len(re.findall(r"= \S+ multiply\(", text))

@@ -17,6 +17,7 @@ MB per distinct program; delete the directory to empty it.
 from __future__ import annotations
 
 import os
+import sys
 
 import jax
 
@@ -58,8 +59,6 @@ def set_compile_cache(option: str | None) -> str | None:
         if not os.access(path, os.W_OK):
             raise PermissionError(f"{path} is not writable")
     except OSError as e:
-        import sys
-
         print(f"quadload: compile cache off ({e})", file=sys.stderr)
         return None
     jax.config.update("jax_compilation_cache_dir", path)
