@@ -10,8 +10,8 @@ bit for bit: the cached executable is the one that would be compiled.
 Where: ``--compile-cache DIR``; else the environment's ``QUADLOAD_COMPILE_CACHE`` (a directory, or ``off``);
 else JAX's own ``JAX_COMPILATION_CACHE_DIR`` when set; else ``$XDG_CACHE_HOME/quadload_jax/xla``
 (``~/.cache/quadload_jax/xla``).  ``--compile-cache off`` compiles everything afresh and writes nothing.
-The cache is trusted code (JAX's warning): keep it in a directory only you can write.  It grows by a few
-MB per distinct program; delete the directory to empty it.
+The cache is trusted code (JAX's warning): keep it in a directory only you can write.  It grows by ~0.1-0.3 MB
+per distinct program (the paper sweep's PD and SMC: 58 entries, 0.7 MB); delete the directory to empty it.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ ENV = "QUADLOAD_COMPILE_CACHE"
 
 #: Programs that compile faster than this (s) are not written.  JAX's default is 1 s; 0 also keeps the
 #: dozens of small programs that building a sweep's inputs compiles (10-30 ms each, ~3 s per controller
-#: together; measured: PD's "compiled in" 11.3 s cold, 4.3 s warm with 0, 7.9 s warm with 0.5 s).
+#: together; measured on the paper sweep: PD's "compiled in" 11.3 s cold, 7.9 s warm with 0.5 s, 3.7 s
+#: warm with 0).
 MIN_COMPILE_TIME_S = 0.0
 
 
