@@ -10,8 +10,8 @@ bit for bit: the cached executable is the one that would be compiled.
 Where: ``--compile-cache DIR``; else the environment's ``QUADLOAD_COMPILE_CACHE`` (a directory, or ``off``);
 else JAX's own ``JAX_COMPILATION_CACHE_DIR`` when set; else ``$XDG_CACHE_HOME/quadload_jax/xla``
 (``~/.cache/quadload_jax/xla``).  ``--compile-cache off`` compiles everything afresh and writes nothing.
-The cache is trusted code (JAX's warning): keep it in a directory only you can write.  It grows by ~0.1-0.3 MB
-per distinct program (the paper sweep's PD and SMC: 58 entries, 0.7 MB); delete the directory to empty it.
+The cache is trusted code (JAX's warning): keep it in a directory only you can write.  Entries are a few KB to
+~0.25 MB (the paper sweep leaves 60, 0.7 MB in all); delete the directory to empty it.
 """
 
 from __future__ import annotations
