@@ -150,8 +150,10 @@ def test_push_on_the_vehicle_gives_the_pd_offset():
     assert abs(float(res.log.quad_pos[50, 0] - res.log.ref_pos[50, 0])) < 1e-5  # not before the push
 
 
-@pytest.mark.slow  # CI time (70 s); the default run checks a realistic sweep member against a direct rollout
-def test_a_batch_of_seeds_equals_a_loop():                   # with its seed (tests/test_sweep_realism.py)
+# CI time (70 s): the default run checks a realistic sweep member against a direct rollout with its seed
+# (tests/test_sweep_realism.py)
+@pytest.mark.slow
+def test_a_batch_of_seeds_equals_a_loop():
     from quadload_jax.batch import batch_params, hover_states, run_batch
 
     # the seeds' noise and the realistic actuation; the rigid cable (a batch of hybrid-cable runs in different
