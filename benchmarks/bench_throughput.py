@@ -11,7 +11,8 @@ program on inputs built beforehand, compile time apart; plant steps = members x 
     python benchmarks/bench_throughput.py --batches 1,64,4096 --controllers pd,smc --out runs/tp
 
 Prints the table, the headline cases against the targets (PD at B = 4096 over 10 s on every core >= 3e7
-plant steps/s; the realistic preset >= 1.5e7; SMC >= 0.75 x PD; MPC <= 3 x PD per simulated second at
+plant steps/s; the realistic preset >= 1.5e7, and beside it the realistic preset with a rigid cable, which
+the fast path covers; SMC >= 0.75 x PD; MPC <= 3 x PD per simulated second at
 B = 1024), and writes ``OUT/throughput.csv``, ``OUT/throughput.json`` and ``OUT/throughput.png``.  Runs
 unchanged on a GPU host (device count 1 there: the GPU).
 """
@@ -32,6 +33,9 @@ ROOT = os.path.dirname(HERE)
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+#: plant names of the cases beyond the presets: the realistic preset with a rigid cable (the fast path's)
+PLANT_ARGS = {"realistic-rigid": ["--plant", "realistic", "--cable", "rigid", "--no-ground"]}
+
 TARGETS = {"pd_b4096": 3e7, "realistic_b4096": 1.5e7, "smc_over_pd": 0.75, "mpc_over_pd": 3.0}
 
 
@@ -49,7 +53,7 @@ def _measure(controller: str, batch: int, duration: float, plant: str, repeats: 
 
     with tempfile.TemporaryDirectory() as tmp:  # the spec's --out is checked, never written here
         argv = ["sweep", "--controllers", controller, "--masses", f"0.005:0.6:{batch}", "--duration",
-                str(duration), "--out", os.path.join(tmp, "out"), "--plant", plant]
+                str(duration), "--out", os.path.join(tmp, "out")] + PLANT_ARGS.get(plant, ["--plant", plant])
         spec = sweep_command.spec_from_args(build_parser().parse_args(argv))
     runner = ChunkRunner(spec, controller, batch_shape=batch)
     compile_s = runner.compile(shrink=False)
@@ -165,7 +169,7 @@ def main(argv=None) -> int:
     table = [(c, b, duration, "paper") for c in args.controllers.split(",") for b in batches]
     short = min(head, 2.0)  # the MPC pair: per simulated second, 2 s runs are enough (and bound the wait)
     headline = [] if args.no_headline else [("pd", 4096, head, "paper"), ("pd", 4096, head, "realistic"),
-                                            ("smc", 4096, head, "paper"), ("pd", 1024, short, "paper"),
+                                            ("pd", 4096, head, "realistic-rigid"), ("smc", 4096, head, "paper"), ("pd", 1024, short, "paper"),
                                             ("mpc", 1024, short, "paper")]
     rows = []
     for d in counts:
@@ -192,6 +196,7 @@ def main(argv=None) -> int:
 
         pd4, real, smc, pd1, mpc = (find("pd", 4096, "paper"), find("pd", 4096, "realistic"),
                                     find("smc", 4096, "paper"), find("pd", 1024, "paper"), find("mpc", 1024, "paper"))
+        rigid = find("pd", 4096, "realistic-rigid")
         d = counts[-1]
         print(f"\nHeadline ({head:g} s runs, the MPC pair {short:g} s; {d} device(s)):")
         if pd4:
@@ -200,6 +205,9 @@ def main(argv=None) -> int:
         if real:
             print(f"  PD, realistic preset, B = 4096: {real['plant_steps_per_s']:.3g}   "
                   f"{_verdict('realistic_b4096', real['plant_steps_per_s'])}")
+        if rigid:
+            print(f"  PD, realistic preset with a rigid cable and no ground (the fast path), B = 4096: "
+                  f"{rigid['plant_steps_per_s']:.3g}")
         if smc and pd4:
             r = smc["plant_steps_per_s"] / pd4["plant_steps_per_s"]
             print(f"  SMC / PD at B = 4096: {r:.2f}   {_verdict('smc_over_pd', r)}")

@@ -13,8 +13,14 @@ updates <- RK4 physics steps -- with the hot loop reformulated for throughput:
 - the mixer's clipped thrusts are the plant's inputs directly, held over the control period;
 - per-run constants of the vector field are computed once (:class:`~quadload_jax.flat_plant.FlatConstants`).
 
-Covered: rigid cable, clipping mixer, no motor dynamics, air, sensing or latency, no load schedule, release or
-slack start, a controller with a ``flat`` form (or ``VIA_APPLY``: its own ``apply``, the MPC).  A log sample is
+The real vehicle's parts have flat forms too (:mod:`quadload_jax.fast_realism`): the attitude-priority mixer,
+motor dynamics (evaluated once per physics step at the three RK4 stage times), drag, wind and pushes (the
+turbulence filter is the reference's, stepped once per control period), measurement noise with the reference's
+draws, and the measurement delay as a ring buffer.
+
+Covered: a rigid cable, either mixer, motor dynamics, air, sensing and latency, no load schedule, release or
+slack start, a controller with a ``flat`` form (or ``VIA_APPLY``: its own ``apply``, the MPC).  The hybrid and
+elastic cables (and the ground, which needs one) take the reference path.  A log sample is
 computed as the reference path computes it (from the sample's state, with the reference vector field), so logs
 and metrics mean the same things.
 """
@@ -24,13 +30,18 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from . import fast_realism as fr
+from . import flat_random as frand
 from . import plant
 from .controllers.common import Observation
 from .controllers.flat import VIA_APPLY, FlatObservation
+from .environment import external_at, make_environment
 from .fusion import computed_once
 from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
                          forces_to_speeds, mix_clip, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
+from .rotors import motor_speed
+from .wind import turbulence_init, turbulence_velocity
 from .missions import mission_reference
 from .rollout_types import Log, RolloutResult, SimConfig
 
@@ -39,9 +50,9 @@ def covers(controller, config: SimConfig, *, load_schedule=None, init_cable=None
            release_time=None) -> bool:
     """Whether the fast path runs this configuration (module docstring); static."""
     model = config.model
-    return bool(config.fast and controller.flat is not None and model.mixer == "clip" and not model.motors
-                and not model.aero and not model.sensing and int(model.latency) == 0 and model.cable == "rigid"
-                and not model.ground and load_schedule is None and init_cable is None and release_time is None)
+    return bool(config.fast and controller.flat is not None and model.mixer in ("clip", "priority")
+                and model.cable == "rigid" and not model.ground and load_schedule is None and init_cable is None
+                and release_time is None)
 
 
 def _finite(y) -> jnp.ndarray:
@@ -52,13 +63,26 @@ def _finite(y) -> jnp.ndarray:
     return ~jnp.isnan(computed_once(probe))
 
 
+def _mix(mixer: str, params, cmd: Inputs):
+    """``(rotor thrusts Forces, status bits)`` of the named mixer (``_mix_status`` of the reference loop)."""
+    if mixer == "clip":
+        forces, saturated = mix_clip(params, cmd)
+        return forces, jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
+    m = fr.mix_priority(params, cmd)
+    bits = (jnp.where(m.saturated, plant.STATUS_SATURATED, 0) | jnp.where(m.thrust_given_up,
+            plant.STATUS_THRUST_GIVEN_UP, 0) | jnp.where(m.torque_given_up, plant.STATUS_TORQUE_GIVEN_UP, 0))
+    return m.forces, bits.astype(jnp.int32)
+
+
 def fast_rollout(params, gains, mission, init_state: plant.State, controller, config: SimConfig, *,
-                 episodes=None, keep_log: bool = True, band_deg: float = 0.2, batch_axis=None) -> RolloutResult:
+                 episodes=None, keep_log: bool = True, band_deg: float = 0.2, batch_axis=None, environment=None,
+                 key=None, init_rotor_speeds=None) -> RolloutResult:
     """:func:`quadload_jax.rollout.rollout` for a configuration the fast path :func:`covers` (pure, unjitted;
     the same arguments, result and semantics).  ``init_state`` is one run's :class:`~quadload_jax.plant.State`.
     A controller whose ``flat`` is :data:`~quadload_jax.controllers.flat.VIA_APPLY` is called through its own
     ``apply`` on the unflattened state (with ``batch_axis`` where it takes one)."""
     dt = config.dt
+    model = config.model
     k = controller.control_every
     flat = controller.flat
     n_ctrl_per_log = config.log_every // k
@@ -68,6 +92,17 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     const = flat_constants(params)
     via_apply = flat == VIA_APPLY
     batch_kw = {"batch_axis": batch_axis} if controller.takes_batch_axis else {}
+    motors, aero, sensing, latency = model.motors, model.aero, model.sensing, int(model.latency)
+    observed = sensing or latency > 0
+    if (aero or sensing) and environment is None:
+        environment = make_environment(dtype=dtype)
+    if key is None:
+        key = jax.random.PRNGKey(0)
+    key_turb0, key_run = jax.random.split(key)
+    run_words = frand.key_words(key_run)  # the per-instant draws: jax.random's, bit for bit (flat_random)
+    turbulence = aero and model.turbulence
+    turb = fr.turbulence_constants(environment.wind, dt_ctrl) if turbulence else None
+    stage_times = (jnp.zeros((), dtype), jnp.asarray(0.5 * dt, dtype), jnp.asarray(dt, dtype))
 
     def ref_fn(tt):
         return mission_reference(mission, tt)
@@ -76,62 +111,96 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
         tt = jnp.asarray(t, dtype)
         return jax.jvp(ref_fn, (tt,), (jnp.ones_like(tt),))
 
-    def physics_step(y, inputs, status, trig=None):
-        y_next, aux = flat_rk4_step(const, y, inputs, dt, trig)
+    def physics_step(y, drive, ex, status, i, trig=None):
+        """One RK4 step; ``drive``: the held Inputs, or with motors the commanded speeds (4-tuple)."""
+        if motors:
+            inputs, w_next = fr.stage_inputs(params, ex["w"], drive, dt, dtype)
+            ex = dict(ex, w=w_next)
+        else:
+            inputs = drive
+        ext = None
+        if aero:
+            t = i * dt
+            ext = tuple(fr.external_at(environment, t + tl, ex["gust"]) for tl in stage_times)
+        y_next, aux = flat_rk4_step(const, y, inputs, dt, trig, ext)
         finite = _finite(y_next)
         bits = (plant.step_status(aux.cable_tension, aux.zeta_sq, y.roll, y.pitch, y.pz)
                 | jnp.where(finite, 0, plant.STATUS_NONFINITE).astype(jnp.int32))
         y_next = type(y)(*[jnp.where(finite, a, b) for a, b in zip(y_next, y)])
-        return y_next, status | bits
+        return y_next, ex, status | bits
 
     def control_step(carry, _):
-        y, ctrl_state, prev_vel, status, i = carry
+        y, ctrl_state, prev_vel, ex, status, i = carry
         t = i * dt
         trig = attitude_trig(y)
         accel = ((y.vx - prev_vel[0]) / dt, (y.vy - prev_vel[1]) / dt, (y.vz - prev_vel[2]) / dt)
+        seen, seen_accel, seen_trig = y, accel, trig
+        key_i = frand.fold_in(run_words, i) if (sensing or turbulence) else None
+        if sensing:
+            seen, seen_accel = fr.measure(environment.sensing, y, accel, frand.fold_in(key_i, 0))
+        if latency > 0:
+            (seen, seen_accel), line = fr.delay_swap(ex["line"], seen, seen_accel, (i // k) % latency)
+            ex = dict(ex, line=line)
+        if observed:
+            seen_trig = attitude_trig(seen)
+        if turbulence:
+            tstate, gust = fr.turbulence_step(environment.wind, turb, ex["turb"], frand.fold_in(key_i, 1))
+            ex = dict(ex, turb=tstate, gust=gust)
         if via_apply:
-            obs = Observation(state=unflatten_state(y), accel=jnp.stack(accel))
+            obs = Observation(state=unflatten_state(seen), accel=jnp.stack(seen_accel))
             u, ctrl_state, info = controller.apply(gains, params, ctrl_state, obs, ref_fn, t, dt_ctrl, **batch_kw)
             cmd, euler_d = Inputs(*[u[j] for j in range(4)]), tuple(info["desired_euler"][j] for j in range(3))
         else:
             ref, dref = reference_with_rate(t)
-            cmd, ctrl_state, euler_d = flat.apply(gains, params, ctrl_state, FlatObservation(y, accel, trig), ref,
-                                                  dref, dt_ctrl)
-        forces, saturated = mix_clip(params, cmd)
-        status = status | jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
-        inputs = computed_once(forces_to_inputs(params, forces))
+            cmd, ctrl_state, euler_d = flat.apply(gains, params, ctrl_state,
+                                                  FlatObservation(seen, seen_accel, seen_trig), ref, dref, dt_ctrl)
+        forces, mix_bits = _mix(model.mixer, params, cmd)
+        status = status | mix_bits
+        if motors:
+            drive = computed_once(tuple(fr.rotor_speed(params, f) for f in forces))
+        else:
+            drive = computed_once(forces_to_inputs(params, forces))
         # the held command over the control period; the velocity one step before its end is the next
         # measurement's (as the reference path)
-        y_end, status = physics_step(y, inputs, status, trig)
+        y_end, ex, status = physics_step(y, drive, ex, status, i, trig)
         if k > 1:
-            def hold(c, _):
-                return physics_step(c[0], inputs, c[1]), None
+            def hold(c, j):
+                yy, ee, ss = physics_step(c[0], drive, c[1], c[2], i + j)
+                return (yy, ee, ss), None
 
-            (y_end, status), _ = jax.lax.scan(hold, (y_end, status), None, length=k - 2)
+            (y_end, ex, status), _ = jax.lax.scan(hold, (y_end, ex, status), jnp.arange(1, k - 1))
             last_vel = (y_end.vx, y_end.vy, y_end.vz)
-            y_end, status = physics_step(y_end, inputs, status)
+            y_end, ex, status = physics_step(y_end, drive, ex, status, i + k - 1)
         else:
             last_vel = (y.vx, y.vy, y.vz)
         y = y_end
-        out = (jnp.stack(list(cmd)), forces, jnp.stack(list(euler_d)))
-        return (y, ctrl_state, last_vel, status, i + k), out
+        measured = (jnp.stack([seen.px, seen.py, seen.pz]), jnp.stack([seen.roll, seen.pitch, seen.yaw]))
+        out = (jnp.stack(list(cmd)), forces, jnp.stack(list(euler_d)), measured if observed else None)
+        return (y, ctrl_state, last_vel, ex, status, i + k), out
 
     def log_step(outer, _):
         carry, acc = outer
-        y, _, _, status, i = carry
+        y, _, _, ex, status, i = carry
         t = i * dt
-        carry, (cmds, forces, desired) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
+        w_now, gust_now = ex.get("w"), ex.get("gust")
+        carry, (cmds, forces, desired, seen) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
         forces0 = jax.tree_util.tree_map(lambda f: f[0], forces)
         state = unflatten_state(y)
         rotor_speeds = forces_to_speeds(params, forces0)
-        _, aux = plant.vector_field(params, state, rotor_speeds)
+        if motors:  # the speed the first RK4 stage uses (as the reference path)
+            rotor_speeds = motor_speed(jnp.stack(list(w_now)), rotor_speeds, params.motor_tau, params.motor_rate_max,
+                                       jnp.zeros((), dtype))
+        ext = external_at(environment, t, jnp.stack(gust_now)) if aero else None
+        _, aux = plant.vector_field(params, state, rotor_speeds, ext)
         ref = ref_fn(t)
         row = Log(t=jnp.asarray(t, dtype), quad_pos=state.pos, quad_vel=state.vel, euler=state.euler,
                   body_rates=state.body_rates, cable=state.cable, cable_rate=state.cable_rate,
                   load_pos=plant.load_position(params, state), load_vel=plant.load_velocity(params, state),
                   load_mass=params.load_mass, cable_tension=aux.cable_tension, controls=aux.inputs,
                   controls_cmd=cmds[0], rotor_speeds=rotor_speeds, ref_pos=ref.pos, ref_vel=ref.vel, ref_acc=ref.acc,
-                  desired_euler=desired[0], status=status)
+                  desired_euler=desired[0], status=status,
+                  measured_pos=seen[0][0] if observed else None, measured_euler=seen[1][0] if observed else None,
+                  wind=ext.wind if aero else None)
         if episodes is not None:
             acc = online_update(acc, row, episodes, config.log_every * dt, params.cable_length, params.gravity,
                                 band_deg)
@@ -141,10 +210,26 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     ref_ctrl0 = controller.init(gains, params, Observation(init_state, jnp.zeros(3, dtype)), ref_fn,
                                 jnp.zeros((), dtype))
     y0 = flatten_state(init_state)
-    carry0 = (y0, ref_ctrl0 if via_apply else flat.init(gains, params, ref_ctrl0), (y0.vx, y0.vy, y0.vz),
+    ex0 = {}
+    if motors:
+        if init_rotor_speeds is None:
+            init_rotor_speeds = jnp.minimum(plant.hover_rotor_speeds(params), params.rotor_speed_max)
+        w0 = jnp.asarray(init_rotor_speeds, dtype) * jnp.ones(4, dtype)
+        ex0["w"] = tuple(w0[j] for j in range(4))
+    if latency > 0:
+        zero = jnp.zeros((), dtype)
+        ex0["line"] = fr.delay_init(y0, (zero, zero, zero), latency)
+    if turbulence:
+        tstate = turbulence_init(environment.wind, key_turb0)
+        ex0["turb"] = tstate
+        gust0 = turbulence_velocity(environment.wind, tstate)
+        ex0["gust"] = tuple(gust0[j] for j in range(3))
+    elif aero:  # no filters (PlantModel.turbulence): the gust stays zero
+        ex0["gust"] = tuple(jnp.zeros((), dtype) for _ in range(3))
+    carry0 = (y0, ref_ctrl0 if via_apply else flat.init(gains, params, ref_ctrl0), (y0.vx, y0.vy, y0.vz), ex0,
               jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     acc0 = online_init(episodes, dtype) if episodes is not None else None
     body = jax.checkpoint(log_step, prevent_cse=False) if config.checkpoint else log_step
-    ((y, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None, length=n_log)
+    ((y, _, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None, length=n_log)
     metrics = online_finalize(acc, episodes, band_deg) if episodes is not None else None
     return RolloutResult(log=log, final_state=unflatten_state(y), status=status, metrics=metrics)

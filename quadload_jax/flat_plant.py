@@ -100,6 +100,8 @@ class FlatConstants(NamedTuple):
       gravity: g, m/s^2.  inv_quad_mass: 1/m_q, 1/kg.  inv_load_mass: 1/m_L, 1/kg.
       tension_coef: m_q m_L / ((m_q + m_L) L), kg/m.  inv_length: 1/L, 1/m.  length_sq: L^2, m^2.
       arm_length: l, m.  inertia_x, inertia_y, inertia_z: kg m^2.
+      vehicle_drag: (dx, dy, dz) linear rotor drag, body frame, N s/m.  load_drag: quadratic load drag, kg/m
+        (both read only with a :class:`FlatExternal`).
     """
 
     gravity: jnp.ndarray
@@ -112,6 +114,8 @@ class FlatConstants(NamedTuple):
     inertia_x: jnp.ndarray
     inertia_y: jnp.ndarray
     inertia_z: jnp.ndarray
+    vehicle_drag: tuple
+    load_drag: jnp.ndarray
 
 
 def flat_constants(params: Params) -> FlatConstants:
@@ -120,7 +124,8 @@ def flat_constants(params: Params) -> FlatConstants:
     return FlatConstants(gravity=params.gravity, inv_quad_mass=1.0 / m_q, inv_load_mass=1.0 / m_l,
                          tension_coef=m_q * m_l / ((m_q + m_l) * length), inv_length=1.0 / length,
                          length_sq=length**2, arm_length=params.arm_length, inertia_x=params.inertia[0],
-                         inertia_y=params.inertia[1], inertia_z=params.inertia[2])
+                         inertia_y=params.inertia[1], inertia_z=params.inertia[2],
+                         vehicle_drag=tuple(params.vehicle_drag[j] for j in range(3)), load_drag=params.load_drag)
 
 
 class Inputs(NamedTuple):
@@ -132,6 +137,15 @@ class Inputs(NamedTuple):
     u4: jnp.ndarray
 
 
+class FlatExternal(NamedTuple):
+    """What the air and the experimenter apply at a stage (:class:`quadload_jax.plant.External` on scalars;
+    world frame, z up): ``wind`` (3 scalars) m/s, ``quad_force`` and ``load_force`` (3 scalars each) N."""
+
+    wind: tuple
+    quad_force: tuple
+    load_force: tuple
+
+
 class FlatAux(NamedTuple):
     """``cable_tension`` N and ``zeta_sq`` = L^2 - r^2 - s^2 m^2 at a stage (for the status bits)."""
 
@@ -139,23 +153,35 @@ class FlatAux(NamedTuple):
     zeta_sq: jnp.ndarray
 
 
-def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig):
-    """Time derivative of the state (the paper's plant, as :func:`quadload_jax.plant.vector_field` without
-    ``external``): ``(dy FlatState, FlatAux)``.  ``trig`` is :func:`attitude_trig` of ``y``."""
+def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext: FlatExternal | None = None):
+    """Time derivative of the state (:func:`quadload_jax.plant.vector_field`): ``(dy FlatState, FlatAux)``.
+    ``trig`` is :func:`attitude_trig` of ``y``.  ``ext`` None: the paper's plant (no drag, no external force);
+    a :class:`FlatExternal`: the vehicle's linear body-frame drag and the load's quadratic drag relative to
+    its wind, and its forces (``vector_field`` with ``external``)."""
     cf, sf, ct, st, cp, sp = trig
     # values read by several outputs are computed once (quadload_jax.fusion), not once per output
     tx, ty, tz = computed_once((u.u1 * (cf * st * cp + sf * sp), u.u1 * (cf * st * sp - sf * cp), u.u1 * (cf * ct)))
     zeta_sq = k.length_sq - y.cr**2 - y.cs**2
     zeta = computed_once(jnp.sqrt(jnp.maximum(zeta_sq, _ZETA_SQ_FLOOR)))
     dz = (y.cr * y.dcr + y.cs * y.dcs) / zeta  # rate of d_z = -zeta, with d = (r, s, -zeta)
-    tension = computed_once(k.tension_coef * (y.dcr**2 + y.dcs**2 + dz**2
-                                              - (tx * y.cr + ty * y.cs - tz * zeta) * k.inv_quad_mass))
-    pull = tension * k.inv_length  # T / L
-    ax = (tx + pull * y.cr) * k.inv_quad_mass
-    ay = (ty + pull * y.cs) * k.inv_quad_mass
-    az = (tz - pull * zeta) * k.inv_quad_mass - k.gravity
-    lx = -pull * y.cr * k.inv_load_mass
-    ly = -pull * y.cs * k.inv_load_mass
+    if ext is None:
+        fx, fy, fz = tx, ty, tz
+        tension = computed_once(k.tension_coef * (y.dcr**2 + y.dcs**2 + dz**2
+                                                  - (tx * y.cr + ty * y.cs - tz * zeta) * k.inv_quad_mass))
+        pull = tension * k.inv_length  # T / L
+        lx = -pull * y.cr * k.inv_load_mass
+        ly = -pull * y.cs * k.inv_load_mass
+    else:
+        fx, fy, fz, gx, gy, gz = computed_once(_external_forces(k, y, trig, dz, (tx, ty, tz), ext))
+        tension = computed_once(k.tension_coef * (y.dcr**2 + y.dcs**2 + dz**2
+                                                  + (gx * y.cr + gy * y.cs - gz * zeta) * k.inv_load_mass
+                                                  - (fx * y.cr + fy * y.cs - fz * zeta) * k.inv_quad_mass))
+        pull = tension * k.inv_length
+        lx = (gx - pull * y.cr) * k.inv_load_mass
+        ly = (gy - pull * y.cs) * k.inv_load_mass
+    ax = (fx + pull * y.cr) * k.inv_quad_mass
+    ay = (fy + pull * y.cs) * k.inv_quad_mass
+    az = (fz - pull * zeta) * k.inv_quad_mass - k.gravity
     ix, iy, iz = k.inertia_x, k.inertia_y, k.inertia_z
     wx, wy, wz = y.wx, y.wy, y.wz
     dwx = (k.arm_length * u.u2 - (wy * (iz * wz) - wz * (iy * wy))) / ix
@@ -164,6 +190,25 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig):
     droll, dpitch, dyaw = euler_rates(trig, wx, wy, wz)
     dy = FlatState(y.vx, y.vy, y.vz, ax, ay, az, droll, dpitch, dyaw, dwx, dwy, dwz, y.dcr, y.dcs, lx - ax, ly - ay)
     return dy, FlatAux(tension, zeta_sq)
+
+
+def _external_forces(k: FlatConstants, y: FlatState, trig: Trig, dz, thrust, ext: FlatExternal):
+    """The vehicle's total force but gravity and tension (thrust + push + ``-R diag(D) R^T (v - wind)``) and
+    the load's (push + ``-c_L |v_L - wind| (v_L - wind)``), N world: 6 scalars."""
+    cf, sf, ct, st, cp, sp = trig
+    rot = ((cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
+           (sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
+           (-st, ct * sf, ct * cf))
+    rel = (y.vx - ext.wind[0], y.vy - ext.wind[1], y.vz - ext.wind[2])
+    body = [k.vehicle_drag[j] * (rot[0][j] * rel[0] + rot[1][j] * rel[1] + rot[2][j] * rel[2]) for j in range(3)]
+    drag = [-(rot[i][0] * body[0] + rot[i][1] * body[1] + rot[i][2] * body[2]) for i in range(3)]
+    f_q = [thrust[i] + ext.quad_force[i] + drag[i] for i in range(3)]
+    rel_l = (y.vx + y.dcr - ext.wind[0], y.vy + y.dcs - ext.wind[1], y.vz + dz - ext.wind[2])
+    sq = rel_l[0]**2 + rel_l[1]**2 + rel_l[2]**2
+    pos = sq > 0.0
+    speed = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)  # wind.safe_norm: a finite derivative at 0
+    f_l = [ext.load_force[i] - k.load_drag * speed * rel_l[i] for i in range(3)]
+    return (*f_q, *f_l)
 
 
 #: the stage derivatives worth a mark (each read by the next stage and the RK4 sum): the accelerations and
@@ -176,17 +221,23 @@ def _axpy(a, dy: FlatState, y: FlatState) -> FlatState:
     return FlatState(*[yi + a * di for yi, di in zip(y, dy)])
 
 
-def flat_rk4_step(k: FlatConstants, y: FlatState, u: Inputs, dt, trig0: Trig | None = None):
-    """One classical RK4 step of :func:`flat_vector_field` with the inputs held: ``(y_next, FlatAux)`` (the
-    aux of the first stage).  ``trig0``: :func:`attitude_trig` of ``y`` when the caller has it already."""
-    def stage(yy, trig=None):
-        dy, aux = flat_vector_field(k, yy, u, attitude_trig(yy) if trig is None else trig)
+def flat_rk4_step(k: FlatConstants, y: FlatState, u, dt, trig0: Trig | None = None, ext=None):
+    """One classical RK4 step of :func:`flat_vector_field`: ``(y_next, FlatAux)`` (the aux of the first stage).
+
+    ``u``: the :class:`Inputs` held over the step, or a 3-tuple of them at the stage times 0, dt/2 and dt
+    (motor dynamics).  ``ext``: None, or a 3-tuple of :class:`FlatExternal` at those times.  ``trig0``:
+    :func:`attitude_trig` of ``y`` when the caller has it already."""
+    us = (u, u, u) if isinstance(u, Inputs) else tuple(u)
+    exts = (None, None, None) if ext is None else tuple(ext)
+
+    def stage(yy, j, trig=None):
+        dy, aux = flat_vector_field(k, yy, us[j], attitude_trig(yy) if trig is None else trig, exts[j])
         return dy._replace(**{f: computed_once(getattr(dy, f)) for f in _MARKED}), aux
 
-    k1, aux = stage(y, trig0)
-    k2, _ = stage(_axpy(0.5 * dt, k1, y))
-    k3, _ = stage(_axpy(0.5 * dt, k2, y))
-    k4, _ = stage(_axpy(dt, k3, y))
+    k1, aux = stage(y, 0, trig0)
+    k2, _ = stage(_axpy(0.5 * dt, k1, y), 1)
+    k3, _ = stage(_axpy(0.5 * dt, k2, y), 1)
+    k4, _ = stage(_axpy(dt, k3, y), 2)
     y_next = FlatState(*[yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d) for yi, a, b, c, d in zip(y, k1, k2, k3, k4)])
     return computed_once(y_next), aux
 

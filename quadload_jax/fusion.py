@@ -33,7 +33,13 @@ def _once_jvp(primals, tangents):
     return _once(v), dv / (1.0 + 0.0 * v)
 
 
+def _once_int(v):
+    return jax.lax.div(v, 1 + 0 * v)  # an integer divide: as expensive to XLA as a floating-point one
+
+
 def computed_once(x):
     """``x`` (an array or a pytree of arrays), unchanged in value, marked for XLA to compute once and share
-    instead of recomputing it in every fused consumer (module docstring); its tangent is marked too."""
-    return jax.tree_util.tree_map(_once, x)
+    instead of recomputing it in every fused consumer (module docstring); its tangent is marked too.  Integer
+    leaves (random-key words) are marked by an integer divide by a runtime one."""
+    return jax.tree_util.tree_map(
+        lambda v: _once_int(v) if jax.numpy.issubdtype(jax.numpy.result_type(v), jax.numpy.integer) else _once(v), x)

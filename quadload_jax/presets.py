@@ -119,18 +119,23 @@ def is_stochastic(p: PlantPreset) -> bool:
 def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, sensing=None) -> PlantModel:
     """The static :class:`PlantModel` of a preset for a controller of period ``control_period`` s.  A
     feature is compiled in when the preset uses it; ``motors``/``aero``/``sensing`` force it (a sweep whose
-    axes reach it, e.g. ``--motor-taus 0,0.03``)."""
+    axes reach it, e.g. ``--motor-taus 0,0.03``).  The Dryden filters run only when the preset's wind has
+    turbulence (``PlantModel.turbulence``)."""
     uses_motors = p.motor_tau > 0 or math.isfinite(p.motor_rate_max)
     uses_aero = any(v > 0 for v in p.vehicle_drag) or p.load_drag > 0 or not is_calm(p.wind)
     uses_sensing = any(v > 0 for v in p.noise.values())
+    turbulent = not is_calm(p.wind) and bool(np.any(np.asarray(parse_wind(p.wind).turb_sigma) > 0))
+    aero_on = bool(uses_aero if aero is None else aero or uses_aero)
     return PlantModel(
         mixer=p.mixer,
         motors=bool(uses_motors if motors is None else motors or uses_motors),
-        aero=bool(uses_aero if aero is None else aero or uses_aero),
+        aero=aero_on,
         sensing=bool(uses_sensing if sensing is None else sensing or uses_sensing),
         latency=latency_periods(p.latency, control_period),
         cable=p.cable,
         ground=bool(p.ground),
+        # (a sweep's wind-speed axis scales the mean wind only: the preset's spec decides the turbulence)
+        turbulence=turbulent or not aero_on,
     )
 
 

@@ -8,8 +8,8 @@ delay line and the turbulence filter state.  A run whose state turns
 non-finite is frozen at its last finite state and flagged, so one diverging member of a batch never
 contaminates the others and logs stay plottable.
 
-This general loop is the reference implementation.  Where it covers the run (the paper's plant, PD or SMC;
-:func:`quadload_jax.fast_rollout.covers`) :func:`rollout` hands over to the fast path of
+This general loop is the reference implementation.  Where it covers the run (a rigid cable, any controller
+with a flat form or the MPC; :func:`quadload_jax.fast_rollout.covers`) :func:`rollout` hands over to the fast path of
 :mod:`quadload_jax.fast_rollout`, the same closed loop reformulated for throughput; ``SimConfig(fast=False)``
 keeps the reference path (``tests/test_fast_path.py`` holds the two together).
 """
@@ -134,7 +134,8 @@ def rollout(
         raise ValueError("duration shorter than one log interval")
     if covers(controller, config, load_schedule=load_schedule, init_cable=init_cable, release_time=release_time):
         return fast_rollout(params, gains, mission, init_state, controller, config, episodes=episodes,
-                            keep_log=keep_log, band_deg=band_deg, batch_axis=batch_axis)
+                            keep_log=keep_log, band_deg=band_deg, batch_axis=batch_axis, environment=environment,
+                            key=key, init_rotor_speeds=init_rotor_speeds)
     dtype = init_state.vel.dtype
     ref_fn = lambda tt: mission_reference(mission, tt)  # noqa: E731
     dt_ctrl = k * dt
@@ -246,7 +247,7 @@ def rollout(
             if latency > 0:
                 obs, line = delay_push(ex["line"], obs)
                 ex = dict(ex, line=line)
-        if aero:
+        if aero and model.turbulence:
             tstate = turbulence_step(environment.wind, ex["turb"], jax.random.fold_in(key_i, 1), dt_ctrl)
             ex = dict(ex, turb=tstate, gust=turbulence_velocity(environment.wind, tstate))
         cmd, ctrl_state, info = controller.apply(gains, params, ctrl_state, obs, ref_fn, t, dt_ctrl, **batch_kw)
@@ -332,10 +333,12 @@ def rollout(
     if cable != "rigid":
         ex0["cable"] = taut_cable_state(params, init_state) if init_cable is None else init_cable
         ex0["tension_peak"] = ex0["impulse"] = jnp.zeros((), dtype)
-    if aero:
+    if aero and model.turbulence:
         tstate = turbulence_init(environment.wind, key_turb0)
         ex0["turb"] = tstate
         ex0["gust"] = turbulence_velocity(environment.wind, tstate)
+    elif aero:  # still air but for the deterministic wind field: no filters (PlantModel.turbulence)
+        ex0["gust"] = jnp.zeros(3, dtype)
     carry0 = (init_state, ctrl_state, init_state.vel, ex0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     acc0 = online_init(episodes, dtype) if episodes is not None else None
     body = jax.checkpoint(log_step, prevent_cse=False) if config.checkpoint else log_step

@@ -53,6 +53,10 @@ class PlantModel(NamedTuple):
         and record slack as an informational status bit.
       ground: a ground plane z = 0 for the load (contact and Coulomb friction; with a hybrid or elastic
         cable) and the vehicle (it is stopped there and the run gets the fatal bit 'hit the ground').
+      turbulence: with ``aero``, the Dryden filters run (a draw at every control instant).  False skips
+        them and holds the gust at zero: the same runs where the environment's ``turb_sigma`` is zero (its
+        gust is then exactly zero), only cheaper; :func:`quadload_jax.presets.model_of` sets it False for a
+        preset whose wind has no turbulence.  Never set it False for an environment with turbulence.
     """
 
     mixer: str = "clip"
@@ -62,6 +66,7 @@ class PlantModel(NamedTuple):
     latency: int = 0
     cable: str = "rigid"
     ground: bool = False
+    turbulence: bool = True
 
     def is_ideal(self) -> bool:
         return self == PlantModel()

@@ -353,19 +353,42 @@ def turbulence_init(wind: Wind, key) -> TurbulenceState:
 def turbulence_step(wind: Wind, state: TurbulenceState, key, dt: float) -> TurbulenceState:
     """Advance the Dryden filters by ``dt`` s (a static Python float > 0) with one normal draw (5,) from
     ``key``; exact for any dt (module docstring), differentiable in sigma, L, V."""
+    return turbulence_advance(turbulence_coefficients(wind, dt), state,
+                              jax.random.normal(key, (5,), wind.turb_sigma.dtype))
+
+
+class TurbulenceCoefficients(NamedTuple):
+    """The exact discrete Dryden filters over one step (constant for a run): the u filter's decay and noise
+    gain, and for v and w the cascade's ``(a, l11, l21, l22)`` (:func:`_cascade_factors`) and h = dt / T."""
+
+    decay_u: jnp.ndarray
+    gain_u: jnp.ndarray
+    cascade_v: tuple
+    h_v: jnp.ndarray
+    cascade_w: tuple
+    h_w: jnp.ndarray
+
+
+def turbulence_coefficients(wind: Wind, dt: float) -> TurbulenceCoefficients:
+    """:class:`TurbulenceCoefficients` of ``wind`` for a step of ``dt`` s (a static Python float > 0)."""
     dt = float(dt)
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"turbulence time step must be > 0 s, got {dt}")
-    n = jax.random.normal(key, (5,), wind.turb_sigma.dtype)
     h = dt / time_constants(wind)
-    au = jnp.exp(-h[0])
-    u = au * state.u + jnp.sqrt(-jnp.expm1(-2.0 * h[0])) * n[0]
+    return TurbulenceCoefficients(jnp.exp(-h[0]), jnp.sqrt(-jnp.expm1(-2.0 * h[0])), _cascade_factors(h[1]), h[1],
+                                  _cascade_factors(h[2]), h[2])
 
-    def cascade(z, hk, n1, n2):
-        a, l11, l21, l22 = _cascade_factors(hk)
+
+def turbulence_advance(coef: TurbulenceCoefficients, state: TurbulenceState, n) -> TurbulenceState:
+    """:func:`turbulence_step` with its coefficients and its standard normal draw ``n`` (5,) given."""
+    u = coef.decay_u * state.u + coef.gain_u * n[0]
+
+    def cascade(z, factors, hk, n1, n2):
+        a, l11, l21, l22 = factors
         return jnp.stack([a * z[0] + l11 * n1, a * (hk * z[0] + z[1]) + l21 * n1 + l22 * n2])
 
-    return TurbulenceState(u=u, v=cascade(state.v, h[1], n[1], n[2]), w=cascade(state.w, h[2], n[3], n[4]))
+    return TurbulenceState(u=u, v=cascade(state.v, coef.cascade_v, coef.h_v, n[1], n[2]),
+                           w=cascade(state.w, coef.cascade_w, coef.h_w, n[3], n[4]))
 
 
 def turbulence_body(wind: Wind, state: TurbulenceState):

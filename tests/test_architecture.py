@@ -22,12 +22,12 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: Floors, lowest first.  A module may import modules of its own floor or below; a name ending in '.*'
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
-    ("params", "options", "fusion", "fast_trig"),
+    ("params", "options", "fusion", "fast_trig", "flat_random"),
     ("rotors", "integrators", "mission", "wind"),
     ("heading", "missions"),
     ("mission_spec",),
     ("plant", "cable", "cable_events", "flat_plant"),
-    ("controllers.*", "sensing", "environment"),
+    ("controllers.*", "sensing", "environment", "fast_realism"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
     ("rollout", "fast_rollout"),
     ("presets", "batch", "io", "plots", "gains_io"),

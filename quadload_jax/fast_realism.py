@@ -1,0 +1,194 @@
+"""The real vehicle's parts on scalars, for the fast path (:mod:`quadload_jax.fast_rollout`).
+
+Each function here is the flat form of a reference function -- the same formula, written on scalar leaves so a
+vmapped batch stays a structure of contiguous (B,) arrays -- and ``tests/test_fast_realism.py`` holds it to
+that reference:
+
+- :func:`mix_priority` -- :func:`quadload_jax.rotors.mix_with` ``('priority', ...)``, the attitude-priority
+  mixer (roll/pitch first, then yaw, then the collective);
+- :func:`motor_lag` -- :func:`quadload_jax.rotors.motor_speed`, the rate-limited first-order lag of one
+  rotor solved in closed form; :func:`stage_inputs` evaluates it once per physics step at the three RK4 stage
+  times (0, dt/2, dt), where the reference evaluates it at every stage;
+- :func:`external_at` -- :func:`quadload_jax.environment.external_at`, the wind and pushes at an instant;
+- :func:`measure` -- :func:`quadload_jax.sensing.measure`, the noisy measurement, and :func:`turbulence_step`
+  -- :func:`quadload_jax.wind.turbulence_step`, with the very same draws (:mod:`quadload_jax.flat_random`:
+  ``jax.random``'s threefry bit for bit, ~3x cheaper here), so a seed gives the same run on both paths;
+- :func:`delay_init` / :func:`delay_swap` -- :func:`quadload_jax.sensing.delay_init` /
+  :func:`~quadload_jax.sensing.delay_push`: the measurement delay line as a ring buffer (one slot read and
+  written per control instant) instead of a shifted array (every slot copied).
+
+Frames and units: world frame z up; SI (m, s, N, rad).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import flat_random as frand
+from . import wind as wind_mod
+from .flat_plant import FlatExternal, FlatState, Forces, Inputs, forces_to_inputs
+from .fusion import computed_once
+from .rotors import _max_rotor_force
+
+
+class PriorityMix(NamedTuple):
+    """The priority mixer's result: ``forces`` (:class:`~quadload_jax.flat_plant.Forces`, N, each in [0,
+    F_max]) and the bools ``saturated``, ``thrust_given_up``, ``torque_given_up`` (as ``rotors.mix_with``)."""
+
+    forces: Forces
+    saturated: jnp.ndarray
+    thrust_given_up: jnp.ndarray
+    torque_given_up: jnp.ndarray
+
+
+def mix_priority(params, cmd: Inputs) -> PriorityMix:
+    """The attitude-priority mixer on scalars: commanded inputs (U1 N, U2 N, U3 N, U4 N m) -> rotor thrusts
+    and flags (the rule: :mod:`quadload_jax.rotors`).  A command the per-rotor clip would pass is passed
+    through untouched."""
+    c = params.drag_coeff / params.thrust_coeff
+    f_max = _max_rotor_force(params)
+    u1, u2, u3, u4 = cmd
+    q = u1 / 4.0
+    y = u4 / (4.0 * c)
+    # a. roll/pitch scaled down (direction kept) only when the pair alone does not fit
+    two_h = jnp.maximum(jnp.abs(u2), jnp.abs(u3))
+    rp_cut = two_h > f_max
+    scale = jnp.where(rp_cut, f_max / jnp.where(rp_cut, two_h, 1.0), 1.0)
+    u2p = jnp.where(rp_cut, u2 * scale, u2)
+    u3p = jnp.where(rp_cut, u3 * scale, u3)
+    # b. as much yaw as fits beside the pair
+    y_room = jnp.maximum((f_max - jnp.abs(u2p) / 2.0 - jnp.abs(u3p) / 2.0) / 2.0, 0.0)
+    yaw_cut = jnp.abs(y) > y_room
+    yp = jnp.where(rp_cut, 0.0, jnp.where(yaw_cut, jnp.sign(y) * jnp.where(yaw_cut, y_room, 0.0), y))
+    # c. the collective nearest U1/4 that keeps every rotor in [0, F_max]
+    o0, o1, o2, o3 = -u2p / 2.0 + yp, -u3p / 2.0 - yp, u2p / 2.0 + yp, u3p / 2.0 - yp
+    low = -jnp.minimum(jnp.minimum(o0, o1), jnp.minimum(o2, o3))
+    high = f_max - jnp.maximum(jnp.maximum(o0, o1), jnp.maximum(o2, o3))
+    qp = jnp.where(rp_cut, f_max / 2.0, jnp.minimum(jnp.maximum(q, low), high))
+    # d. the forces in inputs_to_rotor_forces' order; the clip removes round-off only
+    mixed = [jnp.clip(f, 0.0, f_max) for f in
+             (qp - u2p / 2.0 + yp, qp - u3p / 2.0 - yp, qp + u2p / 2.0 + yp, qp + u3p / 2.0 - yp)]
+    raw = (q - u2 / 2.0 + y, q - u3 / 2.0 - y, q + u2 / 2.0 + y, q + u3 / 2.0 - y)
+    fits = ((jnp.clip(raw[0], 0.0, f_max) == raw[0]) & (jnp.clip(raw[1], 0.0, f_max) == raw[1])
+            & (jnp.clip(raw[2], 0.0, f_max) == raw[2]) & (jnp.clip(raw[3], 0.0, f_max) == raw[3]))
+    forces = Forces(*[jnp.where(fits, r, m) for r, m in zip(raw, mixed)])
+    thrust_up = ~fits & (qp != q)
+    torque_up = ~fits & (rp_cut | yaw_cut)
+    at_limit = ((forces.f1 <= 0.0) | (forces.f1 >= f_max) | (forces.f2 <= 0.0) | (forces.f2 >= f_max)
+                | (forces.f3 <= 0.0) | (forces.f3 >= f_max) | (forces.f4 <= 0.0) | (forces.f4 >= f_max))
+    return PriorityMix(forces, at_limit | thrust_up | torque_up, thrust_up, torque_up)
+
+
+def rotor_speed(params, force):
+    """One rotor's speed sqrt(F/b) rad/s for a thrust F in [0, F_max] N, with a finite derivative at F = 0
+    (as :func:`quadload_jax.rotors._forces_to_speeds`)."""
+    on = force > 0
+    return jnp.where(on, jnp.sqrt(jnp.where(on, force, 1.0) / params.thrust_coeff), 0.0)
+
+
+def motor_lag(w0, w_cmd, tau, rate_max, elapsed):
+    """One rotor's speed rad/s ``elapsed`` s after the command ``w_cmd`` rad/s was applied at ``w0`` rad/s:
+    ``dw/dt = clip((w_cmd - w)/tau, -rate_max, rate_max)`` solved exactly (:func:`quadload_jax.rotors.motor_speed`,
+    whose formula and edge cases -- ``tau = 0``, ``rate_max = inf`` -- this repeats on scalars)."""
+    err = w_cmd - w0
+    size = jnp.abs(err)
+    direction = jnp.sign(err)
+    limited = jnp.isfinite(rate_max)
+    rate_safe = jnp.where(limited, rate_max, 1.0)
+    lagged = tau > 0
+    tau_safe = jnp.where(lagged, tau, 1.0)
+    t = elapsed
+    t1 = jnp.where(limited, jnp.maximum(size / rate_safe - tau, 0.0), 0.0)
+    err_ramp = err - direction * (rate_safe * jnp.where(t < t1, t, t1))
+    err_ramp = jnp.where(err_ramp * err < 0, 0.0, err_ramp)
+    after = jnp.where(t >= t1, t - t1, 0.0)
+    jump = jnp.where((after > 0) | ~limited, 0.0, 1.0)
+    decay = jnp.where(lagged, jnp.exp(-after / tau_safe), jump)
+    err_t = err_ramp * decay
+    near_start = 2.0 * jnp.abs(err_t) > size
+    return jnp.where(near_start, w0 + (err - err_t), w_cmd - err_t)
+
+
+def stage_inputs(params, w0: tuple, w_cmd: tuple, dt: float, dtype):
+    """The rotors over one physics step of ``dt`` s with motor dynamics: ``(inputs at the RK4 stage times 0,
+    dt/2 and dt (a 3-tuple of :class:`~quadload_jax.flat_plant.Inputs`), the speeds at dt (4 scalars, rad/s))``
+    from the speeds ``w0`` at the step's start and the held command ``w_cmd`` (4 scalars each, rad/s)."""
+    tau, rate = params.motor_tau, params.motor_rate_max
+    b = params.thrust_coeff
+    times = (jnp.zeros((), dtype), jnp.asarray(0.5 * dt, dtype), jnp.asarray(dt, dtype))
+    speeds = [computed_once(tuple(motor_lag(w0[j], w_cmd[j], tau, rate, tl) for j in range(4))) for tl in times]
+    inputs = tuple(computed_once(forces_to_inputs(params, Forces(*[b * w**2 for w in ws]))) for ws in speeds)
+    return inputs, speeds[2]
+
+
+def external_at(env, t, gust) -> FlatExternal:
+    """:func:`quadload_jax.environment.external_at` as a :class:`~quadload_jax.flat_plant.FlatExternal`: the
+    wind field at ``t`` s plus the held turbulence ``gust`` (3 scalars) m/s, and the push while it is on."""
+    w = wind_mod.wind_at(env.wind, t)
+    w = [w[j] + gust[j] for j in range(3)]
+    on = (t >= env.push.start) & (t < env.push.stop)
+    fq = jnp.where(on, env.push.quad_force, 0.0)
+    fl = jnp.where(on, env.push.load_force, 0.0)
+    return FlatExternal(tuple(w), tuple(fq[j] for j in range(3)), tuple(fl[j] for j in range(3)))
+
+
+def measure(sensing, y: FlatState, accel: tuple, key: tuple):
+    """The noisy measurement of the true state and acceleration (:func:`quadload_jax.sensing.measure`, with
+    its keys and draws; ``key`` a word pair of :mod:`quadload_jax.flat_random`): ``(FlatState, accel
+    3-tuple)``; white normal noise of ``sensing``'s standard deviations on position, velocity, attitude, body
+    rates and acceleration; the cable is not measured."""
+    k = frand.split(key, 5)
+
+    def noisy(kk, std, xs):
+        n = frand.normal(kk, 3, xs[0].dtype)
+        return tuple(x + std[j] * n[j] for j, x in enumerate(xs))
+
+    pos = noisy(k[0], sensing.pos_std, (y.px, y.py, y.pz))
+    vel = noisy(k[1], sensing.vel_std, (y.vx, y.vy, y.vz))
+    euler = noisy(k[2], sensing.euler_std, (y.roll, y.pitch, y.yaw))
+    rates = noisy(k[3], sensing.rate_std, (y.wx, y.wy, y.wz))
+    acc = noisy(k[4], sensing.accel_std, tuple(accel))
+    return FlatState(*pos, *vel, *euler, *rates, y.cr, y.cs, y.dcr, y.dcs), acc
+
+
+class Turbulence(NamedTuple):
+    """What a run's turbulence step needs, computed once per run: the filters' ``coefficients``
+    (:class:`~quadload_jax.wind.TurbulenceCoefficients`) and the turbulence ``frame`` (3, 3)."""
+
+    coefficients: wind_mod.TurbulenceCoefficients
+    frame: jnp.ndarray
+
+
+def turbulence_constants(wind, dt: float) -> Turbulence:
+    """:class:`Turbulence` of ``wind`` for a control period of ``dt`` s."""
+    return Turbulence(wind_mod.turbulence_coefficients(wind, dt), wind_mod.turbulence_frame(wind))
+
+
+def turbulence_step(wind, turb: Turbulence, state, key: tuple):
+    """:func:`quadload_jax.wind.turbulence_step` and :func:`~quadload_jax.wind.turbulence_velocity` with the
+    run's constants hoisted and the draw from a word pair (:mod:`quadload_jax.flat_random`): ``(state, gust
+    velocity (3,) m/s world)``."""
+    n = frand.normal(key, 5, wind.turb_sigma.dtype)
+    state = computed_once(wind_mod.turbulence_advance(turb.coefficients, state, jnp.stack(n)))
+    # the gust is read by every stage's wind: computed once, not once per reader (quadload_jax.fusion)
+    body = wind_mod.turbulence_body(wind, state)
+    f = turb.frame
+    gust = tuple(f[i, 0] * body[0] + f[i, 1] * body[1] + f[i, 2] * body[2] for i in range(3))
+    return state, computed_once(gust)
+
+
+def delay_init(y: FlatState, accel: tuple, latency: int):
+    """A delay line of ``latency`` (static, >= 1) control periods filled with the observation ``(y, accel)``:
+    a tuple of 19 arrays (latency,), the state's 16 components then the acceleration's 3."""
+    return tuple(jnp.broadcast_to(x, (latency,)) for x in (*y, *accel))
+
+
+def delay_swap(line: tuple, y: FlatState, accel: tuple, slot):
+    """Read the observation ``latency`` periods old from ``slot`` (the control instant's index modulo the
+    latency, an unbatched int) and store the newest there: ``((FlatState, accel), line)``."""
+    old = [jax.lax.dynamic_index_in_dim(b, slot, keepdims=False) for b in line]
+    line = tuple(jax.lax.dynamic_update_index_in_dim(b, x, slot, 0) for b, x in zip(line, (*y, *accel)))
+    return (FlatState(*old[:16]), tuple(old[16:])), line

@@ -1,0 +1,200 @@
+"""The fast path with the real vehicle's parts (priority mixer, motors, drag and wind, noise, latency) against
+the reference implementation: each flat building block against its reference function, whole rollouts
+against ``SimConfig(fast=False)``, the flat random draws against ``jax.random`` bit for bit, and gradients
+against central differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadload_jax import fast_realism as fr
+from quadload_jax import flat_random as frand
+from quadload_jax import plant, presets
+from quadload_jax.batch import batch_params, hover_states, run_batch
+from quadload_jax.controllers.registry import get_controller
+from quadload_jax.environment import make_environment, make_push
+from quadload_jax.fast_rollout import covers
+from quadload_jax.flat_plant import Inputs
+from quadload_jax.mission import square_mission
+from quadload_jax.params import make_params
+from quadload_jax.rollout import PlantModel, SimConfig, simulate
+from quadload_jax.rotors import mix_with, motor_speed
+from quadload_jax.sensing import make_sensing
+from quadload_jax.wind import parse_wind
+
+f64 = jnp.float64
+REAL = presets.preset("realistic")
+#: every part of the realistic preset but its hybrid cable and ground, which the fast path does not cover
+ALL = PlantModel(mixer="priority", motors=True, aero=True, sensing=True, latency=10)
+WIND = "const:3,0,0+gust:0.5,1,2,0,0+step:1,0,1,0+dryden:light"
+
+
+@pytest.mark.x64
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_flat_draws_equal_jax_random_bit_for_bit(dtype):
+    """fold_in, split and normal on word pairs give jax.random's bits (the measurement's chain of keys)."""
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(1000) * 7919 + 3)
+
+    def ref(key, i):
+        ki = jax.random.fold_in(jax.random.fold_in(key, i), 0)
+        ks = jax.random.split(ki, 5)
+        return ki, ks, jnp.stack([jax.random.normal(k, (3,), dtype) for k in ks])
+
+    def flat(key, i):
+        kp = frand.fold_in(frand.fold_in(frand.key_words(key), i), 0)
+        ks = frand.split(kp, 5)
+        return (jnp.stack(kp), jnp.stack([jnp.stack(k) for k in ks]),
+                jnp.stack([jnp.stack(frand.normal(k, 3, dtype)) for k in ks]))
+
+    ref_b, flat_b = jax.jit(jax.vmap(ref, (0, None))), jax.jit(jax.vmap(flat, (0, None)))
+    for i in (0, 1, 74999):
+        a, b = ref_b(keys, jnp.int32(i)), flat_b(keys, jnp.int32(i))
+        for u, v in zip(a, b):
+            np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    assert np.asarray(b[2]).dtype == dtype and 0.9 < float(np.std(np.asarray(b[2]))) < 1.1
+
+
+@pytest.mark.x64
+def test_flat_priority_mixer_equals_the_reference():
+    p = make_params(0.3, dtype=f64)
+    rng = np.random.default_rng(0)
+    f_hover = float(p.quad_mass + p.load_mass) * 9.81
+    cmds = np.stack([rng.uniform(-0.2, 2.5, 4000) * f_hover, rng.normal(0, 8, 4000), rng.normal(0, 8, 4000),
+                     rng.normal(0, 0.3, 4000)], axis=1)
+    cmds[:5] = [[f_hover, 0, 0, 0], [0, 0, 0, 0], [1e3, 50, -50, 2], [f_hover, 1e3, 0, 0], [-5, 0, 0, 0]]
+    speeds, sat, thrust_up, torque_up = jax.vmap(lambda u: mix_with("priority", p, u))(jnp.asarray(cmds))
+    m = jax.vmap(lambda u: fr.mix_priority(p, Inputs(*[u[j] for j in range(4)])))(jnp.asarray(cmds))
+    flat_speeds = jnp.stack([jax.vmap(lambda f: fr.rotor_speed(p, f))(f) for f in m.forces], axis=1)
+    np.testing.assert_allclose(np.asarray(flat_speeds), np.asarray(speeds), rtol=1e-13, atol=1e-12)
+    for a, b in ((m.saturated, sat), (m.thrust_given_up, thrust_up), (m.torque_given_up, torque_up)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.any(np.asarray(torque_up)) and np.any(~np.asarray(sat))  # both regimes exercised
+
+
+@pytest.mark.x64
+def test_motor_lag_equals_the_reference_motor_model():
+    rng = np.random.default_rng(1)
+    n = 3000
+    w0, wc = rng.uniform(0, 900, n), rng.uniform(0, 900, n)
+    tau = np.where(rng.random(n) < 0.2, 0.0, rng.uniform(0.005, 0.05, n))
+    rate = np.where(rng.random(n) < 0.2, np.inf, rng.uniform(500, 5000, n))
+    t = np.where(rng.random(n) < 0.1, 0.0, rng.uniform(0, 0.2, n))
+    args = [jnp.asarray(x, f64) for x in (w0, wc, tau, rate, t)]
+    flat = jax.vmap(fr.motor_lag)(*args)
+    ref = jax.vmap(lambda a, b, c, d, e: motor_speed(jnp.full(4, a), jnp.full(4, b), c, d, e)[0])(*args)
+    np.testing.assert_allclose(np.asarray(flat), np.asarray(ref), rtol=1e-14, atol=1e-10)
+
+
+def _realistic_batch(dtype, masses, wind=WIND):
+    p0 = make_params(dtype=dtype, **presets.params_kwargs(REAL))
+    pb = batch_params(p0, load_mass=jnp.asarray(masses, dtype))
+    m = square_mission(dtype=dtype)
+    env = make_environment(sensing=make_sensing(dtype=dtype, **REAL.noise), wind=parse_wind(wind, dtype=dtype),
+                           push=make_push(quad_force=(0.5, -0.3, 0.0), load_force=(0.0, 0.2, 0.0), start=0.8,
+                                          stop=1.2, dtype=dtype), dtype=dtype)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(len(masses)))
+    return pb, m, hover_states(pb, m), env, keys
+
+
+def test_fast_path_covers_the_rigid_cable_vehicle():
+    pd, _ = get_controller("pd")
+    for model in (PlantModel(mixer="priority"), PlantModel(motors=True), PlantModel(aero=True),
+                  PlantModel(sensing=True), PlantModel(latency=3), ALL):
+        assert covers(pd, SimConfig(model=model)), model
+    assert not covers(pd, SimConfig(model=ALL, fast=False))
+    for model in (PlantModel(cable="hybrid"), PlantModel(cable="elastic"), PlantModel(cable="hybrid", ground=True)):
+        assert not covers(pd, SimConfig(model=model)), model
+    assert presets.model_of(REAL, 1e-3)._replace(cable="rigid", ground=False) == ALL._replace(turbulence=False)
+
+
+@pytest.mark.x64
+@pytest.mark.parametrize("name, model", [
+    ("pd", ALL),
+    pytest.param("pd", ALL._replace(sensing=False, latency=0), marks=pytest.mark.slow),
+    pytest.param("smc-sat", ALL, marks=pytest.mark.slow),
+    pytest.param("mpc", ALL, marks=pytest.mark.slow)])
+def test_fast_rollout_with_the_real_vehicle_equals_the_reference_in_float64(name, model):
+    """Every log field and metric to rounding over 2 s with the priority mixer, motors, drag, wind (steps,
+    gusts, Dryden turbulence), a push, noise and a 10 ms latency; statuses bit for bit (masses up to 0.9 kg:
+    the priority mixer gives torque and thrust up)."""
+    from quadload_jax.metrics import episodes
+
+    ctrl, gains = get_controller(name, dtype=f64)
+    masses = [0.05, 0.3, 0.6, 0.9]
+    pb, m, s0, env, keys = _realistic_batch(f64, masses)
+    out = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=2.0, fast=fast, fast_min_batch=1, model=model),
+                     episodes=episodes(m, 75.0), environment=env, key=keys, batch_key=True) for fast in (True, False)]
+    st = np.asarray(out[1].status)
+    np.testing.assert_array_equal(np.asarray(out[0].status), st)
+    ok = (st & plant.STATUS_FATAL) == 0
+    assert ok.sum() >= 2
+    if name == "pd":
+        assert np.any(st & plant.STATUS_THRUST_GIVEN_UP)  # the priority mixer at work
+    for field in out[1].log._fields:
+        a, b = getattr(out[0].log, field), getattr(out[1].log, field)
+        assert (a is None) == (b is None), field
+        if b is not None:
+            np.testing.assert_allclose(np.asarray(a)[ok], np.asarray(b)[ok], rtol=1e-9, atol=1e-9, err_msg=field)
+    for key in out[1].metrics:
+        np.testing.assert_allclose(np.asarray(out[0].metrics[key])[ok], np.asarray(out[1].metrics[key])[ok],
+                                   rtol=1e-9, atol=1e-9, err_msg=key)
+
+
+@pytest.mark.slow  # (the float64 test above holds the equations; test_fast_path the float32 criterion by default)
+def test_fast_rollout_with_the_real_vehicle_agrees_with_the_reference_over_ten_seconds_in_float32():
+    """The issue's criterion on the realistic vehicle (rigid cable): final states of normal runs within 1e-5 of
+    the state's norm over a 10 s mission in float32, statuses identical."""
+    ctrl, gains = get_controller("pd", dtype=jnp.float32)
+    masses = [0.05, 0.2, 0.35, 0.5]
+    pb, m, s0, env, keys = _realistic_batch(jnp.float32, masses)
+    finals, status = [], []
+    for fast in (True, False):
+        res = run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=10.0, fast=fast, fast_min_batch=1, model=ALL),
+                        keep_log=True, environment=env, key=keys, batch_key=True)
+        finals.append(np.stack([np.concatenate([np.asarray(leaf[i, -1]).ravel() for leaf in res.log[1:7]])
+                                for i in range(len(masses))]).astype(np.float64))
+        status.append(np.asarray(res.status))
+    np.testing.assert_array_equal(status[0], status[1])
+    assert np.all(status[1] & plant.STATUS_FATAL == 0)
+    d = np.linalg.norm(finals[0] - finals[1], axis=1) / np.linalg.norm(finals[1], axis=1)
+    assert np.all(d <= 1e-5), d
+
+
+@pytest.mark.parametrize("fast", [True, pytest.param(False, marks=pytest.mark.slow)])
+def test_turbulence_off_gives_the_runs_of_zero_turbulence(fast):
+    """PlantModel(turbulence=False) skips the Dryden filters: bit for bit the run of an environment whose
+    turb_sigma is zero (its gust is exactly zero), on the fast path and the reference one."""
+    ctrl, gains = get_controller("pd")
+    pb, m, s0, env, keys = _realistic_batch(jnp.float32, [0.1, 0.4], wind="const:2,1,0+gust:0.2,1,2,0,0")
+    runs = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=0.5, fast=fast, fast_min_batch=1,
+                                                        model=PlantModel(aero=True, turbulence=turb)),
+                      keep_log=True, environment=env, key=keys, batch_key=True) for turb in (True, False)]
+    for a, b in zip(jax.tree_util.tree_leaves(runs[0].log), jax.tree_util.tree_leaves(runs[1].log)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not presets.model_of(REAL, 1e-3).turbulence
+    assert presets.model_of(REAL._replace(wind="dryden:light"), 1e-3).turbulence
+    assert presets.model_of(presets.preset("paper"), 1e-3) == PlantModel()
+
+
+@pytest.mark.x64
+def test_fast_rollout_gradient_with_the_real_vehicle_matches_finite_differences():
+    """d(final state)/d(gain) through the priority mixer, motors, drag and wind, noise and latency on the
+    fast path (forward mode, float64) against central differences."""
+    ctrl, gains = get_controller("pd", dtype=f64)
+    pb, m, s0, env, keys = _realistic_batch(f64, [0.3], wind="const:2,0,0")
+    one = jax.tree_util.tree_map(lambda x: x[0], (pb, s0, keys))
+    cfg = SimConfig(duration=0.5, fast_min_batch=1, model=ALL._replace(turbulence=False))
+    assert covers(ctrl, cfg)
+
+    def objective(kp_x):
+        g = gains._replace(kp_pos=gains.kp_pos.at[0].set(kp_x))
+        res = simulate(one[0], g, m, one[1], ctrl, cfg, keep_log=False, environment=env, key=one[2])
+        return res.final_state.pos[0] + 3.0 * res.final_state.cable[0]
+
+    x0 = jnp.asarray(10.0, f64)
+    grad = jax.jacfwd(objective)(x0)
+    h = 1e-4
+    fd = (objective(x0 + h) - objective(x0 - h)) / (2 * h)
+    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5, atol=1e-9)
+    assert abs(float(grad)) > 1e-6
