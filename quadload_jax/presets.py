@@ -146,7 +146,9 @@ def params_kwargs(p: PlantPreset) -> dict:
 
 
 def environment_of(p: PlantPreset, dtype=None, *, wind: Wind | None = None) -> Environment:
-    """The :class:`~quadload_jax.environment.Environment` (array leaves) of a preset."""
+    """The :class:`~quadload_jax.environment.Environment` (array leaves) of a preset.  A ``wind`` given here
+    replaces the preset's; one with turbulence needs a model with ``PlantModel.turbulence`` on (:func:`model_of`
+    decides it from the preset's own wind: ``model_of(p._replace(wind=...))``)."""
     w = wind if wind is not None else (calm(dtype) if is_calm(p.wind) else parse_wind(p.wind, dtype=dtype))
     return make_environment(sensing=make_sensing(dtype=dtype, **p.noise), wind=w, dtype=dtype)
 

@@ -174,14 +174,17 @@ def test_a_batch_of_seeds_equals_a_loop():
 
 
 @pytest.mark.x64
-def test_gradients_finite_with_every_feature_on_and_match_finite_differences():
+# reverse mode on the reference path by default; on the fast path it compiles for ~90 s (forward mode through the
+# fast path's real vehicle: tests/test_fast_realism.py, by default)
+@pytest.mark.parametrize("fast", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_gradients_finite_with_every_feature_on_and_match_finite_differences(fast):
     # every actuation, sensing and air feature; the rigid cable: gradients through the hybrid cable's events
     # are checked in tests/test_cable.py (and cost 4x the compile time here)
     model, kwargs, _ = build(preset("realistic")._replace(cable="rigid", ground=False), 1e-3)
-    model = model._replace(aero=True)
+    model = model._replace(aero=True, turbulence=True)  # (a calm preset compiles the filters out: turn them on)
     wind = make_wind(mean=(3.0, 0.0, 0.0), turbulence=dict(sigma=(0.5, 0.5, 0.2), length=(5.0, 5.0, 1.5)))
     mis = square_mission()
-    cfg = SimConfig(dt=1e-3, duration=0.3, log_every=10, model=model)
+    cfg = SimConfig(dt=1e-3, duration=0.3, log_every=10, model=model, fast=fast)
 
     def loss(tau, drag, kp, noise, wind_x):
         p = make_params(0.3, **{**kwargs, "motor_tau": 0.03})._replace(motor_tau=tau, load_drag=drag)
