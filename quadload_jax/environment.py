@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -78,3 +79,16 @@ def external_at(env: Environment, t, gust_velocity) -> External:
         quad_force=jnp.where(on, env.push.quad_force, 0.0),
         load_force=jnp.where(on, env.push.load_force, 0.0),
     )
+
+
+def run_environment_and_keys(model, environment, key, dtype):
+    """What a rollout of ``model`` (:class:`~quadload_jax.rollout.PlantModel`) draws from: ``(environment,
+    turbulence key, per-instant key)``.  The environment defaults to perfect sensing in calm air where the
+    model reads one; the key to ``PRNGKey(0)``, split into the turbulence filter's initial draw and the key the
+    control instants fold their step index into."""
+    if (model.aero or model.sensing) and environment is None:
+        environment = make_environment(dtype=dtype)
+    if key is None:
+        key = jax.random.PRNGKey(0)
+    key_turb0, key_run = jax.random.split(key)
+    return environment, key_turb0, key_run

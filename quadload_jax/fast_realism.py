@@ -6,8 +6,8 @@ that reference:
 
 - :func:`mix_priority` -- :func:`quadload_jax.rotors.mix_with` ``('priority', ...)``, the attitude-priority
   mixer (roll/pitch first, then yaw, then the collective);
-- :func:`motor_lag` -- :func:`quadload_jax.rotors.motor_speed`, the rate-limited first-order lag of one
-  rotor solved in closed form; :func:`stage_inputs` evaluates it once per physics step at the three RK4 stage
+- :func:`stage_inputs` -- the rate-limited first-order lag of :func:`quadload_jax.rotors.motor_speed`
+  (:func:`~quadload_jax.rotors.motor_lag`, its law on one rotor) once per physics step at the three RK4 stage
   times (0, dt/2, dt), where the reference evaluates it at every stage;
 - :func:`external_at` -- :func:`quadload_jax.environment.external_at`, the wind and pushes at an instant;
 - :func:`measure` -- :func:`quadload_jax.sensing.measure`, the noisy measurement, and :func:`turbulence_step`
@@ -31,7 +31,7 @@ from . import flat_random as frand
 from . import wind as wind_mod
 from .flat_plant import FlatExternal, FlatState, Forces, Inputs, forces_to_inputs
 from .fusion import computed_once
-from .rotors import _max_rotor_force
+from .rotors import _max_rotor_force, motor_lag
 
 
 class PriorityMix(NamedTuple):
@@ -47,7 +47,8 @@ class PriorityMix(NamedTuple):
 def mix_priority(params, cmd: Inputs) -> PriorityMix:
     """The attitude-priority mixer on scalars: commanded inputs (U1 N, U2 N, U3 N, U4 N m) -> rotor thrusts
     and flags (the rule: :mod:`quadload_jax.rotors`).  A command the per-rotor clip would pass is passed
-    through untouched."""
+    through untouched.  (The reference, ``rotors._priority_forces``, keeps its own stacked form: its
+    bit-for-bit agreement with ``rotors.mix`` where nothing clips depends on XLA fusing both alike.)"""
     c = params.drag_coeff / params.thrust_coeff
     f_max = _max_rotor_force(params)
     u1, u2, u3, u4 = cmd
@@ -87,29 +88,6 @@ def rotor_speed(params, force):
     (as :func:`quadload_jax.rotors._forces_to_speeds`)."""
     on = force > 0
     return jnp.where(on, jnp.sqrt(jnp.where(on, force, 1.0) / params.thrust_coeff), 0.0)
-
-
-def motor_lag(w0, w_cmd, tau, rate_max, elapsed):
-    """One rotor's speed rad/s ``elapsed`` s after the command ``w_cmd`` rad/s was applied at ``w0`` rad/s:
-    ``dw/dt = clip((w_cmd - w)/tau, -rate_max, rate_max)`` solved exactly (:func:`quadload_jax.rotors.motor_speed`,
-    whose formula and edge cases -- ``tau = 0``, ``rate_max = inf`` -- this repeats on scalars)."""
-    err = w_cmd - w0
-    size = jnp.abs(err)
-    direction = jnp.sign(err)
-    limited = jnp.isfinite(rate_max)
-    rate_safe = jnp.where(limited, rate_max, 1.0)
-    lagged = tau > 0
-    tau_safe = jnp.where(lagged, tau, 1.0)
-    t = elapsed
-    t1 = jnp.where(limited, jnp.maximum(size / rate_safe - tau, 0.0), 0.0)
-    err_ramp = err - direction * (rate_safe * jnp.where(t < t1, t, t1))
-    err_ramp = jnp.where(err_ramp * err < 0, 0.0, err_ramp)
-    after = jnp.where(t >= t1, t - t1, 0.0)
-    jump = jnp.where((after > 0) | ~limited, 0.0, 1.0)
-    decay = jnp.where(lagged, jnp.exp(-after / tau_safe), jump)
-    err_t = err_ramp * decay
-    near_start = 2.0 * jnp.abs(err_t) > size
-    return jnp.where(near_start, w0 + (err - err_t), w_cmd - err_t)
 
 
 def stage_inputs(params, w0: tuple, w_cmd: tuple, dt: float, dtype):

@@ -35,7 +35,7 @@ from . import flat_random as frand
 from . import plant
 from .controllers.common import Observation
 from .controllers.flat import VIA_APPLY, FlatObservation
-from .environment import external_at, make_environment
+from .environment import external_at, run_environment_and_keys
 from .fusion import computed_once
 from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
                          forces_to_speeds, mix_clip, unflatten_state)
@@ -94,11 +94,7 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     batch_kw = {"batch_axis": batch_axis} if controller.takes_batch_axis else {}
     motors, aero, sensing, latency = model.motors, model.aero, model.sensing, int(model.latency)
     observed = sensing or latency > 0
-    if (aero or sensing) and environment is None:
-        environment = make_environment(dtype=dtype)
-    if key is None:
-        key = jax.random.PRNGKey(0)
-    key_turb0, key_run = jax.random.split(key)
+    environment, key_turb0, key_run = run_environment_and_keys(model, environment, key, dtype)
     run_words = frand.key_words(key_run)  # the per-instant draws: jax.random's, bit for bit (flat_random)
     turbulence = aero and model.turbulence
     turb = fr.turbulence_constants(environment.wind, dt_ctrl) if turbulence else None

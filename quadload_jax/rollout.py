@@ -30,7 +30,7 @@ from .cable import (CableParams, CableState, cartesian_from_chart, elastic_step,
                     make_cable_params, taut_cable_state)
 from .cable_events import hybrid_step
 from .fast_rollout import covers, fast_rollout
-from .environment import Environment, external_at, make_environment
+from .environment import Environment, external_at, run_environment_and_keys
 from .rotors import MIXERS, mix, mix_with, motor_speed
 from .sensing import delay_init, delay_push, measure
 from .wind import turbulence_init, turbulence_step, turbulence_velocity
@@ -141,11 +141,7 @@ def rollout(
     dt_ctrl = k * dt
     motors, aero, sensing, latency = model.motors, model.aero, model.sensing, int(model.latency)
     observed = sensing or latency > 0
-    if (aero or sensing) and environment is None:
-        environment = make_environment(dtype=dtype)
-    if key is None:
-        key = jax.random.PRNGKey(0)
-    key_turb0, key_run = jax.random.split(key)
+    environment, key_turb0, key_run = run_environment_and_keys(model, environment, key, dtype)
     cable, ground = model.cable, model.ground
     if cable != "rigid" and cable_params is None:
         cable_params = make_cable_params(dtype=dtype)

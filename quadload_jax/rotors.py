@@ -204,17 +204,23 @@ def motor_speed(w0, w_cmd, tau, rate_max, elapsed):
 
     Differentiable in all arguments with finite gradients, also at ``tau = 0`` and ``rate_max = inf``.
     """
-    w0, w_cmd = jnp.asarray(w0), jnp.asarray(w_cmd)
     tau = jnp.asarray(tau)[..., None]  # a trailing rotor axis
     rate = jnp.asarray(rate_max)[..., None]
     t = jnp.asarray(elapsed)[..., None]
+    return motor_lag(jnp.asarray(w0), jnp.asarray(w_cmd), tau, rate, t)
+
+
+def motor_lag(w0, w_cmd, tau, rate_max, elapsed):
+    """:func:`motor_speed`'s law elementwise: arrays of one shape (or broadcastable; scalars for one rotor on
+    the fast path), rad/s, s, rad/s^2, s -> the rotor speed, rad/s."""
     err = w_cmd - w0
     size = jnp.abs(err)
     direction = jnp.sign(err)
-    limited = jnp.isfinite(rate)
-    rate_safe = jnp.where(limited, rate, 1.0)
+    limited = jnp.isfinite(rate_max)
+    rate_safe = jnp.where(limited, rate_max, 1.0)
     lagged = tau > 0
     tau_safe = jnp.where(lagged, tau, 1.0)
+    t = elapsed
     # Ramp phase: lasts t1 (0 without a rate limit, so rate_safe * min(t, 0) = 0 then).
     t1 = jnp.where(limited, jnp.maximum(size / rate_safe - tau, 0.0), 0.0)
     # (where, not minimum/maximum: at t = t1 the gradient in t is the right derivative, not half of it)
