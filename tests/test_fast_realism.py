@@ -178,6 +178,8 @@ def test_turbulence_off_gives_the_runs_of_zero_turbulence(fast):
 
 
 @pytest.mark.x64
+@pytest.mark.slow  # (CI time: by default the fast path's FD check runs on the paper plant, tests/test_fast_path.py,
+# and every feature's reverse-mode FD check on the reference path, tests/test_realism.py)
 def test_fast_rollout_gradient_with_the_real_vehicle_matches_finite_differences():
     """d(final state)/d(gain) through the priority mixer, motors, drag and wind, noise and latency on the
     fast path (forward mode, float64) against central differences."""
