@@ -31,7 +31,7 @@ from . import flat_random as frand
 from . import wind as wind_mod
 from .flat_plant import FlatExternal, FlatState, Forces, Inputs, forces_to_inputs
 from .fusion import computed_once
-from .rotors import _max_rotor_force, motor_lag
+from .rotors import _forces_to_speeds, _max_rotor_force, motor_lag
 
 
 class PriorityMix(NamedTuple):
@@ -86,17 +86,16 @@ def mix_priority(params, cmd: Inputs) -> PriorityMix:
 def rotor_speed(params, force):
     """One rotor's speed sqrt(F/b) rad/s for a thrust F in [0, F_max] N, with a finite derivative at F = 0
     (as :func:`quadload_jax.rotors._forces_to_speeds`)."""
-    on = force > 0
-    return jnp.where(on, jnp.sqrt(jnp.where(on, force, 1.0) / params.thrust_coeff), 0.0)
+    return _forces_to_speeds(params, force)  # elementwise: one rotor's scalar as well as (..., 4)
 
 
-def stage_inputs(params, w0: tuple, w_cmd: tuple, dt: float, dtype):
-    """The rotors over one physics step of ``dt`` s with motor dynamics: ``(inputs at the RK4 stage times 0,
-    dt/2 and dt (a 3-tuple of :class:`~quadload_jax.flat_plant.Inputs`), the speeds at dt (4 scalars, rad/s))``
-    from the speeds ``w0`` at the step's start and the held command ``w_cmd`` (4 scalars each, rad/s)."""
+def stage_inputs(params, w0: tuple, w_cmd: tuple, times: tuple):
+    """The rotors over one physics step with motor dynamics: ``(inputs at the RK4 stage times (a 3-tuple of
+    :class:`~quadload_jax.flat_plant.Inputs`), the speeds at the last time (4 scalars, rad/s))`` from the speeds
+    ``w0`` at the step's start and the held command ``w_cmd`` (4 scalars each, rad/s); ``times``: the stage
+    times from the step's start, (0, dt/2, dt) s."""
     tau, rate = params.motor_tau, params.motor_rate_max
     b = params.thrust_coeff
-    times = (jnp.zeros((), dtype), jnp.asarray(0.5 * dt, dtype), jnp.asarray(dt, dtype))
     speeds = [computed_once(tuple(motor_lag(w0[j], w_cmd[j], tau, rate, tl) for j in range(4))) for tl in times]
     inputs = tuple(computed_once(forces_to_inputs(params, Forces(*[b * w**2 for w in ws]))) for ws in speeds)
     return inputs, speeds[2]

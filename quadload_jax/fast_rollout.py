@@ -110,7 +110,7 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     def physics_step(y, drive, ex, status, i, trig=None):
         """One RK4 step; ``drive``: the held Inputs, or with motors the commanded speeds (4-tuple)."""
         if motors:
-            inputs, w_next = fr.stage_inputs(params, ex["w"], drive, dt, dtype)
+            inputs, w_next = fr.stage_inputs(params, ex["w"], drive, stage_times)
             ex = dict(ex, w=w_next)
         else:
             inputs = drive
