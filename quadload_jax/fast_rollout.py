@@ -18,9 +18,14 @@ motor dynamics (evaluated once per physics step at the three RK4 stage times), d
 turbulence filter is the reference's, stepped once per control period), measurement noise with the reference's
 draws, and the measurement delay as a ring buffer.
 
-Covered: a rigid cable, either mixer, motor dynamics, air, sensing and latency, no load schedule, release or
-slack start, a controller with a ``flat`` form (or ``VIA_APPLY``: its own ``apply``, the MPC).  The hybrid and
-elastic cables (and the ground, which needs one) take the reference path.  A log sample is
+The hybrid taut/slack cable and the ground (:mod:`quadload_jax.fast_cable`) take the flat taut step wherever no
+event happens and the reference's event step (``cable_events.hybrid_step``) in the steps and for the members
+that have one.
+
+Covered: a rigid or hybrid cable (with or without the ground; a slack start with the hybrid one), either mixer,
+motor dynamics, air, sensing and latency, no load schedule or release, a controller with a ``flat`` form (or
+``VIA_APPLY``: its own ``apply``, the MPC).  The elastic cable, load schedules and releases take the reference
+path.  A log sample is
 computed as the reference path computes it (from the sample's state, with the reference vector field), so logs
 and metrics mean the same things.
 """
@@ -35,7 +40,9 @@ from . import flat_random as frand
 from . import plant
 from .controllers.common import Observation
 from .controllers.flat import VIA_APPLY, FlatObservation
+from .cable import make_cable_params, taut_cable_state
 from .environment import external_at, run_environment_and_keys
+from .fast_cable import hybrid_physics_step
 from .fusion import computed_once
 from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
                          forces_to_speeds, mix_clip, unflatten_state)
@@ -51,8 +58,8 @@ def covers(controller, config: SimConfig, *, load_schedule=None, init_cable=None
     """Whether the fast path runs this configuration (module docstring); static."""
     model = config.model
     return bool(config.fast and controller.flat is not None and model.mixer in ("clip", "priority")
-                and model.cable == "rigid" and not model.ground and load_schedule is None and init_cable is None
-                and release_time is None)
+                and model.cable in ("rigid", "hybrid") and load_schedule is None and release_time is None
+                and (model.cable == "hybrid" or (init_cable is None and not model.ground)))
 
 
 def _finite(y) -> jnp.ndarray:
@@ -61,6 +68,17 @@ def _finite(y) -> jnp.ndarray:
     for v in y[1:]:
         probe = probe + 0.0 * v
     return ~jnp.isnan(computed_once(probe))
+
+
+def _per_member(tree, member_value):
+    """``tree`` with every leaf made to vary over the enclosing vmap's batch like ``member_value`` (the same
+    values: a select on a per-member predicate that is always true).  A scan carry that starts shared (zeros)
+    and turns per-member after a step makes vmap batch the loop body once more to find that out, and the
+    nested scans multiply those passes (the hybrid cable's event step: 24 s of tracing against 18 s with the
+    status, the extras and the metrics marked; the controller's state is left as it is, where a shared
+    value can stay shared)."""
+    same = member_value == member_value  # True (False only for NaN, where the select still keeps the leaf)
+    return jax.tree_util.tree_map(lambda x: jnp.where(same | ~same, x, x), tree)
 
 
 def _mix(mixer: str, params, cmd: Inputs):
@@ -76,11 +94,12 @@ def _mix(mixer: str, params, cmd: Inputs):
 
 def fast_rollout(params, gains, mission, init_state: plant.State, controller, config: SimConfig, *,
                  episodes=None, keep_log: bool = True, band_deg: float = 0.2, batch_axis=None, environment=None,
-                 key=None, init_rotor_speeds=None) -> RolloutResult:
+                 key=None, init_rotor_speeds=None, cable_params=None, init_cable=None) -> RolloutResult:
     """:func:`quadload_jax.rollout.rollout` for a configuration the fast path :func:`covers` (pure, unjitted;
     the same arguments, result and semantics).  ``init_state`` is one run's :class:`~quadload_jax.plant.State`.
     A controller whose ``flat`` is :data:`~quadload_jax.controllers.flat.VIA_APPLY` is called through its own
-    ``apply`` on the unflattened state (with ``batch_axis`` where it takes one)."""
+    ``apply`` on the unflattened state (with ``batch_axis`` where it takes one).  A hybrid cable's physics step
+    is :func:`quadload_jax.fast_cable.hybrid_physics_step`."""
     dt = config.dt
     model = config.model
     k = controller.control_every
@@ -99,6 +118,9 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     turbulence = aero and model.turbulence
     turb = fr.turbulence_constants(environment.wind, dt_ctrl) if turbulence else None
     stage_times = (jnp.zeros((), dtype), jnp.asarray(0.5 * dt, dtype), jnp.asarray(dt, dtype))
+    hybrid, ground = model.cable == "hybrid", model.ground
+    if hybrid and cable_params is None:
+        cable_params = make_cable_params(dtype=dtype)
 
     def ref_fn(tt):
         return mission_reference(mission, tt)
@@ -107,21 +129,47 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
         tt = jnp.asarray(t, dtype)
         return jax.jvp(ref_fn, (tt,), (jnp.ones_like(tt),))
 
-    def physics_step(y, drive, ex, status, i, trig=None):
-        """One RK4 step; ``drive``: the held Inputs, or with motors the commanded speeds (4-tuple)."""
+    def physics_step(y, drive, forces, ex, status, i, trig=None):
+        """One RK4 step; ``drive``: the held Inputs, or with motors the commanded speeds (4-tuple); ``forces``:
+        the mixer's rotor thrusts (read by the hybrid cable's reference step)."""
+        w0 = ex.get("w")
         if motors:
             inputs, w_next = fr.stage_inputs(params, ex["w"], drive, stage_times)
             ex = dict(ex, w=w_next)
         else:
             inputs = drive
         ext = None
+        t = i * dt
         if aero:
-            t = i * dt
             ext = tuple(fr.external_at(environment, t + tl, ex["gust"]) for tl in stage_times)
-        y_next, aux = flat_rk4_step(const, y, inputs, dt, trig, ext)
-        finite = _finite(y_next)
-        bits = (plant.step_status(aux.cable_tension, aux.zeta_sq, y.roll, y.pitch, y.pz)
-                | jnp.where(finite, 0, plant.STATUS_NONFINITE).astype(jnp.int32))
+        if not hybrid:
+            y_next, aux = flat_rk4_step(const, y, inputs, dt, trig, ext)
+            finite = _finite(y_next)
+            bits = plant.step_status(aux.cable_tension, aux.zeta_sq, y.roll, y.pitch, y.pz)
+        else:
+            if motors:
+                speeds_at = lambda tl: motor_speed(jnp.stack(w0), jnp.stack(drive), params.motor_tau,  # noqa: E731
+                                                   params.motor_rate_max, tl)
+            else:
+                speeds_at = lambda tl: forces_to_speeds(params, forces)  # noqa: E731
+            gust = jnp.stack(ex["gust"]) if aero else None
+            ext_at = (lambda tl: external_at(environment, t + tl, gust)) if aero else None  # noqa: E731
+            hs = hybrid_physics_step(params, const, y, ex["cable"], inputs, dt, speeds_at=speeds_at,
+                                     external_at=ext_at, ext=ext, trig=trig, restitution=cable_params.restitution,
+                                     friction=cable_params.friction if ground else None, batch_axis=batch_axis)
+            y_next, cst = hs.state, hs.cable
+            bits = plant.step_status(hs.tension, hs.zeta_sq, y.roll, y.pitch, y.pz) & ~plant.STATUS_LOAD_ABOVE
+            bits = bits | jnp.where(cst.slack, plant.STATUS_CABLE_SLACKENED, 0)
+            if ground:  # the vehicle stops on the ground: a fatal event for a mission
+                hit = y_next.pz < 0.0
+                y_next = y_next._replace(pz=jnp.maximum(y_next.pz, 0.0),
+                                         vz=jnp.where(hit, jnp.maximum(y_next.vz, 0.0), y_next.vz))
+                bits = bits | jnp.where(hit, plant.STATUS_HIT_GROUND, 0)
+            finite = _finite(y_next) & hs.cable_finite
+            cst = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), cst, ex["cable"])
+            ex = dict(ex, cable=cst, tension_peak=jnp.maximum(ex["tension_peak"], hs.peak_tension),
+                      impulse=ex["impulse"] + hs.impulse)
+        bits = bits.astype(jnp.int32) | jnp.where(finite, 0, plant.STATUS_NONFINITE).astype(jnp.int32)
         y_next = type(y)(*[jnp.where(finite, a, b) for a, b in zip(y_next, y)])
         return y_next, ex, status | bits
 
@@ -158,15 +206,15 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
             drive = computed_once(forces_to_inputs(params, forces))
         # the held command over the control period; the velocity one step before its end is the next
         # measurement's (as the reference path)
-        y_end, ex, status = physics_step(y, drive, ex, status, i, trig)
+        y_end, ex, status = physics_step(y, drive, forces, ex, status, i, trig)
         if k > 1:
             def hold(c, j):
-                yy, ee, ss = physics_step(c[0], drive, c[1], c[2], i + j)
+                yy, ee, ss = physics_step(c[0], drive, forces, c[1], c[2], i + j)
                 return (yy, ee, ss), None
 
             (y_end, ex, status), _ = jax.lax.scan(hold, (y_end, ex, status), jnp.arange(1, k - 1))
             last_vel = (y_end.vx, y_end.vy, y_end.vz)
-            y_end, ex, status = physics_step(y_end, drive, ex, status, i + k - 1)
+            y_end, ex, status = physics_step(y_end, drive, forces, ex, status, i + k - 1)
         else:
             last_vel = (y.vx, y.vy, y.vz)
         y = y_end
@@ -178,7 +226,10 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
         carry, acc = outer
         y, _, _, ex, status, i = carry
         t = i * dt
-        w_now, gust_now = ex.get("w"), ex.get("gust")
+        w_now, gust_now, cable_now = ex.get("w"), ex.get("gust"), ex.get("cable")
+        if hybrid:  # the log interval's peak tension and jerk impulse
+            zero = jnp.zeros((), dtype)
+            carry = (*carry[:3], dict(ex, tension_peak=zero, impulse=zero), *carry[4:])
         carry, (cmds, forces, desired, seen) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
         forces0 = jax.tree_util.tree_map(lambda f: f[0], forces)
         state = unflatten_state(y)
@@ -189,14 +240,22 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
         ext = external_at(environment, t, jnp.stack(gust_now)) if aero else None
         _, aux = plant.vector_field(params, state, rotor_speeds, ext)
         ref = ref_fn(t)
+        load_pos, load_vel = plant.load_position(params, state), plant.load_velocity(params, state)
+        tension = aux.cable_tension
+        if hybrid:
+            load_pos = jnp.where(cable_now.slack, cable_now.load_pos, load_pos)
+            load_vel = jnp.where(cable_now.slack, cable_now.load_vel, load_vel)
+            tension = jnp.where(cable_now.slack, 0.0, jnp.maximum(tension, 0.0))
         row = Log(t=jnp.asarray(t, dtype), quad_pos=state.pos, quad_vel=state.vel, euler=state.euler,
                   body_rates=state.body_rates, cable=state.cable, cable_rate=state.cable_rate,
-                  load_pos=plant.load_position(params, state), load_vel=plant.load_velocity(params, state),
-                  load_mass=params.load_mass, cable_tension=aux.cable_tension, controls=aux.inputs,
+                  load_pos=load_pos, load_vel=load_vel,
+                  load_mass=params.load_mass, cable_tension=tension, controls=aux.inputs,
                   controls_cmd=cmds[0], rotor_speeds=rotor_speeds, ref_pos=ref.pos, ref_vel=ref.vel, ref_acc=ref.acc,
                   desired_euler=desired[0], status=status,
                   measured_pos=seen[0][0] if observed else None, measured_euler=seen[1][0] if observed else None,
-                  wind=ext.wind if aero else None)
+                  wind=ext.wind if aero else None,
+                  cable_tension_peak=carry[3]["tension_peak"] if hybrid else None,
+                  cable_impulse=carry[3]["impulse"] if hybrid else None)
         if episodes is not None:
             acc = online_update(acc, row, episodes, config.log_every * dt, params.cable_length, params.gravity,
                                 band_deg)
@@ -215,6 +274,9 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     if latency > 0:
         zero = jnp.zeros((), dtype)
         ex0["line"] = fr.delay_init(y0, (zero, zero, zero), latency)
+    if hybrid:
+        ex0["cable"] = taut_cable_state(params, init_state) if init_cable is None else init_cable
+        ex0["tension_peak"] = ex0["impulse"] = jnp.zeros((), dtype)
     if turbulence:
         tstate = turbulence_init(environment.wind, key_turb0)
         ex0["turb"] = tstate
@@ -225,6 +287,10 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     carry0 = (y0, ref_ctrl0 if via_apply else flat.init(gains, params, ref_ctrl0), (y0.vx, y0.vy, y0.vz), ex0,
               jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     acc0 = online_init(episodes, dtype) if episodes is not None else None
+    if batch_axis is not None:  # the status, the extras and the metrics vary over the batch from the start
+        y_0, c_0, v_0, ex_0, st_0, i_0 = carry0
+        carry0 = (y_0, c_0, v_0, _per_member(ex_0, y0.px), _per_member(st_0, y0.px), i_0)
+        acc0 = _per_member(acc0, y0.px)
     body = jax.checkpoint(log_step, prevent_cse=False) if config.checkpoint else log_step
     ((y, _, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None, length=n_log)
     metrics = online_finalize(acc, episodes, band_deg) if episodes is not None else None

@@ -172,7 +172,8 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
         lx = -pull * y.cr * k.inv_load_mass
         ly = -pull * y.cs * k.inv_load_mass
     else:
-        fx, fy, fz, gx, gy, gz = computed_once(_external_forces(k, y, trig, dz, (tx, ty, tz), ext))
+        load_vel = (y.vx + y.dcr, y.vy + y.dcs, y.vz + dz)
+        fx, fy, fz, gx, gy, gz = computed_once(external_forces(k, y, trig, load_vel, (tx, ty, tz), ext))
         tension = computed_once(k.tension_coef * (y.dcr**2 + y.dcs**2 + dz**2
                                                   + (gx * y.cr + gy * y.cs - gz * zeta) * k.inv_load_mass
                                                   - (fx * y.cr + fy * y.cs - fz * zeta) * k.inv_quad_mass))
@@ -182,19 +183,27 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
     ax = (fx + pull * y.cr) * k.inv_quad_mass
     ay = (fy + pull * y.cs) * k.inv_quad_mass
     az = (fz - pull * zeta) * k.inv_quad_mass - k.gravity
+    droll, dpitch, dyaw, dwx, dwy, dwz = attitude_derivatives(k, y, u, trig)
+    dy = FlatState(y.vx, y.vy, y.vz, ax, ay, az, droll, dpitch, dyaw, dwx, dwy, dwz, y.dcr, y.dcs, lx - ax, ly - ay)
+    return dy, FlatAux(tension, zeta_sq)
+
+
+def attitude_derivatives(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig):
+    """The Euler-angle rates rad/s and the body-rate derivatives rad/s^2 (Euler's equations with the rotor
+    torques l U2, l U3, U4): 6 scalars."""
     ix, iy, iz = k.inertia_x, k.inertia_y, k.inertia_z
     wx, wy, wz = y.wx, y.wy, y.wz
     dwx = (k.arm_length * u.u2 - (wy * (iz * wz) - wz * (iy * wy))) / ix
     dwy = (k.arm_length * u.u3 - (wz * (ix * wx) - wx * (iz * wz))) / iy
     dwz = (u.u4 - (wx * (iy * wy) - wy * (ix * wx))) / iz
     droll, dpitch, dyaw = euler_rates(trig, wx, wy, wz)
-    dy = FlatState(y.vx, y.vy, y.vz, ax, ay, az, droll, dpitch, dyaw, dwx, dwy, dwz, y.dcr, y.dcs, lx - ax, ly - ay)
-    return dy, FlatAux(tension, zeta_sq)
+    return droll, dpitch, dyaw, dwx, dwy, dwz
 
 
-def _external_forces(k: FlatConstants, y: FlatState, trig: Trig, dz, thrust, ext: FlatExternal):
+def external_forces(k: FlatConstants, y: FlatState, trig: Trig, load_vel, thrust, ext: FlatExternal):
     """The vehicle's total force but gravity and tension (thrust + push + ``-R diag(D) R^T (v - wind)``) and
-    the load's (push + ``-c_L |v_L - wind| (v_L - wind)``), N world: 6 scalars."""
+    the load's (push + ``-c_L |v_L - wind| (v_L - wind)``), N world: 6 scalars.  ``load_vel``: the load's
+    velocity (3 scalars, m/s world); ``thrust``: the thrust vector (3 scalars, N world)."""
     cf, sf, ct, st, cp, sp = trig
     rot = ((cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
            (sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
@@ -203,7 +212,7 @@ def _external_forces(k: FlatConstants, y: FlatState, trig: Trig, dz, thrust, ext
     body = [k.vehicle_drag[j] * (rot[0][j] * rel[0] + rot[1][j] * rel[1] + rot[2][j] * rel[2]) for j in range(3)]
     drag = [-(rot[i][0] * body[0] + rot[i][1] * body[1] + rot[i][2] * body[2]) for i in range(3)]
     f_q = [thrust[i] + ext.quad_force[i] + drag[i] for i in range(3)]
-    rel_l = (y.vx + y.dcr - ext.wind[0], y.vy + y.dcs - ext.wind[1], y.vz + dz - ext.wind[2])
+    rel_l = (load_vel[0] - ext.wind[0], load_vel[1] - ext.wind[1], load_vel[2] - ext.wind[2])
     sq = rel_l[0]**2 + rel_l[1]**2 + rel_l[2]**2
     pos = sq > 0.0
     speed = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)  # wind.safe_norm: a finite derivative at 0
@@ -221,8 +230,10 @@ def _axpy(a, dy: FlatState, y: FlatState) -> FlatState:
     return FlatState(*[yi + a * di for yi, di in zip(y, dy)])
 
 
-def flat_rk4_step(k: FlatConstants, y: FlatState, u, dt, trig0: Trig | None = None, ext=None):
-    """One classical RK4 step of :func:`flat_vector_field`: ``(y_next, FlatAux)`` (the aux of the first stage).
+def flat_rk4_step(k: FlatConstants, y: FlatState, u, dt, trig0: Trig | None = None, ext=None,
+                  stage_aux: bool = False):
+    """One classical RK4 step of :func:`flat_vector_field`: ``(y_next, FlatAux)`` (the aux of the first stage;
+    with ``stage_aux`` (static) a 4-tuple of every stage's, times 0, dt/2, dt/2, dt).
 
     ``u``: the :class:`Inputs` held over the step, or a 3-tuple of them at the stage times 0, dt/2 and dt
     (motor dynamics).  ``ext``: None, or a 3-tuple of :class:`FlatExternal` at those times.  ``trig0``:
@@ -235,11 +246,11 @@ def flat_rk4_step(k: FlatConstants, y: FlatState, u, dt, trig0: Trig | None = No
         return dy._replace(**{f: computed_once(getattr(dy, f)) for f in _MARKED}), aux
 
     k1, aux = stage(y, 0, trig0)
-    k2, _ = stage(_axpy(0.5 * dt, k1, y), 1)
-    k3, _ = stage(_axpy(0.5 * dt, k2, y), 1)
-    k4, _ = stage(_axpy(dt, k3, y), 2)
+    k2, aux2 = stage(_axpy(0.5 * dt, k1, y), 1)
+    k3, aux3 = stage(_axpy(0.5 * dt, k2, y), 1)
+    k4, aux4 = stage(_axpy(dt, k3, y), 2)
     y_next = FlatState(*[yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d) for yi, a, b, c, d in zip(y, k1, k2, k3, k4)])
-    return computed_once(y_next), aux
+    return computed_once(y_next), ((aux, aux2, aux3, aux4) if stage_aux else aux)
 
 
 class Forces(NamedTuple):

@@ -8,8 +8,8 @@ delay line and the turbulence filter state.  A run whose state turns
 non-finite is frozen at its last finite state and flagged, so one diverging member of a batch never
 contaminates the others and logs stay plottable.
 
-This general loop is the reference implementation.  Where it covers the run (a rigid cable, any controller
-with a flat form or the MPC; :func:`quadload_jax.fast_rollout.covers`) :func:`rollout` hands over to the fast path of
+This general loop is the reference implementation.  Where it covers the run (a rigid or hybrid cable, any
+controller with a flat form or the MPC; :func:`quadload_jax.fast_rollout.covers`) :func:`rollout` hands over to the fast path of
 :mod:`quadload_jax.fast_rollout`, the same closed loop reformulated for throughput; ``SimConfig(fast=False)``
 keeps the reference path (``tests/test_fast_path.py`` holds the two together).
 """
@@ -135,7 +135,8 @@ def rollout(
     if covers(controller, config, load_schedule=load_schedule, init_cable=init_cable, release_time=release_time):
         return fast_rollout(params, gains, mission, init_state, controller, config, episodes=episodes,
                             keep_log=keep_log, band_deg=band_deg, batch_axis=batch_axis, environment=environment,
-                            key=key, init_rotor_speeds=init_rotor_speeds)
+                            key=key, init_rotor_speeds=init_rotor_speeds, cable_params=cable_params,
+                            init_cable=init_cable)
     dtype = init_state.vel.dtype
     ref_fn = lambda tt: mission_reference(mission, tt)  # noqa: E731
     dt_ctrl = k * dt

@@ -27,7 +27,7 @@ FLOORS = (
     ("heading", "missions"),
     ("mission_spec",),
     ("plant", "cable", "cable_events", "flat_plant"),
-    ("controllers.*", "sensing", "environment", "fast_realism"),
+    ("controllers.*", "sensing", "environment", "fast_realism", "fast_cable"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
     ("rollout", "fast_rollout"),
     ("presets", "batch", "io", "plots", "gains_io"),

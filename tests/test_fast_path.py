@@ -235,8 +235,8 @@ def test_fast_path_covers_only_what_it_implements():
     assert not covers(pd, SimConfig(fast=False))
     assert covers(mpc, SimConfig())  # through its own apply (controllers.flat.VIA_APPLY)
     assert not covers(mpc, SimConfig(fast=False))
-    for model in (PlantModel(cable="hybrid"), PlantModel(cable="elastic")):  # the vehicle's parts: test_fast_realism
-        assert not covers(pd, SimConfig(model=model)), model
+    # the vehicle's parts: test_fast_realism; the hybrid cable and the ground: test_fast_cable
+    assert not covers(pd, SimConfig(model=PlantModel(cable="elastic")))
     assert not covers(pd, SimConfig(), load_schedule=object())
 
 

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fast_agreement import assert_final_states_agree
 from quadload_jax import fast_realism as fr
 from quadload_jax import flat_random as frand
 from quadload_jax import plant, presets
@@ -25,7 +26,7 @@ from quadload_jax.wind import parse_wind
 
 f64 = jnp.float64
 REAL = presets.preset("realistic")
-#: every part of the realistic preset but its hybrid cable and ground, which the fast path does not cover
+#: every part of the realistic preset but its hybrid cable and ground (those: tests/test_fast_cable.py)
 ALL = PlantModel(mixer="priority", motors=True, aero=True, sensing=True, latency=10)
 WIND = "const:3,0,0+gust:0.5,1,2,0,0+step:1,0,1,0+dryden:light"
 
@@ -103,9 +104,12 @@ def test_fast_path_covers_the_rigid_cable_vehicle():
                   PlantModel(sensing=True), PlantModel(latency=3), ALL):
         assert covers(pd, SimConfig(model=model)), model
     assert not covers(pd, SimConfig(model=ALL, fast=False))
-    for model in (PlantModel(cable="hybrid"), PlantModel(cable="elastic"), PlantModel(cable="hybrid", ground=True)):
-        assert not covers(pd, SimConfig(model=model)), model
+    # (the hybrid cable and the ground: tests/test_fast_cable.py)
+    assert not covers(pd, SimConfig(model=PlantModel(cable="elastic")))
     assert presets.model_of(REAL, 1e-3)._replace(cable="rigid", ground=False) == ALL._replace(turbulence=False)
+    # calm air compiles no Dryden filters; a turbulent preset does, the paper's has no air at all
+    assert presets.model_of(REAL._replace(wind="dryden:light"), 1e-3).turbulence
+    assert presets.model_of(presets.preset("paper"), 1e-3) == PlantModel()
 
 
 @pytest.mark.x64
@@ -148,20 +152,13 @@ def test_fast_rollout_with_the_real_vehicle_agrees_with_the_reference_over_ten_s
     ctrl, gains = get_controller("pd", dtype=jnp.float32)
     masses = [0.05, 0.2, 0.35, 0.5]
     pb, m, s0, env, keys = _realistic_batch(jnp.float32, masses)
-    finals, status = [], []
-    for fast in (True, False):
-        res = run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=10.0, fast=fast, fast_min_batch=1, model=ALL),
-                        keep_log=True, environment=env, key=keys, batch_key=True)
-        finals.append(np.stack([np.concatenate([np.asarray(leaf[i, -1]).ravel() for leaf in res.log[1:7]])
-                                for i in range(len(masses))]).astype(np.float64))
-        status.append(np.asarray(res.status))
-    np.testing.assert_array_equal(status[0], status[1])
-    assert np.all(status[1] & plant.STATUS_FATAL == 0)
-    d = np.linalg.norm(finals[0] - finals[1], axis=1) / np.linalg.norm(finals[1], axis=1)
-    assert np.all(d <= 1e-5), d
+    fast, ref = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=10.0, fast=fast, fast_min_batch=1, model=ALL),
+                           keep_log=True, environment=env, key=keys, batch_key=True) for fast in (True, False)]
+    assert_final_states_agree(fast, ref)
 
 
-@pytest.mark.parametrize("fast", [True, pytest.param(False, marks=pytest.mark.slow)])
+@pytest.mark.slow  # (CI time, 29 s; the presets' flag is checked by default in the covers test above)
+@pytest.mark.parametrize("fast", [True, False])
 def test_turbulence_off_gives_the_runs_of_zero_turbulence(fast):
     """PlantModel(turbulence=False) skips the Dryden filters: bit for bit the run of an environment whose
     turb_sigma is zero (its gust is exactly zero), on the fast path and the reference one."""

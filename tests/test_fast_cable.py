@@ -1,0 +1,259 @@
+"""The hybrid taut/slack cable and the ground on the fast path (quadload_jax.fast_cable) against the reference
+implementation (``SimConfig(fast=False)``): batches whose members start slack, go slack at the thrust limit,
+are jerked taut and hit the ground, in float64 to rounding (statuses bit for bit), the realistic preset over
+10 s in float32 (the issue's criterion), and derivatives through the events."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fast_agreement import assert_final_states_agree
+from quadload_jax import plant, presets
+from quadload_jax.batch import batch_config, batch_params, hover_states, run_batch
+from quadload_jax.cable import CableState, cartesian_from_chart, slack_cable_state, taut_cable_state
+from quadload_jax.cable_events import hybrid_step
+from quadload_jax.controllers.registry import get_controller
+from quadload_jax.environment import make_environment
+from quadload_jax.fast_cable import current_cable, hybrid_physics_step
+from quadload_jax.fast_rollout import covers
+from quadload_jax.flat_plant import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
+                                     forces_to_inputs)
+from quadload_jax.metrics import episodes
+from quadload_jax.mission import square_mission
+from quadload_jax.params import make_params
+from quadload_jax.rollout import LoadSchedule, PlantModel, SimConfig
+from quadload_jax.sensing import make_sensing
+
+f64 = jnp.float64
+REAL = presets.preset("realistic")
+HYBRID = PlantModel(cable="hybrid", ground=True)
+#: members: light and heavy loads (the heaviest cannot follow the square's climb: the cable goes slack at the
+#: thrust limit and the vehicle comes down), and two that start slack (the load 0.1 m and 0.25 m above its
+#: taut place: it falls and the cable jerks taut)
+MASSES = [0.1, 0.35, 0.9, 1.6, 0.3, 0.3]
+SLACK_DROP = {4: 0.1, 5: 0.25}
+
+
+def _batch(dtype, realistic=False):
+    p0 = make_params(dtype=dtype, **(presets.params_kwargs(REAL) if realistic else {}))
+    pb = batch_params(p0, load_mass=jnp.asarray(MASSES, dtype))
+    m = square_mission(dtype=dtype)
+    s0 = hover_states(pb, m)
+    cab = jax.vmap(taut_cable_state)(pb, s0)
+    states, cables = [], []
+    for i in range(len(MASSES)):
+        si = jax.tree_util.tree_map(lambda x: x[i], s0)
+        ci = jax.tree_util.tree_map(lambda x: x[i], cab)
+        if i in SLACK_DROP:
+            si, ci = slack_cable_state(si, ci.load_pos + jnp.array([0.02, 0.0, SLACK_DROP[i]], dtype),
+                                       jnp.zeros(3, dtype))
+        states.append(si)
+        cables.append(ci)
+    stack = lambda xs: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *xs)  # noqa: E731
+    return pb, m, stack(states), stack(cables)
+
+
+def test_fast_path_covers_the_hybrid_cable_and_the_ground():
+    pd, _ = get_controller("pd")
+    cab = CableState(jnp.ones((), bool), jnp.zeros(3), jnp.zeros(3))
+    for model in (PlantModel(cable="hybrid"), HYBRID, presets.model_of(REAL, 1e-3)):
+        assert covers(pd, SimConfig(model=model)), model
+        assert covers(pd, SimConfig(model=model), init_cable=cab)
+        assert not covers(pd, SimConfig(model=model, fast=False))
+        assert not covers(pd, SimConfig(model=model), release_time=1.0)
+        assert not covers(pd, SimConfig(model=model), load_schedule=LoadSchedule(jnp.zeros(2), jnp.ones(2)))
+    assert not covers(pd, SimConfig(model=PlantModel(cable="elastic")))
+    assert not covers(pd, SimConfig(model=PlantModel(cable="elastic", ground=True)))
+    # a batch takes it where it pays: the hybrid cable's longer compile needs ~1e7 member-steps
+    assert not batch_config(SimConfig(model=HYBRID), 11).fast  # the paper's 11 masses over 75 s
+    assert batch_config(SimConfig(model=HYBRID), 512).fast  # a sweep's chunk
+    assert batch_config(SimConfig(), 11).fast and not batch_config(SimConfig(), 4).fast  # the rigid cable
+    assert batch_config(SimConfig(model=HYBRID, duration=2.0, fast_hybrid_min_steps=0), 8).fast
+
+
+def _step_members(p):
+    """Six one-step situations (float64): taut hover; taut with the load pushed up (the tension turns
+    negative within the step); slack, the load falling freely; slack, the load 10 um inside the cable's
+    length moving out at 1 m/s (tautens within the step); taut 0.1 mm above the ground, falling (the load
+    lands); slack, the load sliding on the ground at 0.2 m/s (friction).  Returns (states, cables, load
+    pushes), each stacked over the members."""
+    length, g = float(p.cable_length), float(p.gravity)
+    hover = plant.hover_state(p, (0.0, 0.0, 1.5), 0.1)
+    states, cables, pushes = [], [], []
+    for i in range(6):
+        s = hover
+        if i == 4:  # the load 0.1 mm above the ground
+            s = s._replace(pos=jnp.array([0.0, 0.0, length * np.cos(0.1) + 1e-4], f64),
+                           vel=jnp.array([0.0, 0.0, -1.0], f64))
+        c = taut_cable_state(p, s)
+        if i in (2, 3):
+            n = jnp.array([0.6, 0.0, -0.8], f64)
+            gap = 0.2 if i == 2 else 1e-5
+            s, c = slack_cable_state(s, s.pos + (length - gap) * n, s.vel + (1.0 if i == 3 else 0.0) * n)
+        if i == 5:
+            s = s._replace(pos=jnp.array([0.0, 0.0, 0.7 * length], f64), vel=jnp.zeros(3, f64))
+            s, c = slack_cable_state(s, jnp.array([0.3 * length, 0.0, 0.0], f64), jnp.array([0.2, 0.0, 0.0], f64))
+        states.append(s)
+        cables.append(c)
+        pushes.append(jnp.array([0.0, 0.0, 3.0 * float(p.load_mass) * g if i == 1 else 0.0], f64))
+    stack = lambda xs: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *xs)  # noqa: E731
+    return stack(states), stack(cables), jnp.stack(pushes)
+
+
+@pytest.mark.x64
+def test_one_fast_hybrid_step_equals_the_reference_step():
+    """hybrid_physics_step against cable_events.hybrid_step, one step of each situation in one batch (both
+    branches, the reference only where an event needs it): state, cable, tension, peak and impulse to
+    rounding; a batch without events takes the flat RK4 step itself, and its members' results are those
+    they get beside members with events."""
+    p = make_params(0.3, dtype=f64, **presets.params_kwargs(REAL))
+    const = flat_constants(p)
+    dt, fric = 1e-3, jnp.asarray(0.5, f64)
+    f = float((p.quad_mass + p.load_mass) * p.gravity) / 4.0
+    forces = Forces(*[jnp.asarray(f, f64)] * 4)
+    inputs = forces_to_inputs(p, forces)
+    speeds = jnp.sqrt(jnp.stack(list(forces)) / p.thrust_coeff)
+    states, cables, pushes = _step_members(p)
+    wind = jnp.array([1.0, -0.5, 0.0], f64)
+    zero3 = jnp.zeros(3, f64)
+
+    def fast(y, c, push):
+        e = FlatExternal(tuple(wind), tuple(zero3), tuple(push))
+        return hybrid_physics_step(p, const, y, c, inputs, dt, speeds_at=lambda tl: speeds,
+                                   external_at=lambda tl: plant.External(wind, zero3, push), ext=(e, e, e),
+                                   restitution=0.0, friction=fric, batch_axis="b")
+
+    def ref(s, c, push):  # (no batch axis: every branch for every member, selected; the same arithmetic)
+        return hybrid_step(p, s, c, lambda tl: speeds, dt, lambda tl: plant.External(wind, zero3, push), 0.0, fric)
+
+    ys = jax.vmap(flatten_state)(states)
+    fast_b = jax.jit(jax.vmap(fast, axis_name="b"))
+    out = fast_b(ys, cables, pushes)
+    s1, c1, aux, ev = jax.jit(jax.vmap(ref))(states, cables, pushes)
+    # the situations happen: stays taut, goes slack, stays slack, tautens (a jerk), lands, slides
+    np.testing.assert_array_equal(np.asarray(c1.slack), [False, True, True, False, True, True])
+    assert float(ev.impulse[3]) > 1e-3 and float(c1.load_pos[4, 2]) == 0.0 and float(c1.load_pos[5, 2]) == 0.0
+    assert 0.0 < float(c1.load_vel[5, 0]) < 0.2  # friction
+    close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)  # noqa
+    close(jnp.stack(list(out.state), -1), jnp.stack(list(jax.vmap(flatten_state)(s1)), -1))
+    cur = jax.vmap(lambda y, c: current_cable(p, y, c))(out.state, out.cable)
+    np.testing.assert_array_equal(np.asarray(cur.slack), np.asarray(c1.slack))
+    close(cur.load_pos, c1.load_pos)
+    close(cur.load_vel, c1.load_vel)
+    close(out.tension, aux.cable_tension)
+    close(out.zeta_sq, aux.zeta_sq)
+    close(out.peak_tension, ev.peak_tension)
+    close(out.impulse, ev.impulse)
+    assert bool(np.all(np.asarray(out.cable_finite)))
+    # a batch without events (member 0 six times, the same program): the flat RK4 step, the same values as
+    # beside the events above
+    calm = jax.tree_util.tree_map(lambda x: jnp.stack([x[0]] * 6), (ys, cables, pushes))
+    one = fast_b(*calm)
+    e0 = FlatExternal(tuple(wind), tuple(zero3), tuple(zero3))
+    y_rk4, _ = flat_rk4_step(const, jax.tree_util.tree_map(lambda x: x[0], ys), inputs, dt, None, (e0, e0, e0))
+    close(np.stack(list(one.state))[:, 0], np.stack(list(y_rk4)))
+    np.testing.assert_array_equal(np.stack(list(one.state))[:, 0], np.stack(list(out.state))[:, 0])
+    assert float(one.impulse[0]) == 0.0 and not bool(one.cable.slack[0])
+    lp, _ = cartesian_from_chart(p, jax.tree_util.tree_map(lambda x: x[0], s1))
+    close(lp, cur.load_pos[0])
+
+
+def _compare(name, model, realistic, duration, rtol):
+    ctrl, gains = get_controller(name, dtype=f64)
+    pb, m, s0, c0 = _batch(f64, realistic)
+    env = make_environment(sensing=make_sensing(dtype=f64, **REAL.noise), dtype=f64) if model.sensing else None
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(len(MASSES)))
+    out = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=duration, fast=fast, fast_min_batch=1,
+                                                        fast_hybrid_min_steps=0, model=model),
+                     episodes=episodes(m, 75.0), environment=env, key=keys, batch_key=True, init_cable=c0)
+           for fast in (True, False)]
+    st = np.asarray(out[1].status)
+    fatal = (st & plant.STATUS_FATAL) != 0
+    np.testing.assert_array_equal(np.asarray(out[0].status)[~fatal], st[~fatal])
+    # a run that has crashed may differ in the mixer's informational bits: on the ground the MPC's collective
+    # sits at a rotor's zero, where "thrust given up" (the collective moved) turns on rounding
+    np.testing.assert_array_equal(np.asarray(out[0].status)[fatal] & ~plant.STATUS_THRUST_GIVEN_UP,
+                                  st[fatal] & ~plant.STATUS_THRUST_GIVEN_UP)
+    # the events are there: members that stayed taut, went slack, were jerked taut, hit the ground
+    slack = (st & plant.STATUS_CABLE_SLACKENED) != 0
+    assert slack[4] and slack[5]
+    assert not slack[0] or (name == "mpc" and realistic)  # (the MPC slackens the light load of the realistic preset)
+    assert np.any(st & plant.STATUS_HIT_GROUND)
+    log = out[1].log
+    assert np.all(np.max(np.asarray(log.cable_impulse)[[4, 5]], axis=1) > 0.01)  # the tautening jerks
+    assert np.all(np.asarray(log.cable_tension)[[4, 5], -1] > 0)  # taut again at the end
+    # every member that has not diverged (a crashed vehicle on the ground included)
+    ok = ((st & plant.STATUS_NONFINITE) == 0) & (np.max(np.abs(np.asarray(log.quad_pos)), axis=(1, 2)) < 1e3)
+    assert ok.sum() >= 5
+    for field in log._fields:
+        a, b = getattr(out[0].log, field), getattr(log, field)
+        assert (a is None) == (b is None), field
+        if b is not None:  # (a jerk's impulse is located by the root finder: to its residual, not to rounding)
+            tol = max(rtol, 1e-6) if field == "cable_impulse" else rtol
+            np.testing.assert_allclose(np.asarray(a)[ok], np.asarray(b)[ok], rtol=tol, atol=rtol, err_msg=field)
+    for key in out[1].metrics:
+        np.testing.assert_allclose(np.asarray(out[0].metrics[key])[ok], np.asarray(out[1].metrics[key])[ok],
+                                   rtol=rtol, atol=rtol, err_msg=key)
+
+
+@pytest.mark.x64
+@pytest.mark.slow  # (CI time, 42 s; one step of every situation against the reference step runs by default)
+def test_fast_hybrid_cable_equals_the_reference_in_float64():
+    """The paper's vehicle with the hybrid cable and the ground, PD, 1.5 s: every log field and metric to
+    rounding, statuses bit for bit, with slack starts, jerks, a cable going slack and a vehicle on the ground."""
+    _compare("pd", HYBRID, False, 1.5, 1e-9)
+
+
+@pytest.mark.x64
+@pytest.mark.slow  # (CI time: the paper's vehicle with the hybrid cable above holds the event machinery)
+@pytest.mark.parametrize("name", ["pd", "smc-sat", "mpc"])
+def test_fast_realistic_preset_equals_the_reference_in_float64(name):
+    """The whole realistic preset (priority mixer, motors, drag, noise, latency, hybrid cable, ground), 2 s."""
+    _compare(name, presets.model_of(REAL, 1e-3), True, 2.0, 1e-9)
+
+
+@pytest.mark.slow  # (the float64 tests hold the equations)
+def test_fast_realistic_preset_agrees_with_the_reference_over_ten_seconds_in_float32():
+    """The issue's criterion on the realistic preset itself: final states of normal runs within 1e-5 of the
+    state's norm over 10 s in float32, statuses identical (loads that stay taut)."""
+    ctrl, gains = get_controller("pd", dtype=jnp.float32)
+    masses = [0.05, 0.2, 0.35, 0.5]
+    p0 = make_params(dtype=jnp.float32, **presets.params_kwargs(REAL))
+    pb = batch_params(p0, load_mass=jnp.asarray(masses, jnp.float32))
+    m = square_mission(dtype=jnp.float32)
+    s0 = hover_states(pb, m)
+    env = make_environment(sensing=make_sensing(dtype=jnp.float32, **REAL.noise), dtype=jnp.float32)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(len(masses)))
+    model = presets.model_of(REAL, 1e-3)
+    fast, ref = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=10.0, fast=fast, fast_min_batch=1,
+                                                            fast_hybrid_min_steps=0, model=model),
+                           keep_log=True, environment=env, key=keys, batch_key=True) for fast in (True, False)]
+    assert_final_states_agree(fast, ref)
+
+
+@pytest.mark.x64
+@pytest.mark.slow  # (compile time; the reference path's derivatives through the events: tests/test_cable.py)
+def test_fast_hybrid_derivative_through_the_jerk_equals_the_reference_and_finite_differences():
+    """d/d kp_z of the mean load height over 0.6 s with a slack start (the jerk inside): the fast path's
+    forward-mode derivative equals the reference path's and a central difference."""
+    ctrl, gains = get_controller("pd", dtype=f64)
+    pb, m, s0, c0 = _batch(f64)
+    pick = lambda tree: jax.tree_util.tree_map(lambda x: x[4:6], tree)  # noqa: E731  (the slack starts)
+    pb, s0, c0 = pick(pb), pick(s0), pick(c0)
+
+    def objective(kz, fast):
+        g = gains._replace(kp_pos=gains.kp_pos.at[2].set(kz))
+        res = run_batch(pb, g, m, s0, ctrl, SimConfig(duration=0.6, fast=fast, fast_min_batch=1,
+                                                     fast_hybrid_min_steps=0, model=HYBRID),
+                        init_cable=c0)
+        return jnp.mean(res.log.load_pos[..., 2])
+
+    kz = gains.kp_pos[2]
+    d_fast = jax.jacfwd(lambda k: objective(k, True))(kz)
+    d_ref = jax.jacfwd(lambda k: objective(k, False))(kz)
+    h = 1e-4 * kz
+    fd = (objective(kz + h, True) - objective(kz - h, True)) / (2 * h)
+    assert abs(float(d_fast)) > 1e-6
+    np.testing.assert_allclose(float(d_fast), float(d_ref), rtol=1e-7)
+    np.testing.assert_allclose(float(d_fast), float(fd), rtol=1e-4)
