@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from .cable import CableState, cartesian_from_chart, ground_contact
 from .cable_events import hybrid_step
 from .flat_plant import (FlatConstants, FlatState, Inputs, attitude_derivatives, attitude_trig, external_forces,
-                         flat_rk4_step, flat_vector_field, flatten_state, unflatten_state)
+                         flat_rk4_step, flat_vector_field, flatten_state, thrust_world, unflatten_state)
 from .fusion import computed_once
 from .integrators import batch_cond
 from .plant import _ZETA_SQ_FLOOR
@@ -83,8 +83,7 @@ def flat_free_field(k: FlatConstants, y: FlatState, load_pos, load_vel, u: Input
     without any cable force.  ``load_pos``, ``load_vel``: 3 scalars each, m, m/s world.  Returns ``(dy, d_load_pos,
     d_load_vel)``: ``dy`` a :class:`~quadload_jax.flat_plant.FlatState` of derivatives whose cable fields move
     as ``(load - vehicle)[:2]``, the others 3 scalars each."""
-    cf, sf, ct, st, cp, sp = trig
-    thrust = computed_once((u.u1 * (cf * st * cp + sf * sp), u.u1 * (cf * st * sp - sf * cp), u.u1 * (cf * ct)))
+    thrust = thrust_world(u, trig)
     if ext is None:
         (fx, fy, fz), (gx, gy, gz) = thrust, (0.0, 0.0, 0.0)
     else:
@@ -167,7 +166,8 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
             lp, lv = jnp.where(hit, gp, lp), jnp.where(hit, gv, lv)
         y1 = y1._replace(cr=lp[0] - y1.px, cs=lp[1] - y1.py, dcr=lv[0] - y1.vx, dcs=lv[1] - y1.vy)
         d_z = lp0[2] - y.pz
-        return HybridStep(y1, CableState(cable.slack, lp, lv), zero, -d_z * jnp.abs(d_z), zero, zero, yes), need
+        finite = jnp.isfinite(lp[2]) & jnp.isfinite(lv[2])  # (the horizontal parts are in the chart fields of y1)
+        return HybridStep(y1, CableState(cable.slack, lp, lv), zero, -d_z * jnp.abs(d_z), zero, zero, finite), need
 
     flat, need = batch_cond(cable.slack, free, taut, batch_axis)
 

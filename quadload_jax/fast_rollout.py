@@ -75,8 +75,8 @@ def _per_member(tree, member_value):
     values: a select on a per-member predicate that is always true).  A scan carry that starts shared (zeros)
     and turns per-member after a step makes vmap batch the loop body once more to find that out, and the
     nested scans multiply those passes (the hybrid cable's event step: 24 s of tracing against 18 s with the
-    status, the extras and the metrics marked; the controller's state is left as it is, where a shared
-    value can stay shared)."""
+    status, the peak tension and impulse and the metrics marked; the controller's state and the turbulence are
+    left as they are, where a shared value, e.g. one key's gust, stays shared)."""
     same = member_value == member_value  # True (False only for NaN, where the select still keeps the leaf)
     return jax.tree_util.tree_map(lambda x: jnp.where(same | ~same, x, x), tree)
 
@@ -287,9 +287,10 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
     carry0 = (y0, ref_ctrl0 if via_apply else flat.init(gains, params, ref_ctrl0), (y0.vx, y0.vy, y0.vz), ex0,
               jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
     acc0 = online_init(episodes, dtype) if episodes is not None else None
-    if batch_axis is not None:  # the status, the extras and the metrics vary over the batch from the start
+    if batch_axis is not None:  # the carried values that start as constants vary over the batch from the start
         y_0, c_0, v_0, ex_0, st_0, i_0 = carry0
-        carry0 = (y_0, c_0, v_0, _per_member(ex_0, y0.px), _per_member(st_0, y0.px), i_0)
+        peaks = {name: _per_member(ex_0[name], y0.px) for name in ("tension_peak", "impulse") if name in ex_0}
+        carry0 = (y_0, c_0, v_0, dict(ex_0, **peaks), _per_member(st_0, y0.px), i_0)
         acc0 = _per_member(acc0, y0.px)
     body = jax.checkpoint(log_step, prevent_cse=False) if config.checkpoint else log_step
     ((y, _, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None, length=n_log)

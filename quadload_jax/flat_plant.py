@@ -158,9 +158,8 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
     ``trig`` is :func:`attitude_trig` of ``y``.  ``ext`` None: the paper's plant (no drag, no external force);
     a :class:`FlatExternal`: the vehicle's linear body-frame drag and the load's quadratic drag relative to
     its wind, and its forces (``vector_field`` with ``external``)."""
-    cf, sf, ct, st, cp, sp = trig
     # values read by several outputs are computed once (quadload_jax.fusion), not once per output
-    tx, ty, tz = computed_once((u.u1 * (cf * st * cp + sf * sp), u.u1 * (cf * st * sp - sf * cp), u.u1 * (cf * ct)))
+    tx, ty, tz = thrust_world(u, trig)
     zeta_sq = k.length_sq - y.cr**2 - y.cs**2
     zeta = computed_once(jnp.sqrt(jnp.maximum(zeta_sq, _ZETA_SQ_FLOOR)))
     dz = (y.cr * y.dcr + y.cs * y.dcs) / zeta  # rate of d_z = -zeta, with d = (r, s, -zeta)
@@ -186,6 +185,12 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
     droll, dpitch, dyaw, dwx, dwy, dwz = attitude_derivatives(k, y, u, trig)
     dy = FlatState(y.vx, y.vy, y.vz, ax, ay, az, droll, dpitch, dyaw, dwx, dwy, dwz, y.dcr, y.dcs, lx - ax, ly - ay)
     return dy, FlatAux(tension, zeta_sq)
+
+
+def thrust_world(u: Inputs, trig: Trig):
+    """The thrust U1 R e_z, N world (3 scalars), computed once (it is read by several outputs)."""
+    cf, sf, ct, st, cp, sp = trig
+    return computed_once((u.u1 * (cf * st * cp + sf * sp), u.u1 * (cf * st * sp - sf * cp), u.u1 * (cf * ct)))
 
 
 def attitude_derivatives(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig):

@@ -187,7 +187,9 @@ def test_fast_rollout_agrees_with_the_reference_over_ten_seconds_in_float32(name
 
 
 @pytest.mark.x64
-@pytest.mark.parametrize("name", ["pd", "smc-sat", pytest.param("pd-every-5", marks=pytest.mark.slow), "mpc"])
+# (CI time: SMC-sat slow; its flat law equals the reference law by default, test_flat_controllers_equal_...)
+@pytest.mark.parametrize("name", ["pd", pytest.param("smc-sat", marks=pytest.mark.slow),
+                                  pytest.param("pd-every-5", marks=pytest.mark.slow), "mpc"])
 def test_fast_rollout_equals_the_reference_in_float64(name):
     """Same equations: in float64 the two paths agree to ~1e-12 over 2 s, metrics and log included (also a PD
     updated every 5 physics steps: the held command, and the MPC, run through its own apply every 10 steps;
