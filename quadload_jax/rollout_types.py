@@ -95,9 +95,9 @@ class SimConfig(NamedTuple):
         call follows ``fast`` alone.
       fast_hybrid_min_steps: with the hybrid cable, the fewest member-steps (members x physics steps) of a
         batch that take the fast path.  Its program holds the reference's event step besides the flat one and
-        compiles ~20 s longer; it saves ~90 us per physics step plus ~1.6 us per member-step (one core), so
-        it pays from about 1e7 member-steps (e.g. 128 members over a 75 s mission; measured,
-        ``docs/performance.md``).
+        compiles ~20 s longer; it saved ~90 us per physics step for 11 members (two devices) and ~1.7 us per
+        member-step at 1024 (one core), so it pays from about 1e7 member-steps (e.g. 128 members over a 75 s
+        mission; measured, ``docs/performance.md``).
     """
 
     dt: float = 1e-3
