@@ -305,6 +305,7 @@ def test_fast_rollout_gradient_matches_finite_differences():
     assert abs(float(grad)) > 1e-6
 
 
+@pytest.mark.slow  # (CI time, 38 s; the sweep's shared parameters meet direct rollouts by default in test_sweep*)
 def test_parameters_shared_by_the_batch_give_the_same_runs_as_broadcast_ones():
     """batch_params(share=True) leaves what is not swept unbatched (one value instead of B copies): the same
     runs, on both paths (vmap in_axes from params_axes)."""
