@@ -188,7 +188,10 @@ def test_fast_rollout_agrees_with_the_reference_over_ten_seconds_in_float32(name
 
 @pytest.mark.x64
 # (CI time: SMC-sat slow; its flat law equals the reference law by default, test_flat_controllers_equal_...)
-@pytest.mark.parametrize("name", ["pd", pytest.param("smc-sat", marks=pytest.mark.slow),
+# (CI time: PD slow too; by default its flat law equals the reference law step by step, its fast rollout meets the
+# float32 criterion over 10 s above, and the MPC here runs the same fast plant in float64)
+@pytest.mark.parametrize("name", [pytest.param("pd", marks=pytest.mark.slow),
+                                  pytest.param("smc-sat", marks=pytest.mark.slow),
                                   pytest.param("pd-every-5", marks=pytest.mark.slow), "mpc"])
 def test_fast_rollout_equals_the_reference_in_float64(name):
     """Same equations: in float64 the two paths agree to ~1e-12 over 2 s, metrics and log included (also a PD

@@ -82,6 +82,7 @@ def _tangent_multiplies(mark) -> int:
     return len(re.findall(r"= \S+ multiply\(", text))
 
 
+@pytest.mark.slow  # CI time (29 s); the primal's guard above runs by default
 def test_the_tangents_of_marked_values_are_computed_once_too():
     """Forward mode (jacfwd: tuning, the FD checks) through marked values: the tangent is marked as well. With
     the default divide rule (``dv / y - v dy / y**2``, ending in a cheap add that XLA copies into every consumer)

@@ -348,6 +348,34 @@ def test_offset_free_estimator_converges_on_constant_disturbance():
     assert abs(xh[0] - x[0]) > 0.05  # plain predictor: biased by the unmodelled acceleration
 
 
+def test_prepared_predictor_gain_is_the_callbacks_and_leaves_no_callback_in_the_program():
+    """``prepare_gains`` solves the offset-free predictor's gain on the host: ``init`` then gives the state it
+    gives with the in-program callback, bit for bit, for shared and per-member covariances, and the lowered
+    program holds no host callback (so the persistent compilation cache can keep it)."""
+    ctrl = mpc.make_mpc()
+    p = make_params(0.3)
+    s0 = plant.hover_state(p)
+    obs = Observation(s0, jnp.zeros(3))
+    ref = lambda t: reference(square_mission(), t)  # noqa: E731
+
+    def init(g):  # (the gain only: XLA drops the rest of the state)
+        return ctrl.init(g, p, obs, ref, jnp.zeros(())).trans_gain
+
+    base = mpc.mpc_gains()
+    pair = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), base)  # two members' gains
+    for g, scale in ((base, np.ones(3, np.float32)), (pair, np.array([[1, 1, 1], [0.3, 2, 7]], np.float32))):
+        g = g._replace(disturbance_cov_scale=jnp.asarray(scale))
+        ready = ctrl.prepare_gains(g)
+        assert ready.trans_predictor_gain.shape == scale.shape + (3,)
+        assert ctrl.prepare_gains(ready) is ready  # already solved: unchanged
+        run = jax.jit(init if scale.ndim == 1 else jax.vmap(init))
+        np.testing.assert_array_equal(np.asarray(run(ready)), np.asarray(run(g)))
+        assert "callback" in run.lower(g).as_text() and "callback" not in run.lower(ready).as_text()
+    # the plain estimator has nothing to solve
+    g = mpc.mpc_gains()
+    assert mpc.make_mpc(estimator="plain").prepare_gains(g) is g
+
+
 # ----------------------------------------------------------------------------------------------------
 # Closed loop
 

@@ -174,9 +174,11 @@ def test_a_batch_of_seeds_equals_a_loop():
 
 
 @pytest.mark.x64
-# reverse mode on the reference path by default; on the fast path it compiles for ~90 s (forward mode through the
-# fast path's real vehicle: tests/test_fast_realism.py, by default)
-@pytest.mark.parametrize("fast", [False, pytest.param(True, marks=pytest.mark.slow)])
+# CI time (62 s on the reference path, ~90 s of compile on the fast path): slow.  By default the fast path's FD check
+# runs on the paper plant (tests/test_fast_path.py) and the actuation and wind gradients are checked finite
+# (tests/test_actuation.py, tests/test_wind.py)
+@pytest.mark.slow
+@pytest.mark.parametrize("fast", [False, True])
 def test_gradients_finite_with_every_feature_on_and_match_finite_differences(fast):
     # every actuation, sensing and air feature; the rigid cable: gradients through the hybrid cable's events
     # are checked in tests/test_cable.py (and cost 4x the compile time here)

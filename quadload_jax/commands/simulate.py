@@ -12,6 +12,7 @@ import numpy as np
 
 from .. import plant
 from ..cable import make_cable_params
+from ..controllers.common import prepared_gains
 from ..controllers.registry import with_load_estimate
 from ..io import atomic_write
 from ..metrics import METRIC_NAMES, episodes
@@ -129,6 +130,7 @@ def run(args) -> int:
     elif estimate != "none":
         gains = with_load_estimate(gains, estimate)
     realistic = not config.model.is_ideal()
+    gains = prepared_gains(controller, gains)
     res = simulate(params, gains, mission, state0, controller, config, episodes=episodes(mission, config.duration),
                    band_deg=args.band_deg, load_schedule=schedule,
                    environment=environment(args, dtype) if realistic else None,

@@ -48,6 +48,16 @@ class Controller(NamedTuple):
     #: (None outside one), for branches that run only when some member of the batch needs them
     #: (:func:`quadload_jax.integrators.batch_cond`); False: ``apply`` is called without it
     takes_batch_axis: bool = False
+    #: None, or ``prepare_gains(gains) -> gains`` run on the host before a compiled call (outside jit):
+    #: it solves beforehand what ``init`` would otherwise solve through a host callback (the offset-free
+    #: MPC's predictor gain), the same numbers, so that the program holds no callback and the persistent
+    #: compilation cache keeps it.  What it solves is then a constant of the call (not differentiated).
+    prepare_gains: Any = None
+
+
+def prepared_gains(controller: Controller, gains):
+    """``controller.prepare_gains(gains)`` where the controller has one, else ``gains`` (host side)."""
+    return gains if controller.prepare_gains is None else controller.prepare_gains(gains)
 
 
 def yaw_frame(vec_xy, yaw):

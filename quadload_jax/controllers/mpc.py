@@ -57,7 +57,7 @@ docs/model.md, 'Controllers'.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,6 +67,7 @@ from ..params import GRAVITY, SMALL_ANGLE_LIMIT, TABLE1, max_total_thrust
 from ..plant import euler_rates
 from . import kalman, qp
 from .common import Controller, Observation, yaw_frame
+from .condensed import condense, move_matrix  # noqa: F401  (also mpc.condense, mpc.move_matrix)
 from .flat import VIA_APPLY
 
 DEFAULT_DT_MPC = 0.05
@@ -75,45 +76,6 @@ DEFAULT_HORIZON = 25  # Table 2: N = M = 25
 DEFAULT_ITERS = 60  # translational QP iterations (docs/model.md, 'Controllers')
 DEFAULT_ITERS_ATT = 60
 DEFAULT_W_DIST = 10.0  # W entry of the offset-free disturbance states (the paper's 1e-4 is too slow)
-
-
-# ----------------------------------------------------------------------------------------------------
-# Condensed prediction (Eqs. 19-20), NumPy, built once.
-
-
-def condense(a, b, c, horizon: int):
-    """Eq. 20: Lambda = [C; CA; ...; CA^(N-1)] and Gamma (block lower triangular, zero diagonal blocks).
-
-    Args:
-      a: (n, n); b: (n, m) or (n,); c: (p, n) or (n,); horizon: N.
-
-    Returns:
-      ``(Lambda (N p, n), Gamma (N p, N m))`` float64 NumPy, so that the stacked predictions
-      (y(k+1|k) ... y(k+N|k)) = Lambda x(k+1|k) + Gamma (u(k+1|k) ... u(k+N|k)).
-    """
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    c = np.asarray(c, dtype=float)
-    b = b[:, None] if b.ndim == 1 else b
-    c = c[None, :] if c.ndim == 1 else c
-    n, m, p = a.shape[0], b.shape[1], c.shape[0]
-    pw = [np.eye(n)]
-    for _ in range(horizon):
-        pw.append(pw[-1] @ a)
-    lam = np.vstack([c @ pw[i] for i in range(horizon)])
-    gam = np.zeros((horizon * p, horizon * m))
-    for i in range(1, horizon):
-        for j in range(i):
-            gam[i * p:(i + 1) * p, j * m:(j + 1) * m] = c @ pw[i - 1 - j] @ b
-    return lam, gam
-
-
-def move_matrix(horizon: int, m: int = 1):
-    """D with D U - E u(k) = (u(k+1|k) - u(k), u(k+2|k) - u(k+1|k), ...): (N m, N m), and E (N m, m)."""
-    d = np.eye(horizon * m) - np.eye(horizon * m, k=-m)
-    e = np.zeros((horizon * m, m))
-    e[:m, :m] = np.eye(m)
-    return d, e
 
 
 class _Axis(NamedTuple):
@@ -161,6 +123,11 @@ class MPCGains(NamedTuple):
         (``make_mpc(noise_w_dist=...)``) per translational axis (x, y, z), (3,) (1: the factory's value).
         The predictor gain is solved from it once per rollout and differentiated implicitly
         (:func:`quadload_jax.controllers.kalman.disturbance_gains`); unused by the plain estimator.
+      trans_predictor_gain: None (the default), or that predictor gain solved beforehand on the host,
+        (3, n) per translational axis (n = 3 states (p, v, d)), in the gains' dtype: what the controller's
+        ``prepare_gains`` sets at a command's boundary so that the compiled closed loop holds no host
+        callback (the persistent compilation cache then keeps it); the same numbers bit for bit.  It is a
+        constant of the rollout: derivatives with respect to ``disturbance_cov_scale`` need it None.
     """
 
     y_trans: jnp.ndarray
@@ -173,6 +140,7 @@ class MPCGains(NamedTuple):
     thrust_min: jnp.ndarray
     yaw_share: jnp.ndarray
     disturbance_cov_scale: jnp.ndarray = np.ones(3)  # NumPy: importing the module starts no JAX backend
+    trans_predictor_gain: Any = None
 
 
 def move_weight(ratio: float, gain: float, dt: float, y: float = 1.0) -> float:
@@ -411,7 +379,9 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         xt = jnp.stack([st.pos, st.vel] + ([jnp.zeros(3, dtype)] if offset_free else []), axis=1)
         xr = jnp.stack([st.euler, euler_rates(st.euler, st.body_rates)], axis=1)
         z = jnp.zeros((3, horizon), dtype)
-        if offset_free:
+        if offset_free and gains.trans_predictor_gain is not None:  # solved beforehand (prepare_gains)
+            k_t = jnp.asarray(gains.trans_predictor_gain).astype(dtype)
+        elif offset_free:
             w_d = jnp.asarray(w_dist, dtype) * gains.disturbance_cov_scale.astype(dtype)
             k_t = kalman.disturbance_gains(tax.a, tax.c, noise_w, noise_v, w_d)[0]
         else:
@@ -489,6 +459,18 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
             info.update(qp_rot_f=f_r, qp_rot_lo=lo_r, qp_rot_hi=hi_r, qp_rot_u0=u0_r, qp_rot_u=plan_r)
         return inputs, cs, info
 
+    def prepare_gains(gains: MPCGains) -> MPCGains:
+        """The gains with ``trans_predictor_gain`` solved on the host (float64 SciPy, the numbers ``init``'s
+        callback would give: the covariance is formed in the gains' dtype as ``init`` forms it), for any
+        leading batch shape of ``disturbance_cov_scale``; unchanged for the plain estimator or when set."""
+        if not offset_free or gains.trans_predictor_gain is not None:
+            return gains
+        scale = np.asarray(gains.disturbance_cov_scale)
+        w_d = np.asarray(w_dist, scale.dtype) * scale
+        k_t = kalman._gains_numpy(tax.a, tax.c, noise_w, noise_v, w_d)[0]
+        return gains._replace(trans_predictor_gain=jnp.asarray(k_t))
+
     name = "mpc" if (estimator == "offset_free") else f"mpc({estimator})"
     # the fast path runs it through this apply (flat.VIA_APPLY): its plant and loop, this law every dt_att
-    return Controller(name=name, init=init, apply=apply, control_every=every, flat=VIA_APPLY, takes_batch_axis=True)
+    return Controller(name=name, init=init, apply=apply, control_every=every, flat=VIA_APPLY, takes_batch_axis=True,
+                      prepare_gains=prepare_gains)

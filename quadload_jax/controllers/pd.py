@@ -12,6 +12,7 @@ inertia-scaled gains that loop is lightly damped and the load's swing grows).  G
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -71,8 +72,10 @@ def attitude_inputs(params, kp_att, kd_att, euler_d, euler_d_rate, euler, euler_
     return scale * ang_acc
 
 
+@functools.lru_cache(maxsize=None)
 def make_pd(feedforward: bool = True, attitude_rate_ff: bool = True) -> Controller:
-    """The PD cascade as a :class:`Controller` (runs every physics step)."""
+    """The PD cascade as a :class:`Controller` (runs every physics step).  The same options give the same
+    object (cached, as the SMC and MPC factories): a jitted rollout keeps one compiled program for it."""
 
     def init(gains, params, obs, reference_fn, t):
         return ()

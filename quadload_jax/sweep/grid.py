@@ -319,9 +319,10 @@ def check_gain_fields(grid: Grid, gains_by_controller: dict) -> None:
         for name, gains in gains_by_controller.items():
             if a.controllers is not None and name not in a.controllers:
                 continue
-            if a.field not in gains._fields:
+            fields = [f for f in gains._fields if getattr(gains, f) is not None]  # (None: solved, not a gain)
+            if a.field not in fields:
                 raise GridError(f"--gain-scales {a.spec!r}: {name} gains have no field {a.field!r} "
-                                f"(fields: {', '.join(gains._fields)})")
+                                f"(fields: {', '.join(fields)})")
             if a.field == "load_mass_estimate":
                 raise GridError(f"--gain-scales {a.spec!r}: the load-mass estimate is set by --load-estimate")
 

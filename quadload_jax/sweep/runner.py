@@ -33,7 +33,7 @@ import numpy as np
 
 from .. import plant
 from ..batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch
-from ..controllers.common import Observation
+from ..controllers.common import Observation, prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
 from ..gains_io import dict_to_gains
 from ..metrics import episodes as mission_episodes, online_init
@@ -304,6 +304,7 @@ class ChunkRunner:
             if self.spec.load_estimate == "true":
                 fields["load_mass_estimate"] = jnp.asarray(masses, gains.load_mass_estimate.dtype)
             gains = gains._replace(**fields)
+        gains = prepared_gains(self.ctrl, gains)  # (the MPC's predictor gain: no host callback in the program)
         if self.mesh is not None:
             params_b = jax.device_put(params_b, Params(*[self._replicated if a is None else self._batched
                                                          for a in params_axes(params_b)]))

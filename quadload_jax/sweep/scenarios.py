@@ -32,6 +32,7 @@ import numpy as np
 
 from .. import plant as plant_mod
 from ..batch import batched_rollout
+from ..controllers.common import prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
 from ..gains_io import dict_to_gains
 from ..io import atomic_write, csv_text, read_csv
@@ -151,6 +152,7 @@ def controller_setup(sweep: ScenarioSweep, controller: str):
     fields = (sweep.gains or {}).get(controller_family(controller))
     if fields:
         gains = dict_to_gains(controller_family(controller), fields, dtype=dtype)
+    gains = prepared_gains(ctrl, gains)
     model = model_of(sweep.plant, ctrl.control_every * sweep.dt)._replace(ground=True)
     config = SimConfig(dt=sweep.dt, duration=run_duration(sweep),
                        log_every=log_every_steps(sweep.dt, ctrl.control_every, log_interval=sweep.log_dt), model=model)
