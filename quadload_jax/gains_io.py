@@ -72,8 +72,13 @@ def _validate_fields(name: str, fields: dict, where: str) -> dict:
 
 
 def gains_to_dict(controller_name: str, gains) -> dict:
-    """Validated ``{field: list or float}`` of a gains NamedTuple (unbatched)."""
-    fields = gains._asdict() if hasattr(gains, "_asdict") else dict(gains)
+    """Validated ``{field: list or float}`` of a gains NamedTuple (unbatched): its gains-file fields (what a
+    command solves from them before a call, e.g. ``MPCGains.trans_predictor_gain``, is not written)."""
+    if hasattr(gains, "_asdict"):
+        spec = _spec(controller_name)
+        fields = {k: v for k, v in gains._asdict().items() if k in spec}
+    else:
+        fields = dict(gains)
     clean = _validate_fields(controller_name, fields, "gains")
     return {k: (v.tolist() if v.ndim else float(v)) for k, v in clean.items()}
 

@@ -113,6 +113,9 @@ def test_fast_path_covers_the_rigid_cable_vehicle():
 
 
 @pytest.mark.x64
+# CI time (63 s): slow.  By default the real vehicle's parts on scalars equal the reference's (the draws bit for
+# bit, the priority mixer, the motor lag, above; the hybrid cable's step, tests/test_fast_cable.py)
+@pytest.mark.slow
 @pytest.mark.parametrize("name, model", [
     ("pd", ALL),
     pytest.param("pd", ALL._replace(sensing=False, latency=0), marks=pytest.mark.slow),

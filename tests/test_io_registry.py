@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -82,8 +83,9 @@ def test_every_registered_controller_builds_and_its_entry_matches_its_gains(name
     e = registry.entry(name)
     assert isinstance(ctrl, Controller) and ctrl.control_every >= 1
     assert isinstance(gains, e.gains_type)
-    assert all(x.dtype == jnp.float32 for x in gains)
-    fields = set(gains._fields)
+    assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(gains))
+    # (a None field is solved from the gains before a call, not a gain: MPCGains.trans_predictor_gain)
+    fields = {f for f in gains._fields if getattr(gains, f) is not None}
     assert set(e.scalable) <= fields and not set(e.scalable) & set(registry.KNOWLEDGE_FIELDS)
     if e.file_fields is not None:
         assert set(e.file_fields) == fields

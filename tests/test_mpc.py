@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import plant
+from quadload_jax import gains_io, plant
 from quadload_jax.controllers import kalman, mpc, qp
 from quadload_jax.controllers.common import Observation
 from quadload_jax.mission import reference, square_mission
@@ -368,6 +368,8 @@ def test_prepared_predictor_gain_is_the_callbacks_and_leaves_no_callback_in_the_
         ready = ctrl.prepare_gains(g)
         assert ready.trans_predictor_gain.shape == scale.shape + (3,)
         assert ctrl.prepare_gains(ready) is ready  # already solved: unchanged
+        if scale.ndim == 1:  # a gains file holds the gains, not what is solved from them
+            assert gains_io.gains_to_dict("mpc", ready) == gains_io.gains_to_dict("mpc", g)
         run = jax.jit(init if scale.ndim == 1 else jax.vmap(init))
         np.testing.assert_array_equal(np.asarray(run(ready)), np.asarray(run(g)))
         assert "callback" in run.lower(g).as_text() and "callback" not in run.lower(ready).as_text()

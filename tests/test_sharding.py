@@ -15,6 +15,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 ARGS = ["--controllers", "pd", "--masses", "0.005:0.5:30", "--cable-lengths", "0.5,0.8", "--duration", "3",
         "--chunk-size", "16", "--no-progress"]  # 60 members: 4 chunks of 16, the last one padded
@@ -58,6 +59,8 @@ def _load(out):
     return rows, np.array([[float(r[k]) for k in metric_cols] for r in rows])
 
 
+@pytest.mark.slow  # CI time (32 s); by default the subprocess sweeps of tests/test_bigsweep.py run sharded over
+# this machine's cores (a SIGKILL and resume equal an uninterrupted run), and the device default is checked below
 def test_four_devices_equal_one(tmp_path):
     runs = {d: _run(tmp_path, f"d{d}", d, ["--cpu-devices", "1"] if d == 1 else []) for d in (1, 4)}
     infos = {}
