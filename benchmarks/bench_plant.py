@@ -54,7 +54,7 @@ def bench(controller: str, plant, batch: int, duration: float, repeats: int) -> 
     extra = {} if model.is_ideal() else {"environment": env, "batch_key": True}
 
     def call(masses):
-        p = batch_params(base, load_mass=masses)
+        p = batch_params(base, share=True, load_mass=masses)  # what the sweep builds (docs/performance.md)
         kw = dict(extra)
         if kw:
             kw["key"] = jax.vmap(jax.random.PRNGKey)(np.arange(batch, dtype=np.int32))

@@ -42,9 +42,9 @@ sys.path.insert(0, HERE)
 from quadload_jax import plant  # noqa: E402
 from quadload_jax.metrics import episodes as mission_episodes  # noqa: E402
 from quadload_jax.mission import square_mission  # noqa: E402
-from quadload_jax.params import make_params  # noqa: E402
+from quadload_jax.params import Params, make_params  # noqa: E402
 from quadload_jax.rollout import SimConfig, rollout  # noqa: E402
-from quadload_jax.batch import batch_params, hover_states, run_batch  # noqa: E402
+from quadload_jax.batch import batch_params, hover_states, params_axes, run_batch  # noqa: E402
 from quadload_jax.controllers.registry import get_controller  # noqa: E402
 
 F32 = jnp.float32
@@ -67,7 +67,9 @@ def setup(name: str, batch: int, duration: float):
     base = make_params(0.3, dtype=F32)
     config = SimConfig(dt=1e-3, duration=duration, log_every=10)
     episodes = mission_episodes(mission, duration)
-    params_b = batch_params(base, load_mass=np.linspace(0.005, 0.5, batch))
+    # what the sweep builds: the load mass batched, the other parameters one value for the batch (with every
+    # leaf batched, the MPC carries per-member QP matrices through its loop and runs ~40x slower)
+    params_b = batch_params(base, share=True, load_mass=np.linspace(0.005, 0.5, batch))
     s0 = hover_states(params_b, mission)
     return ctrl, gains, mission, base, config, episodes, params_b, s0
 
@@ -79,8 +81,10 @@ def time_batched(name: str, batch: int, duration: float, repeats: int) -> dict:
     if len(devices) > 1:  # shard the batch axis as the sweep does
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-        sh = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
-        params_b, s0 = jax.device_put(params_b, sh), jax.device_put(s0, sh)
+        mesh = Mesh(np.array(devices), ("batch",))
+        sh, rep = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+        params_b = jax.device_put(params_b, Params(*[rep if a is None else sh for a in params_axes(params_b)]))
+        s0 = jax.device_put(s0, sh)
     t0 = time.perf_counter()
     exe = run_batch.lower(params_b, gains, mission, s0, ctrl, config, episodes=episodes, keep_log=False,
                           batch_gains=False, band_deg=0.2).compile()

@@ -177,10 +177,12 @@ def sweep_load_masses(
 
     ``estimate_load=True`` gives each run's controller the true load mass as its estimate (the
     "load-mass estimate given" setting); otherwise the controller knows what ``gains`` says (only m_q by
-    default).
+    default).  The other parameters are one value for the batch (``batch_params(share=True)``).
     """
     masses = jnp.asarray(load_masses, base_params.load_mass.dtype)
-    params_b = batch_params(base_params, load_mass=masses)
+    # only the load mass batched, as the sweep builds them: with every leaf batched the MPC would carry
+    # per-member QP matrices through its loop (~40x slower; docs/performance.md, "The MPC")
+    params_b = batch_params(base_params, share=True, load_mass=masses)
     s0 = hover_states(params_b, mission, swing_angle)
     if estimate_load:
         gains = with_load_estimate(broadcast_tree(gains, masses.shape[0]), masses)
