@@ -53,3 +53,59 @@ def test_off_writes_nothing(tmp_path):
     metrics, _ = _simulate("off", env_cache=str(env_dir))
     assert "e_max_m" in metrics
     assert not env_dir.exists()
+
+
+def _sweep(cache: str, out) -> tuple:
+    """``quadload sweep`` (PD and the MPC, two masses, 1 s) in a fresh process: its stdout and results.csv."""
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", compile_cache.ENV)}
+    proc = subprocess.run([sys.executable, "-m", "quadload_jax.cli", "sweep", "--controllers", "pd,mpc",
+                           "--masses", "0.1,0.4", "--duration", "1", "--no-progress", "--out", str(out),
+                           "--compile-cache", cache], capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout, (out / "results.csv").read_bytes()
+
+
+def test_a_later_sweep_loads_its_compiled_programs_whole(tmp_path):
+    """The sweep keeps each controller's compiled program on disk (``quadload_jax/sweep/executables.py``): a
+    second process loads it without tracing or compiling -- the MPC's too (its program holds no sort and no
+    host callback) -- and writes the same results.csv byte for byte."""
+    cache = str(tmp_path / "cache")
+    first, csv_first = _sweep(cache, tmp_path / "a")
+    assert "loaded from the compile cache" not in first
+    stored = sorted(os.listdir(os.path.join(cache, "programs")))
+    assert len(stored) == 2, stored  # PD's and the MPC's
+    second, csv_second = _sweep(cache, tmp_path / "b")
+    assert second.count("(loaded from the compile cache)") == 2, second
+    assert csv_second == csv_first
+    assert sorted(os.listdir(os.path.join(cache, "programs"))) == stored
+
+
+def test_the_program_key_covers_the_program_its_inputs_and_the_code(monkeypatch, tmp_path):
+    """A different description, input shape, dtype or source tree is another key; a bad entry is not loaded
+    but removed; with the compilation cache off nothing is stored."""
+    import jax
+    import jax.numpy as jnp
+
+    from quadload_jax.sweep import executables
+
+    devs = jax.devices()[:1]
+    args = ({"a": jnp.zeros(4)}, {})
+    key = executables.program_key("pd", args, devs)
+    assert key == executables.program_key("pd", args, devs)
+    assert key != executables.program_key("mpc", args, devs)
+    assert key != executables.program_key("pd", ({"a": jnp.zeros(5)}, {}), devs)
+    assert key != executables.program_key("pd", ({"a": jnp.zeros(4, jnp.int32)}, {}), devs)
+    assert key != executables.program_key("pd", ({"b": jnp.zeros(4)}, {}), devs)
+    monkeypatch.setattr(executables, "source_digest", lambda: "edited")
+    assert key != executables.program_key("pd", args, devs)
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        assert executables.store_dir() is None and executables.load(key, devs) is None
+        assert executables.save(key, None, 0) is False
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+    monkeypatch.setattr(executables, "store_dir", lambda: str(tmp_path))
+    bad = tmp_path / (key + executables.SUFFIX)
+    bad.write_bytes(b"not a program")
+    assert executables.load(key, devs) is None and not bad.exists()

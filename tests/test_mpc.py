@@ -210,6 +210,24 @@ def test_prepare_inverse_and_its_derivative_are_exact():
     np.testing.assert_allclose(float(grad), float((fn(eps) - fn(-eps)) / (2 * eps)), rtol=1e-6)
 
 
+def test_jacobi_eigh_is_ascending_and_orthonormal_without_a_sort():
+    """``jacobi_eigh`` sorts its eigenvalues without a sort (``ascending_order``: XLA's CPU runtime cannot
+    serialize a compiled sort, and the sweeps keep their programs on disk): the same order as NumPy's stable
+    argsort, ties included, and a = v diag(w) v' with v orthonormal; the lowered program holds no sort."""
+    rng = np.random.default_rng(3)
+    for t in range(300):
+        w = rng.integers(0, 5, size=12).astype(np.float32) if t % 2 else rng.standard_normal(12).astype(np.float32)
+        np.testing.assert_array_equal(np.asarray(qp.ascending_order(jnp.asarray(w))), np.argsort(w, kind="stable"))
+    a = rng.standard_normal((8, 8)).astype(np.float32)
+    a = jnp.asarray(a + a.T)
+    w, v = qp.jacobi_eigh(a)
+    assert np.all(np.diff(np.asarray(w)) >= 0)
+    np.testing.assert_allclose(np.asarray(w), np.linalg.eigvalsh(np.asarray(a)), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(v @ jnp.diag(w) @ v.T), np.asarray(a), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(v.T @ v), np.eye(8), atol=1e-5)
+    assert "stablehlo.sort" not in jax.jit(qp.jacobi_eigh).lower(a).as_text()
+
+
 @pytest.mark.x64
 def test_solve_box_is_exact_where_no_bound_binds_and_iterates_where_one_does():
     """Inside the box the unconstrained minimiser -H^-1 f is returned (exact, better than K iterations); with a

@@ -12,6 +12,11 @@ else JAX's own ``JAX_COMPILATION_CACHE_DIR`` when set; else ``$XDG_CACHE_HOME/qu
 (``~/.cache/quadload_jax/xla``).  ``--compile-cache off`` compiles everything afresh and writes nothing.
 The cache is trusted code (JAX's warning): keep it in a directory only you can write.  Entries are a few KB to
 ~0.25 MB (the paper sweep leaves 60, 0.7 MB in all); delete the directory to empty it.
+
+A sweep also keeps each chunk's compiled program whole in the directory's ``programs/``
+(:mod:`quadload_jax.sweep.executables`, 0.3-0.6 MB each, at most 64): a later sweep with the same program
+loads it without tracing or lowering the closed loop, which JAX's cache alone still does (the paper sweep's
+second run: 9.6 s against 21.1 s).
 """
 
 from __future__ import annotations

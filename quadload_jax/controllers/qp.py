@@ -126,8 +126,21 @@ def jacobi_eigh(a, sweeps: int = 10):
 
     (m, v), _ = jax.lax.scan(rotate, (a, jnp.eye(n, dtype=a.dtype)), jnp.asarray(pairs))
     w = jnp.diagonal(m)
-    order = jnp.argsort(w)
+    order = ascending_order(w)
     return w[order], v[:, order]
+
+
+def ascending_order(w):
+    """The permutation that sorts ``w`` (n,) ascending, ties in index order -- ``jnp.argsort(w)``'s, without a
+    sort: each element's rank counts the smaller ones (and the equal ones before it), and position k takes the
+    element of rank k.  For the small n here the (n, n) comparisons are cheap, and the program holds no sort:
+    XLA's CPU runtime cannot serialize a compiled sort's comparator, and the sweeps keep their compiled
+    programs on disk (``quadload_jax/sweep/executables.py``)."""
+    n = w.shape[-1]
+    idx = jnp.arange(n)
+    before = (w[None, :] < w[:, None]) | ((w[None, :] == w[:, None]) & (idx[None, :] < idx[:, None]))
+    rank = jnp.sum(before, axis=1)
+    return jnp.argmax(rank[None, :] == idx[:, None], axis=1)
 
 
 def prepare(h, precondition: bool = True) -> BoxQP:

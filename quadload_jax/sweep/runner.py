@@ -46,7 +46,7 @@ from ..presets import environment_of, model_of, params_kwargs
 from ..rollout import SimConfig
 from ..sensing import scale_noise
 from ..wind import with_mean_speed
-from . import store
+from . import executables, store
 from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PEAK_ACCEL,
                    PLANT_COLUMNS, MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
 from .spec import PLANT, SweepSpec, plant_to_json
@@ -103,12 +103,16 @@ def round_up(n: int, k: int) -> int:
 def auto_batch_shape(n_members: int, per_member_bytes: float, budget_per_device: float, n_devices: int,
                      platform: str) -> int:
     """Members per batched call: as many as the memory budget allows, capped per device, a multiple of the
-    device count (and, per device, of :data:`LANES`), never more than the sweep needs."""
+    device count (and, per device, of :data:`LANES`), never more than the sweep needs.  ``per_member_bytes``
+    may be a function giving it, called only when the sweep needs more than :data:`LANES` per device."""
+    need = round_up(-(-n_members // n_devices), LANES)
+    if need <= LANES:  # the smallest batch: memory does not choose
+        return n_devices * LANES
+    per_member_bytes = per_member_bytes() if callable(per_member_bytes) else per_member_bytes
     cap = DEFAULT_CAP_PER_DEVICE.get(platform, DEFAULT_CAP_ACCEL)
     by_memory = int(budget_per_device // max(per_member_bytes, 1.0))
     per_dev = max(LANES, min(cap, by_memory))
     per_dev = 1 << int(math.floor(math.log2(per_dev)))  # powers of two: the same shapes run to run
-    need = round_up(-(-n_members // n_devices), LANES)
     return n_devices * max(1, min(per_dev, need))
 
 
@@ -210,13 +214,13 @@ class ChunkRunner:
         self.n_members = spec.grid.size(controller)
         self.memory_budget = (memory_budget if memory_budget is not None
                               else DEFAULT_MEMORY_FRACTION * available_memory_per_device(self.devices))
-        self.per_member_estimate = self.estimate_member_bytes()
-        if batch_shape is None:
-            batch_shape = auto_batch_shape(self.n_members, self.per_member_estimate, self.memory_budget,
+        if batch_shape is None:  # (the estimate traces the controller's init: only when it can matter)
+            batch_shape = auto_batch_shape(self.n_members, self.estimate_member_bytes, self.memory_budget,
                                            self.n_dev, self.devices[0].platform)
         self.batch_shape = round_up(batch_shape, self.n_dev)
         self.executable = None
         self.compile_s = 0.0
+        self.loaded = False  # the program came from the on-disk store (executables.py)
         self.memory_bytes = None
         if self.n_dev > 1:
             from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -366,13 +370,8 @@ class ChunkRunner:
                 break
             n = min(self.batch_shape, max(self.n_members, 1))
             args = self.inputs(0, n)
-            exe = self._lower(args[:4], self.realism_inputs(args[4])).compile()
-            mem = None
-            try:
-                ma = exe.memory_analysis()
-                mem = int(ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes)
-            except Exception:  # noqa: BLE001 - memory analysis is optional on some backends
-                pass
+            exe, mem, self.loaded = executables.compiled_program(repr(key), self._lower, args[:4],
+                                                                 self.realism_inputs(args[4]), self.devices)
             self.memory_bytes = mem
             if (shrink and mem is not None and mem > self.memory_budget
                     and self.batch_shape // 2 >= self.n_dev * LANES):
@@ -484,7 +483,8 @@ def run_local(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size
             todo = plan_chunks(n_members, runner.batch_shape)
         mem = f", {size_text(runner.memory_bytes)} per call and device" if runner.memory_bytes else ""
         print(f"[{name}] {n_members} members x {spec.duration:g} s in chunks of {runner.batch_shape} on "
-              f"{runner.n_dev} {runner.devices[0].platform} device(s){mem}; compiled in {runner.compile_s:.1f} s",
+              f"{runner.n_dev} {runner.devices[0].platform} device(s){mem}; compiled in {runner.compile_s:.1f} s"
+              f"{' (loaded from the compile cache)' if runner.loaded else ''}",
               file=file, flush=True)
         progress.start(name)
         t0 = time.perf_counter()
