@@ -30,7 +30,7 @@ FLOORS = (
     ("controllers.*", "sensing", "environment", "fast_realism", "fast_cable"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
     ("rollout", "fast_rollout"),
-    ("presets", "batch", "io", "plots", "gains_io"),
+    ("presets", "batch", "io", "plots", "gains_io", "executables"),
     ("paper",),
     ("sweep.*", "critical_mass.*", "tune.*"),
     ("commands.*",),

@@ -43,9 +43,12 @@ def test_a_second_process_loads_the_programs_the_first_compiled(tmp_path):
     cache = str(tmp_path / "cache")
     first, after_first = _simulate(cache)
     assert after_first, "the first run wrote no compiled program"
+    programs = os.listdir(os.path.join(cache, "programs"))
+    assert len(programs) == 1, programs  # the closed loop's whole program (quadload_jax/executables.py)
     second, after_second = _simulate(cache)
     assert second == first  # the cached executable is the compiled one: the same numbers
     assert after_second == after_first  # every program was found: nothing new compiled and written
+    assert os.listdir(os.path.join(cache, "programs")) == programs
 
 
 def test_off_writes_nothing(tmp_path):
@@ -66,7 +69,7 @@ def _sweep(cache: str, out) -> tuple:
 
 
 def test_a_later_sweep_loads_its_compiled_programs_whole(tmp_path):
-    """The sweep keeps each controller's compiled program on disk (``quadload_jax/sweep/executables.py``): a
+    """The sweep keeps each controller's compiled program on disk (``quadload_jax/executables.py``): a
     second process loads it without tracing or compiling -- the MPC's too (its program holds no sort and no
     host callback) -- and writes the same results.csv byte for byte."""
     cache = str(tmp_path / "cache")
@@ -86,7 +89,7 @@ def test_the_program_key_covers_the_program_its_inputs_and_the_code(monkeypatch,
     import jax
     import jax.numpy as jnp
 
-    from quadload_jax.sweep import executables
+    from quadload_jax import executables
 
     devs = jax.devices()[:1]
     args = ({"a": jnp.zeros(4)}, {})

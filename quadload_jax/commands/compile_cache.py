@@ -14,7 +14,7 @@ The cache is trusted code (JAX's warning): keep it in a directory only you can w
 ~0.25 MB (the paper sweep leaves 60, 0.7 MB in all); delete the directory to empty it.
 
 A sweep also keeps each chunk's compiled program whole in the directory's ``programs/``
-(:mod:`quadload_jax.sweep.executables`, 0.3-0.6 MB each, at most 64): a later sweep with the same program
+(:mod:`quadload_jax.executables`, 0.3-0.6 MB each, at most 64): a later sweep with the same program
 loads it without tracing or lowering the closed loop, which JAX's cache alone still does (the paper sweep's
 second run: 9.6 s against 21.1 s).
 """

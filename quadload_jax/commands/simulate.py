@@ -10,7 +10,7 @@ import os
 import jax
 import numpy as np
 
-from .. import plant
+from .. import executables, plant
 from ..cable import make_cable_params
 from ..controllers.common import prepared_gains
 from ..controllers.registry import with_load_estimate
@@ -131,11 +131,15 @@ def run(args) -> int:
         gains = with_load_estimate(gains, estimate)
     realistic = not config.model.is_ideal()
     gains = prepared_gains(controller, gains)
-    res = simulate(params, gains, mission, state0, controller, config, episodes=episodes(mission, config.duration),
-                   band_deg=args.band_deg, load_schedule=schedule,
-                   environment=environment(args, dtype) if realistic else None,
-                   key=jax.random.PRNGKey(args.seed) if realistic else None,
-                   cable_params=cable_params, init_cable=init_cable, release_time=release)
+    static = {"controller": controller, "config": config, "episodes": episodes(mission, config.duration),
+              "band_deg": args.band_deg}
+    inputs = {"load_schedule": schedule, "environment": environment(args, dtype) if realistic else None,
+              "key": jax.random.PRNGKey(args.seed) if realistic else None, "cable_params": cable_params,
+              "init_cable": init_cable, "release_time": release}
+    # the controller is what build_controller makes of these (a later run loads the compiled program)
+    program = ("simulate", args.controller, args.dt, args.switching, bool(args.x64), measurement_noise(args),
+               config, static["episodes"], args.band_deg)
+    res = executables.call(simulate, repr(program), (params, gains, mission, state0), inputs, static)
     metrics = {k: float(res.metrics[k]) for k in METRIC_NAMES}
     status = int(res.status)
     log = jax.tree_util.tree_map(np.asarray, res.log)

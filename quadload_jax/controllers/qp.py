@@ -135,7 +135,7 @@ def ascending_order(w):
     sort: each element's rank counts the smaller ones (and the equal ones before it), and position k takes the
     element of rank k.  For the small n here the (n, n) comparisons are cheap, and the program holds no sort:
     XLA's CPU runtime cannot serialize a compiled sort's comparator, and the sweeps keep their compiled
-    programs on disk (``quadload_jax/sweep/executables.py``)."""
+    programs on disk (``quadload_jax/executables.py``)."""
     n = w.shape[-1]
     idx = jnp.arange(n)
     before = (w[None, :] < w[:, None]) | ((w[None, :] == w[:, None]) & (idx[None, :] < idx[:, None]))

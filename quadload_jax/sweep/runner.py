@@ -46,7 +46,8 @@ from ..presets import environment_of, model_of, params_kwargs
 from ..rollout import SimConfig
 from ..sensing import scale_noise
 from ..wind import with_mean_speed
-from . import executables, store
+from .. import executables
+from . import store
 from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PEAK_ACCEL,
                    PLANT_COLUMNS, MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
 from .spec import PLANT, SweepSpec, plant_to_json

@@ -1,15 +1,17 @@
-"""The sweep's compiled programs kept on disk whole, so that a later process skips tracing and lowering too.
+"""Compiled programs kept on disk whole (a sweep's chunk, ``quadload simulate``'s closed loop), so that a
+later process skips tracing and lowering too.
 
 JAX's persistent compilation cache (``--compile-cache``, :mod:`quadload_jax.commands.compile_cache`) saves
 XLA's compile, but a process that finds a program there has still traced the closed loop and lowered it to
 build the key: on the paper sweep ~1.7 s for PD and ~6.5 s for the MPC, most of what a warm run spends
 before its first step.  This store keeps the compiled executable itself (``jax.experimental.
 serialize_executable``) under a key made of everything that defines the program, and
-:class:`~quadload_jax.sweep.runner.ChunkRunner` loads it without tracing anything.  The loaded executable
-is the compiled one: the same results bit for bit (``tests/test_executables.py``).
+:class:`~quadload_jax.sweep.runner.ChunkRunner` (:func:`compiled_program`) and ``quadload simulate``
+(:func:`call`) load it without tracing anything.  The loaded executable is the compiled one: the same
+results bit for bit (``tests/test_compile_cache.py``).
 
-The key (a SHA-256) covers: the runner's own program key (controller, options, config, episodes, batch
-shape, precision, devices, plant and mission structure), the inputs' tree structure, shapes, dtypes and
+The key (a SHA-256) covers: the caller's description of the program (the runner's: controller, options,
+config, episodes, batch shape, precision, devices, plant and mission structure), the inputs' tree structure, shapes, dtypes and
 shardings, the package's source files (any edit of the code is a new key), JAX's and jaxlib's versions and
 configuration, ``XLA_FLAGS``, the devices (platform, kind, ids, platform version) and the CPU's model and
 instruction-set flags.  Anything that fails -- a program that cannot be serialized, an unreadable or stale
@@ -117,6 +119,20 @@ def compiled_program(parts, lower, args, kwargs, devices):
     mem = memory_bytes(compiled)
     save(key, compiled, mem)
     return compiled, mem, False
+
+
+def call(jitted, parts, args: tuple, kwargs: dict, static: dict, devices=None):
+    """``jitted(*args, **static, **kwargs)``, its program loaded from the store when it holds it.
+
+    With the store off (the compilation cache off) this is the plain call, and jit's in-process cache
+    applies; with it on the program is looked up (or compiled and stored) by ``parts``, which must describe
+    everything ``static`` does in repr-stable form.  ``devices``: where it runs (default: the default device).
+    """
+    if store_dir() is None:
+        return jitted(*args, **static, **kwargs)
+    devices = list(devices) if devices is not None else jax.devices()[:1]
+    compiled, _, _ = compiled_program(parts, lambda a, k: jitted.lower(*a, **static, **k), args, kwargs, devices)
+    return compiled(*args, **kwargs)
 
 
 def _path(key: str) -> str | None:
