@@ -9,6 +9,8 @@ Sections (each prints its ratio against the issue's target, and by how much a mi
            members, and NumPy one member at a time (B = 1)                              target >= 200x
   b4096    PD closed-loop plant steps/s (RK4, 1 ms, float32) at B = 4096                 target >= 2e7
   mpc      MPC against PD per simulated second at B = 1024                               target <= 2x
+  mpcweights  the MPC with one set of weights against per-member weights (an MPC --gain-scales axis),
+           at two durations: the fixed cost of per-member QPs (init) apart from the loop's  (not in the default)
   sizes    time against batch size, B in 1, 16, 256, 4096, 16384
   rss      peak RSS of a 10,000-mass PD sweep (`python -m quadload_jax.sweep`, run in a subprocess,
            resource.getrusage(RUSAGE_CHILDREN).ru_maxrss)                               target <= 2 GB
@@ -44,7 +46,8 @@ from quadload_jax.metrics import episodes as mission_episodes  # noqa: E402
 from quadload_jax.mission import square_mission  # noqa: E402
 from quadload_jax.params import Params, make_params  # noqa: E402
 from quadload_jax.rollout import SimConfig, rollout  # noqa: E402
-from quadload_jax.batch import batch_params, hover_states, params_axes, run_batch  # noqa: E402
+from quadload_jax.batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch  # noqa: E402
+from quadload_jax.controllers.common import prepared_gains  # noqa: E402
 from quadload_jax.controllers.registry import get_controller  # noqa: E402
 
 F32 = jnp.float32
@@ -61,22 +64,26 @@ def verdict(name: str, value: float, target: float, higher_is_better: bool = Tru
     return f"target {rel} {target:g}{unit}: MISSED by {factor:.2f}x (measured {value:.3g}{unit})"
 
 
-def setup(name: str, batch: int, duration: float):
+def setup(name: str, batch: int, duration: float, member_weights: bool = False):
     ctrl, gains = get_controller(name, dtype=F32)
+    if member_weights:  # each member its own MPC output weights (an MPC --gain-scales axis): per-member QPs
+        scale = jnp.asarray(np.linspace(0.5, 2.0, batch), F32)
+        gains = broadcast_tree(prepared_gains(ctrl, gains), batch)  # the predictor gain solved once, as the sweep
+        gains = gains._replace(y_trans=gains.y_trans * scale[:, None])
     mission = square_mission(dtype=F32)
     base = make_params(0.3, dtype=F32)
     config = SimConfig(dt=1e-3, duration=duration, log_every=10)
     episodes = mission_episodes(mission, duration)
     # what the sweep builds: the load mass batched, the other parameters one value for the batch (with every
-    # leaf batched, the MPC carries per-member QP matrices through its loop and runs ~40x slower)
+    # leaf batched, the MPC's init decomposes per-member QP Hessians: section mpcweights)
     params_b = batch_params(base, share=True, load_mass=np.linspace(0.005, 0.5, batch))
     s0 = hover_states(params_b, mission)
     return ctrl, gains, mission, base, config, episodes, params_b, s0
 
 
-def time_batched(name: str, batch: int, duration: float, repeats: int) -> dict:
+def time_batched(name: str, batch: int, duration: float, repeats: int, member_weights: bool = False) -> dict:
     """Compile once (timed apart), then the best of ``repeats`` runs."""
-    ctrl, gains, mission, base, config, episodes, params_b, s0 = setup(name, batch, duration)
+    ctrl, gains, mission, base, config, episodes, params_b, s0 = setup(name, batch, duration, member_weights)
     devices = jax.devices()
     if len(devices) > 1:  # shard the batch axis as the sweep does
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -86,8 +93,10 @@ def time_batched(name: str, batch: int, duration: float, repeats: int) -> dict:
         params_b = jax.device_put(params_b, Params(*[rep if a is None else sh for a in params_axes(params_b)]))
         s0 = jax.device_put(s0, sh)
     t0 = time.perf_counter()
+    if member_weights and len(devices) > 1:
+        gains = jax.device_put(gains, sh)
     exe = run_batch.lower(params_b, gains, mission, s0, ctrl, config, episodes=episodes, keep_log=False,
-                          batch_gains=False, band_deg=0.2).compile()
+                          batch_gains=member_weights, band_deg=0.2).compile()
     compile_s = time.perf_counter() - t0
     runs = []
     for k in range(max(1, repeats)):
@@ -225,6 +234,29 @@ def section_mpc(args):
     print(f"  ratio {ratio:.2f}x   {verdict('mpc_vs_pd', ratio, 2.0, higher_is_better=False)}")
 
 
+def section_mpcweights(args):
+    """The MPC with one set of weights for the batch against one per member (what an MPC ``--gain-scales``
+    axis gives): per-member weights are per-member QP Hessians, which ``init`` decomposes once per run --
+    a cost that does not grow with the duration, so two durations tell it from the loop's."""
+    short = max(args.mpc_duration / 4, 0.1)
+    print(f"\n[mpcweights] the MPC with shared against per-member weights, B = {args.batch} "
+          f"({short:g} s and {args.mpc_duration:g} s)", flush=True)
+    rows = {}
+    for dur in (short, args.mpc_duration):
+        for member in (False, True):
+            r = time_batched("mpc", args.batch, dur, args.repeats, member_weights=member)
+            rows[(dur, member)] = r
+            print(f"  {dur:5.2f} s, {'per-member' if member else 'shared':>10} weights: compile "
+                  f"{r['compile_s']:5.1f} s, run {r['run_s']:7.3f} s, {r['ok']}/{args.batch} normal", flush=True)
+    fixed = rows[(short, True)]["run_s"] - rows[(short, False)]["run_s"]
+    per_s = ((rows[(args.mpc_duration, True)]["run_s"] - rows[(args.mpc_duration, False)]["run_s"]) - fixed) / (
+        args.mpc_duration - short)
+    print(f"  per-member weights cost {fixed:.2f} s per run once (init's QPs) and {per_s:.3f} s per simulated "
+          f"second more in the loop; ratio at {args.mpc_duration:g} s: "
+          f"{rows[(args.mpc_duration, True)]['run_s'] / rows[(args.mpc_duration, False)]['run_s']:.1f}x")
+    RESULTS["mpcweights"] = [dict(r, member_weights=m) for (_, m), r in rows.items()]
+
+
 def section_sizes(args):
     print(f"\n[sizes] time against batch size (PD, {args.sizes_duration:g} s, float32)", flush=True)
     print(f"  {'B':>6} {'compile s':>10} {'run s':>8} {'plant steps/s':>14} {'ns/member-step':>15} "
@@ -300,6 +332,8 @@ def main():
         section_b4096(args)
     if "mpc" in only:
         section_mpc(args)
+    if "mpcweights" in only:
+        section_mpcweights(args)
     if "sizes" in only:
         section_sizes(args)
     if "rss" in only:

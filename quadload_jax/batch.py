@@ -180,8 +180,8 @@ def sweep_load_masses(
     default).  The other parameters are one value for the batch (``batch_params(share=True)``).
     """
     masses = jnp.asarray(load_masses, base_params.load_mass.dtype)
-    # only the load mass batched, as the sweep builds them: with every leaf batched the MPC would carry
-    # per-member QP matrices through its loop (~40x slower; docs/performance.md, "The MPC")
+    # only the load mass batched, as the sweep builds them: with every leaf batched the MPC's init would
+    # decompose per-member QP Hessians (docs/performance.md, "The MPC")
     params_b = batch_params(base_params, share=True, load_mass=masses)
     s0 = hover_states(params_b, mission, swing_angle)
     if estimate_load:

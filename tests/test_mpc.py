@@ -228,6 +228,23 @@ def test_jacobi_eigh_is_ascending_and_orthonormal_without_a_sort():
     assert "stablehlo.sort" not in jax.jit(qp.jacobi_eigh).lower(a).as_text()
 
 
+def test_jacobi_rotations_update_a_batch_of_matrices_in_place():
+    """A batch of per-member Hessians (per-member MPC weights) is decomposed rotation by rotation; each
+    rotation must update the carried matrices in place.  Guarded on the compiled program: the rotations'
+    loop body copies no whole (B, n, n) matrix (it copied both at every rotation, 3x slower, when a column
+    was read after the rows were written).  Depends on XLA's copy insertion, as test_fusion.py's guard does."""
+    import re
+
+    hlo = jax.jit(jax.vmap(qp.jacobi_eigh)).lower(jnp.ones((64, 25, 25), jnp.float32)).compile().as_text()
+    bodies = re.findall(r"while\(%[^)]*\), condition=%[\w.]+, body=%([\w.]+)", hlo)
+    assert bodies
+    for body in bodies:
+        start = hlo.index("%" + body + " (")
+        text = hlo[start:hlo.index("\n}\n", start)]
+        copies = [ln.strip() for ln in text.splitlines() if " copy(" in ln and "[64,25,25]" in ln]
+        assert not copies, copies
+
+
 @pytest.mark.x64
 def test_solve_box_is_exact_where_no_bound_binds_and_iterates_where_one_does():
     """Inside the box the unconstrained minimiser -H^-1 f is returned (exact, better than K iterations); with a

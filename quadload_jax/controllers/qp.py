@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..fusion import computed_once
 from ..integrators import batch_cond
 
 
@@ -109,18 +110,25 @@ def jacobi_eigh(a, sweeps: int = 10):
     def rotate(carry, pq):
         m, v = carry
         p, q = pq[0], pq[1]
-        app, aqq, apq = m[p, p], m[q, q], m[p, q]
+        # Every read of m in one buffer first (rows p, q; columns p, q), v's in another: every write then
+        # depends on all the reads, so XLA updates the carried matrices in place (see below).
+        rp, rq, cp, cq = computed_once(jnp.stack([m[p], m[q], m[:, p], m[:, q]]))
+        vp, vq = computed_once(jnp.stack([v[:, p], v[:, q]]))
+        app, aqq, apq = rp[p], rq[q], rp[q]
         skip = jnp.abs(apq) <= tiny
         theta = (aqq - app) / (2.0 * jnp.where(skip, 1.0, apq))
         t = jnp.sign(theta) / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1.0))
         t = jnp.where(skip, 0.0, jnp.where(theta == 0.0, 1.0, t))
         c = 1.0 / jnp.sqrt(t * t + 1.0)
         s = t * c
-        rp, rq = m[p], m[q]
-        m = m.at[p].set(c * rp - s * rq).at[q].set(s * rp + c * rq)
-        cp, cq = m[:, p], m[:, q]
-        m = m.at[:, p].set(c * cp - s * cq).at[:, q].set(s * cp + c * cq)
-        vp, vq = v[:, p], v[:, q]
+        # Rows p, q rotated, then columns p, q of the result: those are the old columns but at rows p, q.
+        # Reading a column after writing the rows, or a write not depending on every read, made XLA copy
+        # both carried matrices at each rotation (15 s for 1536 Hessians, a batch of per-member MPC
+        # weights).  The same arithmetic, the same numbers.
+        new_p, new_q = c * rp - s * rq, s * rp + c * rq
+        cp = cp.at[p].set(new_p[p]).at[q].set(new_q[p])
+        cq = cq.at[p].set(new_p[q]).at[q].set(new_q[q])
+        m = m.at[p].set(new_p).at[q].set(new_q).at[:, p].set(c * cp - s * cq).at[:, q].set(s * cp + c * cq)
         v = v.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
         return (m, v), None
 
