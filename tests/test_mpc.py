@@ -229,20 +229,33 @@ def test_jacobi_eigh_is_ascending_and_orthonormal_without_a_sort():
 
 
 def test_jacobi_rotations_update_a_batch_of_matrices_in_place():
-    """A batch of per-member Hessians (per-member MPC weights) is decomposed rotation by rotation; each
-    rotation must update the carried matrices in place.  Guarded on the compiled program: the rotations'
+    """A batch of per-member Hessians (per-member MPC weights) is decomposed rotation by rotation, with the
+    batch as the minor axis (nested vmaps fold into one stack) and each matrix's numbers those of its own
+    decomposition; each rotation must update the carried matrices in place.  Guarded on the compiled program: the rotations'
     loop body copies no whole (B, n, n) matrix (it copied both at every rotation, 3x slower, when a column
     was read after the rows were written).  Depends on XLA's copy insertion, as test_fusion.py's guard does."""
     import re
 
+    rng = np.random.default_rng(5)
+    a = rng.standard_normal((20, 25, 25)).astype(np.float32)
+    a = jnp.asarray(a + np.swapaxes(a, 1, 2))
+    w, v = jax.jit(jax.vmap(jax.vmap(qp.jacobi_eigh)))(a.reshape(4, 5, 25, 25))  # 20 >= MINOR_BATCH_MIN
+    one = jax.jit(qp.jacobi_eigh)
+    for i in range(20):  # the batch-minor layout: each matrix's numbers are its own decomposition's
+        wi, vi = one(a[i])
+        np.testing.assert_array_equal(np.asarray(w.reshape(20, 25)[i]), np.asarray(wi))
+        np.testing.assert_array_equal(np.asarray(v.reshape(20, 25, 25)[i]), np.asarray(vi))
     hlo = jax.jit(jax.vmap(qp.jacobi_eigh)).lower(jnp.ones((64, 25, 25), jnp.float32)).compile().as_text()
     bodies = re.findall(r"while\(%[^)]*\), condition=%[\w.]+, body=%([\w.]+)", hlo)
     assert bodies
+    assert any(("%" + b + " (arg_tuple") in hlo and "f32[25,25,64]" in hlo[hlo.index("%" + b + " ("):][:300]
+               for b in bodies), "the rotations do not carry the matrices with the batch minor"
     for body in bodies:
         start = hlo.index("%" + body + " (")
         text = hlo[start:hlo.index("\n}\n", start)]
-        copies = [ln.strip() for ln in text.splitlines() if " copy(" in ln and "[64,25,25]" in ln]
-        assert not copies, copies
+        shapes = [re.search(r"f32\[([\d,]+)\]", ln) for ln in text.splitlines() if " copy(" in ln]
+        whole = [m.group(1) for m in shapes if m and math.prod(int(d) for d in m.group(1).split(",")) == 64 * 625]
+        assert not whole, whole  # a copy of all 64 matrices (in whichever layout)
 
 
 @pytest.mark.x64

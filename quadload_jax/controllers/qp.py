@@ -44,6 +44,7 @@ runtime's thread pool and intermittently deadlocked a rollout that held them.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -97,18 +98,60 @@ def jacobi_eigh(a, sweeps: int = 10):
     can wait on it from inside it: a rollout whose program held them deadlocked intermittently (two hung
     ``syevd``/``getrf`` calls, every pool thread waiting).  Not differentiated (callers stop its gradient).
 
+    Under ``vmap`` (any number of levels) a stack of :data:`MINOR_BATCH_MIN` or more matrices is decomposed
+    with the batch as the minor axis (``_stacked_eigh``): a rotation touches rows and columns p, q of every
+    matrix, which are then contiguous -- with the batch leading, each column element sat on its own cache
+    line and a batch of per-member Hessians (per-member MPC weights) was memory-bound (1536 Hessians: 15.5 s
+    -> 0.9 s on one core).  The same arithmetic per matrix; what the callers compute from it may round
+    differently in the two layouts.
+
     Args:
       a: (n, n) symmetric (vmap for batches).
 
     Returns:
       ``(w (n,) ascending, v (n, n))`` with ``a = v diag(w) v'``, the columns of ``v`` orthonormal.
     """
-    n = a.shape[-1]
+    w, v = _stacked_eigh(sweeps)(a[None])
+    return w[0], v[0]
+
+
+#: Stacks of at least this many matrices are decomposed with the batch as the minor axis; smaller ones (a
+#: controller's three axes shared by the batch: the paper's setting) keep the batch-leading form, the program
+#: they always had (the same numbers bit for bit: the layouts' programs round the later products differently).
+MINOR_BATCH_MIN = 16
+
+
+@functools.lru_cache(maxsize=None)
+def _stacked_eigh(sweeps: int):
+    """``(w (k, n), v (k, n, n))`` of a stack (k, n, n); a vmap of it folds the vmapped axis into the stack."""
+
+    @jax.custom_batching.custom_vmap
+    def eigh_stack(a):
+        if a.shape[0] < MINOR_BATCH_MIN:
+            return jax.vmap(lambda m: _jacobi(m, sweeps))(a)
+        w, v = _jacobi(jnp.moveaxis(a, 0, -1), sweeps)
+        return w.T, jnp.moveaxis(v, -1, 0)
+
+    @eigh_stack.def_vmap
+    def _fold(axis_size, in_batched, a):
+        if not in_batched[0]:
+            return eigh_stack(a), (False, False)
+        k, n = a.shape[1], a.shape[-1]  # the vmapped axis is axis 0
+        w, v = eigh_stack(a.reshape((axis_size * k, n, n)))
+        return (w.reshape((axis_size, k, n)), v.reshape((axis_size, k, n, n))), (True, True)
+
+    return eigh_stack
+
+
+def _jacobi(a, sweeps: int):
+    """The rotations of :func:`jacobi_eigh` on a (n, n) or on K matrices stacked on a last axis, (n, n, K):
+    ``(w (n,) or (n, K), v like a)``."""
+    n = a.shape[0]
     pairs = np.array([(p, q) for p in range(n - 1) for q in range(p + 1, n)] * sweeps, dtype=np.int32)
     tiny = jnp.finfo(a.dtype).tiny
 
     def rotate(carry, pq):
-        m, v = carry
+        m, v = carry  # (n, n) or (n, n, K)
         p, q = pq[0], pq[1]
         # Every read of m in one buffer first (rows p, q; columns p, q), v's in another: every write then
         # depends on all the reads, so XLA updates the carried matrices in place (see below).
@@ -123,8 +166,7 @@ def jacobi_eigh(a, sweeps: int = 10):
         s = t * c
         # Rows p, q rotated, then columns p, q of the result: those are the old columns but at rows p, q.
         # Reading a column after writing the rows, or a write not depending on every read, made XLA copy
-        # both carried matrices at each rotation (15 s for 1536 Hessians, a batch of per-member MPC
-        # weights).  The same arithmetic, the same numbers.
+        # both carried matrices at each rotation.  The same arithmetic, the same numbers.
         new_p, new_q = c * rp - s * rq, s * rp + c * rq
         cp = cp.at[p].set(new_p[p]).at[q].set(new_q[p])
         cq = cq.at[p].set(new_p[q]).at[q].set(new_q[q])
@@ -132,10 +174,16 @@ def jacobi_eigh(a, sweeps: int = 10):
         v = v.at[:, p].set(c * vp - s * vq).at[:, q].set(s * vp + c * vq)
         return (m, v), None
 
-    (m, v), _ = jax.lax.scan(rotate, (a, jnp.eye(n, dtype=a.dtype)), jnp.asarray(pairs))
-    w = jnp.diagonal(m)
-    order = ascending_order(w)
-    return w[order], v[:, order]
+    eye = jnp.eye(n, dtype=a.dtype)
+    eye = eye if a.ndim == 2 else jnp.broadcast_to(eye[:, :, None], a.shape)
+    (m, v), _ = jax.lax.scan(rotate, (a, eye), jnp.asarray(pairs))
+    if a.ndim == 2:
+        w = jnp.diagonal(m)
+        order = ascending_order(w)
+        return w[order], v[:, order]
+    w = jnp.diagonal(m, axis1=0, axis2=1).T  # (n, K)
+    order = jax.vmap(ascending_order, in_axes=1, out_axes=1)(w)
+    return jnp.take_along_axis(w, order, axis=0), jnp.take_along_axis(v, order[None], axis=1)
 
 
 def ascending_order(w):
