@@ -59,10 +59,10 @@ def test_off_writes_nothing(tmp_path):
 
 
 def _sweep(cache: str, out) -> tuple:
-    """``quadload sweep`` (PD and the MPC, two masses, 1 s) in a fresh process: its stdout and results.csv."""
+    """``quadload sweep`` (the MPC, two masses, 0.5 s) in a fresh process: its stdout and results.csv."""
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", compile_cache.ENV)}
-    proc = subprocess.run([sys.executable, "-m", "quadload_jax.cli", "sweep", "--controllers", "pd,mpc",
-                           "--masses", "0.1,0.4", "--duration", "1", "--no-progress", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "quadload_jax.cli", "sweep", "--controllers", "mpc",
+                           "--masses", "0.1,0.4", "--duration", "0.5", "--no-progress", "--out", str(out),
                            "--compile-cache", cache], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr
     return proc.stdout, (out / "results.csv").read_bytes()
@@ -70,15 +70,16 @@ def _sweep(cache: str, out) -> tuple:
 
 def test_a_later_sweep_loads_its_compiled_programs_whole(tmp_path):
     """The sweep keeps each controller's compiled program on disk (``quadload_jax/executables.py``): a
-    second process loads it without tracing or compiling -- the MPC's too (its program holds no sort and no
-    host callback) -- and writes the same results.csv byte for byte."""
+    second process loads it without tracing or compiling -- the MPC's, whose program holds no sort and no
+    host callback (PD's path is the same code: ``quadload simulate`` above) -- and writes the same
+    results.csv byte for byte."""
     cache = str(tmp_path / "cache")
     first, csv_first = _sweep(cache, tmp_path / "a")
     assert "loaded from the compile cache" not in first
     stored = sorted(os.listdir(os.path.join(cache, "programs")))
-    assert len(stored) == 2, stored  # PD's and the MPC's
+    assert len(stored) == 1, stored
     second, csv_second = _sweep(cache, tmp_path / "b")
-    assert second.count("(loaded from the compile cache)") == 2, second
+    assert second.count("(loaded from the compile cache)") == 1, second
     assert csv_second == csv_first
     assert sorted(os.listdir(os.path.join(cache, "programs"))) == stored
 
