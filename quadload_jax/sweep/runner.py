@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import plant
+from .. import executables, plant
 from ..batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch
 from ..controllers.common import Observation, prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
@@ -46,7 +46,6 @@ from ..presets import environment_of, model_of, params_kwargs
 from ..rollout import SimConfig
 from ..sensing import scale_noise
 from ..wind import with_mean_speed
-from .. import executables
 from . import store
 from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PEAK_ACCEL,
                    PLANT_COLUMNS, MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
