@@ -1,51 +1,136 @@
-"""Compiled programs kept on disk whole (a sweep's chunk, ``quadload simulate``'s closed loop), so that a
-later process skips tracing and lowering too.
+"""Programs kept on disk as exported StableHLO (``jax.export``), in front of JAX's persistent compilation cache,
+so that a later process skips tracing and lowering the closed loop, not only XLA's compile.
 
 JAX's persistent compilation cache (``--compile-cache``, :mod:`quadload_jax.commands.compile_cache`) saves
-XLA's compile, but a process that finds a program there has still traced the closed loop and lowered it to
-build the key: on the paper sweep ~1.7 s for PD and ~6.5 s for the MPC, most of what a warm run spends
-before its first step.  This store keeps the compiled executable itself (``jax.experimental.
-serialize_executable``) under a key made of everything that defines the program, and
-:class:`~quadload_jax.sweep.runner.ChunkRunner` (:func:`compiled_program`) and ``quadload simulate``
-(:func:`call`) load it without tracing anything.  The loaded executable is the compiled one: the same
-results bit for bit (``tests/test_compile_cache.py``).
+XLA's compile, but a process finds a program there only after tracing and lowering it (the cache's key is the
+lowered module): on the paper sweep ~1.7 s for PD and ~6.5 s for the MPC.  This store keeps each program's
+lowered form, ``jax.export.Exported.serialize()`` -- a flatbuffer of StableHLO bytecode and the inputs' and
+outputs' tree structures, no pickle and no machine code -- under a key made of everything that defines the
+program.  A later process deserializes it, lowers the small wrapper ``jax.jit(exported.call)`` and compiles
+it, which JAX's cache answers with its stored executable.  :class:`~quadload_jax.sweep.runner.ChunkRunner`
+(:func:`compiled_program`) and ``quadload simulate`` (:func:`call`) use it.  With the cache on, the program
+run is always ``jax.jit(exported.call)``, the one stored or the one just exported, so a first and a second
+run give the same results bit for bit; with it off, the jitted function is run as it is (the same numbers:
+``tests/test_compile_cache.py``).
 
 The key (a SHA-256) covers: the caller's description of the program (the runner's: controller, options,
-config, episodes, batch shape, precision, devices, plant and mission structure), the inputs' tree structure, shapes, dtypes and
-shardings, the package's source files (any edit of the code is a new key), JAX's and jaxlib's versions and
-configuration, ``XLA_FLAGS``, the devices (platform, kind, ids, platform version) and the CPU's model and
-instruction-set flags.  Anything that fails -- a program that cannot be serialized, an unreadable or stale
-entry, a full disk -- falls back to tracing and compiling as before; a bad entry is removed.
+config, episodes, batch shape, precision, devices, plant and mission structure), the inputs' tree
+structure, shapes, dtypes and shardings, the package's source files (any edit of the code is a new key),
+JAX's and jaxlib's versions and configuration, ``XLA_FLAGS``, the devices (platform, kind, ids, platform
+version) and the CPU's model and instruction-set flags.
 
-Where: the subdirectory ``programs/`` of the compilation cache's directory (so ``--compile-cache off``
-turns it off too, and deleting that directory empties both); at most :data:`MAX_ENTRIES` entries, the
-least recently used removed first.  Like JAX's cache, an entry is executable code: keep the directory
-writable only by you.
+An entry is ``MAGIC``, one line of JSON (format, key, size and SHA-256 of the payload), then the payload.
+Nothing is deserialized before the header parses, the key is the one asked for, and the payload has the size
+and the hash written: a truncated, edited, renamed or stale entry is removed and the program compiled, never
+a failed run (the hash catches damage and stale entries, not an attacker, who could recompute it: the trust
+boundary is the directory, :func:`untrusted_reason`).  Anything else that fails -- a program ``jax.export``
+cannot serialize (one with a host callback), a payload that does not deserialize or compile, a full disk --
+runs the jitted function without this layer.
+
+Where: ``programs/`` inside the compilation cache's directory (``--compile-cache off`` turns both off;
+deleting the directory empties both), created ``0700``, entries ``0600``; at most :data:`MAX_ENTRIES`, the
+least recently used removed first; temporary files a killed save left behind are removed.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
-import pickle
 import platform
-import zlib
+import stat
+import sys
+import time
 from functools import lru_cache
 
 import jax
 import numpy as np
 
 #: Format of an entry; a different one is never loaded.
-FORMAT = 1
-#: Most entries kept (an entry is 0.3-1 MB compressed); the least recently used go first.
+FORMAT = 2
+#: The first line of every entry.
+MAGIC = b"quadload_jax exported program\n"
+#: Most entries kept (an entry is 0.1-2 MB); the least recently used go first.
 MAX_ENTRIES = 64
-SUFFIX = ".program"
+#: An entry larger than this is not read (bytes).
+MAX_ENTRY_BYTES = 512 * 2**20
+SUFFIX = ".exported"
+TMP_SUFFIX = ".tmp"
+#: A temporary file older than this (s) is a killed save's and is removed.
+STALE_TMP_S = 600.0
+
+
+# --------------------------------------------------------------------------------------------------------
+# The trust boundary: the directory.
+
+
+def untrusted_reason(path: str) -> str | None:
+    """Why the directory ``path`` cannot hold programs this process runs (None when it can): it must be a
+    directory owned by this user and writable by nobody else."""
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        return f"{path}: {e.strerror}"
+    if not stat.S_ISDIR(st.st_mode):
+        return f"{path} is not a directory"
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        return f"{path} is owned by another user (uid {st.st_uid})"
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return f"{path} is writable by its group or by others (chmod go-w {path})"
+    return None
+
+
+def private_dir(path: str) -> str | None:
+    """Create ``path`` (mode 0700) when it is missing; the reason it cannot be used (None when it can)."""
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+    except OSError as e:
+        return f"{path}: {e.strerror}"
+    reason = untrusted_reason(path)
+    if reason is None and not os.access(path, os.W_OK | os.X_OK):
+        reason = f"{path} is not writable"
+    return reason
 
 
 def store_dir() -> str | None:
-    """``<compilation cache>/programs``, or None when JAX's persistent compilation cache is off."""
+    """``<compilation cache>/programs``, or None when JAX's persistent compilation cache is off or that
+    directory cannot be trusted (a one-line note, once per process)."""
     base = jax.config.jax_compilation_cache_dir
-    return os.path.join(base, "programs") if base else None
+    return _checked_store(os.path.join(base, "programs")) if base else None
+
+
+@lru_cache(maxsize=8)
+def _checked_store(path: str) -> str | None:
+    reason = private_dir(path)
+    if reason is not None:
+        print(f"quadload: compiled programs not stored ({reason})", file=sys.stderr)
+        return None
+    remove_stale_temporaries(path)
+    return path
+
+
+def remove_stale_temporaries(directory: str, max_age_s: float = STALE_TMP_S) -> int:
+    """Remove the temporary files of killed saves (older than ``max_age_s``) from ``directory``; how many."""
+    n = 0
+    now = time.time()
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return 0
+    for name in names:
+        if name.endswith(TMP_SUFFIX):
+            p = os.path.join(directory, name)
+            try:
+                if now - os.lstat(p).st_mtime > max_age_s:
+                    os.remove(p)
+                    n += 1
+            except OSError:
+                pass
+    return n
+
+
+# --------------------------------------------------------------------------------------------------------
+# The key.
 
 
 @lru_cache(maxsize=1)
@@ -97,6 +182,10 @@ def program_key(parts, args, devices) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+# --------------------------------------------------------------------------------------------------------
+# Compiling through the store.
+
+
 def memory_bytes(compiled) -> int | None:
     """Arguments + outputs + temporaries of ``compiled`` (bytes per device), None where the backend does not
     analyse it."""
@@ -107,32 +196,122 @@ def memory_bytes(compiled) -> int | None:
         return None
 
 
-def compiled_program(parts, lower, args, kwargs, devices):
-    """``(compiled, memory_bytes, loaded)``: the program ``lower(args, kwargs).compile()`` gives, loaded from
-    the store when it holds it (``loaded`` True), else compiled and stored.  ``parts`` describes the program
-    (see :func:`program_key`); ``args`` and ``kwargs`` are the call's inputs."""
-    key = program_key(parts, (args, kwargs), devices)
-    stored = load(key, devices)
-    if stored is not None:
-        return stored[0], stored[1], True
-    compiled = lower(args, kwargs).compile()
-    mem = memory_bytes(compiled)
-    save(key, compiled, mem)
-    return compiled, mem, False
+def compiled_program(parts, jitted, args: tuple, kwargs: dict, static: dict, devices, *, store: bool = True):
+    """``(compiled, memory_bytes, loaded)``: ``jitted(*args, **static, **kwargs)``'s program compiled, to be
+    called as ``compiled(*args, **kwargs)``.
+
+    With the store on, the program is the exported one: loaded from the store when it holds a verified entry
+    (``loaded`` True; XLA's compile then comes from JAX's cache), else exported and stored (an entry that
+    fails to compile is dropped first).  A program that cannot be exported is compiled from ``jitted`` as it
+    is.  ``parts``
+    describes the program (:func:`program_key`) and must cover everything ``static`` does; ``store=False``
+    compiles ``jitted`` without the store.
+    """
+    if store and store_dir() is not None:
+        key = program_key(parts, (args, kwargs), devices)
+        exported = load(key)
+        if exported is not None:
+            try:
+                compiled = jax.jit(exported.call).lower(*args, **kwargs).compile()
+                return compiled, memory_bytes(compiled), True
+            except Exception:  # noqa: BLE001 - a stored program that does not compile: dropped
+                drop(key)
+        exported = export(jitted, args, kwargs, static)
+        if exported is not None:
+            compiled = jax.jit(exported.call).lower(*args, **kwargs).compile()
+            save(key, exported)
+            return compiled, memory_bytes(compiled), False
+    compiled = jitted.lower(*args, **static, **kwargs).compile()
+    return compiled, memory_bytes(compiled), False
 
 
 def call(jitted, parts, args: tuple, kwargs: dict, static: dict, devices=None):
-    """``jitted(*args, **static, **kwargs)``, its program loaded from the store when it holds it.
+    """``jitted(*args, **static, **kwargs)``, its program from the store when it holds it.
 
     With the store off (the compilation cache off) this is the plain call, and jit's in-process cache
-    applies; with it on the program is looked up (or compiled and stored) by ``parts``, which must describe
-    everything ``static`` does in repr-stable form.  ``devices``: where it runs (default: the default device).
+    applies.  A stored program that fails when run is dropped and the call made again from ``jitted``.
+    ``devices``: where it runs (default: the default device).
     """
     if store_dir() is None:
         return jitted(*args, **static, **kwargs)
     devices = list(devices) if devices is not None else jax.devices()[:1]
-    compiled, _, _ = compiled_program(parts, lambda a, k: jitted.lower(*a, **static, **k), args, kwargs, devices)
-    return compiled(*args, **kwargs)
+    compiled, _, loaded = compiled_program(parts, jitted, args, kwargs, static, devices)
+    if not loaded:
+        return compiled(*args, **kwargs)
+    try:
+        return jax.block_until_ready(compiled(*args, **kwargs))
+    except Exception:  # noqa: BLE001 - a stored program that cannot run: never a failed run
+        drop_program(parts, (args, kwargs), devices)
+        return jitted(*args, **static, **kwargs)
+
+
+def drop_program(parts, args, devices) -> None:
+    """Remove the stored entry of the program ``parts`` for the inputs ``args`` on ``devices``."""
+    drop(program_key(parts, args, devices))
+
+
+def export(jitted, args: tuple, kwargs: dict, static: dict):
+    """``jax.export`` of ``jitted`` for these inputs, or None where it cannot be exported or serialized (a
+    host callback, a pytree node that has no serialized name)."""
+    try:
+        register_namedtuples((args, kwargs))
+        exported = jax.export.export(jitted)(*args, **static, **kwargs)
+        register_namedtuples_of(exported.out_tree)
+        exported.serialize()  # raises where it cannot be stored
+        return exported
+    except Exception:  # noqa: BLE001 - not exportable: run without this layer
+        return None
+
+
+# --------------------------------------------------------------------------------------------------------
+# Pytree nodes in the serialized trees: the package's NamedTuples, registered by their qualified names.
+
+_REGISTERED: set = set()
+
+
+def _register(cls) -> None:
+    if cls in _REGISTERED:
+        return
+    _REGISTERED.add(cls)
+    try:
+        jax.export.register_namedtuple_serialization(cls, serialized_name=f"{cls.__module__}.{cls.__qualname__}")
+    except ValueError:  # registered already (by name)
+        pass
+
+
+def register_namedtuples(tree) -> None:
+    """Register every NamedTuple node of ``tree`` (nested ones too) for ``jax.export``'s serialization."""
+    stack = [tree]
+    while stack:
+        x = stack.pop()
+        if isinstance(x, tuple) and hasattr(type(x), "_fields"):
+            _register(type(x))
+            stack.extend(x)
+        elif isinstance(x, (tuple, list)):
+            stack.extend(x)
+        elif isinstance(x, dict):
+            stack.extend(x.values())
+
+
+def register_namedtuples_of(treedef) -> None:
+    """Register the NamedTuple nodes of an exported function's output tree (of its placeholders)."""
+    register_namedtuples(jax.tree_util.tree_unflatten(treedef, [0] * treedef.num_leaves))
+
+
+def register_package_namedtuples() -> None:
+    """Register every NamedTuple class defined in the loaded modules of this package, so that a stored
+    program's output tree deserializes before anything has been traced."""
+    for name, module in list(sys.modules.items()):
+        if module is None or not (name == __package__ or name.startswith(__package__ + ".")):
+            continue
+        for value in list(vars(module).values()):
+            if (isinstance(value, type) and issubclass(value, tuple) and hasattr(value, "_fields")
+                    and getattr(value, "__module__", "") == name):
+                _register(value)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Entries.
 
 
 def _path(key: str) -> str | None:
@@ -140,50 +319,85 @@ def _path(key: str) -> str | None:
     return None if d is None else os.path.join(d, key + SUFFIX)
 
 
-def load(key: str, devices):
-    """``(compiled, memory_bytes)`` stored under ``key``, loaded onto ``devices``; None when there is no
-    usable entry (a bad one is removed)."""
-    path = _path(key)
-    if path is None or not os.path.exists(path):
+def _header(key: str, payload: bytes) -> bytes:
+    return json.dumps({"format": FORMAT, "key": key, "size": len(payload),
+                       "sha256": hashlib.sha256(payload).hexdigest()}, sort_keys=True).encode() + b"\n"
+
+
+def read_entry(path: str, key: str) -> bytes | None:
+    """The payload of the entry at ``path`` when it is a private regular file whose header names ``key`` and
+    whose payload has the size and SHA-256 the header gives; else None.  Nothing is deserialized here."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return None
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fh.fileno())
+        if (not stat.S_ISREG(st.st_mode) or st.st_size > MAX_ENTRY_BYTES
+                or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
+                or (hasattr(os, "getuid") and st.st_uid != os.getuid())):
+            return None
+        blob = fh.read(MAX_ENTRY_BYTES + 1)
+    if not blob.startswith(MAGIC):
+        return None
+    end = blob.find(b"\n", len(MAGIC))
+    if end < 0:
         return None
     try:
-        from jax.experimental import serialize_executable
+        header = json.loads(blob[len(MAGIC):end].decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        return None
+    payload = blob[end + 1:]
+    if (not isinstance(header, dict) or header.get("format") != FORMAT or header.get("key") != key
+            or header.get("size") != len(payload)
+            or header.get("sha256") != hashlib.sha256(payload).hexdigest()):
+        return None
+    return payload
 
-        with open(path, "rb") as fh:
-            entry = pickle.loads(zlib.decompress(fh.read()))
-        if entry.get("format") != FORMAT or entry.get("key") != key:
-            raise ValueError("another entry")
-        compiled = serialize_executable.deserialize_and_load(
-            entry["payload"], entry["in_tree"], entry["out_tree"], backend=devices[0].client,
-            execution_devices=list(devices))
-        os.utime(path)  # recently used
-        return compiled, entry.get("memory_bytes")
-    except Exception:  # noqa: BLE001 - any failure: compile instead
+
+def load(key: str):
+    """The ``jax.export.Exported`` stored under ``key``, or None when there is no usable entry (a bad one is
+    removed)."""
+    path = _path(key)
+    if path is None or not os.path.lexists(path):
+        return None
+    payload = read_entry(path, key)
+    if payload is not None:
+        try:
+            register_package_namedtuples()
+            exported = jax.export.deserialize(bytearray(payload))
+            os.utime(path)  # recently used
+            return exported
+        except Exception:  # noqa: BLE001 - verified but unusable (another jaxlib's format): compile instead
+            pass
+    drop(key)
+    return None
+
+
+def drop(key: str) -> None:
+    """Remove the entry of ``key`` (if any)."""
+    path = _path(key)
+    if path is not None:
         try:
             os.remove(path)
         except OSError:
             pass
-        return None
 
 
-def save(key: str, compiled, memory_bytes) -> bool:
-    """Store ``compiled`` under ``key`` (written whole, then renamed into place); False when it cannot be
-    (a program XLA cannot serialize, the cache off, a write error)."""
+def save(key: str, exported) -> bool:
+    """Store ``exported`` under ``key`` (written whole, 0600, then renamed into place); False when it cannot
+    be (the store off, a write error)."""
     path = _path(key)
     if path is None:
         return False
-    tmp = f"{path}.{os.getpid()}.tmp"
+    tmp = f"{path}.{os.getpid()}{TMP_SUFFIX}"
     try:
-        from jax.experimental import serialize_executable
-
-        payload, in_tree, out_tree = serialize_executable.serialize(compiled)
-        blob = zlib.compress(pickle.dumps({"format": FORMAT, "key": key, "payload": payload, "in_tree": in_tree,
-                                           "out_tree": out_tree, "memory_bytes": memory_bytes}), 1)
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(tmp, "wb") as fh:
-            fh.write(blob)
+        payload = bytes(exported.serialize())
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(MAGIC + _header(key, payload) + payload)
         os.replace(tmp, path)
-    except Exception:  # noqa: BLE001 - not storable: the next run compiles it again
+    except Exception:  # noqa: BLE001 - not storable: the next run exports it again
         try:
             os.remove(tmp)
         except OSError:

@@ -9,8 +9,10 @@ Format (``format`` and ``version`` are checked)::
 Every field the controller's registry entry lists (:data:`~quadload_jax.controllers.registry.REGISTRY`,
 ``file_fields``: PD, SMC and the MPC's weights) must be present, with its shape, finite, and positive
 (``load_mass_estimate`` and ``rate_filter_tau`` may be 0; the MPC's ``thrust_margin``, ``thrust_min`` and
-``yaw_share`` are fractions in [0, 1)); unknown fields are refused.  Values are written
-with ``repr`` precision, so a save/load round trip is exact in float64.
+``yaw_share`` are fractions in [0, 1)) as the run holds it: after the cast to the run's dtype (1e300 is inf
+in float32, 1e-300 is 0); unknown fields are refused.  A file holds at most
+:data:`~quadload_jax.options.MAX_FILE_BYTES` (checked before it is read).  Values are written with ``repr``
+precision, so a save/load round trip is exact in float64.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import numpy as np
 
 from .controllers.registry import REGISTRY, file_families
 from .io import atomic_write
+from .options import read_limited
 
 FORMAT = "quadload-gains"
 VERSION = 1
@@ -40,7 +43,8 @@ def _spec(name: str) -> dict:
     return spec
 
 
-def _validate_fields(name: str, fields: dict, where: str) -> dict:
+def _validate_fields(name: str, fields: dict, where: str, dtype=np.float64) -> dict:
+    """The fields as float64 arrays, each checked as ``dtype`` holds it."""
     spec = _spec(name)
     missing = [k for k in spec if k not in fields]
     if missing:
@@ -57,10 +61,15 @@ def _validate_fields(name: str, fields: dict, where: str) -> dict:
             raise ValueError(f"{where}: {key} must be numbers, got {fields[key]!r}") from None
         if v.shape != shape:
             raise ValueError(f"{where}: {key} must have shape {shape}, got {v.shape}")
+        if np.all(np.isfinite(v)):  # the value the run computes with (float32 overflows at 3.4e38)
+            with np.errstate(over="ignore", under="ignore"):
+                v = v.astype(dtype).astype(float)
         if not np.all(np.isfinite(v)):
-            raise ValueError(f"{where}: {key} must be finite, got {v.tolist()}")
+            raise ValueError(f"{where}: {key} must be finite in {np.dtype(dtype).name}, got "
+                             f"{np.asarray(fields[key], dtype=float).tolist()}")
         if kind == "pos" and np.any(v <= 0):
-            raise ValueError(f"{where}: {key} must be positive, got {v.tolist()}")
+            raise ValueError(f"{where}: {key} must be positive in {np.dtype(dtype).name}, got "
+                             f"{np.asarray(fields[key], dtype=float).tolist()}")
         if kind == "nonneg" and np.any(v < 0):
             raise ValueError(f"{where}: {key} must be >= 0, got {v.tolist()}")
         if kind == "fraction" and np.any((v < 0) | (v >= 1)):
@@ -84,8 +93,9 @@ def gains_to_dict(controller_name: str, gains) -> dict:
 
 
 def dict_to_gains(controller_name: str, fields: dict, dtype=None, where: str = "gains"):
-    """Gains NamedTuple of ``controller_name`` from a field dict (validated), leaves ``jnp`` arrays."""
-    clean = _validate_fields(controller_name, fields, where)
+    """Gains NamedTuple of ``controller_name`` from a field dict (validated as ``dtype`` holds it: JAX's
+    default float when None), leaves ``jnp`` arrays."""
+    clean = _validate_fields(controller_name, fields, where, jnp.zeros((), dtype).dtype)
     cls = REGISTRY[controller_name].gains_type
     return cls(**{k: jnp.asarray(v, dtype=dtype) for k, v in clean.items()})
 
@@ -116,11 +126,8 @@ def load_gains(path, expected_controller: str | None = None, dtype=None):
     """
     where = os.fspath(path)
     try:
-        with open(path) as fh:
-            doc = json.load(fh)
-    except OSError as e:
-        raise ValueError(f"cannot read gains file {where}: {e.strerror or e}") from None
-    except json.JSONDecodeError as e:
+        doc = json.loads(read_limited(where, "gains file"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{where} is not a valid JSON gains file: {e}") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ValueError(f"{where} is not a quadload gains file (missing \"format\": \"{FORMAT}\")")

@@ -9,14 +9,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from .heading import sampled_heading
-from .missions import Sampled, orbit, polynomial_mission
-from .options import parse_options
+from .missions import Sampled, orbit, polynomial_mission, total_duration
+from .options import MAX_FILE_BYTES, MAX_RUN_TIME, MAX_WAYPOINTS, MIN_TIME_SPACING, parse_options, read_limited
 
 MISSION_HELP = ("square (the paper's), circle[:radius=1,period=8,laps=2,ramp=P], lemniscate[:size=1,period=8,"
                 "laps=2,ramp=P], climb[:height=1,speed=0.5] (negative height: a descent), waypoints:FILE[,speed=1] "
                 "(CSV x,y,z[,t] -> minimum snap; or t,x,y,z,vx,vy,vz,ax,ay,az -> sampled); all take yaw=DEG, "
                 "hover=S; circle, lemniscate and waypoints also yaw=heading (the yaw follows the direction of "
-                "the horizontal reference velocity, held at rest)")
+                f"the horizontal reference velocity, held at rest); limits: at most {MAX_RUN_TIME:g} s in all, "
+                f"a file of at most {MAX_FILE_BYTES / 1e6:g} MB, {MAX_WAYPOINTS} minimum-snap waypoints, times "
+                f"at least {MIN_TIME_SPACING:g} s apart")
 
 _ORBIT_OPTS = {"circle": {"radius": 1.0, "period": 8.0, "laps": 2.0, "ramp": None},
                "lemniscate": {"size": 1.0, "period": 8.0, "laps": 2.0, "ramp": None}}
@@ -38,15 +40,17 @@ def read_mission_csv(path: str, speed: float = 1.0, yaw: float | str = 0.0, sett
     waypoint, s, ascending from 0) -> the minimum-snap :class:`Polynomial`; ``t,x,y,z,vx,vy,vz,ax,ay,az``
     (optional ``yaw`` rad) samples -> :class:`Sampled`.  ``yaw``: rad (a sampled file's column wins), or
     ``'heading'`` (:mod:`quadload_jax.heading`; the file's column is then ignored).  ValueError (one line)
-    for an unreadable file, missing columns, non-numbers, times that do not ascend, or ``yaw='heading'``
-    on a path without horizontal motion."""
+    for an unreadable file or one over :data:`~quadload_jax.options.MAX_FILE_BYTES` (checked before it is
+    read), missing columns, non-numbers, times that do not ascend by at least
+    :data:`~quadload_jax.options.MIN_TIME_SPACING` in ``dtype``, more than
+    :data:`~quadload_jax.options.MAX_WAYPOINTS` waypoints, or ``yaw='heading'`` on a path without
+    horizontal motion."""
     import csv
+    import io
 
+    data = read_limited(path, "waypoints file")
     try:
-        with open(path, newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as e:
-        raise ValueError(f"cannot read waypoints file {path!r}: {e.strerror or e}") from None
+        rows = list(csv.DictReader(io.StringIO(data.decode("utf-8"), newline="")))
     except (UnicodeDecodeError, csv.Error) as e:
         raise ValueError(f"waypoints file {path!r} is not a CSV text file: {e}") from None
     if not rows:
@@ -68,6 +72,11 @@ def read_mission_csv(path: str, speed: float = 1.0, yaw: float | str = 0.0, sett
     t = column("t") if "t" in cols else None
     if t is not None and (not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0) or t[0] != 0.0):
         raise ValueError(f"waypoints file {path!r}: t must start at 0 and increase strictly")
+    if t is not None and t.size > 1:  # as the run holds them: close times in float32 would be one
+        step = float(np.min(np.diff(np.asarray(jnp.asarray(t, dtype=dtype), float))))
+        if not step >= MIN_TIME_SPACING:
+            raise ValueError(f"waypoints file {path!r}: times {step:.3g} s apart in the run's precision; they "
+                             f"must be at least {MIN_TIME_SPACING:g} s apart")
     sampled = {"vx", "vy", "vz", "ax", "ay", "az"} <= cols
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     if sampled:
@@ -89,6 +98,9 @@ def read_mission_csv(path: str, speed: float = 1.0, yaw: float | str = 0.0, sett
         return Sampled(f(t), f(pos), f(vel), f(acc), yaws if heading else f(yaws), f(settle_time))
     if pos.shape[0] < 2:
         raise ValueError(f"waypoints file {path!r} needs at least two waypoints")
+    if pos.shape[0] > MAX_WAYPOINTS:
+        raise ValueError(f"waypoints file {path!r} has {pos.shape[0]} waypoints, more than the {MAX_WAYPOINTS} "
+                         "a minimum-snap path may have (give a sampled trajectory, t,x,y,z,vx,..., instead)")
     try:
         return polynomial_mission(pos, None if t is None else np.diff(t), speed=speed, yaw=yaw,
                                   settle_time=settle_time, hover_time=hover_time, dtype=dtype)
@@ -98,7 +110,16 @@ def read_mission_csv(path: str, speed: float = 1.0, yaw: float | str = 0.0, sett
 
 def parse_mission(text: str, start=(0.0, 0.0, 1.5), settle_time: float = 0.0, dtype=None):
     """A mission from its spec (:data:`MISSION_HELP`); ``square`` returns None (the caller's square, built
-    with its own options).  ValueError, one line, for an unknown name, a bad option or a bad file."""
+    with its own options).  ValueError, one line, for an unknown name, a bad option, a bad file or a mission
+    longer than :data:`~quadload_jax.options.MAX_RUN_TIME` with its hovers."""
+    mission = _parse_mission(text, start, settle_time, dtype)
+    if mission is not None and not total_duration(mission) <= MAX_RUN_TIME:
+        raise ValueError(f"the mission lasts {total_duration(mission):.3g} s with its hovers, more than the "
+                         f"{MAX_RUN_TIME:g} s a run may last (fewer laps, a shorter path or a higher speed)")
+    return mission
+
+
+def _parse_mission(text: str, start, settle_time: float, dtype):
     name, _, body = str(text).strip().partition(":")
     name = name.strip().lower()
     if name not in ("square", "circle", "lemniscate", "climb", "waypoints"):

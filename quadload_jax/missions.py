@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .heading import Heading, heading_knots, heading_yaw
-from .mission import Mission, Reference, edge_duration, reference as square_reference
+from .mission import Mission, Reference, edge_duration, peak_acceleration as square_peak, reference as square_reference
 
 
 class Orbit(NamedTuple):
@@ -416,10 +416,24 @@ def phase_times(mission) -> np.ndarray:
 
 
 def peak_specific_thrust(mission, n: int = 4001) -> float:
-    """max_t |a_ref(t) + g e_z| over the mission, m/s^2 (sampled at ``n`` instants): the thrust per kg of
-    vehicle and load the reference demands at its worst instant (for a reachability check)."""
-    acc = reference_samples(mission, n)[2]
-    return float(np.max(np.sqrt(acc[:, 0] ** 2 + acc[:, 1] ** 2 + (acc[:, 2] + 9.81) ** 2)))
+    """max_t |a_ref(t) + g e_z| over the mission, m/s^2: the thrust per kg of vehicle and load the reference
+    demands at its worst instant (for a reachability check; NaN where the reference is not finite).  Exact
+    for the square (+-a along each edge) and a sampled path (linear between its samples, so the peak is at
+    one); a polynomial's at ``n // 8`` instants over each segment, an orbit's at ``n`` over the mission."""
+    with np.errstate(all="ignore"):
+        if isinstance(mission, Mission):
+            a = float(square_peak(mission)) * np.asarray(mission.directions, float)
+            acc = np.concatenate([a, -a, np.zeros((1, 3))])
+        elif isinstance(mission, Sampled):
+            acc = np.asarray(mission.acc, float)
+        elif isinstance(mission, Polynomial):  # d2/dtau2 of sum_i c_i tau^i, NumPy float64
+            c, i = np.asarray(mission.coeffs, float), np.arange(2, _DEG + 1)
+            tau = np.diff(np.asarray(mission.knots, float))[:, None] * np.linspace(0.0, 1.0, max(n // 8, 2))
+            acc = np.einsum("naj,nkj->nka", c[:, :, 2:] * (i * (i - 1)), tau[..., None] ** (i - 2)).reshape(-1, 3)
+        else:
+            acc = reference_samples(mission, n)[2]
+        need = np.sqrt(acc[:, 0] ** 2 + acc[:, 1] ** 2 + (acc[:, 2] + 9.81) ** 2)
+    return float(np.max(need)) if np.all(np.isfinite(need)) else math.nan
 
 
 def scale_mission(mission, k):

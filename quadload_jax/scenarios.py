@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from . import plant
 from .cable import slack_cable_state, taut_cable_state
 from .mission import square_mission
-from .options import parse_options
+from .options import MAX_RUN_TIME, parse_options
 from .params import Params
 
 SCENARIOS = ("pickup", "setdown", "release")
@@ -51,7 +51,9 @@ class Scenario(NamedTuple):
 
 
 def parse_scenario(text: str) -> Scenario:
-    """``NAME`` or ``NAME:key=value,...`` -> :class:`Scenario` (ValueError, one line, for a bad spec)."""
+    """``NAME`` or ``NAME:key=value,...`` -> :class:`Scenario` (ValueError, one line, for a bad spec or one
+    that lasts more than :data:`~quadload_jax.options.MAX_RUN_TIME`; a release time must also lie inside
+    the run, which the command checks)."""
     name, _, body = str(text).strip().partition(":")
     name = name.strip().lower()
     if name not in SCENARIOS:
@@ -61,7 +63,17 @@ def parse_scenario(text: str) -> Scenario:
     if name in ("pickup", "setdown") and opts["height"] / opts["rate"] < _ACCEL_TIME:
         raise ValueError(f"scenario {name}: height/rate must be at least {_ACCEL_TIME:g} s (the profile's "
                          f"acceleration time), got {opts['height'] / opts['rate']:g} s")
+    span = opts["time"] if name == "release" else profile_duration(opts["height"], opts["rate"])
+    if not span <= MAX_RUN_TIME:
+        raise ValueError(f"scenario {name}: {'the release time' if name == 'release' else 'the profile'} "
+                         f"{span:.3g} s is longer than the {MAX_RUN_TIME:g} s a run may last")
     return Scenario(name, opts)
+
+
+def profile_duration(height: float, rate: float) -> float:
+    """Length of a pickup's or set-down's run, s: the settle hover, the vertical edge (|height| / rate plus
+    one acceleration time) and the final hold."""
+    return _SETTLE + abs(height) / rate + _ACCEL_TIME + _HOLD
 
 
 def _vertical_mission(start_z: float, height: float, rate: float, dtype=None):

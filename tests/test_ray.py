@@ -20,8 +20,8 @@ def sweep_main(argv):
     return cli_main(["sweep", *argv])
 
 
-ARGS = ["--controllers", "pd", "--masses", "0.005:0.5:40", "--gain-scales", "1,-1", "--duration", "3",
-        "--chunk-size", "16", "--no-progress"]  # 80 members, half of them unstable: 5 chunk tasks
+ARGS = ["--controllers", "pd", "--masses", "0.005:0.5:40", "--gain-scales", "1,1e-6", "--duration", "3",
+        "--chunk-size", "16", "--no-progress"]  # 80 members, half of them sinking below z = 0: 5 chunk tasks
 
 
 @pytest.fixture(scope="module")

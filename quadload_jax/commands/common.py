@@ -22,18 +22,16 @@ from ..gains_io import gains_to_dict, load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..mission import Mission, square_mission
 from ..mission_spec import MISSION_HELP, parse_mission
-from ..options import parse_options
+from ..options import (CPU_DEVICES_PER_CORE, MAX_LATENCY, MAX_LOG_SAMPLES, MAX_RUN_TIME, MAX_STEPS,
+                       MIN_CPU_DEVICE_CAP, MIN_LOAD_MASS, REACH_MARGIN, max_cpu_devices, parse_options)
 from ..missions import peak_specific_thrust, total_duration
 from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
-from ..presets import (NOISE_KEYS, PRESETS, PlantPreset, environment_of, latency_periods, measurement_stds, model_of,
+from ..presets import (NOISE_KEYS, PRESETS, PlantPreset, environment_of, measurement_stds, model_of,
                        params_kwargs, preset)
 from ..rollout import CABLES, SimConfig, log_every_steps
 from ..wind import parse_wind
 from ..sweep.grid import GridError, parse_values
-
-#: Largest accepted physics step, s.  PD is stable up to ~0.1 s (saturates at 0.12 s), but the metrics
-#: move by ~5 % at 10 ms against 1 ms and the 'sign' SMC chatters in proportion to dt: 20 ms is the bound.
-DT_MAX = 0.02
+from .limits import DT_HELP, dt_float, finite_float, seed_int  # finite_float: the commands' too
 
 
 class CLIError(Exception):
@@ -45,21 +43,6 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message):
         raise CLIError(message)
-
-
-def finite_float(name):
-    """argparse ``type`` for a finite float option ``name``."""
-
-    def conv(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
-        return v
-
-    return conv
 
 
 def grid_call(fn, *args, **kwargs):
@@ -113,9 +96,10 @@ def add_plant_args(p) -> None:
     """The plant, mission and run options shared by ``simulate`` and ``sweep``."""
     p.add_argument("--cable-length", type=finite_float("--cable-length"), default=0.5, help="L, m (0.5)")
     p.add_argument("--mission", default=None, metavar="SPEC", help=MISSION_HELP)
-    p.add_argument("--dt", type=finite_float("--dt"), default=1e-3, help=f"physics step, s (1e-3; <= {DT_MAX})")
-    p.add_argument("--duration", type=finite_float("--duration"), default=None,
-                   help="simulated time, s (default: the mission, 75 s)")
+    p.add_argument("--dt", type=dt_float, default=1e-3, help=DT_HELP)
+    p.add_argument("--duration", type=finite_float("--duration", 0.0, MAX_RUN_TIME, above=True, unit=" s"),
+                   default=None, help=f"simulated time, s (default: the mission, 75 s; at most {MAX_RUN_TIME:g} s "
+                                      f"and {MAX_STEPS:.0e} physics steps)")
     p.add_argument("--max-thrust", type=finite_float("--max-thrust"), default=None,
                    help="maximum total thrust 4 b w_max^2, N (default (m_q + M_max) g = 15.70 N)")
     p.add_argument("--no-thrust-limit", action="store_true", help="rotors without a speed limit")
@@ -137,15 +121,16 @@ def add_realism_args(p) -> None:
     g = p.add_argument_group("plant preset (default 'paper': the paper's ideal vehicle)")
     g.add_argument("--plant", default="paper", help=f"plant preset: {', '.join(PRESETS)} (paper)")
     g.add_argument("--mixer", default=None, help="'clip' (per-rotor clipping) or 'priority' (attitude first)")
-    g.add_argument("--motor-tau", type=finite_float("--motor-tau"), default=None,
+    g.add_argument("--motor-tau", type=finite_float("--motor-tau", 0.0, unit=" s"), default=None,
                    help="rotor speed time constant, s (0: instant rotors)")
     g.add_argument("--motor-rate-max", type=float, default=None,
                    help="rotor speed rate limit, rad/s^2 ('inf': none)")
     g.add_argument("--noise", default=None,
                    help="measurement noise: a scale of the realistic preset's (1 = 1 mm, 1 cm/s, 0.1 deg, "
                         "0.01 rad/s, 0.1 m/s^2; 0 = none), or pos=M,vel=M/S,att=DEG,rate=RAD/S,accel=M/S2")
-    g.add_argument("--latency", type=finite_float("--latency"), default=None,
-                   help="measurement latency, s (a whole number of the controller's periods)")
+    g.add_argument("--latency", type=finite_float("--latency", 0.0, MAX_LATENCY, unit=" s"), default=None,
+                   help=f"measurement latency, s (a whole number of the controller's periods; at most "
+                        f"{MAX_LATENCY:g} s and shorter than the run)")
     g.add_argument("--wind", default=None,
                    help="wind: calm, SPEED (m/s along +x), const:VX,VY,VZ, step:T,VX,VY,VZ, "
                         "gust:T0,DUR,VX,VY,VZ, dryden:W20|light|moderate|severe, joined by '+'")
@@ -155,9 +140,11 @@ def add_realism_args(p) -> None:
     g.add_argument("--ground", action=argparse.BooleanOptionalAction, default=None,
                    help="a ground plane z = 0 for load and vehicle (needs a hybrid or elastic cable); default "
                         "the preset's (paper none, realistic on)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the noise and turbulence draws (0)")
-    g.add_argument("--settle-time", type=finite_float("--settle-time"), default=0.0,
-                   help="hover before the mission starts, s, excluded from the metrics (0)")
+    g.add_argument("--seed", type=seed_int, default=0,
+                   help="seed of the noise and turbulence draws (0; 0 <= seed < 2^31, and so every seed derived)")
+    g.add_argument("--settle-time", type=finite_float("--settle-time", 0.0, MAX_RUN_TIME, unit=" s"), default=0.0,
+                   help=f"hover before the mission starts, s, excluded from the metrics (0; at most {MAX_RUN_TIME:g} "
+                        "s with the mission)")
 
 
 #: ``--noise att=...`` is in degrees; the others in SI.
@@ -199,8 +186,6 @@ def plant_preset(args) -> PlantPreset:
             raise CLIError(f"--mixer must be 'clip' or 'priority', got {args.mixer!r}")
         over["mixer"] = args.mixer
     if getattr(args, "motor_tau", None) is not None:
-        if args.motor_tau < 0:
-            raise CLIError(f"--motor-tau must be >= 0 s, got {args.motor_tau}")
         over["motor_tau"] = args.motor_tau
     if getattr(args, "motor_rate_max", None) is not None:
         if math.isnan(args.motor_rate_max) or args.motor_rate_max <= 0:
@@ -209,8 +194,6 @@ def plant_preset(args) -> PlantPreset:
     if getattr(args, "noise", None) is not None:
         over["noise"] = _noise_option(args.noise)
     if getattr(args, "latency", None) is not None:
-        if args.latency < 0:
-            raise CLIError(f"--latency must be >= 0 s, got {args.latency}")
         over["latency"] = args.latency
     if getattr(args, "wind", None) is not None:
         try:
@@ -226,10 +209,6 @@ def plant_preset(args) -> PlantPreset:
             raise CLIError("--ground needs a cable that can go slack: --cable hybrid or --cable elastic")
     elif over.get("cable") == "rigid":
         over["ground"] = False  # a preset's ground goes with its slack cable
-    if getattr(args, "settle_time", 0.0) < 0:
-        raise CLIError(f"--settle-time must be >= 0 s, got {args.settle_time}")
-    if getattr(args, "seed", 0) < 0:
-        raise CLIError(f"--seed must be >= 0, got {args.seed}")
     if over:
         p = p._replace(name=p.name if not over else f"{p.name}+overrides", **over)
     return p
@@ -262,12 +241,52 @@ def measurement_noise(args) -> tuple:
     return measurement_stds(plant_preset(args))
 
 
-def check_dt(dt: float) -> None:
-    """Refuse a physics step outside (0, :data:`DT_MAX`]."""
-    if not (dt > 0):
-        raise CLIError(f"--dt must be > 0 s, got {dt}")
-    if dt > DT_MAX:
-        raise CLIError(f"--dt {dt} s is too coarse: the bound for a stable, accurate loop is {DT_MAX} s")
+def check_run(duration: float, dt: float, *, latency: float = 0.0, log_every: int | None = None,
+              members: int = 1) -> None:
+    """Refuse a run beyond the run-length limits (docs/inputs.md): longer than :data:`MAX_RUN_TIME`, more
+    than :data:`MAX_STEPS` physics steps of ``dt`` s, a latency not shorter than the run, or, for runs that
+    keep their logs (``log_every`` steps per sample, ``members`` runs in one call), more than
+    :data:`MAX_LOG_SAMPLES` logged samples together."""
+    if not duration <= MAX_RUN_TIME:
+        raise CLIError(f"the run lasts {duration:.7g} s, more than the {MAX_RUN_TIME:g} s a run may last")
+    steps = duration / dt
+    if not steps <= MAX_STEPS:
+        raise CLIError(f"the run takes {steps:.6g} physics steps of {dt:g} s, more than the {MAX_STEPS:.0e} a run "
+                       "may take: a larger --dt or a shorter run")
+    if not latency < duration:
+        raise CLIError(f"--latency {latency:g} s is not shorter than the {duration:g} s run")
+    if log_every is not None and (steps // log_every) * members > MAX_LOG_SAMPLES:
+        raise CLIError(f"the log would hold {int(steps // log_every) * members:.3g} samples, more than the "
+                       f"{MAX_LOG_SAMPLES:.0e} a log may hold: a larger --log-every or a shorter run")
+
+
+def check_load_masses(masses, option: str = "") -> None:
+    """Refuse a load mass that is not finite or is below :data:`MIN_LOAD_MASS` (``option``: its source, for
+    the message)."""
+    for m in masses:
+        if not (math.isfinite(m) and m >= MIN_LOAD_MASS):
+            raise CLIError(f"{option + ': ' if option else ''}load mass {m:g} kg: a load must be finite and at least "
+                           f"{MIN_LOAD_MASS:g} kg")
+
+
+def check_mission_reach(mission, mass: float, limit: float | None, what: str | None = None) -> None:
+    """Refuse ``mission`` (``what``: its name in the message; default the square's or ``--mission``) when
+    its peak specific thrust times the vehicle and ``mass`` kg asks more than the thrust limit ``limit`` N
+    (None: the default) within :data:`REACH_MARGIN`; a reference that is not finite is refused too."""
+    if what is None:
+        what = (f"the square mission (--edge-length {float(mission.edge_length):g} m)" if isinstance(mission, Mission)
+                else "--mission")
+    limit = DEFAULT_TOTAL_THRUST if limit is None else limit
+    need = peak_specific_thrust(mission) * (TABLE1["quad_mass"] + mass)
+    if not need <= limit * (1.0 + REACH_MARGIN):
+        raise CLIError(f"{what} demands {need:.3g} N of thrust at its peak acceleration with {mass:g} kg, more "
+                       f"than the rotors' {limit:.3g} N: slow it down or lighten it")
+
+
+def check_release_times(times, duration: float, option: str) -> None:
+    """Refuse a release time (s) outside the ``duration`` s run: it would never release."""
+    if not max(times) < duration:
+        raise CLIError(f"{option} must lie inside the {duration:g} s run, got {max(times):g} s")
 
 
 def check_liftable(masses, total_thrust: float | None, where: str = "") -> None:
@@ -296,11 +315,11 @@ def plant_setup(args, load_masses, *, check_lift: bool = True, check_reach: bool
 
     ``load_masses``: every load mass the command will fly (kg); with ``check_lift`` the heaviest must be
     liftable at the thrust limit of the options (a command with a grid of limits checks it itself), with
-    ``check_reach`` the mission's peak thrust within the rotors' reach with the heaviest (a command that
-    flies scaled copies of the mission checks those instead).  Sets float64 on with ``args.x64``.
+    ``check_reach`` the mission's (the square's too) peak thrust within the rotors' reach with the heaviest
+    (:func:`check_mission_reach`; a sweep checks its lightest at its largest limit, or its scaled copies,
+    itself).  Sets float64 on with ``args.x64``.
     """
     dtype = set_precision(args.x64)
-    check_dt(args.dt)
     if not (args.cable_length > 0):
         raise CLIError(f"--cable-length must be > 0 m, got {args.cable_length}")
     thrust = thrust_option(args)
@@ -308,9 +327,7 @@ def plant_setup(args, load_masses, *, check_lift: bool = True, check_reach: bool
         raise CLIError(f"--edge-length must be > 0 m, got {args.edge_length}")
     if not (args.band_deg > 0):
         raise CLIError(f"--band-deg must be > 0 deg, got {args.band_deg}")
-    for m in load_masses:
-        if not (math.isfinite(m) and m > 0):
-            raise CLIError(f"load mass must be a positive finite number of kg, got {m}")
+    check_load_masses(load_masses)
     plant = plant_preset(args)
     try:
         params = make_params(load_masses[0], cable_length=args.cable_length,
@@ -329,23 +346,20 @@ def plant_setup(args, load_masses, *, check_lift: bool = True, check_reach: bool
         mission = mission if other is None else other
     if check_lift:
         check_liftable(load_masses, thrust)
-    if check_reach and not isinstance(mission, Mission):  # within the rotors' reach at its worst instant
-        need = peak_specific_thrust(mission) * (float(params.quad_mass) + max(load_masses))
-        limit = float(max_total_thrust(params))
-        if need > limit:
-            raise CLIError(f"--mission demands {need:.3g} N of thrust at its peak acceleration with "
-                           f"{max(load_masses):g} kg, more than the rotors' {limit:.3g} N: slow it down or lighten it")
+    if check_reach:  # within the rotors' reach at its worst instant, the square as every mission
+        check_mission_reach(mission, max(load_masses), float(max_total_thrust(params)))
     duration = total_duration(mission) if args.duration is None else args.duration
-    if not (duration > 0):
-        raise CLIError(f"--duration must be > 0 s, got {duration}")
     return params, mission, duration, dtype
 
 
-def sim_config(args, duration: float, controller) -> SimConfig:
-    """The :class:`~quadload_jax.rollout.SimConfig` of the options (``--dt``, ``--log-every``)."""
+def sim_config(args, duration: float, controller, *, keep_log: bool = False) -> SimConfig:
+    """The :class:`~quadload_jax.rollout.SimConfig` of the options (``--dt``, ``--log-every``), the run
+    held to :func:`check_run` (its logged samples too with ``keep_log``)."""
     if args.log_every is not None and args.log_every < 1:
         raise CLIError(f"--log-every must be >= 1, got {args.log_every}")
     log_every = log_every_steps(args.dt, controller.control_every, args.log_every)
+    check_run(duration, args.dt, latency=plant_preset(args).latency if hasattr(args, "plant") else 0.0,
+              log_every=log_every if keep_log else None)
     n_steps = int(round(duration / args.dt))
     if n_steps < log_every:
         raise CLIError(f"--duration {duration} s is shorter than one log interval ({log_every * args.dt} s)")
@@ -433,7 +447,9 @@ def set_cpu_devices(text) -> int | None:
             raise CLIError(f"--cpu-devices must be a count or 'auto', got {text!r}") from None
         if n < 1:
             raise CLIError(f"--cpu-devices must be >= 1, got {n}")
-
+        if n > max_cpu_devices():
+            raise CLIError(f"--cpu-devices {n} is more than the {max_cpu_devices()} this machine may be split into "
+                           f"({CPU_DEVICES_PER_CORE} per core, at least {MIN_CPU_DEVICE_CAP})")
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:
@@ -441,13 +457,14 @@ def set_cpu_devices(text) -> int | None:
     return n
 
 
-def gains_files(paths, names) -> dict:
-    """``--gains`` files -> {controller family: gains fields}; each family once, and one that is swept."""
+def gains_files(paths, names, dtype) -> dict:
+    """``--gains`` files -> {controller family: gains fields}, each checked as the run's ``dtype`` holds it;
+    each family once, and one that is swept."""
     out = {}
     families = {controller_family(n) for n in names}
     for path in paths:
         try:
-            fam, g = load_gains(path)
+            fam, g = load_gains(path, dtype=dtype)
         except ValueError as e:
             raise CLIError(str(e)) from None
         if fam in out:

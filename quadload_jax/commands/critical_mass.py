@@ -12,8 +12,12 @@ import time
 from ..critical_mass import DROP_TIMES, Criterion, run_study, surface_mission
 from ..mission import square_mission
 from ..mission_spec import MISSION_HELP, parse_mission
-from .common import (DT_MAX, CLIError, add_realism_args, build_controller, check_dt, check_liftable, finite_float,
-                     measurement_noise, names_list, output_dir, plant_model, plant_preset, set_precision, values)
+from ..missions import total_duration
+from ..options import MAX_GRID_RUNS, MAX_RUN_TIME
+from .common import (CLIError, add_realism_args, build_controller, check_liftable, check_load_masses, check_run,
+                     finite_float, measurement_noise, names_list, output_dir, plant_model, plant_preset, set_precision,
+                     values)
+from .limits import DT_HELP, dt_float
 
 DESCRIPTION = ("critical motion mass: simulated surfaces (thrust limit x mission acceleration) beside the "
                "paper's formula, the Fig. 12 experiment and (optionally) loads dropped in flight")
@@ -42,21 +46,24 @@ def add_parser(subparsers):
                         + MISSION_HELP + " ('square': the whole square; the hold is the mission's hover=S)")
     p.add_argument("--method", choices=("bisect", "grid"), default="bisect",
                    help="per cell: geometric probe + vectorised bisection (default), or a dense mass grid")
-    p.add_argument("--probes", type=int, default=10, help="bisect: probe masses per cell (10)")
+    p.add_argument("--probes", type=int, default=10,
+                   help=f"bisect: probe masses per cell (10; cells x probes x controllers at most {MAX_GRID_RUNS:.0e})")
     p.add_argument("--iters", type=int, default=6, help="bisect: halvings after the probe (6)")
-    p.add_argument("--mass-points", type=int, default=24, help="grid: masses per cell (24)")
+    p.add_argument("--mass-points", type=int, default=24,
+                   help=f"grid: masses per cell (24; cells x masses x controllers at most {MAX_GRID_RUNS:.0e})")
     p.add_argument("--mass-range", default=None,
                    help="MIN:MAX kg searched (default 0.005 : 1.25 x the hover limit of the largest thrust)")
-    p.add_argument("--hold-time", type=finite_float("--hold-time"), default=None,
-                   help="hover after the 15 s edge, s (10; not with --mission, whose hover=S sets it)")
+    p.add_argument("--hold-time", type=finite_float("--hold-time", 0.0, MAX_RUN_TIME, above=True, unit=" s"),
+                   default=None, help=f"hover after the 15 s edge, s (10; at most {MAX_RUN_TIME:g} s with the edge; "
+                                      "not with --mission, whose hover=S sets it)")
     p.add_argument("--arrive-window", type=finite_float("--arrive-window"), default=2.0,
                    help="arrival no later than this after the reference arrives, s (2)")
     p.add_argument("--e-frac", type=finite_float("--e-frac"), default=0.1,
                    help="horizontal error tolerance as a fraction of the edge (0.1; at least 0.1 m)")
     p.add_argument("--no-unlimited", action="store_true", help="skip the no-thrust-limit reference row")
     p.add_argument("--no-fig12", action="store_true", help="skip the Fig. 12 experiment")
-    p.add_argument("--fig12-duration", type=finite_float("--fig12-duration"), default=75.0,
-                   help="Fig. 12 run length, s (75)")
+    p.add_argument("--fig12-duration", type=finite_float("--fig12-duration", high=MAX_RUN_TIME, unit=" s"),
+                   default=75.0, help=f"Fig. 12 run length, s (75; more than 15, at most {MAX_RUN_TIME:g})")
     p.add_argument("--recovery", action="store_true",
                    help="also drop the load in flight (square mission): drop time x mass, recovery table")
     p.add_argument("--drop-times", default=",".join(f"{t:g}" for t in DROP_TIMES),
@@ -66,7 +73,7 @@ def add_parser(subparsers):
     p.add_argument("--drop-kind", choices=("drop", "release"), default="drop",
                    help="recovery: the mass falls to 5 g (drop, the paper's stand-in) or the cable is detached and "
                         "the load falls (release: needs --cable hybrid or elastic)")
-    p.add_argument("--dt", type=finite_float("--dt"), default=1e-3, help=f"physics step, s (1e-3; <= {DT_MAX})")
+    p.add_argument("--dt", type=dt_float, default=1e-3, help=DT_HELP)
     p.add_argument("--switching", choices=("sign", "sat", "tanh"), default=None,
                    help="SMC switching function (default sign, the paper's)")
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
@@ -89,6 +96,7 @@ def _mass_range(text: str | None):
         raise CLIError(f"--mass-range must be MIN:MAX (kg), got {text!r}") from None
     if not (0 < lo < hi and math.isfinite(hi)):
         raise CLIError(f"--mass-range must satisfy 0 < MIN < MAX, got {text!r}")
+    check_load_masses([lo], "--mass-range")
     return lo, hi
 
 
@@ -109,20 +117,23 @@ def run(args) -> int:
     names = names_list(args.controllers, "--controllers")
     thrusts = _positive_values(args.thrusts, "--thrusts")
     accels = _positive_values(args.accels, "--accels")
-    check_dt(args.dt)
     if args.mission is not None and args.hold_time is not None:
         raise CLIError("--hold-time applies to the one-edge mission; with --mission give its hover=S")
     if args.mission is not None and args.direction != "x":
         raise CLIError("--direction applies to the one-edge mission, not to --mission")
     hold_time = 10.0 if args.hold_time is None else args.hold_time
-    if not (hold_time > 0):
-        raise CLIError(f"--hold-time must be > 0 s, got {args.hold_time}")
     if not (args.arrive_window >= 0):
         raise CLIError(f"--arrive-window must be >= 0 s, got {args.arrive_window}")
     if not (args.e_frac > 0):
         raise CLIError(f"--e-frac must be > 0, got {args.e_frac}")
     if args.probes < 2 or args.iters < 0 or args.mass_points < 2:
         raise CLIError("need --probes >= 2, --iters >= 0 and --mass-points >= 2")
+    per_cell, option = (args.probes, "--probes") if args.method == "bisect" else (args.mass_points, "--mass-points")
+    rows = len(thrusts) + (0 if args.no_unlimited else 1)
+    if len(names) * rows * len(accels) * per_cell > MAX_GRID_RUNS:
+        raise CLIError(f"the study is {len(names) * rows * len(accels) * per_cell:.3g} runs ({len(names)} controller(s) "
+                       f"x {rows} thrust rows x {len(accels)} accelerations x {option} {per_cell}), more than the "
+                       f"{MAX_GRID_RUNS:.0e} a study may hold")
     m_range = _mass_range(args.mass_range)
     if not args.no_fig12 and not (args.fig12_duration > 15.0):
         raise CLIError(f"--fig12-duration must exceed the 15 s edge, got {args.fig12_duration}")
@@ -130,12 +141,20 @@ def run(args) -> int:
     if args.recovery:
         drop_times = _positive_values(args.drop_times, "--drop-times")
         drop_masses = _positive_values(args.drop_masses, "--drop-masses")
+        check_load_masses(drop_masses, "--drop-masses")
         if max(drop_times) >= SQUARE_DURATION:
             raise CLIError(f"--drop-times must lie inside the {SQUARE_DURATION:g} s square mission")
     out = output_dir(args.out)
     dtype = set_precision(args.x64)
-    plant = plant_preset(args)  # also checks --seed and --settle-time
+    plant = plant_preset(args)
     mission = None if args.mission is None else _mission(args.mission, args.settle_time, dtype)
+    check_run(args.settle_time + 15.0 + hold_time if mission is None else total_duration(mission.mission), args.dt,
+              latency=plant.latency)  # the surfaces' runs
+    if not args.no_fig12:  # Fig. 12's, with its 20 ms log
+        check_run(args.settle_time + args.fig12_duration, args.dt, latency=plant.latency,
+                  log_every=max(1, round(0.02 / args.dt)))
+    if args.recovery:
+        check_run(args.settle_time + SQUARE_DURATION, args.dt, latency=plant.latency)
     if args.recovery and args.drop_kind == "release" and plant.cable == "rigid":
         raise CLIError("--drop-kind release needs a cable that can go slack: --cable hybrid or --cable elastic")
     noise = measurement_noise(args)

@@ -9,14 +9,24 @@ import os
 
 import numpy as np
 
+from ..options import MAX_GRID_RUNS
 from ..paper import PAPER_MASSES
 from ..plant import STATUS_FATAL
-from ..scenarios import parse_scenario
+from ..rollout import log_every_steps
+from ..scenarios import parse_scenario, profile_duration
 from ..sweep.grid import seed_values
 from ..sweep.scenarios import RESULTS, SCENARIO_AXIS, ScenarioSweep, run_scenario_sweep
 from ..sweep.store import SweepError
-from .common import (CLIError, build_controller, check_dt, check_liftable, gains_files, grid_call, measurement_noise,
-                     names_list, output_dir, plant_model, plant_preset, set_precision, values)
+from .common import (CLIError, build_controller, check_liftable, check_load_masses, check_release_times, check_run,
+                     gains_files, grid_call, measurement_noise, names_list, output_dir, plant_model, plant_preset,
+                     set_precision, values)
+
+#: The release scenario flies the paper's square: a run of this many seconds.
+RELEASE_RUN = 75.0
+#: Members of one batched call when --chunk-size is not given.
+CHUNK_SIZE = 256
+#: Sample interval of the log every member keeps, s.
+LOG_DT = ScenarioSweep._field_defaults["log_dt"]
 
 #: sweep options a scenario sweep does not take (option, its argparse default).
 _NOT_WITH_SCENARIO = (("--max-thrusts", "max_thrusts", None), ("--rotor-speeds-max", "rotor_speeds_max", None),
@@ -51,6 +61,7 @@ def scenario_from_args(args) -> ScenarioSweep:
     plant = plant._replace(ground=True)
     names = names_list(args.controllers, "--controllers")
     masses = values(args.masses, "--masses", paper=PAPER_MASSES, positive=True)
+    check_load_masses(masses, "--masses")
     key, _ = SCENARIO_AXIS[scenario.name]
     rates = values(args.climb_rates, "--climb-rates", positive=True) if args.climb_rates else None
     times = values(args.release_times, "--release-times", positive=True) if args.release_times else None
@@ -58,8 +69,8 @@ def scenario_from_args(args) -> ScenarioSweep:
         if rates is not None:
             raise CLIError("--climb-rates applies to pickup and setdown; a release sweeps --release-times")
         swept = times or (scenario.options["time"],)
-        if max(swept) >= 75.0:
-            raise CLIError("--release-times must lie inside the 75 s square mission")
+        check_release_times(swept, RELEASE_RUN, "--release-times" if times else "--scenario release:time")
+        duration = RELEASE_RUN
     else:
         if times is not None:
             raise CLIError("--release-times applies to the release scenario; pickup and setdown sweep --climb-rates")
@@ -69,15 +80,19 @@ def scenario_from_args(args) -> ScenarioSweep:
                 parse_scenario(f"{scenario.name}:rate={r:.17g},height={scenario.options['height']:.17g}")
             except ValueError as e:
                 raise CLIError(f"--climb-rates: {e}") from None
+        duration = profile_duration(scenario.options["height"], min(swept))
     lengths = (values(args.cable_lengths, "--cable-lengths", positive=True) if args.cable_lengths is not None
                else (float(args.cable_length),))
     if not all(math.isfinite(v) and v > 0 for v in lengths):
         raise CLIError("cable lengths must be positive and finite (m)")
     seeds = tuple(int(s) for s in grid_call(seed_values, args.seeds, args.seed)) if args.seeds else (int(args.seed),)
-    check_dt(args.dt)
+    runs = len(names) * len(masses) * len(swept) * len(lengths) * len(seeds)
+    if runs > MAX_GRID_RUNS:
+        raise CLIError(f"the sweep is {runs:.3g} runs, more than the {MAX_GRID_RUNS:.3g} a sweep may hold: split it")
     check_liftable(masses, None)
-    if args.chunk_size is not None and args.chunk_size < 1:
-        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    # every member of a call keeps its log (the scenario metrics read it)
+    check_run(duration, args.dt, latency=plant.latency, log_every=log_every_steps(args.dt, 1, log_interval=LOG_DT),
+              members=min(args.chunk_size or CHUNK_SIZE, runs))
     if args.resume and args.restart:
         raise CLIError("give --resume or --restart, not both")
     output_dir(args.out)
@@ -86,7 +101,7 @@ def scenario_from_args(args) -> ScenarioSweep:
         ctrl, _ = build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
                                    measurement_noise=measurement_noise(args))
         plant_model(args, ctrl)  # the latency: a whole number of every controller's periods
-    gains = gains_files(args.gains or [], names) or None
+    gains = gains_files(args.gains or [], names, np.float64 if args.x64 else np.float32) or None
     options = {k: v for k, v in scenario.options.items() if k != key}
     return ScenarioSweep(scenario.name, options, tuple(names), tuple(float(m) for m in masses),
                          tuple(float(v) for v in swept), tuple(float(v) for v in lengths), seeds, plant,
@@ -104,7 +119,7 @@ def run(args) -> int:
           f"{column} x {len(sweep.cable_lengths)} cable lengths x {len(sweep.seeds)} seeds = "
           f"{n * len(sweep.controllers)} runs; plant {sweep.plant.name}, {sweep.plant.cable} cable", flush=True)
     try:
-        rows = run_scenario_sweep(sweep, out, chunk_size=args.chunk_size or 256, resume=args.resume,
+        rows = run_scenario_sweep(sweep, out, chunk_size=args.chunk_size or CHUNK_SIZE, resume=args.resume,
                                   restart=args.restart, progress=not args.no_progress)
     except SweepError as e:
         raise CLIError(str(e)) from None

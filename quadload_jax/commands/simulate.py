@@ -21,22 +21,25 @@ from ..rollout import simulate
 from ..missions import start_point, start_yaw
 from ..scenarios import parse_scenario, scenario_metrics, scenario_setup
 from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
-from .common import (CLIError, add_plant_args, build_controller, check_switching, environment, finite_float,
-                     gains_file, load_estimate, measurement_noise, output_file, plant_setup, set_precision,
-                     sim_config, plant_name, plant_preset)
+from ..options import MAX_FILE_BYTES, MAX_RUN_TIME, MIN_LOAD_MASS
+from .common import (CLIError, add_plant_args, build_controller, check_release_times, check_switching, environment,
+                     finite_float, gains_file, load_estimate, measurement_noise, output_file, plant_setup,
+                     set_precision, sim_config, plant_name, plant_preset)
 
 
 def add_parser(subparsers):
     """Add ``simulate`` to ``subparsers``; returns its parser."""
     sim = subparsers.add_parser("simulate", help="run one closed loop on the square mission and print its metrics")
     sim.add_argument("--controller", default="pd", help="pd, smc or mpc (variants: smc-sat, smc-tanh, mpc-plain)")
-    sim.add_argument("--load-mass", type=finite_float("--load-mass"), default=0.3, help="m_L, kg (0.3)")
+    sim.add_argument("--load-mass", type=finite_float("--load-mass"), default=0.3,
+                     help=f"m_L, kg (0.3; at least {MIN_LOAD_MASS:g})")
     sim.add_argument("--initial-swing", type=finite_float("--initial-swing"), default=0.0,
                      help="initial cable angle off the vertical in the x-z plane, deg")
     sim.add_argument("--out", default=None, help="write the logged series to this .npz")
     sim.add_argument("--plot", default=None, help="write Figs. 5/7/8/10 analogues to this .png")
     sim.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    sim.add_argument("--gains", default=None, help="gains file (JSON, as written by quadload tune)")
+    sim.add_argument("--gains", default=None,
+                     help=f"gains file (JSON, as written by quadload tune; at most {MAX_FILE_BYTES / 1e6:g} MB)")
     sim.add_argument("--load-schedule", default=None, metavar="SPEC", help=SCHEDULE_HELP)
     add_plant_args(sim)
     c = sim.add_argument_group("cable and ground (--cable and --ground: see the plant preset options)")
@@ -50,7 +53,8 @@ def add_parser(subparsers):
                    help="Coulomb friction of the load on the ground (>= 0; 0.5)")
     c.add_argument("--scenario", default=None, metavar="SPEC",
                    help="pickup[:rate=M_S,height=M], setdown[:rate=,height=] or release[:time=S] "
-                        "(needs --cable hybrid or elastic; the ground is on)")
+                        f"(needs --cable hybrid or elastic; the ground is on; at most {MAX_RUN_TIME:g} s, a release "
+                        "inside the run)")
     return sim
 
 
@@ -121,7 +125,9 @@ def run(args) -> int:
         mission, state0, init_cable, release = scenario_setup(scenario, params, dtype)
         if args.duration is None and scenario.name != "release":
             duration = mission_duration(mission)
-    config = sim_config(args, duration, controller)
+        if release is not None:
+            check_release_times([release], duration, "--scenario release:time")
+    config = sim_config(args, duration, controller, keep_log=True)
     config = config._replace(model=config.model._replace(cable=cable, ground=ground))
 
     schedule = make_load_schedule(*schedule_pts, dtype=dtype) if schedule_pts is not None else None

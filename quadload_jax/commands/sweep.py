@@ -8,21 +8,25 @@ import math
 import os
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..controllers.registry import takes_switching
 from ..paper import PAPER_MASSES
-from ..missions import peak_specific_thrust, reference_samples, scale_mission
-from ..params import DEFAULT_TOTAL_THRUST, TABLE1
+from ..missions import reference_samples, scale_mission
+from ..params import TABLE1
 from ..presets import is_stochastic
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
 from ..sweep import ray as sweep_ray
-from ..sweep.grid import SEED, check_gain_fields, make_grid, parse_gain_scale, parse_nonnegative, seed_values
+from ..options import GAIN_SCALE_MAX, GAIN_SCALE_MIN, MAX_FILE_BYTES, MAX_GRID_RUNS, MIN_LOAD_MASS, max_cpu_devices
+from ..sweep.grid import (SEED, check_gain_fields, check_size, make_grid, parse_gain_scale, parse_nonnegative,
+                          seed_values)
 from ..sweep.store import RESULTS, SEEDS_SUMMARY
 from . import scenario_sweep
-from .common import (CLIError, add_plant_args, gains_files, build_controller, check_liftable, finite_float, grid_call,
-                     load_estimate, measurement_noise, names_list, output_dir, plant_model, plant_preset, plant_setup,
-                     set_cpu_devices, set_precision, sim_config, thrust_option, values)
+from .limits import whole_int
+from .common import (CLIError, add_plant_args, gains_files, build_controller, check_liftable, check_mission_reach,
+                     finite_float, grid_call, load_estimate, measurement_noise, names_list, output_dir, plant_model, plant_preset,
+                     plant_setup, set_cpu_devices, set_precision, sim_config, thrust_option, values)
 
 HELP = ("batched sweeps over grids of load mass, cable length, thrust, gains, motor lag, wind, noise and seeds "
         "(Tables 3, 4 for the paper's masses)")
@@ -39,11 +43,14 @@ def add_arguments(p) -> None:
     """The ``sweep`` options."""
     p.add_argument("--controllers", default="pd,smc,mpc", help="comma-separated: pd,smc,mpc")
     p.add_argument("--masses", default="paper",
-                   help="load masses, kg: 'paper' (0.005, 0.05, ..., 0.5), a comma list, or start:stop:count")
+                   help=f"load masses, kg: 'paper' (0.005, 0.05, ..., 0.5), a comma list, or start:stop:count (each "
+                        f"at least {MIN_LOAD_MASS:g} kg; every grid at most {MAX_GRID_RUNS:.0e} values, and the sweep "
+                        f"{MAX_GRID_RUNS:.0e} runs)")
     p.add_argument("--out", required=True, help="output directory (results.csv, manifest.json, chunks/)")
     p.add_argument("--figures", action="store_true", help="also write the Figs. 5-11 analogues (PNG)")
     p.add_argument("--gains", action="append", default=None, metavar="FILE",
-                   help="gains file (as written by quadload tune) for the controllers of its family; repeatable")
+                   help="gains file (as written by quadload tune) for the controllers of its family; repeatable "
+                        f"(at most {MAX_FILE_BYTES / 1e6:g} MB each)")
     add_plant_args(p)
     g = p.add_argument_group("grids (each a comma list or start:stop:count; the sweep is their Cartesian product)")
     g.add_argument("--cable-lengths", default=None, help="cable lengths L, m (instead of --cable-length)")
@@ -51,7 +58,7 @@ def add_arguments(p) -> None:
     g.add_argument("--rotor-speeds-max", default=None, help="per-rotor speed limits w_max, rad/s ('inf': none)")
     g.add_argument("--gain-scales", action="append", default=None, metavar="[[CTRL.]FIELD=]VALUES",
                    help="scale all gains by each value, or one gains field (kp_att=0.5:2:4, pd.kd_att=1,2); "
-                        "repeatable")
+                        f"repeatable; each value within {GAIN_SCALE_MIN:g} .. {GAIN_SCALE_MAX:g}")
     g.add_argument("--mission-scales", default=None,
                    help="factors (> 0) of the mission's displacements (square: edge length; orbits: size; "
                         "waypoints: offsets from the start): its velocities and accelerations scale with them, "
@@ -74,10 +81,12 @@ def add_arguments(p) -> None:
                    help="scenario sweep: climb (pickup) or descent (setdown) rates, m/s")
     g.add_argument("--release-times", default=None, help="scenario sweep: release times on the square mission, s")
     g.add_argument("--seeds", default=None, metavar="N",
-                   help="N noise and turbulence draws: seeds --seed .. --seed + N - 1 (seeds_summary.csv)")
+                   help="N noise and turbulence draws: seeds --seed .. --seed + N - 1 (seeds_summary.csv; N at most "
+                        f"{MAX_GRID_RUNS:.0e}, the seeds below 2^31)")
     r = p.add_argument_group("execution")
-    r.add_argument("--chunk-size", type=int, default=None,
-                   help="members per batched call (default: sized to the memory available)")
+    r.add_argument("--chunk-size", type=whole_int("--chunk-size", 1, MAX_GRID_RUNS), default=None,
+                   help=f"members per batched call (default: sized to the memory available; at most "
+                        f"{MAX_GRID_RUNS:.0e})")
     r.add_argument("--memory-limit", type=finite_float("--memory-limit"), default=None,
                    help="GB one batched call may use per device (default: half of what is available)")
     r.add_argument("--resume", action="store_true", help="continue the interrupted sweep in --out")
@@ -88,7 +97,8 @@ def add_arguments(p) -> None:
     r.add_argument("--max-retries", type=int, default=2, help="retries of a failed chunk (2)")
     r.add_argument("--cpu-devices", default=None, metavar="N|auto",
                    help="on a CPU host, split it into N JAX devices so the sharded batch uses N cores (default and "
-                        "auto: one per usable core; results of different counts differ in the last digits)")
+                        "auto: one per usable core; results of different counts differ in the last digits; at most "
+                        f"4 per core of the machine, at least 8: here {max_cpu_devices()})")
 
 
 def spec_from_args(args) -> SweepSpec:
@@ -116,8 +126,7 @@ def spec_from_args(args) -> SweepSpec:
     plant = plant_preset(args)
     realism = _realism_axes(args, plant)
     grid = grid_call(make_grid, masses, cable, thrusts, speeds, gain_axes, **realism)
-    if args.chunk_size is not None and args.chunk_size < 1:
-        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    grid_call(check_size, grid, names)
     if args.memory_limit is not None and not args.memory_limit > 0:
         raise CLIError(f"--memory-limit must be > 0 GB, got {args.memory_limit}")
     if args.max_retries < 0:
@@ -142,7 +151,7 @@ def spec_from_args(args) -> SweepSpec:
             raise CLIError(f"{e} ({n})") from None
     grid_call(check_gain_fields, grid, {n: g for n, (_, g) in controllers.items()})
     scaled = realism.get("peak_accels") is not None or realism.get("mission_scales") is not None
-    _, mission, duration, _ = plant_setup(args, [min(masses)], check_lift=False, check_reach=not scaled)
+    _, mission, duration, _ = plant_setup(args, [min(masses)], check_lift=False, check_reach=False)
     estimate = load_estimate(args.load_estimate)
     if estimate not in ("none", "true"):
         raise CLIError("sweep takes --load-estimate none or true")
@@ -157,11 +166,13 @@ def spec_from_args(args) -> SweepSpec:
     check_liftable(masses, top, " (the largest of the grid)" if (thrusts or speeds) else "")
     if scaled:  # each scaled copy within reach, not the mission as given
         _check_mission_axis(realism, mission, min(masses), top)
+    else:  # with the lightest load at the largest limit: the heavier members are run and flagged
+        check_mission_reach(mission, min(masses), top)
     log_every = {n: sim_config(args, duration, c).log_every for n, (c, _) in controllers.items()}
     # --switching goes to the family that takes it, under its own name (a variant fixes its law)
     opts = {n: ({"switching": args.switching} if args.switching is not None and takes_switching(n) else {})
             for n in names}
-    gains = gains_files(args.gains or [], names)
+    gains = gains_files(args.gains or [], names, jnp.float64 if args.x64 else jnp.float32)
     return SweepSpec(
         controllers=tuple(names), controller_options=opts, grid=grid, dt=float(args.dt), duration=float(duration),
         log_every=log_every, cable_length=float(args.cable_length if cable is None else cable[0]),
@@ -217,12 +228,8 @@ def _check_mission_axis(realism: dict, mission, mass: float, thrust) -> None:
     else:
         option, values = "--mission-scales", realism["mission_scales"]
         factors = list(values)
-    limit = DEFAULT_TOTAL_THRUST if thrust is None else thrust
     for v, k in zip(values, factors):
-        need = peak_specific_thrust(scale_mission(mission, k)) * (TABLE1["quad_mass"] + mass)
-        if need > limit:
-            raise CLIError(f"{option} {v:g}: the mission then demands {need:.3g} N of thrust at its peak with "
-                           f"{mass:g} kg, more than the rotors' {limit:.3g} N")
+        check_mission_reach(scale_mission(mission, k), mass, thrust, f"{option} {v:g}: the mission then")
 
 
 def run(args) -> int:

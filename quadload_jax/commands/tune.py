@@ -13,12 +13,14 @@ import math
 from ..controllers.registry import tunable_families
 from ..paper import PAPER_MASSES
 from ..presets import PRESETS, preset
-from ..tune import (DEFAULT_TUNING_HORIZON_S, GRADIENT_MODES, OBJECTIVES, before_after_rows, cached_controller,
-                    param_sets, parameter_names, print_before_after, print_result, tune, validation_seeds, write_run)
+from ..tune import (DEFAULT_TUNING_HORIZON_S, GRADIENT_MODES, OBJECTIVES, VALIDATION_SEED_OFFSET, before_after_rows,
+                    cached_controller, param_sets, parameter_names, print_before_after, print_result, tune,
+                    validation_seeds, write_run)
 from ..mission_spec import MISSION_HELP
 from ..tune.robust import RANDOMISABLE, parse_randomise
-from .common import (CLIError, add_realism_args, finite_float, names_list, output_dir, plant_model, plant_preset,
-                     plant_setup, values)
+from ..options import MAX_GRID_RUNS, MAX_RUN_TIME, SEED_LIMIT
+from .common import (CLIError, add_realism_args, check_run, finite_float, names_list, output_dir, plant_model,
+                     plant_preset, plant_setup, values)
 
 
 def add_parser(subparsers):
@@ -44,8 +46,10 @@ def add_parser(subparsers):
                         "best gains, learning rate halved, Adam restarted (2; 0: off)")
     p.add_argument("--bound", type=finite_float("--bound"), default=10.0,
                    help="gains stay within Table 2 / bound .. Table 2 * bound (10)")
-    p.add_argument("--horizon", type=finite_float("--horizon"), default=DEFAULT_TUNING_HORIZON_S,
-                   help=f"tuning horizon, s ({DEFAULT_TUNING_HORIZON_S}: two edges; 0 = whole mission)")
+    p.add_argument("--horizon", type=finite_float("--horizon", 0.0, MAX_RUN_TIME, unit=" s"),
+                   default=DEFAULT_TUNING_HORIZON_S,
+                   help=f"tuning horizon, s ({DEFAULT_TUNING_HORIZON_S}: two edges; 0 = whole mission; at most "
+                        f"{MAX_RUN_TIME:g})")
     p.add_argument("--params", default=None,
                    help="comma list of the tuned parameters, or 'full' (every gain on its own: PD's 12) (default: "
                         "the tied ones but the altitude loop's unless the objectives include e_z or e_rms); "
@@ -116,8 +120,6 @@ def _check_numbers(args) -> None:
         raise CLIError(f"--bound must be > 1, got {args.bound}")
     if args.init_scale < 0:
         raise CLIError(f"--init-scale must be >= 0, got {args.init_scale}")
-    if args.horizon < 0:
-        raise CLIError(f"--horizon must be >= 0 s, got {args.horizon}")
     if args.rho_tilt < 0 or args.rho_sat < 0:
         raise CLIError("--rho-tilt and --rho-sat must be >= 0")
     if not (args.reject_ratio == 0 or args.reject_ratio > 1):
@@ -171,10 +173,18 @@ def run(args) -> int:
     if len(masses) * args.draws > 1000:
         raise CLIError(f"at most 1000 tuning members, masses x draws (their noise seeds must stay below the "
                        f"validation seeds), got {len(masses) * args.draws}")
+    if len(masses) * args.validate_seeds > MAX_GRID_RUNS:
+        raise CLIError(f"the before/after table is {len(masses) * args.validate_seeds:.3g} runs, masses x "
+                       f"--validate-seeds, more than the {MAX_GRID_RUNS:.3g} a study may hold")
+    last = args.seed + VALIDATION_SEED_OFFSET + args.validate_seeds - 1
+    if last >= SEED_LIMIT:
+        raise CLIError(f"--seed {args.seed}: the held-out seeds (--seed + {VALIDATION_SEED_OFFSET} ..) reach {last}, "
+                       "past 2^31 - 1")
 
     # float64 (plant_setup turns it on): the gradients run through the whole closed loop
     setup = {**vars(args), "x64": True, "dt": 1e-3, "duration": None}
     params, mission, duration, _ = plant_setup(argparse.Namespace(**setup), masses)
+    check_run(duration, setup["dt"], latency=plant.latency)
     vparams = params if vargs is None else plant_setup(argparse.Namespace(**{**setup, **vargs}), masses)[0]
     ctrl = cached_controller(args.controller, args.switching)
     plant_model(argparse.Namespace(**setup), ctrl)  # the latency: a whole number of the controller's periods

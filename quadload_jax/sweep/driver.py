@@ -15,7 +15,7 @@ from . import store
 from .grid import SEED
 from .progress import Progress
 from .report import seeds_summary
-from .runner import run_local
+from .local import run_local
 from .spec import SweepSpec, columns
 from .store import SweepError
 
@@ -36,15 +36,31 @@ def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: b
       progress: draw the progress bar on ``err``.
       file, err: where the per-controller lines and the messages go (default stdout, stderr).
 
+    The run holds the folder's lock (:func:`quadload_jax.sweep.store.hold_lock`) from start to end.
+
     Raises:
-      SweepError: another sweep in ``out_dir`` (see :func:`quadload_jax.sweep.store.prepare`), chunks that
-        failed after their retries, an unknown runner.
+      SweepError: the folder is in use by another run, another sweep in ``out_dir`` or a chunk that does
+        not match its manifest (see :func:`quadload_jax.sweep.store.prepare`), chunks that failed after
+        their retries, a write that failed (a full disk), an unknown runner.
     """
     if runner not in ("local", "ray"):
         raise SweepError(f"unknown runner {runner!r} (local or ray)")
     file = file or sys.stdout
     err = err or sys.stderr
     out_dir = os.path.abspath(out_dir)
+    store.precheck(out_dir, (store.MANIFEST,), store.OUTPUTS, store.SCENARIO_FILES)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as e:
+        raise SweepError(f"cannot create {out_dir}: {e.strerror or e}") from None
+    with store.hold_lock(out_dir):
+        return _run_locked(spec, out_dir, resume=resume, restart=restart, chunk_size=chunk_size,
+                           memory_limit=memory_limit, runner=runner, ray_address=ray_address,
+                           max_retries=max_retries, progress=progress, file=file, err=err)
+
+
+def _run_locked(spec, out_dir, *, resume, restart, chunk_size, memory_limit, runner, ray_address, max_retries,
+                progress, file, err) -> list:
     manifest = store.prepare(out_dir, spec, resume=resume, restart=restart, err=err)
     cols = columns(spec)
     total = sum(spec.grid.size(c) for c in spec.controllers)

@@ -26,8 +26,14 @@ Gain scalings (``--gain-scales``, repeatable):
 * ``CTRL.FIELD=VALUES``: one field of one controller (``pd.kd_att=0.5,1,2``); the other controllers'
   grids do not have this axis.
 
-Scalings multiply (``--gain-scales 2 --gain-scales kp_att=0.5`` gives kp_att x 1).  Any finite value is
-accepted: a negative or zero scale gives an unstable loop, which the sweep flags in its status.
+Scalings multiply (``--gain-scales 2 --gain-scales kp_att=0.5`` gives kp_att x 1).  A spec's values must lie
+within [:data:`~quadload_jax.options.GAIN_SCALE_MIN`, :data:`~quadload_jax.options.GAIN_SCALE_MAX`] (1e-6 ..
+1e6): a zero or negative gain is no controller, and a scaled gain stays a finite float32.  (An :class:`Axis`
+built directly may hold any finite scale: a negative one gives an unstable loop, which the sweep flags.)
+
+Sizes: an axis holds at most, and a sweep's grids together (every controller's) at most,
+:data:`~quadload_jax.options.MAX_GRID_RUNS` values and members (:func:`check_size`); checked before anything
+is materialised or written.
 
 Plant axes of the realistic model (values >= 0, :func:`parse_nonnegative`): ``motor_tau_s`` (the rotors'
 time constant, s), ``wind_speed_m_s`` (the mean wind's magnitude along the base wind's horizontal
@@ -50,6 +56,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..controllers.registry import scalable_fields
+from ..options import GAIN_SCALE_MAX, GAIN_SCALE_MIN, MAX_GRID_RUNS, SEED_LIMIT
 
 #: Column names of the plant axes, in grid order.
 LOAD_MASS = "load_mass_kg"
@@ -76,7 +83,7 @@ class GridError(ValueError):
 
 
 def parse_values(text: str, what: str, *, paper=None, positive: bool = False, allow_inf: bool = False,
-                 max_count: int = 100_000_000) -> tuple:
+                 max_count: int = MAX_GRID_RUNS) -> tuple:
     """Values of a spec: ``'paper'`` (when ``paper`` is given), ``'a,b,c'`` or ``'start:stop:count'``.
 
     Args:
@@ -108,7 +115,7 @@ def parse_values(text: str, what: str, *, paper=None, positive: bool = False, al
         if n < 1:
             raise GridError(f"{what}: the count in start:stop:count must be >= 1, got {parts[2]!r}")
         if n > max_count:
-            raise GridError(f"{what}: {n} values is more than the {max_count} a grid axis may hold")
+            raise GridError(f"{what}: {n} values is more than the {max_count:.3g} a grid axis may hold")
         if not (math.isfinite(a) and math.isfinite(b)):
             raise GridError(f"{what}: start and stop must be finite, got {text!r}")
         values = [a] if n == 1 else np.linspace(a, b, n).tolist()
@@ -140,7 +147,8 @@ def seed_values(count, base: int = 0) -> tuple:
     """The seeds ``base .. base + count - 1`` of ``--seeds count`` (floats, as every axis holds).
 
     Raises:
-      GridError: ``count`` not a whole number >= 1, or ``base`` < 0.
+      GridError: ``count`` not a whole number within 1 .. :data:`~quadload_jax.options.MAX_GRID_RUNS`, or
+        seeds past 2^31 - 1 (``base`` itself is the caller's ``--seed``, checked where it is parsed).
     """
     text = str(count).strip()
     try:
@@ -149,9 +157,9 @@ def seed_values(count, base: int = 0) -> tuple:
         raise GridError(f"--seeds must be a whole number of seeds >= 1, got {text!r}") from None
     if n < 1:
         raise GridError(f"--seeds must be >= 1, got {n}")
-    if int(base) != base or base < 0:
-        raise GridError(f"the base seed must be a whole number >= 0, got {base}")
-    if base + n > 2**31:
+    if n > MAX_GRID_RUNS:
+        raise GridError(f"--seeds {n} is more than the {MAX_GRID_RUNS:.3g} seeds a grid axis may hold")
+    if base + n > SEED_LIMIT:
         raise GridError(f"--seeds: seeds up to {base + n - 1} exceed 2^31 - 1")
     return tuple(float(base + k) for k in range(n))
 
@@ -189,7 +197,7 @@ def parse_gain_scale(text: str, controllers=None) -> Axis:
     """``VALUES``, ``FIELD=VALUES`` or ``CTRL.FIELD=VALUES`` -> an :class:`Axis` (see module docstring)."""
     text = text.strip()
     if "=" not in text:
-        return Axis(GAIN_SCALE, parse_values(text, "--gain-scales"), text)
+        return Axis(GAIN_SCALE, _gain_scales(text, "--gain-scales"), text)
     key, _, spec = text.partition("=")
     key = key.strip()
     ctrl, field = (key.split(".", 1) if "." in key else (None, key))
@@ -197,9 +205,29 @@ def parse_gain_scale(text: str, controllers=None) -> Axis:
         raise GridError(f"--gain-scales: expected FIELD=VALUES or CTRL.FIELD=VALUES, got {text!r}")
     if ctrl is not None and controllers is not None and ctrl not in controllers:
         raise GridError(f"--gain-scales {text!r}: controller {ctrl!r} is not in the sweep ({', '.join(controllers)})")
-    values = parse_values(spec, f"--gain-scales {key}")
+    values = _gain_scales(spec, f"--gain-scales {key}")
     name = f"gain_scale_{field}" if ctrl is None else f"gain_scale_{ctrl}_{field}"
     return Axis(name, values, text, None if ctrl is None else (ctrl,), field)
+
+
+def _gain_scales(text: str, what: str) -> tuple:
+    """The values of a gain-scale spec, each within [GAIN_SCALE_MIN, GAIN_SCALE_MAX]."""
+    values = parse_values(text, what)
+    for v in values:
+        if not GAIN_SCALE_MIN <= v <= GAIN_SCALE_MAX:
+            raise GridError(f"{what}: a gain scale must lie within {GAIN_SCALE_MIN:g} .. {GAIN_SCALE_MAX:g}, got {v:g}")
+    return values
+
+
+def check_size(grid: "Grid", controllers) -> int:
+    """The runs of ``grid`` over ``controllers`` (each controller's members, together); GridError when they
+    are more than :data:`~quadload_jax.options.MAX_GRID_RUNS`."""
+    runs = sum(math.prod(grid.shape(c)) for c in controllers)  # Python ints: no int64 overflow
+    if runs > MAX_GRID_RUNS:
+        shape = " x ".join(str(len(a.values)) for a in grid.axes)
+        raise GridError(f"the sweep is {runs:.3g} runs ({len(controllers)} controller(s) over {shape}), more than the "
+                        f"{MAX_GRID_RUNS:.3g} a sweep may hold: split it")
+    return runs
 
 
 class Grid(NamedTuple):

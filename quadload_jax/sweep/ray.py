@@ -10,12 +10,20 @@ The tasks run with the spec's precision: their ``runtime_env`` sets ``JAX_ENABLE
 spec, 0 otherwise), so a worker's JAX starts in that mode and the library sets no global configuration.
 Workers keep their compiled program between tasks (one per controller and batch shape per worker
 process).  Pointing it at a cluster: docs/sweeps.md.
+
+A local instance this driver starts ends with it: ``ray.shutdown`` on a normal end, and, should the driver
+be killed, a small watcher process (:data:`_REAPER`) that ends the instance's agents and workers within
+seconds (Ray's own agents would linger about a minute).  A failed chunk is reported by its task's own exception,
+without Ray's terminal colour codes.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import logging
 import os
+import subprocess
+import sys
 import time
 import warnings
 
@@ -58,6 +66,94 @@ def _maybe_fail(controller: str, index: int) -> None:
     raise RuntimeError(f"injected failure of chunk {chunk_id(controller, index)} (first attempt, {FAIL_ONCE_ENV})")
 
 
+#: The watcher of a local Ray instance: while its stdin is open it notes the raylet's children (the
+#: agents, the workers: pid and start time) every 0.5 s; at the end of its stdin (the driver's end, however
+#: it ended) it waits for the raylet to die (Ray ties it to the driver) and kills its orphans: the noted
+#: children still alive, and those started since the last look (their environment names the raylet, as
+#: ``RAY_RAYLET_PID``).  argv: the raylet's pid and start time (/proc/PID/stat field 22).
+_REAPER = r"""
+import os, select, signal, sys, time
+raylet, start = int(sys.argv[1]), int(sys.argv[2])
+def stat(pid):
+    with open("/proc/%s/stat" % pid, "rb") as fh:
+        return fh.read().rsplit(b")", 1)[1].split()
+def children():
+    out = set()
+    for name in os.listdir("/proc"):
+        try:
+            f = stat(name) if name.isdigit() else None
+            if f and int(f[1]) == raylet and int(f[19]) >= start:
+                out.add((int(name), int(f[19])))
+        except (OSError, ValueError, IndexError):
+            pass
+    return out
+def raylet_alive():
+    try:
+        f = stat(raylet)
+        return f[0] != b"Z" and int(f[19]) == start
+    except (OSError, ValueError, IndexError):
+        return False
+seen = set()
+while True:
+    seen |= children()
+    if select.select([sys.stdin], [], [], 0.5)[0] and not os.read(sys.stdin.fileno(), 1):
+        break
+for _ in range(100):
+    if not raylet_alive():
+        break
+    time.sleep(0.05)
+mark = ("RAY_RAYLET_PID=%d" % raylet).encode()
+for name in os.listdir("/proc"):
+    try:
+        f = stat(name) if name.isdigit() else None
+        if not f or int(f[19]) < start or int(f[1]) == raylet or f[0] == b"Z":
+            continue
+        if (int(name), int(f[19])) not in seen:  # started since the last look: known by its environment
+            with open("/proc/%s/environ" % name, "rb") as fh:
+                if mark not in fh.read().split(b"\0"):
+                    continue
+        os.kill(int(name), signal.SIGKILL)
+    except (OSError, ValueError, IndexError):
+        pass
+"""
+
+
+def _proc_stat(pid: int) -> list:
+    """Fields 3.. of /proc/PID/stat (index 1: the parent's pid, 19: the start time)."""
+    with open(f"/proc/{pid}/stat", "rb") as fh:
+        return fh.read().rsplit(b")", 1)[1].split()
+
+
+def _start_reaper():
+    """The watcher (:data:`_REAPER`) of the local instance this process started, or None (no /proc, no
+    raylet child found)."""
+    if not os.path.isdir("/proc"):
+        return None
+    me = os.getpid()
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            fields = _proc_stat(int(name))
+            if int(fields[1]) != me:
+                continue
+            with open(f"/proc/{name}/cmdline", "rb") as fh:
+                argv0 = fh.read().split(b"\0", 1)[0]
+        except (OSError, ValueError, IndexError):
+            continue
+        if os.path.basename(argv0) == b"raylet":
+            return subprocess.Popen([sys.executable, "-c", _REAPER, name, fields[19].decode()], stdin=subprocess.PIPE,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    return None
+
+
+def failure_text(exc: BaseException) -> str:
+    """One line on a task that failed: its own exception (a ``RayTaskError``'s cause), its first line,
+    without terminal colour codes."""
+    cause = getattr(exc, "cause", None)
+    return store.one_line(cause if isinstance(cause, BaseException) else exc)
+
+
 def task_runtime_env(spec: SweepSpec) -> dict:
     """The ``runtime_env`` of the chunk tasks: JAX's precision as the spec's."""
     return {"env_vars": {"JAX_ENABLE_X64": "1" if spec.x64 else "0"}}
@@ -96,11 +192,15 @@ def run_ray(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=N
     """
     ray = _require_ray()
     started_here = False
+    reaper = None
     if not ray.is_initialized():
         with warnings.catch_warnings():  # Ray starts its processes with fork+exec: harmless for JAX here
             warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
-            ray.init(address=address, include_dashboard=False, ignore_reinit_error=True)
+            ray.init(address=address, include_dashboard=False, ignore_reinit_error=True,
+                     logging_level=logging.WARNING)
         started_here = True
+        if address is None:
+            reaper = _start_reaper()
     try:
         if num_gpus is None:
             num_gpus = 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
@@ -135,7 +235,7 @@ def run_ray(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=N
             try:
                 res = ray.get(ref)
             except Exception as exc:  # noqa: BLE001 - RayTaskError after the retries
-                failed.append(f"{chunk_id(name, k)}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
+                failed.append(f"{chunk_id(name, k)}: {failure_text(exc)}")
                 continue
             store.record_chunk(out_dir, manifest, res, cols, float_format=fmt)
             if progress is not None:
@@ -148,3 +248,9 @@ def run_ray(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=N
     finally:
         if started_here:
             ray.shutdown()
+        if reaper is not None:
+            reaper.stdin.close()  # the watcher ends what shutdown left
+            try:
+                reaper.wait(10)
+            except subprocess.TimeoutExpired:
+                reaper.kill()

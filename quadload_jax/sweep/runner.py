@@ -1,5 +1,5 @@
 """Running a sweep's chunks: one compiled, jitted, vmapped call per chunk, sized to the memory and sharded
-over the local devices, and the local runner that writes each chunk as it finishes.
+over the local devices (the local runner that writes each chunk as it finishes: :mod:`.local`).
 
 Members run in chunks of a fixed *batch shape* C: the metrics are accumulated online in the scan's carry,
 so memory does not grow with the number of time steps.  C is sized to the memory available (an estimate
@@ -46,11 +46,10 @@ from ..presets import environment_of, model_of, params_kwargs
 from ..rollout import SimConfig
 from ..sensing import scale_noise
 from ..wind import with_mean_speed
-from . import store
 from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PEAK_ACCEL,
                    PLANT_COLUMNS, MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
 from .spec import PLANT, SweepSpec, plant_to_json
-from .store import SweepError, chunk_id, controller_entry, plan_chunks, write_manifest
+from .store import SweepError
 
 #: Default largest batch per device (members in one call).  On CPU the throughput peaks near 256 members
 #: (their working set stays in L2; benchmarks/bench_sweep.py, section sizes) and smaller chunks lose less
@@ -221,6 +220,7 @@ class ChunkRunner:
         self.executable = None
         self.compile_s = 0.0
         self.loaded = False  # the program came from the on-disk store (executables.py)
+        self._stored = None  # (parts, args, kwargs) of the stored program loaded, else None
         self.memory_bytes = None
         if self.n_dev > 1:
             from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -351,16 +351,17 @@ class ChunkRunner:
         return {"environment": env, "key": keys}
 
     # -- compile and run -------------------------------------------------------------------------------
-    def _lower(self, args, extra):
-        params_b, gains, mission, s0 = args
+    def _static(self) -> dict:
+        """``run_batch``'s static options for this runner."""
         flags = {} if self.ideal else {"batch_environment": self.batch_environment, "batch_key": True}
-        return run_batch.lower(params_b, gains, mission, s0, self.ctrl, self.config, episodes=self.episodes,
-                               keep_log=self.keep_log, batch_gains=self.batch_gains, band_deg=self.spec.band_deg,
-                               batch_mission=self.batch_mission, **flags, **extra)
+        return {"controller": self.ctrl, "config": self.config, "episodes": self.episodes,
+                "keep_log": self.keep_log, "batch_gains": self.batch_gains, "band_deg": self.spec.band_deg,
+                "batch_mission": self.batch_mission, **flags}
 
-    def compile(self, *, shrink: bool = True) -> float:
+    def compile(self, *, shrink: bool = True, store: bool = True) -> float:
         """Compile for the batch shape; with ``shrink``, halve it while the compiled program's memory
-        analysis exceeds the budget (per device).  Returns the compile time, s."""
+        analysis exceeds the budget (per device); ``store``: through the on-disk store of programs
+        (:mod:`quadload_jax.executables`).  Returns the compile time, s."""
         t0 = time.perf_counter()
         while True:
             key = self._cache_key()
@@ -370,8 +371,10 @@ class ChunkRunner:
                 break
             n = min(self.batch_shape, max(self.n_members, 1))
             args = self.inputs(0, n)
-            exe, mem, self.loaded = executables.compiled_program(repr(key), self._lower, args[:4],
-                                                                 self.realism_inputs(args[4]), self.devices)
+            extra = self.realism_inputs(args[4])
+            exe, mem, self.loaded = executables.compiled_program(repr(key), run_batch, args[:4], extra,
+                                                                 self._static(), self.devices, store=store)
+            self._stored = (repr(key), args[:4], extra) if self.loaded else None
             self.memory_bytes = mem
             if (shrink and mem is not None and mem > self.memory_budget
                     and self.batch_shape // 2 >= self.n_dev * LANES):
@@ -406,7 +409,16 @@ class ChunkRunner:
         if self.executable is None:
             self.compile()
         params_b, gains, mission, s0, vals = self.inputs(start, stop)
-        res = self.executable(params_b, gains, mission, s0, **self.realism_inputs(vals))
+        extra = self.realism_inputs(vals)
+        try:
+            res = jax.block_until_ready(self.executable(params_b, gains, mission, s0, **extra))
+        except Exception:  # noqa: BLE001 - a stored program that cannot run: dropped, compiled afresh
+            if self._stored is None:
+                raise
+            executables.drop_program(self._stored[0], self._stored[1:], self.devices)
+            _COMPILED.pop(self._cache_key(), None)
+            self.compile(shrink=False, store=False)
+            res = self.executable(params_b, gains, mission, s0, **extra)
         n = stop - start
         metrics = {k: np.asarray(v)[:n] for k, v in res.metrics.items()}
         status = np.asarray(res.status)[:n].astype(np.int64)
@@ -429,70 +441,3 @@ class ChunkRunner:
             rows.append(row)
         n_fatal = int(np.sum((status & plant.STATUS_FATAL) != 0))
         return ChunkResult(self.name, index, rows, n_fatal)
-
-
-# --------------------------------------------------------------------------------------------------------
-# The local runner.
-
-
-def with_retries(fn, max_retries: int, what: str, err):
-    """``fn()``, tried again up to ``max_retries`` times when it raises; then a :class:`SweepError`."""
-    for attempt in range(max_retries + 1):
-        try:
-            return fn()
-        except Exception as e:  # noqa: BLE001 - a failed chunk is retried, then reported
-            if attempt == max_retries:
-                raise SweepError(f"chunk {what} failed {attempt + 1} time(s): {type(e).__name__}: {e}") from e
-            print(f"quadload: chunk {what} failed ({type(e).__name__}: {e}); retrying", file=err, flush=True)
-
-
-def run_local(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=None, memory_limit=None,
-              max_retries: int = 2, progress, file, err) -> None:
-    """Run every chunk of ``spec`` the manifest does not list, in this process on all local devices,
-    writing each as it finishes (:func:`quadload_jax.sweep.store.record_chunk`).
-
-    A controller the manifest already has keeps its batch shape (the chunks of a resumed sweep are the
-    same); a new one is sized to the memory unless ``chunk_size`` is given.
-    """
-    done = set(manifest["chunks_done"])
-    fmt = spec.metric_format()
-    for name in spec.controllers:
-        n_members = spec.grid.size(name)
-        entry = manifest["controllers"].get(name)
-        if entry is not None:
-            todo = [c for c in plan_chunks(entry["n_members"], entry["batch_shape"])
-                    if chunk_id(name, c[0]) not in done]
-            if not todo:
-                continue
-            if chunk_size is not None and chunk_size != entry["batch_shape"]:
-                print(f"quadload: resuming {name} with the manifest's chunk size {entry['batch_shape']}", file=err)
-            runner = ChunkRunner(spec, name, entry["batch_shape"], memory_budget=memory_limit)
-            if runner.batch_shape != entry["batch_shape"]:
-                print(f"quadload: {name}: the manifest's chunk size {entry['batch_shape']} is padded to "
-                      f"{runner.batch_shape} for {runner.n_dev} devices (results may differ in the last digits)",
-                      file=err)
-            if entry.get("devices", runner.n_dev) != runner.n_dev:
-                print(f"quadload: {name} was started on {entry['devices']} device(s), resumed on {runner.n_dev}: "
-                      f"its rows may differ from an uninterrupted run in the last digits", file=err)
-            runner.compile(shrink=False)
-        else:
-            runner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit)
-            runner.compile(shrink=chunk_size is None)
-            entry = controller_entry(manifest, name, n_members, runner.batch_shape, runner.n_dev)
-            write_manifest(out_dir, manifest)
-            todo = plan_chunks(n_members, runner.batch_shape)
-        mem = f", {size_text(runner.memory_bytes)} per call and device" if runner.memory_bytes else ""
-        print(f"[{name}] {n_members} members x {spec.duration:g} s in chunks of {runner.batch_shape} on "
-              f"{runner.n_dev} {runner.devices[0].platform} device(s){mem}; compiled in {runner.compile_s:.1f} s"
-              f"{' (loaded from the compile cache)' if runner.loaded else ''}",
-              file=file, flush=True)
-        progress.start(name)
-        t0 = time.perf_counter()
-        for k, s, e in todo:
-            res = with_retries(lambda: runner.rows(s, e, k), max_retries, chunk_id(name, k), err)
-            store.record_chunk(out_dir, manifest, res, cols, float_format=fmt)
-            progress.update(e - s)
-        el = time.perf_counter() - t0
-        n_run = sum(e - s for _, s, e in todo)
-        print(f"[{name}] {n_run} closed loops in {el:.1f} s ({n_run * spec.duration / max(el, 1e-9):.1f} simulated "
-              f"s per s); {entry.get('fatal', 0)} with fatal status", file=file, flush=True)
