@@ -469,3 +469,19 @@ def test_a_failed_ray_task_is_one_line_without_colour_codes(tmp_path, capsys, mo
     assert [line for line in err if "\x1b" in line] == []
     mine = [line for line in err if line.startswith("quadload:")]
     assert len(mine) == 1 and "RuntimeError: injected failure of chunk pd-" in mine[0], err
+
+
+def test_a_chunk_size_beyond_the_grid_is_reduced_to_what_the_sweep_needs(capsys, tmp_path):
+    """``--chunk-size`` larger than the grid would pad every call to that many members (and allocate for
+    them): a new sweep's chunk holds at most the members it needs, rounded to the devices' lanes."""
+    import jax
+
+    from quadload_jax.sweep.runner import LANES, round_up
+
+    argv = [a if a != "2" else "100000" for a in PLAIN]
+    code, out, err = run(capsys, "sweep", *argv, "--out", str(tmp_path / "o"))
+    assert code == 0, err
+    n_dev = len(jax.local_devices())
+    need = n_dev * round_up(-(-8 // n_dev), LANES)
+    assert f"in chunks of {need} " in out, out
+    assert len((tmp_path / "o" / "results.csv").read_text().splitlines()) == 9

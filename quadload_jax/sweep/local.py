@@ -53,7 +53,7 @@ def run_local(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size
                       f"its rows may differ from an uninterrupted run in the last digits", file=err)
             runner.compile(shrink=False)
         else:
-            runner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit)
+            runner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit, fit=True)
             runner.compile(shrink=chunk_size is None)
             entry = controller_entry(manifest, name, n_members, runner.batch_shape, runner.n_dev)
             write_manifest(out_dir, manifest)

@@ -213,7 +213,7 @@ def run_ray(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=N
             entry = manifest["controllers"].get(name)
             if entry is None:
                 # Plan on the driver (no compile): the batch shape is fixed before any task runs.
-                planner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit)
+                planner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit, fit=True)
                 entry = controller_entry(manifest, name, spec.grid.size(name), planner.batch_shape, 1)
             for k, s, e in plan_chunks(entry["n_members"], entry["batch_shape"]):
                 if chunk_id(name, k) not in done:

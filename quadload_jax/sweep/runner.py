@@ -149,6 +149,7 @@ class ChunkRunner:
       devices: the devices to shard over (default: all local devices).
       memory_budget: bytes one device may use for a call (default: half of what is available).
       keep_log: keep the logged series (for figures of single members; batch shape 1).
+      fit: reduce a given ``batch_shape`` to what the sweep needs (a new sweep's ``--chunk-size``).
 
     Raises:
       SweepError: a float64 spec while JAX runs in float32 (its arrays would silently be float32), or a
@@ -156,7 +157,7 @@ class ChunkRunner:
     """
 
     def __init__(self, spec: SweepSpec, controller: str, batch_shape: int | None = None, *, devices=None,
-                 memory_budget: float | None = None, keep_log: bool = False):
+                 memory_budget: float | None = None, keep_log: bool = False, fit: bool = False):
         if spec.x64 and not jax.config.jax_enable_x64:
             raise SweepError("this sweep runs in float64 (x64) but JAX runs in float32: enable x64 first "
                              "(jax_enable_x64, or JAX_ENABLE_X64=1 in the environment)")
@@ -217,6 +218,9 @@ class ChunkRunner:
             batch_shape = auto_batch_shape(self.n_members, self.estimate_member_bytes, self.memory_budget,
                                            self.n_dev, self.devices[0].platform)
         self.batch_shape = round_up(batch_shape, self.n_dev)
+        if fit:  # a given batch shape beyond what the sweep needs would only pad (and allocate) more
+            need = self.n_dev * round_up(-(-max(self.n_members, 1) // self.n_dev), LANES)
+            self.batch_shape = min(self.batch_shape, need)
         self.executable = None
         self.compile_s = 0.0
         self.loaded = False  # the program came from the on-disk store (executables.py)
