@@ -1,6 +1,6 @@
-"""Sweep benchmarks (issue 4), measured side by side in one run, compile time reported apart.
+"""Sweep benchmarks against their targets, measured side by side in one run, compile time reported apart.
 
-Sections (each prints its ratio against the issue's target, and by how much a missed target is missed):
+Sections (each prints its ratio against its target, and by how much a missed target is missed):
 
   loop     batched B = 1024 against a Python loop of B single jitted rollouts (a subset of the loop is timed
            and extrapolated to B; the script says so)                                   target >= 20x

@@ -19,7 +19,7 @@ COMMANDS = {"simulate": simulate, "sweep": sweep, "critical-mass": critical_mass
 
 def build_parser() -> Parser:
     """The ``quadload`` parser with every subcommand."""
-    parser = Parser(prog="quadload", description=__doc__.splitlines()[0])
+    parser = Parser(prog="quadload", description=" ".join(__doc__.split("\n\n")[0].split()))
     sub = parser.add_subparsers(dest="command", parser_class=Parser)
     for module in COMMANDS.values():
         module.add_parser(sub)

@@ -37,9 +37,9 @@ from .cable import CableState, cartesian_from_chart, ground_contact
 from .cable_events import hybrid_step
 from .flat_plant import (FlatConstants, FlatState, Inputs, attitude_derivatives, attitude_trig, external_forces,
                          flat_rk4_step, flat_vector_field, flatten_state, thrust_world, unflatten_state)
-from .fusion import computed_once
+from .numerics import computed_once
 from .integrators import batch_cond
-from .plant import _ZETA_SQ_FLOOR
+from .plant import ZETA_SQ_FLOOR
 
 
 class HybridStep(NamedTuple):
@@ -148,7 +148,7 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
         t0 = auxes[0].cable_tension
         need = (t0 < 0) | (t_end < 0)
         if friction is not None:  # a taut load ending below the ground goes slack on it
-            load_z = y1.pz - jnp.sqrt(jnp.maximum(const.length_sq - y1.cr**2 - y1.cs**2, _ZETA_SQ_FLOOR))
+            load_z = y1.pz - jnp.sqrt(jnp.maximum(const.length_sq - y1.cr**2 - y1.cs**2, ZETA_SQ_FLOOR))
             need = need | (load_z < 0.0)
         tens = [a.cable_tension for a in auxes]
         peak = jnp.maximum(jnp.maximum(jnp.maximum(tens[0], tens[1]), jnp.maximum(tens[2], tens[3])), t_end)

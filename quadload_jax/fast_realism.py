@@ -30,8 +30,8 @@ import jax.numpy as jnp
 from . import flat_random as frand
 from . import wind as wind_mod
 from .flat_plant import FlatExternal, FlatState, Forces, Inputs, forces_to_inputs
-from .fusion import computed_once
-from .rotors import _forces_to_speeds, _max_rotor_force, motor_lag
+from .numerics import computed_once
+from .rotors import speeds_from_forces, rotor_force_max, motor_lag
 
 
 class PriorityMix(NamedTuple):
@@ -50,7 +50,7 @@ def mix_priority(params, cmd: Inputs) -> PriorityMix:
     through untouched.  (The reference, ``rotors._priority_forces``, keeps its own stacked form: its
     bit-for-bit agreement with ``rotors.mix`` where nothing clips depends on XLA fusing both alike.)"""
     c = params.drag_coeff / params.thrust_coeff
-    f_max = _max_rotor_force(params)
+    f_max = rotor_force_max(params)
     u1, u2, u3, u4 = cmd
     q = u1 / 4.0
     y = u4 / (4.0 * c)
@@ -85,8 +85,8 @@ def mix_priority(params, cmd: Inputs) -> PriorityMix:
 
 def rotor_speed(params, force):
     """One rotor's speed sqrt(F/b) rad/s for a thrust F in [0, F_max] N, with a finite derivative at F = 0
-    (as :func:`quadload_jax.rotors._forces_to_speeds`)."""
-    return _forces_to_speeds(params, force)  # elementwise: one rotor's scalar as well as (..., 4)
+    (as :func:`quadload_jax.rotors.speeds_from_forces`)."""
+    return speeds_from_forces(params, force)  # elementwise: one rotor's scalar as well as (..., 4)
 
 
 def stage_inputs(params, w0: tuple, w_cmd: tuple, times: tuple):
@@ -150,7 +150,7 @@ def turbulence_step(wind, turb: Turbulence, state, key: tuple):
     velocity (3,) m/s world)``."""
     n = frand.normal(key, 5, wind.turb_sigma.dtype)
     state = computed_once(wind_mod.turbulence_advance(turb.coefficients, state, jnp.stack(n)))
-    # the gust is read by every stage's wind: computed once, not once per reader (quadload_jax.fusion)
+    # the gust is read by every stage's wind: computed once, not once per reader (quadload_jax.numerics)
     body = wind_mod.turbulence_body(wind, state)
     f = turb.frame
     gust = tuple(f[i, 0] * body[0] + f[i, 1] * body[1] + f[i, 2] * body[2] for i in range(3))

@@ -6,7 +6,7 @@ updates <- RK4 physics steps -- with the hot loop reformulated for throughput:
 
 - the state is a :class:`~quadload_jax.flat_plant.FlatState` of 16 scalars (a vmapped batch is a structure of
   contiguous (B,) arrays), the vector field :func:`~quadload_jax.flat_plant.flat_vector_field`;
-- the attitude's sines and cosines are polynomials (:mod:`quadload_jax.fast_trig`), computed once per stage
+- the attitude's sines and cosines are polynomials (:mod:`quadload_jax.numerics`), computed once per stage
   and shared by the controller and the first RK4 stage;
 - the controller is the flat form of the law (:mod:`quadload_jax.controllers.flat`): the command's rate in
   closed form, the reference's own rates from one ``jax.jvp`` of the mission reference per step;
@@ -43,7 +43,7 @@ from .controllers.flat import VIA_APPLY, FlatObservation
 from .cable import make_cable_params, taut_cable_state
 from .environment import external_at, run_environment_and_keys
 from .fast_cable import hybrid_physics_step
-from .fusion import computed_once
+from .numerics import computed_once
 from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
                          forces_to_speeds, mix_clip, unflatten_state)
 from .metrics import online_finalize, online_init, online_update

@@ -8,7 +8,7 @@ component, and the step is straight-line elementwise code that XLA fuses and vec
 The physics is that of :func:`quadload_jax.plant.vector_field` without wind, drag or external forces (the
 paper's model): world frame z up, ZYX Euler angles, closed-form cable tension (see :mod:`quadload_jax.plant`);
 the tests hold it to the reference to rounding (``tests/test_fast_path.py``).  The differences are numerical
-only: sines and cosines are polynomials (:func:`quadload_jax.fast_trig.sincos`), per-member constants are
+only: sines and cosines are polynomials (:func:`quadload_jax.numerics.sincos`), per-member constants are
 computed once per run (:class:`FlatConstants`), and the rotor inputs come straight from the mixer's clipped
 thrusts (``b (sqrt(F/b))^2 = F`` to rounding) and are held over the step.
 """
@@ -19,11 +19,11 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .fast_trig import sincos
-from .fusion import computed_once
+from .numerics import sincos
+from .numerics import computed_once
 from .params import Params
-from .plant import _ZETA_SQ_FLOOR, State
-from .rotors import _forces_to_speeds
+from .plant import ZETA_SQ_FLOOR, State
+from .rotors import speeds_from_forces
 
 
 class FlatState(NamedTuple):
@@ -158,10 +158,10 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
     ``trig`` is :func:`attitude_trig` of ``y``.  ``ext`` None: the paper's plant (no drag, no external force);
     a :class:`FlatExternal`: the vehicle's linear body-frame drag and the load's quadratic drag relative to
     its wind, and its forces (``vector_field`` with ``external``)."""
-    # values read by several outputs are computed once (quadload_jax.fusion), not once per output
+    # values read by several outputs are computed once (quadload_jax.numerics), not once per output
     tx, ty, tz = thrust_world(u, trig)
     zeta_sq = k.length_sq - y.cr**2 - y.cs**2
-    zeta = computed_once(jnp.sqrt(jnp.maximum(zeta_sq, _ZETA_SQ_FLOOR)))
+    zeta = computed_once(jnp.sqrt(jnp.maximum(zeta_sq, ZETA_SQ_FLOOR)))
     dz = (y.cr * y.dcr + y.cs * y.dcs) / zeta  # rate of d_z = -zeta, with d = (r, s, -zeta)
     if ext is None:
         fx, fy, fz = tx, ty, tz
@@ -288,4 +288,4 @@ def forces_to_inputs(params: Params, f: Forces) -> Inputs:
 
 def forces_to_speeds(params: Params, f: Forces):
     """Rotor speeds sqrt(F/b) rad/s, (4,), with finite gradients where a rotor is off (as the mixer)."""
-    return _forces_to_speeds(params, jnp.stack(list(f)))
+    return speeds_from_forces(params, jnp.stack(list(f)))

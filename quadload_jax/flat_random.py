@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .fusion import computed_once
+from .numerics import computed_once
 
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 _PARITY = np.uint32(0x1BD11BDA)
@@ -59,7 +59,7 @@ def key_words(key):
 
 def fold_in(key: tuple, data):
     """``jax.random.fold_in(key, data)`` on a word pair; ``data`` a non-negative integer (array).  The new
-    key is computed once (:func:`~quadload_jax.fusion.computed_once`), not again by every draw that reads it."""
+    key is computed once (:func:`~quadload_jax.numerics.computed_once`), not again by every draw that reads it."""
     k1, k2 = key
     return computed_once(threefry2x32(k1, k2, jnp.zeros_like(k1),
                                       jnp.asarray(data).astype(jnp.uint32) + jnp.zeros_like(k1)))

@@ -31,10 +31,6 @@ from .options import read_limited
 FORMAT = "quadload-gains"
 VERSION = 1
 
-def supported_controllers() -> tuple:
-    """Controller families whose gains can be saved and loaded."""
-    return file_families()
-
 
 def _spec(name: str) -> dict:
     spec = REGISTRY[name].file_fields if name in REGISTRY else None
@@ -143,9 +139,3 @@ def load_gains(path, expected_controller: str | None = None, dtype=None):
     if not isinstance(fields, dict):
         raise ValueError(f"{where}: missing \"gains\" object")
     return name, dict_to_gains(name, fields, dtype=dtype, where=where)
-
-
-def load_meta(path) -> dict:
-    """The free-form ``meta`` object of a gains file (no validation beyond JSON)."""
-    with open(path) as fh:
-        return dict(json.load(fh).get("meta") or {})

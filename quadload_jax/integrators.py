@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .fusion import computed_once
+from .numerics import computed_once
 
 
 def _axpy(a, x, y):

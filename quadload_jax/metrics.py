@@ -221,11 +221,6 @@ def compute_metrics(log, episodes: Episodes, cable_length, gravity=9.81, band_de
     }
 
 
-def metrics_to_python(metrics: dict) -> dict:
-    """Convert a metrics dict of (possibly batched) arrays to NumPy floats/arrays."""
-    return {k: np.asarray(v).tolist() if np.ndim(v) else float(v) for k, v in metrics.items()}
-
-
 # ----------------------------------------------------------------------------------------------------------
 # Online metrics: the same definitions accumulated sample by sample in the rollout's carry, so that a sweep's
 # memory does not grow with the number of time steps.  They see exactly the samples the log would hold, so

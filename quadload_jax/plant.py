@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .fusion import computed_once
+from .numerics import computed_once
 from .params import SMALL_ANGLE_LIMIT, Params
 from .rotors import rotor_speeds_to_inputs
 from .wind import safe_norm
@@ -131,13 +131,7 @@ class External(NamedTuple):
     load_force: jnp.ndarray
 
 
-def no_external(dtype=None) -> External:
-    """Still air, no external force."""
-    z = jnp.zeros(3, dtype)
-    return External(z, z, z)
-
-
-_ZETA_SQ_FLOOR = 1e-12  # m^2; keeps sqrt and divisions finite if the load reaches the horizontal plane
+ZETA_SQ_FLOOR = 1e-12  # m^2; keeps sqrt and divisions finite if the load reaches the horizontal plane
 
 
 def rotation_matrix(euler):
@@ -157,7 +151,7 @@ def rotation_matrix(euler):
 
 def _trig(euler):
     """(cos, sin) of the three Euler angles, each (3,): computed once per evaluation and shared
-    (:func:`~quadload_jax.fusion.computed_once`), not recomputed by every consumer."""
+    (:func:`~quadload_jax.numerics.computed_once`), not recomputed by every consumer."""
     cs = computed_once(jnp.concatenate([jnp.cos(euler), jnp.sin(euler)]))
     return cs[:3], cs[3:]
 
@@ -193,7 +187,7 @@ def cable_vector(params: Params, state: State):
     r, s = state.cable[0], state.cable[1]
     dr, ds = state.cable_rate[0], state.cable_rate[1]
     zeta_sq = params.cable_length**2 - r**2 - s**2
-    zeta = jnp.sqrt(jnp.maximum(zeta_sq, _ZETA_SQ_FLOOR))
+    zeta = jnp.sqrt(jnp.maximum(zeta_sq, ZETA_SQ_FLOOR))
     d = jnp.stack([r, s, -zeta])
     d_dot = jnp.stack([dr, ds, (r * dr + s * ds) / zeta])  # d/dt(-zeta) = (r dr + s ds)/zeta
     return d, d_dot, zeta_sq

@@ -91,7 +91,7 @@ def mix(params: Params, inputs):
 MIXERS = ("clip", "priority")
 
 
-def _max_rotor_force(params: Params):
+def rotor_force_max(params: Params):
     """F_max = b w_max^2, N, shape (); inf for w_max = inf, with a finite (zero) gradient there."""
     w_max = params.rotor_speed_max
     finite = jnp.isfinite(w_max)
@@ -99,7 +99,7 @@ def _max_rotor_force(params: Params):
     return jnp.where(finite, params.thrust_coeff * w_safe**2, jnp.inf)
 
 
-def _forces_to_speeds(params: Params, forces):
+def speeds_from_forces(params: Params, forces):
     """Rotor thrusts F (..., 4) N in [0, F_max] -> speeds sqrt(F/b) rad/s, with finite gradients at F = 0
     (the same operations as ``mix``)."""
     safe = jnp.where(forces > 0, forces, 1.0)
@@ -110,7 +110,7 @@ def _priority_forces(params: Params, inputs):
     """The attitude-priority mixer's rotor thrusts: U (..., 4) -> (F (..., 4) N in [0, F_max],
     thrust_given_up (...,) bool, torque_given_up (...,) bool).  The rule: the module docstring."""
     c = params.drag_coeff / params.thrust_coeff
-    f_max = _max_rotor_force(params)
+    f_max = rotor_force_max(params)
     u1, u2, u3, u4 = inputs[..., 0], inputs[..., 1], inputs[..., 2], inputs[..., 3]
     q = u1 / 4.0
     y = u4 / (4.0 * c)
@@ -160,7 +160,7 @@ def mix_priority(params: Params, inputs):
     almost everywhere, with finite gradients.
     """
     forces, thrust_given_up, torque_given_up = _priority_forces(params, inputs)
-    return _forces_to_speeds(params, forces), thrust_given_up, torque_given_up
+    return speeds_from_forces(params, forces), thrust_given_up, torque_given_up
 
 
 def mix_with(mixer: str, params: Params, inputs):
@@ -180,10 +180,10 @@ def mix_with(mixer: str, params: Params, inputs):
         return speeds, saturated, no, no
     if mixer == "priority":
         forces, thrust_given_up, torque_given_up = _priority_forces(params, inputs)
-        f_max = _max_rotor_force(params)
+        f_max = rotor_force_max(params)
         at_limit = jnp.any((forces <= 0.0) | (forces >= f_max), axis=-1)
         saturated = at_limit | thrust_given_up | torque_given_up
-        return _forces_to_speeds(params, forces), saturated, thrust_given_up, torque_given_up
+        return speeds_from_forces(params, forces), saturated, thrust_given_up, torque_given_up
     raise ValueError(f"unknown mixer {mixer!r}; choose one of {', '.join(MIXERS)}")
 
 

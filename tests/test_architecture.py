@@ -22,7 +22,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: Floors, lowest first.  A module may import modules of its own floor or below; a name ending in '.*'
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
-    ("params", "options", "fusion", "fast_trig", "flat_random"),
+    ("params", "options", "numerics", "flat_random"),
     ("rotors", "integrators", "mission", "wind"),
     ("heading", "missions"),
     ("mission_spec",),
@@ -252,3 +252,32 @@ def test_modules_import_alone_without_setting_x64(module):
     code = (f"import {module}, jax; import jax.numpy as jnp; "
             "assert not jax.config.jax_enable_x64; assert jnp.zeros(1).dtype == jnp.float32")
     subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "JAX_ENABLE_X64": "0"})
+
+
+def _private_uses(path: pathlib.Path) -> list:
+    """``module._name`` reads and ``from ... import _name`` imports of the package's modules in ``path``: a
+    private name is its own module's business."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    internal = set()  # local names bound to the package's modules
+    bad = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").startswith("quadload_jax")):
+            for alias in node.names:
+                if alias.name.startswith("_") and not alias.name.startswith("__"):
+                    bad.append(f"{path.name}:{node.lineno} imports {alias.name}")
+                internal.add(alias.asname or alias.name)
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.startswith("quadload_jax"):
+                    internal.add((alias.asname or alias.name).split(".")[0])
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in internal
+                and node.attr.startswith("_") and not node.attr.startswith("__")
+                and node.attr not in ("_replace", "_asdict", "_fields", "_field_defaults", "_make")):
+            bad.append(f"{path.name}:{node.lineno} reads {node.value.id}.{node.attr}")
+    return bad
+
+
+def test_no_private_name_crosses_a_module():
+    bad = [b for path in MODULES.values() for b in _private_uses(path)]
+    assert not bad, f"private names used outside their module (make them public or keep them home): {bad}"

@@ -148,7 +148,11 @@ def test_qp_converges_to_exact_on_random_problems():
             ex = solve_box_qp(h, f, lo, hi)
             assert ex.kkt < 1e-10
             args = tuple(jnp.asarray(x) for x in (h, f, lo, hi))
+            # the library's KKT measure: zero at the reference's optimum, not at a point off it
+            assert float(qp.projected_gradient_residual(*args, jnp.asarray(ex.u))) < 1e-9
+            assert float(qp.projected_gradient_residual(*args, jnp.clip(jnp.asarray(ex.u) + 1e-3, *args[2:]))) > 1e-6
             u = np.asarray(_solve_jit(*args, 3000))
+            assert float(qp.projected_gradient_residual(*args, jnp.asarray(u))) < 1e-6
             worst = max(worst, (qp.objective(h, f, u) - ex.obj) / abs(ex.obj))
             assert np.all(u >= lo) and np.all(u <= hi)
             k = mpc.DEFAULT_ITERS
@@ -233,7 +237,7 @@ def test_jacobi_rotations_update_a_batch_of_matrices_in_place():
     batch as the minor axis (nested vmaps fold into one stack) and each matrix's numbers those of its own
     decomposition; each rotation must update the carried matrices in place.  Guarded on the compiled program: the rotations'
     loop body copies no whole (B, n, n) matrix (it copied both at every rotation, 3x slower, when a column
-    was read after the rows were written).  Depends on XLA's copy insertion, as test_fusion.py's guard does."""
+    was read after the rows were written).  Depends on XLA's copy insertion, as test_numerics.py's guard does."""
     import re
 
     rng = np.random.default_rng(5)

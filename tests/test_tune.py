@@ -63,7 +63,7 @@ def pd_problem():
 
 @pytest.mark.x64
 def test_fast_path_forward_gradient_matches_central_differences():
-    """Eight masses take the rollout's fast path, whose Jacobian the tuner takes with fusion.jacfwd (the
+    """Eight masses take the rollout's fast path, whose Jacobian the tuner takes with numerics.jacfwd (the
     tangents' marks kept for the batch of directions): its gradient = central differences."""
     masses = tuple(np.linspace(0.05, 0.5, 8))
     prob = _problem(masses=masses)

@@ -16,8 +16,8 @@ from typing import Any, Callable, NamedTuple
 
 import jax.numpy as jnp
 
-from ..fast_trig import arcsin, sincos
-from ..fusion import computed_once
+from ..numerics import arcsin, sincos
+from ..numerics import computed_once
 from ..flat_plant import Inputs, Trig, euler_rates
 
 

@@ -179,7 +179,7 @@ def riccati_residual(g: PredictorGain) -> float:
     return float(np.max(np.abs(rhs - pm)) / np.max(np.abs(pm)))
 
 
-def _gains_numpy(a, c, w, v, w_dist):
+def predictor_gains_numpy(a, c, w, v, w_dist):
     """Host side of :func:`disturbance_gains`: SciPy DAREs for every distinct disturbance covariance."""
     wd = np.asarray(w_dist, dtype=np.float64)
     n = a.shape[0]
@@ -222,7 +222,7 @@ def disturbance_gains(a, c, w: float, v: float, w_dist):
     @jax.custom_jvp
     def solve(wd):
         shapes = (jax.ShapeDtypeStruct(wd.shape + (n,), wd.dtype), jax.ShapeDtypeStruct(wd.shape + (n, n), wd.dtype))
-        return jax.pure_callback(lambda x: _gains_numpy(a, c, w, v, x), shapes, wd, vmap_method="broadcast_all")
+        return jax.pure_callback(lambda x: predictor_gains_numpy(a, c, w, v, x), shapes, wd, vmap_method="broadcast_all")
 
     @solve.defjvp
     def solve_jvp(primals, tangents):

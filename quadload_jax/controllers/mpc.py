@@ -467,7 +467,7 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
             return gains
         scale = np.asarray(gains.disturbance_cov_scale)
         w_d = np.asarray(w_dist, scale.dtype) * scale
-        k_t = kalman._gains_numpy(tax.a, tax.c, noise_w, noise_v, w_d)[0]
+        k_t = kalman.predictor_gains_numpy(tax.a, tax.c, noise_w, noise_v, w_d)[0]
         return gains._replace(trans_predictor_gain=jnp.asarray(k_t))
 
     name = "mpc" if (estimator == "offset_free") else f"mpc({estimator})"

@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..fusion import computed_once
+from ..numerics import computed_once
 from ..integrators import batch_cond
 
 

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import fusion
+from .. import numerics
 from ..batch import batch_params, batched_rollout, hover_states
 from ..controllers.registry import REGISTRY, controller_family, controller_options, get_controller
 from ..metrics import Episodes, compute_metrics, episodes as mission_episodes
@@ -214,7 +214,7 @@ def _loss(theta, data: _Data, st: _Static):
 
 
 _value_jit = jax.jit(_loss, static_argnames=("st",))
-_fwd_jit = jax.jit(fusion.jacfwd(_loss, has_aux=True), static_argnames=("st",))  # marks kept: fusion.jacfwd
+_fwd_jit = jax.jit(numerics.jacfwd(_loss, has_aux=True), static_argnames=("st",))  # marks kept: numerics.jacfwd
 _rev_jit = jax.jit(jax.value_and_grad(_loss, has_aux=True), static_argnames=("st",))
 
 

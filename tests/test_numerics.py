@@ -1,4 +1,4 @@
-"""quadload_jax.fusion.computed_once: exact in value and derivative, and effective on the compiled program
+"""quadload_jax.numerics.computed_once: exact in value and derivative, and effective on the compiled program
 (XLA computes a marked value once instead of in every fused consumer; this depends on XLA's fusion rules,
 so it is checked on the optimised HLO of one RK4 step of the vector field)."""
 
@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import fusion, integrators, plant
+from quadload_jax import integrators, numerics, plant
 from quadload_jax.batch import batch_params
 from quadload_jax.integrators import rk4_step
 from quadload_jax.params import make_params
@@ -20,13 +20,13 @@ from quadload_jax.params import make_params
 
 def test_computed_once_is_the_identity_in_value_and_derivative():
     x = jnp.asarray([0.0, -0.0, 1e-30, -3.5, 7e20, 1.0 / 3.0], jnp.float32)
-    y = fusion.computed_once(x)
+    y = numerics.computed_once(x)
     np.testing.assert_array_equal(np.asarray(y).view(np.uint32), np.asarray(x).view(np.uint32))  # bit for bit
-    g = jax.grad(lambda v: jnp.sum(fusion.computed_once(v) * jnp.arange(6.0)))(x)
+    g = jax.grad(lambda v: jnp.sum(numerics.computed_once(v) * jnp.arange(6.0)))(x)
     np.testing.assert_array_equal(np.asarray(g), np.arange(6.0))
     tree = {"a": x, "b": (x[:2],)}
-    assert jax.tree_util.tree_structure(fusion.computed_once(tree)) == jax.tree_util.tree_structure(tree)
-    assert np.isnan(float(fusion.computed_once(jnp.asarray(jnp.inf))))  # non-finite stays non-finite
+    assert jax.tree_util.tree_structure(numerics.computed_once(tree)) == jax.tree_util.tree_structure(tree)
+    assert np.isnan(float(numerics.computed_once(jnp.asarray(jnp.inf))))  # non-finite stays non-finite
 
 
 def _batch():
@@ -95,12 +95,12 @@ def test_the_tangents_of_marked_values_are_computed_once_too():
     def default_rule(x):
         return jax.tree_util.tree_map(lambda v: v / (1.0 + 0.0 * v), x)
 
-    marked, unmarked = _tangent_multiplies(fusion.computed_once), _tangent_multiplies(default_rule)
+    marked, unmarked = _tangent_multiplies(numerics.computed_once), _tangent_multiplies(default_rule)
     assert marked < 0.5 * unmarked, (marked, unmarked)
 
 
 def _two_steps_jacobian(jac):
-    """``jac`` (jax.jacfwd or fusion.jacfwd) of two RK4 steps of the vector field of 64 members with respect to
+    """``jac`` (jax.jacfwd or numerics.jacfwd) of two RK4 steps of the vector field of 64 members with respect to
     (load mass, cable length) shared by the batch: (Jacobian of the final states, optimised HLO)."""
     p, s, w = _batch()
 
@@ -116,17 +116,17 @@ def _two_steps_jacobian(jac):
 def test_jacfwd_keeps_the_tangent_marks_for_a_batch_of_directions():
     """jax.jacfwd batches the tangents over its directions, the primal unbatched: XLA turns the tangent's divide
     by the broadcast primal one into a cheap multiply (the fast rollout's forward-mode gradient cost 3x what it
-    does now, measured).  fusion.jacfwd keeps them divides of the tangents' own (directions, members) shape, with
+    does now, measured).  numerics.jacfwd keeps them divides of the tangents' own (directions, members) shape, with
     the same Jacobian; outside it the marks are the transposable ones (reverse mode works)."""
     jac_plain, text_plain = _two_steps_jacobian(jax.jacfwd)
-    jac_marked, text_marked = _two_steps_jacobian(fusion.jacfwd)
+    jac_marked, text_marked = _two_steps_jacobian(numerics.jacfwd)
     batched = r"= f\d\d\[2,64[,\]]\S* divide\("
     n_marked, n_plain = len(re.findall(batched, text_marked)), len(re.findall(batched, text_plain))
     assert n_marked >= 20, (n_marked, n_plain)  # the stage derivatives, both steps (30 measured)
     if n_plain >= n_marked // 2:
-        pytest.skip(f"this XLA keeps the broadcast tangent divides ({n_plain}): fusion.jacfwd may be unneeded")
+        pytest.skip(f"this XLA keeps the broadcast tangent divides ({n_plain}): numerics.jacfwd may be unneeded")
     for a, b in zip(jax.tree_util.tree_leaves(jac_plain), jax.tree_util.tree_leaves(jac_marked)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-6, atol=1e-9)
-    assert not fusion._batched_tangents()  # the switch is back off after the trace
-    g = jax.grad(lambda v: jnp.sum(fusion.computed_once(v) ** 2))(jnp.arange(3.0))
+    assert not numerics._batched_tangents()  # the switch is back off after the trace
+    g = jax.grad(lambda v: jnp.sum(numerics.computed_once(v) ** 2))(jnp.arange(3.0))
     np.testing.assert_array_equal(np.asarray(g), 2 * np.arange(3.0))
