@@ -45,7 +45,7 @@ def capture(mass: float, duration: float):
     from mpc_capture import capture_qps
     from quadload_jax import plant
     from quadload_jax.controllers import mpc
-    from quadload_jax.mission import square_mission
+    from quadload_jax.missions.square import square_mission
     from quadload_jax.params import make_params
 
     p = make_params(mass)
@@ -155,7 +155,7 @@ def section_speed(args) -> dict:
     from quadload_jax.controllers import mpc
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.metrics import episodes as mission_episodes
-    from quadload_jax.mission import square_mission
+    from quadload_jax.missions.square import square_mission
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
 

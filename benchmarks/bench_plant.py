@@ -21,7 +21,7 @@ import numpy as np
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.registry import controller_options, get_controller
 from quadload_jax.metrics import episodes as mission_episodes
-from quadload_jax.mission import square_mission
+from quadload_jax.missions.square import square_mission
 from quadload_jax.params import make_params
 from quadload_jax.plant import STATUS_FATAL
 from quadload_jax.presets import environment_of, model_of, params_kwargs, preset

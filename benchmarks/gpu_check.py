@@ -32,7 +32,7 @@ def _agreement(plant_name: str, n: int, duration: float) -> dict:
     from quadload_jax.batch import batch_params, hover_states, run_batch
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.environment import make_environment
-    from quadload_jax.mission import square_mission
+    from quadload_jax.missions.square import square_mission
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
     from quadload_jax.sensing import make_sensing

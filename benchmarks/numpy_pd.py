@@ -203,7 +203,7 @@ def check_against_jax(duration: float = 16.0, n: int = 8) -> float:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from quadload_jax.mission import square_mission
+    from quadload_jax.missions.square import square_mission
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
     from quadload_jax.batch import sweep_load_masses

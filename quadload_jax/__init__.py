@@ -7,7 +7,7 @@ World frame z up, SI units.  The public API::
 """
 
 from .metrics import METRIC_NAMES, compute_metrics, episodes
-from .mission import Mission, Reference, reference, square_mission
+from .missions.square import Mission, Reference, reference, square_mission
 from .params import Params, make_params, max_liftable_load, max_total_thrust
 from .plant import (STATUS_FATAL, STATUS_LOAD_ABOVE, STATUS_NONFINITE, STATUS_SATURATED, STATUS_SLACK,
                     STATUS_TILT, State, describe_status, hover_state, vector_field)

@@ -17,8 +17,8 @@ import numpy as np
 from . import plant
 from .controllers.registry import with_load_estimate
 from .metrics import Episodes, episodes as mission_episodes
-from .mission import Mission
-from .missions import start_point, start_yaw
+from .missions.square import Mission
+from .missions.library import start_point, start_yaw
 from .params import Params
 from .rollout import SimConfig, rollout
 

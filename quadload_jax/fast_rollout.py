@@ -49,7 +49,7 @@ from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, f
 from .metrics import online_finalize, online_init, online_update
 from .rotors import motor_speed
 from .wind import turbulence_init, turbulence_velocity
-from .missions import mission_reference
+from .missions.library import mission_reference
 from .rollout_types import Log, RolloutResult, SimConfig
 
 

@@ -22,12 +22,12 @@ Definitions implemented (angles in degrees, band +-0.2 deg by default):
 * ``t_settle_rel_s`` (relative-tilt settling, the one that measures stabilisation on this mission; why:
   docs/model.md, 'Metrics'): the angle is measured relative to the quasi-static tilt the reference demands,
   phi - phi_ref with phi_ref = -atan(a_y,ref / g) and theta - theta_ref with theta_ref = atan(a_x,ref / g)
-  (:func:`~quadload_jax.mission.quasi_static_tilt`); every change of the reference acceleration
+  (:func:`~quadload_jax.missions.square.quasi_static_tilt`); every change of the reference acceleration
   starts a window that lasts until the next change on the same axis; settling = last time the relative
   angle is outside the band minus the change time (0 if it never leaves); the maximum over windows.
 * ``swing_rms_deg``: RMS of the swing angle asin(sqrt(r^2 + s^2)/L).
 * ``t_swing_settle_s`` (load-swing settling): the swing is measured relative to the quasi-static swing the
-  reference demands, (r, s)_qs = -L a_h / sqrt(g^2 + |a_h|^2) (:func:`~quadload_jax.mission.quasi_static_swing`),
+  reference demands, (r, s)_qs = -L a_h / sqrt(g^2 + |a_h|^2) (:func:`~quadload_jax.missions.square.quasi_static_swing`),
   as the angle asin(|(r, s) - (r, s)_qs| / L); every change of the reference acceleration (on either axis)
   starts a window that lasts until the next change; settling = last time the deviation is outside
   ``swing_band_deg`` (default 0.2 deg, static, in :class:`Episodes`) minus the change time (0 if it never
@@ -45,9 +45,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .mission import (Mission, maneuver_starts, phase_changes, quasi_static_swing,
+from .missions.square import (Mission, maneuver_starts, phase_changes, quasi_static_swing,
                       quasi_static_tilt)
-from .missions import phase_times, total_duration
+from .missions.library import phase_times, total_duration
 
 METRIC_NAMES = (
     "e_max_m",
@@ -108,7 +108,7 @@ def episodes(mission: Mission, duration: float | None = None, swing_band_deg: fl
     """Metric windows of ``mission`` (concrete, unbatched values) over ``duration`` s (default: the
     mission's); ``start`` is the mission's settle time (its hover before the first edge).  The square's
     windows start at its edges' phases per axis; a library mission's (:mod:`quadload_jax.missions`) at the
-    times its reference changes phase (:func:`~quadload_jax.missions.phase_times`), the same for both axes."""
+    times its reference changes phase (:func:`~quadload_jax.missions.library.phase_times`), the same for both axes."""
     end = total_duration(mission) if duration is None else float(duration)
     if not isinstance(mission, Mission):  # the library's missions: windows between the reference's phases
         w = _windows(phase_times(mission)[:-1], end)
@@ -151,7 +151,7 @@ def _last_exit_time(t, dev_abs, window, band):
 
 def swing_deviation_deg(cable, ref_acc, cable_length, gravity=9.81):
     """Angle between the cable and its quasi-static direction, deg: asin(|(r, s) - (r, s)_qs| / L) with
-    (r, s)_qs of :func:`~quadload_jax.mission.quasi_static_swing`.  ``cable`` (..., 2) m, ``ref_acc``
+    (r, s)_qs of :func:`~quadload_jax.missions.square.quasi_static_swing`.  ``cable`` (..., 2) m, ``ref_acc``
     (..., 3) m/s^2 (world); traceable."""
     diff = cable - quasi_static_swing(ref_acc, cable_length, gravity)
     dist = jnp.sqrt(jnp.sum(diff**2, axis=-1))

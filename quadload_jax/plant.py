@@ -292,7 +292,7 @@ def vector_field(params: Params, state: State, rotor_speeds, external: External 
 
 def hover_state(params: Params, pos=(0.0, 0.0, 1.5), swing_angle=0.0, dtype=None, yaw=0.0) -> State:
     """Vehicle at rest at ``pos`` (m, world), level, heading ``yaw`` rad (a mission's initial yaw,
-    :func:`quadload_jax.missions.start_yaw`), the load at rest ``swing_angle`` rad off the vertical in the
+    :func:`quadload_jax.missions.library.start_yaw`), the load at rest ``swing_angle`` rad off the vertical in the
     world x-z plane (0: straight down)."""
     dtype = dtype or jnp.asarray(params.cable_length).dtype
     z3 = jnp.zeros(3, dtype)

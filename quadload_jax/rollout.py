@@ -22,8 +22,8 @@ import jax.numpy as jnp
 from . import plant
 from .controllers.common import Controller, Observation
 from .integrators import rk4_step, tree_where as _tree_where
-from .mission import Mission
-from .missions import mission_reference
+from .missions.square import Mission
+from .missions.library import mission_reference
 from .metrics import online_finalize, online_init, online_update
 from .params import Params
 from .cable import (CableParams, CableState, cartesian_from_chart, elastic_step, elastic_vector_field,

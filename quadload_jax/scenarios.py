@@ -1,7 +1,7 @@
 """Slung-load scenarios with a ground and a cable that can go slack: pick a load up, set it down, let it go.
 
 World frame z up, the ground is the plane z = 0, SI units.  Every scenario is a mission (a rest-to-rest
-profile, :func:`quadload_jax.mission.square_mission` with one vertical edge, or the paper's square), an
+profile, :func:`quadload_jax.missions.square.square_mission` with one vertical edge, or the paper's square), an
 initial plant state with its :class:`~quadload_jax.cable.CableState`, and for ``release`` the time the
 cable is detached.  They need a hybrid or elastic cable and the ground
 (``PlantModel(cable='hybrid', ground=True)``).
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from . import plant
 from .cable import slack_cable_state, taut_cable_state
-from .mission import square_mission
+from .missions.square import square_mission
 from .options import MAX_RUN_TIME, parse_options
 from .params import Params
 

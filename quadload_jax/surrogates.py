@@ -61,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .metrics import Episodes, episodes as mission_episodes
-from .mission import quasi_static_tilt
+from .missions.square import quasi_static_tilt
 from .params import SMALL_ANGLE_LIMIT_DEG
 from .rotors import inputs_to_rotor_forces
 

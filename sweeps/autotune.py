@@ -117,7 +117,7 @@ def bench_one(mode: str, controller: str, horizon: float, n_masses: int, params:
 
     set_precision(True)
     from quadload_jax.batch import batched_rollout
-    from quadload_jax.mission import square_mission
+    from quadload_jax.missions.square import square_mission
     from quadload_jax.paper import PAPER_MASSES
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
@@ -229,7 +229,7 @@ def main(argv=None) -> int:
 
     set_precision(True)  # float64, as quadload tune
     from quadload_jax.gains_io import save_gains
-    from quadload_jax.mission import mission_duration, square_mission
+    from quadload_jax.missions.square import mission_duration, square_mission
     from quadload_jax.params import make_params
     from quadload_jax.presets import params_kwargs, preset
     from quadload_jax.tune import (BEFORE_AFTER_METRICS, before_after_rows, multipliers, print_before_after,

@@ -88,7 +88,7 @@ def _peak_accel(mission) -> float:
     import jax.numpy as jnp
     import numpy as np
 
-    from quadload_jax.missions import mission_reference, total_duration
+    from quadload_jax.missions.library import mission_reference, total_duration
 
     t = jnp.linspace(0.0, total_duration(mission), 20001)
     acc = jax.vmap(lambda s: mission_reference(mission, s).acc)(t)
@@ -102,7 +102,7 @@ def run_case(controller: str, start: str, args, out_dir: str) -> list:
 
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.gains_io import save_gains
-    from quadload_jax.mission_spec import parse_mission
+    from quadload_jax.missions.spec import parse_mission
     from quadload_jax.params import make_params
     from quadload_jax.plant import STATUS_FATAL
     from quadload_jax.tune import evaluate_gains, gains_from_multipliers, tune, write_table

@@ -23,9 +23,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
     ("params", "options", "numerics", "flat_random"),
-    ("rotors", "integrators", "mission", "wind"),
-    ("heading", "missions"),
-    ("mission_spec",),
+    ("rotors", "integrators", "missions.*", "wind"),
     ("plant", "cable", "cable_events", "flat_plant"),
     ("controllers.*", "sensing", "environment", "fast_realism", "fast_cable"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),

@@ -21,7 +21,7 @@ from quadload_jax.commands.common import CLIError, Parser
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.critical_mass.surface import _grid_result
 from quadload_jax.io import read_csv
-from quadload_jax.mission import SQUARE_DIRECTIONS, square_mission
+from quadload_jax.missions.square import SQUARE_DIRECTIONS, square_mission
 from quadload_jax.params import make_params
 from quadload_jax.rollout import LoadSchedule, load_mass_at, simulate
 from quadload_jax.schedules import initial_mass, parse_load_schedule, parse_schedule_points, schedule_masses
@@ -76,7 +76,7 @@ def test_critical_acceleration_hand_values_and_inverse():
 
 def test_scaled_mission_keeps_timing():
     m = cm.scaled_mission(2.0, hold_time=5.0)
-    from quadload_jax.mission import mission_duration, peak_acceleration
+    from quadload_jax.missions.square import mission_duration, peak_acceleration
 
     assert float(peak_acceleration(m)) == pytest.approx(2.0, rel=1e-6)
     assert float(m.edge_length) == pytest.approx(62.5)

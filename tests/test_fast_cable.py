@@ -20,7 +20,7 @@ from quadload_jax.fast_rollout import covers
 from quadload_jax.flat_plant import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
                                      forces_to_inputs)
 from quadload_jax.metrics import episodes
-from quadload_jax.mission import square_mission
+from quadload_jax.missions.square import square_mission
 from quadload_jax.params import make_params
 from quadload_jax.rollout import LoadSchedule, PlantModel, SimConfig
 from quadload_jax.sensing import make_sensing

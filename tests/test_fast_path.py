@@ -17,9 +17,9 @@ from quadload_jax.numerics import arcsin, sincos
 from quadload_jax.flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flat_vector_field,
                                      flatten_state, forces_to_inputs, mix_clip, unflatten_state)
 from quadload_jax.integrators import rk4_step
-from quadload_jax.mission import square_mission
-from quadload_jax.mission_spec import parse_mission
-from quadload_jax.missions import mission_reference
+from quadload_jax.missions.square import square_mission
+from quadload_jax.missions.spec import parse_mission
+from quadload_jax.missions.library import mission_reference
 from quadload_jax.params import make_params
 from quadload_jax.rollout import PlantModel, SimConfig, simulate
 from quadload_jax.rotors import mix

@@ -17,7 +17,7 @@ from quadload_jax.controllers.registry import get_controller
 from quadload_jax.environment import make_environment, make_push
 from quadload_jax.fast_rollout import covers
 from quadload_jax.flat_plant import Inputs
-from quadload_jax.mission import square_mission
+from quadload_jax.missions.square import square_mission
 from quadload_jax.params import make_params
 from quadload_jax.rollout import PlantModel, SimConfig, simulate
 from quadload_jax.rotors import mix_with, motor_speed

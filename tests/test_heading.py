@@ -1,4 +1,4 @@
-"""``yaw=heading`` (quadload_jax.heading): the reference yaw is the direction of the horizontal reference
+"""``yaw=heading`` (quadload_jax.missions.heading): the reference yaw is the direction of the horizontal reference
 velocity wherever the path moves, continuous (unwrapped), held at rest, with finite derivatives everywhere;
 orbits in closed form, waypoint and sampled paths through knots."""
 
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from quadload_jax.cli import main
-from quadload_jax.heading import Heading
-from quadload_jax.mission_spec import parse_mission
-from quadload_jax.missions import mission_reference, scale_mission, total_duration
+from quadload_jax.missions.heading import Heading
+from quadload_jax.missions.spec import parse_mission
+from quadload_jax.missions.library import mission_reference, scale_mission, total_duration
 from quadload_jax.controllers.common import tilt_command
 from quadload_jax.plant import rotation_matrix
 

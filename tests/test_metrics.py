@@ -80,7 +80,7 @@ def test_online_metrics_equal_full_log_metrics():
     from quadload_jax.batch import sweep_load_masses
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.metrics import episodes, METRIC_NAMES
-    from quadload_jax.mission import square_mission
+    from quadload_jax.missions.square import square_mission
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
 
@@ -129,9 +129,9 @@ def test_swing_settling_follows_the_envelope():
 
 def _steady_flight(params, a_h):
     """Vehicle attitude, thrust and cable offset of steady horizontal acceleration a_h (m/s^2), the cable at
-    the quasi-static offset of :func:`quadload_jax.mission.quasi_static_swing`."""
+    the quasi-static offset of :func:`quadload_jax.missions.square.quasi_static_swing`."""
     from quadload_jax import plant
-    from quadload_jax.mission import quasi_static_swing
+    from quadload_jax.missions.square import quasi_static_swing
 
     g = float(params.gravity)
     total = float(params.quad_mass + params.load_mass)
@@ -168,7 +168,7 @@ def test_quasi_static_swing_is_the_plants_steady_state():
 def test_steady_acceleration_has_no_swing_deviation():
     """A load hanging at its quasi-static offset while the reference accelerates (and straight down when it
     does not) deviates by 0: t_swing_settle = 0, though the swing angle itself is 2.9 deg."""
-    from quadload_jax.mission import quasi_static_swing
+    from quadload_jax.missions.square import quasi_static_swing
 
     t = np.arange(0, 10, 0.01)
     acc = np.zeros((t.size, 3))
@@ -205,7 +205,7 @@ def settle_runs():
     from quadload_jax.batch import sweep_load_masses
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.metrics import episodes
-    from quadload_jax.mission import mission_duration, square_mission
+    from quadload_jax.missions.square import mission_duration, square_mission
     from quadload_jax.params import make_params
     from quadload_jax.rollout import SimConfig
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax.mission import (SQUARE_DIRECTIONS, maneuver_starts, mission_duration, peak_acceleration,
+from quadload_jax.missions.square import (SQUARE_DIRECTIONS, maneuver_starts, mission_duration, peak_acceleration,
                                   phase_changes, cruise_speed, reference, square_mission, _edge_profile, edge_duration)
 
 

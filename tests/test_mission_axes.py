@@ -18,9 +18,9 @@ from quadload_jax.critical_mass.analytic import critical_vertical_mass
 from quadload_jax.cli import build_parser, main
 from quadload_jax.commands import sweep as sweep_command
 from quadload_jax.io import read_csv
-from quadload_jax.mission import square_mission
-from quadload_jax.mission_spec import parse_mission
-from quadload_jax.missions import mission_reference, motion_end, peak_acceleration, scale_mission, start_point
+from quadload_jax.missions.square import square_mission
+from quadload_jax.missions.spec import parse_mission
+from quadload_jax.missions.library import mission_reference, motion_end, peak_acceleration, scale_mission, start_point
 from quadload_jax.sweep import ChunkRunner, columns
 
 CIRCLE = "circle:radius=0.5,period=4,laps=0,ramp=2,hover=1"  # half a circle in 4 s, rest to rest, then 1 s hover

@@ -11,9 +11,9 @@ import pytest
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.cli import main
 from quadload_jax.controllers.pd import make_pd, pd_gains
-from quadload_jax.mission import reference, square_mission
-from quadload_jax.mission_spec import parse_mission, read_mission_csv
-from quadload_jax.missions import (min_snap, mission_reference, orbit, polynomial_mission, snap_optimal, start_point,
+from quadload_jax.missions.square import reference, square_mission
+from quadload_jax.missions.spec import parse_mission, read_mission_csv
+from quadload_jax.missions.library import (min_snap, mission_reference, orbit, polynomial_mission, snap_optimal, start_point,
                                    total_duration)
 from quadload_jax.params import make_params
 from quadload_jax.plant import STATUS_FATAL, hover_state
@@ -107,7 +107,7 @@ def test_a_batch_of_missions_equals_a_loop():
 
 @pytest.mark.x64
 def test_scaling_a_mission_scales_its_displacements_velocities_and_accelerations():
-    from quadload_jax.missions import scale_mission
+    from quadload_jax.missions.library import scale_mission
 
     ms = {**_missions(), "square": square_mission(dtype=jnp.float64)}
     for name, m in ms.items():

@@ -21,7 +21,7 @@ import pytest
 from quadload_jax import gains_io, plant
 from quadload_jax.controllers import kalman, mpc, qp
 from quadload_jax.controllers.common import Observation
-from quadload_jax.mission import reference, square_mission
+from quadload_jax.missions.square import reference, square_mission
 from quadload_jax.params import make_params
 from quadload_jax.rollout import SimConfig, rollout, simulate
 from quadload_jax.rotors import mix

@@ -17,7 +17,7 @@ from quadload_jax import plant
 from quadload_jax.cli import main
 from quadload_jax.controllers.pd import make_pd, pd_gains
 from quadload_jax.environment import make_environment, make_push
-from quadload_jax.mission import square_mission
+from quadload_jax.missions.square import square_mission
 from quadload_jax.params import make_params
 from quadload_jax.presets import build, preset
 from quadload_jax.rollout import PlantModel, SimConfig, rollout, simulate

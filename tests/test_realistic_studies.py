@@ -19,7 +19,7 @@ from quadload_jax import plant as plant_mod
 from quadload_jax import tune as T
 from quadload_jax.cli import main as cli_main
 from quadload_jax.controllers.registry import get_controller
-from quadload_jax.mission import SQUARE_DIRECTIONS, square_mission
+from quadload_jax.missions.square import SQUARE_DIRECTIONS, square_mission
 from quadload_jax.params import TABLE1, make_params
 from quadload_jax.presets import model_of, params_kwargs, preset
 from quadload_jax.rollout import SimConfig

@@ -11,11 +11,11 @@ import pytest
 
 from quadload_jax import plant
 from quadload_jax.controllers.pd import make_pd, pd_gains
-from quadload_jax.mission import square_mission
+from quadload_jax.missions.square import square_mission
 from quadload_jax.params import make_params
 from quadload_jax.batch import batch_params, hover_states, run_batch, sweep_load_masses
 from quadload_jax.metrics import episodes
-from quadload_jax.mission import quasi_static_tilt
+from quadload_jax.missions.square import quasi_static_tilt
 from quadload_jax.paper import PAPER_MASSES
 from quadload_jax.schedules import LoadSchedule, load_mass_at, make_load_schedule
 from quadload_jax.rollout import SimConfig, simulate

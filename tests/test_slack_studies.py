@@ -22,7 +22,7 @@ from quadload_jax.critical_mass.drops import drop_sweep
 from quadload_jax.critical_mass.evaluate import evaluate_cells, scaled_mission
 from quadload_jax.critical_mass.surface import simulated_surface, surface_rows
 from quadload_jax.integrators import batch_cond
-from quadload_jax.mission import mission_duration, reference
+from quadload_jax.missions.square import mission_duration, reference
 from quadload_jax.params import make_params
 from quadload_jax.presets import model_of, preset
 from quadload_jax.rollout import PlantModel, SimConfig, simulate

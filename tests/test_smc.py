@@ -24,7 +24,7 @@ from quadload_jax.controllers.smc import (
     smc_gains,
     switching_function,
 )
-from quadload_jax.mission import reference, square_mission
+from quadload_jax.missions.square import reference, square_mission
 from quadload_jax.params import make_params
 from quadload_jax.rollout import SimConfig, simulate
 from quadload_jax.rotors import mix

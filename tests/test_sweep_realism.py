@@ -18,7 +18,7 @@ import pytest
 from quadload_jax.cli import main as cli_main
 from quadload_jax.controllers.registry import controller_options, get_controller
 from quadload_jax.metrics import METRIC_NAMES, episodes
-from quadload_jax.mission import square_mission
+from quadload_jax.missions.square import square_mission
 from quadload_jax.params import make_params
 from quadload_jax.plant import STATUS_FATAL, hover_state
 from quadload_jax.presets import environment_of, model_of, params_kwargs, preset

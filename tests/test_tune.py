@@ -25,7 +25,7 @@ from quadload_jax.commands.common import CLIError, Parser
 from quadload_jax.controllers import registry
 from quadload_jax.controllers.registry import TunableParameter, get_controller
 from quadload_jax.gains_io import load_gains, save_gains
-from quadload_jax.mission import square_mission
+from quadload_jax.missions.square import square_mission
 from quadload_jax.params import make_params
 from quadload_jax.rollout import SimConfig, simulate
 

@@ -19,8 +19,8 @@ from quadload_jax.batch import batch_params, batched_rollout, hover_states
 from quadload_jax.controllers import kalman
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.metrics import compute_metrics, episodes as mission_episodes
-from quadload_jax.mission import square_mission
-from quadload_jax.missions import orbit
+from quadload_jax.missions.square import square_mission
+from quadload_jax.missions.library import orbit
 from quadload_jax.params import make_params
 from quadload_jax.plant import hover_state
 from quadload_jax.surrogates import rotor_forces_cmd

@@ -20,11 +20,11 @@ from ..controllers.registry import (REGISTRY, controller_family, controller_name
                                     get_controller, takes_switching)
 from ..gains_io import gains_to_dict, load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
-from ..mission import Mission, square_mission
-from ..mission_spec import MISSION_HELP, parse_mission
+from ..missions.square import Mission, square_mission
+from ..missions.spec import MISSION_HELP, parse_mission
 from ..options import (CPU_DEVICES_PER_CORE, MAX_LATENCY, MAX_LOG_SAMPLES, MAX_RUN_TIME, MAX_STEPS,
                        MIN_CPU_DEVICE_CAP, MIN_LOAD_MASS, REACH_MARGIN, max_cpu_devices, parse_options)
-from ..missions import peak_specific_thrust, total_duration
+from ..missions.library import peak_specific_thrust, total_duration
 from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
 from ..presets import (NOISE_KEYS, PRESETS, PlantPreset, environment_of, measurement_stds, model_of,
                        params_kwargs, preset)

@@ -10,9 +10,9 @@ import os
 import time
 
 from ..critical_mass import DROP_TIMES, Criterion, run_study, surface_mission
-from ..mission import square_mission
-from ..mission_spec import MISSION_HELP, parse_mission
-from ..missions import total_duration
+from ..missions.square import square_mission
+from ..missions.spec import MISSION_HELP, parse_mission
+from ..missions.library import total_duration
 from ..options import MAX_GRID_RUNS, MAX_RUN_TIME
 from .common import (CLIError, add_realism_args, build_controller, check_liftable, check_load_masses, check_run,
                      finite_float, measurement_noise, names_list, output_dir, plant_model, plant_preset, set_precision,

@@ -16,9 +16,9 @@ from ..controllers.common import prepared_gains
 from ..controllers.registry import with_load_estimate
 from ..io import atomic_write
 from ..metrics import METRIC_NAMES, episodes
-from ..mission import mission_duration
+from ..missions.square import mission_duration
 from ..rollout import simulate
-from ..missions import start_point, start_yaw
+from ..missions.library import start_point, start_yaw
 from ..scenarios import parse_scenario, scenario_metrics, scenario_setup
 from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from ..options import MAX_FILE_BYTES, MAX_RUN_TIME, MIN_LOAD_MASS

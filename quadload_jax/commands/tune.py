@@ -16,7 +16,7 @@ from ..presets import PRESETS, preset
 from ..tune import (DEFAULT_TUNING_HORIZON_S, GRADIENT_MODES, OBJECTIVES, VALIDATION_SEED_OFFSET, before_after_rows,
                     cached_controller, param_sets, parameter_names, print_before_after, print_result, tune,
                     validation_seeds, write_run)
-from ..mission_spec import MISSION_HELP
+from ..missions.spec import MISSION_HELP
 from ..tune.robust import RANDOMISABLE, parse_randomise
 from ..options import MAX_GRID_RUNS, MAX_RUN_TIME, SEED_LIMIT
 from .common import (CLIError, add_realism_args, check_run, finite_float, names_list, output_dir, plant_model,

@@ -31,7 +31,7 @@ class Controller(NamedTuple):
     ``init(gains, params, obs, reference_fn, t) -> ctrl_state`` and
     ``apply(gains, params, ctrl_state, obs, reference_fn, t, dt) -> (inputs, ctrl_state, info)`` where
     ``inputs`` are the commanded (U1 N, U2 N, U3 N, U4 N m), ``reference_fn(t) ->``
-    :class:`~quadload_jax.mission.Reference`, ``dt`` the controller's sample time (s, static) and ``info``
+    :class:`~quadload_jax.missions.square.Reference`, ``dt`` the controller's sample time (s, static) and ``info``
     a dict of arrays to log (at least ``desired_euler`` (3,) rad).  ``params`` are the plant's
     parameters: a controller may read only what it is allowed to know (m_q, inertia, l, g, the rotor
     limits), never ``load_mass`` (the uncertainty); its load-mass knowledge is ``gains.load_mass_estimate``.

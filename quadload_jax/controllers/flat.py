@@ -35,7 +35,7 @@ class FlatController(NamedTuple):
 
     ``init(gains, params, ctrl_state) -> flat ctrl state`` converts the reference implementation's initial
     state; ``apply(gains, params, ctrl_state, obs, ref, dref, dt) -> (Inputs, ctrl_state, desired_euler)``
-    with ``ref`` the mission :class:`~quadload_jax.mission.Reference` at the instant, ``dref`` its time
+    with ``ref`` the mission :class:`~quadload_jax.missions.square.Reference` at the instant, ``dref`` its time
     derivative (a Reference of rates) and ``desired_euler`` a 3-tuple, rad.
     """
 

@@ -15,7 +15,7 @@ import numpy as np
 from .. import plant as plant_mod
 from ..batch import batch_params, hover_states, run_batch, slice_log
 from ..metrics import episodes as mission_episodes
-from ..mission import Mission, mission_duration, quasi_static_tilt, square_mission
+from ..missions.square import Mission, mission_duration, quasi_static_tilt, square_mission
 from ..params import GRAVITY, Params, make_params
 from ..presets import PlantPreset, params_kwargs
 from ..rollout import SimConfig, log_every_steps
@@ -85,7 +85,7 @@ def recovery_metrics(log, t_change: float, window: float, band_deg: float = 0.2,
       (|pitch|), the first sample back within +-band_deg, minus t_change (0 if the angle never leaves the
       band, the window length if it never returns); the larger of roll and pitch.
     * ``t_settle_rel_s``: relative-tilt settling (``docs/model.md``, Metrics): the last exit of the tilt
-      relative to the quasi-static tilt the reference demands (:func:`~quadload_jax.mission.quasi_static_tilt`)
+      relative to the quasi-static tilt the reference demands (:func:`~quadload_jax.missions.square.quasi_static_tilt`)
       from +-band_deg, minus t_change (0 if never outside).
     * ``t_settle_z_s``: last exit of z_ref - z from +-z_band around its value at the end of the window
       (a controller that keeps sinking never settles: the window length).

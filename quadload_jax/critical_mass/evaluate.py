@@ -12,11 +12,11 @@ The plant is a :class:`~quadload_jax.presets.PlantPreset` (default the paper's i
 :class:`~quadload_jax.params.Params`, its :class:`~quadload_jax.environment.Environment` is shared by every
 cell, and so is the random key ``jax.random.PRNGKey(seed)``: every cell of a search sees the same noise
 sequence (common random numbers), so pass/fail differences between cells come from the cells, not the draws.
-An optional settle hover (``settle_time`` s at the start, :func:`~quadload_jax.mission.square_mission`)
+An optional settle hover (``settle_time`` s at the start, :func:`~quadload_jax.missions.square.square_mission`)
 shifts the edge and every window of the criterion with it.
 
 Any mission of the library instead (``quadload critical-mass --mission SPEC``; :class:`SurfaceMission`):
-each cell flies its copy scaled (:func:`~quadload_jax.missions.scale_mission`, timing unchanged) to the
+each cell flies its copy scaled (:func:`~quadload_jax.missions.library.scale_mission`, timing unchanged) to the
 cell's peak reference acceleration, and the criterion is judged relative to the scaled mission's extent
 and against its end point (:func:`run_summary`).
 """
@@ -32,8 +32,8 @@ import numpy as np
 
 from .. import plant as plant_mod
 from ..batch import batch_params, batched_rollout, hover_states
-from ..mission import SQUARE_DIRECTIONS, Mission, square_mission
-from ..missions import (mission_reference, motion_end, peak_acceleration, reference_samples, scale_mission,
+from ..missions.square import SQUARE_DIRECTIONS, Mission, square_mission
+from ..missions.library import (mission_reference, motion_end, peak_acceleration, reference_samples, scale_mission,
                         start_point, total_duration)
 from ..params import Params, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs, preset
@@ -72,9 +72,9 @@ class SurfaceMission(NamedTuple):
 
     Attributes:
       mission: the unscaled mission (:mod:`quadload_jax.missions`; the square's
-        :class:`~quadload_jax.mission.Mission` too), settle hover included.  spec: its spec text (CSV column
+        :class:`~quadload_jax.missions.square.Mission` too), settle hover included.  spec: its spec text (CSV column
         ``mission``).  peak_accel: its peak reference acceleration, m/s^2
-        (:func:`~quadload_jax.missions.peak_acceleration`): a cell at acceleration a flies it scaled by
+        (:func:`~quadload_jax.missions.library.peak_acceleration`): a cell at acceleration a flies it scaled by
         a / peak_accel.  vertical: its altitude reference moves (by more than 1 mm per m of its extent):
         judged in 3-D, as a climb (:func:`run_summary`).  acc: (n, 3) its reference acceleration at n
         instants, m/s^2 (the thrust bound of :func:`~quadload_jax.critical_mass.surface.simulated_surface`).
@@ -167,7 +167,7 @@ def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion, v
 
     ``library`` (static): ``mission`` is any mission of the library (:class:`SurfaceMission`), its size D
     the largest distance of the logged reference from its start point, the destination its end point, the
-    reference's arrival the end of its motion (:func:`~quadload_jax.missions.motion_end`)."""
+    reference's arrival the end of its motion (:func:`~quadload_jax.missions.library.motion_end`)."""
     t = log.t
     err = log.ref_pos - log.quad_pos
     axes = 3 if vertical else 2
@@ -254,7 +254,7 @@ def surface_config(hold_time: float, controller, dt: float = 1e-3, log_dt: float
 
 def mission_config(mission, controller, dt: float = 1e-3, log_dt: float = 0.05,
                    model: PlantModel = PlantModel()) -> SimConfig:
-    """SimConfig for a library mission (its :func:`~quadload_jax.missions.total_duration`, hovers
+    """SimConfig for a library mission (its :func:`~quadload_jax.missions.library.total_duration`, hovers
     included), logged about every ``log_dt`` s, the plant ``model``."""
     return SimConfig(dt=dt, duration=total_duration(mission),
                      log_every=log_every_steps(dt, controller.control_every, log_interval=log_dt), model=model)

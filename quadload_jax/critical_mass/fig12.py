@@ -14,7 +14,7 @@ import numpy as np
 from .. import plant as plant_mod
 from ..batch import batch_params, hover_states, run_batch, slice_log
 from ..metrics import episodes as mission_episodes
-from ..mission import Mission
+from ..missions.square import Mission
 from ..params import DEFAULT_TOTAL_THRUST, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, params_kwargs
 from ..rollout import SimConfig, log_every_steps

@@ -10,7 +10,7 @@ import math
 import os
 
 from ..io import atomic_write
-from ..mission import square_mission
+from ..missions.square import square_mission
 from ..presets import PlantPreset
 
 from .drops import RECOVERY_COLUMNS, drop_sweep

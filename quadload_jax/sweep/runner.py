@@ -37,9 +37,9 @@ from ..controllers.common import Observation, prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
 from ..gains_io import dict_to_gains
 from ..metrics import episodes as mission_episodes, online_init
-from ..mission import square_mission
-from ..mission_spec import parse_mission
-from ..missions import mission_reference, peak_acceleration, scale_mission, start_point, start_yaw
+from ..missions.square import square_mission
+from ..missions.spec import parse_mission
+from ..missions.library import mission_reference, peak_acceleration, scale_mission, start_point, start_yaw
 from ..paper import result_fields
 from ..params import Params, make_params, max_total_thrust, rotor_speed_for_thrust
 from ..presets import environment_of, model_of, params_kwargs

@@ -38,7 +38,7 @@ from ..controllers.common import prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
 from ..gains_io import dict_to_gains
 from ..io import csv_text
-from ..mission import mission_duration
+from ..missions.square import mission_duration
 from ..params import make_params
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs
 from ..rollout import SimConfig, log_every_steps

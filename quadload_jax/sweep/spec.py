@@ -42,7 +42,7 @@ class SweepSpec(NamedTuple):
         manifest as plain JSON (:func:`plant_to_json`).
       seed: base seed of the noise and turbulence draws (a ``seed`` axis runs seed .. seed + N - 1).
       settle_time: hover before the mission's first edge, s, excluded from the metrics (in ``duration``).
-      mission: a mission spec (:func:`quadload_jax.missions.parse_mission`: circle, lemniscate, climb,
+      mission: a mission spec (:func:`quadload_jax.missions.library.parse_mission`: circle, lemniscate, climb,
         waypoints:FILE) or None for the square (absent from the JSON then, so older folders resume).
     """
 

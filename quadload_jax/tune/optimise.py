@@ -18,8 +18,8 @@ import numpy as np
 import optax
 
 from .. import plant as plant_mod
-from ..mission import Mission, square_mission
-from ..missions import total_duration
+from ..missions.square import Mission, square_mission
+from ..missions.library import total_duration
 from ..paper import PAPER_MASSES
 from ..params import Params, make_params
 from ..presets import PlantPreset, environment_of, is_stochastic, measurement_stds, model_of, params_kwargs

@@ -35,7 +35,7 @@ from .. import numerics
 from ..batch import batch_params, batched_rollout, hover_states
 from ..controllers.registry import REGISTRY, controller_family, controller_options, get_controller
 from ..metrics import Episodes, compute_metrics, episodes as mission_episodes
-from ..mission import Mission
+from ..missions.square import Mission
 from ..params import Params
 from ..rollout import SimConfig
 from ..surrogates import SurrogateWindows, Temperatures, soft_max, surrogate_metrics, windows_for

@@ -28,8 +28,8 @@ from ..controllers.registry import REGISTRY
 from ..gains_io import save_gains
 from ..io import write_csv
 from ..metrics import METRIC_NAMES, episodes as mission_episodes
-from ..mission import Mission
-from ..missions import total_duration
+from ..missions.square import Mission
+from ..missions.library import total_duration
 from ..params import Params
 from ..presets import PlantPreset, environment_of, measurement_stds, model_of
 from ..rollout import SimConfig

@@ -4,7 +4,7 @@ CSV.  World frame z up, SI units, yaw in rad.
 
 Every mission is a NamedTuple of array leaves, so a batch of missions of one kind (one static shape) is a
 ``vmap``, and its parameters can be differentiated; :func:`mission_reference` evaluates any of them (and the
-square, :class:`quadload_jax.mission.Mission`) at time t, traceable.
+square, :class:`quadload_jax.missions.square.Mission`) at time t, traceable.
 
 * :class:`Orbit` (``circle``, ``lemniscate``): a closed curve flown ``laps`` times.  The path parameter
   (phase, rad) follows a rest-to-rest time warp: the phase rate rises from 0 to 2 pi / period over
@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .heading import Heading, heading_knots, heading_yaw
-from .mission import Mission, Reference, edge_duration, peak_acceleration as square_peak, reference as square_reference
+from .square import Mission, Reference, edge_duration, peak_acceleration as square_peak, reference as square_reference
 
 
 class Orbit(NamedTuple):
@@ -359,7 +359,7 @@ def sampled_reference(m: Sampled, t) -> Reference:
 
 
 def mission_reference(mission, t) -> Reference:
-    """Reference of any mission (the square :class:`~quadload_jax.mission.Mission`, :class:`Orbit`,
+    """Reference of any mission (the square :class:`~quadload_jax.missions.square.Mission`, :class:`Orbit`,
     :class:`Polynomial`, :class:`Sampled`) at time t s; dispatch on the (static) type."""
     if isinstance(mission, Mission):
         return square_reference(mission, t)
@@ -390,7 +390,7 @@ def _dtype(mission):
 
 def total_duration(mission) -> float:
     """The mission's length with its hovers, s (concrete)."""
-    from .mission import mission_duration
+    from .square import mission_duration
 
     if isinstance(mission, Mission):
         return mission_duration(mission)

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .heading import sampled_heading
-from .missions import Sampled, orbit, polynomial_mission, total_duration
-from .options import MAX_FILE_BYTES, MAX_RUN_TIME, MAX_WAYPOINTS, MIN_TIME_SPACING, parse_options, read_limited
+from .library import Sampled, orbit, polynomial_mission, total_duration
+from ..options import MAX_FILE_BYTES, MAX_RUN_TIME, MAX_WAYPOINTS, MIN_TIME_SPACING, parse_options, read_limited
 
 MISSION_HELP = ("square (the paper's), circle[:radius=1,period=8,laps=2,ramp=P], lemniscate[:size=1,period=8,"
                 "laps=2,ramp=P], climb[:height=1,speed=0.5] (negative height: a descent), waypoints:FILE[,speed=1] "
