@@ -169,19 +169,21 @@ def reference(mission: Mission, t) -> Reference:
     )
 
 
-def phase_changes(mission: Mission, axis: int) -> np.ndarray:
-    """Times (s, ascending, NumPy) at which the reference acceleration along world ``axis`` (0: x, 1: y)
-    changes: start and end of every accel and decel phase of the edges that move along that axis (shifted
-    by the mission's ``settle_time``)."""
+def _edges_along(mission: Mission, axis: int) -> list:
+    """``(t0, ta, tc, te)`` of every edge that moves along world ``axis``: its start (s, after the settle
+    hover), the accel, cruise and whole edge times."""
     dirs = np.asarray(mission.directions)
     ta, tc = float(mission.accel_time), float(mission.cruise_time)
     settle = float(mission.settle_time)
     te = 2 * ta + tc
-    out = []
-    for k in range(dirs.shape[0]):
-        if abs(dirs[k, axis]) > 1e-9:
-            t0 = settle + k * te
-            out += [t0, t0 + ta, t0 + ta + tc, t0 + te]
+    return [(settle + k * te, ta, tc, te) for k in range(dirs.shape[0]) if abs(dirs[k, axis]) > 1e-9]
+
+
+def phase_changes(mission: Mission, axis: int) -> np.ndarray:
+    """Times (s, ascending, NumPy) at which the reference acceleration along world ``axis`` (0: x, 1: y)
+    changes: start and end of every accel and decel phase of the edges that move along that axis (shifted
+    by the mission's ``settle_time``)."""
+    out = [t for t0, ta, tc, te in _edges_along(mission, axis) for t in (t0, t0 + ta, t0 + ta + tc, t0 + te)]
     return np.array(sorted(set(out)), dtype=float)
 
 
@@ -189,16 +191,7 @@ def maneuver_starts(mission: Mission, axis: int) -> np.ndarray:
     """Start times (s) of the paper's stabilisation episodes for the tilt that drives ``axis``: the start of
     the acceleration and of the deceleration phase of every edge along that axis (roll: 15, 27.5, 45, 57.5
     s; pitch: 0, 12.5, 30, 42.5 s on the square; shifted by the mission's ``settle_time``)."""
-    dirs = np.asarray(mission.directions)
-    ta, tc = float(mission.accel_time), float(mission.cruise_time)
-    settle = float(mission.settle_time)
-    te = 2 * ta + tc
-    out = []
-    for k in range(dirs.shape[0]):
-        if abs(dirs[k, axis]) > 1e-9:
-            t0 = settle + k * te
-            out += [t0, t0 + ta + tc]
-    return np.array(out, dtype=float)
+    return np.array([t for t0, ta, tc, _ in _edges_along(mission, axis) for t in (t0, t0 + ta + tc)], dtype=float)
 
 
 def quasi_static_tilt(ref_acc, gravity=9.81):
