@@ -43,10 +43,10 @@ def capture(mass: float, duration: float):
     import jax
 
     from mpc_capture import capture_qps
-    from quadload_jax import plant
+    from quadload_jax.model import plant
     from quadload_jax.controllers import mpc
     from quadload_jax.missions.square import square_mission
-    from quadload_jax.params import make_params
+    from quadload_jax.model.params import make_params
 
     p = make_params(mass)
     ctrl = mpc.make_mpc(debug_info=True)
@@ -150,13 +150,13 @@ def _print_qp(kind, mass, res):
 def section_speed(args) -> dict:
     import jax
 
-    from quadload_jax import plant
+    from quadload_jax.model import plant
     from quadload_jax.batch import batch_params, hover_states, run_batch
     from quadload_jax.controllers import mpc
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.metrics import episodes as mission_episodes
     from quadload_jax.missions.square import square_mission
-    from quadload_jax.params import make_params
+    from quadload_jax.model.params import make_params
     from quadload_jax.rollout import SimConfig
 
     devices = jax.devices()

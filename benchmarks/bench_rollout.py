@@ -20,8 +20,8 @@ import numpy as np
 from quadload_jax.batch import sweep_load_masses
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.missions.square import square_mission
-from quadload_jax.params import make_params
-from quadload_jax.plant import STATUS_FATAL
+from quadload_jax.model.params import make_params
+from quadload_jax.model.plant import STATUS_FATAL
 from quadload_jax.rollout import SimConfig
 
 

@@ -44,7 +44,7 @@ sys.path.insert(0, HERE)
 from quadload_jax import plant  # noqa: E402
 from quadload_jax.metrics import episodes as mission_episodes  # noqa: E402
 from quadload_jax.missions.square import square_mission  # noqa: E402
-from quadload_jax.params import Params, make_params  # noqa: E402
+from quadload_jax.model.params import Params, make_params  # noqa: E402
 from quadload_jax.rollout import SimConfig, rollout  # noqa: E402
 from quadload_jax.batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch  # noqa: E402
 from quadload_jax.controllers.common import prepared_gains  # noqa: E402

@@ -46,7 +46,7 @@ def _measure(controller: str, batch: int, duration: float, plant: str, repeats: 
 
     from quadload_jax.cli import build_parser
     from quadload_jax.commands import sweep as sweep_command
-    from quadload_jax.plant import STATUS_FATAL
+    from quadload_jax.model.plant import STATUS_FATAL
     from quadload_jax.sweep import ChunkRunner
 
     import tempfile

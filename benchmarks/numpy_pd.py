@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-# Table 1 and the defaults of quadload_jax.params / controllers.pd / mission.square_mission.
+# Table 1 and the defaults of quadload_jax.model.params / controllers.pd / mission.square_mission.
 M_Q, INERTIA, ARM, B_THRUST, D_DRAG, G = 1.0, np.array([7.5e-3, 7.5e-3, 1.3e-2]), 0.25, 3.13e-5, 7.5e-7, 9.81
 W_MAX = math.sqrt((1.0 + 0.6) * 9.81 / (4 * 3.13e-5))
 KP_POS, KD_POS = np.array([10.0, 10.0, 20.0]), np.array([8.0, 8.0, 15.0])
@@ -204,7 +204,7 @@ def check_against_jax(duration: float = 16.0, n: int = 8) -> float:
     import jax.numpy as jnp
 
     from quadload_jax.missions.square import square_mission
-    from quadload_jax.params import make_params
+    from quadload_jax.model.params import make_params
     from quadload_jax.rollout import SimConfig
     from quadload_jax.batch import sweep_load_masses
     from quadload_jax.controllers.registry import get_controller

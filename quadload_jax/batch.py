@@ -14,12 +14,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import plant
+from .model import plant
 from .controllers.registry import with_load_estimate
 from .metrics import Episodes, episodes as mission_episodes
 from .missions.square import Mission
 from .missions.library import start_point, start_yaw
-from .params import Params
+from .model.params import Params
 from .rollout import SimConfig, rollout
 
 #: The name of the batch axis of :func:`batched_rollout`'s vmap (the hybrid cable counts its members' events
@@ -128,10 +128,10 @@ def batched_rollout(
 
     ``init_state`` carries the batch axis on every leaf, ``params`` on every leaf or on some (the others
     shared: :func:`params_axes`); ``gains``, ``mission``,
-    ``load_schedule``, ``environment`` (:class:`~quadload_jax.environment.Environment`) and ``key`` (random
+    ``load_schedule``, ``environment`` (:class:`~quadload_jax.model.environment.Environment`) and ``key`` (random
     keys, (B, 2) batched) too when ``batch_gains``, ``batch_mission``, ``batch_schedule``,
     ``batch_environment``, ``batch_key`` (else they are shared).  With a hybrid or elastic cable
-    (``config.model.cable``) ``init_cable`` (a :class:`~quadload_jax.cable.CableState`, or None: taut)
+    (``config.model.cable``) ``init_cable`` (a :class:`~quadload_jax.model.cable.CableState`, or None: taut)
     carries the batch axis like ``init_state``; ``cable_params`` is shared, ``release_time`` (s) too unless
     ``batch_release`` (then a (B,) array: one release time per member; ``inf``: never released).
     With ``episodes`` the metrics are accumulated online; with ``keep_log=False`` memory does not grow with

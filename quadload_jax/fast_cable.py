@@ -1,12 +1,12 @@
 """The hybrid taut/slack cable and the ground on the fast path: flat steps for the taut and the slack mode, and
-the reference's event step (:func:`quadload_jax.cable_events.hybrid_step`) only for the steps and members that
+the reference's event step (:func:`quadload_jax.model.cable_events.hybrid_step`) only for the steps and members that
 have an event.
 
 The reference step of a taut cable is an RK4 step of the rigid-rod model that it keeps unless the tension at
 the step's start or end is negative (then it locates the switch to slack); a slack step is an RK4 step of the
 free dynamics that it keeps unless the load ends beyond the cable's length (then it locates the tautening and
 applies the jerk); with a ground, a taut load that ends below z = 0 goes slack, and a slack one there is put
-on the ground with friction (:func:`quadload_jax.cable.ground_contact`).  Almost every step of a mission has
+on the ground with friction (:func:`quadload_jax.model.cable.ground_contact`).  Almost every step of a mission has
 no event.  So :func:`hybrid_physics_step`:
 
 1. takes the flat step of the member's mode -- the taut one with every stage's tension and the tension at the
@@ -19,7 +19,7 @@ no event.  So :func:`hybrid_physics_step`:
    takes its result for those members.
 
 Without an event the result is the reference's arithmetic reformulated on scalars (the peak tension the
-largest of the stage and end tensions, the impulse zero).  The :class:`~quadload_jax.cable.CableState` in the
+largest of the stage and end tensions, the impulse zero).  The :class:`~quadload_jax.model.cable.CableState` in the
 carry holds the Cartesian load while slack; while taut the chart is authoritative and its
 ``load_pos``/``load_vel`` are those of the last step that ran the reference (:func:`current_cable` gives what
 the reference keeps every step).  ``SimConfig.fast_hybrid_min_steps`` keeps small batches on the reference
@@ -33,13 +33,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .cable import CableState, cartesian_from_chart, ground_contact
-from .cable_events import hybrid_step
+from .model.cable import CableState, cartesian_from_chart, ground_contact
+from .model.cable_events import hybrid_step
 from .flat_plant import (FlatConstants, FlatState, Inputs, attitude_derivatives, attitude_trig, external_forces,
                          flat_rk4_step, flat_vector_field, flatten_state, thrust_world, unflatten_state)
 from .numerics import computed_once
 from .integrators import batch_cond
-from .plant import ZETA_SQ_FLOOR
+from .model.plant import ZETA_SQ_FLOOR
 
 
 class HybridStep(NamedTuple):
@@ -47,7 +47,7 @@ class HybridStep(NamedTuple):
 
     Attributes:
       state: the :class:`~quadload_jax.flat_plant.FlatState` after the step.
-      cable: the :class:`~quadload_jax.cable.CableState` after it (module docstring: its load fields are
+      cable: the :class:`~quadload_jax.model.cable.CableState` after it (module docstring: its load fields are
         current while slack).
       tension: N, the first stage's cable tension in the mode the step started in (clipped at 0: a negative
         taut tension only triggers the switch), as the reference step's ``aux``.
@@ -79,7 +79,7 @@ def current_cable(params, y, cable: CableState) -> CableState:
 
 
 def flat_free_field(k: FlatConstants, y: FlatState, load_pos, load_vel, u: Inputs, trig, ext=None):
-    """The slack mode's vector field on scalars (:func:`quadload_jax.cable.free_vector_field`): vehicle and load
+    """The slack mode's vector field on scalars (:func:`quadload_jax.model.cable.free_vector_field`): vehicle and load
     without any cable force.  ``load_pos``, ``load_vel``: 3 scalars each, m, m/s world.  Returns ``(dy, d_load_pos,
     d_load_vel)``: ``dy`` a :class:`~quadload_jax.flat_plant.FlatState` of derivatives whose cable fields move
     as ``(load - vehicle)[:2]``, the others 3 scalars each."""
@@ -122,10 +122,10 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
     """One physics step of the hybrid cable (module docstring).
 
     Args:
-      params: the run's :class:`~quadload_jax.params.Params`.  const: its
+      params: the run's :class:`~quadload_jax.model.params.Params`.  const: its
         :class:`~quadload_jax.flat_plant.FlatConstants`.
       y: :class:`~quadload_jax.flat_plant.FlatState` at the step's start (world frame z up; SI).
-      cable: :class:`~quadload_jax.cable.CableState` at the step's start.
+      cable: :class:`~quadload_jax.model.cable.CableState` at the step's start.
       inputs: the held :class:`~quadload_jax.flat_plant.Inputs`, or a 3-tuple at the stage times 0, dt/2, dt.
       dt: step, s.
       speeds_at: ``tl -> (4,)`` rotor speeds rad/s at local time tl in [0, dt] (the reference step's input).

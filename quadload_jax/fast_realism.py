@@ -4,17 +4,17 @@ Each function here is the flat form of a reference function -- the same formula,
 vmapped batch stays a structure of contiguous (B,) arrays -- and ``tests/test_fast_realism.py`` holds it to
 that reference:
 
-- :func:`mix_priority` -- :func:`quadload_jax.rotors.mix_with` ``('priority', ...)``, the attitude-priority
+- :func:`mix_priority` -- :func:`quadload_jax.model.rotors.mix_with` ``('priority', ...)``, the attitude-priority
   mixer (roll/pitch first, then yaw, then the collective);
-- :func:`stage_inputs` -- the rate-limited first-order lag of :func:`quadload_jax.rotors.motor_speed`
-  (:func:`~quadload_jax.rotors.motor_lag`, its law on one rotor) once per physics step at the three RK4 stage
+- :func:`stage_inputs` -- the rate-limited first-order lag of :func:`quadload_jax.model.rotors.motor_speed`
+  (:func:`~quadload_jax.model.rotors.motor_lag`, its law on one rotor) once per physics step at the three RK4 stage
   times (0, dt/2, dt), where the reference evaluates it at every stage;
-- :func:`external_at` -- :func:`quadload_jax.environment.external_at`, the wind and pushes at an instant;
-- :func:`measure` -- :func:`quadload_jax.sensing.measure`, the noisy measurement, and :func:`turbulence_step`
-  -- :func:`quadload_jax.wind.turbulence_step`, with the very same draws (:mod:`quadload_jax.flat_random`:
+- :func:`external_at` -- :func:`quadload_jax.model.environment.external_at`, the wind and pushes at an instant;
+- :func:`measure` -- :func:`quadload_jax.model.sensing.measure`, the noisy measurement, and :func:`turbulence_step`
+  -- :func:`quadload_jax.model.wind.turbulence_step`, with the very same draws (:mod:`quadload_jax.flat_random`:
   ``jax.random``'s threefry bit for bit, ~3x cheaper here), so a seed gives the same run on both paths;
-- :func:`delay_init` / :func:`delay_swap` -- :func:`quadload_jax.sensing.delay_init` /
-  :func:`~quadload_jax.sensing.delay_push`: the measurement delay line as a ring buffer (one slot read and
+- :func:`delay_init` / :func:`delay_swap` -- :func:`quadload_jax.model.sensing.delay_init` /
+  :func:`~quadload_jax.model.sensing.delay_push`: the measurement delay line as a ring buffer (one slot read and
   written per control instant) instead of a shifted array (every slot copied).
 
 Frames and units: world frame z up; SI (m, s, N, rad).
@@ -28,10 +28,10 @@ import jax
 import jax.numpy as jnp
 
 from . import flat_random as frand
-from . import wind as wind_mod
+from .model import wind as wind_mod
 from .flat_plant import FlatExternal, FlatState, Forces, Inputs, forces_to_inputs
 from .numerics import computed_once
-from .rotors import speeds_from_forces, rotor_force_max, motor_lag
+from .model.rotors import speeds_from_forces, rotor_force_max, motor_lag
 
 
 class PriorityMix(NamedTuple):
@@ -46,7 +46,7 @@ class PriorityMix(NamedTuple):
 
 def mix_priority(params, cmd: Inputs) -> PriorityMix:
     """The attitude-priority mixer on scalars: commanded inputs (U1 N, U2 N, U3 N, U4 N m) -> rotor thrusts
-    and flags (the rule: :mod:`quadload_jax.rotors`).  A command the per-rotor clip would pass is passed
+    and flags (the rule: :mod:`quadload_jax.model.rotors`).  A command the per-rotor clip would pass is passed
     through untouched.  (The reference, ``rotors._priority_forces``, keeps its own stacked form: its
     bit-for-bit agreement with ``rotors.mix`` where nothing clips depends on XLA fusing both alike.)"""
     c = params.drag_coeff / params.thrust_coeff
@@ -85,7 +85,7 @@ def mix_priority(params, cmd: Inputs) -> PriorityMix:
 
 def rotor_speed(params, force):
     """One rotor's speed sqrt(F/b) rad/s for a thrust F in [0, F_max] N, with a finite derivative at F = 0
-    (as :func:`quadload_jax.rotors.speeds_from_forces`)."""
+    (as :func:`quadload_jax.model.rotors.speeds_from_forces`)."""
     return speeds_from_forces(params, force)  # elementwise: one rotor's scalar as well as (..., 4)
 
 
@@ -102,7 +102,7 @@ def stage_inputs(params, w0: tuple, w_cmd: tuple, times: tuple):
 
 
 def external_at(env, t, gust) -> FlatExternal:
-    """:func:`quadload_jax.environment.external_at` as a :class:`~quadload_jax.flat_plant.FlatExternal`: the
+    """:func:`quadload_jax.model.environment.external_at` as a :class:`~quadload_jax.flat_plant.FlatExternal`: the
     wind field at ``t`` s plus the held turbulence ``gust`` (3 scalars) m/s, and the push while it is on."""
     w = wind_mod.wind_at(env.wind, t)
     w = [w[j] + gust[j] for j in range(3)]
@@ -113,7 +113,7 @@ def external_at(env, t, gust) -> FlatExternal:
 
 
 def measure(sensing, y: FlatState, accel: tuple, key: tuple):
-    """The noisy measurement of the true state and acceleration (:func:`quadload_jax.sensing.measure`, with
+    """The noisy measurement of the true state and acceleration (:func:`quadload_jax.model.sensing.measure`, with
     its keys and draws; ``key`` a word pair of :mod:`quadload_jax.flat_random`): ``(FlatState, accel
     3-tuple)``; white normal noise of ``sensing``'s standard deviations on position, velocity, attitude, body
     rates and acceleration; the cable is not measured."""
@@ -133,7 +133,7 @@ def measure(sensing, y: FlatState, accel: tuple, key: tuple):
 
 class Turbulence(NamedTuple):
     """What a run's turbulence step needs, computed once per run: the filters' ``coefficients``
-    (:class:`~quadload_jax.wind.TurbulenceCoefficients`) and the turbulence ``frame`` (3, 3)."""
+    (:class:`~quadload_jax.model.wind.TurbulenceCoefficients`) and the turbulence ``frame`` (3, 3)."""
 
     coefficients: wind_mod.TurbulenceCoefficients
     frame: jnp.ndarray
@@ -145,7 +145,7 @@ def turbulence_constants(wind, dt: float) -> Turbulence:
 
 
 def turbulence_step(wind, turb: Turbulence, state, key: tuple):
-    """:func:`quadload_jax.wind.turbulence_step` and :func:`~quadload_jax.wind.turbulence_velocity` with the
+    """:func:`quadload_jax.model.wind.turbulence_step` and :func:`~quadload_jax.model.wind.turbulence_velocity` with the
     run's constants hoisted and the draw from a word pair (:mod:`quadload_jax.flat_random`): ``(state, gust
     velocity (3,) m/s world)``."""
     n = frand.normal(key, 5, wind.turb_sigma.dtype)

@@ -37,18 +37,18 @@ import jax.numpy as jnp
 
 from . import fast_realism as fr
 from . import flat_random as frand
-from . import plant
+from .model import plant
 from .controllers.common import Observation
 from .controllers.flat import VIA_APPLY, FlatObservation
-from .cable import make_cable_params, taut_cable_state
-from .environment import external_at, run_environment_and_keys
+from .model.cable import make_cable_params, taut_cable_state
+from .model.environment import external_at, run_environment_and_keys
 from .fast_cable import hybrid_physics_step
 from .numerics import computed_once
 from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
                          forces_to_speeds, mix_clip, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
-from .rotors import motor_speed
-from .wind import turbulence_init, turbulence_velocity
+from .model.rotors import motor_speed
+from .model.wind import turbulence_init, turbulence_velocity
 from .missions.library import mission_reference
 from .rollout_types import Log, RolloutResult, SimConfig
 
@@ -96,7 +96,7 @@ def fast_rollout(params, gains, mission, init_state: plant.State, controller, co
                  episodes=None, keep_log: bool = True, band_deg: float = 0.2, batch_axis=None, environment=None,
                  key=None, init_rotor_speeds=None, cable_params=None, init_cable=None) -> RolloutResult:
     """:func:`quadload_jax.rollout.rollout` for a configuration the fast path :func:`covers` (pure, unjitted;
-    the same arguments, result and semantics).  ``init_state`` is one run's :class:`~quadload_jax.plant.State`.
+    the same arguments, result and semantics).  ``init_state`` is one run's :class:`~quadload_jax.model.plant.State`.
     A controller whose ``flat`` is :data:`~quadload_jax.controllers.flat.VIA_APPLY` is called through its own
     ``apply`` on the unflattened state (with ``batch_axis`` where it takes one).  A hybrid cable's physics step
     is :func:`quadload_jax.fast_cable.hybrid_physics_step`."""

@@ -5,8 +5,8 @@ read and every ``jnp.stack`` a copy, and XLA's CPU kernels vectorise poorly acro
 quantity is a scalar leaf, so a vmapped batch is a structure of arrays, one contiguous (B,) array per state
 component, and the step is straight-line elementwise code that XLA fuses and vectorises across members.
 
-The physics is that of :func:`quadload_jax.plant.vector_field` without wind, drag or external forces (the
-paper's model): world frame z up, ZYX Euler angles, closed-form cable tension (see :mod:`quadload_jax.plant`);
+The physics is that of :func:`quadload_jax.model.plant.vector_field` without wind, drag or external forces (the
+paper's model): world frame z up, ZYX Euler angles, closed-form cable tension (see :mod:`quadload_jax.model.plant`);
 the tests hold it to the reference to rounding (``tests/test_fast_path.py``).  The differences are numerical
 only: sines and cosines are polynomials (:func:`quadload_jax.numerics.sincos`), per-member constants are
 computed once per run (:class:`FlatConstants`), and the rotor inputs come straight from the mixer's clipped
@@ -21,13 +21,13 @@ import jax.numpy as jnp
 
 from .numerics import sincos
 from .numerics import computed_once
-from .params import Params
-from .plant import ZETA_SQ_FLOOR, State
-from .rotors import speeds_from_forces
+from .model.params import Params
+from .model.plant import ZETA_SQ_FLOOR, State
+from .model.rotors import speeds_from_forces
 
 
 class FlatState(NamedTuple):
-    """:class:`~quadload_jax.plant.State` as 16 scalars (world frame z up; m, m/s, rad, rad/s).
+    """:class:`~quadload_jax.model.plant.State` as 16 scalars (world frame z up; m, m/s, rad, rad/s).
 
     Attributes:
       px, py, pz: vehicle position.  vx, vy, vz: its velocity.  roll, pitch, yaw: ZYX Euler angles.
@@ -138,7 +138,7 @@ class Inputs(NamedTuple):
 
 
 class FlatExternal(NamedTuple):
-    """What the air and the experimenter apply at a stage (:class:`quadload_jax.plant.External` on scalars;
+    """What the air and the experimenter apply at a stage (:class:`quadload_jax.model.plant.External` on scalars;
     world frame, z up): ``wind`` (3 scalars) m/s, ``quad_force`` and ``load_force`` (3 scalars each) N."""
 
     wind: tuple
@@ -154,7 +154,7 @@ class FlatAux(NamedTuple):
 
 
 def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext: FlatExternal | None = None):
-    """Time derivative of the state (:func:`quadload_jax.plant.vector_field`): ``(dy FlatState, FlatAux)``.
+    """Time derivative of the state (:func:`quadload_jax.model.plant.vector_field`): ``(dy FlatState, FlatAux)``.
     ``trig`` is :func:`attitude_trig` of ``y``.  ``ext`` None: the paper's plant (no drag, no external force);
     a :class:`FlatExternal`: the vehicle's linear body-frame drag and the load's quadratic drag relative to
     its wind, and its forces (``vector_field`` with ``external``)."""
@@ -268,7 +268,7 @@ class Forces(NamedTuple):
 
 
 def mix_clip(params: Params, cmd: Inputs):
-    """The paper's mixer on scalars (:func:`quadload_jax.rotors.mix`): commanded inputs ->
+    """The paper's mixer on scalars (:func:`quadload_jax.model.rotors.mix`): commanded inputs ->
     ``(clipped rotor thrusts Forces, saturated bool)``; each rotor clipped to [0, b w_max^2] on its own."""
     c = params.drag_coeff / params.thrust_coeff
     q = cmd.u1 / 4.0
@@ -281,7 +281,7 @@ def mix_clip(params: Params, cmd: Inputs):
 
 
 def forces_to_inputs(params: Params, f: Forces) -> Inputs:
-    """Rotor thrusts -> generalised inputs (:func:`quadload_jax.rotors.rotor_forces_to_inputs`)."""
+    """Rotor thrusts -> generalised inputs (:func:`quadload_jax.model.rotors.rotor_forces_to_inputs`)."""
     c = params.drag_coeff / params.thrust_coeff
     return Inputs(f.f1 + f.f2 + f.f3 + f.f4, f.f3 - f.f1, f.f4 - f.f2, c * (f.f1 - f.f2 + f.f3 - f.f4))
 

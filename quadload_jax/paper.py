@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from . import plant
+from .model import plant
 from .batch import slice_log, sweep_load_masses
 from .controllers.registry import controller_family
 from .io import atomic_write, csv_text
@@ -156,7 +156,7 @@ def run_comparison(controllers, masses, params, mission, configs, out_dir, estim
     Args:
       controllers: dict name -> (Controller, gains).
       masses: list of load masses, kg.
-      params: base :class:`~quadload_jax.params.Params` (its load_mass is replaced per member).
+      params: base :class:`~quadload_jax.model.params.Params` (its load_mass is replaced per member).
       configs: dict name -> SimConfig.
       estimate_load: give each controller the true load mass (else it knows only m_q).
       figures: also write Figs. 5-11 analogues for ``figure_mass`` (nearest mass in the sweep).

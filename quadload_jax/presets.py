@@ -2,8 +2,8 @@
 
 A preset is plain data (:class:`PlantPreset`): the mixer, the motor constants, the drag coefficients, the
 sensor noise, the latency and the wind.  :func:`build` turns it into what the rollout takes: the static
-:class:`~quadload_jax.rollout.PlantModel`, the extra :func:`~quadload_jax.params.make_params` keywords and
-the :class:`~quadload_jax.environment.Environment` (array leaves).
+:class:`~quadload_jax.rollout.PlantModel`, the extra :func:`~quadload_jax.model.params.make_params` keywords and
+the :class:`~quadload_jax.model.environment.Environment` (array leaves).
 
 ``paper`` is every idealisation of the paper: per-rotor clipping, rotors that change speed instantly,
 perfect and immediate state feedback, still air, no drag.  ``realistic`` (values and their sources in
@@ -20,7 +20,7 @@ docs/model.md):
 * 10 ms measurement latency (capture, estimation and radio link);
 * calm air (give ``wind`` for a study with wind);
 * a cable that can go slack (``cable='hybrid'``: taut/slack with tautening jerks,
-  :mod:`quadload_jax.cable_events`) and a ground at z = 0 (a vehicle that reaches it has crashed: fatal).
+  :mod:`quadload_jax.model.cable_events`) and a ground at z = 0 (a vehicle that reaches it has crashed: fatal).
 
 The paper's preset keeps the rigid cable (a slack run is flagged fatal, as in the paper's model) and no ground.
 """
@@ -32,10 +32,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .environment import Environment, make_environment
+from .model.environment import Environment, make_environment
 from .rollout import PlantModel
-from .sensing import make_sensing
-from .wind import Wind, calm, parse_wind
+from .model.sensing import make_sensing
+from .model.wind import Wind, calm, parse_wind
 
 PRESETS = ("paper", "realistic")
 
@@ -53,7 +53,7 @@ class PlantPreset(NamedTuple):
       vehicle_drag: (3,) N s/m body frame.  load_drag: kg/m.
       noise: dict of :data:`NOISE_KEYS` -> standard deviation (0 everywhere: perfect sensing).
       latency: measurement delay, s (a whole number of every controller's period).
-      wind: wind spec (:func:`quadload_jax.wind.parse_wind`), ``'calm'`` for none.
+      wind: wind spec (:func:`quadload_jax.model.wind.parse_wind`), ``'calm'`` for none.
       cable: ``'rigid'``, ``'hybrid'`` or ``'elastic'`` (:data:`quadload_jax.rollout.CABLES`).
       ground: a ground plane z = 0 for the load and the vehicle (needs a hybrid or elastic cable).
     """
@@ -140,13 +140,13 @@ def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, s
 
 
 def params_kwargs(p: PlantPreset) -> dict:
-    """The :func:`~quadload_jax.params.make_params` keywords of a preset."""
+    """The :func:`~quadload_jax.model.params.make_params` keywords of a preset."""
     return dict(motor_tau=p.motor_tau, motor_rate_max=p.motor_rate_max, vehicle_drag=p.vehicle_drag,
                 load_drag=p.load_drag)
 
 
 def environment_of(p: PlantPreset, dtype=None, *, wind: Wind | None = None) -> Environment:
-    """The :class:`~quadload_jax.environment.Environment` (array leaves) of a preset.  A ``wind`` given here
+    """The :class:`~quadload_jax.model.environment.Environment` (array leaves) of a preset.  A ``wind`` given here
     replaces the preset's; one with turbulence needs a model with ``PlantModel.turbulence`` on (:func:`model_of`
     decides it from the preset's own wind: ``model_of(p._replace(wind=...))``)."""
     w = wind if wind is not None else (calm(dtype) if is_calm(p.wind) else parse_wind(p.wind, dtype=dtype))

@@ -2,7 +2,7 @@
 
 Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 physics steps.  The carry
 holds the plant state, the controller's state, the held rotor speeds, the last velocity (for the measured
-acceleration), a per-run status bitmask (see :mod:`quadload_jax.plant`) and, for the parts of the real
+acceleration), a per-run status bitmask (see :mod:`quadload_jax.model.plant`) and, for the parts of the real
 vehicle the static :class:`PlantModel` compiles in, the actual rotor speeds (motor lag), the measurement
 delay line and the turbulence filter state.  A run whose state turns
 non-finite is frozen at its last finite state and flagged, so one diverging member of a batch never
@@ -19,21 +19,21 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import plant
+from .model import plant
 from .controllers.common import Controller, Observation
 from .integrators import rk4_step, tree_where as _tree_where
 from .missions.square import Mission
 from .missions.library import mission_reference
 from .metrics import online_finalize, online_init, online_update
-from .params import Params
-from .cable import (CableParams, CableState, cartesian_from_chart, elastic_step, elastic_vector_field,
+from .model.params import Params
+from .model.cable import (CableParams, CableState, cartesian_from_chart, elastic_step, elastic_vector_field,
                     make_cable_params, taut_cable_state)
-from .cable_events import hybrid_step
+from .model.cable_events import hybrid_step
 from .fast_rollout import covers, fast_rollout
-from .environment import Environment, external_at, run_environment_and_keys
-from .rotors import MIXERS, mix, mix_with, motor_speed
-from .sensing import delay_init, delay_push, measure
-from .wind import turbulence_init, turbulence_step, turbulence_velocity
+from .model.environment import Environment, external_at, run_environment_and_keys
+from .model.rotors import MIXERS, mix, mix_with, motor_speed
+from .model.sensing import delay_init, delay_push, measure
+from .model.wind import turbulence_init, turbulence_step, turbulence_velocity
 from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
 from .rollout_types import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
                             SimConfig, log_every_steps)
@@ -92,17 +92,17 @@ def rollout(
       keep_log: return the logged series (False: only status, final state and online metrics).
       band_deg: stabilisation band of the online metrics, deg.
       load_schedule: time-varying load mass (replaces ``params.load_mass`` in the plant only).
-      environment: sensing noise, wind and pushes (:class:`~quadload_jax.environment.Environment`), used
+      environment: sensing noise, wind and pushes (:class:`~quadload_jax.model.environment.Environment`), used
         as ``config.model`` says (None: perfect sensing, calm air, no push).
       key: ``jax.random`` key (``jax.random.PRNGKey(seed)``) of the run's noise and turbulence draws (None:
         ``PRNGKey(0)``); the draw at a control instant is the key folded with the physics step index.
       init_rotor_speeds: rotor speeds at t = 0, rad/s (4,), with motor dynamics (None: the speeds that
         hold vehicle and load in hover, within the speed limit).
       cable_params: restitution, stiffness, damping and ground friction of a hybrid or elastic cable
-        (:func:`~quadload_jax.cable.make_cable_params`; None: its defaults).
-      init_cable: the Cartesian load and mode at t = 0 (:class:`~quadload_jax.cable.CableState`; None: taut,
+        (:func:`~quadload_jax.model.cable.make_cable_params`; None: its defaults).
+      init_cable: the Cartesian load and mode at t = 0 (:class:`~quadload_jax.model.cable.CableState`; None: taut,
         where ``init_state``'s chart puts the load).  A slack start needs ``init_state``'s cable fields
-        synced (:func:`~quadload_jax.cable.slack_cable_state`).
+        synced (:func:`~quadload_jax.model.cable.slack_cable_state`).
       release_time: s; with a hybrid or elastic cable the cable is detached from this time on (the load
         falls freely; None: never).
       batch_axis: the axis name of an enclosing ``vmap`` over runs (:func:`~quadload_jax.batch.batched_rollout`

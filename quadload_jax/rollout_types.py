@@ -8,10 +8,10 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from . import plant
+from .model import plant
 
 #: The cable models ``PlantModel.cable`` knows (static): the paper's rigid rod, the hybrid taut/slack
-#: cable (:func:`quadload_jax.cable_events.hybrid_step`), the elastic one (:func:`quadload_jax.cable.elastic_step`).
+#: cable (:func:`quadload_jax.model.cable_events.hybrid_step`), the elastic one (:func:`quadload_jax.model.cable.elastic_step`).
 CABLES = ("rigid", "hybrid", "elastic")
 #: Cable length after a release, m: long enough never to tauten again within any mission.
 DETACHED_LENGTH = 1.0e4
@@ -40,16 +40,16 @@ class PlantModel(NamedTuple):
 
     Attributes:
       mixer: ``'clip'`` (each rotor clipped on its own, the paper's reproduction) or ``'priority'``
-        (attitude first, then yaw, then collective thrust: :func:`quadload_jax.rotors.mix_priority`).
+        (attitude first, then yaw, then collective thrust: :func:`quadload_jax.model.rotors.mix_priority`).
       motors: rotor speeds follow their commands through the rate-limited first-order lag of
         ``Params.motor_tau`` / ``Params.motor_rate_max`` (solved exactly within every RK4 stage).
       aero: wind, drag (``Params.vehicle_drag``, ``Params.load_drag``) and external pushes of the
-        :class:`~quadload_jax.environment.Environment`.
+        :class:`~quadload_jax.model.environment.Environment`.
       sensing: controllers act on noisy measurements (``Environment.sensing``) instead of the true state.
       latency: measurement delay, whole control periods (>= 0).
       cable: ``'rigid'`` (the paper's taut rod; a negative tension is a fatal fault), ``'hybrid'``
         (taut/slack with the switches located inside the step and a tautening jerk) or ``'elastic'`` (a
-        unilateral spring-damper); the last two carry a Cartesian load (:class:`~quadload_jax.cable.CableState`)
+        unilateral spring-damper); the last two carry a Cartesian load (:class:`~quadload_jax.model.cable.CableState`)
         and record slack as an informational status bit.
       ground: a ground plane z = 0 for the load (contact and Coulomb friction; with a hybrid or elastic
         cable) and the vehicle (it is stopped there and the run gets the fatal bit 'hit the ground').
@@ -162,7 +162,7 @@ class Log(NamedTuple):
 
 class RolloutResult(NamedTuple):
     """``log``: :class:`Log` (None with ``keep_log=False``); ``final_state``:
-    :class:`~quadload_jax.plant.State`; ``status``: int32 bitmask; ``metrics``: dict of online metrics
+    :class:`~quadload_jax.model.plant.State`; ``status``: int32 bitmask; ``metrics``: dict of online metrics
     (None unless ``episodes`` was given)."""
 
     log: Log | None

@@ -2,7 +2,7 @@
 
 World frame z up, the ground is the plane z = 0, SI units.  Every scenario is a mission (a rest-to-rest
 profile, :func:`quadload_jax.missions.square.square_mission` with one vertical edge, or the paper's square), an
-initial plant state with its :class:`~quadload_jax.cable.CableState`, and for ``release`` the time the
+initial plant state with its :class:`~quadload_jax.model.cable.CableState`, and for ``release`` the time the
 cable is detached.  They need a hybrid or elastic cable and the ground
 (``PlantModel(cable='hybrid', ground=True)``).
 
@@ -27,11 +27,11 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from . import plant
-from .cable import slack_cable_state, taut_cable_state
+from .model import plant
+from .model.cable import slack_cable_state, taut_cable_state
 from .missions.square import square_mission
 from .options import MAX_RUN_TIME, parse_options
-from .params import Params
+from .model.params import Params
 
 SCENARIOS = ("pickup", "setdown", "release")
 _DEFAULTS = {"pickup": {"rate": 0.5, "height": 1.0}, "setdown": {"rate": 0.3, "height": 1.0},

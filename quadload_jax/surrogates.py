@@ -62,8 +62,8 @@ import numpy as np
 
 from .metrics import Episodes, episodes as mission_episodes
 from .missions.square import quasi_static_tilt
-from .params import SMALL_ANGLE_LIMIT_DEG
-from .rotors import inputs_to_rotor_forces
+from .model.params import SMALL_ANGLE_LIMIT_DEG
+from .model.rotors import inputs_to_rotor_forces
 
 _DEG = 180.0 / math.pi
 _EPS_NORM_M = 1e-9  # m, inside sqrt(e_x^2 + e_y^2 + eps^2)

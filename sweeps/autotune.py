@@ -119,7 +119,7 @@ def bench_one(mode: str, controller: str, horizon: float, n_masses: int, params:
     from quadload_jax.batch import batched_rollout
     from quadload_jax.missions.square import square_mission
     from quadload_jax.paper import PAPER_MASSES
-    from quadload_jax.params import make_params
+    from quadload_jax.model.params import make_params
     from quadload_jax.rollout import SimConfig
     from quadload_jax.tune import Problem, TuneSpec
     from quadload_jax.tune.parametrisation import coordinate_names
@@ -230,7 +230,7 @@ def main(argv=None) -> int:
     set_precision(True)  # float64, as quadload tune
     from quadload_jax.gains_io import save_gains
     from quadload_jax.missions.square import mission_duration, square_mission
-    from quadload_jax.params import make_params
+    from quadload_jax.model.params import make_params
     from quadload_jax.presets import params_kwargs, preset
     from quadload_jax.tune import (BEFORE_AFTER_METRICS, before_after_rows, multipliers, print_before_after,
                                    result_meta, summarize_rows, tune, validation_seeds, write_table)

@@ -103,8 +103,8 @@ def run_case(controller: str, start: str, args, out_dir: str) -> list:
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.gains_io import save_gains
     from quadload_jax.missions.spec import parse_mission
-    from quadload_jax.params import make_params
-    from quadload_jax.plant import STATUS_FATAL
+    from quadload_jax.model.params import make_params
+    from quadload_jax.model.plant import STATUS_FATAL
     from quadload_jax.tune import evaluate_gains, gains_from_multipliers, tune, write_table
 
     f64 = jnp.float64

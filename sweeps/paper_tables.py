@@ -18,12 +18,12 @@ import sys
 
 import numpy as np
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.io import atomic_write
 from quadload_jax.missions.square import square_mission
 from quadload_jax.paper import PAPER_MASSES, PAPER_TABLE3, PAPER_TABLE4, run_comparison
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.rollout import SimConfig
 
 CONTROLLERS = ("pd", "smc", "smc-sat", "mpc", "mpc-plain")

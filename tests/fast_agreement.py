@@ -3,7 +3,7 @@ identical, no fatal run, final states within 1e-5 of the state's norm over the m
 
 import numpy as np
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 
 
 def assert_final_states_agree(fast, reference, tol=1e-5):

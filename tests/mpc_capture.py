@@ -6,11 +6,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax.controllers.common import Observation
 from quadload_jax.integrators import rk4_step
 from quadload_jax.missions.square import reference
-from quadload_jax.rotors import mix
+from quadload_jax.model.rotors import mix
 
 
 def capture_qps(params, gains, mission, init_state, controller, n_ctrl, physics_dt=1e-3):

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from quadload_jax.params import make_params
-from quadload_jax.rotors import (
+from quadload_jax.model.params import make_params
+from quadload_jax.model.rotors import (
     MIXERS,
     inputs_to_rotor_forces,
     mix,

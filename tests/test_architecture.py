@@ -22,10 +22,10 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: Floors, lowest first.  A module may import modules of its own floor or below; a name ending in '.*'
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
-    ("params", "options", "numerics", "flat_random"),
-    ("rotors", "integrators", "missions.*", "wind"),
-    ("plant", "cable", "cable_events", "flat_plant"),
-    ("controllers.*", "sensing", "environment", "fast_realism", "fast_cable"),
+    ("model", "model.params", "options", "numerics", "flat_random"),
+    ("model.rotors", "integrators", "missions.*", "model.wind"),
+    ("model.plant", "model.cable", "model.cable_events", "flat_plant"),
+    ("controllers.*", "model.sensing", "model.environment", "fast_realism", "fast_cable"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
     ("rollout", "fast_rollout"),
     ("presets", "batch", "io", "plots", "gains_io", "executables"),
@@ -177,9 +177,9 @@ def test_no_import_circle():
 
 def test_the_graph_reader_sees_a_planted_circle(monkeypatch):
     # The checks above would pass on an empty graph: show that the reader finds real edges and a circle.
-    assert "plant" in GRAPH["rollout"] and "params" in GRAPH["plant"]
+    assert "model.plant" in GRAPH["rollout"] and "model.params" in GRAPH["model.plant"]
     assert "controllers.pd" in GRAPH["controllers.registry"]
-    monkeypatch.setitem(GRAPH, "params", GRAPH["params"] | {"rollout"})
+    monkeypatch.setitem(GRAPH, "model.params", GRAPH["model.params"] | {"rollout"})
     assert _cycle() is not None
 
 

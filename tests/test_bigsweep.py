@@ -14,7 +14,8 @@ import time
 import numpy as np
 import pytest
 
-from quadload_jax import bigsweep, plant
+from quadload_jax import bigsweep
+from quadload_jax.model import plant
 from quadload_jax import sweep as qs
 from quadload_jax.cli import main as cli_main
 from quadload_jax.sweep import grid

@@ -1,4 +1,4 @@
-"""Physics of the hybrid taut/slack cable and of the elastic cable (quadload_jax.cable, .cable_events).
+"""Physics of the hybrid taut/slack cable and of the elastic cable (quadload_jax.model.cable, .cable_events).
 
 Scenario used throughout ("release"): the vehicle at (0, 0, 1) m, level, at rest, its rotors at the speed
 whose thrust holds vehicle and load in hover ((m_q + m_L) g, m_q = 1 kg, m_L = 0.3 kg, L = 0.5 m); the load
@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import plant
-from quadload_jax.cable import (CableState, cable_energy, elastic_step, make_cable_params, slack_cable_state,
+from quadload_jax.model import plant
+from quadload_jax.model.cable import (CableState, cable_energy, elastic_step, make_cable_params, slack_cable_state,
                                 sync_chart, taut_cable_state, tautening_impulse, vehicle_hit_ground)
-from quadload_jax.cable_events import hybrid_step
+from quadload_jax.model.cable_events import hybrid_step
 from quadload_jax.integrators import rk4_step
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 
 from slack_reference import simulate
 
@@ -465,7 +465,7 @@ def test_friction_stops_a_sliding_load_in_the_predicted_distance(mu):
 
 
 def test_modules_stay_small():
-    import quadload_jax.cable as a
-    import quadload_jax.cable_events as b
+    import quadload_jax.model.cable as a
+    import quadload_jax.model.cable_events as b
     for mod in (a, b):
         assert len(open(mod.__file__).read().splitlines()) < 500

@@ -22,7 +22,7 @@ from quadload_jax.controllers.registry import get_controller
 from quadload_jax.critical_mass.surface import _grid_result
 from quadload_jax.io import read_csv
 from quadload_jax.missions.square import SQUARE_DIRECTIONS, square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.rollout import LoadSchedule, load_mass_at, simulate
 from quadload_jax.schedules import initial_mass, parse_load_schedule, parse_schedule_points, schedule_masses
 
@@ -246,7 +246,7 @@ def test_drop_sweep_batched_equals_single_run():
     assert np.isnan(meta["t_change"][0])
     i = 2  # the drop at 4 s
     sched = LoadSchedule(jnp.asarray([0.0, 4.0, 4.0, 4.0]), jnp.asarray([0.3, 0.3, 0.005, 0.005]))
-    from quadload_jax import plant
+    from quadload_jax.model import plant
     from quadload_jax.rollout import SimConfig
 
     p = make_params(0.3, dtype=jnp.float64)

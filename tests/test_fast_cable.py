@@ -9,21 +9,22 @@ import numpy as np
 import pytest
 
 from fast_agreement import assert_final_states_agree
-from quadload_jax import plant, presets
+from quadload_jax import presets
+from quadload_jax.model import plant
 from quadload_jax.batch import batch_config, batch_params, hover_states, run_batch
-from quadload_jax.cable import CableState, cartesian_from_chart, slack_cable_state, taut_cable_state
-from quadload_jax.cable_events import hybrid_step
+from quadload_jax.model.cable import CableState, cartesian_from_chart, slack_cable_state, taut_cable_state
+from quadload_jax.model.cable_events import hybrid_step
 from quadload_jax.controllers.registry import get_controller
-from quadload_jax.environment import make_environment
+from quadload_jax.model.environment import make_environment
 from quadload_jax.fast_cable import current_cable, hybrid_physics_step
 from quadload_jax.fast_rollout import covers
 from quadload_jax.flat_plant import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
                                      forces_to_inputs)
 from quadload_jax.metrics import episodes
 from quadload_jax.missions.square import square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.rollout import LoadSchedule, PlantModel, SimConfig
-from quadload_jax.sensing import make_sensing
+from quadload_jax.model.sensing import make_sensing
 
 f64 = jnp.float64
 REAL = presets.preset("realistic")

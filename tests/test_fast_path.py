@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.common import Observation
 from quadload_jax.controllers.flat import FlatObservation
@@ -20,9 +20,9 @@ from quadload_jax.integrators import rk4_step
 from quadload_jax.missions.square import square_mission
 from quadload_jax.missions.spec import parse_mission
 from quadload_jax.missions.library import mission_reference
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.rollout import PlantModel, SimConfig, simulate
-from quadload_jax.rotors import mix
+from quadload_jax.model.rotors import mix
 
 f64 = jnp.float64
 

@@ -11,18 +11,19 @@ import pytest
 from fast_agreement import assert_final_states_agree
 from quadload_jax import fast_realism as fr
 from quadload_jax import flat_random as frand
-from quadload_jax import plant, presets
+from quadload_jax import presets
+from quadload_jax.model import plant
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.registry import get_controller
-from quadload_jax.environment import make_environment, make_push
+from quadload_jax.model.environment import make_environment, make_push
 from quadload_jax.fast_rollout import covers
 from quadload_jax.flat_plant import Inputs
 from quadload_jax.missions.square import square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.rollout import PlantModel, SimConfig, simulate
-from quadload_jax.rotors import mix_with, motor_speed
-from quadload_jax.sensing import make_sensing
-from quadload_jax.wind import parse_wind
+from quadload_jax.model.rotors import mix_with, motor_speed
+from quadload_jax.model.sensing import make_sensing
+from quadload_jax.model.wind import parse_wind
 
 f64 = jnp.float64
 REAL = presets.preset("realistic")

@@ -14,7 +14,7 @@ from quadload_jax.missions.heading import Heading
 from quadload_jax.missions.spec import parse_mission
 from quadload_jax.missions.library import mission_reference, scale_mission, total_duration
 from quadload_jax.controllers.common import tilt_command
-from quadload_jax.plant import rotation_matrix
+from quadload_jax.model.plant import rotation_matrix
 
 
 def _files(tmp_path):

@@ -81,7 +81,7 @@ def test_online_metrics_equal_full_log_metrics():
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.metrics import episodes, METRIC_NAMES
     from quadload_jax.missions.square import square_mission
-    from quadload_jax.params import make_params
+    from quadload_jax.model.params import make_params
     from quadload_jax.rollout import SimConfig
 
     mis = square_mission(dtype=jnp.float64)
@@ -130,7 +130,7 @@ def test_swing_settling_follows_the_envelope():
 def _steady_flight(params, a_h):
     """Vehicle attitude, thrust and cable offset of steady horizontal acceleration a_h (m/s^2), the cable at
     the quasi-static offset of :func:`quadload_jax.missions.square.quasi_static_swing`."""
-    from quadload_jax import plant
+    from quadload_jax.model import plant
     from quadload_jax.missions.square import quasi_static_swing
 
     g = float(params.gravity)
@@ -151,8 +151,8 @@ def test_quasi_static_swing_is_the_plants_steady_state():
     """With the vehicle accelerating steadily at a_h and the cable at (r, s)_qs, the plant's cable stays put
     (r'' = s'' = 0) while the vehicle accelerates at a_h: the offset is the equilibrium of the model; the load
     trails the acceleration by atan(|a_h| / g)."""
-    from quadload_jax import plant
-    from quadload_jax.params import make_params
+    from quadload_jax.model import plant
+    from quadload_jax.model.params import make_params
 
     params = make_params(0.3, dtype=jnp.float64)
     for a_h in ((0.5, 0.0), (0.0, -0.8), (1.2, 0.7)):
@@ -206,7 +206,7 @@ def settle_runs():
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.metrics import episodes
     from quadload_jax.missions.square import mission_duration, square_mission
-    from quadload_jax.params import make_params
+    from quadload_jax.model.params import make_params
     from quadload_jax.rollout import SimConfig
 
     with jax.enable_x64(True):

@@ -15,8 +15,8 @@ from quadload_jax.missions.square import reference, square_mission
 from quadload_jax.missions.spec import parse_mission, read_mission_csv
 from quadload_jax.missions.library import (min_snap, mission_reference, orbit, polynomial_mission, snap_optimal, start_point,
                                    total_duration)
-from quadload_jax.params import make_params
-from quadload_jax.plant import STATUS_FATAL, hover_state
+from quadload_jax.model.params import make_params
+from quadload_jax.model.plant import STATUS_FATAL, hover_state
 from quadload_jax.rollout import SimConfig, simulate
 
 WP = np.array([[0.0, 0.0, 1.5], [1.0, 0.0, 2.0], [1.0, 1.0, 1.5], [0.0, 1.0, 1.0]])

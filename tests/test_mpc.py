@@ -18,13 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import gains_io, plant
+from quadload_jax import gains_io
+from quadload_jax.model import plant
 from quadload_jax.controllers import kalman, mpc, qp
 from quadload_jax.controllers.common import Observation
 from quadload_jax.missions.square import reference, square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.rollout import SimConfig, rollout, simulate
-from quadload_jax.rotors import mix
+from quadload_jax.model.rotors import mix
 
 from mpc_capture import capture_qps
 from qp_reference import random_box_qp, solve_box_qp

@@ -12,10 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import integrators, numerics, plant
+from quadload_jax import integrators, numerics
+from quadload_jax.model import plant
 from quadload_jax.batch import batch_params
 from quadload_jax.integrators import rk4_step
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 
 
 def test_computed_once_is_the_identity_in_value_and_derivative():

@@ -13,16 +13,16 @@ import numpy as np
 import pytest
 from scipy.optimize import fsolve
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax.cli import main
 from quadload_jax.controllers.pd import make_pd, pd_gains
-from quadload_jax.environment import make_environment, make_push
+from quadload_jax.model.environment import make_environment, make_push
 from quadload_jax.missions.square import square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.presets import build, preset
 from quadload_jax.rollout import PlantModel, SimConfig, rollout, simulate
-from quadload_jax.sensing import make_sensing
-from quadload_jax.wind import make_wind
+from quadload_jax.model.sensing import make_sensing
+from quadload_jax.model.wind import make_wind
 
 HOVER = square_mission(edge_length=0.0, hover_time=60.0)
 

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 from quadload_jax import critical_mass as cm
-from quadload_jax import plant as plant_mod
+from quadload_jax.model import plant as plant_mod
 from quadload_jax import tune as T
 from quadload_jax.cli import main as cli_main
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.missions.square import SQUARE_DIRECTIONS, square_mission
-from quadload_jax.params import TABLE1, make_params
+from quadload_jax.model.params import TABLE1, make_params
 from quadload_jax.presets import model_of, params_kwargs, preset
 from quadload_jax.rollout import SimConfig
 

@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax.integrators import rk4_step
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 
 from reference_model import default_params, simulate_reference
 

@@ -9,10 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax.controllers.pd import make_pd, pd_gains
 from quadload_jax.missions.square import square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.batch import batch_params, hover_states, run_batch, sweep_load_masses
 from quadload_jax.metrics import episodes
 from quadload_jax.missions.square import quasi_static_tilt

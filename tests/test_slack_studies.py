@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax.cli import main
 from quadload_jax.controllers.pd import make_pd, pd_gains
 from quadload_jax.controllers.registry import controller_options, get_controller
@@ -23,7 +23,7 @@ from quadload_jax.critical_mass.evaluate import evaluate_cells, scaled_mission
 from quadload_jax.critical_mass.surface import simulated_surface, surface_rows
 from quadload_jax.integrators import batch_cond
 from quadload_jax.missions.square import mission_duration, reference
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.presets import model_of, preset
 from quadload_jax.rollout import PlantModel, SimConfig, simulate
 from quadload_jax.scenarios import parse_scenario, scenario_metrics, scenario_setup

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax.controllers.common import Observation
 from quadload_jax.controllers.smc import (
     SMCGains,
@@ -25,9 +25,9 @@ from quadload_jax.controllers.smc import (
     switching_function,
 )
 from quadload_jax.missions.square import reference, square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.rollout import SimConfig, simulate
-from quadload_jax.rotors import mix
+from quadload_jax.model.rotors import mix
 
 TOL = 1e-5  # float32 agreement for algebraic identities
 

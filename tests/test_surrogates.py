@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from quadload_jax import metrics as M
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax import surrogates as S
 from quadload_jax.missions.square import square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.rollout import Log, SimConfig, simulate
 

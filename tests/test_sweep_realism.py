@@ -19,15 +19,15 @@ from quadload_jax.cli import main as cli_main
 from quadload_jax.controllers.registry import controller_options, get_controller
 from quadload_jax.metrics import METRIC_NAMES, episodes
 from quadload_jax.missions.square import square_mission
-from quadload_jax.params import make_params
-from quadload_jax.plant import STATUS_FATAL, hover_state
+from quadload_jax.model.params import make_params
+from quadload_jax.model.plant import STATUS_FATAL, hover_state
 from quadload_jax.presets import environment_of, model_of, params_kwargs, preset
 from quadload_jax.rollout import SimConfig, simulate
-from quadload_jax.sensing import scale_noise
+from quadload_jax.model.sensing import scale_noise
 from quadload_jax.sweep import SweepSpec, grid, store
 from quadload_jax.sweep import ray as ray_runner
 from quadload_jax.sweep.spec import MANIFEST_VERSION, columns
-from quadload_jax.wind import with_mean_speed
+from quadload_jax.model.wind import with_mean_speed
 
 SHORT = ["--controllers", "pd", "--duration", "3", "--chunk-size", "8", "--no-progress"]
 # The realistic program of this file: motor lag, wind and noise axes (the environment batched), seeds.

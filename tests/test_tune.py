@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import plant
+from quadload_jax.model import plant
 from quadload_jax import tune as T
 from quadload_jax.commands import tune as tune_cmd
 from quadload_jax.commands.common import CLIError, Parser
@@ -26,7 +26,7 @@ from quadload_jax.controllers import registry
 from quadload_jax.controllers.registry import TunableParameter, get_controller
 from quadload_jax.gains_io import load_gains, save_gains
 from quadload_jax.missions.square import square_mission
-from quadload_jax.params import make_params
+from quadload_jax.model.params import make_params
 from quadload_jax.rollout import SimConfig, simulate
 
 FD_REL_SHORT = 1e-4  # relative error of the gradient vs central differences, short horizon

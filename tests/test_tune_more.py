@@ -21,8 +21,8 @@ from quadload_jax.controllers.registry import get_controller
 from quadload_jax.metrics import compute_metrics, episodes as mission_episodes
 from quadload_jax.missions.square import square_mission
 from quadload_jax.missions.library import orbit
-from quadload_jax.params import make_params
-from quadload_jax.plant import hover_state
+from quadload_jax.model.params import make_params
+from quadload_jax.model.plant import hover_state
 from quadload_jax.surrogates import rotor_forces_cmd
 from quadload_jax.rollout import SimConfig, simulate
 from quadload_jax import presets

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from quadload_jax import wind as W
+from quadload_jax.model import wind as W
 
 # ------------------------------------------------------------------------------------ deterministic field
 

@@ -25,11 +25,11 @@ from ..missions.spec import MISSION_HELP, parse_mission
 from ..options import (CPU_DEVICES_PER_CORE, MAX_LATENCY, MAX_LOG_SAMPLES, MAX_RUN_TIME, MAX_STEPS,
                        MIN_CPU_DEVICE_CAP, MIN_LOAD_MASS, REACH_MARGIN, max_cpu_devices, parse_options)
 from ..missions.library import peak_specific_thrust, total_duration
-from ..params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
+from ..model.params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
 from ..presets import (NOISE_KEYS, PRESETS, PlantPreset, environment_of, measurement_stds, model_of,
                        params_kwargs, preset)
 from ..rollout import CABLES, SimConfig, log_every_steps
-from ..wind import parse_wind
+from ..model.wind import parse_wind
 from ..sweep.grid import GridError, parse_values
 from .limits import DT_HELP, dt_float, finite_float, seed_int  # finite_float: the commands' too
 
@@ -229,7 +229,7 @@ def plant_model(args, controller, **force):
 
 
 def environment(args, dtype):
-    """The :class:`~quadload_jax.environment.Environment` of the options."""
+    """The :class:`~quadload_jax.model.environment.Environment` of the options."""
     try:
         return environment_of(plant_preset(args), dtype)
     except ValueError as e:

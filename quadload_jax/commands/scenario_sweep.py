@@ -11,7 +11,7 @@ import numpy as np
 
 from ..options import MAX_GRID_RUNS
 from ..paper import PAPER_MASSES
-from ..plant import STATUS_FATAL
+from ..model.plant import STATUS_FATAL
 from ..rollout import log_every_steps
 from ..scenarios import parse_scenario, profile_duration
 from ..sweep.grid import seed_values

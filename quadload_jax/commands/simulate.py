@@ -10,8 +10,9 @@ import os
 import jax
 import numpy as np
 
-from .. import executables, plant
-from ..cable import make_cable_params
+from .. import executables
+from ..model import plant
+from ..model.cable import make_cable_params
 from ..controllers.common import prepared_gains
 from ..controllers.registry import with_load_estimate
 from ..io import atomic_write

@@ -14,7 +14,7 @@ import numpy as np
 from ..controllers.registry import takes_switching
 from ..paper import PAPER_MASSES
 from ..missions.library import reference_samples, scale_mission
-from ..params import TABLE1
+from ..model.params import TABLE1
 from ..presets import is_stochastic
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
 from ..sweep import ray as sweep_ray

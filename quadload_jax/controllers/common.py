@@ -8,14 +8,14 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..plant import State, euler_rates
+from ..model.plant import State, euler_rates
 
 
 class Observation(NamedTuple):
     """What a controller measures at a control instant.
 
     Attributes:
-      state: the full plant :class:`~quadload_jax.plant.State` (perfect state feedback; the load's
+      state: the full plant :class:`~quadload_jax.model.plant.State` (perfect state feedback; the load's
         (r, s) is available but the cascades of the paper do not use it).
       accel: vehicle acceleration, world frame, m/s^2, (3,) (as an accelerometer plus known gravity
         gives it; the rollout takes it from the velocity over the last physics step).

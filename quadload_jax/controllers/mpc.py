@@ -27,7 +27,7 @@ their Jacobi scaling, step and momentum (:mod:`quadload_jax.controllers.qp`).
 
 Bounds: |theta|, |phi| <= ``tilt_limit`` (6 deg: the small-angle range of Sec. 3.3);
 G in [(thrust_min - 1) g, (1 - thrust_margin) U1_max / m - g] with U1_max = 4 b w_max^2 (the rotors'
-total, :func:`quadload_jax.params.max_total_thrust`); the margin is kept for the differential thrust.
+total, :func:`quadload_jax.model.params.max_total_thrust`); the margin is kept for the differential thrust.
 Torques: with U1 given, each rotor has headroom h = min(U1/4, F_max - U1/4) (rotors.py: F_1,3 =
 U1/4 -+ U2/2 + U4/(4c), F_2,4 = U1/4 -+ U3/2 - U4/(4c), c = d/b), shared as |U2|, |U3| <= 2 (1 - yaw_share) h
 and |U4| <= 4 c yaw_share h, so any input inside the box is realisable by the rotors.
@@ -63,8 +63,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import GRAVITY, SMALL_ANGLE_LIMIT, TABLE1, max_total_thrust
-from ..plant import euler_rates
+from ..model.params import GRAVITY, SMALL_ANGLE_LIMIT, TABLE1, max_total_thrust
+from ..model.plant import euler_rates
 from . import kalman, qp
 from .common import Controller, Observation, yaw_frame
 from .condensed import condense, move_matrix  # noqa: F401  (also mpc.condense, mpc.move_matrix)

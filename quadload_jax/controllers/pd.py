@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ..plant import euler_rates
+from ..model.plant import euler_rates
 from .common import Controller, Observation, command_with_rate, tilt_command
 from .flat import flat_pd
 

@@ -14,7 +14,7 @@ accelerations in m/s^2): U1 = m (g + a_z)/(cos phi cos theta), phi_d = asin(-m a
 theta_d = asin(m a_x/(U1 cos phi_d)), with m = m_q + ``load_mass_estimate``.
 
 Attitude level, Eq. 12 corrected (+k sw(S), each input with its own surface, the right gyroscopic
-product, Euler-angle rates from :func:`~quadload_jax.plant.euler_rates`):
+product, Euler-angle rates from :func:`~quadload_jax.model.plant.euler_rates`):
 
     U2 = (I_x/l) (k_phi   sw(S_phi)   - (I_y - I_z)/I_x thetadot psidot + phidd_d   + lam_phi   de_phi)
     U3 = (I_y/l) (k_theta sw(S_theta) - (I_z - I_x)/I_y phidot psidot   + thetadd_d + lam_theta de_theta)
@@ -76,7 +76,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..plant import euler_rates
+from ..model.plant import euler_rates
 from .common import Controller, Observation, command_with_rate, tilt_command
 from .flat import SWITCHING_MODES, flat_smc, switching_function  # noqa: F401  (re-exported)
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..params import GRAVITY, TABLE1, lift_limit
+from ..model.params import GRAVITY, TABLE1, lift_limit
 
 #: Peak acceleration of the paper's profile (1.0 m edge, 2.5 s + 10 s + 2.5 s), m/s^2.
 PAPER_ACCEL = 0.032

@@ -12,11 +12,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import plant as plant_mod
+from ..model import plant as plant_mod
 from ..batch import batch_params, hover_states, run_batch, slice_log
 from ..metrics import episodes as mission_episodes
 from ..missions.square import Mission, mission_duration, quasi_static_tilt, square_mission
-from ..params import GRAVITY, Params, make_params
+from ..model.params import GRAVITY, Params, make_params
 from ..presets import PlantPreset, params_kwargs
 from ..rollout import SimConfig, log_every_steps
 from ..schedules import LoadSchedule

@@ -9,7 +9,7 @@ and missions batched); each run is reduced in the same call to a few scalars and
 
 The plant is a :class:`~quadload_jax.presets.PlantPreset` (default the paper's ideal one): its static
 :class:`~quadload_jax.rollout.PlantModel` goes into the SimConfig, its parameters into every cell's
-:class:`~quadload_jax.params.Params`, its :class:`~quadload_jax.environment.Environment` is shared by every
+:class:`~quadload_jax.model.params.Params`, its :class:`~quadload_jax.model.environment.Environment` is shared by every
 cell, and so is the random key ``jax.random.PRNGKey(seed)``: every cell of a search sees the same noise
 sequence (common random numbers), so pass/fail differences between cells come from the cells, not the draws.
 An optional settle hover (``settle_time`` s at the start, :func:`~quadload_jax.missions.square.square_mission`)
@@ -30,12 +30,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import plant as plant_mod
+from ..model import plant as plant_mod
 from ..batch import batch_params, batched_rollout, hover_states
 from ..missions.square import SQUARE_DIRECTIONS, Mission, square_mission
 from ..missions.library import (mission_reference, motion_end, peak_acceleration, reference_samples, scale_mission,
                         start_point, total_duration)
-from ..params import Params, make_params, rotor_speed_for_thrust
+from ..model.params import Params, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs, preset
 from ..rollout import PlantModel, SimConfig, log_every_steps
 

@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..params import Params, make_params
+from ..model.params import Params, make_params
 from ..presets import PlantPreset
 from .analytic import critical_motion_mass, critical_vertical_mass, hover_limit
 from .evaluate import Criterion, evaluate_cells, mission_config, plant_inputs, surface_config, surface_mission

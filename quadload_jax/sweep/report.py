@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 
-from .. import plant
+from ..model import plant
 from ..batch import slice_log
 from ..metrics import METRIC_NAMES
 from ..paper import print_tables

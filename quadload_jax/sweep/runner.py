@@ -16,7 +16,7 @@ mode, which the caller (the command line, or a Ray worker's environment) turns o
 The plant is the spec's preset (:mod:`quadload_jax.presets`): its parameters (``params_kwargs``), its
 static :class:`~quadload_jax.rollout.PlantModel` for the controller's period (a feature compiled in when a
 grid axis reaches it: a motor time constant, wind speed or noise scale > 0) and its
-:class:`~quadload_jax.environment.Environment`, batched over the members only when a wind-speed or
+:class:`~quadload_jax.model.environment.Environment`, batched over the members only when a wind-speed or
 noise-scale axis varies it.  A model other than the ideal one gets a ``jax.random.PRNGKey(seed)`` per
 member (the member's ``seed``, or the spec's); the ideal model runs exactly the program it always did.
 """
@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import executables, plant
+from .. import executables
+from ..model import plant
 from ..batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch
 from ..controllers.common import Observation, prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
@@ -41,11 +42,11 @@ from ..missions.square import square_mission
 from ..missions.spec import parse_mission
 from ..missions.library import mission_reference, peak_acceleration, scale_mission, start_point, start_yaw
 from ..paper import result_fields
-from ..params import Params, make_params, max_total_thrust, rotor_speed_for_thrust
+from ..model.params import Params, make_params, max_total_thrust, rotor_speed_for_thrust
 from ..presets import environment_of, model_of, params_kwargs
 from ..rollout import SimConfig
-from ..sensing import scale_noise
-from ..wind import with_mean_speed
+from ..model.sensing import scale_noise
+from ..model.wind import with_mean_speed
 from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PEAK_ACCEL,
                    PLANT_COLUMNS, MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
 from .spec import PLANT, SweepSpec, plant_to_json

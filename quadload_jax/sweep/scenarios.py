@@ -32,14 +32,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import plant as plant_mod
+from ..model import plant as plant_mod
 from ..batch import batched_rollout
 from ..controllers.common import prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
 from ..gains_io import dict_to_gains
 from ..io import csv_text
 from ..missions.square import mission_duration
-from ..params import make_params
+from ..model.params import make_params
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs
 from ..rollout import SimConfig, log_every_steps
 from ..scenarios import SCENARIO_METRICS, Scenario, scenario_metrics, scenario_setup

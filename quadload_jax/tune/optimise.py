@@ -17,11 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import plant as plant_mod
+from ..model import plant as plant_mod
 from ..missions.square import Mission, square_mission
 from ..missions.library import total_duration
 from ..paper import PAPER_MASSES
-from ..params import Params, make_params
+from ..model.params import Params, make_params
 from ..presets import PlantPreset, environment_of, is_stochastic, measurement_stds, model_of, params_kwargs
 from ..rollout import SimConfig
 from ..surrogates import Temperatures

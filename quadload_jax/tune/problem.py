@@ -36,7 +36,7 @@ from ..batch import batch_params, batched_rollout, hover_states
 from ..controllers.registry import REGISTRY, controller_family, controller_options, get_controller
 from ..metrics import Episodes, compute_metrics, episodes as mission_episodes
 from ..missions.square import Mission
-from ..params import Params
+from ..model.params import Params
 from ..rollout import SimConfig
 from ..surrogates import SurrogateWindows, Temperatures, soft_max, surrogate_metrics, windows_for
 from .objectives import smooth_objectives
@@ -245,7 +245,7 @@ class Problem:
       mission: the reference mission.
       config: :class:`~quadload_jax.rollout.SimConfig` of the tuning horizon (its ``model`` the plant's).
       base_gains: starting gains (default: Table 2 for ``spec.controller``), theta = 0.
-      environment: :class:`~quadload_jax.environment.Environment` shared by the runs (None: perfect
+      environment: :class:`~quadload_jax.model.environment.Environment` shared by the runs (None: perfect
         sensing, calm air).
       keys: (B, 2) ``jax.random`` keys, one per mass (None: every run ``PRNGKey(0)``).
       overrides: per-member plant parameters ``{name: (B, ...) array}`` (a randomised plant,

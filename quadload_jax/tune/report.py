@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from .. import plant as plant_mod
+from ..model import plant as plant_mod
 import jax
 import jax.numpy as jnp
 
@@ -30,7 +30,7 @@ from ..io import write_csv
 from ..metrics import METRIC_NAMES, episodes as mission_episodes
 from ..missions.square import Mission
 from ..missions.library import total_duration
-from ..params import Params
+from ..model.params import Params
 from ..presets import PlantPreset, environment_of, measurement_stds, model_of
 from ..rollout import SimConfig
 from .optimise import TuneResult

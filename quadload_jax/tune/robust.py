@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..options import parse_options
-from ..params import Params
+from ..model.params import Params
 
 #: Parameters a spread may randomise: name -> (what it is, whether the plant model must enable it).
 RANDOMISABLE = {

@@ -1,14 +1,14 @@
 """Cable models beyond the rigid rod: the pieces of a hybrid taut/slack cable and an elastic cable.
 
-World frame {W}: x, y horizontal, **z up**, gravity ``-g e_z``, SI units (as :mod:`quadload_jax.plant`).
+World frame {W}: x, y horizontal, **z up**, gravity ``-g e_z``, SI units (as :mod:`quadload_jax.model.plant`).
 The cable runs from the vehicle's centre of gravity to the point load; ``d = p_L - p_q`` is the cable
 vector (vehicle -> load), ``n = d / |d|``.
 
-Hybrid cable (the step is :func:`quadload_jax.cable_events.hybrid_step`): a mode flag plus two charts.
+Hybrid cable (the step is :func:`quadload_jax.model.cable_events.hybrid_step`): a mode flag plus two charts.
 
-* **taut**: the plant :class:`~quadload_jax.plant.State` is authoritative and evolves by
-  :func:`quadload_jax.plant.vector_field` unchanged (the rigid-rod model, load at ``pos + (r, s, -zeta)``);
-  the :class:`CableState`'s load fields mirror :func:`~quadload_jax.plant.load_position` / ``_velocity``.
+* **taut**: the plant :class:`~quadload_jax.model.plant.State` is authoritative and evolves by
+  :func:`quadload_jax.model.plant.vector_field` unchanged (the rigid-rod model, load at ``pos + (r, s, -zeta)``);
+  the :class:`CableState`'s load fields mirror :func:`~quadload_jax.model.plant.load_position` / ``_velocity``.
 * **slack**: the load is a free point mass; ``CableState.load_pos`` / ``load_vel`` are authoritative and
   the State's ``cable`` = ``(load_pos - pos)[:2]``, ``cable_rate`` = ``(load_vel - vel)[:2]`` (kept
   consistent for logging and controllers; they are no longer a chart: ``|d| <= L`` and the load may be
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import plant
-from .integrators import rk4_stages
+from ..integrators import rk4_stages
 from .params import Params
 from .plant import PlantAux, State
 from .rotors import rotor_speeds_to_inputs
@@ -162,7 +162,7 @@ def tautening_impulse(m_q, m_l, v_q, v_l, n, e):
 
 def _vehicle(params: Params, state: State, rotor_speeds, external):
     """Rotor inputs, thrust (world), the vehicle's non-cable force F_q (thrust, push, drag), euler and
-    body-rate derivatives: the equations of :func:`quadload_jax.plant.vector_field` without the cable."""
+    body-rate derivatives: the equations of :func:`quadload_jax.model.plant.vector_field` without the cable."""
     inputs = rotor_speeds_to_inputs(params, rotor_speeds)
     trig = (jnp.cos(state.euler), jnp.sin(state.euler))
     thrust_world = inputs[0] * plant.thrust_direction(state.euler, trig)
@@ -205,13 +205,13 @@ def free_vector_field(params: Params, state: State, load_pos, load_vel, rotor_sp
       state: vehicle State (its cable fields are not read).
       load_pos, load_vel: load position m and velocity m/s, world frame, (3,).
       rotor_speeds: (4,) rad/s.
-      external: :class:`~quadload_jax.plant.External` or None, used as by ``plant.vector_field``: the
+      external: :class:`~quadload_jax.model.plant.External` or None, used as by ``plant.vector_field``: the
         vehicle feels ``quad_force`` and ``body_frame_drag``, the load ``load_force`` and
         ``load_drag_force`` (relative to the wind).
 
     Returns:
       ``((d_state, d_load_pos, d_load_vel), aux)``: d_state a State of derivatives (``cable`` and
-      ``cable_rate`` as those of ``(load - vehicle)[:2]``), aux a :class:`~quadload_jax.plant.PlantAux`
+      ``cable_rate`` as those of ``(load - vehicle)[:2]``), aux a :class:`~quadload_jax.model.plant.PlantAux`
       with ``cable_tension = 0`` and ``zeta_sq = -d_z |d_z|`` (m^2, > 0 while the load is below the vehicle,
       as the chart's L^2 - r^2 - s^2 is when taut).
     """

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .controllers.common import Observation
+from ..controllers.common import Observation
 
 
 class Sensing(NamedTuple):

@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .numerics import computed_once
+from ..numerics import computed_once
 from .params import SMALL_ANGLE_LIMIT, Params
 from .rotors import rotor_speeds_to_inputs
 from .wind import safe_norm
@@ -229,7 +229,7 @@ def vector_field(params: Params, state: State, rotor_speeds, external: External 
     Args:
       params: plant parameters (scalar leaves; vmap for batches).
       state: current :class:`State`.
-      rotor_speeds: (4,) rad/s, already within [0, w_max] (see :func:`quadload_jax.rotors.mix`).
+      rotor_speeds: (4,) rad/s, already within [0, w_max] (see :func:`quadload_jax.model.rotors.mix`).
       external: wind and external forces (:class:`External`); ``None`` is the paper's model: no drag, no
         external force (the same floating-point operations as without the argument).  With it, the
         vehicle feels ``quad_force`` and the linear drag :func:`body_frame_drag`, the load ``load_force``

@@ -1,17 +1,17 @@
 """The hybrid taut/slack cable's fixed step: transitions located inside the step (:func:`hybrid_step`).
 
-Frames, units and the two modes: :mod:`quadload_jax.cable`.  One step of length dt from local time 0:
+Frames, units and the two modes: :mod:`quadload_jax.model.cable`.  One step of length dt from local time 0:
 
-* **taut start**: an RK4 step of :func:`quadload_jax.plant.vector_field` (the rigid-rod model, unchanged:
+* **taut start**: an RK4 step of :func:`quadload_jax.model.plant.vector_field` (the rigid-rod model, unchanged:
   without a transition the result is today's step, same arithmetic).  If the tension at the start or at
   the end of the step is negative, the zero of T(tau) -- T evaluated at the end of a taut RK4 sub-step of
   length tau -- is located on [0, dt] by ``iterations`` Illinois (modified regula falsi) iterations,
   keeping the side where T >= 0; the state there is converted to the Cartesian load and the free dynamics
   are integrated over the rest of the step by one RK4 sub-step.
-* **slack start**: an RK4 step of :func:`quadload_jax.cable.free_vector_field`.  If ``|d|^2 - L^2 > 0`` at
+* **slack start**: an RK4 step of :func:`quadload_jax.model.cable.free_vector_field`.  If ``|d|^2 - L^2 > 0`` at
   the end, its zero (after free RK4 sub-steps) is located the same way, keeping the side ``|d| <= L``; the
   positions are put on ``|d| = L`` (moved along n, the centre of mass kept: this removes the root
-  finder's residual), the impulse :func:`quadload_jax.cable.tautening_impulse` is applied, and the rest of
+  finder's residual), the impulse :func:`quadload_jax.model.cable.tautening_impulse` is applied, and the rest of
   the step is integrated taut (plastic: e = 0, or a rebound ``e u <= g dt`` too small to matter -- this
   ends the infinite sequence of ever smaller bounces an e > 0 would give -- for a load below the vehicle,
   u >= 0) or free again (e > 0: the load rebounds).
@@ -22,7 +22,7 @@ Frames, units and the two modes: :mod:`quadload_jax.cable`.  One step of length 
   end (to rounding).  A load that reaches the cable length above the vehicle's horizontal plane
   (``d_z > -ZMIN L``, where the taut chart does not exist) stays in the Cartesian mode, held by these
   impulses.
-* With ``friction`` given, the ground (:func:`quadload_jax.cable.ground_contact`) acts on the Cartesian
+* With ``friction`` given, the ground (:func:`quadload_jax.model.cable.ground_contact`) acts on the Cartesian
   load at the end of the step; a taut load that ends below z = 0 goes slack first.
 
 Branches are ``lax.cond`` (only the taken one runs under plain jit; under ``vmap`` both run and are
@@ -47,7 +47,7 @@ from jax import lax
 from . import plant
 from .cable import (CableState, cartesian_from_chart, chart_from_cartesian, free_vector_field, ground_contact,
                     sync_chart, tautening_impulse)
-from .integrators import batch_cond, rk4_rolled, tree_where as _tree_where
+from ..integrators import batch_cond, rk4_rolled, tree_where as _tree_where
 from .params import Params
 from .plant import State
 from .wind import safe_norm as _norm
@@ -137,8 +137,8 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
 
     Args:
       params: plant parameters (vmap for batches).
-      state: the plant :class:`~quadload_jax.plant.State` (authoritative while taut).
-      cstate: :class:`~quadload_jax.cable.CableState` (its load authoritative while slack).
+      state: the plant :class:`~quadload_jax.model.plant.State` (authoritative while taut).
+      cstate: :class:`~quadload_jax.model.cable.CableState` (its load authoritative while slack).
       rotor_speeds_at: ``tl -> (4,)`` rotor speeds rad/s at local time tl in [0, dt] (e.g. the motor lag
         ``motor_speed(w0, cmd, tau, rate, tl)``, or a constant).
       dt: step, s.
@@ -153,7 +153,7 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
 
     Returns:
       ``(new_state, new_cstate, aux, events)``: the State and CableState after the step (each mode's
-      fields consistent with the other's), the :class:`~quadload_jax.plant.PlantAux` of the step's first
+      fields consistent with the other's), the :class:`~quadload_jax.model.plant.PlantAux` of the step's first
       stage in the mode it started in (``cable_tension`` clipped at 0: a negative taut tension only
       triggers the switch), and :class:`CableEvents`.
     """

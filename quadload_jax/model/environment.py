@@ -52,8 +52,8 @@ def no_push(dtype=None) -> Push:
 
 
 class Environment(NamedTuple):
-    """Everything outside the vehicle: ``sensing`` (:class:`~quadload_jax.sensing.Sensing`), ``wind``
-    (:class:`~quadload_jax.wind.Wind`) and ``push`` (:class:`Push`)."""
+    """Everything outside the vehicle: ``sensing`` (:class:`~quadload_jax.model.sensing.Sensing`), ``wind``
+    (:class:`~quadload_jax.model.wind.Wind`) and ``push`` (:class:`Push`)."""
 
     sensing: Sensing
     wind: wind_mod.Wind
@@ -71,7 +71,7 @@ def make_environment(sensing: Sensing | None = None, wind=None, push: Push | Non
 
 
 def external_at(env: Environment, t, gust_velocity) -> External:
-    """The :class:`~quadload_jax.plant.External` input at time ``t`` s: the wind field at ``t`` plus the
+    """The :class:`~quadload_jax.model.plant.External` input at time ``t`` s: the wind field at ``t`` plus the
     turbulence ``gust_velocity`` (3,) m/s (held over the control period), and the push if active."""
     on = (t >= env.push.start) & (t < env.push.stop)
     return External(
