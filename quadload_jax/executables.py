@@ -40,11 +40,12 @@ import os
 import platform
 import stat
 import sys
-import time
 from functools import lru_cache
 
 import jax
 import numpy as np
+
+from .io import atomic_write, remove_stale_temporaries
 
 #: Format of an entry; a different one is never loaded.
 FORMAT = 2
@@ -55,7 +56,6 @@ MAX_ENTRIES = 64
 #: An entry larger than this is not read (bytes).
 MAX_ENTRY_BYTES = 512 * 2**20
 SUFFIX = ".exported"
-TMP_SUFFIX = ".tmp"
 #: A temporary file older than this (s) is a killed save's and is removed.
 STALE_TMP_S = 600.0
 
@@ -105,28 +105,11 @@ def _checked_store(path: str) -> str | None:
     if reason is not None:
         print(f"quadload: compiled programs not stored ({reason})", file=sys.stderr)
         return None
-    remove_stale_temporaries(path)
-    return path
-
-
-def remove_stale_temporaries(directory: str, max_age_s: float = STALE_TMP_S) -> int:
-    """Remove the temporary files of killed saves (older than ``max_age_s``) from ``directory``; how many."""
-    n = 0
-    now = time.time()
     try:
-        names = os.listdir(directory)
+        remove_stale_temporaries(path, STALE_TMP_S)
     except OSError:
-        return 0
-    for name in names:
-        if name.endswith(TMP_SUFFIX):
-            p = os.path.join(directory, name)
-            try:
-                if now - os.lstat(p).st_mtime > max_age_s:
-                    os.remove(p)
-                    n += 1
-            except OSError:
-                pass
-    return n
+        pass
+    return path
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -385,23 +368,15 @@ def drop(key: str) -> None:
 
 
 def save(key: str, exported) -> bool:
-    """Store ``exported`` under ``key`` (written whole, 0600, then renamed into place); False when it cannot
-    be (the store off, a write error)."""
+    """Store ``exported`` under ``key`` (written whole, 0600, then renamed into place:
+    :func:`quadload_jax.io.atomic_write`); False when it cannot be (the store off, a write error)."""
     path = _path(key)
     if path is None:
         return False
-    tmp = f"{path}.{os.getpid()}{TMP_SUFFIX}"
     try:
         payload = bytes(exported.serialize())
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o600)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(MAGIC + _header(key, payload) + payload)
-        os.replace(tmp, path)
+        atomic_write(path, MAGIC + _header(key, payload) + payload, mode=0o600)
     except Exception:  # noqa: BLE001 - not storable: the next run exports it again
-        try:
-            os.remove(tmp)
-        except OSError:
-            pass
         return False
     _evict(os.path.dirname(path))
     return True

@@ -13,6 +13,7 @@ import csv
 import io
 import os
 import tempfile
+import time
 
 #: Prefix of the temporary files of :func:`atomic_write`.
 TMP_PREFIX = ".tmp-"
@@ -45,13 +46,14 @@ def _fsync_dir(path: str) -> None:
         os.close(fd)
 
 
-def atomic_write(path, data) -> str:
+def atomic_write(path, data, *, mode: int | None = None) -> str:
     """Write ``data`` to ``path`` atomically; returns the absolute path.
 
     Args:
       path: the target file (its directory must exist).
       data: ``bytes``, ``str`` (UTF-8), or a callable ``write(fh)`` that writes to a binary file object
         (e.g. ``lambda fh: np.savez(fh, **arrays)`` or a Matplotlib ``savefig``).
+      mode: the file's permissions (default: an ordinary file's, ``0666`` less the umask).
     """
     path = os.path.abspath(os.fspath(path))
     parent = os.path.dirname(path)
@@ -64,7 +66,7 @@ def atomic_write(path, data) -> str:
                 fh.write(data.encode() if isinstance(data, str) else data)
             fh.flush()
             os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; give it an ordinary file's mode
+        os.chmod(tmp, 0o666 & ~_UMASK if mode is None else mode)  # mkstemp makes it private
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -74,14 +76,20 @@ def atomic_write(path, data) -> str:
     return path
 
 
-def remove_stale_temporaries(directory) -> int:
-    """Delete the temporary files that killed :func:`atomic_write` calls left in ``directory``; returns
-    how many."""
+def remove_stale_temporaries(directory, max_age_s: float | None = None) -> int:
+    """Delete the temporary files that killed :func:`atomic_write` calls left in ``directory`` (only those
+    older than ``max_age_s`` where given: a directory other processes write too); returns how many."""
     n = 0
+    now = time.time()
     for name in os.listdir(directory):
         if name.startswith(TMP_PREFIX):
-            os.unlink(os.path.join(directory, name))
-            n += 1
+            p = os.path.join(directory, name)
+            try:
+                if max_age_s is None or now - os.lstat(p).st_mtime > max_age_s:
+                    os.unlink(p)
+                    n += 1
+            except FileNotFoundError:  # another process's, renamed or removed meanwhile
+                pass
     return n
 
 

@@ -201,7 +201,9 @@ def test_the_directory_is_made_private_and_stray_temporaries_are_removed(tmp_pat
     os.makedirs(cache / "programs")
     os.chmod(cache, 0o700)
     os.chmod(cache / "programs", 0o700)
-    stray = cache / "programs" / ("0" * 64 + ".exported.123.tmp")
+    from quadload_jax.io import TMP_PREFIX
+
+    stray = cache / "programs" / (TMP_PREFIX + "killed.exported")
     stray.write_bytes(b"half a program")
     old = time.time() - 2 * executables.STALE_TMP_S
     os.utime(stray, (old, old))
