@@ -1,13 +1,13 @@
-"""One short accelerator check of the rollout: the fast path against the reference implementation on the
-default JAX device, then the sweep's throughput there.  Runs on any host (on a CPU-only one it checks the
-CPU); meant for a GPU host, where nothing else in the project needs one:
+"""One short accelerator check of the rollout: the closed loop on the default JAX device against the same loop
+on the host's CPU, then the sweep's throughput there.  Runs on any host (on a CPU-only one it compares the CPU
+with itself); meant for a GPU host, where nothing else in the project needs one:
 
     python benchmarks/gpu_check.py --out runs/gpu          # ~2-4 min on a GPU, compile included
 
 1. Agreement (float32, PD): the paper's plant, 256 load masses x 10 s, and the realistic preset (hybrid cable,
-   ground, noise, latency), 64 masses x 2 s: statuses of the two paths equal and final states within 1e-5 of the
-   state's norm on normal runs (no fault, no actuator limit: the criterion the CPU tests hold); the saturating
-   runs' figures are reported beside.
+   ground, noise, latency), 64 masses x 2 s: statuses on the two devices equal and final states within 1e-5 of
+   the state's norm on normal runs (no fault, no actuator limit); the saturating runs' figures are reported
+   beside.
 2. Throughput: ``python benchmarks/bench_throughput.py --quick --out OUT/throughput`` (one device).
 
 Writes ``OUT/gpu_check.json`` (device, the agreement figures) beside the throughput files.
@@ -48,14 +48,15 @@ def _agreement(plant_name: str, n: int, duration: float) -> dict:
     env = make_environment(sensing=make_sensing(dtype=f32, **pre.noise), dtype=f32)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(n))
     out = {}
-    for fast in (True, False):
-        cfg = SimConfig(duration=duration, fast=fast, fast_min_batch=1, fast_hybrid_min_steps=0,
-                        model=presets.model_of(pre, 1e-3))
+    cfg = SimConfig(duration=duration, model=presets.model_of(pre, 1e-3))
+    for on_device, dev in ((True, jax.devices()[0]), (False, jax.devices("cpu")[0])):
+        args = jax.device_put((pb, gains, mission, s0, env, keys), dev)
         t0 = time.perf_counter()
-        res = run_batch(pb, gains, mission, s0, ctrl, cfg, environment=env, key=keys, batch_key=True)
+        res = run_batch(args[0], args[1], args[2], args[3], ctrl, cfg, environment=args[4], key=args[5],
+                        batch_key=True)
         jax.block_until_ready(res.status)
         final = np.concatenate([np.asarray(leaf[:, -1]).reshape(n, -1) for leaf in res.log[1:7]], axis=1)
-        out[fast] = (np.asarray(res.status), final.astype(np.float64), time.perf_counter() - t0)
+        out[on_device] = (np.asarray(res.status), final.astype(np.float64), time.perf_counter() - t0)
     status = out[False][0]
     # normal runs: no fault and no actuator limit (a saturating run may differ by the float32-vs-float64 change)
     limits = plant.STATUS_FATAL | plant.STATUS_SATURATED | plant.STATUS_THRUST_GIVEN_UP | plant.STATUS_TORQUE_GIVEN_UP
@@ -68,7 +69,7 @@ def _agreement(plant_name: str, n: int, duration: float) -> dict:
             "saturating_runs": int(sat.sum()),
             "saturating_statuses_equal": int(np.sum(out[True][0][sat] == status[sat])),
             "max_rel_final_state_saturating": float(rel[sat].max()) if sat.any() else None,
-            "wall_fast_s": out[True][2], "wall_reference_s": out[False][2]}
+            "wall_device_s": out[True][2], "wall_cpu_s": out[False][2]}
 
 
 def main(argv=None) -> int:
@@ -89,7 +90,7 @@ def main(argv=None) -> int:
                f"max difference {r['max_rel_final_state_saturating']:.2e}" if r["saturating_runs"] else "")
         print(f"  {r['plant']:<9} {r['members']} x {r['duration_s']:g} s: {r['normal_runs']} normal runs, statuses "
               f"equal {r['statuses_equal']}, max relative final-state difference {r['max_rel_final_state']:.2e} "
-              f"(target 1e-5){sat}; wall fast {r['wall_fast_s']:.1f} s, reference {r['wall_reference_s']:.1f} s",
+              f"(target 1e-5){sat}; wall device {r['wall_device_s']:.1f} s, CPU {r['wall_cpu_s']:.1f} s",
               flush=True)
     with open(os.path.join(args.out, "gpu_check.json"), "w") as fh:
         json.dump(report, fh, indent=2)

@@ -89,17 +89,6 @@ class BatchResult(NamedTuple):
     log: Any
 
 
-def batch_config(config: SimConfig, members: int) -> SimConfig:
-    """The configuration a batch of ``members`` runs runs with: ``fast=False`` where the fast path would not
-    pay (fewer than ``config.fast_min_batch`` members; with the hybrid cable, fewer member-steps than
-    ``config.fast_hybrid_min_steps``), else ``config`` itself."""
-    if members < config.fast_min_batch:  # too few members for the fast path to pay
-        return config._replace(fast=False)
-    if config.model.cable == "hybrid" and members * config.n_steps() < config.fast_hybrid_min_steps:
-        return config._replace(fast=False)  # its longer compile would not pay (SimConfig)
-    return config
-
-
 def batched_rollout(
     params: Params,
     gains,
@@ -137,8 +126,6 @@ def batched_rollout(
     With ``episodes`` the metrics are accumulated online; with ``keep_log=False`` memory does not grow with
     the number of time steps.
     """
-
-    config = batch_config(config, jnp.shape(init_state.vel)[0])
 
     def one(p, g, m, s0, sched, env, k, c0, rel):
         res = rollout(p, g, m, s0, controller, config, episodes=episodes, keep_log=keep_log, band_deg=band_deg,

@@ -1,4 +1,4 @@
-"""The hybrid taut/slack cable and the ground on the fast path: flat steps for the taut and the slack mode, and
+"""The hybrid taut/slack cable and the ground in the rollout: flat steps for the taut and the slack mode, and
 the reference's event step (:func:`quadload_jax.model.cable_events.hybrid_step`) only for the steps and members that
 have an event.
 
@@ -22,8 +22,7 @@ Without an event the result is the reference's arithmetic reformulated on scalar
 largest of the stage and end tensions, the impulse zero).  The :class:`~quadload_jax.model.cable.CableState` in the
 carry holds the Cartesian load while slack; while taut the chart is authoritative and its
 ``load_pos``/``load_vel`` are those of the last step that ran the reference (:func:`current_cable` gives what
-the reference keeps every step).  ``SimConfig.fast_hybrid_min_steps`` keeps small batches on the reference
-path: this program holds the reference's event step as well and compiles longer.
+the reference keeps every step).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The real vehicle's parts on scalars, for the fast path (:mod:`quadload_jax.fast_rollout`).
+"""The real vehicle's parts on scalars, for the rollout (:mod:`quadload_jax.rollout`).
 
 Each function here is the flat form of a reference function -- the same formula, written on scalar leaves so a
 vmapped batch stays a structure of contiguous (B,) arrays -- and ``tests/test_fast_realism.py`` holds it to

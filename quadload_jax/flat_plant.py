@@ -1,4 +1,5 @@
-"""The paper's plant written on scalars: the rollout's fast path (``plant.vector_field`` stays the specification).
+"""The paper's plant written on scalars: what the rollout integrates (``plant.vector_field`` is the same equation
+on vectors, for a single state and the log's samples).
 
 Under ``jax.vmap`` a function of (3,) vectors becomes one of (B, 3) arrays: every ``x[0]`` is a strided
 read and every ``jnp.stack`` a copy, and XLA's CPU kernels vectorise poorly across such layouts.  Here every
@@ -238,16 +239,18 @@ def _axpy(a, dy: FlatState, y: FlatState) -> FlatState:
 def flat_rk4_step(k: FlatConstants, y: FlatState, u, dt, trig0: Trig | None = None, ext=None,
                   stage_aux: bool = False):
     """One classical RK4 step of :func:`flat_vector_field`: ``(y_next, FlatAux)`` (the aux of the first stage;
-    with ``stage_aux`` (static) a 4-tuple of every stage's, times 0, dt/2, dt/2, dt).
+    with ``stage_aux`` (static) a 4-tuple of every stage's, times 0, dt/2, dt/2, dt).  ``k``: the
+    :class:`FlatConstants`, or a 3-tuple of them at the stage times 0, dt/2 and dt (a scheduled load).
 
     ``u``: the :class:`Inputs` held over the step, or a 3-tuple of them at the stage times 0, dt/2 and dt
     (motor dynamics).  ``ext``: None, or a 3-tuple of :class:`FlatExternal` at those times.  ``trig0``:
     :func:`attitude_trig` of ``y`` when the caller has it already."""
     us = (u, u, u) if isinstance(u, Inputs) else tuple(u)
+    ks = (k, k, k) if isinstance(k, FlatConstants) else tuple(k)
     exts = (None, None, None) if ext is None else tuple(ext)
 
     def stage(yy, j, trig=None):
-        dy, aux = flat_vector_field(k, yy, us[j], attitude_trig(yy) if trig is None else trig, exts[j])
+        dy, aux = flat_vector_field(ks[j], yy, us[j], attitude_trig(yy) if trig is None else trig, exts[j])
         return dy._replace(**{f: computed_once(getattr(dy, f)) for f in _MARKED}), aux
 
     k1, aux = stage(y, 0, trig0)

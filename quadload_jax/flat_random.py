@@ -1,6 +1,6 @@
-"""``jax.random``'s threefry draws on scalar keys, bit for bit, for the fast path's noise.
+"""``jax.random``'s threefry draws on scalar keys, bit for bit, for the rollout's noise.
 
-The fast path draws measurement noise and turbulence at every control instant of every member.  Through
+The rollout draws measurement noise and turbulence at every control instant of every member.  Through
 ``jax.random`` each draw is a chain of threefry-2x32 hashes that XLA's CPU backend runs as a rolled loop of
 five iterations per hash (JAX lowers the hash so on CPU), each a separate small kernel over the batch: ~740 ns
 per member for one measurement (fold-ins, a five-way split, five normal (3,) draws; one core, B = 4096).

@@ -1,62 +1,427 @@
-"""The one closed-loop rollout: a pure, jittable ``lax.scan`` over time (everything else reuses it).
+"""The closed loop: one pure, jittable ``lax.scan`` over time for every plant, cable, controller and batch size.
 
-Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 physics steps.  The carry
-holds the plant state, the controller's state, the held rotor speeds, the last velocity (for the measured
-acceleration), a per-run status bitmask (see :mod:`quadload_jax.model.plant`) and, for the parts of the real
-vehicle the static :class:`PlantModel` compiles in, the actual rotor speeds (motor lag), the measurement
-delay line and the turbulence filter state.  A run whose state turns
+Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 physics steps.  The state is a
+:class:`~quadload_jax.flat_plant.FlatState` of 16 scalars, so a vmapped batch is a structure of contiguous
+(B,) arrays and a run computes the same arithmetic alone as in a batch of any size.  The carry holds the
+plant state, the controller's state, the last velocity (for the measured acceleration), a per-run status
+bitmask (see :mod:`quadload_jax.model.plant`) and, for the parts of the real vehicle the static
+:class:`PlantModel` compiles in, the actual rotor speeds (motor lag), the measurement delay line, the
+turbulence filter state and the Cartesian load of a cable that can go slack.  A run whose state turns
 non-finite is frozen at its last finite state and flagged, so one diverging member of a batch never
 contaminates the others and logs stay plottable.
 
-This general loop is the reference implementation.  Where it covers the run (a rigid or hybrid cable, any
-controller with a flat form or the MPC; :func:`quadload_jax.fast_rollout.covers`) :func:`rollout` hands over to the fast path of
-:mod:`quadload_jax.fast_rollout`, the same closed loop reformulated for throughput; ``SimConfig(fast=False)``
-keeps the reference path (``tests/test_fast_path.py`` holds the two together).
+The controller is called through its scalar form where it has one (``Controller.flat``: PD and SMC, the
+command's rate in closed form) and otherwise through its own ``apply`` on the state as vectors (the MPC, a
+user's controller).  A log sample is computed from the sample's state with
+:func:`quadload_jax.model.plant.vector_field`, so logs and metrics mean the same for every configuration.
 """
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
-from .model import plant
+from . import fast_realism as fr
+from . import flat_random as frand
 from .controllers.common import Controller, Observation
-from .integrators import rk4_step, tree_where as _tree_where
-from .missions.square import Mission
-from .missions.library import mission_reference
+from .controllers.flat import VIA_APPLY, FlatObservation
+from .fast_cable import hybrid_physics_step, taut_load
+from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
+                         forces_to_speeds, mix_clip, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
-from .model.params import Params
-from .model.cable import (CableParams, CableState, cartesian_from_chart, elastic_step, elastic_vector_field,
-                    make_cable_params, taut_cable_state)
-from .model.cable_events import hybrid_step
-from .fast_rollout import covers, fast_rollout
+from .missions.library import mission_reference
+from .missions.square import Mission
+from .model import plant
+from .model.cable import CableParams, CableState, elastic_step, elastic_vector_field, make_cable_params, \
+    taut_cable_state
 from .model.environment import Environment, external_at, run_environment_and_keys
-from .model.rotors import MIXERS, mix, mix_with, motor_speed
-from .model.sensing import delay_init, delay_push, measure
-from .model.wind import turbulence_init, turbulence_step, turbulence_velocity
+from .model.params import Params
+from .model.rotors import MIXERS, motor_speed
+from .model.wind import turbulence_init, turbulence_velocity
+from .numerics import computed_once
 from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
 from .rollout_types import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
                             SimConfig, log_every_steps)
 
 
-def _all_finite(tree):
-    leaves = jax.tree_util.tree_leaves(tree)
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+class _Run(NamedTuple):
+    """What every step of one run reads: its arrays, and the static settings it was traced with."""
+
+    params: Params
+    gains: Any
+    mission: Mission
+    controller: Controller
+    config: SimConfig
+    const: Any               # FlatConstants of ``params`` (the plant's, when they never change)
+    environment: Any
+    run_words: Any           # the run's key as a word pair (flat_random), or None
+    turb: Any                # the turbulence constants, or None
+    cable_params: Any
+    load_schedule: Any
+    release_time: Any
+    batch_axis: Any
+    dtype: Any
+
+    @property
+    def model(self) -> PlantModel:
+        return self.config.model
+
+    @property
+    def observed(self) -> bool:
+        return self.model.sensing or self.model.latency > 0
+
+    @property
+    def turbulence(self) -> bool:
+        return self.model.aero and self.model.turbulence
+
+    @property
+    def slack_cable(self) -> bool:
+        return self.model.cable != "rigid"
+
+    def plant_params(self, t, released: bool = True):
+        """The plant's parameters at ``t`` s: the scheduled load mass and (``released``) the cable detached
+        from the release on."""
+        p = self.params
+        if self.load_schedule is not None:
+            p = p._replace(load_mass=load_mass_at(self.load_schedule, t).astype(p.load_mass.dtype))
+        if released and self.release_time is not None:
+            p = p._replace(cable_length=jnp.where(t >= self.release_time, jnp.asarray(DETACHED_LENGTH, self.dtype),
+                                                  p.cable_length))
+        return p
+
+    def constants_at(self, t):
+        """The vector field's constants at ``t`` s (computed once per run where the plant never changes)."""
+        if self.load_schedule is None and self.release_time is None:
+            return self.const
+        return flat_constants(self.plant_params(t))
+
+    def reference(self, t):
+        return mission_reference(self.mission, t)
 
 
-def _step_status(aux: plant.PlantAux, state: plant.State):
-    return plant.step_status(aux.cable_tension, aux.zeta_sq, state.euler[0], state.euler[1], state.pos[2])
+def _check(controller, config: SimConfig, init_cable, release_time):
+    model, k = config.model, controller.control_every
+    if config.log_every % k != 0:
+        raise ValueError(f"log_every ({config.log_every}) must be a multiple of control_every ({k})")
+    if model.mixer not in MIXERS:
+        raise ValueError(f"mixer must be one of {MIXERS}, got {model.mixer!r}")
+    if model.cable not in CABLES:
+        raise ValueError(f"cable must be one of {CABLES}, got {model.cable!r}")
+    if model.cable == "rigid" and (release_time is not None or init_cable is not None):
+        raise ValueError("a release or a slack start needs a hybrid or elastic cable")
+    if model.cable == "rigid" and model.ground:
+        raise ValueError("the ground needs a hybrid or elastic cable (a rigid cable cannot rest a load on it)")
+    if int(model.latency) != model.latency or model.latency < 0:
+        raise ValueError(f"latency must be a whole number of control periods >= 0, got {model.latency!r}")
+    if config.n_steps() // config.log_every < 1:
+        raise ValueError("duration shorter than one log interval")
 
 
-def _mix_status(mixer: str, params: Params, cmd):
-    """Mixer output (rotor speeds) and its status bits."""
-    if mixer == "clip":  # the paper's path, op for op
-        speeds, saturated = mix(params, cmd)
-        return speeds, jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
-    speeds, saturated, thrust_up, torque_up = mix_with(mixer, params, cmd)
-    bits = (jnp.where(saturated, plant.STATUS_SATURATED, 0) | jnp.where(thrust_up, plant.STATUS_THRUST_GIVEN_UP, 0)
-            | jnp.where(torque_up, plant.STATUS_TORQUE_GIVEN_UP, 0))
-    return speeds, bits.astype(jnp.int32)
+def _finite(y) -> jnp.ndarray:
+    """Whether every leaf of ``y`` is finite, as one value computed once (0 x is NaN for x = +-inf or NaN)."""
+    probe = 0.0 * y[0]
+    for v in y[1:]:
+        probe = probe + 0.0 * v
+    return ~jnp.isnan(computed_once(probe))
+
+
+def _per_member(tree, member_value):
+    """``tree`` with every leaf made to vary over the enclosing vmap's batch like ``member_value`` (the same
+    values: a select on a per-member predicate that is always true).  A scan carry that starts shared (zeros)
+    and turns per-member after a step makes vmap batch the loop body once more to find that out, and the
+    nested scans multiply those passes."""
+    same = member_value == member_value  # True (False only for NaN, where the select still keeps the leaf)
+    return jax.tree_util.tree_map(lambda x: jnp.where(same | ~same, x, x), tree)
+
+
+def _mix(mixer: str, params, cmd: Inputs):
+    """``(rotor thrusts Forces, status bits)`` of the named mixer."""
+    if mixer == "clip":
+        forces, saturated = mix_clip(params, cmd)
+        return forces, jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
+    m = fr.mix_priority(params, cmd)
+    bits = (jnp.where(m.saturated, plant.STATUS_SATURATED, 0) | jnp.where(m.thrust_given_up,
+            plant.STATUS_THRUST_GIVEN_UP, 0) | jnp.where(m.torque_given_up, plant.STATUS_TORQUE_GIVEN_UP, 0))
+    return m.forces, bits.astype(jnp.int32)
+
+
+def _stage_times(run: _Run):
+    """The RK4 stages' times from the step's start: 0, dt/2, dt s."""
+    dt = run.config.dt
+    return jnp.zeros((), run.dtype), jnp.asarray(0.5 * dt, run.dtype), jnp.asarray(dt, run.dtype)
+
+
+def _stage_drive(run: _Run, drive, ex):
+    """The held drive as the RK4 stages' inputs (3-tuple with motor dynamics) and the carry with the rotors'
+    speeds at the step's end."""
+    if not run.model.motors:
+        return drive, ex
+    inputs, w_next = fr.stage_inputs(run.params, ex["w"], drive, _stage_times(run))
+    return inputs, dict(ex, w=w_next)
+
+
+def _vector_inputs(run: _Run, drive, forces, ex, t):
+    """The vector-form inputs of a cable step: rotor speeds at a local time, externals at a local time."""
+    params = run.params
+    if run.model.motors:
+        w0 = jnp.stack(ex["w"])
+        speeds_at = lambda tl: motor_speed(w0, jnp.stack(drive), params.motor_tau,  # noqa: E731
+                                           params.motor_rate_max, tl)
+    else:
+        speeds_at = lambda tl: forces_to_speeds(params, forces)  # noqa: E731
+    ext_at = None
+    if run.model.aero:
+        gust = jnp.stack(ex["gust"])
+        ext_at = lambda tl: external_at(run.environment, t + tl, gust)  # noqa: E731
+    return speeds_at, ext_at
+
+
+def _released(run: _Run, p, y, cst: CableState, t) -> CableState:
+    """The cable state with the cable detached from the release time on (slack, and never taut again)."""
+    if run.release_time is None:
+        return cst
+    gone = t >= run.release_time
+    if run.model.cable != "hybrid":  # the elastic cable's load is always Cartesian
+        return cst._replace(slack=cst.slack | gone)
+    lp, lv = taut_load(p, y)  # a taut hybrid cable's load is where the chart says
+    newly = gone & ~cst.slack
+    return CableState(cst.slack | gone, jnp.where(newly, lp, cst.load_pos), jnp.where(newly, lv, cst.load_vel))
+
+
+def _cable_step(run: _Run, y, inputs, vector_inputs, ext, ex, t, trig):
+    """One physics step with a cable that can go slack: ``(y_next, ex, finite, status bits)``;
+    ``vector_inputs``: :func:`_vector_inputs` of the step."""
+    p = run.plant_params(t)
+    cst = _released(run, run.params, y, ex["cable"], t)
+    cp, ground = run.cable_params, run.model.ground
+    friction = cp.friction if ground else None
+    speeds_at, ext_at = vector_inputs
+    if run.model.cable == "hybrid":
+        hs = hybrid_physics_step(p, run.constants_at(t), y, cst, inputs, run.config.dt, speeds_at=speeds_at,
+                                 external_at=ext_at, ext=ext, trig=trig, restitution=cp.restitution,
+                                 friction=friction, batch_axis=run.batch_axis)
+        y_next, cst1, tension, zeta_sq = hs.state, hs.cable, hs.tension, hs.zeta_sq
+        peak, impulse, cable_finite = hs.peak_tension, hs.impulse, hs.cable_finite
+    else:
+        s1, cst1, aux = elastic_step(p, unflatten_state(y), cst, speeds_at, run.config.dt, cp.stiffness, cp.damping,
+                                     ext_at, friction)
+        y_next, tension, zeta_sq = flatten_state(s1), aux.cable_tension, aux.zeta_sq
+        peak, impulse = jnp.maximum(tension, 0.0), jnp.zeros((), run.dtype)
+        cable_finite = jnp.all(jnp.isfinite(cst1.load_pos)) & jnp.all(jnp.isfinite(cst1.load_vel))
+    # the Cartesian load has no chart to leave: only the taut mode's faults count
+    bits = plant.step_status(tension, zeta_sq, y.roll, y.pitch, y.pz) & ~plant.STATUS_LOAD_ABOVE
+    bits = bits | jnp.where(cst1.slack, plant.STATUS_CABLE_SLACKENED, 0)
+    if ground:  # the vehicle stops on the ground: a fatal event for a mission
+        hit = y_next.pz < 0.0
+        y_next = y_next._replace(pz=jnp.maximum(y_next.pz, 0.0), vz=jnp.where(hit, jnp.maximum(y_next.vz, 0.0),
+                                                                             y_next.vz))
+        bits = bits | jnp.where(hit, plant.STATUS_HIT_GROUND, 0)
+    finite = _finite(y_next) & cable_finite
+    cst1 = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), cst1, ex["cable"])
+    ex = dict(ex, cable=cst1, tension_peak=jnp.maximum(ex["tension_peak"], peak), impulse=ex["impulse"] + impulse)
+    return y_next, ex, finite, bits
+
+
+def _physics_step(run: _Run, y, drive, forces, ex, status, i, trig=None):
+    """One RK4 step of the plant under the held ``drive`` (the Inputs, or with motors the commanded speeds,
+    4 scalars) and the mixer's rotor thrusts ``forces``: ``(y, ex, status)``."""
+    t = i * run.config.dt
+    inputs, ex_next = _stage_drive(run, drive, ex)
+    ext = None
+    if run.model.aero:
+        ext = tuple(fr.external_at(run.environment, t + tl, ex["gust"]) for tl in _stage_times(run))
+    if run.slack_cable:
+        y_next, ex_next, finite, bits = _cable_step(run, y, inputs, _vector_inputs(run, drive, forces, ex, t), ext,
+                                                    ex_next, t, trig)
+    else:
+        if run.load_schedule is None:
+            const = run.const
+        else:  # the load's mass at each stage's time
+            const = tuple(run.constants_at(t + tl) for tl in _stage_times(run))
+        y_next, aux = flat_rk4_step(const, y, inputs, run.config.dt, trig, ext)
+        finite = _finite(y_next)
+        bits = plant.step_status(aux.cable_tension, aux.zeta_sq, y.roll, y.pitch, y.pz)
+    bits = bits.astype(jnp.int32) | jnp.where(finite, 0, plant.STATUS_NONFINITE).astype(jnp.int32)
+    y_next = type(y)(*[jnp.where(finite, a, b) for a, b in zip(y_next, y)])
+    return y_next, ex_next, status | bits
+
+
+def _observe(run: _Run, y, accel, ex, i):
+    """What the controller sees at the control instant ``i`` (noisy, late) and the turbulence advanced:
+    ``(seen FlatState, seen accel, seen trig or None, ex)``."""
+    model, k = run.model, run.controller.control_every
+    seen, seen_accel = y, accel
+    key_i = frand.fold_in(run.run_words, i) if (model.sensing or run.turbulence) else None
+    if model.sensing:
+        seen, seen_accel = fr.measure(run.environment.sensing, y, accel, frand.fold_in(key_i, 0))
+    if model.latency > 0:
+        (seen, seen_accel), line = fr.delay_swap(ex["line"], seen, seen_accel, (i // k) % int(model.latency))
+        ex = dict(ex, line=line)
+    if run.turbulence:
+        tstate, gust = fr.turbulence_step(run.environment.wind, run.turb, ex["turb"], frand.fold_in(key_i, 1))
+        ex = dict(ex, turb=tstate, gust=gust)
+    return seen, seen_accel, ex
+
+
+def _command(run: _Run, ctrl_state, seen, seen_accel, seen_trig, t):
+    """The controller's command at ``t``: ``(Inputs, ctrl_state, desired Euler angles 3-tuple)``."""
+    controller, dt_ctrl = run.controller, run.controller.control_every * run.config.dt
+    flat = controller.flat
+    if flat is None or flat == VIA_APPLY:
+        batch_kw = {"batch_axis": run.batch_axis} if controller.takes_batch_axis else {}
+        obs = Observation(state=unflatten_state(seen), accel=jnp.stack(seen_accel))
+        u, ctrl_state, info = controller.apply(run.gains, run.params, ctrl_state, obs, run.reference, t, dt_ctrl,
+                                               **batch_kw)
+        return Inputs(*[u[j] for j in range(4)]), ctrl_state, tuple(info["desired_euler"][j] for j in range(3))
+    tt = jnp.asarray(t, run.dtype)
+    ref, dref = jax.jvp(run.reference, (tt,), (jnp.ones_like(tt),))
+    return flat.apply(run.gains, run.params, ctrl_state, FlatObservation(seen, seen_accel, seen_trig), ref, dref,
+                      dt_ctrl)
+
+
+def _control_step(run: _Run, carry, _):
+    """One control period: measure, command, mix, then hold the command over ``control_every`` physics steps."""
+    y, ctrl_state, prev_vel, ex, status, i = carry
+    dt, k = run.config.dt, run.controller.control_every
+    t = i * dt
+    trig = attitude_trig(y)
+    accel = ((y.vx - prev_vel[0]) / dt, (y.vy - prev_vel[1]) / dt, (y.vz - prev_vel[2]) / dt)
+    seen, seen_accel, ex = _observe(run, y, accel, ex, i)
+    seen_trig = attitude_trig(seen) if run.observed else trig
+    cmd, ctrl_state, euler_d = _command(run, ctrl_state, seen, seen_accel, seen_trig, t)
+    forces, mix_bits = _mix(run.model.mixer, run.params, cmd)
+    status = status | mix_bits
+    if run.model.motors:
+        drive = computed_once(tuple(fr.rotor_speed(run.params, f) for f in forces))
+    else:
+        drive = computed_once(forces_to_inputs(run.params, forces))
+    if k == 1:
+        last_vel = (y.vx, y.vy, y.vz)
+        y, ex, status = _physics_step(run, y, drive, forces, ex, status, i, trig)
+    else:  # the velocity one step before the period's end is the next measurement's
+        def hold(c, j):
+            yy, ee, ss, _ = c
+            y1, e1, s1 = _physics_step(run, yy, drive, forces, ee, ss, i + j)
+            return (y1, e1, s1, (yy.vx, yy.vy, yy.vz)), None
+
+        (y, ex, status, last_vel), _ = jax.lax.scan(hold, (y, ex, status, (y.vx, y.vy, y.vz)), jnp.arange(k))
+    measured = (jnp.stack([seen.px, seen.py, seen.pz]), jnp.stack([seen.roll, seen.pitch, seen.yaw]))
+    out = (jnp.stack(list(cmd)), forces, jnp.stack(list(euler_d)), measured if run.observed else None)
+    return (y, ctrl_state, last_vel, ex, status, i + k), out
+
+
+def _log_row(run: _Run, y, ex, status, t, cmds, forces, desired, seen, peaks) -> Log:
+    """The log sample at the start of an interval (``t`` s), with the control applied during it."""
+    params, dtype, model = run.plant_params(t, released=False), run.dtype, run.model
+    state = unflatten_state(y)
+    rotor_speeds = forces_to_speeds(run.params, jax.tree_util.tree_map(lambda f: f[0], forces))
+    if model.motors:  # the speed the first RK4 stage uses
+        rotor_speeds = motor_speed(jnp.stack(list(ex["w"])), rotor_speeds, run.params.motor_tau,
+                                   run.params.motor_rate_max, jnp.zeros((), dtype))
+    ext = external_at(run.environment, t, jnp.stack(ex["gust"])) if model.aero else None
+    _, aux = plant.vector_field(params, state, rotor_speeds, ext)
+    load_pos, load_vel, tension = plant.load_position(params, state), plant.load_velocity(params, state), \
+        aux.cable_tension
+    if model.cable == "hybrid":
+        cab = ex["cable"]
+        load_pos = jnp.where(cab.slack, cab.load_pos, load_pos)
+        load_vel = jnp.where(cab.slack, cab.load_vel, load_vel)
+        tension = jnp.where(cab.slack, 0.0, jnp.maximum(tension, 0.0))
+    elif model.cable == "elastic":
+        cp = run.cable_params
+        load_pos, load_vel = ex["cable"].load_pos, ex["cable"].load_vel
+        tension = elastic_vector_field(run.plant_params(t), state, load_pos, load_vel, rotor_speeds, cp.stiffness,
+                                       cp.damping, ext)[1].cable_tension
+    ref = run.reference(t)
+    return Log(t=jnp.asarray(t, dtype), quad_pos=state.pos, quad_vel=state.vel, euler=state.euler,
+               body_rates=state.body_rates, cable=state.cable, cable_rate=state.cable_rate, load_pos=load_pos,
+               load_vel=load_vel, load_mass=params.load_mass, cable_tension=tension, controls=aux.inputs,
+               controls_cmd=cmds[0], rotor_speeds=rotor_speeds, ref_pos=ref.pos, ref_vel=ref.vel, ref_acc=ref.acc,
+               desired_euler=desired[0], status=status,
+               measured_pos=seen[0][0] if run.observed else None,
+               measured_euler=seen[1][0] if run.observed else None,
+               wind=ext.wind if model.aero else None,
+               cable_tension_peak=peaks[0] if run.slack_cable else None,
+               cable_impulse=peaks[1] if run.slack_cable else None)
+
+
+def _log_step(run: _Run, episodes, keep_log, band_deg, outer, _):
+    """One log interval: its control periods, then the sample at its start (and the online metrics)."""
+    carry, acc = outer
+    y, _, _, ex, status, i = carry
+    t = i * run.config.dt
+    if run.slack_cable:  # the log interval's peak tension and jerk impulse
+        zero = jnp.zeros((), run.dtype)
+        carry = (*carry[:3], dict(ex, tension_peak=zero, impulse=zero), *carry[4:])
+    n_ctrl = run.config.log_every // run.controller.control_every
+    carry, (cmds, forces, desired, seen) = jax.lax.scan(lambda c, x: _control_step(run, c, x), carry, None,
+                                                        length=n_ctrl)
+    peaks = (carry[3]["tension_peak"], carry[3]["impulse"]) if run.slack_cable else None
+    row = _log_row(run, y, ex, status, t, cmds, forces, desired, seen, peaks)
+    if episodes is not None:
+        acc = online_update(acc, row, episodes, run.config.log_every * run.config.dt, run.params.cable_length,
+                            run.params.gravity, band_deg)
+    return (carry, acc), (row if keep_log else None)
+
+
+def _initial_extras(run: _Run, init_state, y0, init_rotor_speeds, init_cable, key_turb0):
+    """The carry's extras at t = 0 (present only for the features compiled in)."""
+    params, dtype, model = run.params, run.dtype, run.model
+    ex0 = {}
+    if model.motors:
+        if init_rotor_speeds is None:
+            init_rotor_speeds = jnp.minimum(plant.hover_rotor_speeds(params), params.rotor_speed_max)
+        w0 = jnp.asarray(init_rotor_speeds, dtype) * jnp.ones(4, dtype)
+        ex0["w"] = tuple(w0[j] for j in range(4))
+    if model.latency > 0:
+        zero = jnp.zeros((), dtype)
+        ex0["line"] = fr.delay_init(y0, (zero, zero, zero), int(model.latency))
+    if run.slack_cable:
+        ex0["cable"] = taut_cable_state(params, init_state) if init_cable is None else init_cable
+        ex0["tension_peak"] = ex0["impulse"] = jnp.zeros((), dtype)
+    if run.turbulence:
+        tstate = turbulence_init(run.environment.wind, key_turb0)
+        ex0["turb"] = tstate
+        gust0 = turbulence_velocity(run.environment.wind, tstate)
+        ex0["gust"] = tuple(gust0[j] for j in range(3))
+    elif model.aero:  # no filters (PlantModel.turbulence): the gust stays zero
+        ex0["gust"] = tuple(jnp.zeros((), dtype) for _ in range(3))
+    return ex0
+
+
+def _make_run(params, gains, mission, controller, config, environment, key_run, cable_params, load_schedule,
+              release_time, batch_axis, dtype) -> _Run:
+    """The run's record: its arrays, the values computed once per run, its static settings."""
+    model = config.model
+    if model.cable != "rigid" and cable_params is None:
+        cable_params = make_cable_params(dtype=dtype)
+    turbulence = model.aero and model.turbulence
+    return _Run(params=params, gains=gains, mission=mission, controller=controller, config=config,
+                const=flat_constants(params), environment=environment,
+                run_words=frand.key_words(key_run) if (model.sensing or turbulence) else None,
+                turb=fr.turbulence_constants(environment.wind, controller.control_every * config.dt)
+                if turbulence else None,
+                cable_params=cable_params, load_schedule=load_schedule, release_time=release_time,
+                batch_axis=batch_axis, dtype=dtype)
+
+
+def _initial_carry(run: _Run, init_state, episodes, init_rotor_speeds, init_cable, key_turb0):
+    """``(carry, metrics accumulator)`` at t = 0."""
+    controller, gains, params, dtype = run.controller, run.gains, run.params, run.dtype
+    ctrl0 = controller.init(gains, params, Observation(init_state, jnp.zeros(3, dtype)), run.reference,
+                            jnp.zeros((), dtype))
+    if controller.flat is not None and controller.flat != VIA_APPLY:
+        ctrl0 = controller.flat.init(gains, params, ctrl0)
+    y0 = flatten_state(init_state)
+    ex0 = _initial_extras(run, init_state, y0, init_rotor_speeds, init_cable, key_turb0)
+    status0 = jnp.zeros((), jnp.int32)
+    acc0 = online_init(episodes, dtype) if episodes is not None else None
+    if run.batch_axis is not None:  # the carried values that start as constants vary over the batch from the start
+        ex0 = dict(ex0, **{name: _per_member(ex0[name], y0.px) for name in ("tension_peak", "impulse") if name in ex0})
+        status0, acc0 = _per_member(status0, y0.px), _per_member(acc0, y0.px)
+    return (y0, ctrl0, (y0.vx, y0.vy, y0.vz), ex0, status0, jnp.zeros((), jnp.int32)), acc0
 
 
 def rollout(
@@ -113,243 +478,23 @@ def rollout(
       :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at
       t = 0, each recorded at the start of its log interval.
     """
-    dt = config.dt
-    model = config.model
-    k = controller.control_every
-    if config.log_every % k != 0:
-        raise ValueError(f"log_every ({config.log_every}) must be a multiple of control_every ({k})")
-    if model.mixer not in MIXERS:
-        raise ValueError(f"mixer must be one of {MIXERS}, got {model.mixer!r}")
-    if model.cable not in CABLES:
-        raise ValueError(f"cable must be one of {CABLES}, got {model.cable!r}")
-    if model.cable == "rigid" and (release_time is not None or init_cable is not None):
-        raise ValueError("a release or a slack start needs a hybrid or elastic cable")
-    if model.cable == "rigid" and model.ground:
-        raise ValueError("the ground needs a hybrid or elastic cable (a rigid cable cannot rest a load on it)")
-    if int(model.latency) != model.latency or model.latency < 0:
-        raise ValueError(f"latency must be a whole number of control periods >= 0, got {model.latency!r}")
-    n_ctrl_per_log = config.log_every // k
-    n_log = config.n_steps() // config.log_every
-    if n_log < 1:
-        raise ValueError("duration shorter than one log interval")
-    if covers(controller, config, load_schedule=load_schedule, init_cable=init_cable, release_time=release_time):
-        return fast_rollout(params, gains, mission, init_state, controller, config, episodes=episodes,
-                            keep_log=keep_log, band_deg=band_deg, batch_axis=batch_axis, environment=environment,
-                            key=key, init_rotor_speeds=init_rotor_speeds, cable_params=cable_params,
-                            init_cable=init_cable)
+    _check(controller, config, init_cable, release_time)
     dtype = init_state.vel.dtype
-    ref_fn = lambda tt: mission_reference(mission, tt)  # noqa: E731
-    dt_ctrl = k * dt
-    motors, aero, sensing, latency = model.motors, model.aero, model.sensing, int(model.latency)
-    observed = sensing or latency > 0
-    environment, key_turb0, key_run = run_environment_and_keys(model, environment, key, dtype)
-    cable, ground = model.cable, model.ground
-    if cable != "rigid" and cable_params is None:
-        cable_params = make_cable_params(dtype=dtype)
+    environment, key_turb0, key_run = run_environment_and_keys(config.model, environment, key, dtype)
+    run = _make_run(params, gains, mission, controller, config, environment, key_run, cable_params, load_schedule,
+                    release_time, batch_axis, dtype)
+    carry0, acc0 = _initial_carry(run, init_state, episodes, init_rotor_speeds, init_cable, key_turb0)
 
-    def attached(p, tt):
-        """``p`` with the cable length of a detached cable from ``release_time`` on."""
-        if release_time is None:
-            return p
-        return p._replace(cable_length=jnp.where(tt >= release_time, jnp.asarray(DETACHED_LENGTH, dtype),
-                                                 p.cable_length))
+    def body(outer, x):
+        return _log_step(run, episodes, keep_log, band_deg, outer, x)
 
-    def plant_params(tt):
-        if load_schedule is None:
-            return params
-        return params._replace(load_mass=load_mass_at(load_schedule, tt).astype(params.load_mass.dtype))
-
-    batch_kw = {"batch_axis": batch_axis} if controller.takes_batch_axis else {}
-
-    # The carry's extras (present only for the features compiled in): actual rotor speeds, the delay line,
-    # the turbulence filter state and its held gust velocity.
-    def physics_step(carry, _):
-        state, rotor_cmd, ex, status, i = carry
-        t = i * dt
-        old_cable = ex.get("cable")
-        if cable != "rigid":
-            new_state, ex, aux, bits = _cable_step(plant_params(t), state, rotor_cmd, ex, t)
-            status = status | bits
-        elif not (motors or aero):  # the paper's path, op for op
-
-            def f(tt, y):
-                return plant.vector_field(plant_params(tt), y, rotor_cmd)
-
-            new_state, aux = rk4_step(f, t, state, dt)
-        else:
-            # Local stage times (0, dt/2, dt): exact in any precision, whatever t is.
-            def f(tl, y):
-                speeds = (motor_speed(ex["w"], rotor_cmd, params.motor_tau, params.motor_rate_max, tl)
-                          if motors else rotor_cmd)
-                ext = external_at(environment, t + tl, ex["gust"]) if aero else None
-                return plant.vector_field(plant_params(t + tl), y, speeds, ext)
-
-            new_state, aux = rk4_step(f, jnp.zeros((), dtype), state, dt)
-        if motors:
-            ex = dict(ex, w=motor_speed(ex["w"], rotor_cmd, params.motor_tau, params.motor_rate_max,
-                                        jnp.asarray(dt, dtype)))
-        finite = _all_finite(new_state)
-        step_bits = _step_status(aux, state)
-        if cable != "rigid":  # the Cartesian load has no chart to leave: only the taut mode's faults count
-            step_bits = step_bits & ~plant.STATUS_LOAD_ABOVE
-            finite = finite & _all_finite(ex["cable"])
-            ex = dict(ex, cable=_tree_where(finite, ex["cable"], old_cable))
-        status = status | step_bits | jnp.where(finite, 0, plant.STATUS_NONFINITE)
-        new_state = _tree_where(finite, new_state, state)
-        return (new_state, rotor_cmd, ex, status, i + 1), None
-
-    def _cable_step(p, state, rotor_cmd, ex, t):
-        """One physics step with the hybrid or elastic cable (and the ground): (state, ex, aux, status bits)."""
-        cst = ex["cable"]
-        if release_time is not None:  # detached from release_time on: slack, and never taut again
-            lp, lv = cartesian_from_chart(p, state)
-            # a taut hybrid cable's load is where the chart says; the elastic one's is always Cartesian
-            newly = (t >= release_time) & ~cst.slack & (cable == "hybrid")
-            cst = CableState(cst.slack | (t >= release_time), jnp.where(newly, lp, cst.load_pos),
-                             jnp.where(newly, lv, cst.load_vel))
-            p = attached(p, t)
-        w0 = ex.get("w")
-        speeds_at = ((lambda tl: motor_speed(w0, rotor_cmd, params.motor_tau, params.motor_rate_max, tl))
-                     if motors else (lambda tl: rotor_cmd))
-        ext_at = (lambda tl: external_at(environment, t + tl, ex["gust"])) if aero else None
-        friction = cable_params.friction if ground else None
-        if cable == "hybrid":
-            new_state, cst, aux, events = hybrid_step(p, state, cst, speeds_at, dt, ext_at, cable_params.restitution,
-                                                 friction, batch_axis=batch_axis)
-        else:
-            new_state, cst, aux = elastic_step(p, state, cst, speeds_at, dt, cable_params.stiffness,
-                                               cable_params.damping, ext_at, friction)
-            events = None
-        bits = jnp.where(cst.slack, plant.STATUS_CABLE_SLACKENED, 0)
-        if ground:  # the vehicle stops on the ground: a fatal event for a mission
-            hit = new_state.pos[2] < 0.0
-            new_state = new_state._replace(
-                pos=new_state.pos.at[2].set(jnp.maximum(new_state.pos[2], 0.0)),
-                vel=new_state.vel.at[2].set(jnp.where(hit, jnp.maximum(new_state.vel[2], 0.0), new_state.vel[2])))
-            bits = bits | jnp.where(hit, plant.STATUS_HIT_GROUND, 0)
-        # the log interval's peak tension and jerk impulse (reset by log_step)
-        peak = events.peak_tension if events is not None else jnp.maximum(aux.cable_tension, 0.0)
-        jerk = events.impulse if events is not None else jnp.zeros((), dtype)
-        ex = dict(ex, cable=cst, tension_peak=jnp.maximum(ex["tension_peak"], peak), impulse=ex["impulse"] + jerk)
-        return new_state, ex, aux, bits.astype(jnp.int32)
-
-    def control_step(carry, _):
-        state, ctrl_state, prev_vel, ex, status, i = carry
-        t = i * dt
-        obs = Observation(state=state, accel=(state.vel - prev_vel) / dt)
-        key_i = jax.random.fold_in(key_run, i) if (observed or aero) else None
-        if observed:
-            if sensing:
-                obs = measure(environment.sensing, obs, jax.random.fold_in(key_i, 0))
-            if latency > 0:
-                obs, line = delay_push(ex["line"], obs)
-                ex = dict(ex, line=line)
-        if aero and model.turbulence:
-            tstate = turbulence_step(environment.wind, ex["turb"], jax.random.fold_in(key_i, 1), dt_ctrl)
-            ex = dict(ex, turb=tstate, gust=turbulence_velocity(environment.wind, tstate))
-        cmd, ctrl_state, info = controller.apply(gains, params, ctrl_state, obs, ref_fn, t, dt_ctrl, **batch_kw)
-        rotor_speeds, mix_bits = _mix_status(model.mixer, params, cmd)
-        status = status | mix_bits
-        # Velocity one physics step before the end of this control period (for the next measurement).
-        if k > 1:
-            (state, _, ex, status, i), _ = jax.lax.scan(
-                physics_step, (state, rotor_speeds, ex, status, i), None, length=k - 1
-            )
-        last_vel = state.vel
-        (state, _, ex, status, i), _ = physics_step((state, rotor_speeds, ex, status, i), None)
-        seen = (obs.state.pos, obs.state.euler) if observed else None
-        out = (cmd, rotor_speeds, info, seen)
-        return (state, ctrl_state, last_vel, ex, status, i), out
-
-    def log_step(outer, _):
-        carry, acc = outer
-        state, ctrl_state, prev_vel, ex, status, i = carry
-        t = i * dt
-        w_now, gust_now, cable_now = ex.get("w"), ex.get("gust"), ex.get("cable")
-        if cable != "rigid":
-            zero = jnp.zeros((), dtype)
-            carry = (state, ctrl_state, prev_vel, dict(ex, tension_peak=zero, impulse=zero), status, i)
-        carry, (cmds, speeds, infos, seen) = jax.lax.scan(control_step, carry, None, length=n_ctrl_per_log)
-        # Sample recorded at the start of the interval, with the control applied during it.
-        # (with motors: the speed the first RK4 stage uses, i.e. the command itself when tau = 0)
-        rotor_speeds = (motor_speed(w_now, speeds[0], params.motor_tau, params.motor_rate_max, jnp.zeros((), dtype))
-                        if motors else speeds[0])
-        p_t = plant_params(t)
-        ext = external_at(environment, t, gust_now) if aero else None
-        _, aux = plant.vector_field(p_t, state, rotor_speeds, ext)
-        load_pos, load_vel = plant.load_position(p_t, state), plant.load_velocity(p_t, state)
-        tension = aux.cable_tension
-        if cable == "hybrid":
-            load_pos, load_vel = cable_now.load_pos, cable_now.load_vel
-            tension = jnp.where(cable_now.slack, 0.0, jnp.maximum(tension, 0.0))
-        elif cable == "elastic":
-            load_pos, load_vel = cable_now.load_pos, cable_now.load_vel
-            tension = elastic_vector_field(attached(p_t, t), state, load_pos, load_vel, rotor_speeds,
-                                           cable_params.stiffness, cable_params.damping, ext)[1].cable_tension
-        ref = ref_fn(t)
-        row = Log(
-            t=jnp.asarray(t, dtype),
-            quad_pos=state.pos,
-            quad_vel=state.vel,
-            euler=state.euler,
-            body_rates=state.body_rates,
-            cable=state.cable,
-            cable_rate=state.cable_rate,
-            load_pos=load_pos,
-            load_vel=load_vel,
-            load_mass=p_t.load_mass,
-            cable_tension=tension,
-            controls=aux.inputs,
-            controls_cmd=cmds[0],
-            rotor_speeds=rotor_speeds,
-            ref_pos=ref.pos,
-            ref_vel=ref.vel,
-            ref_acc=ref.acc,
-            desired_euler=infos["desired_euler"][0],
-            status=status,
-            measured_pos=seen[0][0] if observed else None,
-            measured_euler=seen[1][0] if observed else None,
-            wind=ext.wind if aero else None,
-            cable_tension_peak=carry[3]["tension_peak"] if cable != "rigid" else None,
-            cable_impulse=carry[3]["impulse"] if cable != "rigid" else None,
-        )
-        if episodes is not None:
-            acc = online_update(acc, row, episodes, config.log_every * dt, params.cable_length, params.gravity,
-                                band_deg)
-        return (carry, acc), (row if keep_log else None)
-
-    obs0 = Observation(init_state, jnp.zeros(3, dtype))
-    ctrl_state = controller.init(gains, params, obs0, ref_fn, jnp.zeros((), dtype))
-    ex0 = {}
-    if motors:
-        if init_rotor_speeds is None:
-            init_rotor_speeds = jnp.minimum(plant.hover_rotor_speeds(params), params.rotor_speed_max)
-        ex0["w"] = jnp.asarray(init_rotor_speeds, dtype) * jnp.ones(4, dtype)
-    if latency > 0:
-        ex0["line"] = delay_init(obs0, latency)
-    if cable != "rigid":
-        ex0["cable"] = taut_cable_state(params, init_state) if init_cable is None else init_cable
-        ex0["tension_peak"] = ex0["impulse"] = jnp.zeros((), dtype)
-    if aero and model.turbulence:
-        tstate = turbulence_init(environment.wind, key_turb0)
-        ex0["turb"] = tstate
-        ex0["gust"] = turbulence_velocity(environment.wind, tstate)
-    elif aero:  # still air but for the deterministic wind field: no filters (PlantModel.turbulence)
-        ex0["gust"] = jnp.zeros(3, dtype)
-    carry0 = (init_state, ctrl_state, init_state.vel, ex0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-    acc0 = online_init(episodes, dtype) if episodes is not None else None
-    body = jax.checkpoint(log_step, prevent_cse=False) if config.checkpoint else log_step
-    ((state, _, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None, length=n_log)
+    if config.checkpoint:
+        body = jax.checkpoint(body, prevent_cse=False)
+    ((y, _, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None,
+                                                       length=config.n_steps() // config.log_every)
     metrics = online_finalize(acc, episodes, band_deg) if episodes is not None else None
-    return RolloutResult(log=log, final_state=state, status=status, metrics=metrics)
+    return RolloutResult(log=log, final_state=unflatten_state(y), status=status, metrics=metrics)
 
 
-def _single(params, gains, mission, init_state, controller, config: SimConfig = SimConfig(), **kwargs):
-    if config.fast_min_batch > 1:  # one run: the reference path is the faster one
-        config = config._replace(fast=False)
-    return rollout(params, gains, mission, init_state, controller, config, **kwargs)
-
-
-simulate = jax.jit(_single, static_argnames=("controller", "config", "episodes", "keep_log", "band_deg"))
-simulate.__doc__ = """Jitted :func:`rollout` of one run (``controller`` and ``config`` static); it takes the fast path
-only with ``config.fast_min_batch <= 1`` (one run is faster on the reference path)."""
+simulate = jax.jit(rollout, static_argnames=("controller", "config", "episodes", "keep_log", "band_deg"))
+simulate.__doc__ = """Jitted :func:`rollout` of one run (``controller`` and ``config`` static)."""

@@ -1,5 +1,5 @@
 """The rollout's static settings and its result types: :class:`PlantModel` (which parts of the real vehicle
-are compiled in), :class:`SimConfig` (step, duration, logging, the fast path), :class:`Log` and
+are compiled in), :class:`SimConfig` (step, duration, logging), :class:`Log` and
 :class:`RolloutResult` (re-exported by :mod:`quadload_jax.rollout`, where they are documented in use)."""
 
 from __future__ import annotations
@@ -35,8 +35,7 @@ class PlantModel(NamedTuple):
 
     The default is the paper's ideal model.  Each flag compiles a feature in; its magnitudes are array
     leaves elsewhere (batchable, differentiable), and a feature compiled in at zero magnitude gives the
-    ideal model's reference-path run (``SimConfig(fast=False)``) to the last bit (tested); the ideal model's
-    default fast path agrees with it to rounding.
+    ideal model's run to rounding (tested).
 
     Attributes:
       mixer: ``'clip'`` (each rotor clipped on its own, the paper's reproduction) or ``'priority'``
@@ -83,21 +82,6 @@ class SimConfig(NamedTuple):
       checkpoint: recompute each log interval's physics steps in reverse-mode differentiation instead of
         storing them (``jax.checkpoint`` of the log step): the memory of a reverse gradient then grows with
         the log samples, not the physics steps, for about one more forward pass.  Values are unchanged.
-      fast: run the closed loop on the fast path (:mod:`quadload_jax.fast_rollout`: scalar state, polynomial
-        trig, the command's rate in closed form) where it covers the run
-        (:func:`quadload_jax.fast_rollout.covers`: a rigid or hybrid cable with every other part of the plant,
-        no load schedule or release, PD, SMC or the MPC).  Its results agree with the reference path
-        (``fast=False``) to float rounding; other runs take the reference path whatever this says.
-      fast_min_batch: the fewest members of a batch (:func:`quadload_jax.batch.batched_rollout`; a single
-        run of :func:`quadload_jax.rollout.simulate` counts as one) that take the fast path: below it the
-        reference path is faster (the fast step's ~150 small kernels cost more than a few members' work;
-        measured crossover between 4 and 16 members on one core).  A direct :func:`~quadload_jax.rollout.rollout`
-        call follows ``fast`` alone.
-      fast_hybrid_min_steps: with the hybrid cable, the fewest member-steps (members x physics steps) of a
-        batch that take the fast path.  Its program holds the reference's event step besides the flat one and
-        compiles ~20 s longer; it saved ~90 us per physics step for 11 members (two devices) and ~1.7 us per
-        member-step at 1024 (one core), so it pays from about 1e7 member-steps (e.g. 128 members over a 75 s
-        mission; measured, ``docs/performance.md``).
     """
 
     dt: float = 1e-3
@@ -105,9 +89,6 @@ class SimConfig(NamedTuple):
     log_every: int = 10
     model: PlantModel = PlantModel()
     checkpoint: bool = False
-    fast: bool = True
-    fast_min_batch: int = 8
-    fast_hybrid_min_steps: int = 10_000_000
 
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))

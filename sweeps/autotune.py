@@ -87,8 +87,7 @@ def _parser():
                    help="tuned parameters in --bench: the tuner's default set, all of them, or 'full' (PD's 12 "
                         "gains, SMC's full set)")
     p.add_argument("--bench-path", choices=("fast", "reference", "both"), default="fast",
-                   help="closed-loop path of --bench: the fast path (the default, what tuning uses), the "
-                        "reference implementation (SimConfig(fast=False)), or both side by side (fast)")
+                   help=argparse.SUPPRESS)  # accepted for old scripts: there is one closed loop
     p.add_argument("--bench-modes", default=",".join(BENCH_MODES),
                    help=f"comma list of --bench's modes ({','.join(BENCH_MODES)})")
     p.add_argument("--bench-one", default=None, help=argparse.SUPPRESS)
@@ -127,7 +126,7 @@ def bench_one(mode: str, controller: str, horizon: float, n_masses: int, params:
     masses = PAPER_MASSES[-n_masses:]
     sel = coordinate_names(controller) if params == "all" else (("full",) if params == "full" else ())
     prob = Problem(TuneSpec(controller=controller, params=sel), masses, make_params(0.3), square_mission(),
-                   SimConfig(duration=horizon, fast=path == "fast"))
+                   SimConfig(duration=horizon))
     refs = np.ones(2)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -168,7 +167,7 @@ def bench(args) -> int:
     recomputing each log interval, ``SimConfig.checkpoint``).
     """
     rows = []
-    paths = ("reference", "fast") if args.bench_path == "both" else (args.bench_path,)
+    paths = ("fast",)  # the one closed loop
     modes = [m.strip() for m in args.bench_modes.split(",") if m.strip()]
     bad = [m for m in modes if m not in BENCH_MODES]
     if bad or not modes:

@@ -27,7 +27,7 @@ FLOORS = (
     ("model.plant", "model.cable", "model.cable_events", "flat_plant"),
     ("controllers.*", "model.sensing", "model.environment", "fast_realism", "fast_cable"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
-    ("rollout", "fast_rollout"),
+    ("rollout",),
     ("presets", "batch", "io", "plots", "gains_io", "executables"),
     ("paper",),
     ("sweep.*", "critical_mass.*", "tune.*"),

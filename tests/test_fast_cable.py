@@ -1,29 +1,27 @@
-"""The hybrid taut/slack cable and the ground on the fast path (quadload_jax.fast_cable) against the reference
-implementation (``SimConfig(fast=False)``): batches whose members start slack, go slack at the thrust limit,
-are jerked taut and hit the ground, in float64 to rounding (statuses bit for bit), the realistic preset over
-10 s in float32 (the issue's criterion), and derivatives through the events."""
+"""The hybrid taut/slack cable and the ground in the loop (quadload_jax.fast_cable): one step of every situation
+against the vector-form event step, batches whose members start slack, go slack at the thrust limit, are
+jerked taut and hit the ground against the same members alone (the event step runs only for the members that
+need it), and derivatives through the events."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fast_agreement import assert_final_states_agree
 from quadload_jax import presets
 from quadload_jax.model import plant
-from quadload_jax.batch import batch_config, batch_params, hover_states, run_batch
+from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.model.cable import CableState, cartesian_from_chart, slack_cable_state, taut_cable_state
 from quadload_jax.model.cable_events import hybrid_step
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment
 from quadload_jax.fast_cable import current_cable, hybrid_physics_step
-from quadload_jax.fast_rollout import covers
 from quadload_jax.flat_plant import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
                                      forces_to_inputs)
 from quadload_jax.metrics import episodes
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import LoadSchedule, PlantModel, SimConfig
+from quadload_jax.rollout import PlantModel, SimConfig, simulate
 from quadload_jax.model.sensing import make_sensing
 
 f64 = jnp.float64
@@ -53,24 +51,6 @@ def _batch(dtype, realistic=False):
         cables.append(ci)
     stack = lambda xs: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *xs)  # noqa: E731
     return pb, m, stack(states), stack(cables)
-
-
-def test_fast_path_covers_the_hybrid_cable_and_the_ground():
-    pd, _ = get_controller("pd")
-    cab = CableState(jnp.ones((), bool), jnp.zeros(3), jnp.zeros(3))
-    for model in (PlantModel(cable="hybrid"), HYBRID, presets.model_of(REAL, 1e-3)):
-        assert covers(pd, SimConfig(model=model)), model
-        assert covers(pd, SimConfig(model=model), init_cable=cab)
-        assert not covers(pd, SimConfig(model=model, fast=False))
-        assert not covers(pd, SimConfig(model=model), release_time=1.0)
-        assert not covers(pd, SimConfig(model=model), load_schedule=LoadSchedule(jnp.zeros(2), jnp.ones(2)))
-    assert not covers(pd, SimConfig(model=PlantModel(cable="elastic")))
-    assert not covers(pd, SimConfig(model=PlantModel(cable="elastic", ground=True)))
-    # a batch takes it where it pays: the hybrid cable's longer compile needs ~1e7 member-steps
-    assert not batch_config(SimConfig(model=HYBRID), 11).fast  # the paper's 11 masses over 75 s
-    assert batch_config(SimConfig(model=HYBRID), 512).fast  # a sweep's chunk
-    assert batch_config(SimConfig(), 11).fast and not batch_config(SimConfig(), 4).fast  # the rigid cable
-    assert batch_config(SimConfig(model=HYBRID, duration=2.0, fast_hybrid_min_steps=0), 8).fast
 
 
 def _step_members(p):
@@ -160,101 +140,73 @@ def test_one_fast_hybrid_step_equals_the_reference_step():
     close(lp, cur.load_pos[0])
 
 
-def _compare(name, model, realistic, duration, rtol):
+def _alone_and_batched(name, model, realistic, duration, rtol):
+    """The six members of :func:`_batch` in one batch (events in some members' steps only: the event step runs
+    for those, selected per member) and each alone: the same logs, metrics and statuses."""
     ctrl, gains = get_controller(name, dtype=f64)
     pb, m, s0, c0 = _batch(f64, realistic)
     env = make_environment(sensing=make_sensing(dtype=f64, **REAL.noise), dtype=f64) if model.sensing else None
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(len(MASSES)))
-    out = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=duration, fast=fast, fast_min_batch=1,
-                                                        fast_hybrid_min_steps=0, model=model),
-                     episodes=episodes(m, 75.0), environment=env, key=keys, batch_key=True, init_cable=c0)
-           for fast in (True, False)]
-    st = np.asarray(out[1].status)
-    fatal = (st & plant.STATUS_FATAL) != 0
-    np.testing.assert_array_equal(np.asarray(out[0].status)[~fatal], st[~fatal])
-    # a run that has crashed may differ in the mixer's informational bits: on the ground the MPC's collective
-    # sits at a rotor's zero, where "thrust given up" (the collective moved) turns on rounding
-    np.testing.assert_array_equal(np.asarray(out[0].status)[fatal] & ~plant.STATUS_THRUST_GIVEN_UP,
-                                  st[fatal] & ~plant.STATUS_THRUST_GIVEN_UP)
+    cfg = SimConfig(duration=duration, model=model)
+    ep = episodes(m, 75.0)
+    out = run_batch(pb, gains, m, s0, ctrl, cfg, episodes=ep, environment=env, key=keys, batch_key=True,
+                    init_cable=c0)
+    st = np.asarray(out.status)
     # the events are there: members that stayed taut, went slack, were jerked taut, hit the ground
     slack = (st & plant.STATUS_CABLE_SLACKENED) != 0
     assert slack[4] and slack[5]
     assert not slack[0] or (name == "mpc" and realistic)  # (the MPC slackens the light load of the realistic preset)
     assert np.any(st & plant.STATUS_HIT_GROUND)
-    log = out[1].log
-    assert np.all(np.max(np.asarray(log.cable_impulse)[[4, 5]], axis=1) > 0.01)  # the tautening jerks
-    assert np.all(np.asarray(log.cable_tension)[[4, 5], -1] > 0)  # taut again at the end
-    # every member that has not diverged (a crashed vehicle on the ground included)
-    ok = ((st & plant.STATUS_NONFINITE) == 0) & (np.max(np.abs(np.asarray(log.quad_pos)), axis=(1, 2)) < 1e3)
-    assert ok.sum() >= 5
-    for field in log._fields:
-        a, b = getattr(out[0].log, field), getattr(log, field)
-        assert (a is None) == (b is None), field
-        if b is not None:  # (a jerk's impulse is located by the root finder: to its residual, not to rounding)
-            tol = max(rtol, 1e-6) if field == "cable_impulse" else rtol
-            np.testing.assert_allclose(np.asarray(a)[ok], np.asarray(b)[ok], rtol=tol, atol=rtol, err_msg=field)
-    for key in out[1].metrics:
-        np.testing.assert_allclose(np.asarray(out[0].metrics[key])[ok], np.asarray(out[1].metrics[key])[ok],
-                                   rtol=rtol, atol=rtol, err_msg=key)
+    assert np.all(np.max(np.asarray(out.log.cable_impulse)[[4, 5]], axis=1) > 0.01)  # the tautening jerks
+    assert np.all(np.asarray(out.log.cable_tension)[[4, 5], -1] > 0)  # taut again at the end
+    for i in range(len(MASSES)):
+        one = lambda tree: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
+        alone = simulate(one(pb), gains, m, one(s0), ctrl, cfg, episodes=ep, environment=env, key=one(keys),
+                         init_cable=one(c0))
+        assert int(alone.status) == st[i], i
+        for field in out.log._fields:
+            a, b = getattr(alone.log, field), getattr(out.log, field)
+            if b is not None:
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], rtol=rtol, atol=rtol,
+                                           err_msg=f"{field}[{i}]")
+        for key in out.metrics:
+            np.testing.assert_allclose(float(alone.metrics[key]), float(out.metrics[key][i]), rtol=rtol, atol=rtol,
+                                       err_msg=key)
 
 
 @pytest.mark.x64
-@pytest.mark.slow  # (CI time, 42 s; one step of every situation against the reference step runs by default)
-def test_fast_hybrid_cable_equals_the_reference_in_float64():
-    """The paper's vehicle with the hybrid cable and the ground, PD, 1.5 s: every log field and metric to
-    rounding, statuses bit for bit, with slack starts, jerks, a cable going slack and a vehicle on the ground."""
-    _compare("pd", HYBRID, False, 1.5, 1e-9)
+def test_hybrid_cable_members_give_the_same_runs_alone_and_in_a_batch_with_events():
+    """The paper's vehicle with the hybrid cable and the ground, PD, 1.5 s, slack starts, jerks, a cable going
+    slack and a vehicle on the ground: each member alone equals its row of the batch."""
+    _alone_and_batched("pd", HYBRID, False, 1.5, 1e-10)
 
 
 @pytest.mark.x64
 @pytest.mark.slow  # (CI time: the paper's vehicle with the hybrid cable above holds the event machinery)
 @pytest.mark.parametrize("name", ["pd", "smc-sat", "mpc"])
-def test_fast_realistic_preset_equals_the_reference_in_float64(name):
+def test_realistic_preset_members_give_the_same_runs_alone_and_in_a_batch(name):
     """The whole realistic preset (priority mixer, motors, drag, noise, latency, hybrid cable, ground), 2 s."""
-    _compare(name, presets.model_of(REAL, 1e-3), True, 2.0, 1e-9)
-
-
-@pytest.mark.slow  # (the float64 tests hold the equations)
-def test_fast_realistic_preset_agrees_with_the_reference_over_ten_seconds_in_float32():
-    """The issue's criterion on the realistic preset itself: final states of normal runs within 1e-5 of the
-    state's norm over 10 s in float32, statuses identical (loads that stay taut)."""
-    ctrl, gains = get_controller("pd", dtype=jnp.float32)
-    masses = [0.05, 0.2, 0.35, 0.5]
-    p0 = make_params(dtype=jnp.float32, **presets.params_kwargs(REAL))
-    pb = batch_params(p0, load_mass=jnp.asarray(masses, jnp.float32))
-    m = square_mission(dtype=jnp.float32)
-    s0 = hover_states(pb, m)
-    env = make_environment(sensing=make_sensing(dtype=jnp.float32, **REAL.noise), dtype=jnp.float32)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(len(masses)))
-    model = presets.model_of(REAL, 1e-3)
-    fast, ref = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=10.0, fast=fast, fast_min_batch=1,
-                                                            fast_hybrid_min_steps=0, model=model),
-                           keep_log=True, environment=env, key=keys, batch_key=True) for fast in (True, False)]
-    assert_final_states_agree(fast, ref)
+    _alone_and_batched(name, presets.model_of(REAL, 1e-3), True, 2.0, 1e-10)
 
 
 @pytest.mark.x64
-@pytest.mark.slow  # (compile time; the reference path's derivatives through the events: tests/test_cable.py)
-def test_fast_hybrid_derivative_through_the_jerk_equals_the_reference_and_finite_differences():
-    """d/d kp_z of the mean load height over 0.6 s with a slack start (the jerk inside): the fast path's
-    forward-mode derivative equals the reference path's and a central difference."""
+@pytest.mark.slow  # (compile time; derivatives through the events: tests/test_cable.py)
+def test_hybrid_derivative_through_the_jerk_matches_finite_differences():
+    """d/d kp_z of the mean load height over 0.6 s with a slack start (the jerk inside): the loop's
+    forward-mode derivative equals a central difference."""
     ctrl, gains = get_controller("pd", dtype=f64)
     pb, m, s0, c0 = _batch(f64)
     pick = lambda tree: jax.tree_util.tree_map(lambda x: x[4:6], tree)  # noqa: E731  (the slack starts)
     pb, s0, c0 = pick(pb), pick(s0), pick(c0)
 
-    def objective(kz, fast):
+    def objective(kz):
         g = gains._replace(kp_pos=gains.kp_pos.at[2].set(kz))
-        res = run_batch(pb, g, m, s0, ctrl, SimConfig(duration=0.6, fast=fast, fast_min_batch=1,
-                                                     fast_hybrid_min_steps=0, model=HYBRID),
-                        init_cable=c0)
+        res = run_batch(pb, g, m, s0, ctrl, SimConfig(duration=0.6, model=HYBRID), init_cable=c0)
         return jnp.mean(res.log.load_pos[..., 2])
 
     kz = gains.kp_pos[2]
-    d_fast = jax.jacfwd(lambda k: objective(k, True))(kz)
-    d_ref = jax.jacfwd(lambda k: objective(k, False))(kz)
+    d = jax.jacfwd(objective)(kz)
     h = 1e-4 * kz
-    fd = (objective(kz + h, True) - objective(kz - h, True)) / (2 * h)
-    assert abs(float(d_fast)) > 1e-6
-    np.testing.assert_allclose(float(d_fast), float(d_ref), rtol=1e-7)
-    np.testing.assert_allclose(float(d_fast), float(fd), rtol=1e-4)
+    fd = (objective(kz + h) - objective(kz - h)) / (2 * h)
+    assert abs(float(d)) > 1e-6
+    np.testing.assert_allclose(float(d), float(fd), rtol=1e-4)

@@ -1,6 +1,6 @@
-"""The rollout's fast path (scalar state, polynomial trig, closed-form command rate) against the reference
-implementation it reformulates: plant.vector_field, the PD/SMC controllers' jax.jvp rate, the reference
-rollout (SimConfig(fast=False))."""
+"""The loop's scalar forms (scalar state, polynomial trig, closed-form command rate) against the vector forms
+of the same equations (plant.vector_field, the PD/SMC controllers' jax.jvp rate), and the loop itself: faults,
+vmap = loop, gradients against finite differences."""
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +12,6 @@ from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.common import Observation
 from quadload_jax.controllers.flat import FlatObservation
 from quadload_jax.controllers.registry import get_controller
-from quadload_jax.fast_rollout import covers
 from quadload_jax.numerics import arcsin, sincos
 from quadload_jax.flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flat_vector_field,
                                      flatten_state, forces_to_inputs, mix_clip, unflatten_state)
@@ -148,106 +147,28 @@ MASSES = [0.001, 0.1, 0.3, 0.5, 0.9, 1.5]  # the last two beyond the thrust limi
 
 
 @pytest.mark.x64
-@pytest.mark.parametrize("name", ["pd", pytest.param("smc-sat", marks=pytest.mark.slow),
-                                  pytest.param("mpc", marks=pytest.mark.slow)])
-def test_fast_rollout_agrees_with_the_reference_over_ten_seconds_in_float32(name):
-    """The issue's criterion: final states within 1e-5 (relative to the state's norm) over a 10 s mission in
-    float32 for normal runs; saturating runs within the float32-vs-float64 difference; statuses identical."""
-    ctrl, g32 = get_controller(name, dtype=jnp.float32)
-    _, g64 = get_controller(name, dtype=f64)
-    finals, statuses = {}, {}
-    for key, dtype, gains, fast in (("fast", jnp.float32, g32, True), ("ref", jnp.float32, g32, False),
-                                    ("ref64", f64, g64, False)):
-        pb, m, s0 = _batch(dtype, MASSES)
-        res = run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=10.0, fast=fast, fast_min_batch=1),
-                        keep_log=True)
-        finals[key] = np.stack([np.concatenate([np.asarray(leaf[i, -1]).ravel() for leaf in res.log[1:7]])
-                                for i in range(len(MASSES))]).astype(np.float64)
-        statuses[key] = np.asarray(res.status)
-    np.testing.assert_array_equal(statuses["fast"], statuses["ref"])
-    np.testing.assert_array_equal(statuses["fast"], statuses["ref64"])
-    norm = np.linalg.norm(finals["ref64"], axis=1)
-    d_fast = np.linalg.norm(finals["fast"] - finals["ref"], axis=1) / norm
-    d_f32 = np.linalg.norm(finals["ref"] - finals["ref64"], axis=1) / norm
-    normal = statuses["ref"] & plant.STATUS_SATURATED == 0
-    # (the MPC's bounds keep its mixer out of saturation even at 1.5 kg)
-    assert normal.sum() >= 3 and ((~normal).sum() >= 1 or name == "mpc")
-    d_fast64 = np.linalg.norm(finals["fast"] - finals["ref64"], axis=1) / norm
-    if name == "mpc":
-        # The MPC's closed loop amplifies rounding (its predictor's high-gain disturbance state): over 10 s in
-        # float32 any two evaluations differ by ~1e-4 of the state (the reference's own float32 error 2e-5 to
-        # 1.1e-4; fast vs reference 4e-7 to 4.7e-4, at 0.001 kg).  Held: the fast path's float32 run is as close
-        # to float64 as the reference's (within 5x; measured 3.6e-4 against 1.1e-4 at 0.001 kg, <= 1.7x elsewhere);
-        # the equations themselves agree to 1e-9 in float64 (test_fast_rollout_equals_the_reference_in_float64).
-        assert np.all(d_fast64 <= 5.0 * d_f32 + 1e-6), (d_fast64, d_f32)
-        return
-    # PD: <= 2e-7 measured; SMC-sat: <= 1.0e-5, a twentieth of the reference's own float32 error there
-    assert np.all(d_fast[normal] <= np.maximum(1e-5, 0.1 * d_f32[normal])), (d_fast, d_f32)
-    assert np.all(d_fast[~normal] <= 3.0 * d_f32[~normal] + 1e-6), (d_fast, d_f32)
-
-
-@pytest.mark.x64
-# (CI time: SMC-sat slow; its flat law equals the reference law by default, test_flat_controllers_equal_...)
-# (CI time: PD slow too; by default its flat law equals the reference law step by step, its fast rollout meets the
-# float32 criterion over 10 s above, and the MPC here runs the same fast plant in float64)
-@pytest.mark.parametrize("name", [pytest.param("pd", marks=pytest.mark.slow),
-                                  pytest.param("smc-sat", marks=pytest.mark.slow),
-                                  pytest.param("pd-every-5", marks=pytest.mark.slow), "mpc"])
-def test_fast_rollout_equals_the_reference_in_float64(name):
-    """Same equations: in float64 the two paths agree to ~1e-12 over 2 s, metrics and log included (also a PD
-    updated every 5 physics steps: the held command, and the MPC, run through its own apply every 10 steps;
-    at 0.6 kg its altitude QP's thrust bound binds, so both of its solver's branches run).  Not the paper's sign-SMC: at hover its S = 0 exactly
-    on one path and 1e-16 on the other switches sign(S) by k, a limit cycle that grows any rounding
-    difference to centimetres (its law is compared step by step above)."""
-    ctrl, gains = get_controller(name.replace("-every-5", ""), dtype=f64)
-    if name.endswith("every-5"):
-        ctrl = ctrl._replace(control_every=5)
-    pb, m, s0 = _batch(f64, [0.05, 0.3, 0.6])
-    from quadload_jax.metrics import episodes
-    ep = episodes(m, 75.0)
-    out = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=2.0, fast=fast, fast_min_batch=1), episodes=ep)
-           for fast in (True, False)]
-    np.testing.assert_array_equal(np.asarray(out[0].status), np.asarray(out[1].status))
-    for field in ("quad_pos", "euler", "cable", "cable_tension", "controls", "controls_cmd", "rotor_speeds",
-                  "desired_euler", "load_pos", "status"):
-        np.testing.assert_allclose(np.asarray(getattr(out[0].log, field)), np.asarray(getattr(out[1].log, field)),
-                                   rtol=1e-9, atol=1e-11, err_msg=field)
-    for key in out[1].metrics:
-        np.testing.assert_allclose(float(np.max(np.abs(out[0].metrics[key] - out[1].metrics[key]))), 0.0,
-                                   atol=1e-9, err_msg=key)
-
-
-@pytest.mark.x64
-def test_fast_rollout_flags_faults_and_freezes_a_diverged_member_as_the_reference():
-    """Statuses bit for bit with a diverging member (an enormous load and tilt limit) among normal ones."""
+def test_the_loop_flags_faults_and_freezes_a_diverged_member_without_touching_the_others():
+    """A diverging member (an enormous load and tilt limit) among normal ones: flagged, frozen at its last
+    finite state, and the others' runs are those they have alone."""
     ctrl, gains = get_controller("pd", dtype=f64)
     gains = gains._replace(tilt_limit=jnp.asarray(1.5, f64))
     pb, m, s0 = _batch(f64, [0.2, 3.0, 40.0])
     s0 = s0._replace(cable_rate=s0.cable_rate.at[2].set(jnp.asarray([6.0, 0.0], f64)))
-    out = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=3.0, fast=fast, fast_min_batch=1), keep_log=True)
-           for fast in (True, False)]
-    st = np.asarray(out[1].status)
-    np.testing.assert_array_equal(np.asarray(out[0].status), st)
+    cfg = SimConfig(duration=3.0)
+    out = run_batch(pb, gains, m, s0, ctrl, cfg, keep_log=True)
+    st = np.asarray(out.status)
     assert st[0] & plant.STATUS_FATAL == 0 and st[2] & plant.STATUS_FATAL
-    for leaf in (out[0].log.quad_pos, out[0].log.euler, out[0].log.cable):
+    for leaf in (out.log.quad_pos, out.log.euler, out.log.cable):
         assert np.all(np.isfinite(np.asarray(leaf)))  # frozen at its last finite state
+    alone = simulate(jax.tree_util.tree_map(lambda x: x[0], pb), gains, m, jax.tree_util.tree_map(lambda x: x[0], s0),
+                     ctrl, cfg)
+    np.testing.assert_allclose(np.asarray(out.log.quad_pos[0]), np.asarray(alone.log.quad_pos), rtol=0, atol=1e-12)
+    assert int(alone.status) == st[0]
 
 
-def test_fast_path_covers_only_what_it_implements():
-    pd, _ = get_controller("pd")
-    mpc, _ = get_controller("mpc")
-    assert covers(pd, SimConfig())
-    assert not covers(pd, SimConfig(fast=False))
-    assert covers(mpc, SimConfig())  # through its own apply (controllers.flat.VIA_APPLY)
-    assert not covers(mpc, SimConfig(fast=False))
-    # the vehicle's parts: test_fast_realism; the hybrid cable and the ground: test_fast_cable
-    assert not covers(pd, SimConfig(model=PlantModel(cable="elastic")))
-    assert not covers(pd, SimConfig(), load_schedule=object())
-
-
-def test_fast_path_step_has_no_transcendental_sine_or_cosine():
-    """The compiled fast step computes the attitude's trig with polynomials (no XLA sine/cosine instruction),
-    the reference step with them: guards that the fast path is the one compiled."""
+def test_the_compiled_loop_has_no_transcendental_sine_or_cosine_at_any_batch_size():
+    """The compiled loop computes the attitude's trig with polynomials (no XLA sine/cosine instruction), for
+    a batch and for a single run alike: one implementation at every batch size."""
     ctrl, gains = get_controller("pd", dtype=jnp.float32)
     pb, m, s0 = _batch(jnp.float32, [0.1, 0.2])
 
@@ -256,20 +177,19 @@ def test_fast_path_step_has_no_transcendental_sine_or_cosine():
                                             keep_log=False).status)
         return fn.lower(pb, s0).compile().as_text()
 
-    fast, ref = text(fast_min_batch=1), text(fast=False, fast_min_batch=1)
-    assert " sine(" not in fast and " cosine(" not in fast
-    assert " sine(" in ref and " cosine(" in ref
-    # two members are fewer than the default fast_min_batch: the reference path (faster for so few)
-    assert " sine(" in text()
+    batch = text()
+    assert " sine(" not in batch and " cosine(" not in batch
     single = simulate.lower(jax.tree_util.tree_map(lambda x: x[0], pb), gains, m,
                             jax.tree_util.tree_map(lambda x: x[0], s0), ctrl, SimConfig(duration=0.02),
                             keep_log=False).compile().as_text()
-    assert " sine(" in single
+    # (the sine of the gains' tilt limit may remain, a loop invariant XLA leaves in the single run's loop: in
+    # the flat law's kernel and its caller)
+    assert single.count(" sine(") <= 2 and " cosine(" not in single
 
 
-def test_fast_rollout_vmap_equals_a_python_loop_and_new_values_do_not_recompile():
+def test_the_loop_vmap_equals_a_python_loop_and_new_values_do_not_recompile():
     ctrl, gains = get_controller("pd", dtype=jnp.float32)
-    cfg = SimConfig(duration=0.5, fast_min_batch=1)
+    cfg = SimConfig(duration=0.5)
     masses = [0.05, 0.25, 0.45]
     pb, m, s0 = _batch(jnp.float32, masses)
     batched = run_batch(pb, gains, m, s0, ctrl, cfg)
@@ -287,13 +207,12 @@ def test_fast_rollout_vmap_equals_a_python_loop_and_new_values_do_not_recompile(
 
 
 @pytest.mark.x64
-def test_fast_rollout_gradient_matches_finite_differences():
-    """d(final position)/d(gains) on the fast path (forward mode, float64) against central differences."""
+def test_the_loop_gradient_matches_finite_differences():
+    """d(final position)/d(gains) through the loop (forward mode, float64) against central differences."""
     ctrl, gains = get_controller("pd", dtype=f64)
     pb, m, s0 = _batch(f64, [0.3])
     one = jax.tree_util.tree_map(lambda x: x[0], (pb, s0))
-    cfg = SimConfig(duration=1.5, fast_min_batch=1)
-    assert covers(ctrl, cfg)
+    cfg = SimConfig(duration=1.5)
 
     def objective(kp_x):
         g = gains._replace(kp_pos=gains.kp_pos.at[0].set(kp_x))
@@ -311,7 +230,7 @@ def test_fast_rollout_gradient_matches_finite_differences():
 @pytest.mark.slow  # (CI time, 38 s; the sweep's shared parameters meet direct rollouts by default in test_sweep*)
 def test_parameters_shared_by_the_batch_give_the_same_runs_as_broadcast_ones():
     """batch_params(share=True) leaves what is not swept unbatched (one value instead of B copies): the same
-    runs, on both paths (vmap in_axes from params_axes)."""
+    runs (vmap in_axes from params_axes)."""
     from quadload_jax.batch import params_axes
     from quadload_jax.metrics import episodes
 
@@ -325,13 +244,12 @@ def test_parameters_shared_by_the_batch_give_the_same_runs_as_broadcast_ones():
     assert axes.load_mass == 0 and axes.cable_length == 0 and axes.inertia is None and axes.quad_mass is None
     assert all(a == 0 for a in params_axes(full))
     ep = episodes(m, 75.0)
-    for fast in (True, False):
-        cfg = SimConfig(duration=3.0, fast=fast, fast_min_batch=1)
-        a, b = (run_batch(p, gains, m, hover_states(p, m), ctrl, cfg, episodes=ep, keep_log=False)
-                for p in (shared, full))
-        np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
-        for key in a.metrics:
-            # float32 rounding: XLA compiles the shared leaves' arithmetic differently (a 4e-5 m lateral error
-            # moves by 1e-6 m)
-            np.testing.assert_allclose(np.asarray(a.metrics[key]), np.asarray(b.metrics[key]), rtol=1e-4, atol=1e-5,
-                                       err_msg=key)
+    cfg = SimConfig(duration=3.0)
+    a, b = (run_batch(p, gains, m, hover_states(p, m), ctrl, cfg, episodes=ep, keep_log=False)
+            for p in (shared, full))
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    for key in a.metrics:
+        # float32 rounding: XLA compiles the shared leaves' arithmetic differently (a 4e-5 m lateral error
+        # moves by 1e-6 m)
+        np.testing.assert_allclose(np.asarray(a.metrics[key]), np.asarray(b.metrics[key]), rtol=1e-4, atol=1e-5,
+                                   err_msg=key)

@@ -1,14 +1,12 @@
-"""The fast path with the real vehicle's parts (priority mixer, motors, drag and wind, noise, latency) against
-the reference implementation: each flat building block against its reference function, whole rollouts
-against ``SimConfig(fast=False)``, the flat random draws against ``jax.random`` bit for bit, and gradients
-against central differences."""
+"""The real vehicle's parts on scalars (priority mixer, motors, drag and wind, noise, latency): each scalar
+building block against the vector form of its equation, the scalar random draws against ``jax.random`` bit
+for bit, and gradients through the loop against central differences."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fast_agreement import assert_final_states_agree
 from quadload_jax import fast_realism as fr
 from quadload_jax import flat_random as frand
 from quadload_jax import presets
@@ -16,7 +14,6 @@ from quadload_jax.model import plant
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment, make_push
-from quadload_jax.fast_rollout import covers
 from quadload_jax.flat_plant import Inputs
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
@@ -99,77 +96,13 @@ def _realistic_batch(dtype, masses, wind=WIND):
     return pb, m, hover_states(pb, m), env, keys
 
 
-def test_fast_path_covers_the_rigid_cable_vehicle():
-    pd, _ = get_controller("pd")
-    for model in (PlantModel(mixer="priority"), PlantModel(motors=True), PlantModel(aero=True),
-                  PlantModel(sensing=True), PlantModel(latency=3), ALL):
-        assert covers(pd, SimConfig(model=model)), model
-    assert not covers(pd, SimConfig(model=ALL, fast=False))
-    # (the hybrid cable and the ground: tests/test_fast_cable.py)
-    assert not covers(pd, SimConfig(model=PlantModel(cable="elastic")))
-    assert presets.model_of(REAL, 1e-3)._replace(cable="rigid", ground=False) == ALL._replace(turbulence=False)
-    # calm air compiles no Dryden filters; a turbulent preset does, the paper's has no air at all
-    assert presets.model_of(REAL._replace(wind="dryden:light"), 1e-3).turbulence
-    assert presets.model_of(presets.preset("paper"), 1e-3) == PlantModel()
-
-
-@pytest.mark.x64
-# CI time (63 s): slow.  By default the real vehicle's parts on scalars equal the reference's (the draws bit for
-# bit, the priority mixer, the motor lag, above; the hybrid cable's step, tests/test_fast_cable.py)
-@pytest.mark.slow
-@pytest.mark.parametrize("name, model", [
-    ("pd", ALL),
-    pytest.param("pd", ALL._replace(sensing=False, latency=0), marks=pytest.mark.slow),
-    pytest.param("smc-sat", ALL, marks=pytest.mark.slow),
-    pytest.param("mpc", ALL, marks=pytest.mark.slow)])
-def test_fast_rollout_with_the_real_vehicle_equals_the_reference_in_float64(name, model):
-    """Every log field and metric to rounding over 2 s with the priority mixer, motors, drag, wind (steps,
-    gusts, Dryden turbulence), a push, noise and a 10 ms latency; statuses bit for bit (masses up to 0.9 kg:
-    the priority mixer gives torque and thrust up)."""
-    from quadload_jax.metrics import episodes
-
-    ctrl, gains = get_controller(name, dtype=f64)
-    masses = [0.05, 0.3, 0.6, 0.9]
-    pb, m, s0, env, keys = _realistic_batch(f64, masses)
-    out = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=2.0, fast=fast, fast_min_batch=1, model=model),
-                     episodes=episodes(m, 75.0), environment=env, key=keys, batch_key=True) for fast in (True, False)]
-    st = np.asarray(out[1].status)
-    np.testing.assert_array_equal(np.asarray(out[0].status), st)
-    ok = (st & plant.STATUS_FATAL) == 0
-    assert ok.sum() >= 2
-    if name == "pd":
-        assert np.any(st & plant.STATUS_THRUST_GIVEN_UP)  # the priority mixer at work
-    for field in out[1].log._fields:
-        a, b = getattr(out[0].log, field), getattr(out[1].log, field)
-        assert (a is None) == (b is None), field
-        if b is not None:
-            np.testing.assert_allclose(np.asarray(a)[ok], np.asarray(b)[ok], rtol=1e-9, atol=1e-9, err_msg=field)
-    for key in out[1].metrics:
-        np.testing.assert_allclose(np.asarray(out[0].metrics[key])[ok], np.asarray(out[1].metrics[key])[ok],
-                                   rtol=1e-9, atol=1e-9, err_msg=key)
-
-
-@pytest.mark.slow  # (the float64 test above holds the equations; test_fast_path the float32 criterion by default)
-def test_fast_rollout_with_the_real_vehicle_agrees_with_the_reference_over_ten_seconds_in_float32():
-    """The issue's criterion on the realistic vehicle (rigid cable): final states of normal runs within 1e-5 of
-    the state's norm over a 10 s mission in float32, statuses identical."""
-    ctrl, gains = get_controller("pd", dtype=jnp.float32)
-    masses = [0.05, 0.2, 0.35, 0.5]
-    pb, m, s0, env, keys = _realistic_batch(jnp.float32, masses)
-    fast, ref = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=10.0, fast=fast, fast_min_batch=1, model=ALL),
-                           keep_log=True, environment=env, key=keys, batch_key=True) for fast in (True, False)]
-    assert_final_states_agree(fast, ref)
-
-
-@pytest.mark.slow  # (CI time, 29 s; the presets' flag is checked by default in the covers test above)
-@pytest.mark.parametrize("fast", [True, False])
-def test_turbulence_off_gives_the_runs_of_zero_turbulence(fast):
+@pytest.mark.slow  # (CI time, 29 s)
+def test_turbulence_off_gives_the_runs_of_zero_turbulence():
     """PlantModel(turbulence=False) skips the Dryden filters: bit for bit the run of an environment whose
-    turb_sigma is zero (its gust is exactly zero), on the fast path and the reference one."""
+    turb_sigma is zero (its gust is exactly zero)."""
     ctrl, gains = get_controller("pd")
     pb, m, s0, env, keys = _realistic_batch(jnp.float32, [0.1, 0.4], wind="const:2,1,0+gust:0.2,1,2,0,0")
-    runs = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=0.5, fast=fast, fast_min_batch=1,
-                                                        model=PlantModel(aero=True, turbulence=turb)),
+    runs = [run_batch(pb, gains, m, s0, ctrl, SimConfig(duration=0.5, model=PlantModel(aero=True, turbulence=turb)),
                       keep_log=True, environment=env, key=keys, batch_key=True) for turb in (True, False)]
     for a, b in zip(jax.tree_util.tree_leaves(runs[0].log), jax.tree_util.tree_leaves(runs[1].log)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -181,14 +114,13 @@ def test_turbulence_off_gives_the_runs_of_zero_turbulence(fast):
 @pytest.mark.x64
 @pytest.mark.slow  # (CI time: by default the fast path's FD check runs on the paper plant, tests/test_fast_path.py,
 # and every feature's reverse-mode FD check on the reference path, tests/test_realism.py)
-def test_fast_rollout_gradient_with_the_real_vehicle_matches_finite_differences():
+def test_the_loop_gradient_with_the_real_vehicle_matches_finite_differences():
     """d(final state)/d(gain) through the priority mixer, motors, drag and wind, noise and latency on the
-    fast path (forward mode, float64) against central differences."""
+    loop (forward mode, float64) against central differences."""
     ctrl, gains = get_controller("pd", dtype=f64)
     pb, m, s0, env, keys = _realistic_batch(f64, [0.3], wind="const:2,0,0")
     one = jax.tree_util.tree_map(lambda x: x[0], (pb, s0, keys))
-    cfg = SimConfig(duration=0.5, fast_min_batch=1, model=ALL._replace(turbulence=False))
-    assert covers(ctrl, cfg)
+    cfg = SimConfig(duration=0.5, model=ALL._replace(turbulence=False))
 
     def objective(kp_x):
         g = gains._replace(kp_pos=gains.kp_pos.at[0].set(kp_x))

@@ -28,10 +28,10 @@ HOVER = square_mission(edge_length=0.0, hover_time=60.0)
 
 
 def _run(model=PlantModel(), duration=2.0, log_every=1, params=None, env=None, key=None, mission=None,
-         gains=None, fast=True):
+         gains=None):
     p = params if params is not None else make_params(0.3)
     m = mission if mission is not None else square_mission()
-    cfg = SimConfig(dt=1e-3, duration=duration, log_every=log_every, model=model, fast=fast)
+    cfg = SimConfig(dt=1e-3, duration=duration, log_every=log_every, model=model)
     return simulate(p, gains if gains is not None else pd_gains(), m, plant.hover_state(p, m.start), make_pd(),
                     cfg, environment=env, key=key)
 
@@ -42,19 +42,26 @@ def _same(a, b):
         assert np.array_equal(x, y), f"{name} differs by {np.max(np.abs(x - y))}"
 
 
-def test_zero_motor_lag_zero_noise_zero_latency_are_the_ideal_model_bit_for_bit():
-    ideal = _run(fast=False)  # the ideal model's reference path (its fast path agrees to rounding)
-    # motor model compiled in, tau = 0 and no rate limit
-    _same(ideal, _run(PlantModel(motors=True)))
+def _close(a, b, tol=1e-6):
+    """Equal to float32 rounding (the rotor inputs of a motor model are b w^2 of w = sqrt(F/b), not F itself)."""
+    for name in ("quad_pos", "quad_vel", "euler", "body_rates", "cable", "cable_rate", "controls"):
+        x, y = np.asarray(getattr(a.log, name)), np.asarray(getattr(b.log, name))
+        scale = max(1.0, float(np.max(np.abs(y))))
+        assert np.max(np.abs(x - y)) <= tol * scale, f"{name} differs by {np.max(np.abs(x - y))}"
+
+
+def test_zero_motor_lag_zero_noise_zero_latency_are_the_ideal_model():
+    ideal = _run()
     # sensing compiled in with zero noise (latency 0), and with a key
-    _same(ideal, _run(PlantModel(sensing=True), env=make_environment(), key=jax.random.PRNGKey(3)))
-    # both
-    _same(ideal, _run(PlantModel(motors=True, sensing=True), env=make_environment()))
+    _close(ideal, _run(PlantModel(sensing=True), env=make_environment(), key=jax.random.PRNGKey(3)))
+    # motor model compiled in, tau = 0 and no rate limit
+    _close(ideal, _run(PlantModel(motors=True)))
+    _close(ideal, _run(PlantModel(motors=True, sensing=True), env=make_environment()))
 
 
 def test_priority_mixer_equals_clip_when_nothing_saturates():
     # the mission at 0.3 kg never saturates a rotor with Table 2 gains
-    _same(_run(fast=False), _run(PlantModel(mixer="priority")))
+    _same(_run(), _run(PlantModel(mixer="priority")))
 
 
 @pytest.mark.slow
@@ -179,15 +186,14 @@ def test_a_batch_of_seeds_equals_a_loop():
 # runs on the paper plant (tests/test_fast_path.py) and the actuation and wind gradients are checked finite
 # (tests/test_actuation.py, tests/test_wind.py)
 @pytest.mark.slow
-@pytest.mark.parametrize("fast", [False, True])
-def test_gradients_finite_with_every_feature_on_and_match_finite_differences(fast):
+def test_gradients_finite_with_every_feature_on_and_match_finite_differences():
     # every actuation, sensing and air feature; the rigid cable: gradients through the hybrid cable's events
     # are checked in tests/test_cable.py (and cost 4x the compile time here)
     model, kwargs, _ = build(preset("realistic")._replace(cable="rigid", ground=False), 1e-3)
     model = model._replace(aero=True, turbulence=True)  # (a calm preset compiles the filters out: turn them on)
     wind = make_wind(mean=(3.0, 0.0, 0.0), turbulence=dict(sigma=(0.5, 0.5, 0.2), length=(5.0, 5.0, 1.5)))
     mis = square_mission()
-    cfg = SimConfig(dt=1e-3, duration=0.3, log_every=10, model=model, fast=fast)
+    cfg = SimConfig(dt=1e-3, duration=0.3, log_every=10, model=model)
 
     def loss(tau, drag, kp, noise, wind_x):
         p = make_params(0.3, **{**kwargs, "motor_tau": 0.03})._replace(motor_tau=tau, load_drag=drag)

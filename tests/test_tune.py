@@ -62,18 +62,6 @@ def pd_problem():
 
 
 @pytest.mark.x64
-def test_fast_path_forward_gradient_matches_central_differences():
-    """Eight masses take the rollout's fast path, whose Jacobian the tuner takes with numerics.jacfwd (the
-    tangents' marks kept for the batch of directions): its gradient = central differences."""
-    masses = tuple(np.linspace(0.05, 0.5, 8))
-    prob = _problem(masses=masses)
-    assert prob.config.fast and len(masses) >= prob.config.fast_min_batch
-    refs = prob.references()
-    theta = jnp.asarray(np.random.default_rng(3).normal(size=prob.n_theta) * 0.2)
-    _fd_check(prob, theta, refs, FD_REL_SHORT)
-
-
-@pytest.mark.x64
 def test_forward_gradient_matches_central_differences(pd_problem):
     prob, refs = pd_problem
     assert prob.dtype == jnp.float64

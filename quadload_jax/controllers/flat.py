@@ -1,4 +1,4 @@
-"""The PD and SMC cascades on scalars, with the command's rate in closed form (the rollout's fast path).
+"""The PD and SMC cascades on scalars, with the command's rate in closed form (what the rollout runs).
 
 The reference implementations (:mod:`~quadload_jax.controllers.pd`, :mod:`~quadload_jax.controllers.smc`) take
 the rate of the Eq. 13 attitude command by ``jax.jvp`` through the whole command, per member of a batch.
@@ -43,9 +43,8 @@ class FlatController(NamedTuple):
     apply: Callable[..., Any]
 
 
-#: ``Controller.flat`` of a controller the fast path runs through its own ``apply``: the fast plant, mixer and
-#: loop, with the controller's reference implementation called once per control instant on the state
-#: unflattened (worth it for a controller that updates every several physics steps and costs more than the
+#: ``Controller.flat`` of a controller the rollout runs through its own ``apply``, called once per control
+#: instant on the state as vectors (worth it for a controller that updates every several physics steps and costs more than the
 #: conversion, e.g. the MPC every 10 ms).
 VIA_APPLY = FlatController(init=None, apply=None)
 

@@ -47,8 +47,8 @@ Solver: each per-axis QP is solved exactly by its unconstrained minimiser -H^-1 
 box, by K (K_att) = 60 accelerated projected-gradient iterations from the shifted warm start only where a bound
 binds (:func:`quadload_jax.controllers.qp.solve_box`; per axis, and in a batch only when some member needs
 them); ``unconstrained_first=False`` iterates always (the solver before).  K was chosen on QPs captured in
-closed loop against an exact solver (``benchmarks/bench_mpc.py``).  The fast path runs this controller through
-its own ``apply`` (``flat=VIA_APPLY``) on the fast plant.
+closed loop against an exact solver (``benchmarks/bench_mpc.py``).  The rollout runs this controller through
+its own ``apply`` (``flat=VIA_APPLY``).
 
 The choices above, their measured conditioning, closed-loop comparisons and QP suboptimality are in
 docs/model.md, 'Controllers'.
@@ -471,6 +471,6 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
         return gains._replace(trans_predictor_gain=jnp.asarray(k_t))
 
     name = "mpc" if (estimator == "offset_free") else f"mpc({estimator})"
-    # the fast path runs it through this apply (flat.VIA_APPLY): its plant and loop, this law every dt_att
+    # the rollout runs it through this apply (flat.VIA_APPLY), every dt_att
     return Controller(name=name, init=init, apply=apply, control_every=every, flat=VIA_APPLY, takes_batch_axis=True,
                       prepare_gains=prepare_gains)

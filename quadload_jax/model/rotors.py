@@ -211,8 +211,8 @@ def motor_speed(w0, w_cmd, tau, rate_max, elapsed):
 
 
 def motor_lag(w0, w_cmd, tau, rate_max, elapsed):
-    """:func:`motor_speed`'s law elementwise: arrays of one shape (or broadcastable; scalars for one rotor on
-    the fast path), rad/s, s, rad/s^2, s -> the rotor speed, rad/s."""
+    """:func:`motor_speed`'s law elementwise: arrays of one shape (or broadcastable; scalars for one rotor in
+    the rollout), rad/s, s, rad/s^2, s -> the rotor speed, rad/s."""
     err = w_cmd - w0
     size = jnp.abs(err)
     direction = jnp.sign(err)
