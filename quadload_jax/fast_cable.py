@@ -34,18 +34,17 @@ import jax.numpy as jnp
 
 from .model.cable import CableState, cartesian_from_chart, ground_contact
 from .model.cable_events import hybrid_step
-from .flat_plant import (FlatConstants, FlatState, Inputs, attitude_derivatives, attitude_trig, external_forces,
-                         flat_rk4_step, flat_vector_field, flatten_state, thrust_world, unflatten_state)
+from .model.dynamics import (FlatConstants, FlatState, Inputs, attitude_derivatives, attitude_trig, cable_offset,
+                             external_forces, flat_rk4_step, flat_vector_field, flatten_state, thrust_world, unflatten_state)
 from .numerics import computed_once
 from .integrators import batch_cond
-from .model.plant import ZETA_SQ_FLOOR
 
 
 class HybridStep(NamedTuple):
     """One fast hybrid step's outcome (leaves shape (), with the batch axis under vmap).
 
     Attributes:
-      state: the :class:`~quadload_jax.flat_plant.FlatState` after the step.
+      state: the :class:`~quadload_jax.model.dynamics.FlatState` after the step.
       cable: the :class:`~quadload_jax.model.cable.CableState` after it (module docstring: its load fields are
         current while slack).
       tension: N, the first stage's cable tension in the mode the step started in (clipped at 0: a negative
@@ -80,7 +79,7 @@ def current_cable(params, y, cable: CableState) -> CableState:
 def flat_free_field(k: FlatConstants, y: FlatState, load_pos, load_vel, u: Inputs, trig, ext=None):
     """The slack mode's vector field on scalars (:func:`quadload_jax.model.cable.free_vector_field`): vehicle and load
     without any cable force.  ``load_pos``, ``load_vel``: 3 scalars each, m, m/s world.  Returns ``(dy, d_load_pos,
-    d_load_vel)``: ``dy`` a :class:`~quadload_jax.flat_plant.FlatState` of derivatives whose cable fields move
+    d_load_vel)``: ``dy`` a :class:`~quadload_jax.model.dynamics.FlatState` of derivatives whose cable fields move
     as ``(load - vehicle)[:2]``, the others 3 scalars each."""
     thrust = thrust_world(u, trig)
     if ext is None:
@@ -122,14 +121,14 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
 
     Args:
       params: the run's :class:`~quadload_jax.model.params.Params`.  const: its
-        :class:`~quadload_jax.flat_plant.FlatConstants`.
-      y: :class:`~quadload_jax.flat_plant.FlatState` at the step's start (world frame z up; SI).
+        :class:`~quadload_jax.model.dynamics.FlatConstants`.
+      y: :class:`~quadload_jax.model.dynamics.FlatState` at the step's start (world frame z up; SI).
       cable: :class:`~quadload_jax.model.cable.CableState` at the step's start.
-      inputs: the held :class:`~quadload_jax.flat_plant.Inputs`, or a 3-tuple at the stage times 0, dt/2, dt.
+      inputs: the held :class:`~quadload_jax.model.dynamics.Inputs`, or a 3-tuple at the stage times 0, dt/2, dt.
       dt: step, s.
       speeds_at: ``tl -> (4,)`` rotor speeds rad/s at local time tl in [0, dt] (the reference step's input).
       external_at: ``tl -> External`` or None (the reference step's).  ext: the flat externals at 0, dt/2, dt.
-      trig: :func:`~quadload_jax.flat_plant.attitude_trig` of ``y`` when the caller has it.
+      trig: :func:`~quadload_jax.model.dynamics.attitude_trig` of ``y`` when the caller has it.
       restitution: the tautening jerk's e.  friction: the ground's Coulomb coefficient, None: no ground.
       batch_axis: the enclosing vmap's axis name (each branch runs only in steps where a member needs it).
 
@@ -147,7 +146,7 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
         t0 = auxes[0].cable_tension
         need = (t0 < 0) | (t_end < 0)
         if friction is not None:  # a taut load ending below the ground goes slack on it
-            load_z = y1.pz - jnp.sqrt(jnp.maximum(const.length_sq - y1.cr**2 - y1.cs**2, ZETA_SQ_FLOOR))
+            load_z = y1.pz - cable_offset(const, y1)[1]
             need = need | (load_z < 0.0)
         tens = [a.cable_tension for a in auxes]
         peak = jnp.maximum(jnp.maximum(jnp.maximum(tens[0], tens[1]), jnp.maximum(tens[2], tens[3])), t_end)

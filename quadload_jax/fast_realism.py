@@ -29,13 +29,13 @@ import jax.numpy as jnp
 
 from . import flat_random as frand
 from .model import wind as wind_mod
-from .flat_plant import FlatExternal, FlatState, Forces, Inputs, forces_to_inputs
+from .model.dynamics import FlatExternal, FlatState, Forces, Inputs, forces_to_inputs
 from .numerics import computed_once
 from .model.rotors import speeds_from_forces, rotor_force_max, motor_lag
 
 
 class PriorityMix(NamedTuple):
-    """The priority mixer's result: ``forces`` (:class:`~quadload_jax.flat_plant.Forces`, N, each in [0,
+    """The priority mixer's result: ``forces`` (:class:`~quadload_jax.model.dynamics.Forces`, N, each in [0,
     F_max]) and the bools ``saturated``, ``thrust_given_up``, ``torque_given_up`` (as ``rotors.mix_with``)."""
 
     forces: Forces
@@ -91,7 +91,7 @@ def rotor_speed(params, force):
 
 def stage_inputs(params, w0: tuple, w_cmd: tuple, times: tuple):
     """The rotors over one physics step with motor dynamics: ``(inputs at the RK4 stage times (a 3-tuple of
-    :class:`~quadload_jax.flat_plant.Inputs`), the speeds at the last time (4 scalars, rad/s))`` from the speeds
+    :class:`~quadload_jax.model.dynamics.Inputs`), the speeds at the last time (4 scalars, rad/s))`` from the speeds
     ``w0`` at the step's start and the held command ``w_cmd`` (4 scalars each, rad/s); ``times``: the stage
     times from the step's start, (0, dt/2, dt) s."""
     tau, rate = params.motor_tau, params.motor_rate_max
@@ -102,7 +102,7 @@ def stage_inputs(params, w0: tuple, w_cmd: tuple, times: tuple):
 
 
 def external_at(env, t, gust) -> FlatExternal:
-    """:func:`quadload_jax.model.environment.external_at` as a :class:`~quadload_jax.flat_plant.FlatExternal`: the
+    """:func:`quadload_jax.model.environment.external_at` as a :class:`~quadload_jax.model.dynamics.FlatExternal`: the
     wind field at ``t`` s plus the held turbulence ``gust`` (3 scalars) m/s, and the push while it is on."""
     w = wind_mod.wind_at(env.wind, t)
     w = [w[j] + gust[j] for j in range(3)]

@@ -1,7 +1,7 @@
 """The closed loop: one pure, jittable ``lax.scan`` over time for every plant, cable, controller and batch size.
 
 Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 physics steps.  The state is a
-:class:`~quadload_jax.flat_plant.FlatState` of 16 scalars, so a vmapped batch is a structure of contiguous
+:class:`~quadload_jax.model.dynamics.FlatState` of 16 scalars, so a vmapped batch is a structure of contiguous
 (B,) arrays and a run computes the same arithmetic alone as in a batch of any size.  The carry holds the
 plant state, the controller's state, the last velocity (for the measured acceleration), a per-run status
 bitmask (see :mod:`quadload_jax.model.plant`) and, for the parts of the real vehicle the static
@@ -28,7 +28,7 @@ from . import flat_random as frand
 from .controllers.common import Controller, Observation
 from .controllers.flat import VIA_APPLY, FlatObservation
 from .fast_cable import hybrid_physics_step, taut_load
-from .flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
+from .model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
                          forces_to_speeds, mix_clip, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
 from .missions.library import mission_reference

@@ -23,8 +23,8 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
     ("model", "model.params", "options", "numerics", "flat_random"),
-    ("model.rotors", "integrators", "missions.*", "model.wind"),
-    ("model.plant", "model.cable", "model.cable_events", "flat_plant"),
+    ("model.rotors", "integrators", "missions.*", "model.wind", "model.dynamics"),
+    ("model.plant", "model.cable", "model.cable_events"),
     ("controllers.*", "model.sensing", "model.environment", "fast_realism", "fast_cable"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
     ("rollout",),

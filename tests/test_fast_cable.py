@@ -16,7 +16,7 @@ from quadload_jax.model.cable_events import hybrid_step
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment
 from quadload_jax.fast_cable import current_cable, hybrid_physics_step
-from quadload_jax.flat_plant import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
+from quadload_jax.model.dynamics import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
                                      forces_to_inputs)
 from quadload_jax.metrics import episodes
 from quadload_jax.missions.square import square_mission

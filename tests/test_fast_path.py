@@ -13,7 +13,7 @@ from quadload_jax.controllers.common import Observation
 from quadload_jax.controllers.flat import FlatObservation
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.numerics import arcsin, sincos
-from quadload_jax.flat_plant import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flat_vector_field,
+from quadload_jax.model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flat_vector_field,
                                      flatten_state, forces_to_inputs, mix_clip, unflatten_state)
 from quadload_jax.integrators import rk4_step
 from quadload_jax.missions.square import square_mission

@@ -14,7 +14,7 @@ from quadload_jax.model import plant
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment, make_push
-from quadload_jax.flat_plant import Inputs
+from quadload_jax.model.dynamics import Inputs
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.rollout import PlantModel, SimConfig, simulate

@@ -4,7 +4,7 @@ The reference implementations (:mod:`~quadload_jax.controllers.pd`, :mod:`~quadl
 the rate of the Eq. 13 attitude command by ``jax.jvp`` through the whole command, per member of a batch.
 Here the command's rate is written out (:func:`tilt_command_with_rate`), the reference's own rates (jerk,
 yaw rate) come from one ``jax.jvp`` of the mission reference per step (shared by a batch that flies one
-mission), and every quantity is a scalar leaf (see :mod:`quadload_jax.flat_plant`).  The laws, their clips
+mission), and every quantity is a scalar leaf (see :mod:`quadload_jax.model.dynamics`).  The laws, their clips
 and their derivative conventions are those of the reference implementations: ``sign`` and the clipped parts
 of ``clip`` contribute zero, ``sat`` and ``tanh`` their slope inside the layer (``tests/test_fast_path.py``
 compares the two on random states).
@@ -18,12 +18,12 @@ import jax.numpy as jnp
 
 from ..numerics import arcsin, sincos
 from ..numerics import computed_once
-from ..flat_plant import Inputs, Trig, euler_rates
+from ..model.dynamics import Inputs, Trig, euler_rates
 
 
 class FlatObservation(NamedTuple):
-    """What a flat controller measures: ``state`` (:class:`~quadload_jax.flat_plant.FlatState`), ``accel``
-    (ax, ay, az) m/s^2 world, ``trig`` (:class:`~quadload_jax.flat_plant.Trig` of the state's attitude)."""
+    """What a flat controller measures: ``state`` (:class:`~quadload_jax.model.dynamics.FlatState`), ``accel``
+    (ax, ay, az) m/s^2 world, ``trig`` (:class:`~quadload_jax.model.dynamics.Trig` of the state's attitude)."""
 
     state: Any
     accel: tuple

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import plant
+from . import dynamics, plant
 from ..integrators import rk4_stages
 from .params import Params
 from .plant import PlantAux, State
@@ -164,16 +164,15 @@ def _vehicle(params: Params, state: State, rotor_speeds, external):
     """Rotor inputs, thrust (world), the vehicle's non-cable force F_q (thrust, push, drag), euler and
     body-rate derivatives: the equations of :func:`quadload_jax.model.plant.vector_field` without the cable."""
     inputs = rotor_speeds_to_inputs(params, rotor_speeds)
-    trig = (jnp.cos(state.euler), jnp.sin(state.euler))
-    thrust_world = inputs[0] * plant.thrust_direction(state.euler, trig)
+    y = dynamics.flatten_state(state)
+    trig = dynamics.attitude_trig(y)
+    u = dynamics.Inputs(*[inputs[j] for j in range(4)])
+    thrust_world = jnp.stack(dynamics.thrust_world(u, trig))
     f_q = thrust_world
     if external is not None:
-        f_q = thrust_world + external.quad_force + plant.body_frame_drag(params, trig, state.vel, external.wind)
-    w = state.body_rates
-    inertia = params.inertia
-    torque = jnp.stack([params.arm_length * inputs[1], params.arm_length * inputs[2], inputs[3]])
-    w_dot = (torque - jnp.cross(w, inertia * w)) / inertia
-    return inputs, thrust_world, f_q, plant.euler_rates(state.euler, w, trig), w_dot
+        f_q = thrust_world + external.quad_force + plant.body_frame_drag(params, state.euler, state.vel, external.wind)
+    rates = dynamics.attitude_derivatives(dynamics.flat_constants(params), y, u, trig)
+    return inputs, thrust_world, f_q, jnp.stack(rates[:3]), jnp.stack(rates[3:])
 
 
 def _cartesian_field(params, state, load_pos, load_vel, rotor_speeds, external, tension_fn):

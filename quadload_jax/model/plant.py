@@ -24,9 +24,10 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ..numerics import computed_once
+from . import dynamics
+from .dynamics import ZETA_SQ_FLOOR, State  # noqa: F401  (the plant's state and its floor, re-exported)
 from .params import SMALL_ANGLE_LIMIT, Params
 from .rotors import rotor_speeds_to_inputs
-from .wind import safe_norm
 
 # Status bits (per run, OR-accumulated over a rollout; a bitmask instead of exceptions, so that one bad
 # member of a batch never stops the others; docs/model.md, 'Status bits').
@@ -77,26 +78,6 @@ def describe_status(status: int) -> str:
     return ", ".join(text for bit, text in STATUS_BITS.items() if status & bit)
 
 
-class State(NamedTuple):
-    """Plant state; every leaf may carry leading batch axes.
-
-    Attributes:
-      pos: vehicle centre of gravity, world frame, m, (3,).
-      vel: its velocity, world frame, m/s, (3,).
-      euler: (phi, theta, psi) roll, pitch, yaw (ZYX), rad, (3,).
-      body_rates: (p, q, r) angular velocity in the body frame, rad/s, (3,).
-      cable: (r, s) horizontal offset of the load from the vehicle, world frame, m, (2,).
-      cable_rate: (dr/dt, ds/dt), m/s, (2,).
-    """
-
-    pos: jnp.ndarray
-    vel: jnp.ndarray
-    euler: jnp.ndarray
-    body_rates: jnp.ndarray
-    cable: jnp.ndarray
-    cable_rate: jnp.ndarray
-
-
 class PlantAux(NamedTuple):
     """Quantities computed alongside the state derivative (for logging and status).
 
@@ -131,66 +112,44 @@ class External(NamedTuple):
     load_force: jnp.ndarray
 
 
-ZETA_SQ_FLOOR = 1e-12  # m^2; keeps sqrt and divisions finite if the load reaches the horizontal plane
+def _three(v):
+    return tuple(v[j] for j in range(3))
+
+
+def _trig(euler) -> dynamics.Trig:
+    return dynamics.euler_trig(euler[0], euler[1], euler[2])
 
 
 def rotation_matrix(euler):
-    """Body-to-world rotation R = Rz(psi) Ry(theta) Rx(phi) for ``euler = (phi, theta, psi)``, (3, 3)."""
-    phi, theta, psi = euler[0], euler[1], euler[2]
-    cf, sf = jnp.cos(phi), jnp.sin(phi)
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    cp, sp = jnp.cos(psi), jnp.sin(psi)
-    return jnp.array(
-        [
-            [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
-            [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
-            [-st, ct * sf, ct * cf],
-        ]
-    )
+    """Body-to-world rotation R = Rz(psi) Ry(theta) Rx(phi) for ``euler = (phi, theta, psi)``, (3, 3)
+    (:func:`quadload_jax.model.dynamics.rotation`)."""
+    return jnp.stack([jnp.stack(row) for row in dynamics.rotation(_trig(euler))])
 
 
-def _trig(euler):
-    """(cos, sin) of the three Euler angles, each (3,): computed once per evaluation and shared
-    (:func:`~quadload_jax.numerics.computed_once`), not recomputed by every consumer."""
-    cs = computed_once(jnp.concatenate([jnp.cos(euler), jnp.sin(euler)]))
-    return cs[:3], cs[3:]
-
-
-def thrust_direction(euler, trig=None):
+def thrust_direction(euler):
     """Body z axis in the world frame, (3,): (cf st cp + sf sp, cf st sp - sf cp, cf ct) (Eq. 5)."""
-    c, s = _trig(euler) if trig is None else trig
-    cf, ct, cp = c[0], c[1], c[2]
-    sf, st, sp = s[0], s[1], s[2]
-    return jnp.stack([cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct])
+    return jnp.stack(dynamics.thrust_direction(_trig(euler)))
 
 
-def euler_rates(euler, body_rates, trig=None):
-    """ZYX Euler-angle rates (dphi, dtheta, dpsi) rad/s from body rates (p, q, r) rad/s."""
-    c, s = _trig(euler) if trig is None else trig
-    cf, sf, ct = c[0], s[0], c[1]
-    tt = s[1] / ct
-    p, q, r = body_rates[0], body_rates[1], body_rates[2]
-    return jnp.stack([p + sf * tt * q + cf * tt * r, cf * q - sf * r, (sf * q + cf * r) / ct])
+def euler_rates(euler, body_rates):
+    """ZYX Euler-angle rates (dphi, dtheta, dpsi) rad/s from body rates (p, q, r) rad/s, (3,)
+    (:func:`quadload_jax.model.dynamics.euler_rates`)."""
+    return jnp.stack(dynamics.euler_rates(_trig(euler), *_three(body_rates)))
 
 
 def body_rates_from_euler_rates(euler, rates):
     """Inverse of :func:`euler_rates`: body rates (p, q, r) from (dphi, dtheta, dpsi), rad/s."""
-    phi, theta = euler[0], euler[1]
-    cf, sf = jnp.cos(phi), jnp.sin(phi)
-    ct, st = jnp.cos(theta), jnp.sin(theta)
+    t = _trig(euler)
     dphi, dtheta, dpsi = rates[0], rates[1], rates[2]
-    return jnp.stack([dphi - st * dpsi, cf * dtheta + sf * ct * dpsi, -sf * dtheta + cf * ct * dpsi])
+    return jnp.stack([dphi - t.st * dpsi, t.cf * dtheta + t.sf * t.ct * dpsi, -t.sf * dtheta + t.cf * t.ct * dpsi])
 
 
 def cable_vector(params: Params, state: State):
-    """(d, d_dot, zeta_sq): cable vector vehicle -> load (3,) m, its rate (3,) m/s, L^2 - r^2 - s^2 m^2."""
-    r, s = state.cable[0], state.cable[1]
-    dr, ds = state.cable_rate[0], state.cable_rate[1]
-    zeta_sq = params.cable_length**2 - r**2 - s**2
-    zeta = jnp.sqrt(jnp.maximum(zeta_sq, ZETA_SQ_FLOOR))
-    d = jnp.stack([r, s, -zeta])
-    d_dot = jnp.stack([dr, ds, (r * dr + s * ds) / zeta])  # d/dt(-zeta) = (r dr + s ds)/zeta
-    return d, d_dot, zeta_sq
+    """(d, d_dot, zeta_sq): cable vector vehicle -> load (3,) m, its rate (3,) m/s, L^2 - r^2 - s^2 m^2
+    (:func:`quadload_jax.model.dynamics.cable_offset`)."""
+    y = dynamics.flatten_state(state)
+    zeta_sq, zeta, dz = dynamics.cable_offset(dynamics.flat_constants(params), y)
+    return jnp.stack([y.cr, y.cs, -zeta]), jnp.stack([y.dcr, y.dcs, dz]), zeta_sq
 
 
 def load_position(params: Params, state: State):
@@ -203,91 +162,50 @@ def load_velocity(params: Params, state: State):
     return state.vel + cable_vector(params, state)[1]
 
 
-def body_frame_drag(params: Params, trig, vel, wind):
-    """Linear rotor drag on the vehicle, N, world (3,): -R diag(vehicle_drag) R^T (vel - wind)."""
-    c, s = trig
-    cf, ct, cp = c[0], c[1], c[2]
-    sf, st, sp = s[0], s[1], s[2]
-    rot = jnp.stack([
-        jnp.stack([cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf]),
-        jnp.stack([sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf]),
-        jnp.stack([-st, ct * sf, ct * cf]),
-    ])
-    v_body = rot.T @ (vel - wind)
-    return -(rot @ (params.vehicle_drag * v_body))
+def body_frame_drag(params: Params, euler, vel, wind):
+    """Linear rotor drag on the vehicle, N, world (3,): -R diag(vehicle_drag) R^T (vel - wind)
+    (:func:`quadload_jax.model.dynamics.vehicle_drag`)."""
+    return jnp.stack(dynamics.vehicle_drag(_three(params.vehicle_drag), _trig(euler), _three(vel - wind)))
 
 
 def load_drag_force(params: Params, load_vel, wind):
-    """Quadratic drag on the load, N, world (3,): -load_drag |v_L - wind| (v_L - wind)."""
-    rel = load_vel - wind
-    return -params.load_drag * safe_norm(rel) * rel
+    """Quadratic drag on the load, N, world (3,): -load_drag |v_L - wind| (v_L - wind)
+    (:func:`quadload_jax.model.dynamics.load_drag`)."""
+    return jnp.stack(dynamics.load_drag(params.load_drag, _three(load_vel - wind)))
+
+
+def flat_external(external: External | None):
+    """An :class:`External` of (3,) vectors as the scalars of :class:`quadload_jax.model.dynamics.FlatExternal`."""
+    if external is None:
+        return None
+    return dynamics.FlatExternal(_three(external.wind), _three(external.quad_force), _three(external.load_force))
 
 
 def vector_field(params: Params, state: State, rotor_speeds, external: External | None = None):
-    """Time derivative of the plant state for given rotor speeds.
+    """Time derivative of the plant state for given rotor speeds: the equations of motion
+    (:func:`quadload_jax.model.dynamics.flat_vector_field`) for a :class:`State` of vectors.
 
     Args:
       params: plant parameters (scalar leaves; vmap for batches).
       state: current :class:`State`.
       rotor_speeds: (4,) rad/s, already within [0, w_max] (see :func:`quadload_jax.model.rotors.mix`).
       external: wind and external forces (:class:`External`); ``None`` is the paper's model: no drag, no
-        external force (the same floating-point operations as without the argument).  With it, the
-        vehicle feels ``quad_force`` and the linear drag :func:`body_frame_drag`, the load ``load_force``
-        and the quadratic drag :func:`load_drag_force`, both relative to ``wind``; the cable tension
-        becomes T = m_q m_L / (M L) (|dv|^2 + d.F_L / m_L - d.(F + F_q) / m_q) (the constraint's second
-        derivative with the extra forces F_q on the vehicle and F_L on the load).
+        external force.  With it, the vehicle feels ``quad_force`` and the linear drag :func:`body_frame_drag`,
+        the load ``load_force`` and the quadratic drag :func:`load_drag_force`, both relative to ``wind``; the
+        cable tension becomes T = m_q m_L / (M L) (|dv|^2 + d.F_L / m_L - d.(F + F_q) / m_q) (the constraint's
+        second derivative with the extra forces F_q on the vehicle and F_L on the load).
 
     Returns:
       ``(d_state, aux)``: ``d_state`` is a :class:`State` of derivatives, ``aux`` a :class:`PlantAux`.
     """
-    g = params.gravity
-    m_q, m_l = params.quad_mass, params.load_mass
-    total = m_q + m_l
-    length = params.cable_length
-
     inputs = computed_once(rotor_speeds_to_inputs(params, rotor_speeds))
-    trig = _trig(state.euler)
-    thrust_world = inputs[0] * computed_once(thrust_direction(state.euler, trig))
-
-    # Cable tension and the coupled translational accelerations (closed form, see module docstring).
-    d, d_dot, zeta_sq = cable_vector(params, state)
-    e_z = jnp.array([0.0, 0.0, 1.0], dtype=d.dtype)
-    if external is None:
-        tension = m_q * m_l / (total * length) * (jnp.sum(d_dot**2) - jnp.dot(thrust_world, d) / m_q)
-        quad_acc = (thrust_world + tension * d / length) / m_q - g * e_z
-        load_acc = -tension * d / (length * m_l) - g * e_z
-    else:
-        f_q = thrust_world + external.quad_force + body_frame_drag(params, trig, state.vel, external.wind)
-        f_l = external.load_force + load_drag_force(params, state.vel + d_dot, external.wind)
-        tension = m_q * m_l / (total * length) * (jnp.sum(d_dot**2) + jnp.dot(f_l, d) / m_l
-                                                  - jnp.dot(f_q, d) / m_q)
-        quad_acc = (f_q + tension * d / length) / m_q - g * e_z
-        load_acc = (f_l - tension * d / length) / m_l - g * e_z
-    rel_acc = load_acc - quad_acc
-
-    # Rotational dynamics, Euler's equations in the body frame: I w' = -w x (I w) + tau.
-    inertia = params.inertia
-    w = state.body_rates
-    torque = jnp.stack([params.arm_length * inputs[1], params.arm_length * inputs[2], inputs[3]])
-    w_dot = (torque - jnp.cross(w, inertia * w)) / inertia
-
-    d_state = State(
-        pos=state.vel,
-        vel=quad_acc,
-        euler=euler_rates(state.euler, w, trig),
-        body_rates=w_dot,
-        cable=state.cable_rate,
-        cable_rate=rel_acc[:2],
-    )
-    aux = PlantAux(
-        inputs=inputs,
-        thrust_world=thrust_world,
-        cable_tension=tension,
-        zeta_sq=zeta_sq,
-        quad_acc=quad_acc,
-        load_acc=load_acc,
-    )
-    return d_state, aux
+    y = dynamics.flatten_state(state)
+    dy, aux = dynamics.flat_vector_field(dynamics.flat_constants(params), y,
+                                         dynamics.Inputs(*[inputs[j] for j in range(4)]), dynamics.attitude_trig(y),
+                                         flat_external(external))
+    return dynamics.unflatten_state(dy), PlantAux(
+        inputs=inputs, thrust_world=jnp.stack(aux.thrust), cable_tension=aux.cable_tension, zeta_sq=aux.zeta_sq,
+        quad_acc=jnp.stack(aux.quad_acc), load_acc=jnp.stack(aux.load_acc))
 
 
 def hover_state(params: Params, pos=(0.0, 0.0, 1.5), swing_angle=0.0, dtype=None, yaw=0.0) -> State:

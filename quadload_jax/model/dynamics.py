@@ -1,5 +1,5 @@
-"""The paper's plant written on scalars: what the rollout integrates (``plant.vector_field`` is the same equation
-on vectors, for a single state and the log's samples).
+"""The plant's equations of motion, written once, on scalars: what the rollout integrates, and what
+:func:`quadload_jax.model.plant.vector_field` (the same equations for a :class:`State` of vectors) evaluates.
 
 Under ``jax.vmap`` a function of (3,) vectors becomes one of (B, 3) arrays: every ``x[0]`` is a strided
 read and every ``jnp.stack`` a copy, and XLA's CPU kernels vectorise poorly across such layouts.  Here every
@@ -8,10 +8,9 @@ component, and the step is straight-line elementwise code that XLA fuses and vec
 
 The physics is that of :func:`quadload_jax.model.plant.vector_field` without wind, drag or external forces (the
 paper's model): world frame z up, ZYX Euler angles, closed-form cable tension (see :mod:`quadload_jax.model.plant`);
-the tests hold it to the reference to rounding (``tests/test_fast_path.py``).  The differences are numerical
-only: sines and cosines are polynomials (:func:`quadload_jax.numerics.sincos`), per-member constants are
-computed once per run (:class:`FlatConstants`), and the rotor inputs come straight from the mixer's clipped
-thrusts (``b (sqrt(F/b))^2 = F`` to rounding) and are held over the step.
+the tests hold it to an independent model (``tests/test_reference.py``).  Sines and cosines are polynomials
+(:func:`quadload_jax.numerics.sincos`), per-member constants are computed once per run (:class:`FlatConstants`),
+and in the rollout the rotor inputs come straight from the mixer's clipped thrusts and are held over the step.
 """
 
 from __future__ import annotations
@@ -20,11 +19,31 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .numerics import sincos
-from .numerics import computed_once
-from .model.params import Params
-from .model.plant import ZETA_SQ_FLOOR, State
-from .model.rotors import speeds_from_forces
+from ..numerics import computed_once, sincos
+from .params import Params
+from .rotors import speeds_from_forces
+
+ZETA_SQ_FLOOR = 1e-12  # m^2; keeps sqrt and divisions finite if the load reaches the horizontal plane
+
+
+class State(NamedTuple):
+    """Plant state; every leaf may carry leading batch axes.
+
+    Attributes:
+      pos: vehicle centre of gravity, world frame, m, (3,).
+      vel: its velocity, world frame, m/s, (3,).
+      euler: (phi, theta, psi) roll, pitch, yaw (ZYX), rad, (3,).
+      body_rates: (p, q, r) angular velocity in the body frame, rad/s, (3,).
+      cable: (r, s) horizontal offset of the load from the vehicle, world frame, m, (2,).
+      cable_rate: (dr/dt, ds/dt), m/s, (2,).
+    """
+
+    pos: jnp.ndarray
+    vel: jnp.ndarray
+    euler: jnp.ndarray
+    body_rates: jnp.ndarray
+    cable: jnp.ndarray
+    cable_rate: jnp.ndarray
 
 
 class FlatState(NamedTuple):
@@ -79,12 +98,17 @@ class Trig(NamedTuple):
     sp: jnp.ndarray
 
 
-def attitude_trig(y: FlatState) -> Trig:
-    """:class:`Trig` of the state's attitude (polynomial sines and cosines), computed once and shared."""
-    sf, cf = sincos(y.roll)
-    st, ct = sincos(y.pitch)
-    sp, cp = sincos(y.yaw)
+def euler_trig(roll, pitch, yaw) -> Trig:
+    """:class:`Trig` of ZYX Euler angles, rad (polynomial sines and cosines), computed once and shared."""
+    sf, cf = sincos(roll)
+    st, ct = sincos(pitch)
+    sp, cp = sincos(yaw)
     return computed_once(Trig(cf, sf, ct, st, cp, sp))
+
+
+def attitude_trig(y: FlatState) -> Trig:
+    """:class:`Trig` of the state's attitude."""
+    return euler_trig(y.roll, y.pitch, y.yaw)
 
 
 def euler_rates(trig: Trig, wx, wy, wz):
@@ -148,10 +172,39 @@ class FlatExternal(NamedTuple):
 
 
 class FlatAux(NamedTuple):
-    """``cable_tension`` N and ``zeta_sq`` = L^2 - r^2 - s^2 m^2 at a stage (for the status bits)."""
+    """What a stage computes beside the derivative: ``cable_tension`` N and ``zeta_sq`` = L^2 - r^2 - s^2 m^2
+    (for the status bits), the ``thrust`` U1 R e_z N, and the vehicle's and the load's accelerations
+    ``quad_acc``, ``load_acc`` m/s^2 (3 scalars each, world frame; for the log and the vector API)."""
 
     cable_tension: jnp.ndarray
     zeta_sq: jnp.ndarray
+    thrust: tuple = None
+    quad_acc: tuple = None
+    load_acc: tuple = None
+
+
+def rotation(trig: Trig):
+    """The body-to-world rotation R = Rz(psi) Ry(theta) Rx(phi) as three rows of three scalars; its third
+    column, the thrust direction (Eq. 5), is :func:`thrust_direction`."""
+    cf, sf, ct, st, cp, sp = trig
+    bz = thrust_direction(trig)
+    return ((cp * ct, cp * st * sf - sp * cf, bz[0]),
+            (sp * ct, sp * st * sf + cp * cf, bz[1]),
+            (-st, ct * sf, bz[2]))
+
+
+def thrust_direction(trig: Trig):
+    """The body z axis in the world frame (Eq. 5), 3 scalars: (cf st cp + sf sp, cf st sp - sf cp, cf ct)."""
+    cf, sf, ct, st, cp, sp = trig
+    return cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct
+
+
+def cable_offset(k: "FlatConstants", y: "FlatState"):
+    """``(zeta_sq, zeta, dz)`` of the taut chart: L^2 - r^2 - s^2 m^2, zeta = sqrt(max(zeta_sq, floor)) m
+    (computed once) and the rate of d_z = -zeta, m/s, with d = (r, s, -zeta) the cable vector vehicle -> load."""
+    zeta_sq = k.length_sq - y.cr**2 - y.cs**2
+    zeta = computed_once(jnp.sqrt(jnp.maximum(zeta_sq, ZETA_SQ_FLOOR)))
+    return zeta_sq, zeta, (y.cr * y.dcr + y.cs * y.dcs) / zeta
 
 
 def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext: FlatExternal | None = None):
@@ -161,9 +214,7 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
     its wind, and its forces (``vector_field`` with ``external``)."""
     # values read by several outputs are computed once (quadload_jax.numerics), not once per output
     tx, ty, tz = thrust_world(u, trig)
-    zeta_sq = k.length_sq - y.cr**2 - y.cs**2
-    zeta = computed_once(jnp.sqrt(jnp.maximum(zeta_sq, ZETA_SQ_FLOOR)))
-    dz = (y.cr * y.dcr + y.cs * y.dcs) / zeta  # rate of d_z = -zeta, with d = (r, s, -zeta)
+    zeta_sq, zeta, dz = cable_offset(k, y)
     if ext is None:
         fx, fy, fz = tx, ty, tz
         tension = computed_once(k.tension_coef * (y.dcr**2 + y.dcs**2 + dz**2
@@ -171,6 +222,7 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
         pull = tension * k.inv_length  # T / L
         lx = -pull * y.cr * k.inv_load_mass
         ly = -pull * y.cs * k.inv_load_mass
+        lz = pull * zeta * k.inv_load_mass - k.gravity
     else:
         load_vel = (y.vx + y.dcr, y.vy + y.dcs, y.vz + dz)
         fx, fy, fz, gx, gy, gz = computed_once(external_forces(k, y, trig, load_vel, (tx, ty, tz), ext))
@@ -180,18 +232,19 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
         pull = tension * k.inv_length
         lx = (gx - pull * y.cr) * k.inv_load_mass
         ly = (gy - pull * y.cs) * k.inv_load_mass
+        lz = (gz + pull * zeta) * k.inv_load_mass - k.gravity
     ax = (fx + pull * y.cr) * k.inv_quad_mass
     ay = (fy + pull * y.cs) * k.inv_quad_mass
     az = (fz - pull * zeta) * k.inv_quad_mass - k.gravity
     droll, dpitch, dyaw, dwx, dwy, dwz = attitude_derivatives(k, y, u, trig)
     dy = FlatState(y.vx, y.vy, y.vz, ax, ay, az, droll, dpitch, dyaw, dwx, dwy, dwz, y.dcr, y.dcs, lx - ax, ly - ay)
-    return dy, FlatAux(tension, zeta_sq)
+    return dy, FlatAux(tension, zeta_sq, (tx, ty, tz), (ax, ay, az), (lx, ly, lz))
 
 
 def thrust_world(u: Inputs, trig: Trig):
     """The thrust U1 R e_z, N world (3 scalars), computed once (it is read by several outputs)."""
-    cf, sf, ct, st, cp, sp = trig
-    return computed_once((u.u1 * (cf * st * cp + sf * sp), u.u1 * (cf * st * sp - sf * cp), u.u1 * (cf * ct)))
+    bz = thrust_direction(trig)
+    return computed_once((u.u1 * bz[0], u.u1 * bz[1], u.u1 * bz[2]))
 
 
 def attitude_derivatives(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig):
@@ -210,20 +263,29 @@ def external_forces(k: FlatConstants, y: FlatState, trig: Trig, load_vel, thrust
     """The vehicle's total force but gravity and tension (thrust + push + ``-R diag(D) R^T (v - wind)``) and
     the load's (push + ``-c_L |v_L - wind| (v_L - wind)``), N world: 6 scalars.  ``load_vel``: the load's
     velocity (3 scalars, m/s world); ``thrust``: the thrust vector (3 scalars, N world)."""
-    cf, sf, ct, st, cp, sp = trig
-    rot = ((cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
-           (sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
-           (-st, ct * sf, ct * cf))
     rel = (y.vx - ext.wind[0], y.vy - ext.wind[1], y.vz - ext.wind[2])
-    body = [k.vehicle_drag[j] * (rot[0][j] * rel[0] + rot[1][j] * rel[1] + rot[2][j] * rel[2]) for j in range(3)]
-    drag = [-(rot[i][0] * body[0] + rot[i][1] * body[1] + rot[i][2] * body[2]) for i in range(3)]
+    drag = vehicle_drag(k.vehicle_drag, trig, rel)
     f_q = [thrust[i] + ext.quad_force[i] + drag[i] for i in range(3)]
     rel_l = (load_vel[0] - ext.wind[0], load_vel[1] - ext.wind[1], load_vel[2] - ext.wind[2])
-    sq = rel_l[0]**2 + rel_l[1]**2 + rel_l[2]**2
-    pos = sq > 0.0
-    speed = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)  # wind.safe_norm: a finite derivative at 0
-    f_l = [ext.load_force[i] - k.load_drag * speed * rel_l[i] for i in range(3)]
+    f_l = [ext.load_force[i] + f for i, f in enumerate(load_drag(k.load_drag, rel_l))]
     return (*f_q, *f_l)
+
+
+def vehicle_drag(coefficients, trig: Trig, rel):
+    """Linear rotor drag on the vehicle, N world (3 scalars): ``-R diag(D) R^T rel`` with ``rel`` its velocity
+    relative to the air (3 scalars, m/s world) and ``coefficients`` D = (dx, dy, dz), N s/m body frame."""
+    rot = rotation(trig)
+    body = [coefficients[j] * (rot[0][j] * rel[0] + rot[1][j] * rel[1] + rot[2][j] * rel[2]) for j in range(3)]
+    return tuple(-(rot[i][0] * body[0] + rot[i][1] * body[1] + rot[i][2] * body[2]) for i in range(3))
+
+
+def load_drag(coefficient, rel):
+    """Quadratic drag on the load, N world (3 scalars): ``-c_L |rel| rel``, ``rel`` its velocity relative to
+    the air (3 scalars, m/s), ``coefficient`` c_L kg/m; its derivative is finite at rel = 0."""
+    sq = rel[0]**2 + rel[1]**2 + rel[2]**2
+    pos = sq > 0.0
+    speed = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    return tuple(-coefficient * speed * r for r in rel)
 
 
 #: the stage derivatives worth a mark (each read by the next stage and the RK4 sum): the accelerations and
