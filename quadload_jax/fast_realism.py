@@ -1,11 +1,9 @@
 """The real vehicle's parts on scalars, for the rollout (:mod:`quadload_jax.rollout`).
 
-Each function here is the flat form of a reference function -- the same formula, written on scalar leaves so a
+Each function here is the scalar form of a vector function -- the same formula, written on scalar leaves so a
 vmapped batch stays a structure of contiguous (B,) arrays -- and ``tests/test_fast_realism.py`` holds it to
-that reference:
+that function (the mixers are written once, on scalars, in :mod:`quadload_jax.model.rotors`):
 
-- :func:`mix_priority` -- :func:`quadload_jax.model.rotors.mix_with` ``('priority', ...)``, the attitude-priority
-  mixer (roll/pitch first, then yaw, then the collective);
 - :func:`stage_inputs` -- the rate-limited first-order lag of :func:`quadload_jax.model.rotors.motor_speed`
   (:func:`~quadload_jax.model.rotors.motor_lag`, its law on one rotor) once per physics step at the three RK4 stage
   times (0, dt/2, dt), where the reference evaluates it at every stage;
@@ -29,58 +27,9 @@ import jax.numpy as jnp
 
 from . import flat_random as frand
 from .model import wind as wind_mod
-from .model.dynamics import FlatExternal, FlatState, Forces, Inputs, forces_to_inputs
+from .model.dynamics import FlatExternal, FlatState, Forces, forces_to_inputs
 from .numerics import computed_once
-from .model.rotors import speeds_from_forces, rotor_force_max, motor_lag
-
-
-class PriorityMix(NamedTuple):
-    """The priority mixer's result: ``forces`` (:class:`~quadload_jax.model.dynamics.Forces`, N, each in [0,
-    F_max]) and the bools ``saturated``, ``thrust_given_up``, ``torque_given_up`` (as ``rotors.mix_with``)."""
-
-    forces: Forces
-    saturated: jnp.ndarray
-    thrust_given_up: jnp.ndarray
-    torque_given_up: jnp.ndarray
-
-
-def mix_priority(params, cmd: Inputs) -> PriorityMix:
-    """The attitude-priority mixer on scalars: commanded inputs (U1 N, U2 N, U3 N, U4 N m) -> rotor thrusts
-    and flags (the rule: :mod:`quadload_jax.model.rotors`).  A command the per-rotor clip would pass is passed
-    through untouched.  (The reference, ``rotors._priority_forces``, keeps its own stacked form: its
-    bit-for-bit agreement with ``rotors.mix`` where nothing clips depends on XLA fusing both alike.)"""
-    c = params.drag_coeff / params.thrust_coeff
-    f_max = rotor_force_max(params)
-    u1, u2, u3, u4 = cmd
-    q = u1 / 4.0
-    y = u4 / (4.0 * c)
-    # a. roll/pitch scaled down (direction kept) only when the pair alone does not fit
-    two_h = jnp.maximum(jnp.abs(u2), jnp.abs(u3))
-    rp_cut = two_h > f_max
-    scale = jnp.where(rp_cut, f_max / jnp.where(rp_cut, two_h, 1.0), 1.0)
-    u2p = jnp.where(rp_cut, u2 * scale, u2)
-    u3p = jnp.where(rp_cut, u3 * scale, u3)
-    # b. as much yaw as fits beside the pair
-    y_room = jnp.maximum((f_max - jnp.abs(u2p) / 2.0 - jnp.abs(u3p) / 2.0) / 2.0, 0.0)
-    yaw_cut = jnp.abs(y) > y_room
-    yp = jnp.where(rp_cut, 0.0, jnp.where(yaw_cut, jnp.sign(y) * jnp.where(yaw_cut, y_room, 0.0), y))
-    # c. the collective nearest U1/4 that keeps every rotor in [0, F_max]
-    o0, o1, o2, o3 = -u2p / 2.0 + yp, -u3p / 2.0 - yp, u2p / 2.0 + yp, u3p / 2.0 - yp
-    low = -jnp.minimum(jnp.minimum(o0, o1), jnp.minimum(o2, o3))
-    high = f_max - jnp.maximum(jnp.maximum(o0, o1), jnp.maximum(o2, o3))
-    qp = jnp.where(rp_cut, f_max / 2.0, jnp.minimum(jnp.maximum(q, low), high))
-    # d. the forces in inputs_to_rotor_forces' order; the clip removes round-off only
-    mixed = [jnp.clip(f, 0.0, f_max) for f in
-             (qp - u2p / 2.0 + yp, qp - u3p / 2.0 - yp, qp + u2p / 2.0 + yp, qp + u3p / 2.0 - yp)]
-    raw = (q - u2 / 2.0 + y, q - u3 / 2.0 - y, q + u2 / 2.0 + y, q + u3 / 2.0 - y)
-    fits = ((jnp.clip(raw[0], 0.0, f_max) == raw[0]) & (jnp.clip(raw[1], 0.0, f_max) == raw[1])
-            & (jnp.clip(raw[2], 0.0, f_max) == raw[2]) & (jnp.clip(raw[3], 0.0, f_max) == raw[3]))
-    forces = Forces(*[jnp.where(fits, r, m) for r, m in zip(raw, mixed)])
-    thrust_up = ~fits & (qp != q)
-    torque_up = ~fits & (rp_cut | yaw_cut)
-    at_limit = ((forces.f1 <= 0.0) | (forces.f1 >= f_max) | (forces.f2 <= 0.0) | (forces.f2 >= f_max)
-                | (forces.f3 <= 0.0) | (forces.f3 >= f_max) | (forces.f4 <= 0.0) | (forces.f4 >= f_max))
-    return PriorityMix(forces, at_limit | thrust_up | torque_up, thrust_up, torque_up)
+from .model.rotors import motor_lag, speeds_from_forces
 
 
 def rotor_speed(params, force):

@@ -29,7 +29,7 @@ from .controllers.common import Controller, Observation
 from .controllers.flat import VIA_APPLY, FlatObservation
 from .fast_cable import hybrid_physics_step, taut_load
 from .model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
-                         forces_to_speeds, mix_clip, unflatten_state)
+                         forces_to_speeds, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
 from .missions.library import mission_reference
 from .missions.square import Mission
@@ -38,7 +38,7 @@ from .model.cable import CableParams, CableState, elastic_step, elastic_vector_f
     taut_cable_state
 from .model.environment import Environment, external_at, run_environment_and_keys
 from .model.params import Params
-from .model.rotors import MIXERS, motor_speed
+from .model.rotors import MIXERS, clip_forces, motor_speed, priority_forces
 from .model.wind import turbulence_init, turbulence_velocity
 from .numerics import computed_once
 from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
@@ -139,9 +139,9 @@ def _per_member(tree, member_value):
 def _mix(mixer: str, params, cmd: Inputs):
     """``(rotor thrusts Forces, status bits)`` of the named mixer."""
     if mixer == "clip":
-        forces, saturated = mix_clip(params, cmd)
+        forces, saturated = clip_forces(params, cmd)
         return forces, jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
-    m = fr.mix_priority(params, cmd)
+    m = priority_forces(params, cmd)
     bits = (jnp.where(m.saturated, plant.STATUS_SATURATED, 0) | jnp.where(m.thrust_given_up,
             plant.STATUS_THRUST_GIVEN_UP, 0) | jnp.where(m.torque_given_up, plant.STATUS_TORQUE_GIVEN_UP, 0))
     return m.forces, bits.astype(jnp.int32)

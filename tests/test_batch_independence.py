@@ -11,12 +11,11 @@ change below 1e-6; the paper's ``sign`` SMC is discontinuous, and its spread is 
 import csv
 import json
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax.batch import batch_params, broadcast_tree, hover_states, run_batch
+from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.cli import main
 from quadload_jax.controllers.common import prepared_gains
 from quadload_jax.controllers.registry import get_controller

@@ -11,7 +11,7 @@ import pytest
 from quadload_jax import presets
 from quadload_jax.model import plant
 from quadload_jax.batch import batch_params, hover_states, run_batch
-from quadload_jax.model.cable import CableState, cartesian_from_chart, slack_cable_state, taut_cable_state
+from quadload_jax.model.cable import cartesian_from_chart, slack_cable_state, taut_cable_state
 from quadload_jax.model.cable_events import hybrid_step
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment

@@ -14,14 +14,13 @@ from quadload_jax.controllers.flat import FlatObservation
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.numerics import arcsin, sincos
 from quadload_jax.model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flat_vector_field,
-                                     flatten_state, forces_to_inputs, mix_clip, unflatten_state)
+                                     flatten_state, unflatten_state)
 from quadload_jax.integrators import rk4_step
 from quadload_jax.missions.square import square_mission
 from quadload_jax.missions.spec import parse_mission
 from quadload_jax.missions.library import mission_reference
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import PlantModel, SimConfig, simulate
-from quadload_jax.model.rotors import mix
+from quadload_jax.rollout import SimConfig, simulate
 
 f64 = jnp.float64
 
@@ -86,19 +85,6 @@ def test_flat_vector_field_and_rk4_step_equal_the_reference():
         ref1, _ = rk4_step(lambda t, s: plant.vector_field(p, s, w), 0.0, st, 1e-3)
         np.testing.assert_allclose(np.concatenate([np.ravel(a) for a in unflatten_state(y1)]),
                                    np.concatenate([np.ravel(a) for a in ref1]), rtol=1e-12, atol=1e-13)
-
-
-@pytest.mark.x64
-def test_flat_mixer_equals_the_clipping_mixer():
-    rng = np.random.default_rng(1)
-    p = _tree(make_params(), f64)
-    for scale in (1.0, 6.0):  # within the limits, and far beyond them (clipped at both ends)
-        cmd = jnp.asarray(np.r_[rng.uniform(0, 15 * scale), rng.normal(0, scale, 2), rng.normal(0, 0.05 * scale)], f64)
-        speeds, sat = mix(p, cmd)
-        forces, sat_flat = mix_clip(p, Inputs(*[cmd[i] for i in range(4)]))
-        assert bool(sat) == bool(sat_flat)
-        np.testing.assert_allclose(np.asarray(forces_to_inputs(p, forces)),
-                                   np.asarray(plant.rotor_speeds_to_inputs(p, speeds)), rtol=1e-12, atol=1e-12)
 
 
 MISSIONS = {"square": lambda: square_mission(dtype=f64),

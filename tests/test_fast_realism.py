@@ -10,15 +10,13 @@ import pytest
 from quadload_jax import fast_realism as fr
 from quadload_jax import flat_random as frand
 from quadload_jax import presets
-from quadload_jax.model import plant
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment, make_push
-from quadload_jax.model.dynamics import Inputs
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.rollout import PlantModel, SimConfig, simulate
-from quadload_jax.model.rotors import mix_with, motor_speed
+from quadload_jax.model.rotors import motor_speed
 from quadload_jax.model.sensing import make_sensing
 from quadload_jax.model.wind import parse_wind
 
@@ -52,23 +50,6 @@ def test_flat_draws_equal_jax_random_bit_for_bit(dtype):
         for u, v in zip(a, b):
             np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     assert np.asarray(b[2]).dtype == dtype and 0.9 < float(np.std(np.asarray(b[2]))) < 1.1
-
-
-@pytest.mark.x64
-def test_flat_priority_mixer_equals_the_reference():
-    p = make_params(0.3, dtype=f64)
-    rng = np.random.default_rng(0)
-    f_hover = float(p.quad_mass + p.load_mass) * 9.81
-    cmds = np.stack([rng.uniform(-0.2, 2.5, 4000) * f_hover, rng.normal(0, 8, 4000), rng.normal(0, 8, 4000),
-                     rng.normal(0, 0.3, 4000)], axis=1)
-    cmds[:5] = [[f_hover, 0, 0, 0], [0, 0, 0, 0], [1e3, 50, -50, 2], [f_hover, 1e3, 0, 0], [-5, 0, 0, 0]]
-    speeds, sat, thrust_up, torque_up = jax.vmap(lambda u: mix_with("priority", p, u))(jnp.asarray(cmds))
-    m = jax.vmap(lambda u: fr.mix_priority(p, Inputs(*[u[j] for j in range(4)])))(jnp.asarray(cmds))
-    flat_speeds = jnp.stack([jax.vmap(lambda f: fr.rotor_speed(p, f))(f) for f in m.forces], axis=1)
-    np.testing.assert_allclose(np.asarray(flat_speeds), np.asarray(speeds), rtol=1e-13, atol=1e-12)
-    for a, b in ((m.saturated, sat), (m.thrust_given_up, thrust_up), (m.torque_given_up, torque_up)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert np.any(np.asarray(torque_up)) and np.any(~np.asarray(sat))  # both regimes exercised
 
 
 @pytest.mark.x64

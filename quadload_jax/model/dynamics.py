@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from ..numerics import computed_once, sincos
 from .params import Params
-from .rotors import speeds_from_forces
+from .rotors import Forces, Inputs, forces_to_inputs, speeds_from_forces  # noqa: F401  (re-exported)
 
 ZETA_SQ_FLOOR = 1e-12  # m^2; keeps sqrt and divisions finite if the load reaches the horizontal plane
 
@@ -151,15 +151,6 @@ def flat_constants(params: Params) -> FlatConstants:
                          length_sq=length**2, arm_length=params.arm_length, inertia_x=params.inertia[0],
                          inertia_y=params.inertia[1], inertia_z=params.inertia[2],
                          vehicle_drag=tuple(params.vehicle_drag[j] for j in range(3)), load_drag=params.load_drag)
-
-
-class Inputs(NamedTuple):
-    """Generalised inputs produced by the rotors: u1 N (thrust), u2 N, u3 N (roll, pitch pairs), u4 N m."""
-
-    u1: jnp.ndarray
-    u2: jnp.ndarray
-    u3: jnp.ndarray
-    u4: jnp.ndarray
 
 
 class FlatExternal(NamedTuple):
@@ -321,34 +312,6 @@ def flat_rk4_step(k: FlatConstants, y: FlatState, u, dt, trig0: Trig | None = No
     k4, aux4 = stage(_axpy(dt, k3, y), 2)
     y_next = FlatState(*[yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d) for yi, a, b, c, d in zip(y, k1, k2, k3, k4)])
     return computed_once(y_next), ((aux, aux2, aux3, aux4) if stage_aux else aux)
-
-
-class Forces(NamedTuple):
-    """The four rotor thrusts F1..F4, N (each within [0, b w_max^2] after the mixer)."""
-
-    f1: jnp.ndarray
-    f2: jnp.ndarray
-    f3: jnp.ndarray
-    f4: jnp.ndarray
-
-
-def mix_clip(params: Params, cmd: Inputs):
-    """The paper's mixer on scalars (:func:`quadload_jax.model.rotors.mix`): commanded inputs ->
-    ``(clipped rotor thrusts Forces, saturated bool)``; each rotor clipped to [0, b w_max^2] on its own."""
-    c = params.drag_coeff / params.thrust_coeff
-    q = cmd.u1 / 4.0
-    yw = cmd.u4 / (4.0 * c)
-    raw = (q - cmd.u2 / 2.0 + yw, q - cmd.u3 / 2.0 - yw, q + cmd.u2 / 2.0 + yw, q + cmd.u3 / 2.0 - yw)
-    f_max = params.thrust_coeff * params.rotor_speed_max**2
-    clipped = [jnp.clip(f, 0.0, f_max) for f in raw]
-    saturated = (clipped[0] != raw[0]) | (clipped[1] != raw[1]) | (clipped[2] != raw[2]) | (clipped[3] != raw[3])
-    return Forces(*clipped), saturated
-
-
-def forces_to_inputs(params: Params, f: Forces) -> Inputs:
-    """Rotor thrusts -> generalised inputs (:func:`quadload_jax.model.rotors.rotor_forces_to_inputs`)."""
-    c = params.drag_coeff / params.thrust_coeff
-    return Inputs(f.f1 + f.f2 + f.f3 + f.f4, f.f3 - f.f1, f.f4 - f.f2, c * (f.f1 - f.f2 + f.f3 - f.f4))
 
 
 def forces_to_speeds(params: Params, f: Forces):

@@ -45,25 +45,120 @@ together instant rotors (``w(t) = w_c`` for every ``t >= 0``, including 0).  The
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
 
+from ..numerics import computed_once
 from .params import Params
 
 
-def rotor_forces_to_inputs(params: Params, forces):
-    """Rotor thrusts F (..., 4) N -> generalised inputs U = (U1 N, U2 N, U3 N, U4 N m), shape (..., 4)."""
+class Inputs(NamedTuple):
+    """Generalised inputs produced by the rotors: u1 N (thrust), u2 N, u3 N (roll, pitch pairs), u4 N m."""
+
+    u1: jnp.ndarray
+    u2: jnp.ndarray
+    u3: jnp.ndarray
+    u4: jnp.ndarray
+
+
+class Forces(NamedTuple):
+    """The four rotor thrusts F1..F4, N (each within [0, b w_max^2] after the mixer)."""
+
+    f1: jnp.ndarray
+    f2: jnp.ndarray
+    f3: jnp.ndarray
+    f4: jnp.ndarray
+
+
+class PriorityMix(NamedTuple):
+    """The priority mixer's result: ``forces`` (:class:`Forces`, N, each in [0, F_max]) and the bools
+    ``saturated`` (a rotor at 0 or F_max, or anything given up), ``thrust_given_up``, ``torque_given_up``."""
+
+    forces: Forces
+    saturated: jnp.ndarray
+    thrust_given_up: jnp.ndarray
+    torque_given_up: jnp.ndarray
+
+
+def _split(x) -> tuple:
+    return tuple(x[..., j] for j in range(4))
+
+
+def forces_to_inputs(params: Params, f: Forces) -> Inputs:
+    """Eq. 6: rotor thrusts F_i N -> generalised inputs (U1 N, U2 N, U3 N, U4 N m), elementwise."""
     c = params.drag_coeff / params.thrust_coeff  # Q_i / F_i, m
-    f1, f2, f3, f4 = forces[..., 0], forces[..., 1], forces[..., 2], forces[..., 3]
-    return jnp.stack([f1 + f2 + f3 + f4, f3 - f1, f4 - f2, c * (f1 - f2 + f3 - f4)], axis=-1)
+    return Inputs(f.f1 + f.f2 + f.f3 + f.f4, f.f3 - f.f1, f.f4 - f.f2, c * (f.f1 - f.f2 + f.f3 - f.f4))
+
+
+def inputs_to_forces(params: Params, cmd: Inputs) -> Forces:
+    """Exact inverse of Eq. 6, elementwise: the rotor thrusts, N (may be negative or too large); computed
+    once (:func:`~quadload_jax.numerics.computed_once`), so that both mixers read the same rounded values
+    whatever XLA fuses around them (the priority mixer passes a command the clip passes through bit for bit)."""
+    c = params.drag_coeff / params.thrust_coeff
+    q = cmd.u1 / 4.0
+    y = cmd.u4 / (4.0 * c)
+    return computed_once(Forces(q - cmd.u2 / 2.0 + y, q - cmd.u3 / 2.0 - y, q + cmd.u2 / 2.0 + y,
+                                q + cmd.u3 / 2.0 - y))
+
+
+def clip_forces(params: Params, cmd: Inputs):
+    """The paper's mixer: commanded inputs -> ``(rotor thrusts Forces, saturated bool)``, each rotor clipped
+    to [0, b w_max^2] on its own; ``saturated`` where any was clipped.  Elementwise."""
+    raw = inputs_to_forces(params, cmd)
+    f_max = params.thrust_coeff * params.rotor_speed_max**2
+    clipped = [jnp.clip(f, 0.0, f_max) for f in raw]
+    saturated = (clipped[0] != raw[0]) | (clipped[1] != raw[1]) | (clipped[2] != raw[2]) | (clipped[3] != raw[3])
+    return Forces(*clipped), saturated
+
+
+def priority_forces(params: Params, cmd: Inputs) -> PriorityMix:
+    """The attitude-priority mixer (the rule: the module docstring), elementwise.  A command the per-rotor
+    clip would pass is passed through untouched (bit-identical to :func:`clip_forces` there)."""
+    f_max = rotor_force_max(params)
+    u1, u2, u3, u4 = cmd
+    q = u1 / 4.0
+    y = u4 / (4.0 * (params.drag_coeff / params.thrust_coeff))
+    # a. roll/pitch: scale the pair down (keeping its direction) when even it alone does not fit
+    two_h = jnp.maximum(jnp.abs(u2), jnp.abs(u3))
+    rp_cut = two_h > f_max  # never with f_max = inf
+    scale = jnp.where(rp_cut, f_max / jnp.where(rp_cut, two_h, 1.0), 1.0)
+    u2p = jnp.where(rp_cut, u2 * scale, u2)
+    u3p = jnp.where(rp_cut, u3 * scale, u3)
+    # b. yaw: as much as fits beside the (exact) roll/pitch pair; none when the pair was cut
+    y_room = jnp.maximum((f_max - jnp.abs(u2p) / 2.0 - jnp.abs(u3p) / 2.0) / 2.0, 0.0)  # inf with f_max = inf
+    yaw_cut = jnp.abs(y) > y_room
+    yp = jnp.where(rp_cut, 0.0, jnp.where(yaw_cut, jnp.sign(y) * jnp.where(yaw_cut, y_room, 0.0), y))
+    # c. collective: the nearest value that keeps all four rotors in [0, F_max] (pairwise minimum and maximum:
+    # a reduction's gradient divides by the count of elements equal to the result, 0/0 where XLA recomputes
+    # an operand with different rounding)
+    o0, o1, o2, o3 = -u2p / 2.0 + yp, -u3p / 2.0 - yp, u2p / 2.0 + yp, u3p / 2.0 - yp
+    low = -jnp.minimum(jnp.minimum(o0, o1), jnp.minimum(o2, o3))
+    high = f_max - jnp.maximum(jnp.maximum(o0, o1), jnp.maximum(o2, o3))  # inf with f_max = inf
+    qp = jnp.where(rp_cut, f_max / 2.0, jnp.minimum(jnp.maximum(q, low), high))
+    # d. the forces in inputs_to_forces' order; the clip removes round-off only
+    mixed = [jnp.clip(f, 0.0, f_max) for f in
+             (qp - u2p / 2.0 + yp, qp - u3p / 2.0 - yp, qp + u2p / 2.0 + yp, qp + u3p / 2.0 - yp)]
+    raw = inputs_to_forces(params, cmd)
+    fits = ((jnp.clip(raw[0], 0.0, f_max) == raw[0]) & (jnp.clip(raw[1], 0.0, f_max) == raw[1])
+            & (jnp.clip(raw[2], 0.0, f_max) == raw[2]) & (jnp.clip(raw[3], 0.0, f_max) == raw[3]))
+    forces = Forces(*[jnp.where(fits, r, m) for r, m in zip(raw, mixed)])
+    thrust_up = ~fits & (qp != q)
+    torque_up = ~fits & (rp_cut | yaw_cut)
+    at_limit = ((forces.f1 <= 0.0) | (forces.f1 >= f_max) | (forces.f2 <= 0.0) | (forces.f2 >= f_max)
+                | (forces.f3 <= 0.0) | (forces.f3 >= f_max) | (forces.f4 <= 0.0) | (forces.f4 >= f_max))
+    return PriorityMix(forces, at_limit | thrust_up | torque_up, thrust_up, torque_up)
+
+
+def rotor_forces_to_inputs(params: Params, forces):
+    """Rotor thrusts F (..., 4) N -> generalised inputs U = (U1 N, U2 N, U3 N, U4 N m), shape (..., 4)
+    (:func:`forces_to_inputs`)."""
+    return jnp.stack(forces_to_inputs(params, Forces(*_split(forces))), axis=-1)
 
 
 def inputs_to_rotor_forces(params: Params, inputs):
-    """Exact inverse of Eq. 6: U (..., 4) -> rotor thrusts F (..., 4), N (may be negative or too large)."""
-    c = params.drag_coeff / params.thrust_coeff
-    u1, u2, u3, u4 = inputs[..., 0], inputs[..., 1], inputs[..., 2], inputs[..., 3]
-    q = u1 / 4.0
-    y = u4 / (4.0 * c)
-    return jnp.stack([q - u2 / 2.0 + y, q - u3 / 2.0 - y, q + u2 / 2.0 + y, q + u3 / 2.0 - y], axis=-1)
+    """Exact inverse of Eq. 6: U (..., 4) -> rotor thrusts F (..., 4), N (:func:`inputs_to_forces`)."""
+    return jnp.stack(inputs_to_forces(params, Inputs(*_split(inputs))), axis=-1)
 
 
 def rotor_speeds_to_inputs(params: Params, rotor_speeds):
@@ -72,19 +167,14 @@ def rotor_speeds_to_inputs(params: Params, rotor_speeds):
 
 
 def mix(params: Params, inputs):
-    """Commanded U (..., 4) -> (rotor_speeds (..., 4) rad/s in [0, w_max], saturated (...,) bool).
+    """Commanded U (..., 4) -> (rotor_speeds (..., 4) rad/s in [0, w_max], saturated (...,) bool)
+    (:func:`clip_forces`).
 
     Each rotor's thrust is clipped to [0, b w_max^2]; ``saturated`` is True where any rotor was clipped.
     ``rotor_speed_max = inf`` means no upper limit (rotors still cannot push downwards).
     """
-    forces = inputs_to_rotor_forces(params, inputs)
-    f_max = params.thrust_coeff * params.rotor_speed_max**2
-    clipped = jnp.clip(forces, 0.0, f_max)
-    saturated = jnp.any(clipped != forces, axis=-1)
-    # sqrt(0) has an infinite derivative: keep gradients finite where a rotor is off.
-    safe = jnp.where(clipped > 0, clipped, 1.0)
-    speeds = jnp.where(clipped > 0, jnp.sqrt(safe / params.thrust_coeff), 0.0)
-    return speeds, saturated
+    forces, saturated = clip_forces(params, Inputs(*_split(inputs)))
+    return speeds_from_forces(params, jnp.stack(forces, axis=-1)), saturated
 
 
 #: The mixers ``mix_with`` knows (a static choice): ``"clip"`` is ``mix``, ``"priority"`` ``mix_priority``.
@@ -106,48 +196,6 @@ def speeds_from_forces(params: Params, forces):
     return jnp.where(forces > 0, jnp.sqrt(safe / params.thrust_coeff), 0.0)
 
 
-def _priority_forces(params: Params, inputs):
-    """The attitude-priority mixer's rotor thrusts: U (..., 4) -> (F (..., 4) N in [0, F_max],
-    thrust_given_up (...,) bool, torque_given_up (...,) bool).  The rule: the module docstring."""
-    c = params.drag_coeff / params.thrust_coeff
-    f_max = rotor_force_max(params)
-    u1, u2, u3, u4 = inputs[..., 0], inputs[..., 1], inputs[..., 2], inputs[..., 3]
-    q = u1 / 4.0
-    y = u4 / (4.0 * c)
-    # a. roll/pitch: scale the pair down (keeping its direction) when even it alone does not fit.
-    two_h = jnp.maximum(jnp.abs(u2), jnp.abs(u3))
-    rp_cut = two_h > f_max  # never with f_max = inf
-    scale = jnp.where(rp_cut, f_max / jnp.where(rp_cut, two_h, 1.0), 1.0)
-    u2p = jnp.where(rp_cut, u2 * scale, u2)
-    u3p = jnp.where(rp_cut, u3 * scale, u3)
-    # b. yaw: as much as fits beside the (exact) roll/pitch pair; none when the pair was cut.
-    half_a, half_b = jnp.abs(u2p) / 2.0, jnp.abs(u3p) / 2.0
-    y_room = jnp.maximum((f_max - half_a - half_b) / 2.0, 0.0)  # inf with f_max = inf
-    yaw_cut = jnp.abs(y) > y_room
-    yp = jnp.where(rp_cut, 0.0, jnp.where(yaw_cut, jnp.sign(y) * jnp.where(yaw_cut, y_room, 0.0), y))
-    # c. collective: the nearest value that keeps all four rotors in [0, F_max].
-    offsets = jnp.stack([-u2p / 2.0 + yp, -u3p / 2.0 - yp, u2p / 2.0 + yp, u3p / 2.0 - yp], axis=-1)
-    # Pairwise minimum/maximum rather than jnp.min/jnp.max: the reductions' gradient divides by the count
-    # of elements equal to the result, which is 0/0 = NaN where XLA recomputes an operand in another fused
-    # kernel with different rounding (seen in the closed loop under jit).
-    o0, o1, o2, o3 = offsets[..., 0], offsets[..., 1], offsets[..., 2], offsets[..., 3]
-    low = -jnp.minimum(jnp.minimum(o0, o1), jnp.minimum(o2, o3))
-    high = f_max - jnp.maximum(jnp.maximum(o0, o1), jnp.maximum(o2, o3))  # inf with f_max = inf
-    qp = jnp.where(rp_cut, f_max / 2.0, jnp.minimum(jnp.maximum(q, low), high))
-    # d. forces in the order inputs_to_rotor_forces uses; the clip only removes round-off.
-    forces = jnp.stack(
-        [qp - u2p / 2.0 + yp, qp - u3p / 2.0 - yp, qp + u2p / 2.0 + yp, qp + u3p / 2.0 - yp], axis=-1
-    )
-    forces = jnp.clip(forces, 0.0, f_max)
-    # A command that needs no clipping passes through untouched (bit-identical to ``mix``).
-    raw = inputs_to_rotor_forces(params, inputs)
-    fits = jnp.all(jnp.clip(raw, 0.0, f_max) == raw, axis=-1)
-    forces = jnp.where(fits[..., None], raw, forces)
-    thrust_given_up = ~fits & (qp != q)
-    torque_given_up = ~fits & (rp_cut | yaw_cut)
-    return forces, thrust_given_up, torque_given_up
-
-
 def mix_priority(params: Params, inputs):
     """Attitude-priority mixer: commanded U (..., 4) -> (rotor_speeds (..., 4) rad/s in [0, w_max],
     thrust_given_up (...,) bool, torque_given_up (...,) bool).
@@ -159,8 +207,8 @@ def mix_priority(params: Params, inputs):
     upper limit (then only the collective is raised where a rotor would push downwards).  Differentiable
     almost everywhere, with finite gradients.
     """
-    forces, thrust_given_up, torque_given_up = _priority_forces(params, inputs)
-    return speeds_from_forces(params, forces), thrust_given_up, torque_given_up
+    m = priority_forces(params, Inputs(*_split(inputs)))
+    return speeds_from_forces(params, jnp.stack(m.forces, axis=-1)), m.thrust_given_up, m.torque_given_up
 
 
 def mix_with(mixer: str, params: Params, inputs):
@@ -179,11 +227,9 @@ def mix_with(mixer: str, params: Params, inputs):
         no = jnp.zeros_like(saturated)
         return speeds, saturated, no, no
     if mixer == "priority":
-        forces, thrust_given_up, torque_given_up = _priority_forces(params, inputs)
-        f_max = rotor_force_max(params)
-        at_limit = jnp.any((forces <= 0.0) | (forces >= f_max), axis=-1)
-        saturated = at_limit | thrust_given_up | torque_given_up
-        return speeds_from_forces(params, forces), saturated, thrust_given_up, torque_given_up
+        m = priority_forces(params, Inputs(*_split(inputs)))
+        return speeds_from_forces(params, jnp.stack(m.forces, axis=-1)), m.saturated, m.thrust_given_up, \
+            m.torque_given_up
     raise ValueError(f"unknown mixer {mixer!r}; choose one of {', '.join(MIXERS)}")
 
 
