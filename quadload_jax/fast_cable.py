@@ -32,10 +32,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .model.cable import CableState, cartesian_from_chart, ground_contact
+from .model.cable import CableState, cartesian_derivatives, cartesian_from_chart, ground_contact
 from .model.cable_events import hybrid_step
-from .model.dynamics import (FlatConstants, FlatState, Inputs, attitude_derivatives, attitude_trig, cable_offset,
-                             external_forces, flat_rk4_step, flat_vector_field, flatten_state, thrust_world, unflatten_state)
+from .model.dynamics import (FlatConstants, FlatState, Inputs, attitude_trig, cable_offset, flat_rk4_step,
+                             flat_vector_field, flatten_state, unflatten_state)
 from .numerics import computed_once
 from .integrators import batch_cond
 
@@ -76,32 +76,16 @@ def current_cable(params, y, cable: CableState) -> CableState:
                       jnp.where(cable.slack, cable.load_vel, lv))
 
 
-def flat_free_field(k: FlatConstants, y: FlatState, load_pos, load_vel, u: Inputs, trig, ext=None):
-    """The slack mode's vector field on scalars (:func:`quadload_jax.model.cable.free_vector_field`): vehicle and load
-    without any cable force.  ``load_pos``, ``load_vel``: 3 scalars each, m, m/s world.  Returns ``(dy, d_load_pos,
-    d_load_vel)``: ``dy`` a :class:`~quadload_jax.model.dynamics.FlatState` of derivatives whose cable fields move
-    as ``(load - vehicle)[:2]``, the others 3 scalars each."""
-    thrust = thrust_world(u, trig)
-    if ext is None:
-        (fx, fy, fz), (gx, gy, gz) = thrust, (0.0, 0.0, 0.0)
-    else:
-        fx, fy, fz, gx, gy, gz = computed_once(external_forces(k, y, trig, load_vel, thrust, ext))
-    ax, ay, az = fx * k.inv_quad_mass, fy * k.inv_quad_mass, fz * k.inv_quad_mass - k.gravity
-    lax, lay, laz = gx * k.inv_load_mass, gy * k.inv_load_mass, gz * k.inv_load_mass - k.gravity
-    dy = FlatState(y.vx, y.vy, y.vz, ax, ay, az, *attitude_derivatives(k, y, u, trig), load_vel[0] - y.vx,
-                   load_vel[1] - y.vy, lax - ax, lay - ay)
-    return dy, tuple(load_vel), (lax, lay, laz)
-
-
 def flat_free_step(k: FlatConstants, y: FlatState, load_pos, load_vel, inputs, dt, trig0=None, ext=None):
-    """One classical RK4 step of :func:`flat_free_field` (the arithmetic of ``cable_events``' slack step):
+    """One classical RK4 step of :func:`quadload_jax.model.cable.cartesian_derivatives` without a cable force
+    (the slack mode):
     ``(y_next, load_pos_next, load_vel_next)``; arguments as :func:`hybrid_physics_step`."""
     us = (inputs, inputs, inputs) if isinstance(inputs, Inputs) else tuple(inputs)
     exts = (None, None, None) if ext is None else tuple(ext)
     z0 = (y, tuple(load_pos), tuple(load_vel))
 
     def stage(z, j, trig=None):
-        return computed_once(flat_free_field(k, z[0], z[1], z[2], us[j], attitude_trig(z[0]) if trig is None
+        return computed_once(cartesian_derivatives(k, z[0], z[1], z[2], us[j], attitude_trig(z[0]) if trig is None
                                              else trig, exts[j]))
 
     def axpy(a, dz):

@@ -35,7 +35,8 @@ import numpy as np
 from .model.environment import Environment, make_environment
 from .rollout import PlantModel
 from .model.sensing import make_sensing
-from .model.wind import Wind, calm, parse_wind
+from .model.wind import Wind, calm
+from .model.wind_spec import parse_wind
 
 PRESETS = ("paper", "realistic")
 
@@ -53,7 +54,7 @@ class PlantPreset(NamedTuple):
       vehicle_drag: (3,) N s/m body frame.  load_drag: kg/m.
       noise: dict of :data:`NOISE_KEYS` -> standard deviation (0 everywhere: perfect sensing).
       latency: measurement delay, s (a whole number of every controller's period).
-      wind: wind spec (:func:`quadload_jax.model.wind.parse_wind`), ``'calm'`` for none.
+      wind: wind spec (:func:`quadload_jax.model.wind_spec.parse_wind`), ``'calm'`` for none.
       cable: ``'rigid'``, ``'hybrid'`` or ``'elastic'`` (:data:`quadload_jax.rollout.CABLES`).
       ground: a ground plane z = 0 for the load and the vehicle (needs a hybrid or elastic cable).
     """

@@ -23,7 +23,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import fast_realism as fr
 from . import flat_random as frand
 from .controllers.common import Controller, Observation
 from .controllers.flat import VIA_APPLY, FlatObservation
@@ -36,10 +35,11 @@ from .missions.square import Mission
 from .model import plant
 from .model.cable import CableParams, CableState, elastic_step, elastic_vector_field, make_cable_params, \
     taut_cable_state
-from .model.environment import Environment, external_at, run_environment_and_keys
+from .model.environment import Environment, external_at, external_scalars, run_environment_and_keys
+from .model.sensing import delay_init, delay_swap, measure_scalars
 from .model.params import Params
-from .model.rotors import MIXERS, clip_forces, motor_speed, priority_forces
-from .model.wind import turbulence_init, turbulence_velocity
+from .model.rotors import MIXERS, clip_forces, motor_speed, priority_forces, speeds_from_forces, stage_inputs
+from .model.wind import turbulence_constants, turbulence_gust_step, turbulence_init, turbulence_velocity
 from .numerics import computed_once
 from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
 from .rollout_types import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
@@ -158,7 +158,7 @@ def _stage_drive(run: _Run, drive, ex):
     speeds at the step's end."""
     if not run.model.motors:
         return drive, ex
-    inputs, w_next = fr.stage_inputs(run.params, ex["w"], drive, _stage_times(run))
+    inputs, w_next = stage_inputs(run.params, ex["w"], drive, _stage_times(run))
     return inputs, dict(ex, w=w_next)
 
 
@@ -231,7 +231,7 @@ def _physics_step(run: _Run, y, drive, forces, ex, status, i, trig=None):
     inputs, ex_next = _stage_drive(run, drive, ex)
     ext = None
     if run.model.aero:
-        ext = tuple(fr.external_at(run.environment, t + tl, ex["gust"]) for tl in _stage_times(run))
+        ext = tuple(external_scalars(run.environment, t + tl, ex["gust"]) for tl in _stage_times(run))
     if run.slack_cable:
         y_next, ex_next, finite, bits = _cable_step(run, y, inputs, _vector_inputs(run, drive, forces, ex, t), ext,
                                                     ex_next, t, trig)
@@ -255,12 +255,12 @@ def _observe(run: _Run, y, accel, ex, i):
     seen, seen_accel = y, accel
     key_i = frand.fold_in(run.run_words, i) if (model.sensing or run.turbulence) else None
     if model.sensing:
-        seen, seen_accel = fr.measure(run.environment.sensing, y, accel, frand.fold_in(key_i, 0))
+        seen, seen_accel = measure_scalars(run.environment.sensing, y, accel, frand.fold_in(key_i, 0))
     if model.latency > 0:
-        (seen, seen_accel), line = fr.delay_swap(ex["line"], seen, seen_accel, (i // k) % int(model.latency))
+        (seen, seen_accel), line = delay_swap(ex["line"], (seen, seen_accel), (i // k) % int(model.latency))
         ex = dict(ex, line=line)
     if run.turbulence:
-        tstate, gust = fr.turbulence_step(run.environment.wind, run.turb, ex["turb"], frand.fold_in(key_i, 1))
+        tstate, gust = turbulence_gust_step(run.environment.wind, run.turb, ex["turb"], frand.fold_in(key_i, 1))
         ex = dict(ex, turb=tstate, gust=gust)
     return seen, seen_accel, ex
 
@@ -294,7 +294,7 @@ def _control_step(run: _Run, carry, _):
     forces, mix_bits = _mix(run.model.mixer, run.params, cmd)
     status = status | mix_bits
     if run.model.motors:
-        drive = computed_once(tuple(fr.rotor_speed(run.params, f) for f in forces))
+        drive = computed_once(tuple(speeds_from_forces(run.params, f) for f in forces))
     else:
         drive = computed_once(forces_to_inputs(run.params, forces))
     if k == 1:
@@ -377,7 +377,7 @@ def _initial_extras(run: _Run, init_state, y0, init_rotor_speeds, init_cable, ke
         ex0["w"] = tuple(w0[j] for j in range(4))
     if model.latency > 0:
         zero = jnp.zeros((), dtype)
-        ex0["line"] = fr.delay_init(y0, (zero, zero, zero), int(model.latency))
+        ex0["line"] = delay_init((y0, (zero, zero, zero)), int(model.latency))
     if run.slack_cable:
         ex0["cable"] = taut_cable_state(params, init_state) if init_cable is None else init_cable
         ex0["tension_peak"] = ex0["impulse"] = jnp.zeros((), dtype)
@@ -401,7 +401,7 @@ def _make_run(params, gains, mission, controller, config, environment, key_run, 
     return _Run(params=params, gains=gains, mission=mission, controller=controller, config=config,
                 const=flat_constants(params), environment=environment,
                 run_words=frand.key_words(key_run) if (model.sensing or turbulence) else None,
-                turb=fr.turbulence_constants(environment.wind, controller.control_every * config.dt)
+                turb=turbulence_constants(environment.wind, controller.control_every * config.dt)
                 if turbulence else None,
                 cable_params=cable_params, load_schedule=load_schedule, release_time=release_time,
                 batch_axis=batch_axis, dtype=dtype)

@@ -25,7 +25,7 @@ FLOORS = (
     ("model", "model.params", "options", "numerics", "flat_random"),
     ("model.rotors", "integrators", "missions.*", "model.wind", "model.dynamics"),
     ("model.plant", "model.cable", "model.cable_events"),
-    ("controllers.*", "model.sensing", "model.environment", "fast_realism", "fast_cable"),
+    ("controllers.*", "model.sensing", "model.environment", "model.wind_spec", "fast_cable"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
     ("rollout",),
     ("presets", "batch", "io", "plots", "gains_io", "executables"),

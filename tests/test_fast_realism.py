@@ -1,13 +1,12 @@
-"""The real vehicle's parts on scalars (priority mixer, motors, drag and wind, noise, latency): each scalar
-building block against the vector form of its equation, the scalar random draws against ``jax.random`` bit
-for bit, and gradients through the loop against central differences."""
+"""The real vehicle's parts in the loop (priority mixer, motors, drag and wind, noise, latency): the scalar
+random draws against ``jax.random`` bit for bit, the turbulence switch, and gradients through the loop against
+central differences."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import fast_realism as fr
 from quadload_jax import flat_random as frand
 from quadload_jax import presets
 from quadload_jax.batch import batch_params, hover_states, run_batch
@@ -16,9 +15,8 @@ from quadload_jax.model.environment import make_environment, make_push
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.rollout import PlantModel, SimConfig, simulate
-from quadload_jax.model.rotors import motor_speed
 from quadload_jax.model.sensing import make_sensing
-from quadload_jax.model.wind import parse_wind
+from quadload_jax.model.wind_spec import parse_wind
 
 f64 = jnp.float64
 REAL = presets.preset("realistic")
@@ -50,20 +48,6 @@ def test_flat_draws_equal_jax_random_bit_for_bit(dtype):
         for u, v in zip(a, b):
             np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     assert np.asarray(b[2]).dtype == dtype and 0.9 < float(np.std(np.asarray(b[2]))) < 1.1
-
-
-@pytest.mark.x64
-def test_motor_lag_equals_the_reference_motor_model():
-    rng = np.random.default_rng(1)
-    n = 3000
-    w0, wc = rng.uniform(0, 900, n), rng.uniform(0, 900, n)
-    tau = np.where(rng.random(n) < 0.2, 0.0, rng.uniform(0.005, 0.05, n))
-    rate = np.where(rng.random(n) < 0.2, np.inf, rng.uniform(500, 5000, n))
-    t = np.where(rng.random(n) < 0.1, 0.0, rng.uniform(0, 0.2, n))
-    args = [jnp.asarray(x, f64) for x in (w0, wc, tau, rate, t)]
-    flat = jax.vmap(fr.motor_lag)(*args)
-    ref = jax.vmap(lambda a, b, c, d, e: motor_speed(jnp.full(4, a), jnp.full(4, b), c, d, e)[0])(*args)
-    np.testing.assert_allclose(np.asarray(flat), np.asarray(ref), rtol=1e-14, atol=1e-10)
 
 
 def _realistic_batch(dtype, masses, wind=WIND):

@@ -11,6 +11,7 @@ import pytest
 import scipy.linalg
 
 from quadload_jax.model import wind as W
+from quadload_jax.model.wind_spec import parse_wind
 
 # ------------------------------------------------------------------------------------ deterministic field
 
@@ -256,20 +257,20 @@ def _assert_wind_equal(a, b):
 
 
 def test_parse_wind_round_trips():
-    _assert_wind_equal(W.parse_wind("calm"), W.calm())
-    _assert_wind_equal(W.parse_wind("4.5"), W.make_wind(mean=(4.5, 0, 0)))
-    _assert_wind_equal(W.parse_wind(" const:1,-2,0.5 "), W.make_wind(mean=(1, -2, 0.5)))
+    _assert_wind_equal(parse_wind("calm"), W.calm())
+    _assert_wind_equal(parse_wind("4.5"), W.make_wind(mean=(4.5, 0, 0)))
+    _assert_wind_equal(parse_wind(" const:1,-2,0.5 "), W.make_wind(mean=(1, -2, 0.5)))
     light = W.dryden_low_altitude(1.5, W.W20_LIGHT)
-    _assert_wind_equal(W.parse_wind("const:3,0,0+gust:20,2,2,0,0+dryden:light"),
+    _assert_wind_equal(parse_wind("const:3,0,0+gust:20,2,2,0,0+dryden:light"),
                        W.make_wind(mean=(3, 0, 0), gusts=[(20, 2, (2, 0, 0))], turbulence=light))
-    _assert_wind_equal(W.parse_wind("dryden:moderate"),  # mean W20 along +x when no mean term is given
+    _assert_wind_equal(parse_wind("dryden:moderate"),  # mean W20 along +x when no mean term is given
                        W.make_wind(mean=(W.W20_MODERATE, 0, 0), turbulence=W.dryden_low_altitude(1.5, W.W20_MODERATE)))
-    _assert_wind_equal(W.parse_wind("dryden:6+step:5,0,1,0+step:8,1,0,0"),
+    _assert_wind_equal(parse_wind("dryden:6+step:5,0,1,0+step:8,1,0,0"),
                        W.make_wind(mean=(6, 0, 0), steps=[(5, (0, 1, 0)), (8, (1, 0, 0))],
                                    turbulence=W.dryden_low_altitude(1.5, 6.0)))
-    _assert_wind_equal(W.parse_wind("const:1e+1,0,0+dryden:severe"),  # exponents are not term separators
+    _assert_wind_equal(parse_wind("const:1e+1,0,0+dryden:severe"),  # exponents are not term separators
                        W.make_wind(mean=(10, 0, 0), turbulence=W.dryden_low_altitude(1.5, W.W20_SEVERE)))
-    w = W.parse_wind("2+gust:1,2,0,0,1")
+    w = parse_wind("2+gust:1,2,0,0,1")
     np.testing.assert_allclose(np.asarray(W.wind_at(w, 2.0)), [2, 0, 1], atol=1e-6)
 
 
@@ -282,7 +283,7 @@ def test_parse_wind_round_trips():
 ])
 def test_parse_wind_errors_name_the_term(text, term):
     with pytest.raises(ValueError) as err:
-        W.parse_wind(text)
+        parse_wind(text)
     msg = str(err.value)
     assert "\n" not in msg
     if term is not None:

@@ -29,7 +29,7 @@ from ..model.params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params
 from ..presets import (NOISE_KEYS, PRESETS, PlantPreset, environment_of, measurement_stds, model_of,
                        params_kwargs, preset)
 from ..rollout import CABLES, SimConfig, log_every_steps
-from ..model.wind import parse_wind
+from ..model.wind_spec import parse_wind
 from ..sweep.grid import GridError, parse_values
 from .limits import DT_HELP, dt_float, finite_float, seed_int  # finite_float: the commands' too
 

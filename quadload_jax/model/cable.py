@@ -36,6 +36,7 @@ import numpy as np
 
 from . import dynamics, plant
 from ..integrators import rk4_stages
+from ..numerics import computed_once
 from .params import Params
 from .plant import PlantAux, State
 from .rotors import rotor_speeds_to_inputs
@@ -160,40 +161,57 @@ def tautening_impulse(m_q, m_l, v_q, v_l, n, e):
     return v_q + (j / m_q)[..., None] * n, v_l - (j / m_l)[..., None] * n, j
 
 
-def _vehicle(params: Params, state: State, rotor_speeds, external):
-    """Rotor inputs, thrust (world), the vehicle's non-cable force F_q (thrust, push, drag), euler and
-    body-rate derivatives: the equations of :func:`quadload_jax.model.plant.vector_field` without the cable."""
+def cartesian_derivatives(k, y, load_pos, load_vel, u, trig, ext=None, pull=None):
+    """The vehicle and a Cartesian load, on scalars: the equations of every cable mode that carries the load
+    in Cartesian coordinates (the slack hybrid cable, the elastic one).
+
+    Args:
+      k: :class:`~quadload_jax.model.dynamics.FlatConstants`; y: the vehicle's
+        :class:`~quadload_jax.model.dynamics.FlatState` (its cable fields are not read).
+      load_pos, load_vel: 3 scalars each, m, m/s world.
+      u: the rotors' :class:`~quadload_jax.model.rotors.Inputs`; trig: :func:`~quadload_jax.model.dynamics.attitude_trig`
+        of ``y``; ext: :class:`~quadload_jax.model.dynamics.FlatExternal` or None (no drag, no push).
+      pull: None (no cable force: the slack mode), or the cable force on the vehicle, N world (3 scalars;
+        minus on the load).
+
+    Returns:
+      ``(dy, d_load_pos, d_load_vel)``: ``dy`` a FlatState of derivatives whose cable fields move as
+      ``(load - vehicle)[:2]``; the others 3 scalars each.
+    """
+    thrust = dynamics.thrust_world(u, trig)
+    if ext is None:
+        (fx, fy, fz), (gx, gy, gz) = thrust, (0.0, 0.0, 0.0)
+    else:
+        fx, fy, fz, gx, gy, gz = computed_once(dynamics.external_forces(k, y, trig, load_vel, thrust, ext))
+    if pull is not None:
+        fx, fy, fz, gx, gy, gz = fx + pull[0], fy + pull[1], fz + pull[2], gx - pull[0], gy - pull[1], gz - pull[2]
+    ax, ay, az = fx * k.inv_quad_mass, fy * k.inv_quad_mass, fz * k.inv_quad_mass - k.gravity
+    lax, lay, laz = gx * k.inv_load_mass, gy * k.inv_load_mass, gz * k.inv_load_mass - k.gravity
+    dy = dynamics.FlatState(y.vx, y.vy, y.vz, ax, ay, az, *dynamics.attitude_derivatives(k, y, u, trig),
+                            load_vel[0] - y.vx, load_vel[1] - y.vy, lax - ax, lay - ay)
+    return dy, tuple(load_vel), (lax, lay, laz)
+
+
+def _cartesian_field(params, state, load_pos, load_vel, rotor_speeds, external, tension_fn):
+    """:func:`cartesian_derivatives` for vectors, with a cable force ``tension_fn(d, d_dot) * n`` on the
+    vehicle (minus on the load; ``tension_fn`` None: no cable force)."""
     inputs = rotor_speeds_to_inputs(params, rotor_speeds)
     y = dynamics.flatten_state(state)
     trig = dynamics.attitude_trig(y)
     u = dynamics.Inputs(*[inputs[j] for j in range(4)])
-    thrust_world = jnp.stack(dynamics.thrust_world(u, trig))
-    f_q = thrust_world
-    if external is not None:
-        f_q = thrust_world + external.quad_force + plant.body_frame_drag(params, state.euler, state.vel, external.wind)
-    rates = dynamics.attitude_derivatives(dynamics.flat_constants(params), y, u, trig)
-    return inputs, thrust_world, f_q, jnp.stack(rates[:3]), jnp.stack(rates[3:])
-
-
-def _cartesian_field(params, state, load_pos, load_vel, rotor_speeds, external, tension_fn):
-    """Derivatives of ``(state, load_pos, load_vel)`` with a cable force ``tension_fn(d, d_dot) * n`` on
-    the vehicle (minus on the load); the State's cable fields move as ``(load - vehicle)[:2]``."""
-    g = params.gravity
-    inputs, thrust_world, f_q, euler_dot, w_dot = _vehicle(params, state, rotor_speeds, external)
-    f_l = jnp.zeros(3, load_vel.dtype)
-    if external is not None:
-        f_l = external.load_force + plant.load_drag_force(params, load_vel, external.wind)
     d, d_dot = load_pos - state.pos, load_vel - state.vel
-    tension = tension_fn(d, d_dot)
-    n = d / _norm(d, _DIST_FLOOR)
-    e_z = jnp.array([0.0, 0.0, 1.0], dtype=d.dtype)
-    quad_acc = (f_q + tension * n) / params.quad_mass - g * e_z
-    load_acc = (f_l - tension * n) / params.load_mass - g * e_z
-    d_state = State(pos=state.vel, vel=quad_acc, euler=euler_dot, body_rates=w_dot, cable=d_dot[:2],
-                    cable_rate=(load_acc - quad_acc)[:2])
-    aux = PlantAux(inputs=inputs, thrust_world=thrust_world, cable_tension=tension,
-                   zeta_sq=-d[2] * jnp.abs(d[2]), quad_acc=quad_acc, load_acc=load_acc)
-    return (d_state, load_vel, load_acc), aux
+    tension, pull = jnp.zeros((), d.dtype), None
+    if tension_fn is not None:
+        tension = tension_fn(d, d_dot)
+        n = d / _norm(d, _DIST_FLOOR)
+        pull = tuple(tension * n[j] for j in range(3))
+    three = lambda v: tuple(v[j] for j in range(3))  # noqa: E731
+    dy, _, load_acc = cartesian_derivatives(dynamics.flat_constants(params), y, three(load_pos), three(load_vel), u,
+                                            trig, plant.flat_external(external), pull)
+    d_state = dynamics.unflatten_state(dy)
+    aux = PlantAux(inputs=inputs, thrust_world=jnp.stack(dynamics.thrust_world(u, trig)), cable_tension=tension,
+                   zeta_sq=-d[2] * jnp.abs(d[2]), quad_acc=d_state.vel, load_acc=jnp.stack(load_acc))
+    return (d_state, load_vel, jnp.stack(load_acc)), aux
 
 
 def free_vector_field(params: Params, state: State, load_pos, load_vel, rotor_speeds, external=None):
@@ -214,8 +232,7 @@ def free_vector_field(params: Params, state: State, load_pos, load_vel, rotor_sp
       with ``cable_tension = 0`` and ``zeta_sq = -d_z |d_z|`` (m^2, > 0 while the load is below the vehicle,
       as the chart's L^2 - r^2 - s^2 is when taut).
     """
-    zero = lambda d, d_dot: jnp.zeros((), d.dtype)  # noqa: E731
-    return _cartesian_field(params, state, load_pos, load_vel, rotor_speeds, external, zero)
+    return _cartesian_field(params, state, load_pos, load_vel, rotor_speeds, external, None)
 
 
 def elastic_width(params: Params, stiffness):

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import wind as wind_mod
+from .dynamics import FlatExternal
 from .plant import External
 from .sensing import Sensing, perfect
 
@@ -70,15 +71,23 @@ def make_environment(sensing: Sensing | None = None, wind=None, push: Push | Non
     )
 
 
-def external_at(env: Environment, t, gust_velocity) -> External:
-    """The :class:`~quadload_jax.model.plant.External` input at time ``t`` s: the wind field at ``t`` plus the
-    turbulence ``gust_velocity`` (3,) m/s (held over the control period), and the push if active."""
+def external_scalars(env: Environment, t, gust) -> FlatExternal:
+    """What the air and the experimenter apply at time ``t`` s, on scalars: the wind field at ``t`` plus the
+    held turbulence ``gust`` (3 scalars, m/s), and the push while it is on (N)."""
+    w = wind_mod.wind_at(env.wind, t)
     on = (t >= env.push.start) & (t < env.push.stop)
-    return External(
-        wind=wind_mod.wind_at(env.wind, t) + gust_velocity,
-        quad_force=jnp.where(on, env.push.quad_force, 0.0),
-        load_force=jnp.where(on, env.push.load_force, 0.0),
-    )
+    fq = jnp.where(on, env.push.quad_force, 0.0)
+    fl = jnp.where(on, env.push.load_force, 0.0)
+    return FlatExternal(tuple(w[j] + gust[j] for j in range(3)), tuple(fq[j] for j in range(3)),
+                        tuple(fl[j] for j in range(3)))
+
+
+def external_at(env: Environment, t, gust_velocity) -> External:
+    """The :class:`~quadload_jax.model.plant.External` input at time ``t`` s (:func:`external_scalars` as
+    vectors): the wind field at ``t`` plus the turbulence ``gust_velocity`` (3,) m/s (held over the control
+    period), and the push if active."""
+    e = external_scalars(env, t, tuple(gust_velocity[j] for j in range(3)))
+    return External(wind=jnp.stack(e.wind), quad_force=jnp.stack(e.quad_force), load_force=jnp.stack(e.load_force))
 
 
 def run_environment_and_keys(model, environment, key, dtype):

@@ -256,6 +256,18 @@ def motor_speed(w0, w_cmd, tau, rate_max, elapsed):
     return motor_lag(jnp.asarray(w0), jnp.asarray(w_cmd), tau, rate, t)
 
 
+def stage_inputs(params: Params, w0: tuple, w_cmd: tuple, times: tuple):
+    """The rotors over one physics step with motor dynamics: ``(inputs at the RK4 stage times (a 3-tuple of
+    :class:`Inputs`), the speeds at the last time (4 scalars, rad/s))`` from the speeds ``w0`` at the step's
+    start and the held command ``w_cmd`` (4 scalars each, rad/s); ``times``: the stage times from the step's
+    start, (0, dt/2, dt) s.  The lag is solved exactly (:func:`motor_lag`), once per stage time."""
+    tau, rate = params.motor_tau, params.motor_rate_max
+    b = params.thrust_coeff
+    speeds = [computed_once(tuple(motor_lag(w0[j], w_cmd[j], tau, rate, tl) for j in range(4))) for tl in times]
+    inputs = tuple(computed_once(forces_to_inputs(params, Forces(*[b * w**2 for w in ws]))) for ws in speeds)
+    return inputs, speeds[2]
+
+
 def motor_lag(w0, w_cmd, tau, rate_max, elapsed):
     """:func:`motor_speed`'s law elementwise: arrays of one shape (or broadcastable; scalars for one rotor in
     the rollout), rad/s, s, rad/s^2, s -> the rotor speed, rad/s."""

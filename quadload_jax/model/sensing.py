@@ -6,7 +6,7 @@ position, velocity, attitude (Euler angles), body rates and acceleration each ge
 Gaussian noise of the standard deviations in :class:`Sensing`, drawn afresh at every control instant from a
 ``jax.random`` key (so a batch of keys is a sweep over noise draws and a run is reproducible).  The load's
 cable coordinates are passed through untouched (no controller of the paper measures them).  The latency is a
-delay line in the rollout's carry (:func:`delay_init`, :func:`delay_push`): the controller acting at control
+delay line in the rollout's carry (:func:`delay_init`, :func:`delay_swap`): the controller acting at control
 instant n sees the measurement taken at instant n - latency.  Zero noise gives the true state exactly
 (``x + 0 * z == x``).
 """
@@ -19,7 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import flat_random as frand
 from ..controllers.common import Observation
+from .dynamics import FlatState, flatten_state, unflatten_state
 
 
 class Sensing(NamedTuple):
@@ -66,31 +68,44 @@ def scale_noise(sensing: Sensing, scale) -> Sensing:
     return jax.tree_util.tree_map(lambda s: s * scale, sensing)
 
 
+def measure_scalars(sensing: Sensing, y: FlatState, accel: tuple, key: tuple):
+    """The noisy measurement of the true state ``y`` and acceleration ``accel`` (3 scalars, m/s^2 world):
+    ``(FlatState, accel 3-tuple)``, white normal noise of ``sensing``'s standard deviations on position,
+    velocity, attitude, body rates and acceleration; the cable is not measured.  ``key``: a word pair of
+    :mod:`quadload_jax.flat_random` (``jax.random``'s threefry, bit for bit), used once."""
+    k = frand.split(key, 5)
+
+    def noisy(kk, std, xs):
+        n = frand.normal(kk, 3, xs[0].dtype)
+        return tuple(x + std[j] * n[j] for j, x in enumerate(xs))
+
+    pos = noisy(k[0], sensing.pos_std, (y.px, y.py, y.pz))
+    vel = noisy(k[1], sensing.vel_std, (y.vx, y.vy, y.vz))
+    euler = noisy(k[2], sensing.euler_std, (y.roll, y.pitch, y.yaw))
+    rates = noisy(k[3], sensing.rate_std, (y.wx, y.wy, y.wz))
+    acc = noisy(k[4], sensing.accel_std, tuple(accel))
+    return FlatState(*pos, *vel, *euler, *rates, y.cr, y.cs, y.dcr, y.dcs), acc
+
+
 def measure(sensing: Sensing, obs: Observation, key) -> Observation:
-    """The noisy measurement of a true observation ``obs`` (one run; vmap for batches).
-
-    ``key``: a ``jax.random`` key, used once (the caller folds in the control instant).
-    """
-    st = obs.state
-    k = jax.random.split(key, 5)
-    noise = lambda kk, std, x: x + std * jax.random.normal(kk, x.shape, x.dtype)  # noqa: E731
-    state = st._replace(
-        pos=noise(k[0], sensing.pos_std, st.pos),
-        vel=noise(k[1], sensing.vel_std, st.vel),
-        euler=noise(k[2], sensing.euler_std, st.euler),
-        body_rates=noise(k[3], sensing.rate_std, st.body_rates),
-    )
-    return Observation(state=state, accel=noise(k[4], sensing.accel_std, obs.accel))
+    """The noisy measurement of a true observation ``obs`` (one run; vmap for batches):
+    :func:`measure_scalars` of its state.  ``key``: a ``jax.random`` key, used once (the caller folds in
+    the control instant)."""
+    y, acc = measure_scalars(sensing, flatten_state(obs.state), tuple(obs.accel[j] for j in range(3)),
+                             frand.key_words(key))
+    return Observation(state=unflatten_state(y), accel=jnp.stack(acc))
 
 
-def delay_init(obs: Observation, latency: int):
-    """A delay line of ``latency`` (static, >= 1) control periods, filled with ``obs`` (every leaf gets a
-    leading axis of length ``latency``, oldest first)."""
+def delay_init(obs, latency: int):
+    """A delay line of ``latency`` (static, >= 1) control periods filled with the observation ``obs`` (any
+    pytree: every leaf gets a leading axis of length ``latency``)."""
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (latency,) + jnp.shape(x)), obs)
 
 
-def delay_push(line, obs: Observation):
-    """Push the newest measurement ``obs``; return ``(the measurement latency periods old, new line)``."""
-    oldest = jax.tree_util.tree_map(lambda b: b[0], line)
-    line = jax.tree_util.tree_map(lambda b, x: jnp.concatenate([b[1:], x[None]], axis=0), line, obs)
-    return oldest, line
+def delay_swap(line, obs, slot):
+    """Read the observation ``latency`` periods old from ``slot`` (the control instant's index modulo the
+    latency, an unbatched int) and store the newest, ``obs``, there: ``(old observation, line)``.  A ring
+    buffer: one slot read and written per control instant."""
+    old = jax.tree_util.tree_map(lambda b: jax.lax.dynamic_index_in_dim(b, slot, keepdims=False), line)
+    line = jax.tree_util.tree_map(lambda b, x: jax.lax.dynamic_update_index_in_dim(b, x, slot, 0), line, obs)
+    return old, line

@@ -47,12 +47,14 @@ so a batch of winds is a ``vmap`` and every leaf can be differentiated.
 from __future__ import annotations
 
 import math
-import re
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .. import flat_random as frand
+from ..numerics import computed_once
 
 FT = 0.3048  #: one foot, m
 KNOT = 1852.0 / 3600.0  #: one knot, m/s
@@ -63,7 +65,7 @@ W20_MODERATE = 30.0 * KNOT
 W20_SEVERE = 45.0 * KNOT
 W20_LEVELS = {"light": W20_LIGHT, "moderate": W20_MODERATE, "severe": W20_SEVERE}
 
-#: Altitude of the ``dryden:`` terms of :func:`parse_wind`: the paper's 1.5 m hover height, m.
+#: Altitude of the ``dryden:`` terms of :func:`quadload_jax.model.wind_spec.parse_wind`: the paper's 1.5 m hover height, m.
 DRYDEN_ALTITUDE = 1.5
 DEFAULT_AIRSPEED_MIN = 1.0  #: default floor on V in the forming filters, m/s
 _LOW_ALT_MIN_FT, _LOW_ALT_MAX_FT = 10.0, 1000.0
@@ -352,9 +354,9 @@ def turbulence_init(wind: Wind, key) -> TurbulenceState:
 
 def turbulence_step(wind: Wind, state: TurbulenceState, key, dt: float) -> TurbulenceState:
     """Advance the Dryden filters by ``dt`` s (a static Python float > 0) with one normal draw (5,) from
-    ``key``; exact for any dt (module docstring), differentiable in sigma, L, V."""
-    return turbulence_advance(turbulence_coefficients(wind, dt), state,
-                              jax.random.normal(key, (5,), wind.turb_sigma.dtype))
+    ``key`` (a ``jax.random`` key; :func:`turbulence_gust_step`); exact for any dt (module docstring),
+    differentiable in sigma, L, V."""
+    return turbulence_gust_step(wind, turbulence_constants(wind, dt), state, frand.key_words(key))[0]
 
 
 class TurbulenceCoefficients(NamedTuple):
@@ -397,96 +399,39 @@ def turbulence_body(wind: Wind, state: TurbulenceState):
     return wind.turb_sigma * unit
 
 
+def _to_world(frame, body):
+    return tuple(frame[i, 0] * body[0] + frame[i, 1] * body[1] + frame[i, 2] * body[2] for i in range(3))
+
+
 def turbulence_velocity(wind: Wind, state: TurbulenceState):
     """Turbulence (gust) velocity in the world frame, m/s, (3,): :func:`turbulence_frame` times
     :func:`turbulence_body`.  Exactly zero when ``turb_sigma`` is zero."""
-    return turbulence_frame(wind) @ turbulence_body(wind, state)
+    return jnp.stack(_to_world(turbulence_frame(wind), turbulence_body(wind, state)))
+
+
+class TurbulenceConstants(NamedTuple):
+    """What a run's turbulence step needs, computed once per run: the filters' ``coefficients``
+    (:class:`TurbulenceCoefficients`) and the turbulence ``frame`` (3, 3)."""
+
+    coefficients: TurbulenceCoefficients
+    frame: jnp.ndarray
+
+
+def turbulence_constants(wind: Wind, dt: float) -> TurbulenceConstants:
+    """:class:`TurbulenceConstants` of ``wind`` for a step of ``dt`` s (a static Python float > 0)."""
+    return TurbulenceConstants(turbulence_coefficients(wind, dt), turbulence_frame(wind))
+
+
+def turbulence_gust_step(wind: Wind, constants: TurbulenceConstants, state: TurbulenceState, key: tuple):
+    """One step of the Dryden filters and the gust after it: ``(state, gust velocity, 3 scalars m/s world)``.
+    ``key``: a word pair of :mod:`quadload_jax.flat_random` (``jax.random``'s threefry, bit for bit), used for
+    one normal draw (5,).  The state and the gust are computed once (every RK4 stage's wind reads the gust)."""
+    n = frand.normal(key, 5, wind.turb_sigma.dtype)
+    state = computed_once(turbulence_advance(constants.coefficients, state, jnp.stack(n)))
+    return state, computed_once(_to_world(constants.frame, turbulence_body(wind, state)))
 
 
 def wind_velocity(wind: Wind, t, state: TurbulenceState | None = None):
     """Total wind at time ``t`` s: :func:`wind_at` plus, when ``state`` is given, the turbulence, world, m/s, (3,)."""
     v = wind_at(wind, t)
     return v if state is None else v + turbulence_velocity(wind, state)
-
-
-# ------------------------------------------------------------------------------------------- command line
-
-
-def _floats(term: str, body: str, count: int, form: str) -> list:
-    parts = body.split(",") if body else []
-    if len(parts) != count:
-        raise ValueError(f"bad wind term {term!r}: expected {form}")
-    try:
-        vals = [float(p) for p in parts]
-    except ValueError:
-        raise ValueError(f"bad wind term {term!r}: expected {form} (numbers)") from None
-    if not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"bad wind term {term!r}: values must be finite")
-    return vals
-
-
-def parse_wind(text: str, dtype=None) -> Wind:
-    """Parse a command-line wind description into a :class:`Wind`.
-
-    Terms, joined by ``+``: ``calm`` (alone); ``const:VX,VY,VZ`` or a bare number ``SPEED`` (mean wind SPEED
-    m/s along +x; at most one mean term); ``step:T,VX,VY,VZ``; ``gust:T0,DURATION,VX,VY,VZ``;
-    ``dryden:W20`` (W20 m/s) or ``dryden:light|moderate|severe`` (15/30/45 kn): low-altitude Dryden
-    turbulence at :data:`DRYDEN_ALTITUDE` (1.5 m), with a mean wind of W20 along +x unless a mean term is
-    given (at most one dryden term).  Example: ``const:3,0,0+gust:20,2,2,0,0+dryden:light``.
-
-    Raises:
-      ValueError: one line naming the bad term.
-    """
-    if not isinstance(text, str) or not text.strip():
-        raise ValueError(f"wind must be 'calm', SPEED or terms const:/step:/gust:/dryden: joined by '+', got {text!r}")
-    terms = [t.strip() for t in re.split(r"(?<![0-9.][eE])\+", text.strip())]  # not the '+' of 1e+3
-    mean, steps, gusts, dryden = None, [], [], None
-    for term in terms:
-        kind, colon, body = term.partition(":")
-        kind = kind.strip().lower()
-        if kind == "calm" and not body:
-            if len(terms) > 1:
-                raise ValueError(f"bad wind term {term!r}: 'calm' cannot be combined with other terms")
-        elif not colon and _is_number(term):
-            if mean is not None:
-                raise ValueError(f"bad wind term {term!r}: more than one mean-wind term (const: or SPEED)")
-            mean = _floats(term, term, 1, "SPEED") + [0.0, 0.0]
-        elif kind == "const":
-            if mean is not None:
-                raise ValueError(f"bad wind term {term!r}: more than one mean-wind term (const: or SPEED)")
-            mean = _floats(term, body, 3, "const:VX,VY,VZ")
-        elif kind == "step":
-            t, *v = _floats(term, body, 4, "step:T,VX,VY,VZ")
-            steps.append((t, v))
-        elif kind == "gust":
-            t0, dur, *v = _floats(term, body, 5, "gust:T0,DURATION,VX,VY,VZ")
-            if dur <= 0:
-                raise ValueError(f"bad wind term {term!r}: gust duration must be > 0 s")
-            gusts.append((t0, dur, v))
-        elif kind == "dryden":
-            if dryden is not None:
-                raise ValueError(f"bad wind term {term!r}: more than one dryden term")
-            level = body.strip().lower()
-            if level in W20_LEVELS:
-                dryden = W20_LEVELS[level]
-            else:
-                (dryden,) = _floats(term, body, 1, "dryden:W20 (m/s) or dryden:light|moderate|severe")
-                if dryden < 0:
-                    raise ValueError(f"bad wind term {term!r}: W20 must be >= 0 m/s")
-        else:
-            raise ValueError(f"bad wind term {term!r}: expected calm, SPEED, const:, step:, gust: or dryden:")
-    turbulence = None
-    if dryden is not None:
-        turbulence = dryden_low_altitude(DRYDEN_ALTITUDE, dryden)
-        if mean is None:
-            mean = [dryden, 0.0, 0.0]
-    return make_wind(mean=mean if mean is not None else (0.0, 0.0, 0.0), steps=steps, gusts=gusts,
-                     turbulence=turbulence, dtype=dtype)
-
-
-def _is_number(s: str) -> bool:
-    try:
-        float(s)
-    except ValueError:
-        return False
-    return True
