@@ -277,8 +277,9 @@ def _command(run: _Run, ctrl_state, seen, seen_accel, seen_trig, t):
         return Inputs(*[u[j] for j in range(4)]), ctrl_state, tuple(info["desired_euler"][j] for j in range(3))
     tt = jnp.asarray(t, run.dtype)
     ref, dref = jax.jvp(run.reference, (tt,), (jnp.ones_like(tt),))
-    return flat.apply(run.gains, run.params, ctrl_state, FlatObservation(seen, seen_accel, seen_trig), ref, dref,
-                      dt_ctrl)
+    u, ctrl_state, info = flat.apply(run.gains, run.params, ctrl_state, FlatObservation(seen, seen_accel, seen_trig),
+                                     ref, dref, dt_ctrl)
+    return u, ctrl_state, info["desired_euler"]
 
 
 def _control_step(run: _Run, carry, _):

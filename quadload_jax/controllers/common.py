@@ -5,10 +5,11 @@ from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
 
-import jax
 import jax.numpy as jnp
 
-from ..model.plant import State, euler_rates
+from ..model import dynamics
+from ..model.plant import State
+from ..numerics import arcsin, computed_once, sincos
 
 
 class Observation(NamedTuple):
@@ -67,48 +68,62 @@ def yaw_frame(vec_xy, yaw):
     return c * vec_xy[0] + s * vec_xy[1], -s * vec_xy[0] + c * vec_xy[1]
 
 
-def tilt_command(accel_des, euler, mass_model, gravity, tilt_limit, yaw=None):
-    """Eq. 13 written for z up: desired world acceleration -> (U1, phi_d, theta_d).
+def tilt_command_with_rate(a, da, trig: dynamics.Trig, roll_rate, pitch_rate, mass_model, gravity, tilt_limit,
+                            yaw, dyaw):
+    """Eq. 13 written for z up, and its time derivative along the motion, on scalars.
 
     U1 = m (g + a_z) / (cos phi cos theta), phi_d = asin(-m a_y' / U1), theta_d = asin(m a_x' / (U1 cos phi_d))
-    with (a_x', a_y') the horizontal demand in the frame of the desired yaw ``yaw`` (rad; None: 0, the
-    paper's Eq. 13): for Z-Y-X Euler angles the thrust axis R e_3 = Rz(psi) (cos phi sin theta, -sin phi,
-    cos phi cos theta), so (phi_d, theta_d, psi_d) point the thrust along the demand at any heading.
-    ``mass_model`` is the mass the controller believes it carries (kg); ``tilt_limit`` (rad) clips both
-    commanded angles.  U1 is floored at 0.1 m g so that the angles stay defined when the demand asks for
-    free fall.
-    """
-    if yaw is not None:
-        ax, ay = yaw_frame(accel_des[:2], yaw)
-        accel_des = jnp.stack([ax, ay, accel_des[2]])
-    cf, ct = jnp.cos(euler[0]), jnp.cos(euler[1])
-    u1 = mass_model * (gravity + accel_des[2]) / (cf * ct)
-    u1 = jnp.maximum(u1, 0.1 * mass_model * gravity)
-    smax = jnp.sin(tilt_limit)
-    phi_d = jnp.arcsin(jnp.clip(-mass_model * accel_des[1] / u1, -smax, smax))
-    theta_d = jnp.arcsin(jnp.clip(mass_model * accel_des[0] / (u1 * jnp.cos(phi_d)), -smax, smax))
-    return u1, phi_d, theta_d
+    with (a_x', a_y') the horizontal demand in the frame of the desired yaw (rad): for Z-Y-X Euler angles the
+    thrust axis R e_3 = Rz(psi) (cos phi sin theta, -sin phi, cos phi cos theta), so (phi_d, theta_d, psi_d)
+    point the thrust along the demand at any heading.  ``mass_model`` is the mass the controller believes
+    it carries (kg); ``tilt_limit`` (rad) clips both commanded angles (a clipped angle's rate is 0).  U1 is
+    floored at 0.1 m g so that the angles stay defined when the demand asks for free fall.
 
-
-def command_with_rate(command_fn, obs: Observation, reference_fn, t):
-    """Evaluate ``command_fn(pos, vel, euler, ref) -> pytree`` and its time derivative along the motion.
-
-    The derivative is exact (``jax.jvp``) given the measured velocity, acceleration and Euler rates and
-    the analytic reference rates; discontinuous terms (``sign``, ``clip``) contribute zero, which is what
-    keeps the derivative of a chattering command bounded.
+    Args:
+      a, da: desired world acceleration (3 scalars, m/s^2) and its rate (m/s^3).
+      trig: :class:`~quadload_jax.model.dynamics.Trig` of the measured attitude; roll_rate, pitch_rate: its
+        Euler-angle rates, rad/s.
+      yaw, dyaw: the desired yaw (rad) and its rate (rad/s).
 
     Returns:
-      ``(value, rate)`` with the structure of ``command_fn``'s output.
+      ``(u1, phi_d, theta_d), (du1, dphi_d, dtheta_d)`` N, rad and their rates.
     """
-    st = obs.state
+    sy, cy = sincos(yaw)
+    ax = cy * a[0] + sy * a[1]
+    ay = -sy * a[0] + cy * a[1]
+    dax = cy * da[0] + sy * da[1] + dyaw * ay
+    day = -sy * da[0] + cy * da[1] - dyaw * ax
+    t = trig
+    tilt = t.cf * t.ct
+    u1_raw = mass_model * (gravity + a[2]) / tilt
+    dtilt = -(t.sf * roll_rate * t.ct + t.cf * t.st * pitch_rate)  # d(cos phi cos theta)/dt
+    du1_raw = mass_model * (da[2] / tilt - (gravity + a[2]) * dtilt / tilt**2)
+    floor = 0.1 * mass_model * gravity
+    u1, du1 = computed_once((jnp.maximum(u1_raw, floor), jnp.where(u1_raw > floor, du1_raw, 0.0)))
+    smax = jnp.sin(tilt_limit)
+    v = -mass_model * ay / u1
+    dv = -mass_model * (day * u1 - ay * du1) / u1**2
+    vc = jnp.clip(v, -smax, smax)
+    cphi = jnp.sqrt(1.0 - vc**2)  # cos(asin(vc))
+    phi_d, cphi, dphi = computed_once((arcsin(vc), cphi, jnp.where(jnp.abs(v) < smax, dv / cphi, 0.0)))
+    den = u1 * cphi
+    w = mass_model * ax / den
+    dden = du1 * cphi - u1 * vc * dphi  # d(u1 cos phi_d)/dt
+    dw = mass_model * (dax * den - ax * dden) / den**2
+    wc = jnp.clip(w, -smax, smax)
+    theta_d = arcsin(wc)
+    dtheta = jnp.where(jnp.abs(w) < smax, dw / jnp.sqrt(1.0 - wc**2), 0.0)
+    theta_d, dtheta = computed_once((theta_d, dtheta))
+    return (u1, phi_d, theta_d), (du1, dphi, dtheta)
 
-    def f(pos, vel, euler, tt):
-        return command_fn(pos, vel, euler, reference_fn(tt))
 
-    tangents = (
-        st.vel,
-        obs.accel,
-        euler_rates(st.euler, st.body_rates),
-        jnp.ones_like(jnp.asarray(t, dtype=st.vel.dtype)),
-    )
-    return jax.jvp(f, (st.pos, st.vel, st.euler, jnp.asarray(t, dtype=st.vel.dtype)), tangents)
+def tilt_command(accel_des, euler, mass_model, gravity, tilt_limit, yaw=None):
+    """Eq. 13 (:func:`tilt_command_with_rate`'s value) for vectors: desired world acceleration (3,) m/s^2 at
+    the attitude ``euler`` (3,) rad -> (U1 N, phi_d rad, theta_d rad).  ``yaw``: the desired yaw, rad (None: 0,
+    the paper's Eq. 13)."""
+    zero = jnp.zeros_like(accel_des[0])
+    a = tuple(accel_des[j] for j in range(3))
+    (u1, phi_d, theta_d), _ = tilt_command_with_rate(
+        a, (zero, zero, zero), dynamics.euler_trig(euler[0], euler[1], euler[2]), zero, zero, mass_model, gravity,
+        tilt_limit, zero if yaw is None else yaw, zero)
+    return u1, phi_d, theta_d

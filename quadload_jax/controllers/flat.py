@@ -1,24 +1,23 @@
-"""The PD and SMC cascades on scalars, with the command's rate in closed form (what the rollout runs).
+"""The PD and SMC cascades, written once, on scalars, with the command's rate in closed form.
 
-The reference implementations (:mod:`~quadload_jax.controllers.pd`, :mod:`~quadload_jax.controllers.smc`) take
-the rate of the Eq. 13 attitude command by ``jax.jvp`` through the whole command, per member of a batch.
-Here the command's rate is written out (:func:`tilt_command_with_rate`), the reference's own rates (jerk,
-yaw rate) come from one ``jax.jvp`` of the mission reference per step (shared by a batch that flies one
-mission), and every quantity is a scalar leaf (see :mod:`quadload_jax.model.dynamics`).  The laws, their clips
-and their derivative conventions are those of the reference implementations: ``sign`` and the clipped parts
-of ``clip`` contribute zero, ``sat`` and ``tanh`` their slope inside the layer (``tests/test_fast_path.py``
-compares the two on random states).
+The Eq. 13 attitude command's rate is written out (:func:`~quadload_jax.controllers.common.tilt_command_with_rate`),
+the reference's own rates (jerk, yaw rate) come from one ``jax.jvp`` of the mission reference per step (shared
+by a batch that flies one mission), and every quantity is a scalar leaf (see :mod:`quadload_jax.model.dynamics`).
+Derivative conventions: ``sign`` and the clipped parts of ``clip`` contribute zero, ``sat`` and ``tanh`` their
+slope inside the layer (``tests/test_fast_path.py`` holds the closed-form rate to ``jax.jvp`` of the command).
+:func:`vector_controller` gives each law the :class:`~quadload_jax.controllers.common.Controller` interface on
+vectors (:func:`quadload_jax.controllers.pd.make_pd`, :func:`quadload_jax.controllers.smc.make_smc`).
 """
 
 from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
-from ..numerics import arcsin, sincos
-from ..numerics import computed_once
-from ..model.dynamics import Inputs, Trig, euler_rates
+from ..model.dynamics import Inputs, Trig, attitude_trig, euler_rates, flatten_state
+from .common import Observation, tilt_command_with_rate
 
 
 class FlatObservation(NamedTuple):
@@ -31,12 +30,13 @@ class FlatObservation(NamedTuple):
 
 
 class FlatController(NamedTuple):
-    """A controller's fast-path form (static, hashable).
+    """A controller's law on scalars (static, hashable).
 
-    ``init(gains, params, ctrl_state) -> flat ctrl state`` converts the reference implementation's initial
-    state; ``apply(gains, params, ctrl_state, obs, ref, dref, dt) -> (Inputs, ctrl_state, desired_euler)``
-    with ``ref`` the mission :class:`~quadload_jax.missions.square.Reference` at the instant, ``dref`` its time
-    derivative (a Reference of rates) and ``desired_euler`` a 3-tuple, rad.
+    ``init(gains, params, ctrl_state) -> flat ctrl state`` converts the vector interface's initial state;
+    ``apply(gains, params, ctrl_state, obs, ref, dref, dt) -> (Inputs, ctrl_state, info)`` with ``ref`` the
+    mission :class:`~quadload_jax.missions.square.Reference` at the instant, ``dref`` its time derivative (a
+    Reference of rates) and ``info`` a dict of tuples of scalars, at least ``desired_euler`` (3, rad) and
+    ``desired_euler_rate`` (3, rad/s).
     """
 
     init: Callable[..., Any]
@@ -49,44 +49,12 @@ class FlatController(NamedTuple):
 VIA_APPLY = FlatController(init=None, apply=None)
 
 
-def tilt_command_with_rate(a, da, obs: FlatObservation, mass_model, gravity, tilt_limit, yaw, dyaw):
-    """Eq. 13 (:func:`quadload_jax.controllers.common.tilt_command`) and its time derivative along the motion.
-
-    Args:
-      a, da: desired world acceleration (3-tuple, m/s^2) and its rate (m/s^3).
-      yaw, dyaw: the desired yaw (rad) and its rate (rad/s).
-
-    Returns:
-      ``(u1, phi_d, theta_d), (du1, dphi_d, dtheta_d)`` N, rad and their rates.
-    """
-    sy, cy = sincos(yaw)
-    ax = cy * a[0] + sy * a[1]
-    ay = -sy * a[0] + cy * a[1]
-    dax = cy * da[0] + sy * da[1] + dyaw * ay
-    day = -sy * da[0] + cy * da[1] - dyaw * ax
-    t = obs.trig
-    droll, dpitch, _ = euler_rates(t, obs.state.wx, obs.state.wy, obs.state.wz)
-    tilt = t.cf * t.ct
-    u1_raw = mass_model * (gravity + a[2]) / tilt
-    dtilt = -(t.sf * droll * t.ct + t.cf * t.st * dpitch)  # d(cos phi cos theta)/dt
-    du1_raw = mass_model * (da[2] / tilt - (gravity + a[2]) * dtilt / tilt**2)
-    floor = 0.1 * mass_model * gravity
-    u1, du1 = computed_once((jnp.maximum(u1_raw, floor), jnp.where(u1_raw > floor, du1_raw, 0.0)))
-    smax = jnp.sin(tilt_limit)
-    v = -mass_model * ay / u1
-    dv = -mass_model * (day * u1 - ay * du1) / u1**2
-    vc = jnp.clip(v, -smax, smax)
-    cphi = jnp.sqrt(1.0 - vc**2)  # cos(asin(vc))
-    phi_d, cphi, dphi = computed_once((arcsin(vc), cphi, jnp.where(jnp.abs(v) < smax, dv / cphi, 0.0)))
-    den = u1 * cphi
-    w = mass_model * ax / den
-    dden = du1 * cphi - u1 * vc * dphi  # d(u1 cos phi_d)/dt
-    dw = mass_model * (dax * den - ax * dden) / den**2
-    wc = jnp.clip(w, -smax, smax)
-    theta_d = arcsin(wc)
-    dtheta = jnp.where(jnp.abs(w) < smax, dw / jnp.sqrt(1.0 - wc**2), 0.0)
-    theta_d, dtheta = computed_once((theta_d, dtheta))
-    return (u1, phi_d, theta_d), (du1, dphi, dtheta)
+def _tilt(obs: FlatObservation, a, da, mass_model, params, gains, ref, dref):
+    """Eq. 13 and its rate at the observation (:func:`~quadload_jax.controllers.common.tilt_command_with_rate`)."""
+    y = obs.state
+    droll, dpitch, _ = euler_rates(obs.trig, y.wx, y.wy, y.wz)
+    return tilt_command_with_rate(a, da, obs.trig, droll, dpitch, mass_model, params.gravity, gains.tilt_limit,
+                                  ref.yaw, dref.yaw)
 
 
 def _kinematics(obs: FlatObservation, ref, dref):
@@ -125,16 +93,35 @@ def flat_pd(feedforward: bool = True, attitude_rate_ff: bool = True) -> FlatCont
         e, de, e_rate, de_rate = _kinematics(obs, ref, dref)
         a = tuple(kp[i] * e[i] + kd[i] * de[i] + (ref.acc[i] if feedforward else 0.0) for i in range(3))
         da = tuple(kp[i] * e_rate[i] + kd[i] * de_rate[i] + (dref.acc[i] if feedforward else 0.0) for i in range(3))
-        (u1, phi_d, theta_d), (_, dphi, dtheta) = tilt_command_with_rate(
-            a, da, obs, mass_model, params.gravity, gains.tilt_limit, ref.yaw, dref.yaw)
+        (u1, phi_d, theta_d), (_, dphi, dtheta) = _tilt(obs, a, da, mass_model, params, gains, ref, dref)
         euler_d = (phi_d, theta_d, ref.yaw)
-        euler_d_rate = (dphi, dtheta, dref.yaw) if attitude_rate_ff else (0.0, 0.0, 0.0)
-        _, err, derr = _attitude_errors(obs, euler_d, euler_d_rate)
+        euler_d_rate = (dphi, dtheta, dref.yaw)
+        ff_rate = euler_d_rate if attitude_rate_ff else (0.0, 0.0, 0.0)
+        _, err, derr = _attitude_errors(obs, euler_d, ff_rate)
         kpa, kda = gains.kp_att, gains.kd_att
         u234 = _scale(params, tuple(kpa[i] * err[i] + kda[i] * derr[i] for i in range(3)))
-        return Inputs(u1, *u234), ctrl_state, euler_d
+        return Inputs(u1, *u234), ctrl_state, {"desired_euler": euler_d, "desired_euler_rate": euler_d_rate}
 
     return FlatController(init, apply)
+
+
+def gyroscopic(inertia, rates):
+    """Eq. 5's coupling in Euler-rate form, rad/s^2 (3 scalars): ((I_y-I_z)/I_x thd psd, (I_z-I_x)/I_y phd psd,
+    (I_x-I_y)/I_z phd thd) -- the angular acceleration the plant adds on its own."""
+    ix, iy, iz = inertia[0], inertia[1], inertia[2]
+    return ((iy - iz) / ix * rates[1] * rates[2], (iz - ix) / iy * rates[0] * rates[2],
+            (ix - iy) / iz * rates[0] * rates[1])
+
+
+def smc_attitude(params, gains, sw, err, derr, rates, euler_d_acc):
+    """Corrected Eq. 12 on scalars: ``((U2 N, U3 N, U4 N m), attitude surfaces S (3, rad/s))`` from the
+    attitude errors ``err``, their rates ``derr``, the Euler rates and the commanded Euler accelerations;
+    each input uses its own surface S = de + lam e."""
+    k, lam, width = gains.k, gains.lam, gains.boundary_layer
+    gyro = gyroscopic(params.inertia, rates)
+    s = tuple(derr[i] + lam[i] * err[i] for i in range(3))
+    ang = tuple(k[i] * sw(s[i], width[i]) - gyro[i] + euler_d_acc[i] + lam[i] * derr[i] for i in range(3))
+    return _scale(params, ang), s
 
 
 #: The SMC's switching laws (:func:`switching_function`).
@@ -142,8 +129,8 @@ SWITCHING_MODES = ("sign", "sat", "tanh")
 
 
 def switching_function(mode: str):
-    """``sw(S, Phi)`` for ``mode`` in ('sign', 'sat', 'tanh') (Phi ignored by 'sign'): the SMC's switching law,
-    used by both its implementations (re-exported by :mod:`quadload_jax.controllers.smc`)."""
+    """``sw(S, Phi)`` for ``mode`` in ('sign', 'sat', 'tanh') (Phi ignored by 'sign'): the SMC's switching law
+    (re-exported by :mod:`quadload_jax.controllers.smc`)."""
     if mode == "sign":
         return lambda s, width: jnp.sign(s)
     if mode == "sat":
@@ -177,27 +164,62 @@ def flat_smc(switching: str = "sign", feedforward: bool = True) -> FlatControlle
         mass_model = params.quad_mass + gains.load_mass_estimate
         k, lam, width = gains.k, gains.lam, gains.boundary_layer
         e, de, e_rate, de_rate = _kinematics(obs, ref, dref)
-        a, da = [], []
+        a, da, s_pos = [], [], []
         for i in range(3):
             j = i + 3  # Table 2's order: (phi, theta, psi, x, y, z)
             s = de[i] + lam[j] * e[i]
             ds = de_rate[i] + lam[j] * e_rate[i]
+            s_pos.append(s)
             a.append(lam[j] * de[i] + k[j] * sw(s, width[j]) + (ref.acc[i] if feedforward else 0.0))
             da.append(lam[j] * de_rate[i] + k[j] * dsw(s, width[j]) * ds + (dref.acc[i] if feedforward else 0.0))
-        (u1, phi_d, theta_d), (_, dphi, dtheta) = tilt_command_with_rate(
-            a, da, obs, mass_model, params.gravity, gains.tilt_limit, ref.yaw, dref.yaw)
+        (u1, phi_d, theta_d), (_, dphi, dtheta) = _tilt(obs, a, da, mass_model, params, gains, ref, dref)
         euler_d = (phi_d, theta_d, ref.yaw)
         euler_d_rate = (dphi, dtheta, dref.yaw)
+        # the commanded Euler accelerations: a first-order filtered derivative of the analytic rate (exact ZOH)
         alpha = 1.0 - jnp.exp(-dt / gains.rate_filter_tau)
         innov = tuple(euler_d_rate[i] - ctrl_state[i] for i in range(3))
         euler_d_acc = tuple(alpha * innov[i] / dt for i in range(3))
         new_state = tuple(ctrl_state[i] + alpha * innov[i] for i in range(3))
         rates, err, derr = _attitude_errors(obs, euler_d, euler_d_rate)
-        ix, iy, iz = params.inertia[0], params.inertia[1], params.inertia[2]
-        gyro = ((iy - iz) / ix * rates[1] * rates[2], (iz - ix) / iy * rates[0] * rates[2],
-                (ix - iy) / iz * rates[0] * rates[1])
-        ang = tuple(k[i] * sw(derr[i] + lam[i] * err[i], width[i]) - gyro[i] + euler_d_acc[i] + lam[i] * derr[i]
-                    for i in range(3))
-        return Inputs(u1, *_scale(params, ang)), new_state, euler_d
+        u234, s_att = smc_attitude(params, gains, sw, err, derr, rates, euler_d_acc)
+        info = {"desired_euler": euler_d, "desired_euler_rate": euler_d_rate, "desired_euler_acc": euler_d_acc,
+                "surfaces": (*s_att, *s_pos)}
+        return Inputs(u1, *u234), new_state, info
 
     return FlatController(init, apply)
+
+
+def flat_observation(obs: Observation) -> FlatObservation:
+    """An :class:`~quadload_jax.controllers.common.Observation` of vectors as the laws' scalars."""
+    y = flatten_state(obs.state)
+    return FlatObservation(y, tuple(obs.accel[j] for j in range(3)), attitude_trig(y))
+
+
+def _as_vectors(tree):
+    """A flat controller state or info: tuples of scalars stacked into arrays (``()`` stays ``()``)."""
+    if isinstance(tree, dict):
+        return {k: _as_vectors(v) for k, v in tree.items()}
+    return jnp.stack(tree) if isinstance(tree, tuple) and tree else tree
+
+
+def vector_controller(flat: FlatController, initial_state):
+    """``(init, apply)`` of the :class:`~quadload_jax.controllers.common.Controller` interface on vectors for a
+    law on scalars: the observation flattened, the mission reference's rate by one ``jax.jvp``, the result
+    stacked.  ``initial_state(info) -> flat ctrl state`` gives the state at t = 0 from the law's ``info``
+    evaluated there (the PD: ``()``; the SMC: its filter state at the command's rate)."""
+
+    def evaluate(gains, params, ctrl_state, obs, reference_fn, t, dt):
+        tt = jnp.asarray(t, obs.state.vel.dtype)
+        ref, dref = jax.jvp(reference_fn, (tt,), (jnp.ones_like(tt),))
+        return flat.apply(gains, params, ctrl_state, flat_observation(obs), ref, dref, dt)
+
+    def init(gains, params, obs: Observation, reference_fn, t):
+        zero = jnp.zeros((), obs.state.vel.dtype)
+        _, _, info = evaluate(gains, params, (zero, zero, zero), obs, reference_fn, t, 1.0)
+        return _as_vectors(initial_state(info))
+
+    def apply(gains, params, ctrl_state, obs: Observation, reference_fn, t, dt):
+        u, new_state, info = evaluate(gains, params, flat.init(gains, params, ctrl_state), obs, reference_fn, t, dt)
+        return jnp.stack(u), _as_vectors(new_state), _as_vectors(info)
+
+    return init, apply

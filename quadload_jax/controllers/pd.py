@@ -18,9 +18,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ..model.plant import euler_rates
-from .common import Controller, Observation, command_with_rate, tilt_command
-from .flat import flat_pd
+from .common import Controller
+from .flat import flat_pd, vector_controller
 
 
 class PDGains(NamedTuple):
@@ -57,48 +56,13 @@ def pd_gains(
     return PDGains(f(kp_pos), f(kd_pos), f(kp_att), f(kd_att), f(load_mass_estimate), f(tilt_limit))
 
 
-def _accel_demand(gains, pos, vel, ref, feedforward):
-    a = gains.kp_pos * (ref.pos - pos) + gains.kd_pos * (ref.vel - vel)
-    return a + ref.acc if feedforward else a
-
-
-def attitude_inputs(params, kp_att, kd_att, euler_d, euler_d_rate, euler, euler_rate):
-    """Attitude PD: (U2, U3, U4) from angle errors and error rates (Eq. 5 scaling)."""
-    e = euler_d - euler
-    de = euler_d_rate - euler_rate
-    ang_acc = kp_att * e + kd_att * de
-    scale = jnp.stack([params.inertia[0] / params.arm_length, params.inertia[1] / params.arm_length,
-                       params.inertia[2]])
-    return scale * ang_acc
-
-
 @functools.lru_cache(maxsize=None)
 def make_pd(feedforward: bool = True, attitude_rate_ff: bool = True) -> Controller:
-    """The PD cascade as a :class:`Controller` (runs every physics step).  The same options give the same
-    object (cached, as the SMC and MPC factories): a jitted rollout keeps one compiled program for it."""
+    """The PD cascade as a :class:`Controller` (runs every physics step; the law:
+    :func:`quadload_jax.controllers.flat.flat_pd`).  The same options give the same object (cached, as the SMC
+    and MPC factories): a jitted rollout keeps one compiled program for it."""
 
-    def init(gains, params, obs, reference_fn, t):
-        return ()
-
-    def apply(gains, params, ctrl_state, obs: Observation, reference_fn, t, dt):
-        st = obs.state
-        mass_model = params.quad_mass + gains.load_mass_estimate
-
-        def command(pos, vel, euler, ref):
-            a = _accel_demand(gains, pos, vel, ref, feedforward)
-            u1, phi_d, theta_d = tilt_command(a, euler, mass_model, params.gravity, gains.tilt_limit, ref.yaw)
-            return u1, jnp.stack([phi_d, theta_d, ref.yaw])
-
-        if attitude_rate_ff:
-            (u1, euler_d), (_, euler_d_rate) = command_with_rate(command, obs, reference_fn, t)
-        else:
-            u1, euler_d = command(st.pos, st.vel, st.euler, reference_fn(t))
-            euler_d_rate = jnp.zeros_like(euler_d)
-        rates = euler_rates(st.euler, st.body_rates)
-        u234 = attitude_inputs(params, gains.kp_att, gains.kd_att, euler_d, euler_d_rate, st.euler, rates)
-        inputs = jnp.concatenate([u1[None], u234])
-        return inputs, ctrl_state, {"desired_euler": euler_d}
-
+    flat = flat_pd(feedforward, attitude_rate_ff)  # the law, on scalars (controllers.flat)
+    init, apply = vector_controller(flat, lambda info: ())
     name = "pd" if (feedforward and attitude_rate_ff) else f"pd(ff={feedforward},rate_ff={attitude_rate_ff})"
-    return Controller(name=name, init=init, apply=apply, control_every=1,
-                      flat=flat_pd(feedforward, attitude_rate_ff))
+    return Controller(name=name, init=init, apply=apply, control_every=1, flat=flat)

@@ -28,7 +28,8 @@ and the law above makes dS_phi/dt = -k_phi sw(S_phi): S dS/dt = -k |S| < 0 in 's
 dS_x/dt = xdd_d - xdd + lam de_x = -k_x sw(S_x) when the vehicle achieves a_x.
 
 Rates of the command.  phidot_d, thetadot_d are the exact time derivative of the Eq. 13 command along
-the measured motion (:func:`~quadload_jax.controllers.common.command_with_rate`, ``jax.jvp``): ``sign``
+the measured motion (:func:`~quadload_jax.controllers.common.tilt_command_with_rate`, the chain rule written
+out; equal to ``jax.jvp`` of the command): ``sign``
 contributes zero, ``sat``/``tanh`` contribute dS/dt / Phi inside the layer.  A second derivative by a
 second jvp would need the jerk of the vehicle (not measured) and, through the Euler rates, the angular
 acceleration the current U2..U4 is about to produce (an algebraic loop), so phidd_d is taken as a
@@ -76,9 +77,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..model.plant import euler_rates
-from .common import Controller, Observation, command_with_rate, tilt_command
-from .flat import SWITCHING_MODES, flat_smc, switching_function  # noqa: F401  (re-exported)
+from .common import Controller
+from .flat import (SWITCHING_MODES, flat_smc, gyroscopic, smc_attitude, switching_function,  # noqa: F401
+                   vector_controller)  # (SWITCHING_MODES, switching_function re-exported)
 
 class SMCGains(NamedTuple):
     """SMC gains (Table 2) and the controller's knowledge; all array leaves.
@@ -146,39 +147,22 @@ def _check_concrete(g: SMCGains) -> None:
             raise ValueError(f"{name} must be >= 0 {unit} and finite, got {v.tolist()}")
 
 
-def position_demand(gains: SMCGains, pos, vel, ref, sw, feedforward: bool = True):
-    """Position surfaces and desired accelerations: ``(a (3,) m/s^2, S (3,) m/s)`` for x, y, z."""
-    k, lam, width = gains.k[3:], gains.lam[3:], gains.boundary_layer[3:]
-    e = ref.pos - pos
-    de = ref.vel - vel
-    s = de + lam * e
-    a = lam * de + k * sw(s, width)
-    if feedforward:
-        a = a + ref.acc
-    return a, s
+def _three(v):
+    return tuple(v[j] for j in range(3))
 
 
 def gyroscopic_terms(inertia, rates):
-    """Eq. 5's coupling in Euler-rate form, rad/s^2: ((I_y-I_z)/I_x thd psd, (I_z-I_x)/I_y phd psd,
-    (I_x-I_y)/I_z phd thd) -- the angular acceleration the plant adds on its own."""
-    ix, iy, iz = inertia[0], inertia[1], inertia[2]
-    pd, td, sd = rates[0], rates[1], rates[2]
-    return jnp.stack([(iy - iz) / ix * td * sd, (iz - ix) / iy * pd * sd, (ix - iy) / iz * pd * td])
+    """Eq. 5's coupling in Euler-rate form, rad/s^2, (3,) (:func:`quadload_jax.controllers.flat.gyroscopic`)."""
+    return jnp.stack(gyroscopic(inertia, _three(rates)))
 
 
 def attitude_inputs(params, gains: SMCGains, sw, euler_d, euler_d_rate, euler_d_acc, euler, rates):
-    """Corrected Eq. 12: ``(U2 N, U3 N, U4 N m) (3,), S_att (3,) rad/s`` from the attitude errors.
-
-    ``rates`` are Euler-angle rates (phidot, thetadot, psidot); each input uses its own surface.
-    """
-    k, lam, width = gains.k[:3], gains.lam[:3], gains.boundary_layer[:3]
-    e = euler_d - euler
-    de = euler_d_rate - rates
-    s = de + lam * e
-    ang_acc = k * sw(s, width) - gyroscopic_terms(params.inertia, rates) + euler_d_acc + lam * de
-    scale = jnp.stack([params.inertia[0] / params.arm_length, params.inertia[1] / params.arm_length,
-                       params.inertia[2]])
-    return scale * ang_acc, s
+    """Corrected Eq. 12 for vectors (:func:`quadload_jax.controllers.flat.smc_attitude`): ``(U2 N, U3 N, U4 N m)
+    (3,), S_att (3,) rad/s`` from the attitude errors; ``rates`` are Euler-angle rates (phidot, thetadot,
+    psidot)."""
+    u, s = smc_attitude(params, gains, sw, _three(euler_d - euler), _three(euler_d_rate - rates), _three(rates),
+                        _three(euler_d_acc))
+    return jnp.stack(u), jnp.stack(s)
 
 
 @functools.lru_cache(maxsize=None)
@@ -195,42 +179,8 @@ def make_smc(switching: str = "sign", feedforward: bool = True) -> Controller:
     docstring); ``info`` holds ``desired_euler`` (3,) rad, ``desired_euler_rate`` (3,) rad/s,
     ``desired_euler_acc`` (3,) rad/s^2 and ``surfaces`` (6,) (phi, theta, psi in rad/s, x, y, z in m/s).
     """
-    sw = switching_function(switching)
-
-    def command_fn(gains, params):
-        mass_model = params.quad_mass + gains.load_mass_estimate
-
-        def command(pos, vel, euler, ref):
-            a, s = position_demand(gains, pos, vel, ref, sw, feedforward)
-            u1, phi_d, theta_d = tilt_command(a, euler, mass_model, params.gravity, gains.tilt_limit, ref.yaw)
-            return u1, jnp.stack([phi_d, theta_d, ref.yaw]), s
-
-        return command
-
-    def init(gains, params, obs: Observation, reference_fn, t):
-        (_, _, _), (_, euler_d_rate, _) = command_with_rate(command_fn(gains, params), obs, reference_fn, t)
-        return euler_d_rate
-
-    def apply(gains, params, ctrl_state, obs: Observation, reference_fn, t, dt):
-        st = obs.state
-        (u1, euler_d, s_pos), (_, euler_d_rate, _) = command_with_rate(
-            command_fn(gains, params), obs, reference_fn, t
-        )
-        # First-order filtered derivative of the analytic command rate (exact ZOH discretisation).
-        alpha = 1.0 - jnp.exp(-dt / gains.rate_filter_tau)
-        innov = euler_d_rate - ctrl_state
-        euler_d_acc = alpha * innov / dt
-        new_ctrl_state = ctrl_state + alpha * innov
-        rates = euler_rates(st.euler, st.body_rates)
-        u234, s_att = attitude_inputs(params, gains, sw, euler_d, euler_d_rate, euler_d_acc, st.euler, rates)
-        inputs = jnp.concatenate([u1[None], u234])
-        info = {
-            "desired_euler": euler_d,
-            "desired_euler_rate": euler_d_rate,
-            "desired_euler_acc": euler_d_acc,
-            "surfaces": jnp.concatenate([s_att, s_pos]),
-        }
-        return inputs, new_ctrl_state, info
-
+    flat = flat_smc(switching, feedforward)  # the law, on scalars (controllers.flat)
+    # the filter state starts at the command's rate (no spike of phidd_d at t = 0)
+    init, apply = vector_controller(flat, lambda info: info["desired_euler_rate"])
     name = f"smc({switching})" if feedforward else f"smc({switching},ff=False)"
-    return Controller(name=name, init=init, apply=apply, control_every=1, flat=flat_smc(switching, feedforward))
+    return Controller(name=name, init=init, apply=apply, control_every=1, flat=flat)
