@@ -33,7 +33,7 @@ Method (Cody-Waite reduction, the minimax polynomials of Cephes' ``sinf``/``sin`
 then the quadrant ``n mod 4`` swaps and signs them.
 
 Accuracy for ``|x| <= 1e4`` rad: absolute error below 1e-7 in float32 (about 1.5 ulp of 1) and 2.3e-16 in
-float64 (2 ulp), ``tests/test_fast_path.py``; beyond that the reduction loses digits gradually (an attitude
+float64 (2 ulp), ``tests/test_loop.py``; beyond that the reduction loses digits gradually (an attitude
 of 1e4 rad is a diverged run, flagged by its status anyway).  Derivatives are those of the polynomials: ``d sin/dx`` equals
 ``cos`` to the same accuracy.  A non-finite ``x`` gives NaN.
 
@@ -128,6 +128,24 @@ def computed_once(x):
     mark = _once_fwd if _batched_tangents() else _once
     return jax.tree_util.tree_map(
         lambda v: _once_int(v) if jax.numpy.issubdtype(jax.numpy.result_type(v), jax.numpy.integer) else mark(v), x)
+
+
+def finite_once(y) -> jnp.ndarray:
+    """Whether every leaf of ``y`` (a tuple of arrays of one shape, e.g. a scalar state) is finite, as one value
+    computed once (``0 x`` summed over the leaves is NaN iff one of them is +-inf or NaN)."""
+    probe = 0.0 * y[0]
+    for v in y[1:]:
+        probe = probe + 0.0 * v
+    return ~jnp.isnan(computed_once(probe))
+
+
+def per_member(tree, member_value):
+    """``tree`` with every leaf made to vary over the enclosing vmap's batch like ``member_value`` (the same
+    values: a select on a per-member predicate that is always true).  A scan carry that starts shared (zeros)
+    and turns per-member after a step makes vmap batch the loop body once more to find that out, and the
+    nested scans multiply those passes."""
+    same = member_value == member_value  # True (False only for NaN, where the select still keeps the leaf)
+    return jax.tree_util.tree_map(lambda x: jnp.where(same | ~same, x, x), tree)
 
 
 # --------------------------------------------------------------------------------------------------------

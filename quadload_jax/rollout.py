@@ -23,10 +23,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import flat_random as frand
+from .model import draws
 from .controllers.common import Controller, Observation
-from .controllers.flat import VIA_APPLY, FlatObservation
-from .fast_cable import hybrid_physics_step, taut_load
+from .controllers.laws import VIA_APPLY, FlatObservation
+from .model.cable_step import hybrid_physics_step, taut_load
 from .model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
                          forces_to_speeds, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
@@ -40,7 +40,7 @@ from .model.sensing import delay_init, delay_swap, measure_scalars
 from .model.params import Params
 from .model.rotors import MIXERS, clip_forces, motor_speed, priority_forces, speeds_from_forces, stage_inputs
 from .model.wind import turbulence_constants, turbulence_gust_step, turbulence_init, turbulence_velocity
-from .numerics import computed_once
+from .numerics import computed_once, finite_once, per_member
 from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
 from .rollout_types import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
                             SimConfig, log_every_steps)
@@ -56,7 +56,7 @@ class _Run(NamedTuple):
     config: SimConfig
     const: Any               # FlatConstants of ``params`` (the plant's, when they never change)
     environment: Any
-    run_words: Any           # the run's key as a word pair (flat_random), or None
+    run_words: Any           # the run's key as a word pair (model.draws), or None
     turb: Any                # the turbulence constants, or None
     cable_params: Any
     load_schedule: Any
@@ -117,23 +117,6 @@ def _check(controller, config: SimConfig, init_cable, release_time):
         raise ValueError(f"latency must be a whole number of control periods >= 0, got {model.latency!r}")
     if config.n_steps() // config.log_every < 1:
         raise ValueError("duration shorter than one log interval")
-
-
-def _finite(y) -> jnp.ndarray:
-    """Whether every leaf of ``y`` is finite, as one value computed once (0 x is NaN for x = +-inf or NaN)."""
-    probe = 0.0 * y[0]
-    for v in y[1:]:
-        probe = probe + 0.0 * v
-    return ~jnp.isnan(computed_once(probe))
-
-
-def _per_member(tree, member_value):
-    """``tree`` with every leaf made to vary over the enclosing vmap's batch like ``member_value`` (the same
-    values: a select on a per-member predicate that is always true).  A scan carry that starts shared (zeros)
-    and turns per-member after a step makes vmap batch the loop body once more to find that out, and the
-    nested scans multiply those passes."""
-    same = member_value == member_value  # True (False only for NaN, where the select still keeps the leaf)
-    return jax.tree_util.tree_map(lambda x: jnp.where(same | ~same, x, x), tree)
 
 
 def _mix(mixer: str, params, cmd: Inputs):
@@ -218,7 +201,7 @@ def _cable_step(run: _Run, y, inputs, vector_inputs, ext, ex, t, trig):
         y_next = y_next._replace(pz=jnp.maximum(y_next.pz, 0.0), vz=jnp.where(hit, jnp.maximum(y_next.vz, 0.0),
                                                                              y_next.vz))
         bits = bits | jnp.where(hit, plant.STATUS_HIT_GROUND, 0)
-    finite = _finite(y_next) & cable_finite
+    finite = finite_once(y_next) & cable_finite
     cst1 = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), cst1, ex["cable"])
     ex = dict(ex, cable=cst1, tension_peak=jnp.maximum(ex["tension_peak"], peak), impulse=ex["impulse"] + impulse)
     return y_next, ex, finite, bits
@@ -241,7 +224,7 @@ def _physics_step(run: _Run, y, drive, forces, ex, status, i, trig=None):
         else:  # the load's mass at each stage's time
             const = tuple(run.constants_at(t + tl) for tl in _stage_times(run))
         y_next, aux = flat_rk4_step(const, y, inputs, run.config.dt, trig, ext)
-        finite = _finite(y_next)
+        finite = finite_once(y_next)
         bits = plant.step_status(aux.cable_tension, aux.zeta_sq, y.roll, y.pitch, y.pz)
     bits = bits.astype(jnp.int32) | jnp.where(finite, 0, plant.STATUS_NONFINITE).astype(jnp.int32)
     y_next = type(y)(*[jnp.where(finite, a, b) for a, b in zip(y_next, y)])
@@ -253,14 +236,14 @@ def _observe(run: _Run, y, accel, ex, i):
     ``(seen FlatState, seen accel, seen trig or None, ex)``."""
     model, k = run.model, run.controller.control_every
     seen, seen_accel = y, accel
-    key_i = frand.fold_in(run.run_words, i) if (model.sensing or run.turbulence) else None
+    key_i = draws.fold_in(run.run_words, i) if (model.sensing or run.turbulence) else None
     if model.sensing:
-        seen, seen_accel = measure_scalars(run.environment.sensing, y, accel, frand.fold_in(key_i, 0))
+        seen, seen_accel = measure_scalars(run.environment.sensing, y, accel, draws.fold_in(key_i, 0))
     if model.latency > 0:
         (seen, seen_accel), line = delay_swap(ex["line"], (seen, seen_accel), (i // k) % int(model.latency))
         ex = dict(ex, line=line)
     if run.turbulence:
-        tstate, gust = turbulence_gust_step(run.environment.wind, run.turb, ex["turb"], frand.fold_in(key_i, 1))
+        tstate, gust = turbulence_gust_step(run.environment.wind, run.turb, ex["turb"], draws.fold_in(key_i, 1))
         ex = dict(ex, turb=tstate, gust=gust)
     return seen, seen_accel, ex
 
@@ -401,7 +384,7 @@ def _make_run(params, gains, mission, controller, config, environment, key_run, 
     turbulence = model.aero and model.turbulence
     return _Run(params=params, gains=gains, mission=mission, controller=controller, config=config,
                 const=flat_constants(params), environment=environment,
-                run_words=frand.key_words(key_run) if (model.sensing or turbulence) else None,
+                run_words=draws.key_words(key_run) if (model.sensing or turbulence) else None,
                 turb=turbulence_constants(environment.wind, controller.control_every * config.dt)
                 if turbulence else None,
                 cable_params=cable_params, load_schedule=load_schedule, release_time=release_time,
@@ -420,8 +403,8 @@ def _initial_carry(run: _Run, init_state, episodes, init_rotor_speeds, init_cabl
     status0 = jnp.zeros((), jnp.int32)
     acc0 = online_init(episodes, dtype) if episodes is not None else None
     if run.batch_axis is not None:  # the carried values that start as constants vary over the batch from the start
-        ex0 = dict(ex0, **{name: _per_member(ex0[name], y0.px) for name in ("tension_peak", "impulse") if name in ex0})
-        status0, acc0 = _per_member(status0, y0.px), _per_member(acc0, y0.px)
+        ex0 = dict(ex0, **{name: per_member(ex0[name], y0.px) for name in ("tension_peak", "impulse") if name in ex0})
+        status0, acc0 = per_member(status0, y0.px), per_member(acc0, y0.px)
     return (y0, ctrl0, (y0.vx, y0.vy, y0.vz), ex0, status0, jnp.zeros((), jnp.int32)), acc0
 
 

@@ -22,10 +22,10 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: Floors, lowest first.  A module may import modules of its own floor or below; a name ending in '.*'
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
-    ("model", "model.params", "options", "numerics", "flat_random"),
+    ("model", "model.params", "options", "numerics", "model.draws"),
     ("model.rotors", "integrators", "missions.*", "model.wind", "model.dynamics"),
     ("model.plant", "model.cable", "model.cable_events"),
-    ("controllers.*", "model.sensing", "model.environment", "model.wind_spec", "fast_cable"),
+    ("controllers.*", "model.sensing", "model.environment", "model.wind_spec", "model.cable_step"),
     ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
     ("rollout",),
     ("presets", "batch", "io", "plots", "gains_io", "executables"),

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from quadload_jax import integrators, numerics
-from quadload_jax.model import plant
+from quadload_jax.model import dynamics, plant
 from quadload_jax.batch import batch_params
 from quadload_jax.integrators import rk4_step
 from quadload_jax.model.params import make_params
@@ -40,27 +40,31 @@ def _batch():
 
 
 def _op_counts() -> dict:
-    """Counts of sine and cosine instructions in the compiled, vmapped RK4 step of the vector field."""
+    """Counts of sine, cosine and round instructions in the compiled, vmapped RK4 step of the vector field."""
     p, s, w = _batch()
 
     def step(pp, ss, ww):
         return rk4_step(lambda t, y: plant.vector_field(pp, y, ww), 0.0, ss, 1e-3)[0]
 
     text = jax.jit(jax.vmap(step)).lower(p, s, w).compile().as_text()
-    ops = re.findall(r"= \S+ (sine|cosine)\(", text)
-    return {k: ops.count(k) for k in ("sine", "cosine")}
+    ops = re.findall(r"= \S+ (sine|cosine|round-nearest-even)\(", text)
+    return {"sine": ops.count("sine"), "cosine": ops.count("cosine"), "round": ops.count("round-nearest-even")}
 
 
 def test_the_attitude_trig_is_computed_once_per_rk4_stage(monkeypatch):
-    """One sine and one cosine instruction per RK4 stage (each over the three angles); without the marks XLA
-    copies them into their consumers (12 each measured with XLA in jax 0.10), so this test can fail."""
-    assert _op_counts() == {"sine": 4, "cosine": 4}
-    monkeypatch.setattr(plant, "computed_once", lambda x: x)
-    monkeypatch.setattr(integrators, "computed_once", lambda x: x)
+    """The attitude's polynomial sines and cosines (one range reduction, a ``round``, per angle and output:
+    :func:`quadload_jax.numerics.sincos`) are computed once per RK4 stage and shared by their readers: at most
+    8 reductions per stage in the compiled step (measured 32 for 4 stages with XLA in jax 0.10, no XLA sine or
+    cosine at all), fewer than without the marks (36), so this test can fail."""
+    marked = _op_counts()
+    assert marked["sine"] == 0 and marked["cosine"] == 0
+    assert marked["round"] <= 32
+    for module in (dynamics, plant, integrators):
+        monkeypatch.setattr(module, "computed_once", lambda x: x)
     unmarked = _op_counts()
-    if unmarked["sine"] <= 4:
+    if unmarked["round"] <= marked["round"]:
         pytest.skip(f"this XLA no longer duplicates the unmarked trig ({unmarked}): the marks may be removable")
-    assert unmarked["sine"] > 4 and unmarked["cosine"] > 4
+    assert unmarked["round"] > marked["round"]
 
 
 def _two_rk4_steps(p, s, w):

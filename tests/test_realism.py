@@ -182,8 +182,8 @@ def test_a_batch_of_seeds_equals_a_loop():
 
 
 @pytest.mark.x64
-# CI time (62 s on the reference path, ~90 s of compile on the fast path): slow.  By default the fast path's FD check
-# runs on the paper plant (tests/test_fast_path.py) and the actuation and wind gradients are checked finite
+# CI time (~90 s of compile): slow.  By default the loop's FD check runs on the paper plant (tests/test_loop.py)
+# and the actuation and wind gradients are checked finite
 # (tests/test_actuation.py, tests/test_wind.py)
 @pytest.mark.slow
 def test_gradients_finite_with_every_feature_on_and_match_finite_differences():

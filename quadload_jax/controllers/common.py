@@ -42,7 +42,7 @@ class Controller(NamedTuple):
     init: Callable[..., Any]
     apply: Callable[..., Any]
     control_every: int = 1  #: physics steps per controller update (zero-order hold in between)
-    #: the same law on scalars (:class:`~quadload_jax.controllers.flat.FlatController`: the command's rate in
+    #: the same law on scalars (:class:`~quadload_jax.controllers.laws.FlatController`: the command's rate in
     #: closed form), or None: the rollout calls ``apply`` on the state as vectors
     flat: Any = None
     #: ``apply`` takes a keyword ``batch_axis``: the axis name of the rollout's enclosing ``vmap`` over runs

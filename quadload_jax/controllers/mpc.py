@@ -68,7 +68,7 @@ from ..model.plant import euler_rates
 from . import kalman, qp
 from .common import Controller, Observation, yaw_frame
 from .condensed import condense, move_matrix  # noqa: F401  (also mpc.condense, mpc.move_matrix)
-from .flat import VIA_APPLY
+from .laws import VIA_APPLY
 
 DEFAULT_DT_MPC = 0.05
 DEFAULT_DT_ATT = 0.01

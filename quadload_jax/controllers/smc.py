@@ -78,7 +78,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .common import Controller
-from .flat import (SWITCHING_MODES, flat_smc, gyroscopic, smc_attitude, switching_function,  # noqa: F401
+from .laws import (SWITCHING_MODES, flat_smc, gyroscopic, smc_attitude, switching_function,  # noqa: F401
                    vector_controller)  # (SWITCHING_MODES, switching_function re-exported)
 
 class SMCGains(NamedTuple):
@@ -152,12 +152,12 @@ def _three(v):
 
 
 def gyroscopic_terms(inertia, rates):
-    """Eq. 5's coupling in Euler-rate form, rad/s^2, (3,) (:func:`quadload_jax.controllers.flat.gyroscopic`)."""
+    """Eq. 5's coupling in Euler-rate form, rad/s^2, (3,) (:func:`quadload_jax.controllers.laws.gyroscopic`)."""
     return jnp.stack(gyroscopic(inertia, _three(rates)))
 
 
 def attitude_inputs(params, gains: SMCGains, sw, euler_d, euler_d_rate, euler_d_acc, euler, rates):
-    """Corrected Eq. 12 for vectors (:func:`quadload_jax.controllers.flat.smc_attitude`): ``(U2 N, U3 N, U4 N m)
+    """Corrected Eq. 12 for vectors (:func:`quadload_jax.controllers.laws.smc_attitude`): ``(U2 N, U3 N, U4 N m)
     (3,), S_att (3,) rad/s`` from the attitude errors; ``rates`` are Euler-angle rates (phidot, thetadot,
     psidot)."""
     u, s = smc_attitude(params, gains, sw, _three(euler_d - euler), _three(euler_d_rate - rates), _three(rates),
@@ -179,7 +179,7 @@ def make_smc(switching: str = "sign", feedforward: bool = True) -> Controller:
     docstring); ``info`` holds ``desired_euler`` (3,) rad, ``desired_euler_rate`` (3,) rad/s,
     ``desired_euler_acc`` (3,) rad/s^2 and ``surfaces`` (6,) (phi, theta, psi in rad/s, x, y, z in m/s).
     """
-    flat = flat_smc(switching, feedforward)  # the law, on scalars (controllers.flat)
+    flat = flat_smc(switching, feedforward)  # the law, on scalars (controllers.laws)
     # the filter state starts at the command's rate (no spike of phidd_d at t = 0)
     init, apply = vector_controller(flat, lambda info: info["desired_euler_rate"])
     name = f"smc({switching})" if feedforward else f"smc({switching},ff=False)"

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import flat_random as frand
+from . import draws
 from ..controllers.common import Observation
 from .dynamics import FlatState, flatten_state, unflatten_state
 
@@ -72,11 +72,11 @@ def measure_scalars(sensing: Sensing, y: FlatState, accel: tuple, key: tuple):
     """The noisy measurement of the true state ``y`` and acceleration ``accel`` (3 scalars, m/s^2 world):
     ``(FlatState, accel 3-tuple)``, white normal noise of ``sensing``'s standard deviations on position,
     velocity, attitude, body rates and acceleration; the cable is not measured.  ``key``: a word pair of
-    :mod:`quadload_jax.flat_random` (``jax.random``'s threefry, bit for bit), used once."""
-    k = frand.split(key, 5)
+    :mod:`quadload_jax.model.draws` (``jax.random``'s threefry, bit for bit), used once."""
+    k = draws.split(key, 5)
 
     def noisy(kk, std, xs):
-        n = frand.normal(kk, 3, xs[0].dtype)
+        n = draws.normal(kk, 3, xs[0].dtype)
         return tuple(x + std[j] * n[j] for j, x in enumerate(xs))
 
     pos = noisy(k[0], sensing.pos_std, (y.px, y.py, y.pz))
@@ -92,7 +92,7 @@ def measure(sensing: Sensing, obs: Observation, key) -> Observation:
     :func:`measure_scalars` of its state.  ``key``: a ``jax.random`` key, used once (the caller folds in
     the control instant)."""
     y, acc = measure_scalars(sensing, flatten_state(obs.state), tuple(obs.accel[j] for j in range(3)),
-                             frand.key_words(key))
+                             draws.key_words(key))
     return Observation(state=unflatten_state(y), accel=jnp.stack(acc))
 
 

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import flat_random as frand
+from . import draws
 from ..numerics import computed_once
 
 FT = 0.3048  #: one foot, m
@@ -356,7 +356,7 @@ def turbulence_step(wind: Wind, state: TurbulenceState, key, dt: float) -> Turbu
     """Advance the Dryden filters by ``dt`` s (a static Python float > 0) with one normal draw (5,) from
     ``key`` (a ``jax.random`` key; :func:`turbulence_gust_step`); exact for any dt (module docstring),
     differentiable in sigma, L, V."""
-    return turbulence_gust_step(wind, turbulence_constants(wind, dt), state, frand.key_words(key))[0]
+    return turbulence_gust_step(wind, turbulence_constants(wind, dt), state, draws.key_words(key))[0]
 
 
 class TurbulenceCoefficients(NamedTuple):
@@ -424,9 +424,9 @@ def turbulence_constants(wind: Wind, dt: float) -> TurbulenceConstants:
 
 def turbulence_gust_step(wind: Wind, constants: TurbulenceConstants, state: TurbulenceState, key: tuple):
     """One step of the Dryden filters and the gust after it: ``(state, gust velocity, 3 scalars m/s world)``.
-    ``key``: a word pair of :mod:`quadload_jax.flat_random` (``jax.random``'s threefry, bit for bit), used for
+    ``key``: a word pair of :mod:`quadload_jax.model.draws` (``jax.random``'s threefry, bit for bit), used for
     one normal draw (5,).  The state and the gust are computed once (every RK4 stage's wind reads the gust)."""
-    n = frand.normal(key, 5, wind.turb_sigma.dtype)
+    n = draws.normal(key, 5, wind.turb_sigma.dtype)
     state = computed_once(turbulence_advance(constants.coefficients, state, jnp.stack(n)))
     return state, computed_once(_to_world(constants.frame, turbulence_body(wind, state)))
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import flat_random as frand
+from quadload_jax.model import draws
 from quadload_jax import presets
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.registry import get_controller
@@ -20,7 +20,7 @@ from quadload_jax.model.wind_spec import parse_wind
 
 f64 = jnp.float64
 REAL = presets.preset("realistic")
-#: every part of the realistic preset but its hybrid cable and ground (those: tests/test_fast_cable.py)
+#: every part of the realistic preset but its hybrid cable and ground (those: tests/test_cable_step.py)
 ALL = PlantModel(mixer="priority", motors=True, aero=True, sensing=True, latency=10)
 WIND = "const:3,0,0+gust:0.5,1,2,0,0+step:1,0,1,0+dryden:light"
 
@@ -37,10 +37,10 @@ def test_flat_draws_equal_jax_random_bit_for_bit(dtype):
         return ki, ks, jnp.stack([jax.random.normal(k, (3,), dtype) for k in ks])
 
     def flat(key, i):
-        kp = frand.fold_in(frand.fold_in(frand.key_words(key), i), 0)
-        ks = frand.split(kp, 5)
+        kp = draws.fold_in(draws.fold_in(draws.key_words(key), i), 0)
+        ks = draws.split(kp, 5)
         return (jnp.stack(kp), jnp.stack([jnp.stack(k) for k in ks]),
-                jnp.stack([jnp.stack(frand.normal(k, 3, dtype)) for k in ks]))
+                jnp.stack([jnp.stack(draws.normal(k, 3, dtype)) for k in ks]))
 
     ref_b, flat_b = jax.jit(jax.vmap(ref, (0, None))), jax.jit(jax.vmap(flat, (0, None)))
     for i in (0, 1, 74999):
@@ -77,8 +77,8 @@ def test_turbulence_off_gives_the_runs_of_zero_turbulence():
 
 
 @pytest.mark.x64
-@pytest.mark.slow  # (CI time: by default the fast path's FD check runs on the paper plant, tests/test_fast_path.py,
-# and every feature's reverse-mode FD check on the reference path, tests/test_realism.py)
+@pytest.mark.slow  # (CI time: by default the loop's FD check runs on the paper plant, tests/test_loop.py, and
+# every feature's reverse-mode FD check, tests/test_realism.py)
 def test_the_loop_gradient_with_the_real_vehicle_matches_finite_differences():
     """d(final state)/d(gain) through the priority mixer, motors, drag and wind, noise and latency on the
     loop (forward mode, float64) against central differences."""

@@ -10,7 +10,7 @@ import pytest
 from quadload_jax.model import plant
 from quadload_jax.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.common import Observation
-from quadload_jax.controllers.flat import FlatObservation
+from quadload_jax.controllers.laws import FlatObservation
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.numerics import arcsin, sincos
 from quadload_jax.model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flat_vector_field,

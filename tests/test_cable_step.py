@@ -1,4 +1,4 @@
-"""The hybrid taut/slack cable and the ground in the loop (quadload_jax.fast_cable): one step of every situation
+"""The hybrid taut/slack cable and the ground in the loop (quadload_jax.model.cable_step): one step of every situation
 against the vector-form event step, batches whose members start slack, go slack at the thrust limit, are
 jerked taut and hit the ground against the same members alone (the event step runs only for the members that
 need it), and derivatives through the events."""
@@ -15,7 +15,7 @@ from quadload_jax.model.cable import cartesian_from_chart, slack_cable_state, ta
 from quadload_jax.model.cable_events import hybrid_step
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment
-from quadload_jax.fast_cable import current_cable, hybrid_physics_step
+from quadload_jax.model.cable_step import current_cable, hybrid_physics_step
 from quadload_jax.model.dynamics import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
                                      forces_to_inputs)
 from quadload_jax.metrics import episodes

@@ -16,7 +16,7 @@ Same bits as ``jax.random`` with the default threefry implementation and ``jax_t
   (64-bit: the first word shifted up by 32, or'ed with the second);
 - ``normal`` is ``sqrt(2) erfinv(u)`` with ``u`` uniform on [nextafter(-1, 0), 1) from the mantissa bits.
 
-``tests/test_flat_random.py`` holds every function to ``jax.random`` (so a JAX release that changed its
+``tests/test_vehicle_parts.py`` holds every function to ``jax.random`` (so a JAX release that changed its
 streams would be caught there, not silently give other runs).
 """
 
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .numerics import computed_once
+from ..numerics import computed_once
 
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 _PARITY = np.uint32(0x1BD11BDA)

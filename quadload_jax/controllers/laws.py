@@ -4,7 +4,7 @@ The Eq. 13 attitude command's rate is written out (:func:`~quadload_jax.controll
 the reference's own rates (jerk, yaw rate) come from one ``jax.jvp`` of the mission reference per step (shared
 by a batch that flies one mission), and every quantity is a scalar leaf (see :mod:`quadload_jax.model.dynamics`).
 Derivative conventions: ``sign`` and the clipped parts of ``clip`` contribute zero, ``sat`` and ``tanh`` their
-slope inside the layer (``tests/test_fast_path.py`` holds the closed-form rate to ``jax.jvp`` of the command).
+slope inside the layer (``tests/test_loop.py`` holds the closed-form rate to ``jax.jvp`` of the command).
 :func:`vector_controller` gives each law the :class:`~quadload_jax.controllers.common.Controller` interface on
 vectors (:func:`quadload_jax.controllers.pd.make_pd`, :func:`quadload_jax.controllers.smc.make_smc`).
 """

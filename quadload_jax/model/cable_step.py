@@ -32,12 +32,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .model.cable import CableState, cartesian_derivatives, cartesian_from_chart, ground_contact
-from .model.cable_events import hybrid_step
-from .model.dynamics import (FlatConstants, FlatState, Inputs, attitude_trig, cable_offset, flat_rk4_step,
+from .cable import CableState, cartesian_derivatives, cartesian_from_chart, ground_contact
+from .cable_events import hybrid_step
+from .dynamics import (FlatConstants, FlatState, Inputs, attitude_trig, cable_offset, flat_rk4_step,
                              flat_vector_field, flatten_state, unflatten_state)
-from .numerics import computed_once
-from .integrators import batch_cond
+from ..numerics import computed_once
+from ..integrators import batch_cond
 
 
 class HybridStep(NamedTuple):
