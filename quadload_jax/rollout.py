@@ -27,8 +27,8 @@ from .model import draws
 from .controllers.common import Controller, Observation
 from .controllers.laws import VIA_APPLY, FlatObservation
 from .model.cable_step import hybrid_physics_step, taut_load
-from .model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flatten_state, forces_to_inputs,
-                         forces_to_speeds, unflatten_state)
+from .model.dynamics import (Inputs, attitude_trig, components, flat_constants, flat_rk4_step, flatten_state,
+                             forces_to_inputs, forces_to_speeds, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
 from .missions.library import mission_reference
 from .missions.square import Mission
@@ -161,14 +161,14 @@ def _vector_inputs(run: _Run, drive, forces, ex, t):
     return speeds_at, ext_at
 
 
-def _released(run: _Run, p, y, cst: CableState, t) -> CableState:
+def _released(run: _Run, y, cst: CableState, t) -> CableState:
     """The cable state with the cable detached from the release time on (slack, and never taut again)."""
     if run.release_time is None:
         return cst
     gone = t >= run.release_time
     if run.model.cable != "hybrid":  # the elastic cable's load is always Cartesian
         return cst._replace(slack=cst.slack | gone)
-    lp, lv = taut_load(p, y)  # a taut hybrid cable's load is where the chart says
+    lp, lv = taut_load(run.params, y)  # a taut hybrid cable's load is where the chart says
     newly = gone & ~cst.slack
     return CableState(cst.slack | gone, jnp.where(newly, lp, cst.load_pos), jnp.where(newly, lv, cst.load_vel))
 
@@ -177,7 +177,7 @@ def _cable_step(run: _Run, y, inputs, vector_inputs, ext, ex, t, trig):
     """One physics step with a cable that can go slack: ``(y_next, ex, finite, status bits)``;
     ``vector_inputs``: :func:`_vector_inputs` of the step."""
     p = run.plant_params(t)
-    cst = _released(run, run.params, y, ex["cable"], t)
+    cst = _released(run, y, ex["cable"], t)
     cp, ground = run.cable_params, run.model.ground
     friction = cp.friction if ground else None
     speeds_at, ext_at = vector_inputs
@@ -233,7 +233,7 @@ def _physics_step(run: _Run, y, drive, forces, ex, status, i, trig=None):
 
 def _observe(run: _Run, y, accel, ex, i):
     """What the controller sees at the control instant ``i`` (noisy, late) and the turbulence advanced:
-    ``(seen FlatState, seen accel, seen trig or None, ex)``."""
+    ``(seen FlatState, seen accel 3-tuple, ex)``."""
     model, k = run.model, run.controller.control_every
     seen, seen_accel = y, accel
     key_i = draws.fold_in(run.run_words, i) if (model.sensing or run.turbulence) else None
@@ -257,7 +257,7 @@ def _command(run: _Run, ctrl_state, seen, seen_accel, seen_trig, t):
         obs = Observation(state=unflatten_state(seen), accel=jnp.stack(seen_accel))
         u, ctrl_state, info = controller.apply(run.gains, run.params, ctrl_state, obs, run.reference, t, dt_ctrl,
                                                **batch_kw)
-        return Inputs(*[u[j] for j in range(4)]), ctrl_state, tuple(info["desired_euler"][j] for j in range(3))
+        return Inputs(*components(u, 4)), ctrl_state, components(info["desired_euler"])
     tt = jnp.asarray(t, run.dtype)
     ref, dref = jax.jvp(run.reference, (tt,), (jnp.ones_like(tt),))
     u, ctrl_state, info = flat.apply(run.gains, run.params, ctrl_state, FlatObservation(seen, seen_accel, seen_trig),
@@ -369,7 +369,7 @@ def _initial_extras(run: _Run, init_state, y0, init_rotor_speeds, init_cable, ke
         tstate = turbulence_init(run.environment.wind, key_turb0)
         ex0["turb"] = tstate
         gust0 = turbulence_velocity(run.environment.wind, tstate)
-        ex0["gust"] = tuple(gust0[j] for j in range(3))
+        ex0["gust"] = components(gust0)
     elif model.aero:  # no filters (PlantModel.turbulence): the gust stays zero
         ex0["gust"] = tuple(jnp.zeros((), dtype) for _ in range(3))
     return ex0

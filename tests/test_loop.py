@@ -1,11 +1,13 @@
-"""The loop's scalar forms (scalar state, polynomial trig, closed-form command rate) against the vector forms
-of the same equations (plant.vector_field, the PD/SMC controllers' jax.jvp rate), and the loop itself: faults,
-vmap = loop, gradients against finite differences."""
+"""The loop and its numerical devices: polynomial trig, its RK4 step against the generic RK4 of the vector field,
+the closed-form rate of the attitude command against ``jax.jvp``, faults, vmap = loop, no transcendental trig in
+the compiled program, gradients against finite differences."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+from fd_checks import assert_kp_x_derivative_matches_central_difference
 
 from quadload_jax.model import plant
 from quadload_jax.batch import batch_params, hover_states, run_batch
@@ -66,7 +68,9 @@ def test_float32_arcsin_polynomial_is_accurate():
 
 
 @pytest.mark.x64
-def test_flat_vector_field_and_rk4_step_equal_the_reference():
+def test_the_loops_rk4_step_equals_the_generic_rk4_of_the_vector_field():
+    """The loop's RK4 step (``flat_rk4_step``: stage times, shared stage values) against ``integrators.rk4_step``
+    of ``plant.vector_field`` on vectors (rotor inputs from speeds, the state stacked): 1e-12 in float64."""
     rng = np.random.default_rng(0)
     p = _tree(make_params(load_mass=0.27), f64)
     k = flat_constants(p)
@@ -210,18 +214,8 @@ def test_the_loop_gradient_matches_finite_differences():
     pb, m, s0 = _batch(f64, [0.3])
     one = jax.tree_util.tree_map(lambda x: x[0], (pb, s0))
     cfg = SimConfig(duration=1.5)
-
-    def objective(kp_x):
-        g = gains._replace(kp_pos=gains.kp_pos.at[0].set(kp_x))
-        res = simulate(one[0], g, m, one[1], ctrl, cfg, keep_log=False)  # compiled once for the differences
-        return res.final_state.pos[0] + 3.0 * res.final_state.cable[0]
-
-    x0 = jnp.asarray(10.0, f64)
-    grad = jax.jacfwd(objective)(x0)
-    h = 1e-4
-    fd = (objective(x0 + h) - objective(x0 - h)) / (2 * h)
-    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5, atol=1e-9)
-    assert abs(float(grad)) > 1e-6
+    assert_kp_x_derivative_matches_central_difference(
+        gains, lambda g: simulate(one[0], g, m, one[1], ctrl, cfg, keep_log=False).final_state)
 
 
 @pytest.mark.slow  # (CI time, 38 s; the sweep's shared parameters meet direct rollouts by default in test_sweep*)

@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fd_checks import assert_kp_x_derivative_matches_central_difference
+
 from quadload_jax.model import draws
 from quadload_jax import presets
 from quadload_jax.batch import batch_params, hover_states, run_batch
@@ -86,15 +88,6 @@ def test_the_loop_gradient_with_the_real_vehicle_matches_finite_differences():
     pb, m, s0, env, keys = _realistic_batch(f64, [0.3], wind="const:2,0,0")
     one = jax.tree_util.tree_map(lambda x: x[0], (pb, s0, keys))
     cfg = SimConfig(duration=0.5, model=ALL._replace(turbulence=False))
-
-    def objective(kp_x):
-        g = gains._replace(kp_pos=gains.kp_pos.at[0].set(kp_x))
-        res = simulate(one[0], g, m, one[1], ctrl, cfg, keep_log=False, environment=env, key=one[2])
-        return res.final_state.pos[0] + 3.0 * res.final_state.cable[0]
-
-    x0 = jnp.asarray(10.0, f64)
-    grad = jax.jacfwd(objective)(x0)
-    h = 1e-4
-    fd = (objective(x0 + h) - objective(x0 - h)) / (2 * h)
-    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5, atol=1e-9)
-    assert abs(float(grad)) > 1e-6
+    assert_kp_x_derivative_matches_central_difference(
+        gains, lambda g: simulate(one[0], g, m, one[1], ctrl, cfg, keep_log=False, environment=env,
+                                  key=one[2]).final_state)

@@ -122,7 +122,7 @@ def tilt_command(accel_des, euler, mass_model, gravity, tilt_limit, yaw=None):
     the attitude ``euler`` (3,) rad -> (U1 N, phi_d rad, theta_d rad).  ``yaw``: the desired yaw, rad (None: 0,
     the paper's Eq. 13)."""
     zero = jnp.zeros_like(accel_des[0])
-    a = tuple(accel_des[j] for j in range(3))
+    a = dynamics.components(accel_des)
     (u1, phi_d, theta_d), _ = tilt_command_with_rate(
         a, (zero, zero, zero), dynamics.euler_trig(euler[0], euler[1], euler[2]), zero, zero, mass_model, gravity,
         tilt_limit, zero if yaw is None else yaw, zero)

@@ -16,7 +16,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..model.dynamics import Inputs, Trig, attitude_trig, euler_rates, flatten_state
+from ..model.dynamics import Inputs, Trig, attitude_trig, components, euler_rates, flatten_state
 from .common import Observation, tilt_command_with_rate
 
 
@@ -192,7 +192,7 @@ def flat_smc(switching: str = "sign", feedforward: bool = True) -> FlatControlle
 def flat_observation(obs: Observation) -> FlatObservation:
     """An :class:`~quadload_jax.controllers.common.Observation` of vectors as the laws' scalars."""
     y = flatten_state(obs.state)
-    return FlatObservation(y, tuple(obs.accel[j] for j in range(3)), attitude_trig(y))
+    return FlatObservation(y, components(obs.accel), attitude_trig(y))
 
 
 def _as_vectors(tree):

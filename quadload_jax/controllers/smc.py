@@ -77,6 +77,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from ..model.dynamics import components
 from .common import Controller
 from .laws import (SWITCHING_MODES, flat_smc, gyroscopic, smc_attitude, switching_function,  # noqa: F401
                    vector_controller)  # (SWITCHING_MODES, switching_function re-exported)
@@ -147,21 +148,17 @@ def _check_concrete(g: SMCGains) -> None:
             raise ValueError(f"{name} must be >= 0 {unit} and finite, got {v.tolist()}")
 
 
-def _three(v):
-    return tuple(v[j] for j in range(3))
-
-
 def gyroscopic_terms(inertia, rates):
     """Eq. 5's coupling in Euler-rate form, rad/s^2, (3,) (:func:`quadload_jax.controllers.laws.gyroscopic`)."""
-    return jnp.stack(gyroscopic(inertia, _three(rates)))
+    return jnp.stack(gyroscopic(inertia, components(rates)))
 
 
 def attitude_inputs(params, gains: SMCGains, sw, euler_d, euler_d_rate, euler_d_acc, euler, rates):
     """Corrected Eq. 12 for vectors (:func:`quadload_jax.controllers.laws.smc_attitude`): ``(U2 N, U3 N, U4 N m)
     (3,), S_att (3,) rad/s`` from the attitude errors; ``rates`` are Euler-angle rates (phidot, thetadot,
     psidot)."""
-    u, s = smc_attitude(params, gains, sw, _three(euler_d - euler), _three(euler_d_rate - rates), _three(rates),
-                        _three(euler_d_acc))
+    u, s = smc_attitude(params, gains, sw, components(euler_d - euler), components(euler_d_rate - rates), components(rates),
+                        components(euler_d_acc))
     return jnp.stack(u), jnp.stack(s)
 
 

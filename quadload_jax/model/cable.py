@@ -205,8 +205,8 @@ def _cartesian_field(params, state, load_pos, load_vel, rotor_speeds, external, 
         tension = tension_fn(d, d_dot)
         n = d / _norm(d, _DIST_FLOOR)
         pull = tuple(tension * n[j] for j in range(3))
-    three = lambda v: tuple(v[j] for j in range(3))  # noqa: E731
-    dy, _, load_acc = cartesian_derivatives(dynamics.flat_constants(params), y, three(load_pos), three(load_vel), u,
+    dy, _, load_acc = cartesian_derivatives(dynamics.flat_constants(params), y, dynamics.components(load_pos),
+                                            dynamics.components(load_vel), u,
                                             trig, plant.flat_external(external), pull)
     d_state = dynamics.unflatten_state(dy)
     aux = PlantAux(inputs=inputs, thrust_world=jnp.stack(dynamics.thrust_world(u, trig)), cable_tension=tension,

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 
 from .cable import CableState, cartesian_derivatives, cartesian_from_chart, ground_contact
 from .cable_events import hybrid_step
-from .dynamics import (FlatConstants, FlatState, Inputs, attitude_trig, cable_offset, flat_rk4_step,
+from .dynamics import (FlatConstants, FlatState, Inputs, attitude_trig, cable_offset, components, flat_rk4_step,
                              flat_vector_field, flatten_state, unflatten_state)
 from ..numerics import computed_once
 from ..integrators import batch_cond
@@ -138,7 +138,7 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
                           yes), need
 
     def free():
-        lp0, lv0 = tuple(cable.load_pos[j] for j in range(3)), tuple(cable.load_vel[j] for j in range(3))
+        lp0, lv0 = components(cable.load_pos), components(cable.load_vel)
         y1, lp, lv = flat_free_step(const, y, lp0, lv0, inputs, dt, trig, ext)
         need = (lp[0] - y1.px) ** 2 + (lp[1] - y1.py) ** 2 + (lp[2] - y1.pz) ** 2 - const.length_sq > 0
         lp, lv = jnp.stack(lp), jnp.stack(lv)

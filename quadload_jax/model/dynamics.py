@@ -72,6 +72,11 @@ class FlatState(NamedTuple):
     dcs: jnp.ndarray
 
 
+def components(v, n: int = 3) -> tuple:
+    """The ``n`` components of a vector ``v`` (its leading axis) as a tuple of scalars."""
+    return tuple(v[j] for j in range(n))
+
+
 def flatten_state(state: State) -> FlatState:
     """A :class:`State` of one run (vector leaves) as a :class:`FlatState` of scalars."""
     v = [state.pos, state.vel, state.euler, state.body_rates]
@@ -150,7 +155,7 @@ def flat_constants(params: Params) -> FlatConstants:
                          tension_coef=m_q * m_l / ((m_q + m_l) * length), inv_length=1.0 / length,
                          length_sq=length**2, arm_length=params.arm_length, inertia_x=params.inertia[0],
                          inertia_y=params.inertia[1], inertia_z=params.inertia[2],
-                         vehicle_drag=tuple(params.vehicle_drag[j] for j in range(3)), load_drag=params.load_drag)
+                         vehicle_drag=components(params.vehicle_drag), load_drag=params.load_drag)
 
 
 class FlatExternal(NamedTuple):

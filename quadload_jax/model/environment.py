@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import wind as wind_mod
-from .dynamics import FlatExternal
+from .dynamics import FlatExternal, components
 from .plant import External
 from .sensing import Sensing, perfect
 
@@ -78,15 +78,14 @@ def external_scalars(env: Environment, t, gust) -> FlatExternal:
     on = (t >= env.push.start) & (t < env.push.stop)
     fq = jnp.where(on, env.push.quad_force, 0.0)
     fl = jnp.where(on, env.push.load_force, 0.0)
-    return FlatExternal(tuple(w[j] + gust[j] for j in range(3)), tuple(fq[j] for j in range(3)),
-                        tuple(fl[j] for j in range(3)))
+    return FlatExternal(tuple(w[j] + gust[j] for j in range(3)), components(fq), components(fl))
 
 
 def external_at(env: Environment, t, gust_velocity) -> External:
     """The :class:`~quadload_jax.model.plant.External` input at time ``t`` s (:func:`external_scalars` as
     vectors): the wind field at ``t`` plus the turbulence ``gust_velocity`` (3,) m/s (held over the control
     period), and the push if active."""
-    e = external_scalars(env, t, tuple(gust_velocity[j] for j in range(3)))
+    e = external_scalars(env, t, components(gust_velocity))
     return External(wind=jnp.stack(e.wind), quad_force=jnp.stack(e.quad_force), load_force=jnp.stack(e.load_force))
 
 

@@ -112,10 +112,6 @@ class External(NamedTuple):
     load_force: jnp.ndarray
 
 
-def _three(v):
-    return tuple(v[j] for j in range(3))
-
-
 def _trig(euler) -> dynamics.Trig:
     return dynamics.euler_trig(euler[0], euler[1], euler[2])
 
@@ -134,7 +130,7 @@ def thrust_direction(euler):
 def euler_rates(euler, body_rates):
     """ZYX Euler-angle rates (dphi, dtheta, dpsi) rad/s from body rates (p, q, r) rad/s, (3,)
     (:func:`quadload_jax.model.dynamics.euler_rates`)."""
-    return jnp.stack(dynamics.euler_rates(_trig(euler), *_three(body_rates)))
+    return jnp.stack(dynamics.euler_rates(_trig(euler), *dynamics.components(body_rates)))
 
 
 def body_rates_from_euler_rates(euler, rates):
@@ -165,20 +161,20 @@ def load_velocity(params: Params, state: State):
 def body_frame_drag(params: Params, euler, vel, wind):
     """Linear rotor drag on the vehicle, N, world (3,): -R diag(vehicle_drag) R^T (vel - wind)
     (:func:`quadload_jax.model.dynamics.vehicle_drag`)."""
-    return jnp.stack(dynamics.vehicle_drag(_three(params.vehicle_drag), _trig(euler), _three(vel - wind)))
+    return jnp.stack(dynamics.vehicle_drag(dynamics.components(params.vehicle_drag), _trig(euler), dynamics.components(vel - wind)))
 
 
 def load_drag_force(params: Params, load_vel, wind):
     """Quadratic drag on the load, N, world (3,): -load_drag |v_L - wind| (v_L - wind)
     (:func:`quadload_jax.model.dynamics.load_drag`)."""
-    return jnp.stack(dynamics.load_drag(params.load_drag, _three(load_vel - wind)))
+    return jnp.stack(dynamics.load_drag(params.load_drag, dynamics.components(load_vel - wind)))
 
 
 def flat_external(external: External | None):
     """An :class:`External` of (3,) vectors as the scalars of :class:`quadload_jax.model.dynamics.FlatExternal`."""
     if external is None:
         return None
-    return dynamics.FlatExternal(_three(external.wind), _three(external.quad_force), _three(external.load_force))
+    return dynamics.FlatExternal(dynamics.components(external.wind), dynamics.components(external.quad_force), dynamics.components(external.load_force))
 
 
 def vector_field(params: Params, state: State, rotor_speeds, external: External | None = None):

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import draws
 from ..controllers.common import Observation
-from .dynamics import FlatState, flatten_state, unflatten_state
+from .dynamics import FlatState, components, flatten_state, unflatten_state
 
 
 class Sensing(NamedTuple):
@@ -91,7 +91,7 @@ def measure(sensing: Sensing, obs: Observation, key) -> Observation:
     """The noisy measurement of a true observation ``obs`` (one run; vmap for batches):
     :func:`measure_scalars` of its state.  ``key``: a ``jax.random`` key, used once (the caller folds in
     the control instant)."""
-    y, acc = measure_scalars(sensing, flatten_state(obs.state), tuple(obs.accel[j] for j in range(3)),
+    y, acc = measure_scalars(sensing, flatten_state(obs.state), components(obs.accel),
                              draws.key_words(key))
     return Observation(state=unflatten_state(y), accel=jnp.stack(acc))
 
