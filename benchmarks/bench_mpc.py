@@ -151,13 +151,13 @@ def section_speed(args) -> dict:
     import jax
 
     from quadload_jax.model import plant
-    from quadload_jax.batch import batch_params, hover_states, run_batch
+    from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
     from quadload_jax.controllers import mpc
     from quadload_jax.controllers.registry import get_controller
-    from quadload_jax.metrics import episodes as mission_episodes
+    from quadload_jax.simulation.metrics import episodes as mission_episodes
     from quadload_jax.missions.square import square_mission
     from quadload_jax.model.params import make_params
-    from quadload_jax.rollout import SimConfig
+    from quadload_jax.simulation.rollout import SimConfig
 
     devices = jax.devices()
     print(f"\n[speed] per simulated second, B = {args.batch}, {args.duration:g} s runs, float32, {len(devices)} "

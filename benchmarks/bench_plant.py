@@ -18,14 +18,14 @@ import time
 import jax
 import numpy as np
 
-from quadload_jax.batch import batch_params, hover_states, run_batch
+from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.registry import controller_options, get_controller
-from quadload_jax.metrics import episodes as mission_episodes
+from quadload_jax.simulation.metrics import episodes as mission_episodes
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.model.plant import STATUS_FATAL
 from quadload_jax.presets import environment_of, model_of, params_kwargs, preset
-from quadload_jax.rollout import SimConfig
+from quadload_jax.simulation.rollout import SimConfig
 
 #: (label, base preset, overrides) measured for every controller, the paper plant first.
 PLANTS = (

@@ -17,12 +17,12 @@ import time
 import jax
 import numpy as np
 
-from quadload_jax.batch import sweep_load_masses
+from quadload_jax.simulation.batch import sweep_load_masses
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.model.plant import STATUS_FATAL
-from quadload_jax.rollout import SimConfig
+from quadload_jax.simulation.rollout import SimConfig
 
 
 def bench(controller_name: str, batch: int, duration: float, repeats: int, keep_log: bool) -> dict:

@@ -42,11 +42,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from quadload_jax import plant  # noqa: E402
-from quadload_jax.metrics import episodes as mission_episodes  # noqa: E402
+from quadload_jax.simulation.metrics import episodes as mission_episodes  # noqa: E402
 from quadload_jax.missions.square import square_mission  # noqa: E402
 from quadload_jax.model.params import Params, make_params  # noqa: E402
-from quadload_jax.rollout import SimConfig, rollout  # noqa: E402
-from quadload_jax.batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch  # noqa: E402
+from quadload_jax.simulation.rollout import SimConfig, rollout  # noqa: E402
+from quadload_jax.simulation.batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch  # noqa: E402
 from quadload_jax.controllers.common import prepared_gains  # noqa: E402
 from quadload_jax.controllers.registry import get_controller  # noqa: E402
 

@@ -30,12 +30,12 @@ def _agreement(plant_name: str, n: int, duration: float) -> dict:
 
     from quadload_jax import presets
     from quadload_jax.model import plant
-    from quadload_jax.batch import batch_params, hover_states, run_batch
+    from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.model.environment import make_environment
     from quadload_jax.missions.square import square_mission
     from quadload_jax.model.params import make_params
-    from quadload_jax.rollout import SimConfig
+    from quadload_jax.simulation.rollout import SimConfig
     from quadload_jax.model.sensing import make_sensing
 
     f32 = jnp.float32

@@ -205,8 +205,8 @@ def check_against_jax(duration: float = 16.0, n: int = 8) -> float:
 
     from quadload_jax.missions.square import square_mission
     from quadload_jax.model.params import make_params
-    from quadload_jax.rollout import SimConfig
-    from quadload_jax.batch import sweep_load_masses
+    from quadload_jax.simulation.rollout import SimConfig
+    from quadload_jax.simulation.batch import sweep_load_masses
     from quadload_jax.controllers.registry import get_controller
 
     masses = np.linspace(0.005, 0.5, n)

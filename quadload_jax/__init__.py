@@ -6,15 +6,15 @@ World frame z up, SI units.  The public API::
     from quadload_jax import get_controller, sweep_load_masses, compute_metrics, episodes
 """
 
-from .metrics import METRIC_NAMES, compute_metrics, episodes
+from .simulation.metrics import METRIC_NAMES, compute_metrics, episodes
 from .missions.square import Mission, Reference, reference, square_mission
 from .model.params import Params, make_params, max_liftable_load, max_total_thrust
 from .model.plant import (STATUS_FATAL, STATUS_LOAD_ABOVE, STATUS_NONFINITE, STATUS_SATURATED, STATUS_SLACK,
                           STATUS_TILT, State, describe_status, hover_state, vector_field)
 # the model's modules as attributes of the package too (``from quadload_jax import plant``)
 from .model import cable, cable_events, environment, params, plant, rotors, sensing, wind  # noqa: F401
-from .rollout import Log, RolloutResult, SimConfig, rollout, simulate
-from .batch import batch_params, run_batch, sweep_load_masses
+from .simulation.rollout import Log, RolloutResult, SimConfig, rollout, simulate
+from .simulation.batch import batch_params, run_batch, sweep_load_masses
 from .controllers.registry import get_controller
 from .paper import PAPER_MASSES
 

@@ -18,10 +18,10 @@ import time
 import numpy as np
 
 from .model import plant
-from .batch import slice_log, sweep_load_masses
+from .simulation.batch import slice_log, sweep_load_masses
 from .controllers.registry import controller_family
 from .io import atomic_write, csv_text
-from .metrics import METRIC_NAMES
+from .simulation.metrics import METRIC_NAMES
 
 #: The paper's eleven load masses, kg (Sec. 4.1).
 PAPER_MASSES = (0.005, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
@@ -46,14 +46,14 @@ _PAPER_INDEX = {"pd": 0, "smc": 1, "mpc": 2}
 
 #: Columns of the comparison's results.csv (the sweep's adds member_id and its grid columns).  phi_max_deg is
 #: max |roll|; theta_max_deg (max |pitch|) and t_smax_roll_s / t_smax_pitch_s follow among the other metrics
-#: (:data:`~quadload_jax.metrics.METRIC_NAMES` order; new metrics are appended at the end).
+#: (:data:`~quadload_jax.simulation.metrics.METRIC_NAMES` order; new metrics are appended at the end).
 CSV_COLUMNS = ("controller", "load_mass_kg", "load_estimate", "e_max_m", "phi_max_deg", "t_smax_s", "status",
                "status_text") + tuple(m for m in METRIC_NAMES if m not in ("e_max_m", "phi_max_deg", "t_smax_s"))
 
 
 def result_fields(metrics: dict, status, *, load_estimate: str) -> list:
     """The results columns of each run of a batch besides its controller and plant values: ``load_estimate``,
-    ``status`` (int bitmask), ``status_text`` and every metric of :data:`~quadload_jax.metrics.METRIC_NAMES`
+    ``status`` (int bitmask), ``status_text`` and every metric of :data:`~quadload_jax.simulation.metrics.METRIC_NAMES`
     (Python floats, exact), in :data:`CSV_COLUMNS` order.
 
     Args:

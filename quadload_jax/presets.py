@@ -2,7 +2,7 @@
 
 A preset is plain data (:class:`PlantPreset`): the mixer, the motor constants, the drag coefficients, the
 sensor noise, the latency and the wind.  :func:`build` turns it into what the rollout takes: the static
-:class:`~quadload_jax.rollout.PlantModel`, the extra :func:`~quadload_jax.model.params.make_params` keywords and
+:class:`~quadload_jax.simulation.rollout.PlantModel`, the extra :func:`~quadload_jax.model.params.make_params` keywords and
 the :class:`~quadload_jax.model.environment.Environment` (array leaves).
 
 ``paper`` is every idealisation of the paper: per-rotor clipping, rotors that change speed instantly,
@@ -33,7 +33,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .model.environment import Environment, make_environment
-from .rollout import PlantModel
+from .simulation.rollout import PlantModel
 from .model.sensing import make_sensing
 from .model.wind import Wind, calm
 from .model.wind_spec import parse_wind
@@ -55,7 +55,7 @@ class PlantPreset(NamedTuple):
       noise: dict of :data:`NOISE_KEYS` -> standard deviation (0 everywhere: perfect sensing).
       latency: measurement delay, s (a whole number of every controller's period).
       wind: wind spec (:func:`quadload_jax.model.wind_spec.parse_wind`), ``'calm'`` for none.
-      cable: ``'rigid'``, ``'hybrid'`` or ``'elastic'`` (:data:`quadload_jax.rollout.CABLES`).
+      cable: ``'rigid'``, ``'hybrid'`` or ``'elastic'`` (:data:`quadload_jax.simulation.rollout.CABLES`).
       ground: a ground plane z = 0 for the load and the vehicle (needs a hybrid or elastic cable).
     """
 

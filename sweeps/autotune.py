@@ -115,11 +115,11 @@ def bench_one(mode: str, controller: str, horizon: float, n_masses: int, params:
     from quadload_jax.commands.common import set_precision
 
     set_precision(True)
-    from quadload_jax.batch import batched_rollout
+    from quadload_jax.simulation.batch import batched_rollout
     from quadload_jax.missions.square import square_mission
     from quadload_jax.paper import PAPER_MASSES
     from quadload_jax.model.params import make_params
-    from quadload_jax.rollout import SimConfig
+    from quadload_jax.simulation.rollout import SimConfig
     from quadload_jax.tune import Problem, TuneSpec
     from quadload_jax.tune.parametrisation import coordinate_names
 
@@ -227,7 +227,7 @@ def main(argv=None) -> int:
     from quadload_jax.commands.common import set_precision
 
     set_precision(True)  # float64, as quadload tune
-    from quadload_jax.gains_io import save_gains
+    from quadload_jax.controllers.gains_io import save_gains
     from quadload_jax.missions.square import mission_duration, square_mission
     from quadload_jax.model.params import make_params
     from quadload_jax.presets import params_kwargs, preset

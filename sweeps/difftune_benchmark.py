@@ -101,7 +101,7 @@ def run_case(controller: str, start: str, args, out_dir: str) -> list:
     import numpy as np
 
     from quadload_jax.controllers.registry import get_controller
-    from quadload_jax.gains_io import save_gains
+    from quadload_jax.controllers.gains_io import save_gains
     from quadload_jax.missions.spec import parse_mission
     from quadload_jax.model.params import make_params
     from quadload_jax.model.plant import STATUS_FATAL

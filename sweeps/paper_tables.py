@@ -24,7 +24,7 @@ from quadload_jax.io import atomic_write
 from quadload_jax.missions.square import square_mission
 from quadload_jax.paper import PAPER_MASSES, PAPER_TABLE3, PAPER_TABLE4, run_comparison
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import SimConfig
+from quadload_jax.simulation.rollout import SimConfig
 
 CONTROLLERS = ("pd", "smc", "smc-sat", "mpc", "mpc-plain")
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from quadload_jax.model import plant
 from quadload_jax.controllers.common import Observation
-from quadload_jax.integrators import rk4_step
+from quadload_jax.model.integrators import rk4_step
 from quadload_jax.missions.square import reference
 from quadload_jax.model.rotors import mix
 

@@ -23,12 +23,15 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
     ("model", "model.params", "options", "numerics", "model.draws"),
-    ("model.rotors", "integrators", "missions.*", "model.wind", "model.dynamics"),
+    ("model.rotors", "model.integrators", "missions", "missions.square", "missions.library", "missions.heading",
+     "missions.spec", "model.wind", "model.dynamics"),
     ("model.plant", "model.cable", "model.cable_events"),
-    ("controllers.*", "model.sensing", "model.environment", "model.wind_spec", "model.cable_step"),
-    ("metrics", "schedules", "surrogates", "scenarios", "rollout_types"),
-    ("rollout",),
-    ("presets", "batch", "io", "plots", "gains_io", "executables"),
+    ("controllers", "controllers.common", "controllers.condensed", "controllers.kalman", "controllers.laws",
+     "controllers.mpc", "controllers.pd", "controllers.qp", "controllers.registry", "controllers.smc",
+     "model.sensing", "model.environment", "model.wind_spec", "model.cable_step"),
+    ("simulation.metrics", "missions.schedules", "missions.load_handling", "simulation.records"),
+    ("simulation.rollout",),
+    ("simulation", "presets", "simulation.batch", "io", "plots", "controllers.gains_io", "simulation.executables"),
     ("paper",),
     ("sweep.*", "critical_mass.*", "tune.*"),
     ("commands.*",),
@@ -177,9 +180,9 @@ def test_no_import_circle():
 
 def test_the_graph_reader_sees_a_planted_circle(monkeypatch):
     # The checks above would pass on an empty graph: show that the reader finds real edges and a circle.
-    assert "model.plant" in GRAPH["rollout"] and "model.params" in GRAPH["model.plant"]
+    assert "model.plant" in GRAPH["simulation.rollout"] and "model.params" in GRAPH["model.plant"]
     assert "controllers.pd" in GRAPH["controllers.registry"]
-    monkeypatch.setitem(GRAPH, "model.params", GRAPH["model.params"] | {"rollout"})
+    monkeypatch.setitem(GRAPH, "model.params", GRAPH["model.params"] | {"simulation.rollout"})
     assert _cycle() is not None
 
 
@@ -244,7 +247,7 @@ def test_the_repository_stands_on_its_own():
     assert not bad, "references to files outside the repository: " + ", ".join(bad)
 
 
-@pytest.mark.parametrize("module", ["quadload_jax.rollout", "quadload_jax.batch", "quadload_jax.cli"])
+@pytest.mark.parametrize("module", ["quadload_jax.simulation.rollout", "quadload_jax.simulation.batch", "quadload_jax.cli"])
 def test_modules_import_alone_without_setting_x64(module):
     # A fresh interpreter: importing the library leaves JAX at its float32 default.
     code = (f"import {module}, jax; import jax.numpy as jnp; "

@@ -15,15 +15,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax.batch import batch_params, hover_states, run_batch
+from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 from quadload_jax.cli import main
 from quadload_jax.controllers.common import prepared_gains
 from quadload_jax.controllers.registry import get_controller
-from quadload_jax.metrics import episodes as mission_episodes
+from quadload_jax.simulation.metrics import episodes as mission_episodes
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.paper import PAPER_MASSES
-from quadload_jax.rollout import SimConfig
+from quadload_jax.simulation.rollout import SimConfig
 
 DURATION = 12.0  # s: the square's first two edges, with their accelerations and stops
 MEMBER = 6  # 0.3 kg of the paper's 11 masses

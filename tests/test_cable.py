@@ -19,7 +19,7 @@ from quadload_jax.model import plant
 from quadload_jax.model.cable import (CableState, cable_energy, elastic_step, make_cable_params, slack_cable_state,
                                 sync_chart, taut_cable_state, tautening_impulse, vehicle_hit_ground)
 from quadload_jax.model.cable_events import hybrid_step
-from quadload_jax.integrators import rk4_step
+from quadload_jax.model.integrators import rk4_step
 from quadload_jax.model.params import make_params
 
 from slack_reference import simulate

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from quadload_jax.model import plant
-from quadload_jax.batch import batched_rollout
+from quadload_jax.simulation.batch import batched_rollout
 from quadload_jax.model.cable import slack_cable_state, taut_cable_state
 from quadload_jax.cli import main
 from quadload_jax.controllers.pd import make_pd, pd_gains
 from quadload_jax.missions.square import mission_duration, square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import PlantModel, SimConfig, rollout, simulate
-from quadload_jax.scenarios import parse_scenario, scenario_metrics, scenario_setup
+from quadload_jax.simulation.rollout import PlantModel, SimConfig, rollout, simulate
+from quadload_jax.missions.load_handling import parse_scenario, scenario_metrics, scenario_setup
 
 G = 9.81
 

@@ -10,7 +10,7 @@ import pytest
 
 from quadload_jax import presets
 from quadload_jax.model import plant
-from quadload_jax.batch import batch_params, hover_states, run_batch
+from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 from quadload_jax.model.cable import cartesian_from_chart, slack_cable_state, taut_cable_state
 from quadload_jax.model.cable_events import hybrid_step
 from quadload_jax.controllers.registry import get_controller
@@ -18,10 +18,10 @@ from quadload_jax.model.environment import make_environment
 from quadload_jax.model.cable_step import current_cable, hybrid_physics_step
 from quadload_jax.model.dynamics import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
                                      forces_to_inputs)
-from quadload_jax.metrics import episodes
+from quadload_jax.simulation.metrics import episodes
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import PlantModel, SimConfig, simulate
+from quadload_jax.simulation.rollout import PlantModel, SimConfig, simulate
 from quadload_jax.model.sensing import make_sensing
 
 f64 = jnp.float64

@@ -117,8 +117,8 @@ def test_gains_file_used_by_simulate_and_sweep(tmp_path, capsys):
 
     from quadload_jax import make_params, square_mission, sweep_load_masses
     from quadload_jax.controllers.pd import make_pd, pd_gains
-    from quadload_jax.gains_io import save_gains
-    from quadload_jax.rollout import SimConfig
+    from quadload_jax.controllers.gains_io import save_gains
+    from quadload_jax.simulation.rollout import SimConfig
 
     g = pd_gains()._replace(kp_pos=jnp.array([6.0, 6.0, 30.0]), kd_pos=jnp.array([5.0, 5.0, 12.0]))
     path = tmp_path / "gains.json"

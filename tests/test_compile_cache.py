@@ -52,7 +52,7 @@ def test_a_second_process_loads_the_programs_the_first_compiled(tmp_path):
     first, after_first = _simulate(cache)
     assert after_first, "the first run wrote no compiled program"
     programs = os.listdir(os.path.join(cache, "programs"))
-    assert len(programs) == 1, programs  # the closed loop's whole program (quadload_jax/executables.py)
+    assert len(programs) == 1, programs  # the closed loop's whole program (quadload_jax/simulation/executables.py)
     second, after_second = _simulate(cache)
     assert second == first  # the cached executable is the compiled one: the same numbers
     assert after_second == after_first  # every program was found: nothing new compiled and written
@@ -78,7 +78,7 @@ def _sweep(cache: str, out) -> tuple:
 
 @pytest.mark.slow
 def test_a_later_sweep_loads_its_compiled_programs_whole(tmp_path):
-    """The sweep keeps each controller's compiled program on disk (``quadload_jax/executables.py``): a
+    """The sweep keeps each controller's compiled program on disk (``quadload_jax/simulation/executables.py``): a
     second process loads it without tracing or compiling -- the MPC's, whose program holds no sort and no
     host callback (PD's path is the same code: ``quadload simulate`` above) -- and writes the same
     results.csv byte for byte."""
@@ -99,7 +99,7 @@ def test_the_program_key_covers_the_program_its_inputs_and_the_code(monkeypatch,
     import jax
     import jax.numpy as jnp
 
-    from quadload_jax import executables
+    from quadload_jax.simulation import executables
 
     devs = jax.devices()[:1]
     args = ({"a": jnp.zeros(4)}, {})
@@ -195,7 +195,7 @@ def test_the_directory_is_made_private_and_stray_temporaries_are_removed(tmp_pat
     import stat
     import time
 
-    from quadload_jax import executables
+    from quadload_jax.simulation import executables
 
     cache = tmp_path / "cache"
     os.makedirs(cache / "programs")
@@ -222,7 +222,7 @@ def test_the_directory_is_made_private_and_stray_temporaries_are_removed(tmp_pat
 
 def test_read_entry_checks_the_file_the_header_the_size_and_the_hash(tmp_path):
     """The verification itself, without compiling: each damage is refused before anything is parsed."""
-    from quadload_jax import executables
+    from quadload_jax.simulation import executables
 
     key, payload = "k" * 64, b"\x00payload bytes\n" * 10
     good = executables.MAGIC + executables._header(key, payload) + payload
@@ -248,7 +248,7 @@ def test_a_program_that_cannot_be_exported_runs_without_the_layer(monkeypatch, t
     import jax.numpy as jnp
     import numpy as np
 
-    from quadload_jax import executables
+    from quadload_jax.simulation import executables
 
     monkeypatch.setattr(executables, "store_dir", lambda: str(tmp_path))
 
@@ -308,7 +308,7 @@ def test_a_verified_entry_that_does_not_fit_is_dropped_and_the_program_compiled(
     import jax.numpy as jnp
     import numpy as np
 
-    from quadload_jax import executables
+    from quadload_jax.simulation import executables
 
     monkeypatch.setattr(executables, "store_dir", lambda: str(tmp_path))
     f = jax.jit(lambda x: jnp.cumsum(x) * 2.0)

@@ -1,4 +1,4 @@
-"""Critical motion mass (quadload_jax.critical_mass) and load schedules from text (quadload_jax.schedules).
+"""Critical motion mass (quadload_jax.critical_mass) and load schedules from text (quadload_jax.missions.schedules).
 
 Analytic formulas against hand values (float64); the simulated surface on a tiny grid (monotone in the
 thrust limit, never above the hover limit); the CSV format; schedule parsing; the batched drop experiment
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from quadload_jax import critical_mass as cm
-from quadload_jax.batch import slice_log
+from quadload_jax.simulation.batch import slice_log
 from quadload_jax.commands import critical_mass as cm_command
 from quadload_jax.commands.common import CLIError, Parser
 from quadload_jax.controllers.registry import get_controller
@@ -23,8 +23,8 @@ from quadload_jax.critical_mass.surface import _grid_result
 from quadload_jax.io import read_csv
 from quadload_jax.missions.square import SQUARE_DIRECTIONS, square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import LoadSchedule, load_mass_at, simulate
-from quadload_jax.schedules import initial_mass, parse_load_schedule, parse_schedule_points, schedule_masses
+from quadload_jax.simulation.rollout import LoadSchedule, load_mass_at, simulate
+from quadload_jax.missions.schedules import initial_mass, parse_load_schedule, parse_schedule_points, schedule_masses
 
 G = 9.81
 F32 = jnp.float32
@@ -247,7 +247,7 @@ def test_drop_sweep_batched_equals_single_run():
     i = 2  # the drop at 4 s
     sched = LoadSchedule(jnp.asarray([0.0, 4.0, 4.0, 4.0]), jnp.asarray([0.3, 0.3, 0.005, 0.005]))
     from quadload_jax.model import plant
-    from quadload_jax.rollout import SimConfig
+    from quadload_jax.simulation.rollout import SimConfig
 
     p = make_params(0.3, dtype=jnp.float64)
     single = simulate(p, gains, mission, plant.hover_state(p, mission.start), ctrl,

@@ -131,7 +131,7 @@ def _inputs(d):
         with open(d / name, "wb") as fh:  # sparse: no disk space
             fh.truncate(MAX_FILE_BYTES + 1)
     from quadload_jax.controllers.pd import pd_gains
-    from quadload_jax.gains_io import FORMAT, VERSION, gains_to_dict
+    from quadload_jax.controllers.gains_io import FORMAT, VERSION, gains_to_dict
 
     for name, value in (("huge.json", 1e300), ("tiny.json", 1e-300)):
         fields = gains_to_dict("pd", pd_gains())

@@ -10,19 +10,19 @@ import pytest
 from fd_checks import assert_kp_x_derivative_matches_central_difference
 
 from quadload_jax.model import plant
-from quadload_jax.batch import batch_params, hover_states, run_batch
+from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.common import Observation
 from quadload_jax.controllers.laws import FlatObservation
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.numerics import arcsin, sincos
 from quadload_jax.model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flat_vector_field,
                                      flatten_state, unflatten_state)
-from quadload_jax.integrators import rk4_step
+from quadload_jax.model.integrators import rk4_step
 from quadload_jax.missions.square import square_mission
 from quadload_jax.missions.spec import parse_mission
 from quadload_jax.missions.library import mission_reference
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.simulation.rollout import SimConfig, simulate
 
 f64 = jnp.float64
 
@@ -222,8 +222,8 @@ def test_the_loop_gradient_matches_finite_differences():
 def test_parameters_shared_by_the_batch_give_the_same_runs_as_broadcast_ones():
     """batch_params(share=True) leaves what is not swept unbatched (one value instead of B copies): the same
     runs (vmap in_axes from params_axes)."""
-    from quadload_jax.batch import params_axes
-    from quadload_jax.metrics import episodes
+    from quadload_jax.simulation.batch import params_axes
+    from quadload_jax.simulation.metrics import episodes
 
     ctrl, gains = get_controller("pd", dtype=jnp.float32)
     p0 = make_params(dtype=jnp.float32)

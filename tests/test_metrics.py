@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax.metrics import Episodes, compute_metrics
-from quadload_jax.rollout import Log
+from quadload_jax.simulation.metrics import Episodes, compute_metrics
+from quadload_jax.simulation.rollout import Log
 
 DEG = np.pi / 180
 L_CABLE = 0.5
@@ -77,12 +77,12 @@ def test_relative_settling_uses_quasi_static_tilt():
 def test_online_metrics_equal_full_log_metrics():
     """The metrics accumulated in the scan's carry equal those computed from the full log (PD and the
     chattering sign-SMC, whose ripples exercise every episode rule), over the whole mission."""
-    from quadload_jax.batch import sweep_load_masses
+    from quadload_jax.simulation.batch import sweep_load_masses
     from quadload_jax.controllers.registry import get_controller
-    from quadload_jax.metrics import episodes, METRIC_NAMES
+    from quadload_jax.simulation.metrics import episodes, METRIC_NAMES
     from quadload_jax.missions.square import square_mission
     from quadload_jax.model.params import make_params
-    from quadload_jax.rollout import SimConfig
+    from quadload_jax.simulation.rollout import SimConfig
 
     mis = square_mission(dtype=jnp.float64)
     eps = episodes(mis)
@@ -202,12 +202,12 @@ def _old_formulas(log, cable_length):
 @pytest.fixture(scope="module")
 def settle_runs():
     """PD at 0.3 kg (float64) on the square with a 5 s settle hover (80 s) and without (75 s), logs kept."""
-    from quadload_jax.batch import sweep_load_masses
+    from quadload_jax.simulation.batch import sweep_load_masses
     from quadload_jax.controllers.registry import get_controller
-    from quadload_jax.metrics import episodes
+    from quadload_jax.simulation.metrics import episodes
     from quadload_jax.missions.square import mission_duration, square_mission
     from quadload_jax.model.params import make_params
-    from quadload_jax.rollout import SimConfig
+    from quadload_jax.simulation.rollout import SimConfig
 
     with jax.enable_x64(True):
         ctrl, gains = get_controller("pd", dtype=jnp.float64)
@@ -226,7 +226,7 @@ def test_settle_hover_is_excluded_from_every_metric(settle_runs):
     """With a 5 s hover first (80 s run): the reference hovers at the start until 5 s; the online metrics,
     the full-log metrics and the metrics of the log cut at 5 s agree (so no sample of the hover counts);
     the take-up transient would have changed them."""
-    from quadload_jax.metrics import METRIC_NAMES
+    from quadload_jax.simulation.metrics import METRIC_NAMES
 
     mis, eps, log, online = settle_runs[5.0]
     assert eps.start == 5.0 and eps.pitch[0][0] == 5.0 and eps.roll[0][0] == 20.0 and eps.swing[-1][1] == 80.0

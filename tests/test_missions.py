@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax.batch import batch_params, hover_states, run_batch
+from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 from quadload_jax.cli import main
 from quadload_jax.controllers.pd import make_pd, pd_gains
 from quadload_jax.missions.square import reference, square_mission
@@ -17,7 +17,7 @@ from quadload_jax.missions.library import (min_snap, mission_reference, orbit, p
                                    total_duration)
 from quadload_jax.model.params import make_params
 from quadload_jax.model.plant import STATUS_FATAL, hover_state
-from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.simulation.rollout import SimConfig, simulate
 
 WP = np.array([[0.0, 0.0, 1.5], [1.0, 0.0, 2.0], [1.0, 1.0, 1.5], [0.0, 1.0, 1.0]])
 
@@ -197,7 +197,7 @@ def test_sweep_flies_a_library_mission_and_square_specs_keep_their_digest(tmp_pa
     m = parse_mission(spec)
     base = make_params(0.3)
     cfg = SimConfig(dt=1e-3, duration=total_duration(m), log_every=10)
-    from quadload_jax.metrics import episodes
+    from quadload_jax.simulation.metrics import episodes
 
     one = simulate(base, pd_gains(), m, hover_state(base, start_point(m)), make_pd(), cfg,
                    episodes=episodes(m, cfg.duration))

@@ -18,13 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import gains_io
+from quadload_jax.controllers import gains_io
 from quadload_jax.model import plant
 from quadload_jax.controllers import kalman, mpc, qp
 from quadload_jax.controllers.common import Observation
 from quadload_jax.missions.square import reference, square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import SimConfig, rollout, simulate
+from quadload_jax.simulation.rollout import SimConfig, rollout, simulate
 from quadload_jax.model.rotors import mix
 
 from mpc_capture import capture_qps
@@ -302,7 +302,7 @@ def test_solve_box_is_exact_where_no_bound_binds_and_iterates_where_one_does():
 def test_mpc_member_result_does_not_depend_on_the_batch():
     """A light-load member's MPC run is the same beside a member whose altitude QP binds (0.6 kg: its QPs
     iterate) as beside another light one (the iterations skipped): the branch is each member's own."""
-    from quadload_jax.batch import batch_params, hover_states, run_batch
+    from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 
     ctrl, gains = mpc.make_mpc(), mpc.mpc_gains()
     m = square_mission()

@@ -12,10 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import integrators, numerics
+from quadload_jax import numerics
+from quadload_jax.model import integrators
 from quadload_jax.model import dynamics, plant
-from quadload_jax.batch import batch_params
-from quadload_jax.integrators import rk4_step
+from quadload_jax.simulation.batch import batch_params
+from quadload_jax.model.integrators import rk4_step
 from quadload_jax.model.params import make_params
 
 

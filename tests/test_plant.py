@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from quadload_jax.model import plant
-from quadload_jax.integrators import rk4_step
+from quadload_jax.model.integrators import rk4_step
 from quadload_jax.model.params import DEFAULT_TOTAL_THRUST, default_rotor_speed_max, lift_limit, make_params, max_liftable_load
 from quadload_jax.model.rotors import inputs_to_rotor_forces, mix, rotor_forces_to_inputs, rotor_speeds_to_inputs
 

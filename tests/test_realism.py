@@ -20,7 +20,7 @@ from quadload_jax.model.environment import make_environment, make_push
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.presets import build, preset
-from quadload_jax.rollout import PlantModel, SimConfig, rollout, simulate
+from quadload_jax.simulation.rollout import PlantModel, SimConfig, rollout, simulate
 from quadload_jax.model.sensing import make_sensing
 from quadload_jax.model.wind import make_wind
 
@@ -162,7 +162,7 @@ def test_push_on_the_vehicle_gives_the_pd_offset():
 # (tests/test_sweep_realism.py)
 @pytest.mark.slow
 def test_a_batch_of_seeds_equals_a_loop():
-    from quadload_jax.batch import batch_params, hover_states, run_batch
+    from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 
     # the seeds' noise and the realistic actuation; the rigid cable (a batch of hybrid-cable runs in different
     # modes equals a loop: tests/test_cable_rollout.py)

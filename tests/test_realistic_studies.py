@@ -22,7 +22,7 @@ from quadload_jax.controllers.registry import get_controller
 from quadload_jax.missions.square import SQUARE_DIRECTIONS, square_mission
 from quadload_jax.model.params import TABLE1, make_params
 from quadload_jax.presets import model_of, params_kwargs, preset
-from quadload_jax.rollout import SimConfig
+from quadload_jax.simulation.rollout import SimConfig
 
 REALISTIC = preset("realistic")
 PAPER = preset("paper")

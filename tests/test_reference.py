@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from quadload_jax.model import plant
-from quadload_jax.integrators import rk4_step
+from quadload_jax.model.integrators import rk4_step
 from quadload_jax.model.params import make_params
 
 from reference_model import default_params, simulate_reference
@@ -107,7 +107,7 @@ def test_closed_loop_matches_the_independent_model_under_its_own_rotor_commands(
     from quadload_jax.controllers.common import prepared_gains
     from quadload_jax.controllers.registry import get_controller
     from quadload_jax.missions.square import square_mission
-    from quadload_jax.rollout import SimConfig, simulate
+    from quadload_jax.simulation.rollout import SimConfig, simulate
 
     load_mass, dt, duration = 0.3, 1e-3, 0.6
     p = make_params(load_mass, dtype=F64)

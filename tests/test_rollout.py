@@ -13,12 +13,12 @@ from quadload_jax.model import plant
 from quadload_jax.controllers.pd import make_pd, pd_gains
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.batch import batch_params, hover_states, run_batch, sweep_load_masses
-from quadload_jax.metrics import episodes
+from quadload_jax.simulation.batch import batch_params, hover_states, run_batch, sweep_load_masses
+from quadload_jax.simulation.metrics import episodes
 from quadload_jax.missions.square import quasi_static_tilt
 from quadload_jax.paper import PAPER_MASSES
-from quadload_jax.schedules import LoadSchedule, load_mass_at, make_load_schedule
-from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.missions.schedules import LoadSchedule, load_mass_at, make_load_schedule
+from quadload_jax.simulation.rollout import SimConfig, simulate
 
 SHORT = SimConfig(dt=1e-3, duration=6.0, log_every=10)
 ATOL = 1e-5  # m: batched against single runs, float32

@@ -21,12 +21,12 @@ from quadload_jax.critical_mass.analytic import critical_vertical_mass
 from quadload_jax.critical_mass.drops import drop_sweep
 from quadload_jax.critical_mass.evaluate import evaluate_cells, scaled_mission
 from quadload_jax.critical_mass.surface import simulated_surface, surface_rows
-from quadload_jax.integrators import batch_cond
+from quadload_jax.model.integrators import batch_cond
 from quadload_jax.missions.square import mission_duration, reference
 from quadload_jax.model.params import make_params
 from quadload_jax.presets import model_of, preset
-from quadload_jax.rollout import PlantModel, SimConfig, simulate
-from quadload_jax.scenarios import parse_scenario, scenario_metrics, scenario_setup
+from quadload_jax.simulation.rollout import PlantModel, SimConfig, simulate
+from quadload_jax.missions.load_handling import parse_scenario, scenario_metrics, scenario_setup
 from quadload_jax.sweep.scenarios import ScenarioSweep, chunk_file, run_scenario_sweep
 from quadload_jax.sweep.spec import plant_from_json, plant_to_json
 from quadload_jax.sweep.store import SweepError

@@ -26,7 +26,7 @@ from quadload_jax.controllers.smc import (
 )
 from quadload_jax.missions.square import reference, square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.simulation.rollout import SimConfig, simulate
 from quadload_jax.model.rotors import mix
 
 TOL = 1e-5  # float32 agreement for algebraic identities

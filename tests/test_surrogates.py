@@ -12,13 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadload_jax import metrics as M
+from quadload_jax.simulation import metrics as M
 from quadload_jax.model import plant
-from quadload_jax import surrogates as S
+from quadload_jax.tune import surrogates as S
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.controllers.registry import get_controller
-from quadload_jax.rollout import Log, SimConfig, simulate
+from quadload_jax.simulation.rollout import Log, SimConfig, simulate
 
 pytestmark = pytest.mark.x64
 

@@ -17,12 +17,12 @@ import pytest
 
 from quadload_jax.cli import main as cli_main
 from quadload_jax.controllers.registry import controller_options, get_controller
-from quadload_jax.metrics import METRIC_NAMES, episodes
+from quadload_jax.simulation.metrics import METRIC_NAMES, episodes
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.model.plant import STATUS_FATAL, hover_state
 from quadload_jax.presets import environment_of, model_of, params_kwargs, preset
-from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.simulation.rollout import SimConfig, simulate
 from quadload_jax.model.sensing import scale_noise
 from quadload_jax.sweep import SweepSpec, grid, store
 from quadload_jax.sweep import ray as ray_runner

@@ -24,10 +24,10 @@ from quadload_jax.commands import tune as tune_cmd
 from quadload_jax.commands.common import CLIError, Parser
 from quadload_jax.controllers import registry
 from quadload_jax.controllers.registry import TunableParameter, get_controller
-from quadload_jax.gains_io import load_gains, save_gains
+from quadload_jax.controllers.gains_io import load_gains, save_gains
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.simulation.rollout import SimConfig, simulate
 
 FD_REL_SHORT = 1e-4  # relative error of the gradient vs central differences, short horizon
 FD_REL_FULL = 1e-3  # ... on the full mission

@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 
 from quadload_jax import tune as T
-from quadload_jax.batch import batch_params, batched_rollout, hover_states
+from quadload_jax.simulation.batch import batch_params, batched_rollout, hover_states
 from quadload_jax.controllers import kalman
 from quadload_jax.controllers.registry import get_controller
-from quadload_jax.metrics import compute_metrics, episodes as mission_episodes
+from quadload_jax.simulation.metrics import compute_metrics, episodes as mission_episodes
 from quadload_jax.missions.square import square_mission
 from quadload_jax.missions.library import orbit
 from quadload_jax.model.params import make_params
 from quadload_jax.model.plant import hover_state
-from quadload_jax.surrogates import rotor_forces_cmd
-from quadload_jax.rollout import SimConfig, simulate
+from quadload_jax.tune.surrogates import rotor_forces_cmd
+from quadload_jax.simulation.rollout import SimConfig, simulate
 from quadload_jax import presets
 from quadload_jax.tune import objectives, robust
 
@@ -243,7 +243,7 @@ def test_robust_tuning_improves_the_held_out_objective():
 
 @pytest.mark.slow
 def test_cmd_tune_mpc_writes_weights_simulate_and_sweep_use(tmp_path):
-    from quadload_jax.gains_io import load_gains
+    from quadload_jax.controllers.gains_io import load_gains
 
     out = tmp_path / "t"
     cmd = [sys.executable, "-m", "quadload_jax.cli", "tune", "--controller", "mpc", "--masses", "0.2",

@@ -11,12 +11,12 @@ from fd_checks import assert_kp_x_derivative_matches_central_difference
 
 from quadload_jax.model import draws
 from quadload_jax import presets
-from quadload_jax.batch import batch_params, hover_states, run_batch
+from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment, make_push
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
-from quadload_jax.rollout import PlantModel, SimConfig, simulate
+from quadload_jax.simulation.rollout import PlantModel, SimConfig, simulate
 from quadload_jax.model.sensing import make_sensing
 from quadload_jax.model.wind_spec import parse_wind
 

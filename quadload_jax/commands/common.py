@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from ..controllers.registry import (REGISTRY, controller_family, controller_names, controller_options,
                                     get_controller, takes_switching)
-from ..gains_io import gains_to_dict, load_gains
+from ..controllers.gains_io import gains_to_dict, load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..missions.square import Mission, square_mission
 from ..missions.spec import MISSION_HELP, parse_mission
@@ -28,7 +28,7 @@ from ..missions.library import peak_specific_thrust, total_duration
 from ..model.params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
 from ..presets import (NOISE_KEYS, PRESETS, PlantPreset, environment_of, measurement_stds, model_of,
                        params_kwargs, preset)
-from ..rollout import CABLES, SimConfig, log_every_steps
+from ..simulation.rollout import CABLES, SimConfig, log_every_steps
 from ..model.wind_spec import parse_wind
 from ..sweep.grid import GridError, parse_values
 from .limits import DT_HELP, dt_float, finite_float, seed_int  # finite_float: the commands' too
@@ -220,7 +220,7 @@ def plant_name(args) -> str:
 
 
 def plant_model(args, controller, **force):
-    """The static :class:`~quadload_jax.rollout.PlantModel` of the options for ``controller`` (its period
+    """The static :class:`~quadload_jax.simulation.rollout.PlantModel` of the options for ``controller`` (its period
     fixes the latency's whole number of periods)."""
     try:
         return model_of(plant_preset(args), controller.control_every * args.dt, **force)
@@ -353,7 +353,7 @@ def plant_setup(args, load_masses, *, check_lift: bool = True, check_reach: bool
 
 
 def sim_config(args, duration: float, controller, *, keep_log: bool = False) -> SimConfig:
-    """The :class:`~quadload_jax.rollout.SimConfig` of the options (``--dt``, ``--log-every``), the run
+    """The :class:`~quadload_jax.simulation.rollout.SimConfig` of the options (``--dt``, ``--log-every``), the run
     held to :func:`check_run` (its logged samples too with ``keep_log``)."""
     if args.log_every is not None and args.log_every < 1:
         raise CLIError(f"--log-every must be >= 1, got {args.log_every}")

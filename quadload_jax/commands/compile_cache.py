@@ -18,7 +18,7 @@ writes entries in place and never replaces one) is found by :func:`remove_damage
 it is compiled and written again.
 
 A sweep and ``quadload simulate`` also keep each closed loop's program as exported StableHLO in the
-directory's ``programs/`` (:mod:`quadload_jax.executables`: verified before it is read, at most 64): a
+directory's ``programs/`` (:mod:`quadload_jax.simulation.executables`: verified before it is read, at most 64): a
 later run with the same program skips tracing and lowering it, which JAX's cache alone still does.
 """
 
@@ -31,7 +31,7 @@ import time
 
 import jax
 
-from .. import executables
+from ..simulation import executables
 
 #: Environment variable naming the cache directory (or ``off``) when ``--compile-cache`` is not given.
 ENV = "QUADLOAD_COMPILE_CACHE"
@@ -73,7 +73,7 @@ def set_compile_cache(option: str | None) -> str | None:
     be trusted or made (then a one-line note on stderr and the run goes on, compiling as usual).
 
     The directory is created ``0700``; one that is not owned by this user or is writable by its group or by
-    others is refused (:func:`quadload_jax.executables.untrusted_reason`): both JAX's entries and the stored
+    others is refused (:func:`quadload_jax.simulation.executables.untrusted_reason`): both JAX's entries and the stored
     programs are code this process runs.  Damaged JAX entries are removed (:func:`remove_damaged_entries`).
     """
     path = resolve(option)

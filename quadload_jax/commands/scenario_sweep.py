@@ -12,8 +12,8 @@ import numpy as np
 from ..options import MAX_GRID_RUNS
 from ..paper import PAPER_MASSES
 from ..model.plant import STATUS_FATAL
-from ..rollout import log_every_steps
-from ..scenarios import parse_scenario, profile_duration
+from ..simulation.rollout import log_every_steps
+from ..missions.load_handling import parse_scenario, profile_duration
 from ..sweep.grid import seed_values
 from ..sweep.scenarios import RESULTS, SCENARIO_AXIS, ScenarioSweep, run_scenario_sweep
 from ..sweep.store import SweepError

@@ -10,18 +10,18 @@ import os
 import jax
 import numpy as np
 
-from .. import executables
+from ..simulation import executables
 from ..model import plant
 from ..model.cable import make_cable_params
 from ..controllers.common import prepared_gains
 from ..controllers.registry import with_load_estimate
 from ..io import atomic_write
-from ..metrics import METRIC_NAMES, episodes
+from ..simulation.metrics import METRIC_NAMES, episodes
 from ..missions.square import mission_duration
-from ..rollout import simulate
+from ..simulation.rollout import simulate
 from ..missions.library import start_point, start_yaw
-from ..scenarios import parse_scenario, scenario_metrics, scenario_setup
-from ..schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
+from ..missions.load_handling import parse_scenario, scenario_metrics, scenario_setup
+from ..missions.schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from ..options import MAX_FILE_BYTES, MAX_RUN_TIME, MIN_LOAD_MASS
 from .common import (CLIError, add_plant_args, build_controller, check_release_times, check_switching, environment,
                      finite_float, gains_file, load_estimate, measurement_noise, output_file, plant_setup,

@@ -47,7 +47,7 @@ class Controller(NamedTuple):
     flat: Any = None
     #: ``apply`` takes a keyword ``batch_axis``: the axis name of the rollout's enclosing ``vmap`` over runs
     #: (None outside one), for branches that run only when some member of the batch needs them
-    #: (:func:`quadload_jax.integrators.batch_cond`); False: ``apply`` is called without it
+    #: (:func:`quadload_jax.model.integrators.batch_cond`); False: ``apply`` is called without it
     takes_batch_axis: bool = False
     #: None, or ``prepare_gains(gains) -> gains`` run on the host before a compiled call (outside jit):
     #: it solves beforehand what ``init`` would otherwise solve through a host callback (the offset-free

@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..numerics import computed_once
-from ..integrators import batch_cond
+from ..model.integrators import batch_cond
 
 
 class BoxQP(NamedTuple):
@@ -191,7 +191,7 @@ def ascending_order(w):
     sort: each element's rank counts the smaller ones (and the equal ones before it), and position k takes the
     element of rank k.  For the small n here the (n, n) comparisons are cheap, and the program holds no sort:
     XLA's CPU runtime cannot serialize a compiled sort's comparator, and the sweeps keep their compiled
-    programs on disk (``quadload_jax/executables.py``)."""
+    programs on disk (``quadload_jax/simulation/executables.py``)."""
     n = w.shape[-1]
     idx = jnp.arange(n)
     before = (w[None, :] < w[:, None]) | ((w[None, :] == w[:, None]) & (idx[None, :] < idx[:, None]))
@@ -292,7 +292,7 @@ def solve_box(qp: BoxQP, f, lo, hi, u0=None, iters: int = 60, unroll: int = 1, b
     to rounding -- better than any fixed number of iterations.  Otherwise the result is
     ``solve(qp, f, lo, hi, u0, iters, unroll)``, the same arithmetic as before.  With ``batch_axis`` (the
     name of an enclosing ``vmap`` over runs) the iterations run only in calls where some member of the
-    batch needs them (:func:`quadload_jax.integrators.batch_cond`); each member's result is the one its
+    batch needs them (:func:`quadload_jax.model.integrators.batch_cond`); each member's result is the one its
     own test chooses, whatever the others do.  Differentiable: the unconstrained branch's derivative is
     that of -H^-1 f, exact.
 

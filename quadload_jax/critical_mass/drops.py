@@ -13,13 +13,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model import plant as plant_mod
-from ..batch import batch_params, hover_states, run_batch, slice_log
-from ..metrics import episodes as mission_episodes
+from ..simulation.batch import batch_params, hover_states, run_batch, slice_log
+from ..simulation.metrics import episodes as mission_episodes
 from ..missions.square import Mission, mission_duration, quasi_static_tilt, square_mission
 from ..model.params import GRAVITY, Params, make_params
 from ..presets import PlantPreset, params_kwargs
-from ..rollout import SimConfig, log_every_steps
-from ..schedules import LoadSchedule
+from ..simulation.rollout import SimConfig, log_every_steps
+from ..missions.schedules import LoadSchedule
 from .evaluate import plant_inputs, plant_of
 
 
@@ -30,7 +30,7 @@ CHANGE_KINDS = ("drop", "pickup", "release")
 
 def change_schedules(change_times, masses, residual: float = 0.005, kind: str = "drop", end: float = 75.0,
                      dtype=None):
-    """Batched :class:`~quadload_jax.schedules.LoadSchedule` (leaves (B, 4)) for every carried mass: first a
+    """Batched :class:`~quadload_jax.missions.schedules.LoadSchedule` (leaves (B, 4)) for every carried mass: first a
     baseline (no change), then one member per change time.
 
     ``kind='drop'``: ``m`` until t_c, then ``residual`` (kg; the paper's 0.005 kg stands for "no load");
@@ -146,7 +146,7 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
                log_dt: float = 0.01, band_deg: float = 0.2, dtype=None, plant: PlantPreset | None = None,
                seed: int = 0):
     """Load changes in flight (the controllers are not told): for every controller one batched call
-    (:func:`~quadload_jax.batch.run_batch` with batched schedules) over change time x carried mass, plus a
+    (:func:`~quadload_jax.simulation.batch.run_batch` with batched schedules) over change time x carried mass, plus a
     no-change baseline per mass; ``kind='release'`` detaches the cable at the change time instead (the load
     falls freely to the ground; batched release times, ``inf`` for the baselines; needs the plant's cable
     hybrid or elastic: ValueError for the rigid one, which cannot let go); recovery measured by :func:`recovery_metrics` over ``window`` s after

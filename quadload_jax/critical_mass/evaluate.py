@@ -3,12 +3,12 @@
 
 The mission is the first edge of the paper's square (+x, 2.5 s accelerating, 10 s cruising, 2.5 s braking),
 its profile scaled to a peak acceleration a (edge length 31.25 a m, timing unchanged), then a hover.  Every
-cell is one member of one jitted, vmapped :func:`~quadload_jax.batch.batched_rollout` (plant parameters
+cell is one member of one jitted, vmapped :func:`~quadload_jax.simulation.batch.batched_rollout` (plant parameters
 and missions batched); each run is reduced in the same call to a few scalars and two pass flags
 (:class:`Criterion`).
 
 The plant is a :class:`~quadload_jax.presets.PlantPreset` (default the paper's ideal one): its static
-:class:`~quadload_jax.rollout.PlantModel` goes into the SimConfig, its parameters into every cell's
+:class:`~quadload_jax.simulation.rollout.PlantModel` goes into the SimConfig, its parameters into every cell's
 :class:`~quadload_jax.model.params.Params`, its :class:`~quadload_jax.model.environment.Environment` is shared by every
 cell, and so is the random key ``jax.random.PRNGKey(seed)``: every cell of a search sees the same noise
 sequence (common random numbers), so pass/fail differences between cells come from the cells, not the draws.
@@ -31,13 +31,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model import plant as plant_mod
-from ..batch import batch_params, batched_rollout, hover_states
+from ..simulation.batch import batch_params, batched_rollout, hover_states
 from ..missions.square import SQUARE_DIRECTIONS, Mission, square_mission
 from ..missions.library import (mission_reference, motion_end, peak_acceleration, reference_samples, scale_mission,
                         start_point, total_duration)
 from ..model.params import Params, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs, preset
-from ..rollout import PlantModel, SimConfig, log_every_steps
+from ..simulation.rollout import PlantModel, SimConfig, log_every_steps
 
 #: Edge length per unit peak acceleration with the paper's timing: accel_time (accel_time + cruise), s^2.
 _EDGE_PER_ACCEL = 2.5 * (2.5 + 10.0)

@@ -12,12 +12,12 @@ import math
 import numpy as np
 
 from ..model import plant as plant_mod
-from ..batch import batch_params, hover_states, run_batch, slice_log
-from ..metrics import episodes as mission_episodes
+from ..simulation.batch import batch_params, hover_states, run_batch, slice_log
+from ..simulation.metrics import episodes as mission_episodes
 from ..missions.square import Mission
 from ..model.params import DEFAULT_TOTAL_THRUST, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, params_kwargs
-from ..rollout import SimConfig, log_every_steps
+from ..simulation.rollout import SimConfig, log_every_steps
 from .analytic import PAPER_ACCEL, critical_acceleration, critical_motion_mass, hover_limit, thrust_for_critical_mass
 from .evaluate import plant_inputs, plant_of, scaled_mission
 

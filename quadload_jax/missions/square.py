@@ -7,7 +7,7 @@ Each edge is a rest-to-rest trapezoidal velocity profile: accelerate for ``accel
 ``cruise_time``, decelerate for ``accel_time``; after the last edge the vehicle hovers for
 ``hover_time``.  An optional hover of ``settle_time`` s at ``start`` comes first (the whole profile is
 shifted by it), so the load take-up transient of a controller that knows only m_q is over before the first
-manoeuvre; the metrics ignore it (:func:`quadload_jax.metrics.episodes`).  With the defaults (1.0 m,
+manoeuvre; the metrics ignore it (:func:`quadload_jax.simulation.metrics.episodes`).  With the defaults (1.0 m,
 2.5 s, 10 s) the cruise speed is 0.08 m/s and the acceleration 0.032 m/s^2, as in the paper, whose text
 states 0.5 m per edge but whose profile covers 1.0 m: we keep the profile.  World frame, z up, SI units.
 """

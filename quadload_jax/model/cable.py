@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dynamics, plant
-from ..integrators import rk4_stages
+from .integrators import rk4_stages
 from ..numerics import computed_once
 from .params import Params
 from .plant import PlantAux, State

@@ -27,10 +27,10 @@ Frames, units and the two modes: :mod:`quadload_jax.model.cable`.  One step of l
 
 Branches are ``lax.cond`` (only the taken one runs under plain jit; under ``vmap`` both run and are
 selected, unless ``batch_axis`` names the batch: then a branch runs only in steps where some member takes it,
-:func:`~quadload_jax.integrators.batch_cond`), iteration counts are static: the step jits, vmaps and differentiates.  Gradients do not go
+:func:`~quadload_jax.model.integrators.batch_cond`), iteration counts are static: the step jits, vmaps and differentiates.  Gradients do not go
 through the root iterations: the event time gets the implicit-function derivative ``dtau = -df / f'``
 (:func:`_at_root`).  Every RK4 step and sub-step runs its four stages in a ``lax.scan``
-(:func:`quadload_jax.integrators.rk4_rolled`: the arithmetic of ``rk4_step``, one traced copy of the vector
+(:func:`quadload_jax.model.integrators.rk4_rolled`: the arithmetic of ``rk4_step``, one traced copy of the vector
 field), which keeps the compiled program and its compile time small (about 4x smaller, 2x faster).
 The global error is of fourth order in dt (tests/test_cable.py measures it against an event-driven
 reference: 3.98).
@@ -47,7 +47,7 @@ from jax import lax
 from . import plant
 from .cable import (CableState, cartesian_from_chart, chart_from_cartesian, free_vector_field, ground_contact,
                     sync_chart, tautening_impulse)
-from ..integrators import batch_cond, rk4_rolled, tree_where as _tree_where
+from .integrators import batch_cond, rk4_rolled, tree_where as _tree_where
 from .params import Params
 from .plant import State
 from .wind import safe_norm as _norm
@@ -148,7 +148,7 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
       iterations: Illinois iterations per located event (static int).
       batch_axis: the axis name of an enclosing ``vmap`` over a batch of runs (static; None: none).  With
         it the event location, the slack and taut branches and the rest of the step run only in steps
-        where some member of the batch needs them (:func:`~quadload_jax.integrators.batch_cond`); the
+        where some member of the batch needs them (:func:`~quadload_jax.model.integrators.batch_cond`); the
         results are the same.
 
     Returns:

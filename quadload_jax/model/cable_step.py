@@ -12,7 +12,7 @@ no event.  So :func:`hybrid_physics_step`:
 1. takes the flat step of the member's mode -- the taut one with every stage's tension and the tension at the
    step's end (the vector field at the new state with the inputs and external forces at the step's end: the
    reference's end test), or the free one (:func:`flat_free_step`) with the ground contact -- each only in
-   steps where some member of the batch is in that mode (:func:`~quadload_jax.integrators.batch_cond`);
+   steps where some member of the batch is in that mode (:func:`~quadload_jax.model.integrators.batch_cond`);
 2. asks, per member, whether the reference would do anything else: a tension at the start or the end is
    negative, a taut load ends below the ground, or a slack load ends beyond the cable's length;
 3. runs the reference step on the reference's vector state only in steps where some member needs it, and
@@ -37,7 +37,7 @@ from .cable_events import hybrid_step
 from .dynamics import (FlatConstants, FlatState, Inputs, attitude_trig, cable_offset, components, flat_rk4_step,
                              flat_vector_field, flatten_state, unflatten_state)
 from ..numerics import computed_once
-from ..integrators import batch_cond
+from .integrators import batch_cond
 
 
 class HybridStep(NamedTuple):

@@ -1,7 +1,7 @@
 """The world around the closed loop: sensing noise, wind and external pushes, as one pytree of array
 leaves (:class:`Environment`) the rollout takes beside the plant parameters (docs/model.md, 'Disturbances').
 
-Which of these the rollout uses is static (:class:`~quadload_jax.rollout.PlantModel`); the values here are
+Which of these the rollout uses is static (:class:`~quadload_jax.simulation.rollout.PlantModel`); the values here are
 array leaves, so a batch of environments (wind speeds, noise scales) is a vmap like a batch of load masses.
 """
 
@@ -90,7 +90,7 @@ def external_at(env: Environment, t, gust_velocity) -> External:
 
 
 def run_environment_and_keys(model, environment, key, dtype):
-    """What a rollout of ``model`` (:class:`~quadload_jax.rollout.PlantModel`) draws from: ``(environment,
+    """What a rollout of ``model`` (:class:`~quadload_jax.simulation.rollout.PlantModel`) draws from: ``(environment,
     turbulence key, per-instant key)``.  The environment defaults to perfect sensing in calm air where the
     model reads one; the key to ``PRNGKey(0)``, split into the turbulence filter's initial draw and the key the
     control instants fold their step index into."""

@@ -16,11 +16,11 @@ The modules, in the order a sweep uses them:
 ``python -m quadload_jax.sweep`` is the same command.
 
 ``quadload_jax.sweep`` also re-exports the batch API (:func:`get_controller`, :func:`run_batch`,
-:func:`sweep_load_masses`, ...; defined in :mod:`quadload_jax.batch`, :mod:`quadload_jax.controllers.registry`
+:func:`sweep_load_masses`, ...; defined in :mod:`quadload_jax.simulation.batch`, :mod:`quadload_jax.controllers.registry`
 and :mod:`quadload_jax.paper`), which scripts import from here.
 """
 
-from ..batch import BatchResult, batch_params, hover_states, run_batch, slice_log, sweep_load_masses
+from ..simulation.batch import BatchResult, batch_params, hover_states, run_batch, slice_log, sweep_load_masses
 from ..controllers.registry import controller_family, controller_names, get_controller, with_load_estimate
 from ..paper import PAPER_MASSES
 from .driver import run_sweep

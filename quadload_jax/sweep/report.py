@@ -10,8 +10,8 @@ import sys
 import numpy as np
 
 from ..model import plant
-from ..batch import slice_log
-from ..metrics import METRIC_NAMES
+from ..simulation.batch import slice_log
+from ..simulation.metrics import METRIC_NAMES
 from ..paper import print_tables
 from .grid import LOAD_MASS, SEED
 from .runner import ChunkRunner, local_devices
@@ -62,7 +62,7 @@ def seeds_summary(rows, spec: SweepSpec):
     Returns:
       ``(summary_rows, cols)``: the group columns (:func:`group_columns`; grid values as exact reprs), ``n``
       (seeds), ``fatal_fraction`` (share of seeds with a fatal status bit), then for every metric of
-      :data:`~quadload_jax.metrics.METRIC_NAMES` ``<metric>_mean``, ``_std`` (the sample standard deviation,
+      :data:`~quadload_jax.simulation.metrics.METRIC_NAMES` ``<metric>_mean``, ``_std`` (the sample standard deviation,
       ddof = 1; 0 for one seed), ``_min``, ``_max`` over all seeds, fatal ones included (a non-finite metric
       makes its statistics non-finite).
     """

@@ -14,7 +14,7 @@ Precision is the spec's: every array is built in :meth:`SweepSpec.dtype`; a floa
 mode, which the caller (the command line, or a Ray worker's environment) turns on.
 
 The plant is the spec's preset (:mod:`quadload_jax.presets`): its parameters (``params_kwargs``), its
-static :class:`~quadload_jax.rollout.PlantModel` for the controller's period (a feature compiled in when a
+static :class:`~quadload_jax.simulation.rollout.PlantModel` for the controller's period (a feature compiled in when a
 grid axis reaches it: a motor time constant, wind speed or noise scale > 0) and its
 :class:`~quadload_jax.model.environment.Environment`, batched over the members only when a wind-speed or
 noise-scale axis varies it.  A model other than the ideal one gets a ``jax.random.PRNGKey(seed)`` per
@@ -31,20 +31,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import executables
+from ..simulation import executables
 from ..model import plant
-from ..batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch
+from ..simulation.batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch
 from ..controllers.common import Observation, prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
-from ..gains_io import dict_to_gains
-from ..metrics import episodes as mission_episodes, online_init
+from ..controllers.gains_io import dict_to_gains
+from ..simulation.metrics import episodes as mission_episodes, online_init
 from ..missions.square import square_mission
 from ..missions.spec import parse_mission
 from ..missions.library import mission_reference, peak_acceleration, scale_mission, start_point, start_yaw
 from ..paper import result_fields
 from ..model.params import Params, make_params, max_total_thrust, rotor_speed_for_thrust
 from ..presets import environment_of, model_of, params_kwargs
-from ..rollout import SimConfig
+from ..simulation.rollout import SimConfig
 from ..model.sensing import scale_noise
 from ..model.wind import with_mean_speed
 from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, NOISE_SCALE, PEAK_ACCEL,
@@ -366,7 +366,7 @@ class ChunkRunner:
     def compile(self, *, shrink: bool = True, store: bool = True) -> float:
         """Compile for the batch shape; with ``shrink``, halve it while the compiled program's memory
         analysis exceeds the budget (per device); ``store``: through the on-disk store of programs
-        (:mod:`quadload_jax.executables`).  Returns the compile time, s."""
+        (:mod:`quadload_jax.simulation.executables`).  Returns the compile time, s."""
         t0 = time.perf_counter()
         while True:
             key = self._cache_key()

@@ -1,10 +1,10 @@
-"""Scenario sweeps: pickup, set-down and release (:mod:`quadload_jax.scenarios`) over load mass x scenario
+"""Scenario sweeps: pickup, set-down and release (:mod:`quadload_jax.missions.load_handling`) over load mass x scenario
 parameter (climb rate, or release time) x cable length x seed, batched, chunked and resumable.
 
 Every member is one closed loop of its own scenario: its mission (the vertical profile, or the square),
 its start (the load resting on the ground below the vehicle, slack; or hanging taut) and, for ``release``,
-its release time, all batched in one jitted, vmapped :func:`~quadload_jax.batch.batched_rollout` per chunk.
-Each run is reduced in the same call to :func:`~quadload_jax.scenarios.scenario_metrics` (peak tension,
+its release time, all batched in one jitted, vmapped :func:`~quadload_jax.simulation.batch.batched_rollout` per chunk.
+Each run is reduced in the same call to :func:`~quadload_jax.missions.load_handling.scenario_metrics` (peak tension,
 peak jerk impulse, lift-off, touchdown, peak swing, slack share, load height), the tracking error and the
 status; the logged series are not kept.  World frame z up, ground z = 0, SI units.
 
@@ -33,16 +33,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model import plant as plant_mod
-from ..batch import batched_rollout
+from ..simulation.batch import batched_rollout
 from ..controllers.common import prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
-from ..gains_io import dict_to_gains
+from ..controllers.gains_io import dict_to_gains
 from ..io import csv_text
 from ..missions.square import mission_duration
 from ..model.params import make_params
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs
-from ..rollout import SimConfig, log_every_steps
-from ..scenarios import SCENARIO_METRICS, Scenario, scenario_metrics, scenario_setup
+from ..simulation.rollout import SimConfig, log_every_steps
+from ..missions.load_handling import SCENARIO_METRICS, Scenario, scenario_metrics, scenario_setup
 from .spec import plant_from_json, plant_to_json
 from .store import MANIFEST as SWEEP_MANIFEST
 from .store import (SweepError, bad_chunk, check_chunk_file, checked_write, chunk_folder, file_record, hold_lock,
@@ -113,7 +113,7 @@ class ScenarioSweep(NamedTuple):
 
 
 def member_scenario(sweep: ScenarioSweep, value: float) -> Scenario:
-    """The member's :class:`~quadload_jax.scenarios.Scenario`: the sweep's options with the swept one set."""
+    """The member's :class:`~quadload_jax.missions.load_handling.Scenario`: the sweep's options with the swept one set."""
     key, _ = SCENARIO_AXIS[sweep.scenario]
     return Scenario(sweep.scenario, {**sweep.options, key: float(value)})
 

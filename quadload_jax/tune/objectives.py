@@ -1,6 +1,6 @@
 """Objectives that need no surrogate: smooth means over the logged samples (tracking RMS, swing RMS,
 control effort).  Each is its own true metric up to a gradient-safe epsilon, so the tuner's value and the
-judged value agree (tests compare them with :func:`quadload_jax.metrics.compute_metrics`).
+judged value agree (tests compare them with :func:`quadload_jax.simulation.metrics.compute_metrics`).
 
 All take one run's log (leading time axis only; vmap for batches) and the static index of the first sample
 the metrics count (``start``: the mission's settle hover is skipped, as in ``metrics.compute_metrics``).
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..surrogates import rotor_forces_cmd
+from .surrogates import rotor_forces_cmd
 
 _EPS_M = 1e-9  # m, inside the square roots (gradient-safe at zero error)
 

@@ -23,8 +23,8 @@ from ..missions.library import total_duration
 from ..paper import PAPER_MASSES
 from ..model.params import Params, make_params
 from ..presets import PlantPreset, environment_of, is_stochastic, measurement_stds, model_of, params_kwargs
-from ..rollout import SimConfig
-from ..surrogates import Temperatures
+from ..simulation.rollout import SimConfig
+from .surrogates import Temperatures
 from .parametrisation import multipliers
 from .problem import GRADIENT_MODES, Problem, TuneSpec, cached_controller, check_spec
 from .robust import check_model, member_overrides, tuning_sequences

@@ -3,14 +3,14 @@ and its value and gradient, jitted once per static setting.
 
     J(theta) = sum_k w_k R_k( f_k(theta, m_i) / ref_k )  +  rho_tilt mean_i P_tilt  +  rho_sat mean_i P_sat
 
-``f_k`` the surrogate (:mod:`quadload_jax.surrogates`) of objective k on the run with load mass m_i;
+``f_k`` the surrogate (:mod:`quadload_jax.tune.surrogates`) of objective k on the run with load mass m_i;
 (the RMS objectives ``e_rms``, ``swing`` and ``effort`` are smooth already: :mod:`.objectives`);
 ``ref_k`` its robust aggregate at theta = 0, so J = sum w_k at the base gains (up to the soft-max bias) and
 the weights are dimensionless; ``R_k`` the aggregate over the masses, 'mean' or 'worst' (a soft maximum at
 relative temperature ``robust_temperature``, bias <= T log n).  The penalties keep the constraints: tilt
 within 6 deg and no rotor saturation on the commanded thrusts.
 
-The runs are :func:`quadload_jax.batch.batched_rollout` (the rollout vmapped over the masses), so the
+The runs are :func:`quadload_jax.simulation.batch.batched_rollout` (the rollout vmapped over the masses), so the
 gradient goes through the whole closed loop: forward mode (``jax.jacfwd``) needs no stored trajectory and,
 with a handful of parameters, costs less than reverse mode (``jax.value_and_grad``), whose memory grows
 linearly with the horizon (measurements in ``docs/autotuning.md``).  The precision is the dtype of the plant
@@ -32,13 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import numerics
-from ..batch import batch_params, batched_rollout, hover_states
+from ..simulation.batch import batch_params, batched_rollout, hover_states
 from ..controllers.registry import REGISTRY, controller_family, controller_options, get_controller
-from ..metrics import Episodes, compute_metrics, episodes as mission_episodes
+from ..simulation.metrics import Episodes, compute_metrics, episodes as mission_episodes
 from ..missions.square import Mission
 from ..model.params import Params
-from ..rollout import SimConfig
-from ..surrogates import SurrogateWindows, Temperatures, soft_max, surrogate_metrics, windows_for
+from ..simulation.rollout import SimConfig
+from .surrogates import SurrogateWindows, Temperatures, soft_max, surrogate_metrics, windows_for
 from .objectives import smooth_objectives
 from .parametrisation import default_params, expand_params, gains_from_theta, overlapping, param_sets, parameter_names
 
@@ -56,7 +56,7 @@ OBJECTIVES = {
 
 
 #: Gradient modes of :meth:`Problem.value_and_grad`: forward (``jax.jacfwd``), reverse (``jax.grad``) and
-#: checkpoint (reverse mode recomputing each log interval: :attr:`~quadload_jax.rollout.SimConfig.checkpoint`).
+#: checkpoint (reverse mode recomputing each log interval: :attr:`~quadload_jax.simulation.rollout.SimConfig.checkpoint`).
 GRADIENT_MODES = ("forward", "reverse", "checkpoint")
 
 
@@ -243,7 +243,7 @@ class Problem:
       masses: load masses, kg.
       base_params: plant parameters (the load mass is overridden per run).
       mission: the reference mission.
-      config: :class:`~quadload_jax.rollout.SimConfig` of the tuning horizon (its ``model`` the plant's).
+      config: :class:`~quadload_jax.simulation.rollout.SimConfig` of the tuning horizon (its ``model`` the plant's).
       base_gains: starting gains (default: Table 2 for ``spec.controller``), theta = 0.
       environment: :class:`~quadload_jax.model.environment.Environment` shared by the runs (None: perfect
         sensing, calm air).

@@ -23,16 +23,16 @@ from ..model import plant as plant_mod
 import jax
 import jax.numpy as jnp
 
-from ..batch import batch_params, hover_states, run_batch, sweep_load_masses
+from ..simulation.batch import batch_params, hover_states, run_batch, sweep_load_masses
 from ..controllers.registry import REGISTRY
-from ..gains_io import save_gains
+from ..controllers.gains_io import save_gains
 from ..io import write_csv
-from ..metrics import METRIC_NAMES, episodes as mission_episodes
+from ..simulation.metrics import METRIC_NAMES, episodes as mission_episodes
 from ..missions.square import Mission
 from ..missions.library import total_duration
 from ..model.params import Params
 from ..presets import PlantPreset, environment_of, measurement_stds, model_of
-from ..rollout import SimConfig
+from ..simulation.rollout import SimConfig
 from .optimise import TuneResult
 from .parametrisation import multipliers
 from .problem import cached_controller

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .options import finite_number
+from ..options import finite_number
 
 #: One-line summary for the CLI's --help.
 SCHEDULE_HELP = ("load mass against time, the controller not told (overrides --load-mass): 'M' constant kg; "

@@ -1,5 +1,5 @@
 """Mission metrics (the paper's Sec. 4.2 and robust variants; docs/model.md, 'Metrics'), computed from a
-:class:`~quadload_jax.rollout.Log`.
+:class:`~quadload_jax.simulation.rollout.Log`.
 
 All functions are pure ``jnp`` over one run's log (vmap them for batches).  Episode boundaries come from
 the mission's timing and are static (Python floats), see :func:`episodes`.
@@ -45,9 +45,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .missions.square import (Mission, maneuver_starts, phase_changes, quasi_static_swing,
+from ..missions.square import (Mission, maneuver_starts, phase_changes, quasi_static_swing,
                       quasi_static_tilt)
-from .missions.library import phase_times, total_duration
+from ..missions.library import phase_times, total_duration
 
 METRIC_NAMES = (
     "e_max_m",

@@ -45,7 +45,7 @@ from functools import lru_cache
 import jax
 import numpy as np
 
-from .io import atomic_write, remove_stale_temporaries
+from ..io import atomic_write, remove_stale_temporaries
 
 #: Format of an entry; a different one is never loaded.
 FORMAT = 2

@@ -1,6 +1,6 @@
 """The rollout's static settings and its result types: :class:`PlantModel` (which parts of the real vehicle
 are compiled in), :class:`SimConfig` (step, duration, logging), :class:`Log` and
-:class:`RolloutResult` (re-exported by :mod:`quadload_jax.rollout`, where they are documented in use)."""
+:class:`RolloutResult` (re-exported by :mod:`quadload_jax.simulation.rollout`, where they are documented in use)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .model import plant
+from ..model import plant
 
 #: The cable models ``PlantModel.cable`` knows (static): the paper's rigid rod, the hybrid taut/slack
 #: cable (:func:`quadload_jax.model.cable_events.hybrid_step`), the elastic one (:func:`quadload_jax.model.cable.elastic_step`).

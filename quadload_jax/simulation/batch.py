@@ -1,7 +1,7 @@
 """Batches of closed loops: the rollout vmapped over a leading batch axis of plant parameters (load masses,
 cable lengths, thrust limits) and, optionally, of gains, missions and load schedules.
 
-:func:`batched_rollout` is the one vmap of :func:`~quadload_jax.rollout.rollout` (unjitted, so a tuner can
+:func:`batched_rollout` is the one vmap of :func:`~quadload_jax.simulation.rollout.rollout` (unjitted, so a tuner can
 differentiate through it inside its own jitted step); :func:`run_batch` is it jitted, the entry point of
 sweeps and the critical-mass search.  Static options are keyword-only.
 """
@@ -14,16 +14,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import plant
-from .controllers.registry import with_load_estimate
+from ..model import plant
+from ..controllers.registry import with_load_estimate
 from .metrics import Episodes, episodes as mission_episodes
-from .missions.square import Mission
-from .missions.library import start_point, start_yaw
-from .model.params import Params
+from ..missions.square import Mission
+from ..missions.library import start_point, start_yaw
+from ..model.params import Params
 from .rollout import SimConfig, rollout
 
 #: The name of the batch axis of :func:`batched_rollout`'s vmap (the hybrid cable counts its members' events
-#: over it, :func:`quadload_jax.integrators.batch_cond`).
+#: over it, :func:`quadload_jax.model.integrators.batch_cond`).
 BATCH_AXIS = "batch"
 
 
@@ -81,7 +81,7 @@ class BatchResult(NamedTuple):
 
     Attributes:
       metrics: dict of (B,) arrays (None without episodes).  status: (B,) int32 bitmask.
-      log: :class:`~quadload_jax.rollout.Log` with leading (B, n_log), or None (``keep_log=False``).
+      log: :class:`~quadload_jax.simulation.rollout.Log` with leading (B, n_log), or None (``keep_log=False``).
     """
 
     metrics: Any
@@ -113,7 +113,7 @@ def batched_rollout(
     release_time=None,
     batch_release: bool = False,
 ) -> BatchResult:
-    """vmap of :func:`~quadload_jax.rollout.rollout` over a leading batch axis (pure, unjitted).
+    """vmap of :func:`~quadload_jax.simulation.rollout.rollout` over a leading batch axis (pure, unjitted).
 
     ``init_state`` carries the batch axis on every leaf, ``params`` on every leaf or on some (the others
     shared: :func:`params_axes`); ``gains``, ``mission``,

@@ -23,26 +23,26 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .model import draws
-from .controllers.common import Controller, Observation
-from .controllers.laws import VIA_APPLY, FlatObservation
-from .model.cable_step import hybrid_physics_step, taut_load
-from .model.dynamics import (Inputs, attitude_trig, components, flat_constants, flat_rk4_step, flatten_state,
-                             forces_to_inputs, forces_to_speeds, unflatten_state)
+from ..model import draws
+from ..controllers.common import Controller, Observation
+from ..controllers.laws import VIA_APPLY, FlatObservation
+from ..model.cable_step import hybrid_physics_step, taut_load
+from ..model.dynamics import (Inputs, attitude_trig, components, flat_constants, flat_rk4_step, flatten_state,
+                              forces_to_inputs, forces_to_speeds, unflatten_state)
 from .metrics import online_finalize, online_init, online_update
-from .missions.library import mission_reference
-from .missions.square import Mission
-from .model import plant
-from .model.cable import CableParams, CableState, elastic_step, elastic_vector_field, make_cable_params, \
+from ..missions.library import mission_reference
+from ..missions.square import Mission
+from ..model import plant
+from ..model.cable import CableParams, CableState, elastic_step, elastic_vector_field, make_cable_params, \
     taut_cable_state
-from .model.environment import Environment, external_at, external_scalars, run_environment_and_keys
-from .model.sensing import delay_init, delay_swap, measure_scalars
-from .model.params import Params
-from .model.rotors import MIXERS, clip_forces, motor_speed, priority_forces, speeds_from_forces, stage_inputs
-from .model.wind import turbulence_constants, turbulence_gust_step, turbulence_init, turbulence_velocity
-from .numerics import computed_once, finite_once, per_member
-from .schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
-from .rollout_types import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
+from ..model.environment import Environment, external_at, external_scalars, run_environment_and_keys
+from ..model.sensing import delay_init, delay_swap, measure_scalars
+from ..model.params import Params
+from ..model.rotors import MIXERS, clip_forces, motor_speed, priority_forces, speeds_from_forces, stage_inputs
+from ..model.wind import turbulence_constants, turbulence_gust_step, turbulence_init, turbulence_velocity
+from ..numerics import computed_once, finite_once, per_member
+from ..missions.schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
+from .records import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
                             SimConfig, log_every_steps)
 
 
@@ -431,12 +431,12 @@ def rollout(
     """Simulate the closed loop from ``init_state`` for ``config.duration`` seconds.
 
     Pure and unjitted (jit it, or use :func:`simulate`; vmap it for batches, see
-    :mod:`quadload_jax.batch`).  ``params``/``gains``/``mission``/``init_state``/``load_schedule``/
+    :mod:`quadload_jax.simulation.batch`).  ``params``/``gains``/``mission``/``init_state``/``load_schedule``/
     ``environment``/``key`` are pytrees of arrays; ``controller``, ``config``, ``episodes``, ``keep_log`` and
     ``band_deg`` are static.
 
     Args:
-      episodes: :class:`~quadload_jax.metrics.Episodes` of the mission; when given, the metrics are
+      episodes: :class:`~quadload_jax.simulation.metrics.Episodes` of the mission; when given, the metrics are
         accumulated online in the carry (memory independent of the number of steps).
       keep_log: return the logged series (False: only status, final state and online metrics).
       band_deg: stabilisation band of the online metrics, deg.
@@ -454,9 +454,9 @@ def rollout(
         synced (:func:`~quadload_jax.model.cable.slack_cable_state`).
       release_time: s; with a hybrid or elastic cable the cable is detached from this time on (the load
         falls freely; None: never).
-      batch_axis: the axis name of an enclosing ``vmap`` over runs (:func:`~quadload_jax.batch.batched_rollout`
+      batch_axis: the axis name of an enclosing ``vmap`` over runs (:func:`~quadload_jax.simulation.batch.batched_rollout`
         gives it): the hybrid cable then runs its event machinery only in steps where a member of the
-        batch needs it (same results, :func:`~quadload_jax.integrators.batch_cond`).  None: no named batch.
+        batch needs it (same results, :func:`~quadload_jax.model.integrators.batch_cond`).  None: no named batch.
 
     Returns:
       :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at

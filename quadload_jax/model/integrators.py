@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .numerics import computed_once
+from ..numerics import computed_once
 
 
 def _axpy(a, x, y):
@@ -22,7 +22,7 @@ def batch_cond(pred, true_fn, false_fn, axis_name=None, all_branch=True):
 
     Under ``jax.vmap`` a ``lax.cond`` on a batched predicate becomes a select: both branches run for
     every member, every step.  With ``axis_name`` (the name the enclosing ``vmap`` was given, e.g.
-    :data:`quadload_jax.batch.BATCH_AXIS`) the members' predicates are counted over the batch
+    :data:`quadload_jax.simulation.batch.BATCH_AXIS`) the members' predicates are counted over the batch
     (``lax.psum``, an unbatched scalar) and one of three branches really runs: ``false_fn`` only when no
     member needs ``true_fn``, ``true_fn`` only when all do, and both, selected per member, when the batch
     is mixed (``all_branch=False``: no separate all-true branch, the mixed one serves; a smaller program

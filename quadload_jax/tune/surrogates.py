@@ -1,6 +1,6 @@
 """Differentiable surrogates of the mission metrics, each beside the true (non-smooth) metric it stands for.
 
-The true metrics (:mod:`quadload_jax.metrics`) are maxima, argmaxima and first/last crossing times of
+The true metrics (:mod:`quadload_jax.simulation.metrics`) are maxima, argmaxima and first/last crossing times of
 logged samples: piecewise constant or kinked in the gains, so their gradient is zero or undefined almost
 everywhere.  The surrogates replace every hard operation by a temperature-scaled smooth one and converge
 to the true metric as the temperatures go to zero (``tests/test_surrogates.py`` checks that on real logs).
@@ -21,7 +21,7 @@ Surrogates (``T_a`` = ``Temperatures.angle_deg``, ``T_x`` = ``Temperatures.extre
 
 * ``e_max``: ``soft_max`` over the log of the horizontal error ``sqrt(e_x^2 + e_y^2 + eps^2)`` (eps =
   1e-9 m keeps the gradient finite at zero error; it adds at most eps to the value).
-* ``t_smax`` (the paper's definition, :func:`quadload_jax.metrics.compute_metrics`): per episode window
+* ``t_smax`` (the paper's definition, :func:`quadload_jax.simulation.metrics.compute_metrics`): per episode window
   with samples y_j = |angle_j| (deg) and g_j = y_j - band, the true time is dt * #{j < r} where r is the
   first sample at or after the (first) peak p with g_r <= 0, and 0 if max g <= 0.  Exactly,
   ``j < r  <=>  min_{k <= j} max(g_k, c_k) > 0`` with ``c_k = max_{l > k} y_l - max_{l <= k} y_l``
@@ -42,9 +42,9 @@ Surrogates (``T_a`` = ``Temperatures.angle_deg``, ``T_x`` = ``Temperatures.extre
   (true value with relu and the hard max).  Only the logged samples are seen (every ``log_every``
   physics steps), as everything else here.
 
-Window boundaries are static: they come from :func:`quadload_jax.metrics.episodes` and the static log
+Window boundaries are static: they come from :func:`quadload_jax.simulation.metrics.episodes` and the static log
 sample times ``i * log_every * dt`` (:func:`sample_times`), reproduced with the comparisons that
-:mod:`quadload_jax.metrics` applies to ``log.t`` (``t0 <= t < t1``).  Windows are assumed to start on a
+:mod:`quadload_jax.simulation.metrics` applies to ``log.t`` (``t0 <= t < t1``).  Windows are assumed to start on a
 sample (true for the square mission at 10 ms logging); otherwise the offset to the first sample is added.
 
 Which metric to tune: ``docs/autotuning.md`` (and docs/model.md, 'Metrics', for why the paper's
@@ -60,10 +60,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .metrics import Episodes, episodes as mission_episodes
-from .missions.square import quasi_static_tilt
-from .model.params import SMALL_ANGLE_LIMIT_DEG
-from .model.rotors import inputs_to_rotor_forces
+from ..simulation.metrics import Episodes, episodes as mission_episodes
+from ..missions.square import quasi_static_tilt
+from ..model.params import SMALL_ANGLE_LIMIT_DEG
+from ..model.rotors import inputs_to_rotor_forces
 
 _DEG = 180.0 / math.pi
 _EPS_NORM_M = 1e-9  # m, inside sqrt(e_x^2 + e_y^2 + eps^2)
@@ -190,7 +190,7 @@ class Window(NamedTuple):
 
 
 class SurrogateWindows(NamedTuple):
-    """Static (hashable) window indices of :class:`~quadload_jax.metrics.Episodes` on a log grid.
+    """Static (hashable) window indices of :class:`~quadload_jax.simulation.metrics.Episodes` on a log grid.
 
     ``roll``/``pitch``: the paper's t_smax episodes; ``roll_rel``/``pitch_rel``: the relative-tilt
     windows (every change of the reference acceleration); ``dt``: log sample spacing, s.
@@ -451,7 +451,7 @@ def surrogate_metrics(log, windows: SurrogateWindows, params, band_deg=0.2,
 def true_counterparts(log, windows: SurrogateWindows, params, band_deg=0.2) -> dict:
     """The surrogates at zero temperature (hard max, step indicators): what each one converges to.
 
-    For the settling times these equal :func:`quadload_jax.metrics.compute_metrics`' values when the
+    For the settling times these equal :func:`quadload_jax.simulation.metrics.compute_metrics`' values when the
     windows start on samples (tests check it against the true metrics themselves).
     """
     return surrogate_metrics(log, windows, params, band_deg, Temperatures(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))

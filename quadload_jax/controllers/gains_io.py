@@ -24,9 +24,9 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from .controllers.registry import REGISTRY, file_families
-from .io import atomic_write
-from .options import read_limited
+from .registry import REGISTRY, file_families
+from ..io import atomic_write
+from ..options import read_limited
 
 FORMAT = "quadload-gains"
 VERSION = 1

@@ -27,11 +27,11 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .model import plant
-from .model.cable import slack_cable_state, taut_cable_state
-from .missions.square import square_mission
-from .options import MAX_RUN_TIME, parse_options
-from .model.params import Params
+from ..model import plant
+from ..model.cable import slack_cable_state, taut_cable_state
+from .square import square_mission
+from ..options import MAX_RUN_TIME, parse_options
+from ..model.params import Params
 
 SCENARIOS = ("pickup", "setdown", "release")
 _DEFAULTS = {"pickup": {"rate": 0.5, "height": 1.0}, "setdown": {"rate": 0.3, "height": 1.0},
@@ -111,7 +111,7 @@ SCENARIO_METRICS = ("peak_tension_n", "peak_impulse_ns", "lift_off_s", "touchdow
 
 
 def scenario_metrics(log, lift_height: float = 0.01) -> dict:
-    """Metrics of one logged run (a :class:`~quadload_jax.rollout.Log` of NumPy or JAX arrays, no batch axis;
+    """Metrics of one logged run (a :class:`~quadload_jax.simulation.rollout.Log` of NumPy or JAX arrays, no batch axis;
     pure ``jnp``, so it traces under jit and vmaps over a batch of logs; 0-d arrays):
 
     * ``peak_tension_n``: the largest cable tension, N: of every physics step where the log has
