@@ -119,3 +119,17 @@ def finite_number(text: str, what: str) -> float:
     if not math.isfinite(v):
         raise ValueError(f"{what} must be finite, got {v}")
     return v
+
+
+def whole_number(text: str, error, not_whole: str, low: int, too_small, high: int, too_large) -> int:
+    """``int(text)`` within ``low .. high``; otherwise ``error`` (an exception class) with the message
+    ``not_whole`` (not a whole number), ``too_small(n)`` (below ``low``) or ``too_large(n)`` (above ``high``)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise error(not_whole) from None
+    if n < low:
+        raise error(too_small(n))
+    if n > high:
+        raise error(too_large(n))
+    return n

@@ -82,6 +82,13 @@ def _fmt(v, spec):
     return format(v, spec) if v is not None else "-"
 
 
+def _print_rows(masses, ctrls, by, paper_table, cells_of, width: int, file) -> None:
+    """One table row per load mass: ``cells_of(row, paper value)`` for each controller, right-aligned in ``width``."""
+    for m in masses:
+        cells = [x for c in ctrls for x in cells_of(by[(c, m)], _paper_value(paper_table, m, c))]
+        print(f"  {m:8.4g} " + "".join(f"{x:>{width}s}" for x in cells), file=file)
+
+
 def print_tables(rows, file=None):
     """Tables 3 and 4, ours beside the paper's (paper values only for the paper's masses), then our own:
     altitude error and relative-tilt settling; t_smax per axis and the load-swing metrics.  Table 4 shows
@@ -94,28 +101,24 @@ def print_tables(rows, file=None):
     bad = lambda r: "!" if r["status"] & plant.STATUS_FATAL else " "  # noqa: E731
     print("\nTable 3: maximum horizontal tracking error e_max (mm), ours | paper", file=file)
     print("  m_L (kg) " + "".join(f"{c:>22s}" for c in ctrls), file=file)
-    for m in masses:
-        cells = []
-        for c in ctrls:
-            r = by[(c, m)]
-            paper = _paper_value(PAPER_TABLE3, m, c)
-            cells.append(f"{r['e_max_m'] * 1e3:10.2f}{bad(r)}| {_fmt(paper and paper * 1e3, '6.1f'):>6s}")
-        print(f"  {m:8.4g} " + "".join(f"{x:>22s}" for x in cells), file=file)
+
+    def e_max_cells(r, paper):
+        return [f"{r['e_max_m'] * 1e3:10.2f}{bad(r)}| {_fmt(paper and paper * 1e3, '6.1f'):>6s}"]
+
+    _print_rows(masses, ctrls, by, PAPER_TABLE3, e_max_cells, 22, file)
     print("\nTable 4: Phi_max = max |roll| and Theta_max = max |pitch| (deg), t_smax (s, paper's definition, the\n"
           "largest over the roll and the pitch episodes), ours | paper (the paper's Phi_max is roll; no pitch given)",
           file=file)
     heads = ("Phi_max (roll)", "Theta_max (pitch)", "t_smax")
     print("  m_L (kg) " + "".join(f"{c:>54s}" for c in ctrls), file=file)
     print("           " + "".join(f"{h:>18s}" for _ in ctrls for h in heads), file=file)
-    for m in masses:
-        cells = []
-        for c in ctrls:
-            r = by[(c, m)]
-            paper = _paper_value(PAPER_TABLE4, m, c)
-            cells.append(f"{r['phi_max_deg']:8.3f}{bad(r)}| {_fmt(paper and paper[0], '5.2f'):>5s}")
-            cells.append(f"{r['theta_max_deg']:8.3f}{bad(r)}| {'-':>5s}")
-            cells.append(f"{r['t_smax_s']:8.2f}{bad(r)}| {_fmt(paper and paper[1], '5.2f'):>5s}")
-        print(f"  {m:8.4g} " + "".join(f"{x:>18s}" for x in cells), file=file)
+
+    def attitude_cells(r, paper):
+        return [f"{r['phi_max_deg']:8.3f}{bad(r)}| {_fmt(paper and paper[0], '5.2f'):>5s}",
+                f"{r['theta_max_deg']:8.3f}{bad(r)}| {'-':>5s}",
+                f"{r['t_smax_s']:8.2f}{bad(r)}| {_fmt(paper and paper[1], '5.2f'):>5s}"]
+
+    _print_rows(masses, ctrls, by, PAPER_TABLE4, attitude_cells, 18, file)
     _ours_table(
         "Also (ours only): altitude error e_max_z (mm) and t_settle_rel (s, relative-tilt settling, docs/model.md)",
         (("e_z", "e_max_z_m", 1e3, ".1f"), ("t_rel", "t_settle_rel_s", 1.0, ".2f")), ctrls, masses, by, bad, file)

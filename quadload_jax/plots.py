@@ -106,33 +106,48 @@ def save_figure(fig, path, dpi: int = 110) -> str:
 
 def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     """Analogues of the paper's Figs. 5-11 for several controllers at one load mass; returns the paths."""
-    paths = []
     first = next(iter(logs.values()))
-    t_ref = np.asarray(first.t)
     tag = f"m_L = {load_mass:g} kg"
+    return [
+        _two_panel(logs, out_dir, tag, "fig05_position.png", "Fig. 5: position", ("x (m)", "y (m)"),
+                   lambda L: np.asarray(L.quad_pos), ref=np.asarray(first.ref_pos)),
+        _acceleration_figure(logs, out_dir, tag),
+        _error_figure(logs, out_dir, tag),
+        _two_panel(logs, out_dir, tag, "fig08_roll_pitch.png", "Fig. 8: attitude",
+                   ("roll phi (deg)", "pitch theta (deg)"), lambda L: np.degrees(np.asarray(L.euler))),
+        _trajectory_figure(logs, out_dir, tag),
+        _two_panel(logs, out_dir, tag, "fig10_relative_load_position.png", "Fig. 10: relative load position",
+                   ("r (mm)", "s (mm)"), lambda L: np.asarray(L.cable), scale=1e3),
+        _path_figure(logs, out_dir, tag),
+    ]
 
-    def two_panel(fname, title, ylabel, series, ref=None, scale=1.0):
-        fig = new_figure(figsize=(12, 4.2))
-        axes = fig.subplots(1, 2)
-        for col, axname in enumerate(("x", "y") if ref is not None or "position" in title else ("a", "b")):
-            ax = axes[col]
-            if ref is not None:
-                ax.plot(t_ref, ref[:, col] * scale, "k:", lw=1.5, label="reference")
-            for i, (label, log) in enumerate(logs.items()):
-                ax.plot(np.asarray(log.t), series(log)[:, col] * scale, _STYLES[i % 4], lw=1, label=label)
-            ax.set_xlabel("time (s)")
-            ax.set_ylabel(ylabel[col])
-            ax.grid(True, alpha=0.3)
-            ax.legend(fontsize=8)
-        fig.suptitle(f"{title}, {tag}")
-        paths.append(save_figure(fig, os.path.join(out_dir, fname)))
 
-    two_panel("fig05_position.png", "Fig. 5: position", ("x (m)", "y (m)"), lambda L: np.asarray(L.quad_pos),
-              ref=np.asarray(first.ref_pos))
-    # Fig. 6: acceleration (x), desired vs actual, from the logged velocity
+def _two_panel(logs, out_dir, tag, fname, title, ylabel, series, ref=None, scale=1.0) -> str:
+    """Two panels (x/y or a/b) of ``series(log)[:, col] * scale`` over time for every run, with the
+    first run's ``ref`` (n, >= 2) if given; written to ``out_dir/fname``, returns the path."""
+    t_ref = np.asarray(next(iter(logs.values())).t)
+    fig = new_figure(figsize=(12, 4.2))
+    axes = fig.subplots(1, 2)
+    for col, axname in enumerate(("x", "y") if ref is not None or "position" in title else ("a", "b")):
+        ax = axes[col]
+        if ref is not None:
+            ax.plot(t_ref, ref[:, col] * scale, "k:", lw=1.5, label="reference")
+        for i, (label, log) in enumerate(logs.items()):
+            ax.plot(np.asarray(log.t), series(log)[:, col] * scale, _STYLES[i % 4], lw=1, label=label)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(ylabel[col])
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{title}, {tag}")
+    return save_figure(fig, os.path.join(out_dir, fname))
+
+
+def _acceleration_figure(logs, out_dir, tag) -> str:
+    """Fig. 6: the desired x acceleration against each run's, from the logged velocity (m/s^2)."""
+    first = next(iter(logs.values()))
     fig = new_figure(figsize=(8, 4))
     ax = fig.subplots()
-    ax.plot(t_ref, np.asarray(first.ref_acc)[:, 0], "k:", lw=1.5, label="desired")
+    ax.plot(np.asarray(first.t), np.asarray(first.ref_acc)[:, 0], "k:", lw=1.5, label="desired")
     for i, (label, log) in enumerate(logs.items()):
         t = np.asarray(log.t)
         acc = np.gradient(np.asarray(log.quad_vel)[:, 0], t)
@@ -143,8 +158,12 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"Fig. 6: acceleration profile, {tag}")
-    paths.append(save_figure(fig, os.path.join(out_dir, "fig06_acceleration.png")))
-    # Fig. 7: errors, one row per controller + the desired acceleration
+    return save_figure(fig, os.path.join(out_dir, "fig06_acceleration.png"))
+
+
+def _error_figure(logs, out_dir, tag) -> str:
+    """Fig. 7: x/y position errors (mm), one row per run, and the desired acceleration below."""
+    first = next(iter(logs.values()))
     n = len(logs)
     fig = new_figure(figsize=(12, 2.4 * (n + 1)))
     axes = fig.subplots(n + 1, 2, sharex=True)
@@ -156,15 +175,16 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
             axes[i, col].set_ylabel(f"{label}: {axname} error (mm)")
             axes[i, col].grid(True, alpha=0.3)
     for col, axname in enumerate("xy"):
-        axes[n, col].plot(t_ref, np.asarray(first.ref_acc)[:, col], "k", lw=1)
+        axes[n, col].plot(np.asarray(first.t), np.asarray(first.ref_acc)[:, col], "k", lw=1)
         axes[n, col].set_ylabel(f"desired {axname} acc (m/s$^2$)")
         axes[n, col].set_xlabel("time (s)")
         axes[n, col].grid(True, alpha=0.3)
     fig.suptitle(f"Fig. 7: position errors, {tag}")
-    paths.append(save_figure(fig, os.path.join(out_dir, "fig07_position_error.png")))
-    two_panel("fig08_roll_pitch.png", "Fig. 8: attitude", ("roll phi (deg)", "pitch theta (deg)"),
-              lambda L: np.degrees(np.asarray(L.euler)))
-    # Fig. 9: 3-D trajectory of vehicle and load (first controller)
+    return save_figure(fig, os.path.join(out_dir, "fig07_position_error.png"))
+
+
+def _trajectory_figure(logs, out_dir, tag) -> str:
+    """Fig. 9: 3-D paths (m) of the first run's vehicle and load against the desired ones."""
     fig = new_figure(figsize=(8, 7))
     ax = fig.add_subplot(projection="3d")
     label, log = next(iter(logs.items()))
@@ -178,10 +198,12 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
     ax.set_zlabel("z (m)")
     ax.legend(fontsize=8)
     ax.set_title(f"Fig. 9: 3-D trajectory, {tag}")
-    paths.append(save_figure(fig, os.path.join(out_dir, "fig09_trajectory_3d.png")))
-    two_panel("fig10_relative_load_position.png", "Fig. 10: relative load position",
-              ("r (mm)", "s (mm)"), lambda L: np.asarray(L.cable), scale=1e3)
-    # Fig. 11: x-y paths of vehicle and load
+    return save_figure(fig, os.path.join(out_dir, "fig09_trajectory_3d.png"))
+
+
+def _path_figure(logs, out_dir, tag) -> str:
+    """Fig. 11: x-y paths (m) of every run's vehicle and load against the first run's reference."""
+    rp = np.asarray(next(iter(logs.values())).ref_pos)
     fig = new_figure(figsize=(12, 5.5))
     axes = fig.subplots(1, 2)
     for col, (what, key) in enumerate((("vehicle", "quad_pos"), ("load", "load_pos"))):
@@ -196,5 +218,4 @@ def comparison_figures(logs: dict, out_dir: str, load_mass: float) -> list:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
         ax.set_title(f"Fig. 11: {what} path, {tag}")
-    paths.append(save_figure(fig, os.path.join(out_dir, "fig11_paths.png")))
-    return paths
+    return save_figure(fig, os.path.join(out_dir, "fig11_paths.png"))

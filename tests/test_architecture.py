@@ -23,14 +23,16 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
     ("model", "model.params", "options", "numerics", "model.draws"),
-    ("model.rotors", "model.integrators", "missions", "missions.square", "missions.library", "missions.heading",
-     "missions.spec", "model.wind", "model.dynamics"),
+    ("model.rotors", "model.integrators", "missions", "missions.square", "missions.library", "missions.polynomial",
+     "missions.heading", "missions.spec", "model.wind", "model.turbulence",
+     "model.dynamics"),
     ("model.plant", "model.cable", "model.cable_events"),
     ("controllers", "controllers.common", "controllers.condensed", "controllers.kalman", "controllers.laws",
-     "controllers.mpc", "controllers.pd", "controllers.qp", "controllers.registry", "controllers.smc",
+     "controllers.mpc", "controllers.mpc_axes", "controllers.mpc_weights", "controllers.pd", "controllers.qp",
+     "controllers.registry", "controllers.smc",
      "model.sensing", "model.environment", "model.wind_spec", "model.cable_step"),
     ("simulation.metrics", "missions.schedules", "missions.load_handling", "simulation.records"),
-    ("simulation.rollout",),
+    ("simulation.physics", "simulation.rollout"),
     ("simulation", "presets", "simulation.batch", "io", "plots", "controllers.gains_io", "simulation.executables"),
     ("paper",),
     ("sweep.*", "critical_mass.*", "tune.*"),
@@ -38,7 +40,11 @@ FLOORS = (
     ("cli", "bigsweep", "__init__"),  # and every package's __main__
 )
 APPLICATIONS = ("sweep", "critical_mass", "tune")
-MAX_LINES = 500
+MAX_LINES = 400
+#: functions longer than this (lines, docstring and nested functions included) are split by concern
+MAX_FUNCTION_LINES = 80
+#: modules directly in the package (besides ``__init__`` and ``__main__``): the rest live in packages by concern
+MAX_TOP_MODULES = 10
 
 
 def _modules() -> dict:
@@ -189,6 +195,30 @@ def test_the_graph_reader_sees_a_planted_circle(monkeypatch):
 def test_modules_are_small():
     big = {name: n for name, path in MODULES.items() if (n := len(path.read_text().splitlines())) > MAX_LINES}
     assert not big, f"modules over {MAX_LINES} lines (split them by concern): {big}"
+
+
+def _long_functions(source: str, limit: int) -> list:
+    """``(name, lines)`` of the functions (methods and nested ones too) in ``source`` longer than ``limit``."""
+    return [(node.name, n) for node in ast.walk(ast.parse(source))
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and (n := node.end_lineno - node.lineno + 1) > limit]
+
+
+def test_functions_are_short():
+    long = [f"{name}.{fn} ({n} lines)" for name, path in MODULES.items()
+            for fn, n in _long_functions(path.read_text(), MAX_FUNCTION_LINES)]
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them): {long}"
+
+
+def test_the_length_check_sees_a_long_function():
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    assert _long_functions(f"def f():\n{body}\n\ndef g():\n    pass\n", MAX_FUNCTION_LINES) == [
+        ("f", MAX_FUNCTION_LINES + 1)]
+
+
+def test_few_modules_at_the_top():
+    top = sorted(p.name for p in PKG.glob("*.py") if p.name not in ("__init__.py", "__main__.py"))
+    assert len(top) <= MAX_TOP_MODULES, f"{len(top)} modules at the package's top (move them into packages): {top}"
 
 
 def _config_writes(tree) -> list:

@@ -16,7 +16,7 @@ from quadload_jax.model.cable_events import hybrid_step
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.model.environment import make_environment
 from quadload_jax.model.cable_step import current_cable, hybrid_physics_step
-from quadload_jax.model.dynamics import (FlatExternal, Forces, flat_constants, flat_rk4_step, flatten_state,
+from quadload_jax.model.dynamics import (ExternalScalars, Forces, plant_constants, plant_rk4_step, to_scalars,
                                      forces_to_inputs)
 from quadload_jax.simulation.metrics import episodes
 from quadload_jax.missions.square import square_mission
@@ -89,7 +89,7 @@ def test_one_fast_hybrid_step_equals_the_reference_step():
     rounding; a batch without events takes the flat RK4 step itself, and its members' results are those
     they get beside members with events."""
     p = make_params(0.3, dtype=f64, **presets.params_kwargs(REAL))
-    const = flat_constants(p)
+    const = plant_constants(p)
     dt, fric = 1e-3, jnp.asarray(0.5, f64)
     f = float((p.quad_mass + p.load_mass) * p.gravity) / 4.0
     forces = Forces(*[jnp.asarray(f, f64)] * 4)
@@ -100,7 +100,7 @@ def test_one_fast_hybrid_step_equals_the_reference_step():
     zero3 = jnp.zeros(3, f64)
 
     def fast(y, c, push):
-        e = FlatExternal(tuple(wind), tuple(zero3), tuple(push))
+        e = ExternalScalars(tuple(wind), tuple(zero3), tuple(push))
         return hybrid_physics_step(p, const, y, c, inputs, dt, speeds_at=lambda tl: speeds,
                                    external_at=lambda tl: plant.External(wind, zero3, push), ext=(e, e, e),
                                    restitution=0.0, friction=fric, batch_axis="b")
@@ -108,7 +108,7 @@ def test_one_fast_hybrid_step_equals_the_reference_step():
     def ref(s, c, push):  # (no batch axis: every branch for every member, selected; the same arithmetic)
         return hybrid_step(p, s, c, lambda tl: speeds, dt, lambda tl: plant.External(wind, zero3, push), 0.0, fric)
 
-    ys = jax.vmap(flatten_state)(states)
+    ys = jax.vmap(to_scalars)(states)
     fast_b = jax.jit(jax.vmap(fast, axis_name="b"))
     out = fast_b(ys, cables, pushes)
     s1, c1, aux, ev = jax.jit(jax.vmap(ref))(states, cables, pushes)
@@ -117,7 +117,7 @@ def test_one_fast_hybrid_step_equals_the_reference_step():
     assert float(ev.impulse[3]) > 1e-3 and float(c1.load_pos[4, 2]) == 0.0 and float(c1.load_pos[5, 2]) == 0.0
     assert 0.0 < float(c1.load_vel[5, 0]) < 0.2  # friction
     close = lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)  # noqa
-    close(jnp.stack(list(out.state), -1), jnp.stack(list(jax.vmap(flatten_state)(s1)), -1))
+    close(jnp.stack(list(out.state), -1), jnp.stack(list(jax.vmap(to_scalars)(s1)), -1))
     cur = jax.vmap(lambda y, c: current_cable(p, y, c))(out.state, out.cable)
     np.testing.assert_array_equal(np.asarray(cur.slack), np.asarray(c1.slack))
     close(cur.load_pos, c1.load_pos)
@@ -131,8 +131,8 @@ def test_one_fast_hybrid_step_equals_the_reference_step():
     # beside the events above
     calm = jax.tree_util.tree_map(lambda x: jnp.stack([x[0]] * 6), (ys, cables, pushes))
     one = fast_b(*calm)
-    e0 = FlatExternal(tuple(wind), tuple(zero3), tuple(zero3))
-    y_rk4, _ = flat_rk4_step(const, jax.tree_util.tree_map(lambda x: x[0], ys), inputs, dt, None, (e0, e0, e0))
+    e0 = ExternalScalars(tuple(wind), tuple(zero3), tuple(zero3))
+    y_rk4, _ = plant_rk4_step(const, jax.tree_util.tree_map(lambda x: x[0], ys), inputs, dt, None, (e0, e0, e0))
     close(np.stack(list(one.state))[:, 0], np.stack(list(y_rk4)))
     np.testing.assert_array_equal(np.stack(list(one.state))[:, 0], np.stack(list(out.state))[:, 0])
     assert float(one.impulse[0]) == 0.0 and not bool(one.cable.slack[0])

@@ -12,11 +12,11 @@ from fd_checks import assert_kp_x_derivative_matches_central_difference
 from quadload_jax.model import plant
 from quadload_jax.simulation.batch import batch_params, hover_states, run_batch
 from quadload_jax.controllers.common import Observation
-from quadload_jax.controllers.laws import FlatObservation
+from quadload_jax.controllers.laws import ScalarObservation
 from quadload_jax.controllers.registry import get_controller
 from quadload_jax.numerics import arcsin, sincos
-from quadload_jax.model.dynamics import (Inputs, attitude_trig, flat_constants, flat_rk4_step, flat_vector_field,
-                                     flatten_state, unflatten_state)
+from quadload_jax.model.dynamics import (Inputs, attitude_trig, plant_constants, plant_rk4_step, state_derivatives,
+                                     to_scalars, from_scalars)
 from quadload_jax.model.integrators import rk4_step
 from quadload_jax.missions.square import square_mission
 from quadload_jax.missions.spec import parse_mission
@@ -69,25 +69,25 @@ def test_float32_arcsin_polynomial_is_accurate():
 
 @pytest.mark.x64
 def test_the_loops_rk4_step_equals_the_generic_rk4_of_the_vector_field():
-    """The loop's RK4 step (``flat_rk4_step``: stage times, shared stage values) against ``integrators.rk4_step``
+    """The loop's RK4 step (``plant_rk4_step``: stage times, shared stage values) against ``integrators.rk4_step``
     of ``plant.vector_field`` on vectors (rotor inputs from speeds, the state stacked): 1e-12 in float64."""
     rng = np.random.default_rng(0)
     p = _tree(make_params(load_mass=0.27), f64)
-    k = flat_constants(p)
+    k = plant_constants(p)
     for _ in range(20):
         st = _random_state(rng)
         w = jnp.asarray(rng.uniform(300, 700, 4), f64)
         ref_d, ref_aux = plant.vector_field(p, st, w)
         u = Inputs(*[ref_aux.inputs[i] for i in range(4)])
-        y = flatten_state(st)
-        dy, aux = flat_vector_field(k, y, u, attitude_trig(y))
-        np.testing.assert_allclose(np.concatenate([np.ravel(a) for a in unflatten_state(dy)]),
+        y = to_scalars(st)
+        dy, aux = state_derivatives(k, y, u, attitude_trig(y))
+        np.testing.assert_allclose(np.concatenate([np.ravel(a) for a in from_scalars(dy)]),
                                    np.concatenate([np.ravel(a) for a in ref_d]), rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(float(aux.cable_tension), float(ref_aux.cable_tension), rtol=1e-12)
         np.testing.assert_allclose(float(aux.zeta_sq), float(ref_aux.zeta_sq), rtol=1e-14)
-        y1, _ = flat_rk4_step(k, y, u, 1e-3)
+        y1, _ = plant_rk4_step(k, y, u, 1e-3)
         ref1, _ = rk4_step(lambda t, s: plant.vector_field(p, s, w), 0.0, st, 1e-3)
-        np.testing.assert_allclose(np.concatenate([np.ravel(a) for a in unflatten_state(y1)]),
+        np.testing.assert_allclose(np.concatenate([np.ravel(a) for a in from_scalars(y1)]),
                                    np.concatenate([np.ravel(a) for a in ref1]), rtol=1e-12, atol=1e-13)
 
 
@@ -107,7 +107,7 @@ def test_the_closed_form_rate_of_the_attitude_command_equals_its_jvp(name, missi
     ctrl, gains = get_controller(name, dtype=f64)
     p = _tree(make_params(), f64)
     ref_fn = lambda tt: mission_reference(mission, tt)  # noqa: E731
-    flat = ctrl.flat
+    flat = ctrl.law
     checked = 0
     for t in (0.7, 3.3, 6.1, 14.2):
         st = _random_state(rng, scale=0.5)
@@ -119,9 +119,9 @@ def test_the_closed_form_rate_of_the_attitude_command_equals_its_jvp(name, missi
 
         def desired(pos, vel, euler, tt):
             s = st._replace(pos=pos, vel=vel, euler=euler)
-            y = flatten_state(s)
+            y = to_scalars(s)
             r, dr = jax.jvp(ref_fn, (tt,), (jnp.ones_like(tt),))
-            fobs = FlatObservation(y, tuple(accel[i] for i in range(3)), attitude_trig(y))
+            fobs = ScalarObservation(y, tuple(accel[i] for i in range(3)), attitude_trig(y))
             _, _, info = flat.apply(gains, p, flat.init(gains, p, c0), fobs, r, dr, 1e-3)
             return jnp.stack(info["desired_euler"]), jnp.stack(info["desired_euler_rate"])
 

@@ -93,6 +93,61 @@ def _cable_setup(args, dtype):
     return cable, bool(preset_.ground or scenario is not None), cable_params, scenario
 
 
+def _schedule_points(args, estimate):
+    """``(times, masses)`` of ``--load-schedule`` (None without one) and every load mass (kg) the run flies;
+    with a schedule, ``args.load_mass`` becomes its mass at t = 0."""
+    if args.load_schedule is None:
+        return None, [args.load_mass]
+    try:
+        schedule_pts = parse_schedule_points(args.load_schedule)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    if estimate == "true":
+        raise CLIError("--load-estimate true is ambiguous with --load-schedule (the controller is not told "
+                       "of the changes): give 'none' or a mass in kg")
+    args.load_mass = initial_mass(args.load_schedule)
+    return schedule_pts, [args.load_mass] + list(schedule_pts[1])
+
+
+def _print_metrics(args, metrics: dict, status: int, config, cable: str, scenario: bool, realistic: bool) -> None:
+    """Print the run's metrics and status: one JSON object with ``--json``, else a heading and a line each."""
+    if args.json:
+        extra = {"plant": plant_name(args), "seed": args.seed} if realistic else {}
+        if cable != "rigid":
+            extra.update({"cable": cable, "scenario": args.scenario})
+        print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass, **extra,
+                          "load_schedule": args.load_schedule, "status": status,
+                          "status_text": plant.describe_status(status), **metrics}))
+        return
+    load = (f"load schedule {args.load_schedule!r}" if args.load_schedule is not None
+            else f"load mass {args.load_mass} kg")
+    print(f"controller {args.controller}, {load}, {config.duration} s at dt = "
+          f"{config.dt} s, load estimate {args.load_estimate}"
+          + (f", plant {plant_name(args)}, seed {args.seed}" if realistic else "")
+          + (f", cable {cable}" + (f", scenario {args.scenario}" if scenario else "") if cable != "rigid" else ""))
+    for k, v in metrics.items():
+        print(f"  {k:<16s} {v:.6g}")
+    print(f"  status           {status} ({plant.describe_status(status)})")
+
+
+def _write_log(out: str, args, log, metrics: dict, status: int, config, cable: str, scenario: bool) -> None:
+    """Write the logged series, the final status, the run's settings and its metrics (JSON) to the NPZ
+    ``out`` (atomically)."""
+    data = {k: v for k, v in log._asdict().items() if v is not None}
+    data["final_status"] = np.int32(status)
+    data["load_mass_kg"] = np.float64(args.load_mass)  # initial; the series is data["load_mass"]
+    if args.load_schedule is not None:
+        data["load_schedule"] = np.array(args.load_schedule)
+    data["cable_length"] = np.float64(args.cable_length)
+    data["dt"] = np.float64(config.dt)
+    data["controller"] = np.array(args.controller)
+    data["cable_model"] = np.array(cable)
+    if scenario:
+        data["scenario"] = np.array(args.scenario)
+    data["metrics_json"] = np.array(json.dumps(metrics))
+    atomic_write(out, lambda fh: np.savez(fh, **data))
+
+
 def run(args) -> int:
     """Validate, run one jitted rollout, print the metrics, write the NPZ and the figure."""
     if not (abs(args.initial_swing) < 90.0):
@@ -106,18 +161,7 @@ def run(args) -> int:
                                          measurement_noise=measurement_noise(args))
     if args.gains:
         gains = gains_file(args.gains, args.controller, gains.load_mass_estimate.dtype)
-    schedule_pts = None
-    masses = [args.load_mass]
-    if args.load_schedule is not None:
-        try:
-            schedule_pts = parse_schedule_points(args.load_schedule)
-        except ValueError as e:
-            raise CLIError(str(e)) from None
-        if estimate == "true":
-            raise CLIError("--load-estimate true is ambiguous with --load-schedule (the controller is not told "
-                           "of the changes): give 'none' or a mass in kg")
-        args.load_mass = initial_mass(args.load_schedule)
-        masses = [args.load_mass] + list(schedule_pts[1])
+    schedule_pts, masses = _schedule_points(args, estimate)
     params, mission, duration, dtype = plant_setup(args, masses)
     cable, ground, cable_params, scenario = _cable_setup(args, dtype)
     state0 = plant.hover_state(params, start_point(mission), math.radians(args.initial_swing), yaw=start_yaw(mission))
@@ -153,37 +197,9 @@ def run(args) -> int:
     if scenario is not None:
         metrics.update({k: float(v) for k, v in scenario_metrics(log).items()})
 
-    if args.json:
-        extra = {"plant": plant_name(args), "seed": args.seed} if realistic else {}
-        if cable != "rigid":
-            extra.update({"cable": cable, "scenario": args.scenario})
-        print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass, **extra,
-                          "load_schedule": args.load_schedule, "status": status,
-                          "status_text": plant.describe_status(status), **metrics}))
-    else:
-        load = (f"load schedule {args.load_schedule!r}" if schedule is not None
-                else f"load mass {args.load_mass} kg")
-        print(f"controller {args.controller}, {load}, {config.duration} s at dt = "
-              f"{config.dt} s, load estimate {args.load_estimate}"
-              + (f", plant {plant_name(args)}, seed {args.seed}" if realistic else "")
-              + (f", cable {cable}" + (f", scenario {args.scenario}" if scenario else "") if cable != "rigid" else ""))
-        for k, v in metrics.items():
-            print(f"  {k:<16s} {v:.6g}")
-        print(f"  status           {status} ({plant.describe_status(status)})")
+    _print_metrics(args, metrics, status, config, cable, scenario is not None, realistic)
     if out:
-        data = {k: v for k, v in log._asdict().items() if v is not None}
-        data["final_status"] = np.int32(status)
-        data["load_mass_kg"] = np.float64(args.load_mass)  # initial; the series is data["load_mass"]
-        if schedule is not None:
-            data["load_schedule"] = np.array(args.load_schedule)
-        data["cable_length"] = np.float64(args.cable_length)
-        data["dt"] = np.float64(config.dt)
-        data["controller"] = np.array(args.controller)
-        data["cable_model"] = np.array(cable)
-        if scenario is not None:
-            data["scenario"] = np.array(args.scenario)
-        data["metrics_json"] = np.array(json.dumps(metrics))
-        atomic_write(out, lambda fh: np.savez(fh, **data))
+        _write_log(out, args, log, metrics, status, config, cable, scenario is not None)
     if plot:
         from ..plots import plot_runs, plot_scenario  # matplotlib, only when a figure is asked for
 

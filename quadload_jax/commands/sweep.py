@@ -127,19 +127,7 @@ def spec_from_args(args) -> SweepSpec:
     realism = _realism_axes(args, plant)
     grid = grid_call(make_grid, masses, cable, thrusts, speeds, gain_axes, **realism)
     grid_call(check_size, grid, names)
-    if args.memory_limit is not None and not args.memory_limit > 0:
-        raise CLIError(f"--memory-limit must be > 0 GB, got {args.memory_limit}")
-    if args.max_retries < 0:
-        raise CLIError(f"--max-retries must be >= 0, got {args.max_retries}")
-    if args.runner not in ("local", "ray"):
-        raise CLIError(f"--runner must be 'local' or 'ray', got {args.runner!r}")
-    if args.ray_address is not None and args.runner != "ray":
-        raise CLIError("--ray-address needs --runner ray")
-    if args.resume and args.restart:
-        raise CLIError("give --resume or --restart, not both")
-    if args.runner == "ray" and not sweep_ray.available():
-        raise CLIError(f"--runner ray needs the optional package ray ({sweep_ray.INSTALL_HINT})")
-    output_dir(args.out)
+    _check_run_options(args)
 
     set_precision(args.x64)
     controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
@@ -182,6 +170,24 @@ def spec_from_args(args) -> SweepSpec:
         settle_time=float(args.settle_time),
         mission=None if args.mission is None or args.mission.strip().lower() == "square" else args.mission.strip(),
     )
+
+
+def _check_run_options(args) -> None:
+    """Validate how the sweep runs: ``--memory-limit`` (GB), ``--max-retries``, ``--runner`` and
+    ``--ray-address``, ``--resume``/``--restart``, and ``--out``."""
+    if args.memory_limit is not None and not args.memory_limit > 0:
+        raise CLIError(f"--memory-limit must be > 0 GB, got {args.memory_limit}")
+    if args.max_retries < 0:
+        raise CLIError(f"--max-retries must be >= 0, got {args.max_retries}")
+    if args.runner not in ("local", "ray"):
+        raise CLIError(f"--runner must be 'local' or 'ray', got {args.runner!r}")
+    if args.ray_address is not None and args.runner != "ray":
+        raise CLIError("--ray-address needs --runner ray")
+    if args.resume and args.restart:
+        raise CLIError("give --resume or --restart, not both")
+    if args.runner == "ray" and not sweep_ray.available():
+        raise CLIError(f"--runner ray needs the optional package ray ({sweep_ray.INSTALL_HINT})")
+    output_dir(args.out)
 
 
 def _realism_axes(args, plant) -> dict:

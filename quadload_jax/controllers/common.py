@@ -42,9 +42,9 @@ class Controller(NamedTuple):
     init: Callable[..., Any]
     apply: Callable[..., Any]
     control_every: int = 1  #: physics steps per controller update (zero-order hold in between)
-    #: the same law on scalars (:class:`~quadload_jax.controllers.laws.FlatController`: the command's rate in
+    #: the same law on scalars (:class:`~quadload_jax.controllers.laws.ScalarController`: the command's rate in
     #: closed form), or None: the rollout calls ``apply`` on the state as vectors
-    flat: Any = None
+    law: Any = None
     #: ``apply`` takes a keyword ``batch_axis``: the axis name of the rollout's enclosing ``vmap`` over runs
     #: (None outside one), for branches that run only when some member of the batch needs them
     #: (:func:`quadload_jax.model.integrators.batch_cond`); False: ``apply`` is called without it

@@ -16,12 +16,12 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..model.dynamics import Inputs, Trig, attitude_trig, components, euler_rates, flatten_state
+from ..model.dynamics import Inputs, Trig, attitude_trig, components, euler_rates, to_scalars
 from .common import Observation, tilt_command_with_rate
 
 
-class FlatObservation(NamedTuple):
-    """What a flat controller measures: ``state`` (:class:`~quadload_jax.model.dynamics.FlatState`), ``accel``
+class ScalarObservation(NamedTuple):
+    """What a law on scalars measures: ``state`` (:class:`~quadload_jax.model.dynamics.ScalarState`), ``accel``
     (ax, ay, az) m/s^2 world, ``trig`` (:class:`~quadload_jax.model.dynamics.Trig` of the state's attitude)."""
 
     state: Any
@@ -29,10 +29,10 @@ class FlatObservation(NamedTuple):
     trig: Trig
 
 
-class FlatController(NamedTuple):
+class ScalarController(NamedTuple):
     """A controller's law on scalars (static, hashable).
 
-    ``init(gains, params, ctrl_state) -> flat ctrl state`` converts the vector interface's initial state;
+    ``init(gains, params, ctrl_state) -> scalar ctrl state`` converts the vector interface's initial state;
     ``apply(gains, params, ctrl_state, obs, ref, dref, dt) -> (Inputs, ctrl_state, info)`` with ``ref`` the
     mission :class:`~quadload_jax.missions.square.Reference` at the instant, ``dref`` its time derivative (a
     Reference of rates) and ``info`` a dict of tuples of scalars, at least ``desired_euler`` (3, rad) and
@@ -43,13 +43,13 @@ class FlatController(NamedTuple):
     apply: Callable[..., Any]
 
 
-#: ``Controller.flat`` of a controller the rollout runs through its own ``apply``, called once per control
+#: ``Controller.law`` of a controller the rollout runs through its own ``apply``, called once per control
 #: instant on the state as vectors (worth it for a controller that updates every several physics steps and costs more than the
 #: conversion, e.g. the MPC every 10 ms).
-VIA_APPLY = FlatController(init=None, apply=None)
+VIA_APPLY = ScalarController(init=None, apply=None)
 
 
-def _tilt(obs: FlatObservation, a, da, mass_model, params, gains, ref, dref):
+def _tilt(obs: ScalarObservation, a, da, mass_model, params, gains, ref, dref):
     """Eq. 13 and its rate at the observation (:func:`~quadload_jax.controllers.common.tilt_command_with_rate`)."""
     y = obs.state
     droll, dpitch, _ = euler_rates(obs.trig, y.wx, y.wy, y.wz)
@@ -57,7 +57,7 @@ def _tilt(obs: FlatObservation, a, da, mass_model, params, gains, ref, dref):
                                   ref.yaw, dref.yaw)
 
 
-def _kinematics(obs: FlatObservation, ref, dref):
+def _kinematics(obs: ScalarObservation, ref, dref):
     """Position and velocity errors and their rates per axis: (e, de, e_rate, de_rate), 3-tuples each."""
     y = obs.state
     pos, vel = (y.px, y.py, y.pz), (y.vx, y.vy, y.vz)
@@ -68,7 +68,7 @@ def _kinematics(obs: FlatObservation, ref, dref):
     return e, de, e_rate, de_rate
 
 
-def _attitude_errors(obs: FlatObservation, euler_d, euler_d_rate):
+def _attitude_errors(obs: ScalarObservation, euler_d, euler_d_rate):
     y = obs.state
     rates = euler_rates(obs.trig, y.wx, y.wy, y.wz)
     euler = (y.roll, y.pitch, y.yaw)
@@ -81,13 +81,13 @@ def _scale(params, ang):
             params.inertia[2] * ang[2])
 
 
-def flat_pd(feedforward: bool = True, attitude_rate_ff: bool = True) -> FlatController:
+def pd_law(feedforward: bool = True, attitude_rate_ff: bool = True) -> ScalarController:
     """The PD cascade of :func:`quadload_jax.controllers.pd.make_pd` on scalars."""
 
     def init(gains, params, ctrl_state):
         return ()
 
-    def apply(gains, params, ctrl_state, obs: FlatObservation, ref, dref, dt):
+    def apply(gains, params, ctrl_state, obs: ScalarObservation, ref, dref, dt):
         mass_model = params.quad_mass + gains.load_mass_estimate
         kp, kd = gains.kp_pos, gains.kd_pos
         e, de, e_rate, de_rate = _kinematics(obs, ref, dref)
@@ -102,7 +102,7 @@ def flat_pd(feedforward: bool = True, attitude_rate_ff: bool = True) -> FlatCont
         u234 = _scale(params, tuple(kpa[i] * err[i] + kda[i] * derr[i] for i in range(3)))
         return Inputs(u1, *u234), ctrl_state, {"desired_euler": euler_d, "desired_euler_rate": euler_d_rate}
 
-    return FlatController(init, apply)
+    return ScalarController(init, apply)
 
 
 def gyroscopic(inertia, rates):
@@ -152,7 +152,7 @@ def switching_slope(mode: str):
     raise ValueError(f"switching must be one of {SWITCHING_MODES}, got {mode!r}")
 
 
-def flat_smc(switching: str = "sign", feedforward: bool = True) -> FlatController:
+def smc_law(switching: str = "sign", feedforward: bool = True) -> ScalarController:
     """The SMC cascade of :func:`quadload_jax.controllers.smc.make_smc` on scalars; its state is the
     low-pass copy x_f of the commanded Euler rates, a 3-tuple rad/s."""
     sw, dsw = switching_function(switching), switching_slope(switching)
@@ -160,7 +160,7 @@ def flat_smc(switching: str = "sign", feedforward: bool = True) -> FlatControlle
     def init(gains, params, ctrl_state):
         return tuple(ctrl_state[i] for i in range(3))
 
-    def apply(gains, params, ctrl_state, obs: FlatObservation, ref, dref, dt):
+    def apply(gains, params, ctrl_state, obs: ScalarObservation, ref, dref, dt):
         mass_model = params.quad_mass + gains.load_mass_estimate
         k, lam, width = gains.k, gains.lam, gains.boundary_layer
         e, de, e_rate, de_rate = _kinematics(obs, ref, dref)
@@ -186,32 +186,32 @@ def flat_smc(switching: str = "sign", feedforward: bool = True) -> FlatControlle
                 "surfaces": (*s_att, *s_pos)}
         return Inputs(u1, *u234), new_state, info
 
-    return FlatController(init, apply)
+    return ScalarController(init, apply)
 
 
-def flat_observation(obs: Observation) -> FlatObservation:
+def scalar_observation(obs: Observation) -> ScalarObservation:
     """An :class:`~quadload_jax.controllers.common.Observation` of vectors as the laws' scalars."""
-    y = flatten_state(obs.state)
-    return FlatObservation(y, components(obs.accel), attitude_trig(y))
+    y = to_scalars(obs.state)
+    return ScalarObservation(y, components(obs.accel), attitude_trig(y))
 
 
 def _as_vectors(tree):
-    """A flat controller state or info: tuples of scalars stacked into arrays (``()`` stays ``()``)."""
+    """A scalar law's state or info: tuples of scalars stacked into arrays (``()`` stays ``()``)."""
     if isinstance(tree, dict):
         return {k: _as_vectors(v) for k, v in tree.items()}
     return jnp.stack(tree) if isinstance(tree, tuple) and tree else tree
 
 
-def vector_controller(flat: FlatController, initial_state):
+def vector_controller(law: ScalarController, initial_state):
     """``(init, apply)`` of the :class:`~quadload_jax.controllers.common.Controller` interface on vectors for a
     law on scalars: the observation flattened, the mission reference's rate by one ``jax.jvp``, the result
-    stacked.  ``initial_state(info) -> flat ctrl state`` gives the state at t = 0 from the law's ``info``
+    stacked.  ``initial_state(info) -> scalar ctrl state`` gives the state at t = 0 from the law's ``info``
     evaluated there (the PD: ``()``; the SMC: its filter state at the command's rate)."""
 
     def evaluate(gains, params, ctrl_state, obs, reference_fn, t, dt):
         tt = jnp.asarray(t, obs.state.vel.dtype)
         ref, dref = jax.jvp(reference_fn, (tt,), (jnp.ones_like(tt),))
-        return flat.apply(gains, params, ctrl_state, flat_observation(obs), ref, dref, dt)
+        return law.apply(gains, params, ctrl_state, scalar_observation(obs), ref, dref, dt)
 
     def init(gains, params, obs: Observation, reference_fn, t):
         zero = jnp.zeros((), obs.state.vel.dtype)
@@ -219,7 +219,7 @@ def vector_controller(flat: FlatController, initial_state):
         return _as_vectors(initial_state(info))
 
     def apply(gains, params, ctrl_state, obs: Observation, reference_fn, t, dt):
-        u, new_state, info = evaluate(gains, params, flat.init(gains, params, ctrl_state), obs, reference_fn, t, dt)
+        u, new_state, info = evaluate(gains, params, law.init(gains, params, ctrl_state), obs, reference_fn, t, dt)
         return jnp.stack(u), _as_vectors(new_state), _as_vectors(info)
 
     return init, apply

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from .common import Controller
-from .laws import flat_pd, vector_controller
+from .laws import pd_law, vector_controller
 
 
 class PDGains(NamedTuple):
@@ -59,10 +59,10 @@ def pd_gains(
 @functools.lru_cache(maxsize=None)
 def make_pd(feedforward: bool = True, attitude_rate_ff: bool = True) -> Controller:
     """The PD cascade as a :class:`Controller` (runs every physics step; the law:
-    :func:`quadload_jax.controllers.laws.flat_pd`).  The same options give the same object (cached, as the SMC
+    :func:`quadload_jax.controllers.laws.pd_law`).  The same options give the same object (cached, as the SMC
     and MPC factories): a jitted rollout keeps one compiled program for it."""
 
-    flat = flat_pd(feedforward, attitude_rate_ff)  # the law, on scalars (controllers.laws)
-    init, apply = vector_controller(flat, lambda info: ())
+    law = pd_law(feedforward, attitude_rate_ff)  # the law, on scalars (controllers.laws)
+    init, apply = vector_controller(law, lambda info: ())
     name = "pd" if (feedforward and attitude_rate_ff) else f"pd(ff={feedforward},rate_ff={attitude_rate_ff})"
-    return Controller(name=name, init=init, apply=apply, control_every=1, flat=flat)
+    return Controller(name=name, init=init, apply=apply, control_every=1, law=law)

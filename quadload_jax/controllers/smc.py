@@ -79,7 +79,7 @@ import numpy as np
 
 from ..model.dynamics import components
 from .common import Controller
-from .laws import (SWITCHING_MODES, flat_smc, gyroscopic, smc_attitude, switching_function,  # noqa: F401
+from .laws import (SWITCHING_MODES, smc_law, gyroscopic, smc_attitude, switching_function,  # noqa: F401
                    vector_controller)  # (SWITCHING_MODES, switching_function re-exported)
 
 class SMCGains(NamedTuple):
@@ -176,8 +176,8 @@ def make_smc(switching: str = "sign", feedforward: bool = True) -> Controller:
     docstring); ``info`` holds ``desired_euler`` (3,) rad, ``desired_euler_rate`` (3,) rad/s,
     ``desired_euler_acc`` (3,) rad/s^2 and ``surfaces`` (6,) (phi, theta, psi in rad/s, x, y, z in m/s).
     """
-    flat = flat_smc(switching, feedforward)  # the law, on scalars (controllers.laws)
+    law = smc_law(switching, feedforward)  # the law, on scalars (controllers.laws)
     # the filter state starts at the command's rate (no spike of phidd_d at t = 0)
-    init, apply = vector_controller(flat, lambda info: info["desired_euler_rate"])
+    init, apply = vector_controller(law, lambda info: info["desired_euler_rate"])
     name = f"smc({switching})" if feedforward else f"smc({switching},ff=False)"
-    return Controller(name=name, init=init, apply=apply, control_every=1, flat=flat)
+    return Controller(name=name, init=init, apply=apply, control_every=1, law=law)

@@ -178,24 +178,11 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
     Returns:
       :class:`Surface`.
     """
-    thrusts = np.asarray(thrusts, float).ravel()
-    accels = np.asarray(accels, float).ravel()
-    if thrusts.size < 1 or accels.size < 1:
-        raise ValueError("need at least one thrust limit and one acceleration")
-    if not (np.all(np.isfinite(thrusts)) and np.all(thrusts > 0)):
-        raise ValueError(f"thrust limits must be positive and finite (N), got {thrusts.tolist()}")
-    if not (np.all(np.isfinite(accels)) and np.all(accels > 0)):
-        raise ValueError(f"accelerations must be positive and finite (m/s^2), got {accels.tolist()}")
-    if method not in ("grid", "bisect"):
-        raise ValueError(f"method must be 'grid' or 'bisect', got {method!r}")
+    thrusts, accels = _checked_grid(thrusts, accels, method)
     model, kw, _, _ = plant_inputs(plant, controller, dt, dtype, seed)
     base = base_params if base_params is not None else make_params(0.1, dtype=dtype, **kw)
     g0, mq = float(base.gravity), float(base.quad_mass)
-    if m_range is None:
-        m_range = (0.005, 1.25 * (float(thrusts.max()) / g0 - mq))
-    m_min, m_max = (float(v) for v in m_range)
-    if not (0 < m_min < m_max and math.isfinite(m_max)):
-        raise ValueError(f"mass range must satisfy 0 < m_min < m_max, got {m_range}")
+    m_min, m_max = _mass_range(m_range, thrusts, g0, mq)
     sm = None if mission is None else surface_mission(mission)
     if sm is None:
         cfg = surface_config(hold_time, controller, dt, model=model, settle_time=settle_time)
@@ -217,12 +204,49 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
         return out
 
     if method == "grid":
-        m_cm, m_up, m_xy, m_xy_up, n_runs = _grid_search(run, tt, aa, m_min, m_max, n_mass, name, verbose)
+        found = _grid_search(run, tt, aa, m_min, m_max, n_mass, name, verbose)
     else:
-        m_cm, m_up, m_xy, m_xy_up, n_runs = _bisect_search(run, tt, aa, m_min, m_max, n_probe, iters, name,
-                                                           verbose)
+        found = _bisect_search(run, tt, aa, m_min, m_max, n_probe, iters, name, verbose)
     wall = time.perf_counter() - t0
-    slack, probed = (np.asarray(x).reshape(tt.shape + (-1,)) for x in first["slack"])
+    return _surface(controller, name, method, crit, direction, sm, cfg, thrusts, accels, tt, aa, n_lim, unlimited,
+                    found, first["slack"], (m_min, m_max), mq, g0, wall, verbose)
+
+
+def _checked_grid(thrusts, accels, method):
+    """``thrusts`` (N) and ``accels`` (m/s^2) as flat float arrays, ValueError for an empty, non-positive
+    or non-finite one or an unknown search ``method``."""
+    thrusts = np.asarray(thrusts, float).ravel()
+    accels = np.asarray(accels, float).ravel()
+    if thrusts.size < 1 or accels.size < 1:
+        raise ValueError("need at least one thrust limit and one acceleration")
+    if not (np.all(np.isfinite(thrusts)) and np.all(thrusts > 0)):
+        raise ValueError(f"thrust limits must be positive and finite (N), got {thrusts.tolist()}")
+    if not (np.all(np.isfinite(accels)) and np.all(accels > 0)):
+        raise ValueError(f"accelerations must be positive and finite (m/s^2), got {accels.tolist()}")
+    if method not in ("grid", "bisect"):
+        raise ValueError(f"method must be 'grid' or 'bisect', got {method!r}")
+    return thrusts, accels
+
+
+def _mass_range(m_range, thrusts, g0, mq):
+    """(m_min, m_max) searched, kg: ``m_range``, by default (0.005, 1.25 x the hover limit of the largest
+    thrust); ValueError unless 0 < m_min < m_max < inf."""
+    if m_range is None:
+        m_range = (0.005, 1.25 * (float(thrusts.max()) / g0 - mq))
+    m_min, m_max = (float(v) for v in m_range)
+    if not (0 < m_min < m_max and math.isfinite(m_max)):
+        raise ValueError(f"mass range must satisfy 0 < m_min < m_max, got {m_range}")
+    return m_min, m_max
+
+
+def _surface(controller, name, method, crit, direction, sm, cfg, thrusts, accels, tt, aa, n_lim, unlimited,
+             found, first_slack, m_range, mq, g0, wall, verbose) -> Surface:
+    """The :class:`Surface` of a search: ``found`` = (m_cm, m_up, m_xy, m_xy_up, n_runs) over the (T, A)
+    cells ``tt``, ``aa`` of ``thrusts`` (its first ``n_lim`` entries limits, then the unlimited row if
+    ``unlimited``) x ``accels``; ``first_slack`` = (slack flags, masses) of the first call, for the slack
+    statistics."""
+    m_cm, m_up, m_xy, m_xy_up, n_runs = found
+    slack, probed = (np.asarray(x).reshape(tt.shape + (-1,)) for x in first_slack)
     share = slack.mean(-1)
     heaviest = np.where(slack & (probed <= m_cm[..., None]), probed, 0.0).max(-1)
     thrusts = thrusts[:n_lim]
@@ -242,7 +266,7 @@ def simulated_surface(controller, gains, thrusts, accels, *, name: str | None = 
     if verbose:
         print(f"[{name}] {n_runs} closed loops x {cfg.duration:g} s ({method}) in {wall:.1f} s", flush=True)
     return Surface(name or getattr(controller, "name", "?"), thrusts, accels, m_cm, m_up, m_xy, m_xy_up,
-                   analytic, hover, method, (m_min, m_max), int(n_runs), wall, crit, unl, unl_up, share, heaviest,
+                   analytic, hover, method, m_range, int(n_runs), wall, crit, unl, unl_up, share, heaviest,
                    unl_share, unl_heavy, direction, None if sm is None else sm.spec,
                    None if sm is None else accels / sm.peak_accel)
 

@@ -47,6 +47,14 @@ class Heading(NamedTuple):
     speed: jnp.ndarray | None = None
 
 
+def is_heading(yaw) -> bool:
+    """A mission's ``yaw`` argument asks for the heading: the string ``'heading'`` (any case, spaces around);
+    an angle (rad) is not.  ValueError for another string."""
+    if isinstance(yaw, str) and yaw.strip().lower() != "heading":
+        raise ValueError(f"yaw must be an angle (rad) or 'heading', got {yaw!r}")
+    return isinstance(yaw, str)
+
+
 def _moving_headings(t, v):
     """Indices of the samples moving faster than LOW x peak, their unwrapped headings, the peak speed."""
     s = np.hypot(v[:, 0], v[:, 1])

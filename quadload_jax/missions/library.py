@@ -15,7 +15,7 @@ square, :class:`quadload_jax.missions.square.Mission`) at time t, traceable.
   (A/2) sin 2 phi, 0), a figure-8 centred on ``start``.
 * :class:`Polynomial`: piecewise degree-7 polynomials per axis (``coeffs`` (n_seg, 3, 8), ``knots``
   (n_seg + 1,) s), e.g. the minimum-snap path through waypoints of :func:`min_snap` (rest-to-rest, continuous
-  to the 6th derivative at interior waypoints).
+  to the 6th derivative at interior waypoints); :mod:`quadload_jax.missions.polynomial`, re-exported here.
 * :class:`Sampled`: (t, pos, vel, acc) samples, linearly interpolated (``waypoints`` CSVs of sampled
   trajectories).
 
@@ -35,7 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .heading import Heading, heading_knots, heading_yaw
+from .heading import Heading, heading_yaw, is_heading
+from .polynomial import (DEGREE, Polynomial, allocate_times, min_snap, polynomial_mission,  # noqa: F401
+                         polynomial_reference, snap_optimal)  # (the polynomial missions, re-exported)
 from .square import Mission, Reference, edge_duration, peak_acceleration as square_peak, reference as square_reference
 
 
@@ -59,19 +61,6 @@ class Orbit(NamedTuple):
     laps: jnp.ndarray
     ramp_time: jnp.ndarray
     shape: jnp.ndarray
-    yaw: jnp.ndarray
-    settle_time: jnp.ndarray
-    hover_time: jnp.ndarray
-
-
-class Polynomial(NamedTuple):
-    """Piecewise polynomial reference: ``coeffs`` (n_seg, 3, 8) in powers of the local time (c0 + c1 tau +
-    ... + c7 tau^7, tau s from the segment's start), ``knots`` (n_seg + 1,) s from the end of the settle
-    hover (knots[0] = 0), ``yaw`` rad () or a :class:`~quadload_jax.heading.Heading`, ``settle_time`` s,
-    ``hover_time`` s (after the last knot)."""
-
-    coeffs: jnp.ndarray
-    knots: jnp.ndarray
     yaw: jnp.ndarray
     settle_time: jnp.ndarray
     hover_time: jnp.ndarray
@@ -110,14 +99,7 @@ def orbit(kind: str = "circle", size: float = 1.0, period: float = 8.0, laps: fl
             raise ValueError(f"{kind}: {name} must be >= 0 and finite, got {v}")
     f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     return Orbit(f(start), f(size), f(period), f(laps), f(ramp_time), f(0.0 if kind == "circle" else 1.0),
-                 Heading() if _is_heading(yaw) else f(yaw), f(settle_time), f(hover_time))
-
-
-def _is_heading(yaw) -> bool:
-    """``yaw`` is ``'heading'`` (ValueError for another string)."""
-    if isinstance(yaw, str) and yaw.strip().lower() != "heading":
-        raise ValueError(f"yaw must be an angle (rad) or 'heading', got {yaw!r}")
-    return isinstance(yaw, str)
+                 Heading() if is_heading(yaw) else f(yaw), f(settle_time), f(hover_time))
 
 
 def _smoothstep_integral(u):
@@ -180,162 +162,6 @@ def orbit_reference(m: Orbit, t) -> Reference:
     p, dp, ddp = _orbit_curve(m, phi)
     yaw = _orbit_heading(m, phi) if isinstance(m.yaw, Heading) else m.yaw
     return Reference(pos=m.start + p, vel=dp * dphi, acc=ddp * dphi**2 + dp * ddphi, yaw=yaw)
-
-
-# ---------------------------------------------------------------------------------------------------------
-# Piecewise polynomials and minimum snap
-
-_DEG = 7  # degree of each segment (8 coefficients)
-
-
-def _derivative_row(k: int, tau: float, n: int = _DEG + 1) -> np.ndarray:
-    """Row r with r @ c = the k-th derivative at tau of sum_i c_i tau^i."""
-    row = np.zeros(n)
-    for i in range(k, n):
-        row[i] = math.factorial(i) / math.factorial(i - k) * tau ** (i - k)
-    return row
-
-
-def _snap_cost(T: float, n: int = _DEG + 1) -> np.ndarray:
-    """Q with c^T Q c = integral_0^T (d^4 p / dt^4)^2 dt."""
-    q = np.zeros((n, n))
-    for i in range(4, n):
-        for j in range(4, n):
-            ci = math.factorial(i) / math.factorial(i - 4)
-            cj = math.factorial(j) / math.factorial(j - 4)
-            q[i, j] = ci * cj * T ** (i + j - 7) / (i + j - 7)
-    return q
-
-
-def _constraints(n: int, T: np.ndarray, continuity: int):
-    """Rows and right-hand-side waypoint indices (-1: zero) of a rest-to-rest path through n + 1 waypoints:
-    positions at every segment's ends, velocity, acceleration and jerk zero at both ends, derivatives 1 ..
-    ``continuity`` continuous at the interior waypoints."""
-    m = _DEG + 1
-    N = n * m
-    rows, idx = [], []
-
-    def row(seg, k, tau):
-        r = np.zeros(N)
-        r[seg * m:(seg + 1) * m] = _derivative_row(k, tau)
-        return r
-
-    for k in (1, 2, 3):
-        rows.append(row(0, k, 0.0)); idx.append(-1)  # noqa: E702
-        rows.append(row(n - 1, k, T[-1])); idx.append(-1)  # noqa: E702
-    for s in range(n):
-        rows.append(row(s, 0, 0.0)); idx.append(s)  # noqa: E702
-        rows.append(row(s, 0, T[s])); idx.append(s + 1)  # noqa: E702
-        if s < n - 1:
-            for k in range(1, continuity + 1):
-                rows.append(row(s, k, T[s]) - row(s + 1, k, 0.0)); idx.append(-1)  # noqa: E702
-    return np.array(rows), np.array(idx)
-
-
-def snap_optimal(waypoints, durations, continuity: int = 3) -> np.ndarray:
-    """The least-snap path (integral of |d^4 p/dt^4|^2) through ``waypoints`` with segment ``durations``
-    among degree-7 pieces continuous to the ``continuity``-th derivative, rest-to-rest: the equality-
-    constrained quadratic programme solved by its KKT system (NumPy float64).  coeffs (n, 3, 8)."""
-    wp = np.asarray(waypoints, float)
-    T = np.asarray(durations, float).ravel()
-    n, m = T.size, _DEG + 1
-    A, idx = _constraints(n, T, continuity)
-    Q = np.zeros((n * m, n * m))
-    for k in range(n):
-        Q[k * m:(k + 1) * m, k * m:(k + 1) * m] = _snap_cost(T[k])
-    kkt = np.block([[2.0 * Q, A.T], [A, np.zeros((A.shape[0], A.shape[0]))]])
-    out = np.zeros((n, 3, m))
-    for axis in range(3):
-        b = np.where(idx >= 0, wp[np.maximum(idx, 0), axis], 0.0)
-        sol = np.linalg.lstsq(kkt, np.concatenate([np.zeros(n * m), b]), rcond=None)[0]
-        out[:, axis, :] = sol[:n * m].reshape(n, m)
-    return out
-
-
-def min_snap(waypoints, durations) -> np.ndarray:
-    """Minimum-snap coefficients through ``waypoints`` (n + 1, 3) m with segment ``durations`` (n,) s,
-    rest-to-rest (velocity, acceleration and jerk zero at both ends).  With the interior derivatives free,
-    the minimiser of the snap integral satisfies p^(8) = 0 on every segment and is continuous to the 6th
-    derivative at the waypoints (the Euler-Lagrange conditions): the clamped C^6 septic spline, which these
-    conditions determine uniquely; solved as that square linear system (NumPy float64).  Equal to
-    :func:`snap_optimal` with ``continuity=3`` (tested).  Returns coeffs (n, 3, 8)."""
-    wp = np.asarray(waypoints, float)
-    T = np.asarray(durations, float).ravel()
-    n = T.size
-    if wp.ndim != 2 or wp.shape[1] != 3 or wp.shape[0] != n + 1:
-        raise ValueError("waypoints must be (n + 1, 3) for n segment durations")
-    if not np.all(np.isfinite(T)) or np.any(T <= 0):
-        raise ValueError("segment durations must be positive and finite")
-    A, idx = _constraints(n, T, 6)
-    out = np.zeros((n, 3, _DEG + 1))
-    for axis in range(3):
-        b = np.where(idx >= 0, wp[np.maximum(idx, 0), axis], 0.0)
-        out[:, axis, :] = np.linalg.solve(A, b).reshape(n, _DEG + 1)
-    return out
-
-
-def allocate_times(waypoints, speed: float, min_time: float = 1.0) -> np.ndarray:
-    """Segment durations for ``waypoints`` (n + 1, 3): distance / ``speed`` m/s, stretched for the rest-to-
-    rest ends (x 1.5 on the first and last segment), at least ``min_time`` s each."""
-    wp = np.asarray(waypoints, float)
-    d = np.linalg.norm(np.diff(wp, axis=0), axis=1)
-    T = np.maximum(d / float(speed), float(min_time))
-    T[0] *= 1.5
-    T[-1] *= 1.5
-    return T
-
-
-def polynomial_mission(waypoints, durations=None, speed: float = 1.0, yaw: float | str = 0.0,
-                       settle_time: float = 0.0, hover_time: float = 10.0, dtype=None) -> Polynomial:
-    """The minimum-snap :class:`Polynomial` through ``waypoints`` (n + 1, 3) m, the segment ``durations``
-    (s) given or allocated from ``speed`` (:func:`allocate_times`); ``yaw`` rad, or ``'heading'``
-    (:func:`~quadload_jax.heading.heading_knots`; ValueError for a path without horizontal motion)."""
-    wp = np.asarray(waypoints, float)
-    if wp.ndim != 2 or wp.shape[1] != 3 or wp.shape[0] < 2 or not np.all(np.isfinite(wp)):
-        raise ValueError("waypoints must be at least two finite (x, y, z) points")
-    if not (math.isfinite(speed) and speed > 0):
-        raise ValueError(f"speed must be positive and finite, got {speed}")
-    T = allocate_times(wp, speed) if durations is None else np.asarray(durations, float)
-    coeffs = min_snap(wp, T)
-    knots = np.concatenate([[0.0], np.cumsum(T)])
-    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
-    if _is_heading(yaw):
-        yaw = heading_knots(lambda t: _poly_velocity(coeffs, knots, t), knots[-1], times=knots, dtype=dtype)
-    return Polynomial(f(coeffs), f(knots), yaw if isinstance(yaw, Heading) else f(yaw), f(settle_time),
-                      f(hover_time))
-
-
-def _poly_velocity(coeffs: np.ndarray, knots: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Horizontal velocity (len(t), 2) m/s of the piecewise polynomial at times t in [0, knots[-1]] (NumPy)."""
-    k = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, coeffs.shape[0] - 1)
-    tau = t - knots[k]
-    c = coeffs[k][:, :2, 1:] * np.arange(1, _DEG + 1)  # (len(t), 2, 7): derivative's coefficients
-    return np.sum(c * tau[:, None, None] ** np.arange(_DEG), axis=-1)
-
-
-def polynomial_reference(m: Polynomial, t) -> Reference:
-    """Reference of a :class:`Polynomial` at time t s (traceable; hover at the ends)."""
-    tm = t - m.settle_time
-    n = m.coeffs.shape[0]
-    tt = jnp.clip(tm, 0.0, m.knots[-1])
-    k = jnp.clip(jnp.searchsorted(m.knots, tt, side="right") - 1, 0, n - 1)
-    tau = tt - m.knots[k]
-    c = m.coeffs[k]  # (3, 8)
-    powers = jnp.arange(_DEG + 1, dtype=c.dtype)
-
-    def horner(a):  # sum_i a[:, i] tau^i (no tau ** 0, whose derivative at tau = 0 is 0 * inf)
-        out = a[:, -1]
-        for i in range(a.shape[1] - 2, -1, -1):
-            out = out * tau + a[:, i]
-        return out
-
-    pos = horner(c)
-    d1 = horner(c[:, 1:] * powers[1:])
-    d2 = horner(c[:, 2:] * (powers[2:] * (powers[2:] - 1)))
-    inside = (tm >= 0.0) & (tm <= m.knots[-1])
-    vel = jnp.where(inside, d1, 0.0)
-    yaw = heading_yaw(m.yaw, tm, vel) if isinstance(m.yaw, Heading) else m.yaw
-    return Reference(pos=pos, vel=vel, acc=jnp.where(inside, d2, 0.0), yaw=yaw)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -427,7 +253,7 @@ def peak_specific_thrust(mission, n: int = 4001) -> float:
         elif isinstance(mission, Sampled):
             acc = np.asarray(mission.acc, float)
         elif isinstance(mission, Polynomial):  # d2/dtau2 of sum_i c_i tau^i, NumPy float64
-            c, i = np.asarray(mission.coeffs, float), np.arange(2, _DEG + 1)
+            c, i = np.asarray(mission.coeffs, float), np.arange(2, DEGREE + 1)
             tau = np.diff(np.asarray(mission.knots, float))[:, None] * np.linspace(0.0, 1.0, max(n // 8, 2))
             acc = np.einsum("naj,nkj->nka", c[:, :, 2:] * (i * (i - 1)), tau[..., None] ** (i - 2)).reshape(-1, 3)
         else:

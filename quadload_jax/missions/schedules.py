@@ -121,66 +121,79 @@ def parse_schedule_points(text: str) -> tuple:
     kind = kind.lower()
     if not body:
         raise ValueError(f"load schedule {spec!r}: nothing after '{kind}:'")
-    if kind == "step":
-        parts = body.split(">")
-        if len(parts) < 2:
-            raise ValueError(f"load schedule {spec!r}: a step needs 'M0@T1>M1' (at least one change)")
-        masses, change_times = [], []
-        for i, part in enumerate(parts):
-            last = i == len(parts) - 1
-            if last:
-                if "@" in part:
-                    raise ValueError(f"load schedule {spec!r}: the last mass {part!r} takes no '@time' "
-                                     "(it holds to the end)")
-                masses.append(_mass(part, spec))
-            else:
-                m, at, t = part.partition("@")
-                if not at or not m or not t:
-                    raise ValueError(f"load schedule {spec!r}: {part!r} must be 'MASS@TIME' (MASS kg held "
-                                     "until TIME s)")
-                masses.append(_mass(m, spec))
-                change_times.append(_time(t, spec))
-        if change_times[0] <= 0:
-            raise ValueError(f"load schedule {spec!r}: step times must be > 0 s (a change at 0 is just a "
-                             "different constant)")
-        if any(b <= a for a, b in zip(change_times, change_times[1:])):
-            raise ValueError(f"load schedule {spec!r}: step times must increase, got {change_times}")
-        times, ms = [0.0], [masses[0]]
-        for t, m_before, m_after in zip(change_times, masses, masses[1:]):
-            times += [t, t]
-            ms += [m_before, m_after]
-        return tuple(times), tuple(ms)
-    if kind == "ramp":
-        parts = body.split(">")
-        if len(parts) < 2:
-            raise ValueError(f"load schedule {spec!r}: a ramp needs at least two points 'M0@T0>M1@T1'")
-        times, ms = [], []
-        for part in parts:
+    form = {"step": _step_points, "ramp": _ramp_points, "points": _listed_points}.get(kind)
+    if form is None:
+        raise ValueError(f"load schedule {spec!r}: unknown form {kind!r}; give {_FORMS}")
+    return form(body, spec)
+
+
+def _step_points(body: str, spec: str) -> tuple:
+    """``(times, masses)`` of a ``step:`` schedule's ``body`` (``M0@T1>M1...``; ``spec``: the whole text, for
+    the messages)."""
+    parts = body.split(">")
+    if len(parts) < 2:
+        raise ValueError(f"load schedule {spec!r}: a step needs 'M0@T1>M1' (at least one change)")
+    masses, change_times = [], []
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
+        if last:
+            if "@" in part:
+                raise ValueError(f"load schedule {spec!r}: the last mass {part!r} takes no '@time' "
+                                 "(it holds to the end)")
+            masses.append(_mass(part, spec))
+        else:
             m, at, t = part.partition("@")
             if not at or not m or not t:
-                raise ValueError(f"load schedule {spec!r}: ramp point {part!r} must be 'MASS@TIME'")
-            ms.append(_mass(m, spec))
-            times.append(_time(t, spec))
-        if any(b <= a for a, b in zip(times, times[1:])):
-            raise ValueError(f"load schedule {spec!r}: ramp times must increase, got {times} "
-                             "(use 'step:' or 'points:' for a jump)")
-        return tuple(times), tuple(ms)
-    if kind == "points":
-        times, ms = [], []
-        for part in body.split(","):
-            if not part:
-                raise ValueError(f"load schedule {spec!r}: empty point (doubled or trailing ',')")
-            t, eq, m = part.partition("=")
-            if not eq or not t or not m:
-                raise ValueError(f"load schedule {spec!r}: point {part!r} must be 'TIME=MASS'")
-            times.append(_time(t, spec))
-            ms.append(_mass(m, spec))
-        if any(b < a for a, b in zip(times, times[1:])):
-            raise ValueError(f"load schedule {spec!r}: point times must not decrease, got {times}")
-        if any(a == b == c for a, b, c in zip(times, times[1:], times[2:])):
-            raise ValueError(f"load schedule {spec!r}: at most two points may share a time (a step)")
-        return tuple(times), tuple(ms)
-    raise ValueError(f"load schedule {spec!r}: unknown form {kind!r}; give {_FORMS}")
+                raise ValueError(f"load schedule {spec!r}: {part!r} must be 'MASS@TIME' (MASS kg held "
+                                 "until TIME s)")
+            masses.append(_mass(m, spec))
+            change_times.append(_time(t, spec))
+    if change_times[0] <= 0:
+        raise ValueError(f"load schedule {spec!r}: step times must be > 0 s (a change at 0 is just a "
+                         "different constant)")
+    if any(b <= a for a, b in zip(change_times, change_times[1:])):
+        raise ValueError(f"load schedule {spec!r}: step times must increase, got {change_times}")
+    times, ms = [0.0], [masses[0]]
+    for t, m_before, m_after in zip(change_times, masses, masses[1:]):
+        times += [t, t]
+        ms += [m_before, m_after]
+    return tuple(times), tuple(ms)
+
+
+def _ramp_points(body: str, spec: str) -> tuple:
+    """``(times, masses)`` of a ``ramp:`` schedule's ``body`` (``M0@T0>M1@T1...``)."""
+    parts = body.split(">")
+    if len(parts) < 2:
+        raise ValueError(f"load schedule {spec!r}: a ramp needs at least two points 'M0@T0>M1@T1'")
+    times, ms = [], []
+    for part in parts:
+        m, at, t = part.partition("@")
+        if not at or not m or not t:
+            raise ValueError(f"load schedule {spec!r}: ramp point {part!r} must be 'MASS@TIME'")
+        ms.append(_mass(m, spec))
+        times.append(_time(t, spec))
+    if any(b <= a for a, b in zip(times, times[1:])):
+        raise ValueError(f"load schedule {spec!r}: ramp times must increase, got {times} "
+                         "(use 'step:' or 'points:' for a jump)")
+    return tuple(times), tuple(ms)
+
+
+def _listed_points(body: str, spec: str) -> tuple:
+    """``(times, masses)`` of a ``points:`` schedule's ``body`` (``T0=M0,T1=M1,...``)."""
+    times, ms = [], []
+    for part in body.split(","):
+        if not part:
+            raise ValueError(f"load schedule {spec!r}: empty point (doubled or trailing ',')")
+        t, eq, m = part.partition("=")
+        if not eq or not t or not m:
+            raise ValueError(f"load schedule {spec!r}: point {part!r} must be 'TIME=MASS'")
+        times.append(_time(t, spec))
+        ms.append(_mass(m, spec))
+    if any(b < a for a, b in zip(times, times[1:])):
+        raise ValueError(f"load schedule {spec!r}: point times must not decrease, got {times}")
+    if any(a == b == c for a, b, c in zip(times, times[1:], times[2:])):
+        raise ValueError(f"load schedule {spec!r}: at most two points may share a time (a step)")
+    return tuple(times), tuple(ms)
 
 
 def parse_load_schedule(text: str, dtype=None):

@@ -166,16 +166,16 @@ def cartesian_derivatives(k, y, load_pos, load_vel, u, trig, ext=None, pull=None
     in Cartesian coordinates (the slack hybrid cable, the elastic one).
 
     Args:
-      k: :class:`~quadload_jax.model.dynamics.FlatConstants`; y: the vehicle's
-        :class:`~quadload_jax.model.dynamics.FlatState` (its cable fields are not read).
+      k: :class:`~quadload_jax.model.dynamics.PlantConstants`; y: the vehicle's
+        :class:`~quadload_jax.model.dynamics.ScalarState` (its cable fields are not read).
       load_pos, load_vel: 3 scalars each, m, m/s world.
       u: the rotors' :class:`~quadload_jax.model.rotors.Inputs`; trig: :func:`~quadload_jax.model.dynamics.attitude_trig`
-        of ``y``; ext: :class:`~quadload_jax.model.dynamics.FlatExternal` or None (no drag, no push).
+        of ``y``; ext: :class:`~quadload_jax.model.dynamics.ExternalScalars` or None (no drag, no push).
       pull: None (no cable force: the slack mode), or the cable force on the vehicle, N world (3 scalars;
         minus on the load).
 
     Returns:
-      ``(dy, d_load_pos, d_load_vel)``: ``dy`` a FlatState of derivatives whose cable fields move as
+      ``(dy, d_load_pos, d_load_vel)``: ``dy`` a ScalarState of derivatives whose cable fields move as
       ``(load - vehicle)[:2]``; the others 3 scalars each.
     """
     thrust = dynamics.thrust_world(u, trig)
@@ -187,7 +187,7 @@ def cartesian_derivatives(k, y, load_pos, load_vel, u, trig, ext=None, pull=None
         fx, fy, fz, gx, gy, gz = fx + pull[0], fy + pull[1], fz + pull[2], gx - pull[0], gy - pull[1], gz - pull[2]
     ax, ay, az = fx * k.inv_quad_mass, fy * k.inv_quad_mass, fz * k.inv_quad_mass - k.gravity
     lax, lay, laz = gx * k.inv_load_mass, gy * k.inv_load_mass, gz * k.inv_load_mass - k.gravity
-    dy = dynamics.FlatState(y.vx, y.vy, y.vz, ax, ay, az, *dynamics.attitude_derivatives(k, y, u, trig),
+    dy = dynamics.ScalarState(y.vx, y.vy, y.vz, ax, ay, az, *dynamics.attitude_derivatives(k, y, u, trig),
                             load_vel[0] - y.vx, load_vel[1] - y.vy, lax - ax, lay - ay)
     return dy, tuple(load_vel), (lax, lay, laz)
 
@@ -196,7 +196,7 @@ def _cartesian_field(params, state, load_pos, load_vel, rotor_speeds, external, 
     """:func:`cartesian_derivatives` for vectors, with a cable force ``tension_fn(d, d_dot) * n`` on the
     vehicle (minus on the load; ``tension_fn`` None: no cable force)."""
     inputs = rotor_speeds_to_inputs(params, rotor_speeds)
-    y = dynamics.flatten_state(state)
+    y = dynamics.to_scalars(state)
     trig = dynamics.attitude_trig(y)
     u = dynamics.Inputs(*[inputs[j] for j in range(4)])
     d, d_dot = load_pos - state.pos, load_vel - state.vel
@@ -205,10 +205,10 @@ def _cartesian_field(params, state, load_pos, load_vel, rotor_speeds, external, 
         tension = tension_fn(d, d_dot)
         n = d / _norm(d, _DIST_FLOOR)
         pull = tuple(tension * n[j] for j in range(3))
-    dy, _, load_acc = cartesian_derivatives(dynamics.flat_constants(params), y, dynamics.components(load_pos),
+    dy, _, load_acc = cartesian_derivatives(dynamics.plant_constants(params), y, dynamics.components(load_pos),
                                             dynamics.components(load_vel), u,
-                                            trig, plant.flat_external(external), pull)
-    d_state = dynamics.unflatten_state(dy)
+                                            trig, plant.external_to_scalars(external), pull)
+    d_state = dynamics.from_scalars(dy)
     aux = PlantAux(inputs=inputs, thrust_world=jnp.stack(dynamics.thrust_world(u, trig)), cable_tension=tension,
                    zeta_sq=-d[2] * jnp.abs(d[2]), quad_acc=d_state.vel, load_acc=jnp.stack(load_acc))
     return (d_state, load_vel, jnp.stack(load_acc)), aux

@@ -38,7 +38,7 @@ reference: 3.98).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -131,6 +131,122 @@ def _project(params: Params, state: State, lp, lv):
     return state._replace(pos=pos, vel=vq), lp, vl, j
 
 
+class _StepFields(NamedTuple):
+    """The step's vector fields and branch rule: ``params``, the rotor speeds and external forces as functions
+    of local time (``rotor_speeds_at``, ``ext``), the batch axis name, the step ``h`` s and a zero, ()."""
+
+    params: Params
+    rotor_speeds_at: Callable
+    ext: Callable
+    batch_axis: Any
+    h: jnp.ndarray
+    zero: jnp.ndarray
+
+    def cond(self, pred, true_fn, false_fn, all_branch=False):  # events are rare: no separate all-true branch
+        """:func:`~quadload_jax.model.integrators.batch_cond` over the step's batch axis."""
+        return batch_cond(pred, true_fn, false_fn, self.batch_axis, all_branch)
+
+    def taut_f(self, t0):
+        """The rigid-rod vector field ``(tl, state) -> (state', aux)`` of a sub-step starting at t0 s."""
+        return lambda tl, y: plant.vector_field(self.params, y, self.rotor_speeds_at(t0 + tl), self.ext(t0 + tl))
+
+    def free_f(self, t0):
+        """The free (slack) vector field on ``(state, load_pos, load_vel)`` of a sub-step starting at t0 s."""
+        def f(tl, y):
+            s, lp, lv = y
+            return free_vector_field(self.params, s, lp, lv, self.rotor_speeds_at(t0 + tl), self.ext(t0 + tl))
+        return f
+
+    def tension(self, t, y):
+        """Rigid-rod cable tension of the taut state ``y`` at local time t, N, ()."""
+        return plant.vector_field(self.params, y, self.rotor_speeds_at(t), self.ext(t))[1].cable_tension
+
+    def gap(self, y):
+        """Event function of a slack state ``(state, load_pos, load_vel)``: |d|^2 - L^2, m^2, ()."""
+        return jnp.sum((y[1] - y[0].pos) ** 2) - self.params.cable_length**2
+
+
+def _from_taut(fs: _StepFields, state: State, iterations):
+    """The step's taut part from local time 0: one taut RK4 step, or, where the tension is negative at its
+    start or end, the taut sub-step up to the located zero of the tension.  Returns ``(tau, state,
+    load_pos, load_vel, taut, impulse, peak_tension, aux)`` (the load in Cartesian form)."""
+    params, h, zero = fs.params, fs.h, fs.zero
+    y1, stages = rk4_rolled(fs.taut_f(zero), state, h)
+    t_stage = stages.cable_tension
+    t0, t_end = t_stage[0], fs.tension(h, y1)
+    aux = jax.tree_util.tree_map(lambda x: x[0], stages)._replace(cable_tension=jnp.maximum(t0, 0.0))
+    switch = (t0 < 0) | (t_end < 0)
+
+    def located():
+        def fn(tau):
+            return -fs.tension(tau, rk4_rolled(fs.taut_f(zero), state, tau)[0])
+
+        tau0, slope = _illinois(fn, -t0, h, -t_end, iterations, probe=True)
+        ya, _ = rk4_rolled(fs.taut_f(zero), state, tau0)
+        dya, auxa = fs.taut_f(zero)(tau0, ya)
+        tau, ya = _at_root(tau0, ya, dya, -auxa.cable_tension, slope, t0 >= 0)
+        return (tau, sync_chart(ya, *cartesian_from_chart(params, ya)), *cartesian_from_chart(params, ya))
+
+    tau, y, lp, lv = fs.cond(switch, located, lambda: (h, y1, *cartesian_from_chart(params, y1)))
+    times = jnp.stack([zero, 0.5 * h, 0.5 * h, h])
+    peak = jnp.where(switch, jnp.max(jnp.where(times <= tau, t_stage, 0.0)), jnp.maximum(jnp.max(t_stage), t_end))
+    return tau, y, lp, lv, ~switch, zero, jnp.maximum(peak, 0.0), aux
+
+
+def _from_slack(fs: _StepFields, state: State, cstate: CableState, e, iterations):
+    """The step's slack part from local time 0: one free RK4 step, or, where the load reaches the cable
+    length, the free sub-step up to the located crossing, the positions put on |d| = L and the tautening
+    jerk (restitution ``e``) applied.  Returns ``(tau, state, load_pos, load_vel, taut, impulse,
+    peak_tension, aux)``."""
+    params, h, zero = fs.params, fs.h, fs.zero
+    length, m_q, m_l = params.cable_length, params.quad_mass, params.load_mass
+    y0 = (sync_chart(state, cstate.load_pos, cstate.load_vel), cstate.load_pos, cstate.load_vel)
+    z1, stages = rk4_rolled(fs.free_f(zero), y0, h)
+    aux = jax.tree_util.tree_map(lambda x: x[0], stages)
+
+    def located():
+        def fn(tau):
+            return fs.gap(rk4_rolled(fs.free_f(zero), y0, tau)[0])
+
+        tau0 = _illinois(fn, fs.gap(y0), h, fs.gap(z1), iterations)
+        za, _ = rk4_rolled(fs.free_f(zero), y0, tau0)
+        dza, _ = fs.free_f(zero)(tau0, za)
+        slope = 2.0 * jnp.sum((za[1] - za[0].pos) * (za[2] - za[0].vel))  # d/dt |d|^2
+        tau, (sa, lpa, lva) = _at_root(tau0, za, dza, fs.gap(za), slope, fs.gap(y0) <= 0)
+        d = lpa - sa.pos
+        n = d / _norm(d, 1e-9)
+        excess = _norm(d, 1e-9) - length  # the root finder's residual (<= 0): onto |d| = L
+        sa = sa._replace(pos=sa.pos + (m_l / (m_q + m_l)) * excess * n)
+        lpa = lpa - (m_q / (m_q + m_l)) * excess * n
+        u = jnp.sum(n * (lva - sa.vel))
+        to_taut = (e * u <= params.gravity * h) & (u >= 0) & (n[2] <= -ZMIN)
+        vq, vl, j = tautening_impulse(m_q, m_l, sa.vel, lva, n, jnp.where(to_taut, 0.0, e))
+        sb = sync_chart(sa._replace(vel=vq), lpa, vl)
+        sb = _tree_where(to_taut, chart_from_cartesian(params, sb, lpa, vl), sb)
+        return tau, sb, lpa, vl, to_taut, j
+
+    return (*fs.cond(fs.gap(z1) > 0, located, lambda: (h, *z1, jnp.zeros((), bool), zero)), zero, aux)
+
+
+def _rest_of_step(fs: _StepFields, tau, y, lp, lv, taut, peak):
+    """The rest of the step, (tau, dt], in the mode after the event (nothing to do without one): ``(state,
+    load_pos, load_vel, peak_tension)``."""
+    params, h = fs.params, fs.h
+
+    def rest():
+        def taut_rest():
+            y2, st = rk4_rolled(fs.taut_f(tau), y, h - tau)
+            return (y2, *cartesian_from_chart(params, y2), jnp.maximum(peak, jnp.max(st.cable_tension)))
+
+        def free_rest():
+            (s2, lp2, lv2), _ = rk4_rolled(fs.free_f(tau), (y, lp, lv), h - tau)
+            return s2, lp2, lv2, peak
+
+        return fs.cond(taut, taut_rest, free_rest, all_branch=True)
+
+    return fs.cond(tau < h, rest, lambda: (y, lp, lv, peak))
+
+
 def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_at, dt, external_at=None,
                 restitution=0.0, friction=None, iterations=ROOT_ITERATIONS, batch_axis=None):
     """One fixed step of the hybrid taut/slack cable (module docstring): ``(state, cstate, aux, events)``.
@@ -161,92 +277,17 @@ def hybrid_step(params: Params, state: State, cstate: CableState, rotor_speeds_a
     h = jnp.asarray(dt, dtype)
     e = jnp.asarray(restitution, dtype)
     ext = (lambda tl: None) if external_at is None else external_at
-    length, m_q, m_l = params.cable_length, params.quad_mass, params.load_mass
     zero = jnp.zeros((), dtype)
-
-    def cond(pred, true_fn, false_fn, all_branch=False):  # events are rare: no separate all-true branch
-        return batch_cond(pred, true_fn, false_fn, batch_axis, all_branch)
-
-    def taut_f(t0):
-        return lambda tl, y: plant.vector_field(params, y, rotor_speeds_at(t0 + tl), ext(t0 + tl))
-
-    def free_f(t0):
-        def f(tl, y):
-            s, lp, lv = y
-            return free_vector_field(params, s, lp, lv, rotor_speeds_at(t0 + tl), ext(t0 + tl))
-        return f
-
-    def tension(t, y):
-        return plant.vector_field(params, y, rotor_speeds_at(t), ext(t))[1].cable_tension
-
-    def gap(y):
-        return jnp.sum((y[1] - y[0].pos) ** 2) - length**2
+    fs = _StepFields(params, rotor_speeds_at, ext, batch_axis, h, zero)
 
     def from_taut():
-        y1, stages = rk4_rolled(taut_f(zero), state, h)
-        t_stage = stages.cable_tension
-        t0, t_end = t_stage[0], tension(h, y1)
-        aux = jax.tree_util.tree_map(lambda x: x[0], stages)._replace(cable_tension=jnp.maximum(t0, 0.0))
-        switch = (t0 < 0) | (t_end < 0)
-
-        def located():
-            def fn(tau):
-                return -tension(tau, rk4_rolled(taut_f(zero), state, tau)[0])
-
-            tau0, slope = _illinois(fn, -t0, h, -t_end, iterations, probe=True)
-            ya, _ = rk4_rolled(taut_f(zero), state, tau0)
-            dya, auxa = taut_f(zero)(tau0, ya)
-            tau, ya = _at_root(tau0, ya, dya, -auxa.cable_tension, slope, t0 >= 0)
-            return (tau, sync_chart(ya, *cartesian_from_chart(params, ya)), *cartesian_from_chart(params, ya))
-
-        tau, y, lp, lv = cond(switch, located, lambda: (h, y1, *cartesian_from_chart(params, y1)))
-        times = jnp.stack([zero, 0.5 * h, 0.5 * h, h])
-        peak = jnp.where(switch, jnp.max(jnp.where(times <= tau, t_stage, 0.0)), jnp.maximum(jnp.max(t_stage), t_end))
-        return tau, y, lp, lv, ~switch, zero, jnp.maximum(peak, 0.0), aux
+        return _from_taut(fs, state, iterations)
 
     def from_slack():
-        y0 = (sync_chart(state, cstate.load_pos, cstate.load_vel), cstate.load_pos, cstate.load_vel)
-        z1, stages = rk4_rolled(free_f(zero), y0, h)
-        aux = jax.tree_util.tree_map(lambda x: x[0], stages)
+        return _from_slack(fs, state, cstate, e, iterations)
 
-        def located():
-            def fn(tau):
-                return gap(rk4_rolled(free_f(zero), y0, tau)[0])
-
-            tau0 = _illinois(fn, gap(y0), h, gap(z1), iterations)
-            za, _ = rk4_rolled(free_f(zero), y0, tau0)
-            dza, _ = free_f(zero)(tau0, za)
-            slope = 2.0 * jnp.sum((za[1] - za[0].pos) * (za[2] - za[0].vel))  # d/dt |d|^2
-            tau, (sa, lpa, lva) = _at_root(tau0, za, dza, gap(za), slope, gap(y0) <= 0)
-            d = lpa - sa.pos
-            n = d / _norm(d, 1e-9)
-            excess = _norm(d, 1e-9) - length  # the root finder's residual (<= 0): onto |d| = L
-            sa = sa._replace(pos=sa.pos + (m_l / (m_q + m_l)) * excess * n)
-            lpa = lpa - (m_q / (m_q + m_l)) * excess * n
-            u = jnp.sum(n * (lva - sa.vel))
-            to_taut = (e * u <= params.gravity * h) & (u >= 0) & (n[2] <= -ZMIN)
-            vq, vl, j = tautening_impulse(m_q, m_l, sa.vel, lva, n, jnp.where(to_taut, 0.0, e))
-            sb = sync_chart(sa._replace(vel=vq), lpa, vl)
-            sb = _tree_where(to_taut, chart_from_cartesian(params, sb, lpa, vl), sb)
-            return tau, sb, lpa, vl, to_taut, j
-
-        return (*cond(gap(z1) > 0, located, lambda: (h, *z1, jnp.zeros((), bool), zero)), zero, aux)
-
-    tau, y, lp, lv, taut, j, peak, aux = cond(cstate.slack, from_slack, from_taut, all_branch=True)
-
-    # The rest of the step, (tau, dt], in the mode after the event (nothing to do without one).
-    def rest():
-        def taut_rest():
-            y2, st = rk4_rolled(taut_f(tau), y, h - tau)
-            return (y2, *cartesian_from_chart(params, y2), jnp.maximum(peak, jnp.max(st.cable_tension)))
-
-        def free_rest():
-            (s2, lp2, lv2), _ = rk4_rolled(free_f(tau), (y, lp, lv), h - tau)
-            return s2, lp2, lv2, peak
-
-        return cond(taut, taut_rest, free_rest, all_branch=True)
-
-    y, lp, lv, peak = cond(tau < h, rest, lambda: (y, lp, lv, peak))
+    tau, y, lp, lv, taut, j, peak, aux = fs.cond(cstate.slack, from_slack, from_taut, all_branch=True)
+    y, lp, lv, peak = _rest_of_step(fs, tau, y, lp, lv, taut, peak)
     s_p, lp_p, lv_p, j2 = _project(params, y, lp, lv)  # slack: keep |d| <= L (a second crossing)
     new_state = _tree_where(taut, y, sync_chart(s_p, lp_p, lv_p))
     new_c = CableState(~taut, jnp.where(taut, lp, lp_p), jnp.where(taut, lv, lv_p))

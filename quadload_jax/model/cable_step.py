@@ -1,4 +1,4 @@
-"""The hybrid taut/slack cable and the ground in the rollout: flat steps for the taut and the slack mode, and
+"""The hybrid taut/slack cable and the ground in the rollout: scalar steps for the taut and the slack mode, and
 the reference's event step (:func:`quadload_jax.model.cable_events.hybrid_step`) only for the steps and members that
 have an event.
 
@@ -9,9 +9,9 @@ applies the jerk); with a ground, a taut load that ends below z = 0 goes slack, 
 on the ground with friction (:func:`quadload_jax.model.cable.ground_contact`).  Almost every step of a mission has
 no event.  So :func:`hybrid_physics_step`:
 
-1. takes the flat step of the member's mode -- the taut one with every stage's tension and the tension at the
+1. takes the scalar step of the member's mode -- the taut one with every stage's tension and the tension at the
    step's end (the vector field at the new state with the inputs and external forces at the step's end: the
-   reference's end test), or the free one (:func:`flat_free_step`) with the ground contact -- each only in
+   reference's end test), or the free one (:func:`free_flight_step`) with the ground contact -- each only in
    steps where some member of the batch is in that mode (:func:`~quadload_jax.model.integrators.batch_cond`);
 2. asks, per member, whether the reference would do anything else: a tension at the start or the end is
    negative, a taut load ends below the ground, or a slack load ends beyond the cable's length;
@@ -34,8 +34,8 @@ import jax.numpy as jnp
 
 from .cable import CableState, cartesian_derivatives, cartesian_from_chart, ground_contact
 from .cable_events import hybrid_step
-from .dynamics import (FlatConstants, FlatState, Inputs, attitude_trig, cable_offset, components, flat_rk4_step,
-                             flat_vector_field, flatten_state, unflatten_state)
+from .dynamics import (PlantConstants, ScalarState, Inputs, attitude_trig, cable_offset, components, plant_rk4_step,
+                             state_derivatives, to_scalars, from_scalars)
 from ..numerics import computed_once
 from .integrators import batch_cond
 
@@ -44,7 +44,7 @@ class HybridStep(NamedTuple):
     """One fast hybrid step's outcome (leaves shape (), with the batch axis under vmap).
 
     Attributes:
-      state: the :class:`~quadload_jax.model.dynamics.FlatState` after the step.
+      state: the :class:`~quadload_jax.model.dynamics.ScalarState` after the step.
       cable: the :class:`~quadload_jax.model.cable.CableState` after it (module docstring: its load fields are
         current while slack).
       tension: N, the first stage's cable tension in the mode the step started in (clipped at 0: a negative
@@ -65,8 +65,8 @@ class HybridStep(NamedTuple):
 
 
 def taut_load(params, y):
-    """``(load_pos (3,) m, load_vel (3,) m/s)``, world frame, of the taut chart of the flat state ``y``."""
-    return cartesian_from_chart(params, unflatten_state(y))
+    """``(load_pos (3,) m, load_vel (3,) m/s)``, world frame, of the taut chart of the scalar state ``y``."""
+    return cartesian_from_chart(params, from_scalars(y))
 
 
 def current_cable(params, y, cable: CableState) -> CableState:
@@ -76,7 +76,7 @@ def current_cable(params, y, cable: CableState) -> CableState:
                       jnp.where(cable.slack, cable.load_vel, lv))
 
 
-def flat_free_step(k: FlatConstants, y: FlatState, load_pos, load_vel, inputs, dt, trig0=None, ext=None):
+def free_flight_step(k: PlantConstants, y: ScalarState, load_pos, load_vel, inputs, dt, trig0=None, ext=None):
     """One classical RK4 step of :func:`quadload_jax.model.cable.cartesian_derivatives` without a cable force
     (the slack mode):
     ``(y_next, load_pos_next, load_vel_next)``; arguments as :func:`hybrid_physics_step`."""
@@ -105,13 +105,13 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
 
     Args:
       params: the run's :class:`~quadload_jax.model.params.Params`.  const: its
-        :class:`~quadload_jax.model.dynamics.FlatConstants`.
-      y: :class:`~quadload_jax.model.dynamics.FlatState` at the step's start (world frame z up; SI).
+        :class:`~quadload_jax.model.dynamics.PlantConstants`.
+      y: :class:`~quadload_jax.model.dynamics.ScalarState` at the step's start (world frame z up; SI).
       cable: :class:`~quadload_jax.model.cable.CableState` at the step's start.
       inputs: the held :class:`~quadload_jax.model.dynamics.Inputs`, or a 3-tuple at the stage times 0, dt/2, dt.
       dt: step, s.
       speeds_at: ``tl -> (4,)`` rotor speeds rad/s at local time tl in [0, dt] (the reference step's input).
-      external_at: ``tl -> External`` or None (the reference step's).  ext: the flat externals at 0, dt/2, dt.
+      external_at: ``tl -> External`` or None (the reference step's).  ext: the scalar externals at 0, dt/2, dt.
       trig: :func:`~quadload_jax.model.dynamics.attitude_trig` of ``y`` when the caller has it.
       restitution: the tautening jerk's e.  friction: the ground's Coulomb coefficient, None: no ground.
       batch_axis: the enclosing vmap's axis name (each branch runs only in steps where a member needs it).
@@ -123,9 +123,9 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
     zero, yes = jnp.zeros((), dtype), jnp.ones((), bool)
 
     def taut():
-        y1, auxes = flat_rk4_step(const, y, inputs, dt, trig, ext, stage_aux=True)
+        y1, auxes = plant_rk4_step(const, y, inputs, dt, trig, ext, stage_aux=True)
         u_end = inputs if isinstance(inputs, Inputs) else inputs[2]
-        t_end = flat_vector_field(const, y1, u_end, attitude_trig(y1),
+        t_end = state_derivatives(const, y1, u_end, attitude_trig(y1),
                                   None if ext is None else ext[2])[1].cable_tension
         t0 = auxes[0].cable_tension
         need = (t0 < 0) | (t_end < 0)
@@ -139,7 +139,7 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
 
     def free():
         lp0, lv0 = components(cable.load_pos), components(cable.load_vel)
-        y1, lp, lv = flat_free_step(const, y, lp0, lv0, inputs, dt, trig, ext)
+        y1, lp, lv = free_flight_step(const, y, lp0, lv0, inputs, dt, trig, ext)
         need = (lp[0] - y1.px) ** 2 + (lp[1] - y1.py) ** 2 + (lp[2] - y1.pz) ** 2 - const.length_sq > 0
         lp, lv = jnp.stack(lp), jnp.stack(lv)
         if friction is not None:  # the load on the ground (cable.ground_contact), as the reference step
@@ -151,14 +151,14 @@ def hybrid_physics_step(params, const, y, cable: CableState, inputs, dt, *, spee
         finite = jnp.isfinite(lp[2]) & jnp.isfinite(lv[2])  # (the horizontal parts are in the chart fields of y1)
         return HybridStep(y1, CableState(cable.slack, lp, lv), zero, -d_z * jnp.abs(d_z), zero, zero, finite), need
 
-    flat, need = batch_cond(cable.slack, free, taut, batch_axis)
+    scalar, need = batch_cond(cable.slack, free, taut, batch_axis)
 
     def reference():
-        state = unflatten_state(y)
+        state = from_scalars(y)
         s1, c1, aux, ev = hybrid_step(params, state, current_cable(params, y, cable), speeds_at, dt, external_at,
                                       restitution, friction, batch_axis=batch_axis)
         finite = jnp.all(jnp.isfinite(c1.load_pos)) & jnp.all(jnp.isfinite(c1.load_vel))
-        return HybridStep(flatten_state(s1), c1, aux.cable_tension, aux.zeta_sq, ev.peak_tension, ev.impulse,
+        return HybridStep(to_scalars(s1), c1, aux.cable_tension, aux.zeta_sq, ev.peak_tension, ev.impulse,
                           finite)
 
-    return batch_cond(need, reference, lambda: flat, batch_axis, all_branch=False)
+    return batch_cond(need, reference, lambda: scalar, batch_axis, all_branch=False)

@@ -9,7 +9,7 @@ component, and the step is straight-line elementwise code that XLA fuses and vec
 The physics is that of :func:`quadload_jax.model.plant.vector_field` without wind, drag or external forces (the
 paper's model): world frame z up, ZYX Euler angles, closed-form cable tension (see :mod:`quadload_jax.model.plant`);
 the tests hold it to an independent model (``tests/test_reference.py``).  Sines and cosines are polynomials
-(:func:`quadload_jax.numerics.sincos`), per-member constants are computed once per run (:class:`FlatConstants`),
+(:func:`quadload_jax.numerics.sincos`), per-member constants are computed once per run (:class:`PlantConstants`),
 and in the rollout the rotor inputs come straight from the mixer's clipped thrusts and are held over the step.
 """
 
@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from ..numerics import computed_once, sincos
 from .params import Params
+from .integrators import rk4_stages
 from .rotors import Forces, Inputs, forces_to_inputs, speeds_from_forces  # noqa: F401  (re-exported)
 
 ZETA_SQ_FLOOR = 1e-12  # m^2; keeps sqrt and divisions finite if the load reaches the horizontal plane
@@ -46,7 +47,7 @@ class State(NamedTuple):
     cable_rate: jnp.ndarray
 
 
-class FlatState(NamedTuple):
+class ScalarState(NamedTuple):
     """:class:`~quadload_jax.model.plant.State` as 16 scalars (world frame z up; m, m/s, rad, rad/s).
 
     Attributes:
@@ -77,16 +78,16 @@ def components(v, n: int = 3) -> tuple:
     return tuple(v[j] for j in range(n))
 
 
-def flatten_state(state: State) -> FlatState:
-    """A :class:`State` of one run (vector leaves) as a :class:`FlatState` of scalars."""
+def to_scalars(state: State) -> ScalarState:
+    """A :class:`State` of one run (vector leaves) as a :class:`ScalarState` of scalars."""
     v = [state.pos, state.vel, state.euler, state.body_rates]
     out = [x[i] for x in v for i in range(3)]
     out += [state.cable[0], state.cable[1], state.cable_rate[0], state.cable_rate[1]]
-    return FlatState(*out)
+    return ScalarState(*out)
 
 
-def unflatten_state(y: FlatState) -> State:
-    """Inverse of :func:`flatten_state`."""
+def from_scalars(y: ScalarState) -> State:
+    """Inverse of :func:`to_scalars`."""
     return State(pos=jnp.stack([y.px, y.py, y.pz]), vel=jnp.stack([y.vx, y.vy, y.vz]),
                  euler=jnp.stack([y.roll, y.pitch, y.yaw]), body_rates=jnp.stack([y.wx, y.wy, y.wz]),
                  cable=jnp.stack([y.cr, y.cs]), cable_rate=jnp.stack([y.dcr, y.dcs]))
@@ -111,7 +112,7 @@ def euler_trig(roll, pitch, yaw) -> Trig:
     return computed_once(Trig(cf, sf, ct, st, cp, sp))
 
 
-def attitude_trig(y: FlatState) -> Trig:
+def attitude_trig(y: ScalarState) -> Trig:
     """:class:`Trig` of the state's attitude."""
     return euler_trig(y.roll, y.pitch, y.yaw)
 
@@ -123,7 +124,7 @@ def euler_rates(trig: Trig, wx, wy, wz):
             (trig.sf * wy + trig.cf * wz) / trig.ct)
 
 
-class FlatConstants(NamedTuple):
+class PlantConstants(NamedTuple):
     """Per-run constants of the vector field (computed once per rollout, not once per stage).
 
     Attributes:
@@ -131,7 +132,7 @@ class FlatConstants(NamedTuple):
       tension_coef: m_q m_L / ((m_q + m_L) L), kg/m.  inv_length: 1/L, 1/m.  length_sq: L^2, m^2.
       arm_length: l, m.  inertia_x, inertia_y, inertia_z: kg m^2.
       vehicle_drag: (dx, dy, dz) linear rotor drag, body frame, N s/m.  load_drag: quadratic load drag, kg/m
-        (both read only with a :class:`FlatExternal`).
+        (both read only with a :class:`ExternalScalars`).
     """
 
     gravity: jnp.ndarray
@@ -148,17 +149,17 @@ class FlatConstants(NamedTuple):
     load_drag: jnp.ndarray
 
 
-def flat_constants(params: Params) -> FlatConstants:
-    """:class:`FlatConstants` of one run's parameters."""
+def plant_constants(params: Params) -> PlantConstants:
+    """:class:`PlantConstants` of one run's parameters."""
     m_q, m_l, length = params.quad_mass, params.load_mass, params.cable_length
-    return FlatConstants(gravity=params.gravity, inv_quad_mass=1.0 / m_q, inv_load_mass=1.0 / m_l,
+    return PlantConstants(gravity=params.gravity, inv_quad_mass=1.0 / m_q, inv_load_mass=1.0 / m_l,
                          tension_coef=m_q * m_l / ((m_q + m_l) * length), inv_length=1.0 / length,
                          length_sq=length**2, arm_length=params.arm_length, inertia_x=params.inertia[0],
                          inertia_y=params.inertia[1], inertia_z=params.inertia[2],
                          vehicle_drag=components(params.vehicle_drag), load_drag=params.load_drag)
 
 
-class FlatExternal(NamedTuple):
+class ExternalScalars(NamedTuple):
     """What the air and the experimenter apply at a stage (:class:`quadload_jax.model.plant.External` on scalars;
     world frame, z up): ``wind`` (3 scalars) m/s, ``quad_force`` and ``load_force`` (3 scalars each) N."""
 
@@ -167,7 +168,7 @@ class FlatExternal(NamedTuple):
     load_force: tuple
 
 
-class FlatAux(NamedTuple):
+class FieldAux(NamedTuple):
     """What a stage computes beside the derivative: ``cable_tension`` N and ``zeta_sq`` = L^2 - r^2 - s^2 m^2
     (for the status bits), the ``thrust`` U1 R e_z N, and the vehicle's and the load's accelerations
     ``quad_acc``, ``load_acc`` m/s^2 (3 scalars each, world frame; for the log and the vector API)."""
@@ -195,7 +196,7 @@ def thrust_direction(trig: Trig):
     return cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct
 
 
-def cable_offset(k: "FlatConstants", y: "FlatState"):
+def cable_offset(k: "PlantConstants", y: "ScalarState"):
     """``(zeta_sq, zeta, dz)`` of the taut chart: L^2 - r^2 - s^2 m^2, zeta = sqrt(max(zeta_sq, floor)) m
     (computed once) and the rate of d_z = -zeta, m/s, with d = (r, s, -zeta) the cable vector vehicle -> load."""
     zeta_sq = k.length_sq - y.cr**2 - y.cs**2
@@ -203,10 +204,10 @@ def cable_offset(k: "FlatConstants", y: "FlatState"):
     return zeta_sq, zeta, (y.cr * y.dcr + y.cs * y.dcs) / zeta
 
 
-def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext: FlatExternal | None = None):
-    """Time derivative of the state (:func:`quadload_jax.model.plant.vector_field`): ``(dy FlatState, FlatAux)``.
+def state_derivatives(k: PlantConstants, y: ScalarState, u: Inputs, trig: Trig, ext: ExternalScalars | None = None):
+    """Time derivative of the state (:func:`quadload_jax.model.plant.vector_field`): ``(dy ScalarState, FieldAux)``.
     ``trig`` is :func:`attitude_trig` of ``y``.  ``ext`` None: the paper's plant (no drag, no external force);
-    a :class:`FlatExternal`: the vehicle's linear body-frame drag and the load's quadratic drag relative to
+    a :class:`ExternalScalars`: the vehicle's linear body-frame drag and the load's quadratic drag relative to
     its wind, and its forces (``vector_field`` with ``external``)."""
     # values read by several outputs are computed once (quadload_jax.numerics), not once per output
     tx, ty, tz = thrust_world(u, trig)
@@ -233,8 +234,8 @@ def flat_vector_field(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig, ext
     ay = (fy + pull * y.cs) * k.inv_quad_mass
     az = (fz - pull * zeta) * k.inv_quad_mass - k.gravity
     droll, dpitch, dyaw, dwx, dwy, dwz = attitude_derivatives(k, y, u, trig)
-    dy = FlatState(y.vx, y.vy, y.vz, ax, ay, az, droll, dpitch, dyaw, dwx, dwy, dwz, y.dcr, y.dcs, lx - ax, ly - ay)
-    return dy, FlatAux(tension, zeta_sq, (tx, ty, tz), (ax, ay, az), (lx, ly, lz))
+    dy = ScalarState(y.vx, y.vy, y.vz, ax, ay, az, droll, dpitch, dyaw, dwx, dwy, dwz, y.dcr, y.dcs, lx - ax, ly - ay)
+    return dy, FieldAux(tension, zeta_sq, (tx, ty, tz), (ax, ay, az), (lx, ly, lz))
 
 
 def thrust_world(u: Inputs, trig: Trig):
@@ -243,7 +244,7 @@ def thrust_world(u: Inputs, trig: Trig):
     return computed_once((u.u1 * bz[0], u.u1 * bz[1], u.u1 * bz[2]))
 
 
-def attitude_derivatives(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig):
+def attitude_derivatives(k: PlantConstants, y: ScalarState, u: Inputs, trig: Trig):
     """The Euler-angle rates rad/s and the body-rate derivatives rad/s^2 (Euler's equations with the rotor
     torques l U2, l U3, U4): 6 scalars."""
     ix, iy, iz = k.inertia_x, k.inertia_y, k.inertia_z
@@ -255,7 +256,7 @@ def attitude_derivatives(k: FlatConstants, y: FlatState, u: Inputs, trig: Trig):
     return droll, dpitch, dyaw, dwx, dwy, dwz
 
 
-def external_forces(k: FlatConstants, y: FlatState, trig: Trig, load_vel, thrust, ext: FlatExternal):
+def external_forces(k: PlantConstants, y: ScalarState, trig: Trig, load_vel, thrust, ext: ExternalScalars):
     """The vehicle's total force but gravity and tension (thrust + push + ``-R diag(D) R^T (v - wind)``) and
     the load's (push + ``-c_L |v_L - wind| (v_L - wind)``), N world: 6 scalars.  ``load_vel``: the load's
     velocity (3 scalars, m/s world); ``thrust``: the thrust vector (3 scalars, N world)."""
@@ -290,33 +291,30 @@ def load_drag(coefficient, rel):
 _MARKED = ("vx", "vy", "vz", "roll", "pitch", "yaw", "dcr", "dcs")
 
 
-def _axpy(a, dy: FlatState, y: FlatState) -> FlatState:
-    return FlatState(*[yi + a * di for yi, di in zip(y, dy)])
+def _mark_stage(dy: ScalarState) -> ScalarState:
+    return dy._replace(**{f: computed_once(getattr(dy, f)) for f in _MARKED})
 
 
-def flat_rk4_step(k: FlatConstants, y: FlatState, u, dt, trig0: Trig | None = None, ext=None,
-                  stage_aux: bool = False):
-    """One classical RK4 step of :func:`flat_vector_field`: ``(y_next, FlatAux)`` (the aux of the first stage;
-    with ``stage_aux`` (static) a 4-tuple of every stage's, times 0, dt/2, dt/2, dt).  ``k``: the
-    :class:`FlatConstants`, or a 3-tuple of them at the stage times 0, dt/2 and dt (a scheduled load).
+def plant_rk4_step(k: PlantConstants, y: ScalarState, u, dt, trig0: Trig | None = None, ext=None,
+                   stage_aux: bool = False):
+    """One classical RK4 step (:func:`quadload_jax.model.integrators.rk4_stages`) of :func:`state_derivatives`:
+    ``(y_next, FieldAux)`` (the aux of the first stage; with ``stage_aux`` (static) a 4-tuple of every
+    stage's, times 0, dt/2, dt/2, dt).  ``k``: the :class:`PlantConstants`, or a 3-tuple of them at the stage
+    times 0, dt/2 and dt (a scheduled load).
 
     ``u``: the :class:`Inputs` held over the step, or a 3-tuple of them at the stage times 0, dt/2 and dt
-    (motor dynamics).  ``ext``: None, or a 3-tuple of :class:`FlatExternal` at those times.  ``trig0``:
+    (motor dynamics).  ``ext``: None, or a 3-tuple of :class:`ExternalScalars` at those times.  ``trig0``:
     :func:`attitude_trig` of ``y`` when the caller has it already."""
     us = (u, u, u) if isinstance(u, Inputs) else tuple(u)
-    ks = (k, k, k) if isinstance(k, FlatConstants) else tuple(k)
+    ks = (k, k, k) if isinstance(k, PlantConstants) else tuple(k)
     exts = (None, None, None) if ext is None else tuple(ext)
 
-    def stage(yy, j, trig=None):
-        dy, aux = flat_vector_field(ks[j], yy, us[j], attitude_trig(yy) if trig is None else trig, exts[j])
-        return dy._replace(**{f: computed_once(getattr(dy, f)) for f in _MARKED}), aux
+    def field(j, trig=None):
+        return lambda t, yy: state_derivatives(ks[j], yy, us[j], attitude_trig(yy) if trig is None else trig,
+                                               exts[j])
 
-    k1, aux = stage(y, 0, trig0)
-    k2, aux2 = stage(_axpy(0.5 * dt, k1, y), 1)
-    k3, aux3 = stage(_axpy(0.5 * dt, k2, y), 1)
-    k4, aux4 = stage(_axpy(dt, k3, y), 2)
-    y_next = FlatState(*[yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d) for yi, a, b, c, d in zip(y, k1, k2, k3, k4)])
-    return computed_once(y_next), ((aux, aux2, aux3, aux4) if stage_aux else aux)
+    y_next, auxes = rk4_stages((field(0, trig0), field(1), field(2)), 0.0, y, dt, mark=_mark_stage)
+    return computed_once(y_next), (auxes if stage_aux else auxes[0])
 
 
 def forces_to_speeds(params: Params, f: Forces):

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import wind as wind_mod
-from .dynamics import FlatExternal, components
+from .dynamics import ExternalScalars, components
 from .plant import External
 from .sensing import Sensing, perfect
 
@@ -71,14 +71,14 @@ def make_environment(sensing: Sensing | None = None, wind=None, push: Push | Non
     )
 
 
-def external_scalars(env: Environment, t, gust) -> FlatExternal:
+def external_scalars(env: Environment, t, gust) -> ExternalScalars:
     """What the air and the experimenter apply at time ``t`` s, on scalars: the wind field at ``t`` plus the
     held turbulence ``gust`` (3 scalars, m/s), and the push while it is on (N)."""
     w = wind_mod.wind_at(env.wind, t)
     on = (t >= env.push.start) & (t < env.push.stop)
     fq = jnp.where(on, env.push.quad_force, 0.0)
     fl = jnp.where(on, env.push.load_force, 0.0)
-    return FlatExternal(tuple(w[j] + gust[j] for j in range(3)), components(fq), components(fl))
+    return ExternalScalars(tuple(w[j] + gust[j] for j in range(3)), components(fq), components(fl))
 
 
 def external_at(env: Environment, t, gust_velocity) -> External:

@@ -49,27 +49,33 @@ def batch_cond(pred, true_fn, false_fn, axis_name=None, all_branch=True):
     return jax.lax.switch(index, [false_fn, true_fn, mixed])
 
 
-def rk4_stages(f, t, y, dt):
+def rk4_stages(f, t, y, dt, mark=computed_once):
     """One classical Runge-Kutta-4 step of dy/dt = f(t, y) for a pytree ``y``, with every stage's aux.
 
     Args:
-      f: ``f(t, y) -> (dy, aux)``; ``dy`` has the structure of ``y``; ``aux`` is any pytree.
+      f: ``f(t, y) -> (dy, aux)``; ``dy`` has the structure of ``y``; ``aux`` is any pytree.  Or a 3-tuple
+        ``(f_start, f_mid, f_end)`` of such functions for the stage times t, t + dt/2 (both middle stages)
+        and t + dt (inputs or parameters known at those times only).
       t: time at the start of the step, s.
       y: state at ``t``.
       dt: step, s.
+      mark: applied to each stage's derivative, read by the next stage and by the RK4 sum (default
+        :func:`~quadload_jax.numerics.computed_once` on all of it).
 
     Returns:
       ``(y_next, (aux1, aux2, aux3, aux4))``, the ``aux`` of the four stages (times t, t + dt/2, t + dt/2,
       t + dt).
     """
-    def stage(tt, yy):  # each stage's derivative computed once, read by the next stage and the sum
-        k, aux = f(tt, yy)
-        return computed_once(k), aux
+    f_start, f_mid, f_end = (f, f, f) if callable(f) else f
 
-    k1, a1 = stage(t, y)
-    k2, a2 = stage(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
-    k3, a3 = stage(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
-    k4, a4 = stage(t + dt, _axpy(dt, k3, y))
+    def stage(fj, tt, yy):
+        k, aux = fj(tt, yy)
+        return mark(k), aux
+
+    k1, a1 = stage(f_start, t, y)
+    k2, a2 = stage(f_mid, t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
+    k3, a3 = stage(f_mid, t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
+    k4, a4 = stage(f_end, t + dt, _axpy(dt, k3, y))
     y_next = jax.tree_util.tree_map(
         lambda yi, a, b, c, d: yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4
     )

@@ -151,32 +151,26 @@ def make_params(
     vehicle_drag = np.broadcast_to(np.asarray(vehicle_drag, dtype=float), (3,))
     if not np.all(np.isfinite(vehicle_drag)) or np.any(vehicle_drag < 0):
         raise ValueError(f"vehicle_drag must be three finite numbers >= 0 (N s/m), got {vehicle_drag.tolist()}")
-    if rotor_speed_max is not None and max_total_thrust is not None:
+    rotor_speed_max = _rotor_speed_limit(rotor_speed_max, max_total_thrust, quad_mass, thrust_coeff, gravity)
+    values = (quad_mass, inertia, arm_length, thrust_coeff, drag_coeff, rotor_speed_max, load_mass, cable_length,
+              gravity, motor_tau, rate, vehicle_drag, load_drag)  # in the order of Params' fields
+    return Params(*(jnp.asarray(v, dtype=dtype) for v in values))
+
+
+def _rotor_speed_limit(rotor_speed_max, total_thrust, quad_mass, thrust_coeff, gravity) -> float:
+    """The validated rotor speed limit w_max, rad/s: ``rotor_speed_max`` as given, or the speed at which the
+    four rotors give ``total_thrust`` N together, or (both None) :func:`default_rotor_speed_max`."""
+    if rotor_speed_max is not None and total_thrust is not None:
         raise ValueError("give rotor_speed_max or max_total_thrust, not both")
-    if max_total_thrust is not None:
-        if not (max_total_thrust > 0):
-            raise ValueError(f"max_total_thrust must be > 0 N, got {max_total_thrust}")
-        rotor_speed_max = float(rotor_speed_for_thrust(max_total_thrust, thrust_coeff))
+    if total_thrust is not None:
+        if not (total_thrust > 0):
+            raise ValueError(f"max_total_thrust must be > 0 N, got {total_thrust}")
+        rotor_speed_max = float(rotor_speed_for_thrust(total_thrust, thrust_coeff))
     if rotor_speed_max is None:
         rotor_speed_max = default_rotor_speed_max(quad_mass, TABLE1["max_payload"], thrust_coeff, gravity)
     if math.isnan(rotor_speed_max) or rotor_speed_max <= 0:
         raise ValueError(f"rotor_speed_max must be > 0 rad/s (or inf), got {rotor_speed_max}")
-    f = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
-    return Params(
-        quad_mass=f(quad_mass),
-        inertia=f(inertia),
-        arm_length=f(arm_length),
-        thrust_coeff=f(thrust_coeff),
-        drag_coeff=f(drag_coeff),
-        rotor_speed_max=f(rotor_speed_max),
-        load_mass=f(load_mass),
-        cable_length=f(cable_length),
-        gravity=f(gravity),
-        motor_tau=f(motor_tau),
-        motor_rate_max=f(rate),
-        vehicle_drag=f(vehicle_drag),
-        load_drag=f(load_drag),
-    )
+    return rotor_speed_max
 
 
 def max_total_thrust(params: Params):

@@ -143,8 +143,8 @@ def body_rates_from_euler_rates(euler, rates):
 def cable_vector(params: Params, state: State):
     """(d, d_dot, zeta_sq): cable vector vehicle -> load (3,) m, its rate (3,) m/s, L^2 - r^2 - s^2 m^2
     (:func:`quadload_jax.model.dynamics.cable_offset`)."""
-    y = dynamics.flatten_state(state)
-    zeta_sq, zeta, dz = dynamics.cable_offset(dynamics.flat_constants(params), y)
+    y = dynamics.to_scalars(state)
+    zeta_sq, zeta, dz = dynamics.cable_offset(dynamics.plant_constants(params), y)
     return jnp.stack([y.cr, y.cs, -zeta]), jnp.stack([y.dcr, y.dcs, dz]), zeta_sq
 
 
@@ -170,16 +170,16 @@ def load_drag_force(params: Params, load_vel, wind):
     return jnp.stack(dynamics.load_drag(params.load_drag, dynamics.components(load_vel - wind)))
 
 
-def flat_external(external: External | None):
-    """An :class:`External` of (3,) vectors as the scalars of :class:`quadload_jax.model.dynamics.FlatExternal`."""
+def external_to_scalars(external: External | None):
+    """An :class:`External` of (3,) vectors as the scalars of :class:`quadload_jax.model.dynamics.ExternalScalars`."""
     if external is None:
         return None
-    return dynamics.FlatExternal(dynamics.components(external.wind), dynamics.components(external.quad_force), dynamics.components(external.load_force))
+    return dynamics.ExternalScalars(dynamics.components(external.wind), dynamics.components(external.quad_force), dynamics.components(external.load_force))
 
 
 def vector_field(params: Params, state: State, rotor_speeds, external: External | None = None):
     """Time derivative of the plant state for given rotor speeds: the equations of motion
-    (:func:`quadload_jax.model.dynamics.flat_vector_field`) for a :class:`State` of vectors.
+    (:func:`quadload_jax.model.dynamics.state_derivatives`) for a :class:`State` of vectors.
 
     Args:
       params: plant parameters (scalar leaves; vmap for batches).
@@ -195,11 +195,11 @@ def vector_field(params: Params, state: State, rotor_speeds, external: External 
       ``(d_state, aux)``: ``d_state`` is a :class:`State` of derivatives, ``aux`` a :class:`PlantAux`.
     """
     inputs = computed_once(rotor_speeds_to_inputs(params, rotor_speeds))
-    y = dynamics.flatten_state(state)
-    dy, aux = dynamics.flat_vector_field(dynamics.flat_constants(params), y,
+    y = dynamics.to_scalars(state)
+    dy, aux = dynamics.state_derivatives(dynamics.plant_constants(params), y,
                                          dynamics.Inputs(*[inputs[j] for j in range(4)]), dynamics.attitude_trig(y),
-                                         flat_external(external))
-    return dynamics.unflatten_state(dy), PlantAux(
+                                         external_to_scalars(external))
+    return dynamics.from_scalars(dy), PlantAux(
         inputs=inputs, thrust_world=jnp.stack(aux.thrust), cable_tension=aux.cable_tension, zeta_sq=aux.zeta_sq,
         quad_acc=jnp.stack(aux.quad_acc), load_acc=jnp.stack(aux.load_acc))
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import draws
 from ..controllers.common import Observation
-from .dynamics import FlatState, components, flatten_state, unflatten_state
+from .dynamics import ScalarState, components, to_scalars, from_scalars
 
 
 class Sensing(NamedTuple):
@@ -68,9 +68,9 @@ def scale_noise(sensing: Sensing, scale) -> Sensing:
     return jax.tree_util.tree_map(lambda s: s * scale, sensing)
 
 
-def measure_scalars(sensing: Sensing, y: FlatState, accel: tuple, key: tuple):
+def measure_scalars(sensing: Sensing, y: ScalarState, accel: tuple, key: tuple):
     """The noisy measurement of the true state ``y`` and acceleration ``accel`` (3 scalars, m/s^2 world):
-    ``(FlatState, accel 3-tuple)``, white normal noise of ``sensing``'s standard deviations on position,
+    ``(ScalarState, accel 3-tuple)``, white normal noise of ``sensing``'s standard deviations on position,
     velocity, attitude, body rates and acceleration; the cable is not measured.  ``key``: a word pair of
     :mod:`quadload_jax.model.draws` (``jax.random``'s threefry, bit for bit), used once."""
     k = draws.split(key, 5)
@@ -84,16 +84,16 @@ def measure_scalars(sensing: Sensing, y: FlatState, accel: tuple, key: tuple):
     euler = noisy(k[2], sensing.euler_std, (y.roll, y.pitch, y.yaw))
     rates = noisy(k[3], sensing.rate_std, (y.wx, y.wy, y.wz))
     acc = noisy(k[4], sensing.accel_std, tuple(accel))
-    return FlatState(*pos, *vel, *euler, *rates, y.cr, y.cs, y.dcr, y.dcs), acc
+    return ScalarState(*pos, *vel, *euler, *rates, y.cr, y.cs, y.dcr, y.dcs), acc
 
 
 def measure(sensing: Sensing, obs: Observation, key) -> Observation:
     """The noisy measurement of a true observation ``obs`` (one run; vmap for batches):
     :func:`measure_scalars` of its state.  ``key``: a ``jax.random`` key, used once (the caller folds in
     the control instant)."""
-    y, acc = measure_scalars(sensing, flatten_state(obs.state), components(obs.accel),
+    y, acc = measure_scalars(sensing, to_scalars(obs.state), components(obs.accel),
                              draws.key_words(key))
-    return Observation(state=unflatten_state(y), accel=jnp.stack(acc))
+    return Observation(state=from_scalars(y), accel=jnp.stack(acc))
 
 
 def delay_init(obs, latency: int):

@@ -1,7 +1,8 @@
 """The closed loop: one pure, jittable ``lax.scan`` over time for every plant, cable, controller and batch size.
 
-Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 physics steps.  The state is a
-:class:`~quadload_jax.model.dynamics.FlatState` of 16 scalars, so a vmapped batch is a structure of contiguous
+Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 physics steps
+(:func:`quadload_jax.simulation.physics.physics_step`).  The state is a
+:class:`~quadload_jax.model.dynamics.ScalarState` of 16 scalars, so a vmapped batch is a structure of contiguous
 (B,) arrays and a run computes the same arithmetic alone as in a batch of any size.  The carry holds the
 plant state, the controller's state, the last velocity (for the measured acceleration), a per-run status
 bitmask (see :mod:`quadload_jax.model.plant`) and, for the parts of the real vehicle the static
@@ -10,7 +11,7 @@ turbulence filter state and the Cartesian load of a cable that can go slack.  A 
 non-finite is frozen at its last finite state and flagged, so one diverging member of a batch never
 contaminates the others and logs stay plottable.
 
-The controller is called through its scalar form where it has one (``Controller.flat``: PD and SMC, the
+The controller is called through its scalar form where it has one (``Controller.law``: PD and SMC, the
 command's rate in closed form) and otherwise through its own ``apply`` on the state as vectors (the MPC, a
 user's controller).  A log sample is computed from the sample's state with
 :func:`quadload_jax.model.plant.vector_field`, so logs and metrics mean the same for every configuration.
@@ -18,87 +19,27 @@ user's controller).  A log sample is computed from the sample's state with
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
-
 import jax
 import jax.numpy as jnp
 
-from ..model import draws
 from ..controllers.common import Controller, Observation
-from ..controllers.laws import VIA_APPLY, FlatObservation
-from ..model.cable_step import hybrid_physics_step, taut_load
-from ..model.dynamics import (Inputs, attitude_trig, components, flat_constants, flat_rk4_step, flatten_state,
-                              forces_to_inputs, forces_to_speeds, unflatten_state)
-from .metrics import online_finalize, online_init, online_update
-from ..missions.library import mission_reference
-from ..missions.square import Mission
-from ..model import plant
-from ..model.cable import CableParams, CableState, elastic_step, elastic_vector_field, make_cable_params, \
-    taut_cable_state
-from ..model.environment import Environment, external_at, external_scalars, run_environment_and_keys
-from ..model.sensing import delay_init, delay_swap, measure_scalars
-from ..model.params import Params
-from ..model.rotors import MIXERS, clip_forces, motor_speed, priority_forces, speeds_from_forces, stage_inputs
-from ..model.wind import turbulence_constants, turbulence_gust_step, turbulence_init, turbulence_velocity
-from ..numerics import computed_once, finite_once, per_member
+from ..controllers.laws import VIA_APPLY, ScalarObservation
 from ..missions.schedules import LoadSchedule, load_mass_at, make_load_schedule  # noqa: F401  (re-exported)
+from ..missions.square import Mission
+from ..model import draws, plant
+from ..model.cable import CableParams, CableState, elastic_vector_field, make_cable_params, taut_cable_state
+from ..model.dynamics import Inputs, attitude_trig, components, forces_to_inputs, forces_to_speeds, from_scalars, \
+    plant_constants, to_scalars
+from ..model.environment import Environment, external_at, run_environment_and_keys
+from ..model.params import Params
+from ..model.rotors import MIXERS, motor_speed, speeds_from_forces
+from ..model.sensing import delay_init, delay_swap, measure_scalars
+from ..model.wind import turbulence_constants, turbulence_gust_step, turbulence_init, turbulence_velocity
+from ..numerics import computed_once, per_member
+from .metrics import online_finalize, online_init, online_update
+from .physics import Run, mix_with_status, physics_step
 from .records import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
-                            SimConfig, log_every_steps)
-
-
-class _Run(NamedTuple):
-    """What every step of one run reads: its arrays, and the static settings it was traced with."""
-
-    params: Params
-    gains: Any
-    mission: Mission
-    controller: Controller
-    config: SimConfig
-    const: Any               # FlatConstants of ``params`` (the plant's, when they never change)
-    environment: Any
-    run_words: Any           # the run's key as a word pair (model.draws), or None
-    turb: Any                # the turbulence constants, or None
-    cable_params: Any
-    load_schedule: Any
-    release_time: Any
-    batch_axis: Any
-    dtype: Any
-
-    @property
-    def model(self) -> PlantModel:
-        return self.config.model
-
-    @property
-    def observed(self) -> bool:
-        return self.model.sensing or self.model.latency > 0
-
-    @property
-    def turbulence(self) -> bool:
-        return self.model.aero and self.model.turbulence
-
-    @property
-    def slack_cable(self) -> bool:
-        return self.model.cable != "rigid"
-
-    def plant_params(self, t, released: bool = True):
-        """The plant's parameters at ``t`` s: the scheduled load mass and (``released``) the cable detached
-        from the release on."""
-        p = self.params
-        if self.load_schedule is not None:
-            p = p._replace(load_mass=load_mass_at(self.load_schedule, t).astype(p.load_mass.dtype))
-        if released and self.release_time is not None:
-            p = p._replace(cable_length=jnp.where(t >= self.release_time, jnp.asarray(DETACHED_LENGTH, self.dtype),
-                                                  p.cable_length))
-        return p
-
-    def constants_at(self, t):
-        """The vector field's constants at ``t`` s (computed once per run where the plant never changes)."""
-        if self.load_schedule is None and self.release_time is None:
-            return self.const
-        return flat_constants(self.plant_params(t))
-
-    def reference(self, t):
-        return mission_reference(self.mission, t)
+                      SimConfig, log_every_steps)
 
 
 def _check(controller, config: SimConfig, init_cable, release_time):
@@ -119,121 +60,9 @@ def _check(controller, config: SimConfig, init_cable, release_time):
         raise ValueError("duration shorter than one log interval")
 
 
-def _mix(mixer: str, params, cmd: Inputs):
-    """``(rotor thrusts Forces, status bits)`` of the named mixer."""
-    if mixer == "clip":
-        forces, saturated = clip_forces(params, cmd)
-        return forces, jnp.where(saturated, plant.STATUS_SATURATED, 0).astype(jnp.int32)
-    m = priority_forces(params, cmd)
-    bits = (jnp.where(m.saturated, plant.STATUS_SATURATED, 0) | jnp.where(m.thrust_given_up,
-            plant.STATUS_THRUST_GIVEN_UP, 0) | jnp.where(m.torque_given_up, plant.STATUS_TORQUE_GIVEN_UP, 0))
-    return m.forces, bits.astype(jnp.int32)
-
-
-def _stage_times(run: _Run):
-    """The RK4 stages' times from the step's start: 0, dt/2, dt s."""
-    dt = run.config.dt
-    return jnp.zeros((), run.dtype), jnp.asarray(0.5 * dt, run.dtype), jnp.asarray(dt, run.dtype)
-
-
-def _stage_drive(run: _Run, drive, ex):
-    """The held drive as the RK4 stages' inputs (3-tuple with motor dynamics) and the carry with the rotors'
-    speeds at the step's end."""
-    if not run.model.motors:
-        return drive, ex
-    inputs, w_next = stage_inputs(run.params, ex["w"], drive, _stage_times(run))
-    return inputs, dict(ex, w=w_next)
-
-
-def _vector_inputs(run: _Run, drive, forces, ex, t):
-    """The vector-form inputs of a cable step: rotor speeds at a local time, externals at a local time."""
-    params = run.params
-    if run.model.motors:
-        w0 = jnp.stack(ex["w"])
-        speeds_at = lambda tl: motor_speed(w0, jnp.stack(drive), params.motor_tau,  # noqa: E731
-                                           params.motor_rate_max, tl)
-    else:
-        speeds_at = lambda tl: forces_to_speeds(params, forces)  # noqa: E731
-    ext_at = None
-    if run.model.aero:
-        gust = jnp.stack(ex["gust"])
-        ext_at = lambda tl: external_at(run.environment, t + tl, gust)  # noqa: E731
-    return speeds_at, ext_at
-
-
-def _released(run: _Run, y, cst: CableState, t) -> CableState:
-    """The cable state with the cable detached from the release time on (slack, and never taut again)."""
-    if run.release_time is None:
-        return cst
-    gone = t >= run.release_time
-    if run.model.cable != "hybrid":  # the elastic cable's load is always Cartesian
-        return cst._replace(slack=cst.slack | gone)
-    lp, lv = taut_load(run.params, y)  # a taut hybrid cable's load is where the chart says
-    newly = gone & ~cst.slack
-    return CableState(cst.slack | gone, jnp.where(newly, lp, cst.load_pos), jnp.where(newly, lv, cst.load_vel))
-
-
-def _cable_step(run: _Run, y, inputs, vector_inputs, ext, ex, t, trig):
-    """One physics step with a cable that can go slack: ``(y_next, ex, finite, status bits)``;
-    ``vector_inputs``: :func:`_vector_inputs` of the step."""
-    p = run.plant_params(t)
-    cst = _released(run, y, ex["cable"], t)
-    cp, ground = run.cable_params, run.model.ground
-    friction = cp.friction if ground else None
-    speeds_at, ext_at = vector_inputs
-    if run.model.cable == "hybrid":
-        hs = hybrid_physics_step(p, run.constants_at(t), y, cst, inputs, run.config.dt, speeds_at=speeds_at,
-                                 external_at=ext_at, ext=ext, trig=trig, restitution=cp.restitution,
-                                 friction=friction, batch_axis=run.batch_axis)
-        y_next, cst1, tension, zeta_sq = hs.state, hs.cable, hs.tension, hs.zeta_sq
-        peak, impulse, cable_finite = hs.peak_tension, hs.impulse, hs.cable_finite
-    else:
-        s1, cst1, aux = elastic_step(p, unflatten_state(y), cst, speeds_at, run.config.dt, cp.stiffness, cp.damping,
-                                     ext_at, friction)
-        y_next, tension, zeta_sq = flatten_state(s1), aux.cable_tension, aux.zeta_sq
-        peak, impulse = jnp.maximum(tension, 0.0), jnp.zeros((), run.dtype)
-        cable_finite = jnp.all(jnp.isfinite(cst1.load_pos)) & jnp.all(jnp.isfinite(cst1.load_vel))
-    # the Cartesian load has no chart to leave: only the taut mode's faults count
-    bits = plant.step_status(tension, zeta_sq, y.roll, y.pitch, y.pz) & ~plant.STATUS_LOAD_ABOVE
-    bits = bits | jnp.where(cst1.slack, plant.STATUS_CABLE_SLACKENED, 0)
-    if ground:  # the vehicle stops on the ground: a fatal event for a mission
-        hit = y_next.pz < 0.0
-        y_next = y_next._replace(pz=jnp.maximum(y_next.pz, 0.0), vz=jnp.where(hit, jnp.maximum(y_next.vz, 0.0),
-                                                                             y_next.vz))
-        bits = bits | jnp.where(hit, plant.STATUS_HIT_GROUND, 0)
-    finite = finite_once(y_next) & cable_finite
-    cst1 = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), cst1, ex["cable"])
-    ex = dict(ex, cable=cst1, tension_peak=jnp.maximum(ex["tension_peak"], peak), impulse=ex["impulse"] + impulse)
-    return y_next, ex, finite, bits
-
-
-def _physics_step(run: _Run, y, drive, forces, ex, status, i, trig=None):
-    """One RK4 step of the plant under the held ``drive`` (the Inputs, or with motors the commanded speeds,
-    4 scalars) and the mixer's rotor thrusts ``forces``: ``(y, ex, status)``."""
-    t = i * run.config.dt
-    inputs, ex_next = _stage_drive(run, drive, ex)
-    ext = None
-    if run.model.aero:
-        ext = tuple(external_scalars(run.environment, t + tl, ex["gust"]) for tl in _stage_times(run))
-    if run.slack_cable:
-        y_next, ex_next, finite, bits = _cable_step(run, y, inputs, _vector_inputs(run, drive, forces, ex, t), ext,
-                                                    ex_next, t, trig)
-    else:
-        if run.load_schedule is None:
-            const = run.const
-        else:  # the load's mass at each stage's time
-            const = tuple(run.constants_at(t + tl) for tl in _stage_times(run))
-        y_next, aux = flat_rk4_step(const, y, inputs, run.config.dt, trig, ext)
-        finite = finite_once(y_next)
-        bits = plant.step_status(aux.cable_tension, aux.zeta_sq, y.roll, y.pitch, y.pz)
-    bits = bits.astype(jnp.int32) | jnp.where(finite, 0, plant.STATUS_NONFINITE).astype(jnp.int32)
-    y_next = type(y)(*[jnp.where(finite, a, b) for a, b in zip(y_next, y)])
-    return y_next, ex_next, status | bits
-
-
-def _observe(run: _Run, y, accel, ex, i):
+def _observe(run: Run, y, accel, ex, i):
     """What the controller sees at the control instant ``i`` (noisy, late) and the turbulence advanced:
-    ``(seen FlatState, seen accel 3-tuple, ex)``."""
+    ``(seen ScalarState, seen accel 3-tuple, ex)``."""
     model, k = run.model, run.controller.control_every
     seen, seen_accel = y, accel
     key_i = draws.fold_in(run.run_words, i) if (model.sensing or run.turbulence) else None
@@ -248,24 +77,24 @@ def _observe(run: _Run, y, accel, ex, i):
     return seen, seen_accel, ex
 
 
-def _command(run: _Run, ctrl_state, seen, seen_accel, seen_trig, t):
+def _command(run: Run, ctrl_state, seen, seen_accel, seen_trig, t):
     """The controller's command at ``t``: ``(Inputs, ctrl_state, desired Euler angles 3-tuple)``."""
     controller, dt_ctrl = run.controller, run.controller.control_every * run.config.dt
-    flat = controller.flat
-    if flat is None or flat == VIA_APPLY:
+    law = controller.law
+    if law is None or law == VIA_APPLY:
         batch_kw = {"batch_axis": run.batch_axis} if controller.takes_batch_axis else {}
-        obs = Observation(state=unflatten_state(seen), accel=jnp.stack(seen_accel))
+        obs = Observation(state=from_scalars(seen), accel=jnp.stack(seen_accel))
         u, ctrl_state, info = controller.apply(run.gains, run.params, ctrl_state, obs, run.reference, t, dt_ctrl,
                                                **batch_kw)
         return Inputs(*components(u, 4)), ctrl_state, components(info["desired_euler"])
     tt = jnp.asarray(t, run.dtype)
     ref, dref = jax.jvp(run.reference, (tt,), (jnp.ones_like(tt),))
-    u, ctrl_state, info = flat.apply(run.gains, run.params, ctrl_state, FlatObservation(seen, seen_accel, seen_trig),
+    u, ctrl_state, info = law.apply(run.gains, run.params, ctrl_state, ScalarObservation(seen, seen_accel, seen_trig),
                                      ref, dref, dt_ctrl)
     return u, ctrl_state, info["desired_euler"]
 
 
-def _control_step(run: _Run, carry, _):
+def _control_step(run: Run, carry, _):
     """One control period: measure, command, mix, then hold the command over ``control_every`` physics steps."""
     y, ctrl_state, prev_vel, ex, status, i = carry
     dt, k = run.config.dt, run.controller.control_every
@@ -275,7 +104,7 @@ def _control_step(run: _Run, carry, _):
     seen, seen_accel, ex = _observe(run, y, accel, ex, i)
     seen_trig = attitude_trig(seen) if run.observed else trig
     cmd, ctrl_state, euler_d = _command(run, ctrl_state, seen, seen_accel, seen_trig, t)
-    forces, mix_bits = _mix(run.model.mixer, run.params, cmd)
+    forces, mix_bits = mix_with_status(run.model.mixer, run.params, cmd)
     status = status | mix_bits
     if run.model.motors:
         drive = computed_once(tuple(speeds_from_forces(run.params, f) for f in forces))
@@ -283,11 +112,11 @@ def _control_step(run: _Run, carry, _):
         drive = computed_once(forces_to_inputs(run.params, forces))
     if k == 1:
         last_vel = (y.vx, y.vy, y.vz)
-        y, ex, status = _physics_step(run, y, drive, forces, ex, status, i, trig)
+        y, ex, status = physics_step(run, y, drive, forces, ex, status, i, trig)
     else:  # the velocity one step before the period's end is the next measurement's
         def hold(c, j):
             yy, ee, ss, _ = c
-            y1, e1, s1 = _physics_step(run, yy, drive, forces, ee, ss, i + j)
+            y1, e1, s1 = physics_step(run, yy, drive, forces, ee, ss, i + j)
             return (y1, e1, s1, (yy.vx, yy.vy, yy.vz)), None
 
         (y, ex, status, last_vel), _ = jax.lax.scan(hold, (y, ex, status, (y.vx, y.vy, y.vz)), jnp.arange(k))
@@ -296,10 +125,10 @@ def _control_step(run: _Run, carry, _):
     return (y, ctrl_state, last_vel, ex, status, i + k), out
 
 
-def _log_row(run: _Run, y, ex, status, t, cmds, forces, desired, seen, peaks) -> Log:
+def _log_row(run: Run, y, ex, status, t, cmds, forces, desired, seen, peaks) -> Log:
     """The log sample at the start of an interval (``t`` s), with the control applied during it."""
     params, dtype, model = run.plant_params(t, released=False), run.dtype, run.model
-    state = unflatten_state(y)
+    state = from_scalars(y)
     rotor_speeds = forces_to_speeds(run.params, jax.tree_util.tree_map(lambda f: f[0], forces))
     if model.motors:  # the speed the first RK4 stage uses
         rotor_speeds = motor_speed(jnp.stack(list(ex["w"])), rotor_speeds, run.params.motor_tau,
@@ -331,7 +160,7 @@ def _log_row(run: _Run, y, ex, status, t, cmds, forces, desired, seen, peaks) ->
                cable_impulse=peaks[1] if run.slack_cable else None)
 
 
-def _log_step(run: _Run, episodes, keep_log, band_deg, outer, _):
+def _log_step(run: Run, episodes, keep_log, band_deg, outer, _):
     """One log interval: its control periods, then the sample at its start (and the online metrics)."""
     carry, acc = outer
     y, _, _, ex, status, i = carry
@@ -350,7 +179,7 @@ def _log_step(run: _Run, episodes, keep_log, band_deg, outer, _):
     return (carry, acc), (row if keep_log else None)
 
 
-def _initial_extras(run: _Run, init_state, y0, init_rotor_speeds, init_cable, key_turb0):
+def _initial_extras(run: Run, init_state, y0, init_rotor_speeds, init_cable, key_turb0):
     """The carry's extras at t = 0 (present only for the features compiled in)."""
     params, dtype, model = run.params, run.dtype, run.model
     ex0 = {}
@@ -376,14 +205,14 @@ def _initial_extras(run: _Run, init_state, y0, init_rotor_speeds, init_cable, ke
 
 
 def _make_run(params, gains, mission, controller, config, environment, key_run, cable_params, load_schedule,
-              release_time, batch_axis, dtype) -> _Run:
+              release_time, batch_axis, dtype) -> Run:
     """The run's record: its arrays, the values computed once per run, its static settings."""
     model = config.model
     if model.cable != "rigid" and cable_params is None:
         cable_params = make_cable_params(dtype=dtype)
     turbulence = model.aero and model.turbulence
-    return _Run(params=params, gains=gains, mission=mission, controller=controller, config=config,
-                const=flat_constants(params), environment=environment,
+    return Run(params=params, gains=gains, mission=mission, controller=controller, config=config,
+                const=plant_constants(params), environment=environment,
                 run_words=draws.key_words(key_run) if (model.sensing or turbulence) else None,
                 turb=turbulence_constants(environment.wind, controller.control_every * config.dt)
                 if turbulence else None,
@@ -391,14 +220,14 @@ def _make_run(params, gains, mission, controller, config, environment, key_run, 
                 batch_axis=batch_axis, dtype=dtype)
 
 
-def _initial_carry(run: _Run, init_state, episodes, init_rotor_speeds, init_cable, key_turb0):
+def _initial_carry(run: Run, init_state, episodes, init_rotor_speeds, init_cable, key_turb0):
     """``(carry, metrics accumulator)`` at t = 0."""
     controller, gains, params, dtype = run.controller, run.gains, run.params, run.dtype
     ctrl0 = controller.init(gains, params, Observation(init_state, jnp.zeros(3, dtype)), run.reference,
                             jnp.zeros((), dtype))
-    if controller.flat is not None and controller.flat != VIA_APPLY:
-        ctrl0 = controller.flat.init(gains, params, ctrl0)
-    y0 = flatten_state(init_state)
+    if controller.law is not None and controller.law != VIA_APPLY:
+        ctrl0 = controller.law.init(gains, params, ctrl0)
+    y0 = to_scalars(init_state)
     ex0 = _initial_extras(run, init_state, y0, init_rotor_speeds, init_cable, key_turb0)
     status0 = jnp.zeros((), jnp.int32)
     acc0 = online_init(episodes, dtype) if episodes is not None else None
@@ -477,7 +306,7 @@ def rollout(
     ((y, _, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None,
                                                        length=config.n_steps() // config.log_every)
     metrics = online_finalize(acc, episodes, band_deg) if episodes is not None else None
-    return RolloutResult(log=log, final_state=unflatten_state(y), status=status, metrics=metrics)
+    return RolloutResult(log=log, final_state=from_scalars(y), status=status, metrics=metrics)
 
 
 simulate = jax.jit(rollout, static_argnames=("controller", "config", "episodes", "keep_log", "band_deg"))

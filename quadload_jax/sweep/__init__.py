@@ -6,9 +6,11 @@ The modules, in the order a sweep uses them:
 
 * :mod:`~quadload_jax.sweep.grid`: value specs, the Cartesian grid and its stable member ids;
 * :mod:`~quadload_jax.sweep.spec`: :class:`SweepSpec` (what is computed, plain JSON) and the columns;
-* :mod:`~quadload_jax.sweep.store`: the folder (manifest, chunk files, merge into results.csv);
-* :mod:`~quadload_jax.sweep.runner`: chunks sized to the memory and sharded over the local devices, and
-  the local runner; :mod:`~quadload_jax.sweep.ray`: the same chunks as Ray tasks;
+* :mod:`~quadload_jax.sweep.folder`: the folder's files (names, the lock, chunk files checked);
+  :mod:`~quadload_jax.sweep.store`: the manifest, the chunk writes and the merge into results.csv;
+* :mod:`~quadload_jax.sweep.sizing`: devices, memory and batch shapes; :mod:`~quadload_jax.sweep.runner`:
+  chunks sharded over the local devices; :mod:`~quadload_jax.sweep.local`: the local runner;
+  :mod:`~quadload_jax.sweep.ray`: the same chunks as Ray tasks;
 * :mod:`~quadload_jax.sweep.progress`: the progress bar; :mod:`~quadload_jax.sweep.driver`:
   :func:`run_sweep`; :mod:`~quadload_jax.sweep.report`: tables, summary, the seeds summary, figures.
 

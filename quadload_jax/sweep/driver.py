@@ -36,7 +36,7 @@ def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: b
       progress: draw the progress bar on ``err``.
       file, err: where the per-controller lines and the messages go (default stdout, stderr).
 
-    The run holds the folder's lock (:func:`quadload_jax.sweep.store.hold_lock`) from start to end.
+    The run holds the folder's lock (:func:`quadload_jax.sweep.folder.hold_lock`) from start to end.
 
     Raises:
       SweepError: the folder is in use by another run, another sweep in ``out_dir`` or a chunk that does

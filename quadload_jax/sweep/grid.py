@@ -56,7 +56,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..controllers.registry import scalable_fields
-from ..options import GAIN_SCALE_MAX, GAIN_SCALE_MIN, MAX_GRID_RUNS, SEED_LIMIT
+from ..options import GAIN_SCALE_MAX, GAIN_SCALE_MIN, MAX_GRID_RUNS, SEED_LIMIT, whole_number
 
 #: Column names of the plant axes, in grid order.
 LOAD_MASS = "load_mass_kg"
@@ -109,13 +109,11 @@ def parse_values(text: str, what: str, *, paper=None, positive: bool = False, al
             raise GridError(f"{what} must be {form}, got {text!r}")
         try:
             a, b = float(parts[0]), float(parts[1])
-            n = int(parts[2])
         except ValueError:
             raise GridError(f"{what} must be {form}, got {text!r}") from None
-        if n < 1:
-            raise GridError(f"{what}: the count in start:stop:count must be >= 1, got {parts[2]!r}")
-        if n > max_count:
-            raise GridError(f"{what}: {n} values is more than the {max_count:.3g} a grid axis may hold")
+        n = whole_number(parts[2], GridError, f"{what} must be {form}, got {text!r}",
+                         1, lambda n: f"{what}: the count in start:stop:count must be >= 1, got {parts[2]!r}",
+                         max_count, lambda n: f"{what}: {n} values is more than the {max_count:.3g} a grid axis may hold")
         if not (math.isfinite(a) and math.isfinite(b)):
             raise GridError(f"{what}: start and stop must be finite, got {text!r}")
         values = [a] if n == 1 else np.linspace(a, b, n).tolist()
@@ -151,14 +149,9 @@ def seed_values(count, base: int = 0) -> tuple:
         seeds past 2^31 - 1 (``base`` itself is the caller's ``--seed``, checked where it is parsed).
     """
     text = str(count).strip()
-    try:
-        n = int(text)
-    except ValueError:
-        raise GridError(f"--seeds must be a whole number of seeds >= 1, got {text!r}") from None
-    if n < 1:
-        raise GridError(f"--seeds must be >= 1, got {n}")
-    if n > MAX_GRID_RUNS:
-        raise GridError(f"--seeds {n} is more than the {MAX_GRID_RUNS:.3g} seeds a grid axis may hold")
+    n = whole_number(text, GridError, f"--seeds must be a whole number of seeds >= 1, got {text!r}",
+                     1, lambda n: f"--seeds must be >= 1, got {n}",
+                     MAX_GRID_RUNS, lambda n: f"--seeds {n} is more than the {MAX_GRID_RUNS:.3g} seeds a grid axis may hold")
     if base + n > SEED_LIMIT:
         raise GridError(f"--seeds: seeds up to {base + n - 1} exceed 2^31 - 1")
     return tuple(float(base + k) for k in range(n))

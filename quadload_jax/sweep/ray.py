@@ -173,6 +173,24 @@ def run_chunk_task(spec_json: dict, controller: str, index: int, start: int, sto
     return runner.rows(start, stop, index)
 
 
+def _submit(remote, spec_ref, spec: SweepSpec, manifest: dict, chunk_size, memory_limit) -> dict:
+    """Submit a task of ``remote`` for every chunk not done in ``manifest`` (a controller without an entry is
+    planned first, its entry added); returns {task ref: (controller, index, start, stop)}."""
+    done = set(manifest["chunks_done"])
+    pending = {}
+    for name in spec.controllers:
+        entry = manifest["controllers"].get(name)
+        if entry is None:
+            # Plan on the driver (no compile): the batch shape is fixed before any task runs.
+            planner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit, fit=True)
+            entry = controller_entry(manifest, name, spec.grid.size(name), planner.batch_shape, 1)
+        for k, s, e in plan_chunks(entry["n_members"], entry["batch_shape"]):
+            if chunk_id(name, k) not in done:
+                ref = remote.remote(spec_ref, name, k, s, e, entry["batch_shape"])
+                pending[ref] = (name, k, s, e)
+    return pending
+
+
 def run_ray(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=None, memory_limit=None,
             address=None, max_retries: int = 2, num_cpus: float = 1, num_gpus: float | None = None,
             progress=None, file=None) -> None:
@@ -206,19 +224,7 @@ def run_ray(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size=N
             num_gpus = 1 if ray.cluster_resources().get("GPU", 0) > 0 else 0
         remote = ray.remote(max_retries=max_retries, retry_exceptions=True, num_cpus=num_cpus, num_gpus=num_gpus,
                             runtime_env=task_runtime_env(spec))(run_chunk_task)
-        spec_ref = ray.put(spec.to_json())
-        done = set(manifest["chunks_done"])
-        pending = {}
-        for name in spec.controllers:
-            entry = manifest["controllers"].get(name)
-            if entry is None:
-                # Plan on the driver (no compile): the batch shape is fixed before any task runs.
-                planner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit, fit=True)
-                entry = controller_entry(manifest, name, spec.grid.size(name), planner.batch_shape, 1)
-            for k, s, e in plan_chunks(entry["n_members"], entry["batch_shape"]):
-                if chunk_id(name, k) not in done:
-                    ref = remote.remote(spec_ref, name, k, s, e, entry["batch_shape"])
-                    pending[ref] = (name, k, s, e)
+        pending = _submit(remote, ray.put(spec.to_json()), spec, manifest, chunk_size, memory_limit)
         write_manifest(out_dir, manifest)
         if file is not None:
             print(f"ray: {len(pending)} chunk tasks on {ray.cluster_resources().get('CPU', 0):g} CPUs, "

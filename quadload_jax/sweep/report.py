@@ -57,7 +57,7 @@ def seeds_summary(rows, spec: SweepSpec):
     """Statistics over the seeds: one row per controller and combination of the other grid columns.
 
     Args:
-      rows: typed results rows (:func:`quadload_jax.sweep.store.typed_row`, as :func:`run_sweep` returns).
+      rows: typed results rows (:func:`quadload_jax.sweep.folder.typed_row`, as :func:`run_sweep` returns).
 
     Returns:
       ``(summary_rows, cols)``: the group columns (:func:`group_columns`; grid values as exact reprs), ``n``

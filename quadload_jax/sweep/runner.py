@@ -4,9 +4,9 @@ over the local devices (the local runner that writes each chunk as it finishes: 
 Members run in chunks of a fixed *batch shape* C: the metrics are accumulated online in the scan's carry,
 so memory does not grow with the number of time steps.  C is sized to the memory available (an estimate
 from the carry's size picks the first candidate, then the compiled program's own memory analysis is
-checked) or set by the caller.  The last chunk is padded to C by repeating its last member, so every
-chunk runs the *same* program: a member's result does not depend on which chunk it falls in, or on
-whether the sweep was interrupted.  The batch axis is sharded over the devices
+checked; :mod:`.sizing`) or set by the caller.  The last chunk is padded to C by repeating its last
+member, so every chunk runs the *same* program: a member's result does not depend on which chunk it falls
+in, or on whether the sweep was interrupted.  The batch axis is sharded over the devices
 (``jax.sharding.NamedSharding`` on a 1-D mesh ``batch``; C is a multiple of the device count); the
 partitioned program needs no communication.
 
@@ -23,7 +23,6 @@ member (the member's ``seed``, or the spec's); the ideal model runs exactly the 
 
 from __future__ import annotations
 
-import math
 import time
 from typing import NamedTuple
 
@@ -51,77 +50,14 @@ from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, N
                    PLANT_COLUMNS, MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
 from .spec import PLANT, SweepSpec, plant_to_json
 from .store import SweepError
-
-#: Default largest batch per device (members in one call).  On CPU the throughput peaks near 256 members
-#: (their working set stays in L2; benchmarks/bench_sweep.py, section sizes) and smaller chunks lose less
-#: on a kill; on accelerators larger batches pay.
-DEFAULT_CAP_PER_DEVICE = {"cpu": 256}
-DEFAULT_CAP_ACCEL = 16384
-#: Fraction of the available memory one batched call may use by default.
-DEFAULT_MEMORY_FRACTION = 0.5
-#: Lane multiple the per-device batch is rounded up to (vector width; keeps members in vector code).
-LANES = 8
+from .sizing import (DEFAULT_CAP_ACCEL, DEFAULT_CAP_PER_DEVICE, DEFAULT_MEMORY_FRACTION, LANES,  # noqa: F401
+                     auto_batch_shape, available_memory_per_device, local_devices, round_up,
+                     size_text)  # (the sizes of a call, re-exported)
 
 # Compiled programs of this process, keyed by everything that defines them (controller name and options,
 # config, episodes, batch shape, dtype, devices): a resumed sweep or a second runner does not recompile.
 _COMPILED: dict = {}
 _COMPILED_MAX = 8
-
-
-# --------------------------------------------------------------------------------------------------------
-# Devices and memory.
-
-
-def local_devices():
-    return list(jax.local_devices())
-
-
-def available_memory_per_device(devices) -> int:
-    """Bytes one device can still give: the accelerator's free memory, or (CPU) MemAvailable shared."""
-    d = devices[0]
-    if d.platform != "cpu":
-        try:
-            st = d.memory_stats() or {}
-        except Exception:  # noqa: BLE001 - not every backend has it
-            st = {}
-        if "bytes_limit" in st:
-            return int(st["bytes_limit"] - st.get("bytes_in_use", 0))
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024 // len(devices)
-    except OSError:
-        pass
-    return (2 << 30) // len(devices)
-
-
-def round_up(n: int, k: int) -> int:
-    return -(-int(n) // int(k)) * int(k)
-
-
-def auto_batch_shape(n_members: int, per_member_bytes: float, budget_per_device: float, n_devices: int,
-                     platform: str) -> int:
-    """Members per batched call: as many as the memory budget allows, capped per device, a multiple of the
-    device count (and, per device, of :data:`LANES`), never more than the sweep needs.  ``per_member_bytes``
-    may be a function giving it, called only when the sweep needs more than :data:`LANES` per device."""
-    need = round_up(-(-n_members // n_devices), LANES)
-    if need <= LANES:  # the smallest batch: memory does not choose
-        return n_devices * LANES
-    per_member_bytes = per_member_bytes() if callable(per_member_bytes) else per_member_bytes
-    cap = DEFAULT_CAP_PER_DEVICE.get(platform, DEFAULT_CAP_ACCEL)
-    by_memory = int(budget_per_device // max(per_member_bytes, 1.0))
-    per_dev = max(LANES, min(cap, by_memory))
-    per_dev = 1 << int(math.floor(math.log2(per_dev)))  # powers of two: the same shapes run to run
-    return n_devices * max(1, min(per_dev, need))
-
-
-def size_text(n: float) -> str:
-    """Bytes as ``12.3 KiB``."""
-    for unit, k in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
-        if n >= k:
-            return f"{n / k:.1f} {unit}"
-    return f"{int(n)} B"
 
 
 # --------------------------------------------------------------------------------------------------------

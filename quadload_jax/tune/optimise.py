@@ -212,6 +212,33 @@ def tune(
     """
     t_start = time.perf_counter()
     _check_options(steps, lr, clip_norm, init_scale, schedule, lr_final_frac, gradient, reject_ratio)
+    setup = _setup(controller, masses, objectives, weights, robust, seed, horizon, base_params, mission, dt,
+                   log_every, switching, bound, temps, band_deg, rho_tilt, rho_sat, robust_temperature, base_gains,
+                   params, dtype, plant, randomise, draws)
+    trace = _optimise(setup, controller, steps, lr, seed, init_scale, bound, clip_norm, gradient, schedule,
+                      lr_final_frac, reject_ratio, progress, t_start)
+    return _result(setup, trace, controller, plant, draws, t_start)
+
+
+class _Setup(NamedTuple):
+    """The tuning problem of one :func:`tune` call: its masses (kg), spec, :class:`Problem` with its
+    objective references, the SimConfig of the tuning horizon, the members' noise seeds and the
+    randomised parameters' spreads."""
+
+    masses: tuple
+    spec: TuneSpec
+    prob: Problem
+    refs: np.ndarray
+    config: SimConfig
+    seeds: tuple
+    randomise: dict
+
+
+def _setup(controller, masses, objectives, weights, robust, seed, horizon, base_params, mission, dt, log_every,
+           switching, bound, temps, band_deg, rho_tilt, rho_sat, robust_temperature, base_gains, params, dtype,
+           plant, randomise, draws) -> _Setup:
+    """Validate :func:`tune`'s problem arguments (ValueError) and build its :class:`Problem` over the
+    masses x draws members (mass-major), with the references at the base gains (one compilation)."""
     masses = tuple(float(m) for m in masses)
     if not masses or not all(math.isfinite(m) and m > 0 for m in masses):
         raise ValueError(f"masses must be positive and finite, got {masses}")
@@ -253,12 +280,52 @@ def tune(
     config = SimConfig(dt=dt, duration=min(horizon, full), log_every=log_every, model=model)
     prob = Problem(spec, members, base_params, mission, config, base_gains, environment, keys, overrides)
     refs = prob.references()  # compiles the value function once; the last iterate reuses it
+    return _Setup(masses, spec, prob, refs, config, seeds, randomise)
 
+
+class _Trace(NamedTuple):
+    """What the optimisation loop leaves: the history rows, the best iterate (its step and theta), the
+    last theta and the time of the first (compiling) gradient step, s."""
+
+    history: list
+    best_step: int
+    theta_best: jax.Array
+    theta: jax.Array
+    compile_s: float
+
+
+def _initial_theta(prob: Problem, seed: int, init_scale: float):
+    """theta_0, (n_theta,) in the problem's dtype: 0, or ``init_scale * N(0, I)`` drawn from ``seed``."""
     n = prob.n_theta
     theta = np.zeros(n)
     if init_scale > 0:
         theta = init_scale * np.asarray(jax.random.normal(jax.random.PRNGKey(seed), (n,), prob.dtype), dtype=float)
-    theta = jnp.asarray(theta, prob.dtype)
+    return jnp.asarray(theta, prob.dtype)
+
+
+def _history_row(step, J, aux, grad_np, finite, rejected, sched, lr_scale, controller, theta, bound, names,
+                 t_start):
+    """One ``history`` row of :func:`tune` (the columns its docstring lists); the step's learning rate is
+    ``sched(step) * lr_scale``."""
+    row = {"step": step, "J": J}
+    row.update({f"term_{k}": float(v) for k, v in aux["terms"].items()})
+    row.update(_summary(aux))
+    row["grad_norm"] = float(np.linalg.norm(grad_np)) if finite else math.nan
+    row["lr"] = float(sched(step)) * lr_scale
+    row["finite"] = int(finite)
+    row["rejected"] = int(rejected)
+    row.update({f"x_{k}": v for k, v in multipliers(controller, theta, bound, names).items()})
+    row["time_s"] = time.perf_counter() - t_start
+    return row
+
+
+def _optimise(setup: _Setup, controller, steps, lr, seed, init_scale, bound, clip_norm, gradient, schedule,
+              lr_final_frac, reject_ratio, progress, t_start) -> _Trace:
+    """The Adam loop of :func:`tune` on ``setup.prob``: steps + 1 evaluations, the last one value only; a
+    non-finite or rejected step goes back to the best iterate with the learning rate halved and a fresh
+    Adam state."""
+    prob, refs = setup.prob, setup.refs
+    theta = _initial_theta(prob, seed, init_scale)
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optax.inject_hyperparams(optax.adam)(learning_rate=lr))
     opt_state = opt.init(theta)
     if schedule == "cosine":  # to lr_final_frac * lr at the last step
@@ -266,7 +333,6 @@ def tune(
     else:
         sched = optax.constant_schedule(lr)
     lr_scale = 1.0  # halved after every non-finite or rejected step
-    names = prob.names
 
     history = []
     best = (math.inf, 0, theta)
@@ -284,19 +350,11 @@ def tune(
         rejected = finite and reject_ratio > 0 and J > reject_ratio * best[0]  # best[0] = inf at step 0
         if step == 0:
             compile_s = time.perf_counter() - t0
-        row = {"step": step, "J": J}
-        row.update({f"term_{k}": float(v) for k, v in aux["terms"].items()})
-        row.update(_summary(aux))
-        row["grad_norm"] = float(np.linalg.norm(grad_np)) if finite else math.nan
-        cur_lr = float(sched(step)) * lr_scale
-        row["lr"] = cur_lr
-        row["finite"] = int(finite)
-        row["rejected"] = int(rejected)
-        row.update({f"x_{k}": v for k, v in multipliers(controller, theta, bound, names).items()})
-        row["time_s"] = time.perf_counter() - t_start
+        row = _history_row(step, J, aux, grad_np, finite, rejected, sched, lr_scale, controller, theta, bound,
+                           prob.names, t_start)
         history.append(row)
         if progress is not None:
-            progress(format_progress(row, steps, spec.objectives))
+            progress(format_progress(row, steps, setup.spec.objectives))
         if finite and J < best[0]:
             best = (J, step, theta)
         if step == steps:
@@ -306,28 +364,33 @@ def tune(
             lr_scale *= 0.5
             opt_state = opt.init(theta)
             continue
-        opt_state[1].hyperparams["learning_rate"] = jnp.asarray(cur_lr, prob.dtype)
+        opt_state[1].hyperparams["learning_rate"] = jnp.asarray(row["lr"], prob.dtype)
         updates, opt_state = opt.update(grad, opt_state, theta)
         theta = optax.apply_updates(theta, updates)
 
-    _, best_step, theta_best = best
+    return _Trace(history, best[1], best[2], theta, compile_s)
+
+
+def _result(setup: _Setup, trace: _Trace, controller, plant, draws, t_start) -> TuneResult:
+    """The :class:`TuneResult` of the run (``wall_s`` measured from ``t_start``)."""
+    prob, spec = setup.prob, setup.spec
     return TuneResult(
         controller=controller,
-        gains=prob.gains(theta_best),
-        final_gains=prob.gains(theta),
+        gains=prob.gains(trace.theta_best),
+        final_gains=prob.gains(trace.theta),
         base_gains=prob.base_gains,
-        theta=np.asarray(theta_best, dtype=float),
-        best_step=best_step,
-        history=history,
-        refs={o: float(r) for o, r in zip(spec.objectives, refs)},
+        theta=np.asarray(trace.theta_best, dtype=float),
+        best_step=trace.best_step,
+        history=trace.history,
+        refs={o: float(r) for o, r in zip(spec.objectives, setup.refs)},
         spec=spec,
-        masses=masses,
-        horizon=config.duration,
+        masses=setup.masses,
+        horizon=setup.config.duration,
         wall_s=time.perf_counter() - t_start,
-        compile_s=compile_s,
-        params=names,
+        compile_s=trace.compile_s,
+        params=prob.names,
         plant=plant,
-        seeds=seeds,
-        randomise=randomise,
+        seeds=setup.seeds,
+        randomise=setup.randomise,
         draws=draws,
     )

@@ -1,0 +1,161 @@
+"""The plant, mission and run options of the commands: their argparse arguments (:func:`add_plant_args`,
+:func:`add_realism_args`) and the validated plant preset, static plant model, environment and measurement
+noise they give (a bad value raises :class:`~quadload_jax.commands.errors.CLIError`)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from ..missions.spec import MISSION_HELP
+from ..options import MAX_LATENCY, MAX_RUN_TIME, MAX_STEPS, parse_options
+from ..presets import NOISE_KEYS, PRESETS, PlantPreset, environment_of, measurement_stds, model_of, preset
+from ..simulation.rollout import CABLES
+from ..model.wind_spec import parse_wind
+from .errors import CLIError, nonnegative_number
+from .limits import DT_HELP, dt_float, finite_float, seed_int
+
+
+def add_plant_args(p) -> None:
+    """The plant, mission and run options shared by ``simulate`` and ``sweep``."""
+    p.add_argument("--cable-length", type=finite_float("--cable-length"), default=0.5, help="L, m (0.5)")
+    p.add_argument("--mission", default=None, metavar="SPEC", help=MISSION_HELP)
+    p.add_argument("--dt", type=dt_float, default=1e-3, help=DT_HELP)
+    p.add_argument("--duration", type=finite_float("--duration", 0.0, MAX_RUN_TIME, above=True, unit=" s"),
+                   default=None, help=f"simulated time, s (default: the mission, 75 s; at most {MAX_RUN_TIME:g} s "
+                                      f"and {MAX_STEPS:.0e} physics steps)")
+    p.add_argument("--max-thrust", type=finite_float("--max-thrust"), default=None,
+                   help="maximum total thrust 4 b w_max^2, N (default (m_q + M_max) g = 15.70 N)")
+    p.add_argument("--no-thrust-limit", action="store_true", help="rotors without a speed limit")
+    p.add_argument("--edge-length", type=finite_float("--edge-length"), default=1.0,
+                   help="square edge, m (1.0: the paper's profile, docs/model.md)")
+    p.add_argument("--load-estimate", default="none",
+                   help="controller's load-mass knowledge: 'none' (knows only m_q, default), 'true', or kg")
+    p.add_argument("--log-every", type=int, default=None, help="physics steps per logged sample")
+    p.add_argument("--band-deg", type=finite_float("--band-deg"), default=0.2,
+                   help="stabilisation band for t_smax, deg (0.2)")
+    p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--switching", choices=("sign", "sat", "tanh"), default=None,
+                   help="SMC switching function (default sign)")
+    add_realism_args(p)
+
+
+def add_realism_args(p) -> None:
+    """The plant preset and its per-option overrides (docs/model.md, 'Plant presets')."""
+    g = p.add_argument_group("plant preset (default 'paper': the paper's ideal vehicle)")
+    g.add_argument("--plant", default="paper", help=f"plant preset: {', '.join(PRESETS)} (paper)")
+    g.add_argument("--mixer", default=None, help="'clip' (per-rotor clipping) or 'priority' (attitude first)")
+    g.add_argument("--motor-tau", type=finite_float("--motor-tau", 0.0, unit=" s"), default=None,
+                   help="rotor speed time constant, s (0: instant rotors)")
+    g.add_argument("--motor-rate-max", type=float, default=None,
+                   help="rotor speed rate limit, rad/s^2 ('inf': none)")
+    g.add_argument("--noise", default=None,
+                   help="measurement noise: a scale of the realistic preset's (1 = 1 mm, 1 cm/s, 0.1 deg, "
+                        "0.01 rad/s, 0.1 m/s^2; 0 = none), or pos=M,vel=M/S,att=DEG,rate=RAD/S,accel=M/S2")
+    g.add_argument("--latency", type=finite_float("--latency", 0.0, MAX_LATENCY, unit=" s"), default=None,
+                   help=f"measurement latency, s (a whole number of the controller's periods; at most "
+                        f"{MAX_LATENCY:g} s and shorter than the run)")
+    g.add_argument("--wind", default=None,
+                   help="wind: calm, SPEED (m/s along +x), const:VX,VY,VZ, step:T,VX,VY,VZ, "
+                        "gust:T0,DUR,VX,VY,VZ, dryden:W20|light|moderate|severe, joined by '+'")
+    g.add_argument("--cable", choices=CABLES, default=None,
+                   help="rigid (the paper's taut rod; slack is fatal), hybrid (taut/slack with jerks) or elastic "
+                        "(spring-damper); default the preset's (paper rigid, realistic hybrid)")
+    g.add_argument("--ground", action=argparse.BooleanOptionalAction, default=None,
+                   help="a ground plane z = 0 for load and vehicle (needs a hybrid or elastic cable); default "
+                        "the preset's (paper none, realistic on)")
+    g.add_argument("--seed", type=seed_int, default=0,
+                   help="seed of the noise and turbulence draws (0; 0 <= seed < 2^31, and so every seed derived)")
+    g.add_argument("--settle-time", type=finite_float("--settle-time", 0.0, MAX_RUN_TIME, unit=" s"), default=0.0,
+                   help=f"hover before the mission starts, s, excluded from the metrics (0; at most {MAX_RUN_TIME:g} "
+                        "s with the mission)")
+
+
+#: ``--noise att=...`` is in degrees; the others in SI.
+_NOISE_ALIASES = {"pos": "pos_std", "vel": "vel_std", "att": "euler_std", "rate": "rate_std", "accel": "accel_std"}
+
+
+def _noise_option(text: str) -> dict:
+    """``--noise``: a scale of the realistic preset's noise, or ``key=value`` standard deviations."""
+    realistic = preset("realistic").noise
+    text = text.strip()
+    if "=" not in text:
+        scale = nonnegative_number(text, f"--noise must be a scale or pos=..,vel=..,att=..,rate=..,accel=.., got {text!r}",
+                                   f"--noise scale must be finite and >= 0, got {text!r}")
+        return {k: scale * v for k, v in realistic.items()}
+    try:
+        given = parse_options(text, "--noise", _NOISE_ALIASES, noun="key", check=lambda v: v >= 0,
+                              requirement="must be >= 0")
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    out = {k: 0.0 for k in NOISE_KEYS}
+    for key, v in given.items():
+        out[_NOISE_ALIASES[key]] = math.radians(v) if key == "att" else v
+    return out
+
+
+def plant_preset(args) -> PlantPreset:
+    """The validated :class:`~quadload_jax.presets.PlantPreset` of ``--plant`` and its overrides."""
+    try:
+        p = preset(args.plant)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    over = {}
+    if getattr(args, "mixer", None) is not None:
+        if args.mixer not in ("clip", "priority"):
+            raise CLIError(f"--mixer must be 'clip' or 'priority', got {args.mixer!r}")
+        over["mixer"] = args.mixer
+    if getattr(args, "motor_tau", None) is not None:
+        over["motor_tau"] = args.motor_tau
+    if getattr(args, "motor_rate_max", None) is not None:
+        if math.isnan(args.motor_rate_max) or args.motor_rate_max <= 0:
+            raise CLIError(f"--motor-rate-max must be > 0 rad/s^2 (or inf), got {args.motor_rate_max}")
+        over["motor_rate_max"] = args.motor_rate_max
+    if getattr(args, "noise", None) is not None:
+        over["noise"] = _noise_option(args.noise)
+    if getattr(args, "latency", None) is not None:
+        over["latency"] = args.latency
+    if getattr(args, "wind", None) is not None:
+        try:
+            parse_wind(args.wind)
+        except ValueError as e:
+            raise CLIError(f"--wind: {e}") from None
+        over["wind"] = args.wind
+    if getattr(args, "cable", None) is not None:
+        over["cable"] = args.cable
+    if getattr(args, "ground", None) is not None:
+        over["ground"] = bool(args.ground)
+        if args.ground and over.get("cable", p.cable) == "rigid":
+            raise CLIError("--ground needs a cable that can go slack: --cable hybrid or --cable elastic")
+    elif over.get("cable") == "rigid":
+        over["ground"] = False  # a preset's ground goes with its slack cable
+    if over:
+        p = p._replace(name=p.name if not over else f"{p.name}+overrides", **over)
+    return p
+
+
+def plant_name(args) -> str:
+    """The preset's name, with ``+overrides`` when options changed it."""
+    return plant_preset(args).name
+
+
+def plant_model(args, controller, **force):
+    """The static :class:`~quadload_jax.simulation.rollout.PlantModel` of the options for ``controller`` (its period
+    fixes the latency's whole number of periods)."""
+    try:
+        return model_of(plant_preset(args), controller.control_every * args.dt, **force)
+    except ValueError as e:
+        raise CLIError(f"--latency: {e}") from None
+
+
+def environment(args, dtype):
+    """The :class:`~quadload_jax.model.environment.Environment` of the options."""
+    try:
+        return environment_of(plant_preset(args), dtype)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+
+
+def measurement_noise(args) -> tuple:
+    """(position std m, attitude std rad) of the options (for the MPC's estimator covariances)."""
+    return measurement_stds(plant_preset(args))
