@@ -182,18 +182,19 @@ def run(args) -> int:
         gains = with_load_estimate(gains, estimate)
     realistic = not config.model.is_ideal()
     gains = prepared_gains(controller, gains)
+    keep_log = bool(out or plot) or scenario is not None  # the series only where something reads them
     static = {"controller": controller, "config": config, "episodes": episodes(mission, config.duration),
-              "band_deg": args.band_deg}
+              "band_deg": args.band_deg, "keep_log": keep_log}
     inputs = {"load_schedule": schedule, "environment": environment(args, dtype) if realistic else None,
               "key": jax.random.PRNGKey(args.seed) if realistic else None, "cable_params": cable_params,
               "init_cable": init_cable, "release_time": release}
     # the controller is what build_controller makes of these (a later run loads the compiled program)
     program = ("simulate", args.controller, args.dt, args.switching, bool(args.x64), measurement_noise(args),
-               config, static["episodes"], args.band_deg)
+               config, static["episodes"], args.band_deg, keep_log)
     res = executables.call(simulate, repr(program), (params, gains, mission, state0), inputs, static)
     metrics = {k: float(res.metrics[k]) for k in METRIC_NAMES}
     status = int(res.status)
-    log = jax.tree_util.tree_map(np.asarray, res.log)
+    log = jax.tree_util.tree_map(np.asarray, res.log) if keep_log else None
     if scenario is not None:
         metrics.update({k: float(v) for k, v in scenario_metrics(log).items()})
 

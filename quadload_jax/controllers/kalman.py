@@ -36,7 +36,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 
 PAPER_W = 1e-4  #: Eq. 17: state-noise covariance W = 1e-4 I
 PAPER_V = 1e-4  #: Eq. 17: measurement-noise covariance V = 1e-4 I
@@ -165,6 +164,8 @@ def predictor_gain(a, c, w=PAPER_W, v=PAPER_V, z=None) -> PredictorGain:
     w = _as_cov(w, n)
     v = _as_cov(v, p)
     z = np.zeros((n, p)) if z is None else np.asarray(z, dtype=float).reshape(n, p)
+    import scipy.linalg  # here, not at import: only an MPC's gain needs it (~0.1 s of every command's start)
+
     pm = scipy.linalg.solve_discrete_are(a.T, c.T, w, v, s=z)
     pm = 0.5 * (pm + pm.T)
     k = (a @ pm @ c.T + z) @ np.linalg.inv(c @ pm @ c.T + v)

@@ -198,16 +198,27 @@ def mission_reference(mission, t) -> Reference:
     raise TypeError(f"not a mission: {type(mission).__name__}")
 
 
+#: :func:`mission_reference` compiled as one program: a mission's start evaluated outside a trace (a command's
+#: setup) costs one small compile instead of one per operation (~30 for the square)
+_reference_program = jax.jit(mission_reference)
+
+
 def start_yaw(mission):
     """The reference yaw at t = 0, rad (0 for the paper's square; a heading mission's first direction)."""
-    return mission_reference(mission, jnp.zeros((), _dtype(mission))).yaw
+    return _reference_program(mission, jnp.zeros((), _dtype(mission))).yaw
 
 
 def start_point(mission):
     """Where the mission starts (hover point at t = 0), world, m, (3,)."""
     if isinstance(mission, (Mission, Orbit)):
         return mission.start
-    return mission_reference(mission, jnp.zeros((), _dtype(mission))).pos
+    return _reference_program(mission, jnp.zeros((), _dtype(mission))).pos
+
+
+def _on_host(tree):
+    """``tree`` with NumPy leaves: a formula of a few operators evaluated on concrete values outside a trace
+    in NumPy (the same IEEE arithmetic), not as one compiled program per operation."""
+    return jax.tree_util.tree_map(np.asarray, tree)
 
 
 def _dtype(mission):
@@ -248,7 +259,7 @@ def peak_specific_thrust(mission, n: int = 4001) -> float:
     one); a polynomial's at ``n // 8`` instants over each segment, an orbit's at ``n`` over the mission."""
     with np.errstate(all="ignore"):
         if isinstance(mission, Mission):
-            a = float(square_peak(mission)) * np.asarray(mission.directions, float)
+            a = float(square_peak(_on_host(mission))) * np.asarray(mission.directions, float)
             acc = np.concatenate([a, -a, np.zeros((1, 3))])
         elif isinstance(mission, Sampled):
             acc = np.asarray(mission.acc, float)

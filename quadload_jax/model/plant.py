@@ -19,8 +19,10 @@ rotational dynamics (Euler's equations, Eq. 4) are not affected by the load.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ..numerics import computed_once
@@ -207,11 +209,15 @@ def vector_field(params: Params, state: State, rotor_speeds, external: External 
 def hover_state(params: Params, pos=(0.0, 0.0, 1.5), swing_angle=0.0, dtype=None, yaw=0.0) -> State:
     """Vehicle at rest at ``pos`` (m, world), level, heading ``yaw`` rad (a mission's initial yaw,
     :func:`quadload_jax.missions.library.start_yaw`), the load at rest ``swing_angle`` rad off the vertical in the
-    world x-z plane (0: straight down)."""
-    dtype = dtype or jnp.asarray(params.cable_length).dtype
+    world x-z plane (0: straight down).  One compiled program (a command's setup calls it outside a trace)."""
+    return _hover_state(params.cable_length, pos, swing_angle, yaw, dtype=dtype or jnp.asarray(params.cable_length).dtype)
+
+
+@functools.partial(jax.jit, static_argnames="dtype")
+def _hover_state(cable_length, pos, swing_angle, yaw, dtype) -> State:
     z3 = jnp.zeros(3, dtype)
     euler = z3.at[2].set(jnp.asarray(yaw, dtype))
-    r = params.cable_length * jnp.sin(jnp.asarray(swing_angle, dtype))
+    r = cable_length * jnp.sin(jnp.asarray(swing_angle, dtype))
     return State(
         pos=jnp.asarray(pos, dtype),
         vel=z3,

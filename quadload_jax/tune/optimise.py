@@ -15,7 +15,6 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from ..model import plant as plant_mod
 from ..missions.square import Mission, square_mission
@@ -326,6 +325,8 @@ def _optimise(setup: _Setup, controller, steps, lr, seed, init_scale, bound, cli
     Adam state."""
     prob, refs = setup.prob, setup.refs
     theta = _initial_theta(prob, seed, init_scale)
+    import optax  # here, not at import: only a tuning run needs it (~0.1 s of every command's start)
+
     opt = optax.chain(optax.clip_by_global_norm(clip_norm), optax.inject_hyperparams(optax.adam)(learning_rate=lr))
     opt_state = opt.init(theta)
     if schedule == "cosine":  # to lr_final_frac * lr at the last step
