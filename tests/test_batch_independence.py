@@ -2,10 +2,11 @@
 batch of 11, of 4096, and as a row of a chunked ``quadload sweep`` gives the same metrics and status.
 
 One loop runs every batch size, so the only differences left are XLA's: a vectorised kernel over many members
-and a scalar one over a single member may round a transcendental function differently in the last bit.  The
-continuous laws (PD, the boundary-layer SMC, the MPC) carry such a bit through a 75 s mission as a relative
-change below 1e-6; the paper's ``sign`` SMC is discontinuous, and its spread is measured below and in
-``docs/performance.md``, not asserted away.
+and a scalar one over a single member may round an operation differently in the last bit, and the closed loop
+carries that bit through the mission.  In float64 every continuous law (PD, the boundary-layer SMC, the MPC)
+agrees to 1e-9 relative; in float32 the PD to 1e-6, the boundary-layer SMC to 5e-6 (measured 2.9e-6) and the
+MPC, whose predictor amplifies it, to ~1e-4 (measured).  The paper's ``sign`` SMC is discontinuous, and its
+spread is measured below and in ``docs/performance.md``, not asserted away.
 """
 
 import csv
@@ -34,6 +35,7 @@ METRICS = ("e_max_m", "theta_max_deg", "rms_xy_m", "rms_z_m", "swing_max_deg", "
 #: its float32 spread measured (test_spread_across_batch_sizes_is_measured)
 #: (the float64 MPC's 4096-member batch costs ~2 min of the default suite: there it is 512, 4096 with -m slow)
 CASES = [("pd", "float32", 1e-6, 4096), ("smc-sat", "float32", 5e-6, 4096),
+         pytest.param("smc-sat", "float64", 1e-9, 512, marks=pytest.mark.x64),
          pytest.param("mpc", "float64", 1e-9, 512, marks=pytest.mark.x64),
          pytest.param("mpc", "float64", 1e-9, 4096, marks=[pytest.mark.x64, pytest.mark.slow])]
 
