@@ -83,7 +83,7 @@ def test_per_axis_condensed_matrices_are_blocks_of_eq20():
 @pytest.mark.x64
 def test_qp_objective_is_eq21():
     """0.5 U'HU + f'U differs from Eq. 21 (simulated) by a U-independent constant."""
-    ax = mpc._axis_constants(0.05, 25, True, "euler", 1e-4, 1e-4, 10.0)
+    ax = mpc.axis_constants(0.05, 25, True, "euler", 1e-4, 1e-4, 10.0)
     g = mpc.mpc_gains(dtype=F64)
     p = make_params(0.3, dtype=F64)
     b = mpc.trans_gains(p)
@@ -109,9 +109,9 @@ def test_preconditioning_reduces_kappa():
     g = mpc.mpc_gains(dtype=F64)
     out = {}
     for name, ax, y, s, b in (
-        ("trans", mpc._axis_constants(0.05, 25, True, "euler", 1e-4, 1e-4, 10.0), g.y_trans, g.s_trans,
+        ("trans", mpc.axis_constants(0.05, 25, True, "euler", 1e-4, 1e-4, 10.0), g.y_trans, g.s_trans,
          mpc.trans_gains(p)),
-        ("rot", mpc._axis_constants(0.01, 25, False, "euler", 1e-4, 1e-4), g.y_rot, g.s_rot, mpc.rot_gains(p)),
+        ("rot", mpc.axis_constants(0.01, 25, False, "euler", 1e-4, 1e-4), g.y_rot, g.s_rot, mpc.rot_gains(p)),
     ):
         h = mpc.axis_hessians(ax, y, s, b)
         raw = np.asarray(qp.condition_number(h))
@@ -121,7 +121,7 @@ def test_preconditioning_reduces_kappa():
         out[name] = (full, raw, scaled)
         assert np.all(scaled < 400) and np.all(scaled < raw)
     # badly chosen weights: dT = 0.05, Y = 300, S = 1 on the tilt axis: kappa ~ 3e4 unscaled
-    ax = mpc._axis_constants(0.05, 25, False, "euler", 1e-4, 1e-4)
+    ax = mpc.axis_constants(0.05, 25, False, "euler", 1e-4, 1e-4)
     h = mpc.axis_hessians(ax, jnp.array([300.0]), jnp.array([1.0]), jnp.array([9.81]))
     assert float(qp.condition_number(h)[0]) == pytest.approx(3.0e4, rel=0.05)
     print("kappa (stacked unscaled, per-axis unscaled, per-axis Jacobi):", out)

@@ -72,7 +72,7 @@ P_CASCADE = np.array([[1.0, 0.5], [0.5, 0.5]])
 
 @pytest.mark.parametrize("h", [1e-5, 1e-3, 0.01, 0.3, 0.5, 0.7, 2.0, 20.0, 1e4])
 def test_cascade_step_preserves_stationary_covariance_float32(h):
-    a, l11, l21, l22 = (float(v) for v in W._cascade_factors(jnp.asarray(h, jnp.float32)))
+    a, l11, l21, l22 = (float(v) for v in W.cascade_factors(jnp.asarray(h, jnp.float32)))
     phi = a * np.array([[1.0, 0.0], [h, 1.0]])
     lo = np.array([[l11, 0.0], [l21, l22]])
     np.testing.assert_allclose(phi @ P_CASCADE @ phi.T + lo @ lo.T, P_CASCADE, atol=2e-7)
@@ -97,7 +97,7 @@ def test_cascade_noise_equals_van_loan(h):
     m = scipy.linalg.expm(np.block([[-a_c, bb], [np.zeros((2, 2)), a_c.T]]) * h)
     phi_ref = m[2:, 2:].T
     q_ref = phi_ref @ m[:2, 2:]
-    a, l11, l21, l22 = (float(v) for v in W._cascade_factors(jnp.asarray(h)))
+    a, l11, l21, l22 = (float(v) for v in W.cascade_factors(jnp.asarray(h)))
     np.testing.assert_allclose(a * np.array([[1.0, 0.0], [h, 1.0]]), phi_ref, rtol=1e-12, atol=1e-14)
     lo = np.array([[l11, 0.0], [l21, l22]])
     np.testing.assert_allclose(lo @ lo.T, q_ref, rtol=1e-10, atol=1e-18)

@@ -69,9 +69,8 @@ from . import kalman, qp
 from .common import Controller, Observation, yaw_frame
 from .condensed import condense, move_matrix  # noqa: F401  (also mpc.condense, mpc.move_matrix)
 from .laws import VIA_APPLY
-from .mpc_axes import (AxisModel, axis_costs, axis_hessians, axis_linear_terms,  # noqa: F401  (also mpc.*)
+from .mpc_axes import (AxisModel, axis_constants, axis_costs, axis_hessians, axis_linear_terms,  # noqa: F401  (also mpc.*)
                        model_mass, rot_gains, shift_plan, solve_axes, torque_bounds, trans_bounds, trans_gains)
-from .mpc_axes import axis_constants as _axis_constants
 from .mpc_weights import (DEFAULT_DT_ATT, DEFAULT_DT_MPC, DEFAULT_R_ROT, DEFAULT_R_TRANS,  # noqa: F401  (mpc.*)
                           DEFAULT_S_ROT, DEFAULT_S_TRANS, DEFAULT_Y_ROT, DEFAULT_Y_TRANS, MPCGains, move_weight,
                           mpc_gains)
@@ -338,8 +337,8 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
     every, ratio = _sample_ratios(estimator, horizon, iters, iters_att, dt_mpc, dt_att, physics_dt)
     offset_free = estimator == "offset_free"
     design = _Design(
-        trans=_axis_constants(dt_mpc, horizon, offset_free, discretization, noise_w, noise_v, noise_w_dist),
-        rot=_axis_constants(dt_att, horizon, False, discretization, noise_w,
+        trans=axis_constants(dt_mpc, horizon, offset_free, discretization, noise_w, noise_v, noise_w_dist),
+        rot=axis_constants(dt_att, horizon, False, discretization, noise_w,
                             noise_v if noise_v_att is None else noise_v_att),
         offset_free=offset_free, horizon=horizon, dt_mpc=dt_mpc, dt_att=dt_att, ratio=ratio, iters=iters,
         iters_att=iters_att, unroll=unroll, unconstrained_first=unconstrained_first, precondition=precondition,

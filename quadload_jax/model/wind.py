@@ -26,11 +26,10 @@ import numpy as np
 
 from .turbulence import (DEFAULT_AIRSPEED_MIN, DRYDEN_ALTITUDE, FT, KNOT, W20_LEVELS,  # noqa: F401  (also wind.*)
                          W20_LIGHT, W20_MODERATE, W20_SEVERE, TurbulenceCoefficients, TurbulenceConstants,
-                         TurbulenceState, airspeed, dryden_low_altitude, horizontal_direction, safe_norm,
-                         time_constants, turbulence_advance, turbulence_body, turbulence_coefficients,
+                         TurbulenceState, airspeed, cascade_factors, dryden_low_altitude, horizontal_direction,
+                         safe_norm, time_constants, turbulence_advance, turbulence_body, turbulence_coefficients,
                          turbulence_constants, turbulence_frame, turbulence_gust_step, turbulence_init,
                          turbulence_step, turbulence_velocity)
-from .turbulence import cascade_factors as _cascade_factors  # noqa: F401  (also wind._cascade_factors)
 
 
 class Wind(NamedTuple):
