@@ -35,11 +35,11 @@ FLOORS = (
     ("simulation.physics", "simulation.rollout"),
     ("simulation", "presets", "simulation.batch", "io", "plots", "controllers.gains_io", "simulation.executables"),
     ("paper",),
-    ("sweep.*", "critical_mass.*", "tune.*"),
+    ("sweep.*", "critical_mass.*", "tune.*", "stability.*"),
     ("commands.*",),
     ("cli", "bigsweep", "__init__"),  # and every package's __main__
 )
-APPLICATIONS = ("sweep", "critical_mass", "tune")
+APPLICATIONS = ("sweep", "critical_mass", "tune", "stability")
 MAX_LINES = 400
 #: functions longer than this (lines, docstring and nested functions included) are split by concern
 MAX_FUNCTION_LINES = 80

@@ -223,6 +223,8 @@ def build_controller(name: str, *, dt: float, switching: str | None = None, x64:
                                                    measurement_noise=measurement_noise))
     except ImportError as e:
         raise CLIError(f"controller {name!r} is not available: {e}") from None
+    except ValueError as e:  # a design the options do not allow (the MPC's periods against --dt)
+        raise CLIError(f"--controller {name}: {e}") from None
 
 
 def check_switching(switching: str | None, names) -> None:

@@ -54,6 +54,9 @@ class Controller(NamedTuple):
     #: MPC's predictor gain), the same numbers, so that the program holds no callback and the persistent
     #: compilation cache keeps it.  What it solves is then a constant of the call (not differentiated).
     prepare_gains: Any = None
+    #: physics steps after which the controller's schedule repeats (a multiple of ``control_every``: the MPC's
+    #: translational period); 0: ``control_every``
+    cycle_every: int = 0
 
 
 def prepared_gains(controller: Controller, gains):

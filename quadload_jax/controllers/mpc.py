@@ -357,4 +357,4 @@ def _make_mpc(dt_mpc, dt_att, horizon, iters, iters_att, estimator, discretizati
     name = "mpc" if (estimator == "offset_free") else f"mpc({estimator})"
     # the rollout runs it through this apply (laws.VIA_APPLY), every dt_att
     return Controller(name=name, init=init, apply=apply, control_every=every, law=VIA_APPLY, takes_batch_axis=True,
-                      prepare_gains=prepare_gains)
+                      prepare_gains=prepare_gains, cycle_every=every * design.ratio)

@@ -309,5 +309,31 @@ def rollout(
     return RolloutResult(log=log, final_state=from_scalars(y), status=status, metrics=metrics)
 
 
+
+def control_periods(params: Params, gains, mission: Mission, init_state: plant.State, controller: Controller,
+                    config: SimConfig = SimConfig(), *, periods: int = 1, environment: Environment | None = None,
+                    key=None, init_rotor_speeds=None):
+    """The loop as a map of its carry: ``(carry0, advance)``, ``advance(carry)`` the carry ``periods`` control
+    periods (``periods * controller.control_every`` physics steps) later -- the closed loop's own steps, for
+    linearising the sampled closed loop (:mod:`quadload_jax.stability`).
+
+    The carry is ``(ScalarState, controller state, last velocity 3-tuple, extras dict, status bits, step
+    index)``, its first four holding the loop's continuous state (the extras: rotor speeds with motor
+    dynamics, the delay line, the turbulence filters).  A rigid cable only (``config.model.cable``), no load
+    schedule and no release; arguments as :func:`rollout`."""
+    if config.model.cable != "rigid":
+        raise ValueError("control_periods takes a rigid cable (a taut trim)")
+    _check(controller, config, None, None)
+    dtype = init_state.vel.dtype
+    environment, key_turb0, key_run = run_environment_and_keys(config.model, environment, key, dtype)
+    run = _make_run(params, gains, mission, controller, config, environment, key_run, None, None, None, None, dtype)
+    carry0, _ = _initial_carry(run, init_state, None, init_rotor_speeds, None, key_turb0)
+
+    def advance(carry):
+        carry, _ = jax.lax.scan(lambda c, x: _control_step(run, c, x), carry, None, length=periods)
+        return carry
+
+    return carry0, advance
+
 simulate = jax.jit(rollout, static_argnames=("controller", "config", "episodes", "keep_log", "band_deg"))
 simulate.__doc__ = """Jitted :func:`rollout` of one run (``controller`` and ``config`` static)."""

@@ -1,0 +1,224 @@
+"""The sampled closed loop linearised about a hover trim: its dominant eigenvalues and where they leave the unit
+circle.
+
+One *cycle* is the controller's slowest period (``Controller.cycle_every`` physics steps: the MPC's
+translational period, 50 ms by default; PD and SMC: one 1 ms step), with the faster loops' steps composed inside
+it, computed by the closed loop's own steps (:func:`quadload_jax.simulation.rollout.control_periods`).  Its
+state is every continuous quantity the loop carries: the plant's 16 scalars, the controller's state (the MPC's
+predictor, plans and held inputs; the SMC's filter), the last velocity (the measured acceleration's) and the
+rotor speeds with motor dynamics.  Leaves the cycle passes through unchanged and that nothing changes (the
+MPC's prepared QPs and predictor gain) are parameters of the map, not states, and are held fixed.
+
+The mission is a hover at ``start``: the cycle map is the same map every cycle, and its fixed point -- the trim,
+with the PD's steady altitude sag and the estimators' steady disturbance -- is found by Newton's method on
+``F(x) - x`` with the Jacobian by forward-mode differentiation (``jax.jacfwd``), so an unstable trim is found
+as well as a stable one.  The eigenvalues of ``dF/dx`` at the trim give the growth per cycle of each mode
+(the spectral radius: > 1 unstable) and its frequency ``|arg(lambda)| / (2 pi T)``.
+
+What it accepts: a smooth law (PD, SMC with ``sat`` or ``tanh`` switching, the MPC) about a taut (rigid
+cable), unsaturated trim in calm air without sensor noise or latency, in float64.  A law that switches
+discontinuously (the paper's ``sign`` SMC) or a trim at a rotor limit has no derivative there and is refused
+(:class:`ValueError`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import numerics
+from ..controllers.common import prepared_gains
+from ..missions.square import square_mission
+from ..model import plant
+from ..simulation.rollout import control_periods
+
+#: the parameters a sweep may vary (fields of :class:`~quadload_jax.model.params.Params`)
+SWEEPABLE = ("motor_tau", "load_mass", "cable_length")
+
+
+class Stability(NamedTuple):
+    """The linearised cycle at the trim.
+
+    Attributes:
+      spectral_radius: the largest |lambda| of the cycle's Jacobian: the dominant mode's growth per cycle.
+      dominant_hz: that mode's frequency |arg lambda| / (2 pi cycle_s), Hz (0 for a real mode).
+      cycle_s: one cycle, s.
+      eigenvalues: all eigenvalues, complex, (n_states,), largest modulus first.
+      n_states: the cycle's continuous states (parameters of the map excluded).
+      trim_residual: max |F(x) - x| at the trim found.
+    """
+
+    spectral_radius: float
+    dominant_hz: float
+    cycle_s: float
+    eigenvalues: np.ndarray
+    n_states: int
+    trim_residual: float
+
+
+class CycleMap(NamedTuple):
+    """One cycle of the loop as a map of its states: ``evaluate(z) -> (z_next, status bits, d z_next / d z)``
+    over the flat vector ``z`` of the states (float64, n); ``z0`` the loop's own start at hover, ``cycle_s`` s
+    per cycle."""
+
+    evaluate: object
+    z0: jnp.ndarray
+    cycle_s: float
+
+
+def _cycle_periods(controller) -> int:
+    every = controller.cycle_every or controller.control_every
+    if every % controller.control_every:
+        raise ValueError(f"cycle_every ({every}) must be a multiple of control_every ({controller.control_every})")
+    return every // controller.control_every
+
+
+_STATIC = ("controller", "config", "periods", "frozen")
+
+
+def _cycle_raw(z, fixed, params, gains, mission, init_state, *, controller, config, periods, frozen):
+    """One cycle from the states ``z`` and the held leaves ``fixed``: ``(z_next, status bits)``."""
+    carry0, advance = control_periods(params, gains, mission, init_state, controller, config, periods=periods)
+    leaves, treedef = jax.tree_util.tree_flatten(carry0[:4])
+    merged, offset, held = [], 0, iter(fixed)
+    for leaf, is_held in zip(leaves, frozen):
+        if is_held:
+            merged.append(next(held))
+        else:
+            merged.append(z[offset:offset + leaf.size].reshape(leaf.shape).astype(leaf.dtype))
+            offset += leaf.size
+    out = advance((*jax.tree_util.tree_unflatten(treedef, merged), carry0[4], carry0[5]))
+    moving = [leaf for leaf, is_held in zip(jax.tree_util.tree_leaves(out[:4]), frozen) if not is_held]
+    return jnp.concatenate([jnp.ravel(leaf).astype(z.dtype) for leaf in moving]), out[4]
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _cycle_and_jacobian(z, fixed, params, gains, mission, init_state, *, controller, config, periods, frozen):
+    """``(z_next, status bits, d z_next / d z (n, n))`` of :func:`_cycle_raw`, the derivative by forward mode:
+    one program for the value and its Jacobian."""
+    def f(x):
+        out = _cycle_raw(x, fixed, params, gains, mission, init_state, controller=controller, config=config,
+                         periods=periods, frozen=frozen)
+        return out[0], out
+
+    jac, (z_next, status) = numerics.jacfwd(f, has_aux=True)(z)  # the marks kept in the tangents
+    return z_next, status, jac
+
+
+def _start_leaves_raw(params, gains, mission, init_state, *, controller, config, periods):
+    """The continuous leaves of the loop's carry at its start, and the cycle from them as a function of them."""
+    carry0, advance = control_periods(params, gains, mission, init_state, controller, config, periods=periods)
+    leaves, treedef = jax.tree_util.tree_flatten(carry0[:4])
+
+    def cycle(ls):
+        return jax.tree_util.tree_leaves(advance((*jax.tree_util.tree_unflatten(treedef, ls), carry0[4],
+                                                  carry0[5]))[:4])
+    return leaves, cycle
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config", "periods"))
+def _start_and_tangents(tangents, params, gains, mission, init_state, *, controller, config, periods):
+    """``(start leaves, the cycle's output tangents leaf by leaf for the input ``tangents``)``."""
+    leaves, cycle = _start_leaves_raw(params, gains, mission, init_state, controller=controller, config=config,
+                                      periods=periods)
+    with numerics.forward_mode_marks():  # the marks kept in the tangents
+        return leaves, jax.jvp(cycle, (leaves,), (tangents,))[1]
+
+
+def _held_leaves(shapes, run_tangents) -> tuple:
+    """Which carry leaves the cycle passes through unchanged and that nothing changes: under a random tangent on
+    every leaf, the leaf's tangent comes back exactly (for two independent draws).  ``run_tangents(tangents) ->
+    (start leaves, output tangents)``; returns ``(held flags, start leaves)``."""
+    held = [True] * len(shapes)
+    for seed in (0, 1):
+        keys = jax.random.split(jax.random.PRNGKey(seed), len(shapes))
+        tangents = [jax.random.normal(k, sh.shape, sh.dtype) for k, sh in zip(keys, shapes)]
+        leaves, back = run_tangents(tangents)
+        held = [h and bool(np.array_equal(np.asarray(b), np.asarray(t))) for h, b, t in zip(held, back, tangents)]
+    return tuple(held), leaves
+
+
+def cycle_map(params, gains, controller, config, start=(0.0, 0.0, 1.5)) -> CycleMap:
+    """The loop's cycle at a hover at ``start`` (m, world) as a map of its states (all arguments as
+    :func:`~quadload_jax.simulation.rollout.rollout`'s; float64 arrays).  ``config.model.cable`` must be rigid."""
+    dtype = jnp.asarray(params.cable_length).dtype
+    if dtype != jnp.float64:
+        raise ValueError("the linearisation runs in float64 (jax.enable_x64 and float64 parameters)")
+    gains = prepared_gains(controller, gains)
+    mission = square_mission(edge_length=0.0, start=start, dtype=dtype)
+    init_state = plant.hover_state(params, start)
+    periods = _cycle_periods(controller)
+    shapes = jax.eval_shape(lambda: _start_leaves_raw(params, gains, mission, init_state, controller=controller,
+                                                      config=config, periods=periods)[0])
+    frozen, leaves = _held_leaves(shapes, lambda t: _start_and_tangents(
+        t, params, gains, mission, init_state, controller=controller, config=config, periods=periods))
+    fixed = tuple(leaf for leaf, h in zip(leaves, frozen) if h)
+    z0 = jnp.concatenate([jnp.ravel(leaf).astype(dtype) for leaf, h in zip(leaves, frozen) if not h])
+    bound = dict(fixed=fixed, params=params, gains=gains, mission=mission, init_state=init_state,
+                 controller=controller, config=config, periods=periods, frozen=frozen)
+    return CycleMap(evaluate=functools.partial(_cycle_and_jacobian, **bound), z0=z0, cycle_s=periods * controller.control_every * config.dt)
+
+
+def trim(cmap: CycleMap, iterations: int = 30, tol: float = 1e-11):
+    """``(z*, Jacobian at z*, residual)``: the fixed point of the cycle by damped Newton's method from the hover
+    start (the Jacobian by ``jax.jacfwd``; a step that does not lower the residual is halved); ValueError where it
+    does not converge."""
+    z = cmap.z0
+    z_next, _, jac = cmap.evaluate(z)
+    r = z_next - z
+    res = float(jnp.max(jnp.abs(r)))
+    eye = jnp.eye(z.size, dtype=z.dtype)
+    for _ in range(iterations):
+        if res <= tol * (1.0 + float(jnp.max(jnp.abs(z)))):
+            return z, jac, res
+        step = jnp.linalg.solve(jac - eye, r)
+        for _ in range(30):  # halve the step until the residual falls
+            z_new = z - step
+            z_next, _, jac_new = cmap.evaluate(z_new)
+            res_new = float(jnp.max(jnp.abs(z_next - z_new)))
+            if math.isfinite(res_new) and res_new < res:
+                break
+            step = 0.5 * step
+        else:
+            break
+        z, r, res, jac = z_new, z_next - z_new, res_new, jac_new
+    raise ValueError(f"no trim found: Newton's method did not converge (residual {res:.3g})")
+
+
+def stability(params, gains, controller, config, start=(0.0, 0.0, 1.5)) -> Stability:
+    """:class:`Stability` of the loop's cycle about its hover trim at ``start``."""
+    cmap = cycle_map(params, gains, controller, config, start)
+    z, jacobian, res = trim(cmap)
+    status = int(cmap.evaluate(z)[1])
+    if status & plant.STATUS_SATURATED:
+        raise ValueError("the trim holds a rotor at its limit: the loop has no derivative there")
+    lam = np.linalg.eigvals(np.asarray(jacobian))
+    lam = lam[np.argsort(-np.abs(lam), kind="stable")]
+    dominant = lam[0]
+    hz = abs(math.atan2(dominant.imag, dominant.real)) / (2.0 * math.pi * cmap.cycle_s)
+    return Stability(spectral_radius=float(abs(dominant)), dominant_hz=float(hz), cycle_s=cmap.cycle_s,
+                     eigenvalues=lam, n_states=int(z.size), trim_residual=res)
+
+
+def sweep(params, gains, controller, config, name: str, values, start=(0.0, 0.0, 1.5)) -> list:
+    """:func:`stability` with ``params.<name>`` (one of :data:`SWEEPABLE`) at each of ``values``."""
+    if name not in SWEEPABLE:
+        raise ValueError(f"a sweep varies one of {', '.join(SWEEPABLE)}, not {name!r}")
+    dtype = jnp.asarray(params.cable_length).dtype
+    return [stability(params._replace(**{name: jnp.asarray(v, dtype)}), gains, controller, config, start)
+            for v in values]
+
+
+def critical_value(values, radii):
+    """The first value where the spectral radius crosses 1 (linear between the swept values), or None."""
+    for (a, ra), (b, rb) in zip(zip(values, radii), zip(values[1:], radii[1:])):
+        if (ra - 1.0) * (rb - 1.0) <= 0.0 and ra != rb:
+            return float(a + (1.0 - ra) * (b - a) / (rb - ra))
+        if ra == 1.0:
+            return float(a)
+    return None

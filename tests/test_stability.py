@@ -1,0 +1,93 @@
+"""``quadload stability``: the sampled closed loop linearised about its hover trim predicts how a small
+disturbance of the loop itself grows or decays, and finds where the MPC's motor lag destabilises it."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadload_jax.cli import main
+from quadload_jax.controllers.registry import get_controller
+from quadload_jax.model.params import make_params
+from quadload_jax.simulation.records import PlantModel, SimConfig
+from quadload_jax.stability import critical_value, cycle_map, stability, trim
+
+pytestmark = pytest.mark.x64
+
+
+def _measured_growth(cmap, z_star, jacobian, cycles, window, eps):
+    """Growth of the dominant mode per ``window`` cycles, measured by iterating the loop's own (nonlinear)
+    cycle from the trim disturbed by ``eps`` along the mode: the modal coordinate (the left eigenvector's
+    projection) after ``cycles`` cycles against ``cycles - window`` cycles."""
+    lam, right = np.linalg.eig(np.asarray(jacobian))
+    lam_l, left = np.linalg.eig(np.asarray(jacobian).T)
+    k = int(np.argmax(np.abs(lam)))
+    w = left[:, int(np.argmin(np.abs(lam_l - lam[k])))]
+    v = np.real(right[:, k])
+    z = z_star + eps * jnp.asarray(v / np.max(np.abs(v)))
+    q = []
+    for _ in range(cycles + 1):
+        q.append(abs(np.dot(w, np.asarray(z - z_star))))
+        z = cmap.evaluate(z)[0]
+    return q[cycles] / q[cycles - window], abs(lam[k])
+
+
+def test_pd_trim_is_stable_and_its_predicted_decay_is_the_loops():
+    ctrl, gains = get_controller("pd", dtype=jnp.float64)
+    params = make_params(0.3, dtype=jnp.float64)
+    cmap = cycle_map(params, gains, ctrl, SimConfig())
+    z, jac, res = trim(cmap)
+    assert res < 1e-9
+    # the trim is the PD's steady altitude sag, m_L g / (m_q kp_z) below the 1.5 m reference
+    sag = 0.3 * 9.81 / (float(make_params().quad_mass) * float(gains.kp_pos[2]))
+    np.testing.assert_allclose(1.5 - float(z[2]), sag, rtol=1e-3)
+    s = stability(params, gains, ctrl, SimConfig())
+    assert s.cycle_s == pytest.approx(1e-3) and s.spectral_radius < 1.0
+    measured, rho = _measured_growth(cmap, z, jac, cycles=250, window=50, eps=1e-5)
+    assert rho == pytest.approx(s.spectral_radius)
+    assert measured == pytest.approx(rho ** 50, rel=0.01)  # decay per 50 ms, predicted vs measured
+
+
+def test_the_cli_refuses_the_sign_smc_and_bad_sweeps(capsys):
+    assert main(["stability", "--controller", "smc"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "smc-sat" in err[0]
+    for bad in ("load=0.1", "motor-tau=-1,0.1", "motor-tau=x", "load-mass=0,0.1"):
+        assert main(["stability", "--controller", "pd", "--sweep", bad]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    for command in ("stability", "simulate"):  # an MPC whose periods are no multiple of --dt: one line, no traceback
+        assert main([command, "--controller", "mpc", "--dt", "0.003"]) == 2
+        assert "multiple of physics_dt" in capsys.readouterr().err.strip()
+
+
+def test_the_cli_json_of_a_sweep_that_never_crosses(capsys):
+    assert main(["stability", "--controller", "pd", "--sweep", "load-mass=0.1,0.3", "--json",
+                 "--compile-cache", "off"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["critical_value"] is None and len(out["spectral_radius"]) == 2
+    assert all(0.99 < r < 1.0 for r in out["spectral_radius"]) and out["cycle_s"] == pytest.approx(1e-3)
+
+
+def test_critical_value_interpolates_the_first_crossing():
+    assert critical_value([0.0, 1.0, 2.0], [0.9, 0.95, 1.05]) == pytest.approx(1.5)
+    assert critical_value([0.0, 1.0], [0.9, 0.95]) is None
+    assert critical_value([0.0, 1.0, 2.0], [1.2, 0.8, 1.2]) == pytest.approx(0.5)
+
+
+def test_mpc_motor_lag_mode_and_its_growth_match_the_loop():
+    ctrl, gains = get_controller("mpc", dtype=jnp.float64)
+    config = SimConfig(model=PlantModel(motors=True))
+    base = make_params(0.3, dtype=jnp.float64)
+    radii = [stability(base._replace(motor_tau=jnp.float64(t)), gains, ctrl, config).spectral_radius
+             for t in (0.0, 0.01, 0.02, 0.03)]
+    assert radii[0] < 1.0 and radii[1] < 1.0 and radii[2] > 1.0 and radii[3] > radii[2]
+    crit = critical_value([0.0, 0.01, 0.02, 0.03], radii)
+    assert 0.01 < crit < 0.02  # ~16 ms at 0.3 kg
+    params = base._replace(motor_tau=jnp.float64(0.03))
+    s = stability(params, gains, ctrl, config)
+    assert s.cycle_s == pytest.approx(0.05) and 1.5 < s.dominant_hz < 2.5  # the cascade's ~2 Hz mode
+    cmap = cycle_map(params, gains, ctrl, config)
+    z, jac, _ = trim(cmap)
+    measured, rho = _measured_growth(cmap, z, jac, cycles=40, window=1, eps=1e-6)
+    assert measured == pytest.approx(rho, rel=0.01)  # growth per 50 ms, predicted vs measured
