@@ -81,10 +81,22 @@ def _cycle_periods(controller) -> int:
 _STATIC = ("controller", "config", "periods", "frozen")
 
 
-def _cycle_raw(z, fixed, params, gains, mission, init_state, *, controller, config, periods, frozen):
-    """One cycle from the states ``z`` and the held leaves ``fixed``: ``(z_next, status bits)``."""
+def _start_leaves_raw(params, gains, mission, init_state, *, controller, config, periods):
+    """The continuous leaves of the loop's carry at its start, and one cycle from such leaves:
+    ``cycle(leaves) -> (leaves after the cycle, status bits)``."""
     carry0, advance = control_periods(params, gains, mission, init_state, controller, config, periods=periods)
     leaves, treedef = jax.tree_util.tree_flatten(carry0[:4])
+
+    def cycle(ls):
+        out = advance((*jax.tree_util.tree_unflatten(treedef, ls), carry0[4], carry0[5]))
+        return jax.tree_util.tree_leaves(out[:4]), out[4]
+    return leaves, cycle
+
+
+def _cycle_raw(z, fixed, params, gains, mission, init_state, *, controller, config, periods, frozen):
+    """One cycle from the states ``z`` and the held leaves ``fixed``: ``(z_next, status bits)``."""
+    leaves, cycle = _start_leaves_raw(params, gains, mission, init_state, controller=controller, config=config,
+                                      periods=periods)
     merged, offset, held = [], 0, iter(fixed)
     for leaf, is_held in zip(leaves, frozen):
         if is_held:
@@ -92,9 +104,9 @@ def _cycle_raw(z, fixed, params, gains, mission, init_state, *, controller, conf
         else:
             merged.append(z[offset:offset + leaf.size].reshape(leaf.shape).astype(leaf.dtype))
             offset += leaf.size
-    out = advance((*jax.tree_util.tree_unflatten(treedef, merged), carry0[4], carry0[5]))
-    moving = [leaf for leaf, is_held in zip(jax.tree_util.tree_leaves(out[:4]), frozen) if not is_held]
-    return jnp.concatenate([jnp.ravel(leaf).astype(z.dtype) for leaf in moving]), out[4]
+    out, status = cycle(merged)
+    moving = [leaf for leaf, is_held in zip(out, frozen) if not is_held]
+    return jnp.concatenate([jnp.ravel(leaf).astype(z.dtype) for leaf in moving]), status
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
@@ -110,24 +122,13 @@ def _cycle_and_jacobian(z, fixed, params, gains, mission, init_state, *, control
     return z_next, status, jac
 
 
-def _start_leaves_raw(params, gains, mission, init_state, *, controller, config, periods):
-    """The continuous leaves of the loop's carry at its start, and the cycle from them as a function of them."""
-    carry0, advance = control_periods(params, gains, mission, init_state, controller, config, periods=periods)
-    leaves, treedef = jax.tree_util.tree_flatten(carry0[:4])
-
-    def cycle(ls):
-        return jax.tree_util.tree_leaves(advance((*jax.tree_util.tree_unflatten(treedef, ls), carry0[4],
-                                                  carry0[5]))[:4])
-    return leaves, cycle
-
-
 @functools.partial(jax.jit, static_argnames=("controller", "config", "periods"))
 def _start_and_tangents(tangents, params, gains, mission, init_state, *, controller, config, periods):
     """``(start leaves, the cycle's output tangents leaf by leaf for the input ``tangents``)``."""
     leaves, cycle = _start_leaves_raw(params, gains, mission, init_state, controller=controller, config=config,
                                       periods=periods)
     with numerics.forward_mode_marks():  # the marks kept in the tangents
-        return leaves, jax.jvp(cycle, (leaves,), (tangents,))[1]
+        return leaves, jax.jvp(cycle, (leaves,), (tangents,), has_aux=True)[1]
 
 
 def _held_leaves(shapes, run_tangents) -> tuple:
