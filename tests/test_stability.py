@@ -7,9 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from quadload_jax import simulate
 from quadload_jax.cli import main
 from quadload_jax.controllers.registry import get_controller
+from quadload_jax.missions.square import square_mission
+from quadload_jax.model import plant
 from quadload_jax.model.params import make_params
+from quadload_jax.presets import environment_of, params_kwargs, preset
 from quadload_jax.simulation.records import PlantModel, SimConfig
 from quadload_jax.stability import critical_value, cycle_map, stability, trim
 
@@ -31,6 +35,40 @@ def _measured_growth(cmap, z_star, jacobian, cycles, window, eps):
         q.append(abs(np.dot(w, np.asarray(z - z_star))))
         z = cmap.evaluate(z)[0]
     return q[cycles] / q[cycles - window], abs(lam[k])
+
+
+def _simulated_growth(params, gains, ctrl, config, environment=None, windows=(1.0, 3.5), span=1.0):
+    """Growth per 50 ms of the pitch oscillation in a plain :func:`simulate` run from hover with the vehicle
+    nudged (1 mm/s along x): the ratio of its amplitude (max |theta - mean| over ``span`` s) in the window
+    starting at ``windows[1]`` to the one at ``windows[0]``, per 50 ms."""
+    mission = square_mission(edge_length=0.0, start=(0.0, 0.0, 1.5), dtype=jnp.float64)
+    s0 = plant.hover_state(params, (0.0, 0.0, 1.5))
+    r = simulate(params, gains, mission, s0._replace(vel=s0.vel.at[0].add(1e-3)), ctrl, config,
+                 environment=environment)
+    t, theta = np.asarray(r.log.t), np.asarray(r.log.euler[:, 1])
+
+    def amplitude(a):
+        m = (t >= a) & (t < a + span)
+        return np.max(np.abs(theta[m] - np.mean(theta[m])))
+    a, b = windows
+    return (amplitude(b) / amplitude(a)) ** (0.05 / (b - a))
+
+
+def test_the_latency_mode_of_the_realistic_pd_grows_in_a_plain_simulation_as_predicted(capsys):
+    """The preset's vehicle (priority mixer, 30 ms rotor lag, drag) with 30 ms of measurement latency: the
+    linearisation (the delay line's samples among its states) predicts a ~3 Hz mode growing per 50 ms as a plain
+    run, noise-free, grows."""
+    assert main(["stability", "--controller", "pd", "--plant", "realistic", "--latency", "0.03", "--json",
+                 "--compile-cache", "off"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["spectral_radius"] > 1.0 and 2.5 < out["dominant_hz"] < 3.5 and out["cycle_s"] == pytest.approx(1e-3)
+    realistic = preset("realistic")._replace(noise={k: 0.0 for k in preset("realistic").noise}, latency=0.03)
+    ctrl, gains = get_controller("pd", dtype=jnp.float64)
+    params = make_params(0.3, dtype=jnp.float64, **params_kwargs(realistic))
+    config = SimConfig(duration=5.0, log_every=1, model=PlantModel(mixer="priority", motors=True, aero=True,
+                                                                   latency=30, turbulence=False))
+    measured = _simulated_growth(params, gains, ctrl, config, environment_of(realistic, jnp.float64))
+    assert measured == pytest.approx(out["spectral_radius"] ** 50, rel=0.01)
 
 
 def test_pd_trim_is_stable_and_its_predicted_decay_is_the_loops():
@@ -55,6 +93,10 @@ def test_the_cli_refuses_the_sign_smc_and_bad_sweeps(capsys):
     assert len(err) == 1 and "smc-sat" in err[0]
     for bad in ("load=0.1", "motor-tau=-1,0.1", "motor-tau=x", "load-mass=0,0.1"):
         assert main(["stability", "--controller", "pd", "--sweep", bad]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    for bad in (["--cable", "elastic"], ["--wind", "step:1,2,0,0"], ["--plant", "realistic", "--cable-length", "1.6"],
+                ["--latency", "0.0015"]):  # no taut trim, no steady loop, a load on the ground, no whole period
+        assert main(["stability", "--controller", "pd", *bad]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
     for command in ("stability", "simulate"):  # an MPC whose periods are no multiple of --dt: one line, no traceback
         assert main([command, "--controller", "mpc", "--dt", "0.003"]) == 2
@@ -91,3 +133,6 @@ def test_mpc_motor_lag_mode_and_its_growth_match_the_loop():
     z, jac, _ = trim(cmap)
     measured, rho = _measured_growth(cmap, z, jac, cycles=40, window=1, eps=1e-6)
     assert measured == pytest.approx(rho, rel=0.01)  # growth per 50 ms, predicted vs measured
+    # and as a plain run from hover grows (the first seconds: the mode still small)
+    run = SimConfig(duration=5.0, log_every=10, model=config.model)
+    assert _simulated_growth(params, gains, ctrl, run) == pytest.approx(s.spectral_radius, rel=0.01)

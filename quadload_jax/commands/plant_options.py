@@ -41,7 +41,18 @@ def add_plant_args(p) -> None:
 
 
 def add_realism_args(p) -> None:
-    """The plant preset and its per-option overrides (docs/model.md, 'Plant presets')."""
+    """The plant preset and its per-option overrides (docs/model.md, 'Plant presets'), the draws' seed and the
+    settle hover."""
+    g = add_preset_args(p)
+    g.add_argument("--seed", type=seed_int, default=0,
+                   help="seed of the noise and turbulence draws (0; 0 <= seed < 2^31, and so every seed derived)")
+    g.add_argument("--settle-time", type=finite_float("--settle-time", 0.0, MAX_RUN_TIME, unit=" s"), default=0.0,
+                   help=f"hover before the mission starts, s, excluded from the metrics (0; at most {MAX_RUN_TIME:g} "
+                        "s with the mission)")
+
+
+def add_preset_args(p):
+    """The plant preset and its per-option overrides (:func:`plant_preset` reads them); returns their group."""
     g = p.add_argument_group("plant preset (default 'paper': the paper's ideal vehicle)")
     g.add_argument("--plant", default="paper", help=f"plant preset: {', '.join(PRESETS)} (paper)")
     g.add_argument("--mixer", default=None, help="'clip' (per-rotor clipping) or 'priority' (attitude first)")
@@ -64,11 +75,7 @@ def add_realism_args(p) -> None:
     g.add_argument("--ground", action=argparse.BooleanOptionalAction, default=None,
                    help="a ground plane z = 0 for load and vehicle (needs a hybrid or elastic cable); default "
                         "the preset's (paper none, realistic on)")
-    g.add_argument("--seed", type=seed_int, default=0,
-                   help="seed of the noise and turbulence draws (0; 0 <= seed < 2^31, and so every seed derived)")
-    g.add_argument("--settle-time", type=finite_float("--settle-time", 0.0, MAX_RUN_TIME, unit=" s"), default=0.0,
-                   help=f"hover before the mission starts, s, excluded from the metrics (0; at most {MAX_RUN_TIME:g} "
-                        "s with the mission)")
+    return g
 
 
 #: ``--noise att=...`` is in degrees; the others in SI.

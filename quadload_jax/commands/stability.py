@@ -2,8 +2,10 @@
 
 Prints the spectral radius of one controller cycle's Jacobian (growth per cycle of the dominant mode; > 1:
 unstable), that mode's frequency and, with ``--sweep NAME=start:stop:count``, the first value of the swept
-parameter where the radius crosses 1.  Runs in float64 on the paper's vehicle with a taut cable, calm air and
-exact sensing (rotor lag with ``--motor-tau``).
+parameter where the radius crosses 1.  Runs in float64 on the plant preset's vehicle (``--plant`` and its
+overrides, as every command reads them: mixer, rotor lag and rate limit, drag, latency, a steady wind) with a
+taut cable (a hybrid cable's taut mode: the rigid cable) and the measurement noise and turbulence left out (the
+loop's fixed point and its linearisation are those of the noise-free loop).
 """
 
 from __future__ import annotations
@@ -12,12 +14,15 @@ import json
 import math
 
 from ..model.params import make_params
-from ..simulation.records import PlantModel, SimConfig
+from ..model.wind_spec import parse_wind
+from ..presets import environment_of, is_calm, model_of, params_kwargs
+from ..simulation.records import SimConfig
 from ..stability import critical_value, stability, sweep
 from ..sweep.grid import parse_values
 from .common import (CLIError, build_controller, check_liftable, check_load_masses, controller_names, grid_call,
                      set_precision)
 from .limits import DT_HELP, dt_float, finite_float
+from .plant_options import add_preset_args, plant_preset
 
 #: ``--sweep`` names -> the parameter they vary (:data:`quadload_jax.stability.SWEEPABLE`)
 SWEEP_NAMES = {"motor-tau": "motor_tau", "load-mass": "load_mass", "cable-length": "cable_length"}
@@ -34,12 +39,14 @@ def add_parser(subparsers):
                    help="m_L, kg (0.3), unknown to the controller")
     p.add_argument("--cable-length", type=finite_float("--cable-length", 0.0, above=True, unit=" m"), default=0.5,
                    help="L, m (0.5)")
-    p.add_argument("--motor-tau", type=finite_float("--motor-tau", 0.0, unit=" s"), default=0.0,
-                   help="rotor time constant, s (0: instant rotors)")
     p.add_argument("--dt", type=dt_float, default=1e-3, help=DT_HELP)
     p.add_argument("--sweep", default=None, metavar="NAME=VALUES",
                    help=f"vary one of {', '.join(SWEEP_NAMES)} over VALUES (a,b,c or start:stop:count)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the text")
+    add_preset_args(p)
+
+#: the hover the loop is linearised about, m (world)
+START = (0.0, 0.0, 1.5)
 
 
 def _sweep_option(text: str | None):
@@ -63,6 +70,30 @@ def _result_dict(s) -> dict:
             "n_states": s.n_states, "trim_residual": s.trim_residual}
 
 
+def _linearised_plant(args, controller, swept, dtype):
+    """``(SimConfig, Environment, preset)`` of the options for the linearisation: the preset noise-free, its
+    cable taut, its wind's steady part; one line (CLIError) for what has no trim to linearise about."""
+    plant = plant_preset(args)
+    if plant.cable == "elastic":
+        raise CLIError("--cable elastic: the linearisation needs an inextensible taut cable (rigid, or hybrid)")
+    lengths = [args.cable_length] + (list(swept[1]) if swept and swept[0] == "cable_length" else [])
+    if plant.ground and max(lengths) >= START[2]:
+        raise CLIError(f"a {max(lengths):g} m cable puts the load on the ground below the {START[2]:g} m hover")
+    wind = "calm"
+    if not is_calm(plant.wind):
+        w = parse_wind(plant.wind)
+        if w.step_time.size or w.gust_start.size:
+            raise CLIError("--wind: steps and gusts change the loop in time; the linearisation takes a steady wind")
+        wind = "const:" + ",".join(f"{float(v)!r}" for v in w.mean)  # the mean; the turbulence left out
+    quiet = plant._replace(noise={k: 0.0 for k in plant.noise}, cable="rigid", ground=False, wind=wind)
+    taus = [plant.motor_tau] + (list(swept[1]) if swept and swept[0] == "motor_tau" else [])
+    try:
+        model = model_of(quiet, controller.control_every * args.dt, motors=any(t > 0 for t in taus))
+    except ValueError as e:
+        raise CLIError(f"--latency: {e}") from None
+    return SimConfig(dt=args.dt, duration=1.0, model=model), environment_of(quiet, dtype), plant
+
+
 def run(args) -> int:
     if args.controller in DISCONTINUOUS:
         raise CLIError(f"--controller {args.controller}: its sign switching has no derivative at the trim; "
@@ -73,16 +104,15 @@ def run(args) -> int:
     check_liftable(masses, None)
     dtype = set_precision(True)
     controller, gains = build_controller(args.controller, dt=args.dt, x64=True)
-    taus = [args.motor_tau] + (list(swept[1]) if swept and swept[0] == "motor_tau" else [])
-    config = SimConfig(dt=args.dt, duration=1.0, model=PlantModel(motors=any(t > 0 for t in taus)))
-    params = make_params(args.load_mass, cable_length=args.cable_length, motor_tau=args.motor_tau, dtype=dtype)
+    config, environment, plant = _linearised_plant(args, controller, swept, dtype)
+    params = make_params(args.load_mass, cable_length=args.cable_length, dtype=dtype, **params_kwargs(plant))
     try:
-        results = [stability(params, gains, controller, config)] if swept is None else \
-            sweep(params, gains, controller, config, swept[0], swept[1])
+        results = [stability(params, gains, controller, config, START, environment)] if swept is None else \
+            sweep(params, gains, controller, config, swept[0], swept[1], START, environment)
     except ValueError as e:
         raise CLIError(str(e)) from None
-    out = {"controller": args.controller, "load_mass_kg": args.load_mass, "motor_tau_s": args.motor_tau,
-           "cable_length_m": args.cable_length}
+    out = {"controller": args.controller, "plant": plant.name, "load_mass_kg": args.load_mass,
+           "motor_tau_s": plant.motor_tau, "latency_s": plant.latency, "cable_length_m": args.cable_length}
     if swept is None:
         out.update(_result_dict(results[0]))
     else:
@@ -101,8 +131,9 @@ def _print(args, out: dict, swept) -> None:
     cycle_ms = out["cycle_s"] * 1e3
     if swept is None:
         verdict = "unstable" if out["spectral_radius"] > 1.0 else "stable"
-        print(f"controller {args.controller}, load mass {args.load_mass:g} kg, motor tau {args.motor_tau:g} s: "
-              f"{out['n_states']} states, cycle {cycle_ms:g} ms")
+        print(f"controller {args.controller}, plant {out['plant']}, load mass {args.load_mass:g} kg, motor tau "
+              f"{out['motor_tau_s']:g} s, latency {out['latency_s']:g} s: {out['n_states']} states, "
+              f"cycle {cycle_ms:g} ms")
         print(f"  spectral radius  {out['spectral_radius']:.6f} per cycle ({verdict}; "
               f"{math.log(out['spectral_radius']) / out['cycle_s']:+.4g} 1/s)")
         print(f"  dominant mode    {out['dominant_hz']:.4g} Hz")

@@ -16,8 +16,10 @@ as well as a stable one.  The eigenvalues of ``dF/dx`` at the trim give the grow
 (the spectral radius: > 1 unstable) and its frequency ``|arg(lambda)| / (2 pi T)``.
 
 What it accepts: a smooth law (PD, SMC with ``sat`` or ``tanh`` switching, the MPC) about a taut (rigid
-cable), unsaturated trim in calm air without sensor noise or latency, in float64.  A law that switches
-discontinuously (the paper's ``sign`` SMC) or a trim at a rotor limit has no derivative there and is refused
+cable), unsaturated trim without sensor noise or turbulence, in float64, with any mixer, motor lag, drag, a
+steady wind and a measurement latency (the delay line's samples are states too; the map then spans the cycles
+that bring the line back to its first slot).  A law that switches discontinuously (the paper's ``sign`` SMC), a
+trim at a rotor limit, noise or turbulence (no fixed point) have no derivative or no trim there and are refused
 (:class:`ValueError`).
 """
 
@@ -48,7 +50,8 @@ class Stability(NamedTuple):
       spectral_radius: the largest |lambda| of the cycle's Jacobian: the dominant mode's growth per cycle.
       dominant_hz: that mode's frequency |arg lambda| / (2 pi cycle_s), Hz (0 for a real mode).
       cycle_s: one cycle, s.
-      eigenvalues: all eigenvalues, complex, (n_states,), largest modulus first.
+      eigenvalues: all eigenvalues of the map, complex, (n_states,), largest modulus first (of ``cycles``
+        cycles composed with a delay line, :class:`CycleMap`).
       n_states: the cycle's continuous states (parameters of the map excluded).
       trim_residual: max |F(x) - x| at the trim found.
     """
@@ -62,29 +65,37 @@ class Stability(NamedTuple):
 
 
 class CycleMap(NamedTuple):
-    """One cycle of the loop as a map of its states: ``evaluate(z) -> (z_next, status bits, d z_next / d z)``
+    """``cycles`` cycles of the loop as a map of its states: ``evaluate(z) -> (z_next, status bits, d z_next / d z)``
     over the flat vector ``z`` of the states (float64, n); ``z0`` the loop's own start at hover, ``cycle_s`` s
-    per cycle."""
+    per cycle; ``cycles`` 1 unless a measurement delay line makes it the cycles that bring the line back to its
+    first slot (:func:`_cycle_periods`)."""
 
     evaluate: object
     z0: jnp.ndarray
     cycle_s: float
+    cycles: int = 1
 
 
-def _cycle_periods(controller) -> int:
+def _cycle_periods(controller, latency: int = 0) -> tuple:
+    """``(control periods the linearised map spans, cycles it spans)``: one cycle (the slowest period), composed
+    until the delay line of ``latency`` periods is back at its first slot (its slot turns with the step index,
+    so only such a span is the same map every time)."""
     every = controller.cycle_every or controller.control_every
     if every % controller.control_every:
         raise ValueError(f"cycle_every ({every}) must be a multiple of control_every ({controller.control_every})")
-    return every // controller.control_every
+    base = every // controller.control_every
+    span = math.lcm(base, int(latency)) if latency > 0 else base
+    return span, span // base
 
 
 _STATIC = ("controller", "config", "periods", "frozen")
 
 
-def _start_leaves_raw(params, gains, mission, init_state, *, controller, config, periods):
+def _start_leaves_raw(params, gains, mission, init_state, environment, *, controller, config, periods):
     """The continuous leaves of the loop's carry at its start, and one cycle from such leaves:
     ``cycle(leaves) -> (leaves after the cycle, status bits)``."""
-    carry0, advance = control_periods(params, gains, mission, init_state, controller, config, periods=periods)
+    carry0, advance = control_periods(params, gains, mission, init_state, controller, config, periods=periods,
+                                      environment=environment)
     leaves, treedef = jax.tree_util.tree_flatten(carry0[:4])
 
     def cycle(ls):
@@ -93,10 +104,10 @@ def _start_leaves_raw(params, gains, mission, init_state, *, controller, config,
     return leaves, cycle
 
 
-def _cycle_raw(z, fixed, params, gains, mission, init_state, *, controller, config, periods, frozen):
+def _cycle_raw(z, fixed, params, gains, mission, init_state, environment, *, controller, config, periods, frozen):
     """One cycle from the states ``z`` and the held leaves ``fixed``: ``(z_next, status bits)``."""
-    leaves, cycle = _start_leaves_raw(params, gains, mission, init_state, controller=controller, config=config,
-                                      periods=periods)
+    leaves, cycle = _start_leaves_raw(params, gains, mission, init_state, environment, controller=controller,
+                                      config=config, periods=periods)
     merged, offset, held = [], 0, iter(fixed)
     for leaf, is_held in zip(leaves, frozen):
         if is_held:
@@ -110,12 +121,13 @@ def _cycle_raw(z, fixed, params, gains, mission, init_state, *, controller, conf
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
-def _cycle_and_jacobian(z, fixed, params, gains, mission, init_state, *, controller, config, periods, frozen):
+def _cycle_and_jacobian(z, fixed, params, gains, mission, init_state, environment, *, controller, config, periods,
+                        frozen):
     """``(z_next, status bits, d z_next / d z (n, n))`` of :func:`_cycle_raw`, the derivative by forward mode:
     one program for the value and its Jacobian."""
     def f(x):
-        out = _cycle_raw(x, fixed, params, gains, mission, init_state, controller=controller, config=config,
-                         periods=periods, frozen=frozen)
+        out = _cycle_raw(x, fixed, params, gains, mission, init_state, environment, controller=controller,
+                         config=config, periods=periods, frozen=frozen)
         return out[0], out
 
     jac, (z_next, status) = numerics.jacfwd(f, has_aux=True)(z)  # the marks kept in the tangents
@@ -123,10 +135,10 @@ def _cycle_and_jacobian(z, fixed, params, gains, mission, init_state, *, control
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "config", "periods"))
-def _start_and_tangents(tangents, params, gains, mission, init_state, *, controller, config, periods):
+def _start_and_tangents(tangents, params, gains, mission, init_state, environment, *, controller, config, periods):
     """``(start leaves, the cycle's output tangents leaf by leaf for the input ``tangents``)``."""
-    leaves, cycle = _start_leaves_raw(params, gains, mission, init_state, controller=controller, config=config,
-                                      periods=periods)
+    leaves, cycle = _start_leaves_raw(params, gains, mission, init_state, environment, controller=controller,
+                                      config=config, periods=periods)
     with numerics.forward_mode_marks():  # the marks kept in the tangents
         return leaves, jax.jvp(cycle, (leaves,), (tangents,), has_aux=True)[1]
 
@@ -144,25 +156,30 @@ def _held_leaves(shapes, run_tangents) -> tuple:
     return tuple(held), leaves
 
 
-def cycle_map(params, gains, controller, config, start=(0.0, 0.0, 1.5)) -> CycleMap:
+def cycle_map(params, gains, controller, config, start=(0.0, 0.0, 1.5), environment=None) -> CycleMap:
     """The loop's cycle at a hover at ``start`` (m, world) as a map of its states (all arguments as
-    :func:`~quadload_jax.simulation.rollout.rollout`'s; float64 arrays).  ``config.model.cable`` must be rigid."""
+    :func:`~quadload_jax.simulation.rollout.rollout`'s; float64 arrays).  ``config.model.cable`` must be rigid;
+    a measurement latency (``config.model.latency`` periods) makes the map span the cycles that return the delay
+    line to its first slot (``CycleMap.cycles``)."""
     dtype = jnp.asarray(params.cable_length).dtype
     if dtype != jnp.float64:
         raise ValueError("the linearisation runs in float64 (jax.enable_x64 and float64 parameters)")
+    if config.model.sensing or (config.model.aero and config.model.turbulence):
+        raise ValueError("the linearisation needs a loop without measurement noise or turbulence (no fixed point)")
     gains = prepared_gains(controller, gains)
     mission = square_mission(edge_length=0.0, start=start, dtype=dtype)
     init_state = plant.hover_state(params, start)
-    periods = _cycle_periods(controller)
-    shapes = jax.eval_shape(lambda: _start_leaves_raw(params, gains, mission, init_state, controller=controller,
-                                                      config=config, periods=periods)[0])
-    frozen, leaves = _held_leaves(shapes, lambda t: _start_and_tangents(
-        t, params, gains, mission, init_state, controller=controller, config=config, periods=periods))
+    periods, cycles = _cycle_periods(controller, config.model.latency)
+    args = (params, gains, mission, init_state, environment)
+    static = dict(controller=controller, config=config, periods=periods)
+    shapes = jax.eval_shape(lambda: _start_leaves_raw(*args, **static)[0])
+    frozen, leaves = _held_leaves(shapes, lambda t: _start_and_tangents(t, *args, **static))
     fixed = tuple(leaf for leaf, h in zip(leaves, frozen) if h)
     z0 = jnp.concatenate([jnp.ravel(leaf).astype(dtype) for leaf, h in zip(leaves, frozen) if not h])
     bound = dict(fixed=fixed, params=params, gains=gains, mission=mission, init_state=init_state,
-                 controller=controller, config=config, periods=periods, frozen=frozen)
-    return CycleMap(evaluate=functools.partial(_cycle_and_jacobian, **bound), z0=z0, cycle_s=periods * controller.control_every * config.dt)
+                 environment=environment, frozen=frozen, **static)
+    return CycleMap(evaluate=functools.partial(_cycle_and_jacobian, **bound), z0=z0,
+                    cycle_s=periods // cycles * controller.control_every * config.dt, cycles=cycles)
 
 
 def trim(cmap: CycleMap, iterations: int = 30, tol: float = 1e-11):
@@ -191,28 +208,31 @@ def trim(cmap: CycleMap, iterations: int = 30, tol: float = 1e-11):
     raise ValueError(f"no trim found: Newton's method did not converge (residual {res:.3g})")
 
 
-def stability(params, gains, controller, config, start=(0.0, 0.0, 1.5)) -> Stability:
-    """:class:`Stability` of the loop's cycle about its hover trim at ``start``."""
-    cmap = cycle_map(params, gains, controller, config, start)
+def stability(params, gains, controller, config, start=(0.0, 0.0, 1.5), environment=None) -> Stability:
+    """:class:`Stability` of the loop's cycle about its hover trim at ``start`` (``environment``: its wind,
+    :func:`~quadload_jax.simulation.rollout.rollout`'s; a map over several cycles (a delay line) gives the growth
+    and frequency per cycle: ``|mu|^(1/k)`` and ``arg(mu) / k`` of its eigenvalues mu, frequencies up to
+    ``1 / (2 k cycle_s)``)."""
+    cmap = cycle_map(params, gains, controller, config, start, environment)
     z, jacobian, res = trim(cmap)
     status = int(cmap.evaluate(z)[1])
     if status & plant.STATUS_SATURATED:
         raise ValueError("the trim holds a rotor at its limit: the loop has no derivative there")
     lam = np.linalg.eigvals(np.asarray(jacobian))
     lam = lam[np.argsort(-np.abs(lam), kind="stable")]
-    dominant = lam[0]
-    hz = abs(math.atan2(dominant.imag, dominant.real)) / (2.0 * math.pi * cmap.cycle_s)
-    return Stability(spectral_radius=float(abs(dominant)), dominant_hz=float(hz), cycle_s=cmap.cycle_s,
+    dominant, k = lam[0], cmap.cycles
+    hz = abs(math.atan2(dominant.imag, dominant.real)) / (2.0 * math.pi * k * cmap.cycle_s)
+    return Stability(spectral_radius=float(abs(dominant)) ** (1.0 / k), dominant_hz=float(hz), cycle_s=cmap.cycle_s,
                      eigenvalues=lam, n_states=int(z.size), trim_residual=res)
 
 
-def sweep(params, gains, controller, config, name: str, values, start=(0.0, 0.0, 1.5)) -> list:
+def sweep(params, gains, controller, config, name: str, values, start=(0.0, 0.0, 1.5), environment=None) -> list:
     """:func:`stability` with ``params.<name>`` (one of :data:`SWEEPABLE`) at each of ``values``."""
     if name not in SWEEPABLE:
         raise ValueError(f"a sweep varies one of {', '.join(SWEEPABLE)}, not {name!r}")
     dtype = jnp.asarray(params.cable_length).dtype
-    return [stability(params._replace(**{name: jnp.asarray(v, dtype)}), gains, controller, config, start)
-            for v in values]
+    return [stability(params._replace(**{name: jnp.asarray(v, dtype)}), gains, controller, config, start,
+                      environment) for v in values]
 
 
 def critical_value(values, radii):
