@@ -103,17 +103,20 @@ def test_pickup_log_peak_tension_and_jerk_impulse():
     mis, s0, c0, _ = scenario_setup(parse_scenario("pickup:rate=0.5,height=1"), p)
     cfg = SimConfig(dt=1e-3, duration=4.0, log_every=10, model=PlantModel(cable="hybrid", ground=True))
     log = jax.tree_util.tree_map(np.asarray, simulate(p, pd_gains(), mis, s0, make_pd(), cfg, init_cable=c0).log)
-    assert np.all(log.cable_tension_peak >= log.cable_tension - 1e-6)
+    # the sampled tension (the logged one less the interval's jerks averaged over it) is at most the peak
+    sampled = log.cable_tension - log.cable_impulse / 0.01
+    assert np.all(log.cable_tension_peak >= sampled - 1e-5)
     jerks = np.flatnonzero(log.cable_impulse > 0)
     assert jerks.size >= 1
     k = jerks[0]
+    assert log.cable_tension[k] >= log.cable_impulse[k] / 0.01 > 0  # the interval of the jerk is not slack
     # the plastic jerk gives the resting load the common velocity along the cable: J = m_L v_z(after), the
     # load's momentum one log interval later less what gravity and the tension added in between (small)
     v_after = log.load_vel[k + 1, 2]
     np.testing.assert_allclose(log.cable_impulse[k], 0.3 * v_after, rtol=0.1)
     m = scenario_metrics(log)
     assert float(m["peak_impulse_ns"]) == pytest.approx(float(log.cable_impulse.max()))
-    assert float(m["peak_tension_n"]) >= float(log.cable_tension.max())
+    assert float(m["peak_tension_n"]) == pytest.approx(float(log.cable_tension_peak.max()))  # a jerk is no tension
     # traceable: the jitted metrics equal the eager ones
     mj = jax.jit(scenario_metrics)(jax.tree_util.tree_map(jnp.asarray, log))
     for key in m:
@@ -270,7 +273,8 @@ def test_realistic_descent_slackens_light_loads_rigid_flags_them_hybrid_flies_th
     rod flags the run fatal (its model no longer holds); the hybrid cable flies it and meets the mission."""
     ctrl, gains = get_controller("pd", **controller_options("pd", physics_dt=1e-3))
     real = preset("realistic")
-    th, ac, ms = np.full(2, 20.0), np.full(2, 6.0), np.array([0.05, 0.3])
+    # 0.2 kg: below the vertical thrust bound 20 N/(g + 6 m/s^2) - m_q = 0.265 kg, which braking needs
+    th, ac, ms = np.full(2, 20.0), np.full(2, 6.0), np.array([0.05, 0.2])
     hyb = evaluate_cells(ctrl, gains, th, ac, ms, plant=real, direction="down")
     assert list(hyb["slack"]) == [True, False]
     assert list(hyb["pass"]) == [True, True]
@@ -279,10 +283,10 @@ def test_realistic_descent_slackens_light_loads_rigid_flags_them_hybrid_flies_th
     assert rig["status"][0] & plant.STATUS_SLACK and not rig["pass"][0]
     assert rig["pass"][1]
     # the surface's slack map: the grid's two masses, the lighter one slack
-    s = simulated_surface(ctrl, gains, [20.0], [6.0], method="grid", n_mass=2, m_range=(0.05, 0.3),
+    s = simulated_surface(ctrl, gains, [20.0], [6.0], method="grid", n_mass=2, m_range=(0.05, 0.2),
                           plant=real, direction="down", unlimited=False)
     assert s.slack_share[0, 0] == pytest.approx(0.5) and s.slack_mass[0, 0] == pytest.approx(0.05)  # <= m_cm
-    assert s.m_cm[0, 0] == pytest.approx(0.3)
+    assert s.m_cm[0, 0] == pytest.approx(0.2)
     row = surface_rows([s])[0]
     assert row["direction"] == "down" and row["slack_share"] == pytest.approx(0.5)
     assert row["m_cm_analytic_kg"] == pytest.approx(float(critical_vertical_mass(20.0, 6.0, 1.0, G)), rel=1e-5)

@@ -167,7 +167,8 @@ def run(args) -> int:
     state0 = plant.hover_state(params, start_point(mission), math.radians(args.initial_swing), yaw=start_yaw(mission))
     init_cable = release = None
     if scenario is not None:
-        mission, state0, init_cable, release = scenario_setup(scenario, params, dtype)
+        stiffness = cable_params.stiffness if cable == "elastic" else None  # (elastic: start at the static stretch)
+        mission, state0, init_cable, release = scenario_setup(scenario, params, dtype, stiffness)
         if args.duration is None and scenario.name != "release":
             duration = mission_duration(mission)
         if release is not None:
@@ -196,7 +197,7 @@ def run(args) -> int:
     status = int(res.status)
     log = jax.tree_util.tree_map(np.asarray, res.log) if keep_log else None
     if scenario is not None:
-        metrics.update({k: float(v) for k, v in scenario_metrics(log).items()})
+        metrics.update({k: float(v) for k, v in scenario_metrics(log, release_time=release).items()})
 
     _print_metrics(args, metrics, status, config, cable, scenario is not None, realistic)
     if out:

@@ -16,6 +16,11 @@ cable is detached.  They need a hybrid or elastic cable and the ground
 * ``release`` (``time`` s): the paper's square mission with the cable detached at ``time`` (default 20 s):
   the load falls to the ground; the controller is not told.
 
+In ``setdown`` and ``release`` the load starts hanging at rest: on the inextensible (hybrid) cable at the
+cable's length, on the elastic one at its static stretch ``m_L g / k`` beyond it
+(:func:`~quadload_jax.model.cable.hanging_cable_state`), so the cable holds the load's weight from the first
+step and the start rings only as the controller's first command makes it.
+
 Spec strings (the command line's ``--scenario``): ``pickup``, ``pickup:rate=0.5,height=1``,
 ``setdown:rate=0.3``, ``release:time=20``.
 """
@@ -28,7 +33,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ..model import plant
-from ..model.cable import slack_cable_state, taut_cable_state
+from ..model.cable import hanging_cable_state, slack_cable_state, taut_cable_state
 from .square import square_mission
 from ..options import MAX_RUN_TIME, parse_options
 from ..model.params import Params
@@ -84,9 +89,11 @@ def _vertical_mission(start_z: float, height: float, rate: float, dtype=None):
                           settle_time=_SETTLE, dtype=dtype)
 
 
-def scenario_setup(scenario: Scenario, params: Params, dtype=None):
+def scenario_setup(scenario: Scenario, params: Params, dtype=None, stiffness=None):
     """``(mission, init_state, init_cable, release_time or None)`` of ``scenario`` for ``params`` (concrete,
-    one run): the rollout's ``mission``, ``init_state``, ``init_cable`` and ``release_time`` arguments."""
+    one run): the rollout's ``mission``, ``init_state``, ``init_cable`` and ``release_time`` arguments.
+    ``stiffness``: the elastic cable's k, N/m (its hanging load starts at the static stretch); None for the
+    hybrid cable (the hanging load at the cable's length)."""
     length = float(params.cable_length)
     o = scenario.options
     if scenario.name == "pickup":
@@ -98,11 +105,11 @@ def scenario_setup(scenario: Scenario, params: Params, dtype=None):
         return mission, s0, c0, None
     if scenario.name == "setdown":
         mission = _vertical_mission(PICKUP_HEIGHT * length + o["height"], -o["height"], o["rate"], dtype)
-        s0 = plant.hover_state(params, mission.start, dtype=dtype)
-        return mission, s0, taut_cable_state(params, s0), None
-    mission = square_mission(dtype=dtype)
+    else:
+        mission = square_mission(dtype=dtype)
     s0 = plant.hover_state(params, mission.start, dtype=dtype)
-    return mission, s0, taut_cable_state(params, s0), float(o["time"])
+    c0 = taut_cable_state(params, s0) if stiffness is None else hanging_cable_state(params, s0, stiffness)
+    return mission, s0, c0, (float(o["time"]) if scenario.name == "release" else None)
 
 
 #: Columns of :func:`scenario_metrics`.
@@ -110,20 +117,23 @@ SCENARIO_METRICS = ("peak_tension_n", "peak_impulse_ns", "lift_off_s", "touchdow
                     "slack_fraction", "load_height_end_m")
 
 
-def scenario_metrics(log, lift_height: float = 0.01) -> dict:
+def scenario_metrics(log, lift_height: float = 0.01, release_time=None) -> dict:
     """Metrics of one logged run (a :class:`~quadload_jax.simulation.rollout.Log` of NumPy or JAX arrays, no batch axis;
     pure ``jnp``, so it traces under jit and vmaps over a batch of logs; 0-d arrays):
 
     * ``peak_tension_n``: the largest cable tension, N: of every physics step where the log has
-      ``cable_tension_peak`` (a hybrid or elastic cable), else of the logged samples;
+      ``cable_tension_peak`` (a hybrid or elastic cable; a jerk is an impulse and not in it), else of the
+      logged samples;
     * ``peak_impulse_ns``: the largest tautening-jerk impulse within one log interval, N s (hybrid cable;
       0 without a ``cable_impulse`` series);
     * ``lift_off_s``: the first time the load is more than ``lift_height`` m above the ground after resting
       on it (z <= 1 mm; nan if it never rested or never lifted);
     * ``touchdown_s``: the first time an airborne load reaches the ground (z <= 1 mm; nan if never);
     * ``peak_swing_deg``: the largest angle of the cable off the downward vertical (from the Cartesian
-      load), deg;
-    * ``slack_fraction``: the share of samples with zero tension;
+      load), deg, while the load is attached (samples before ``release_time`` s; None: every sample);
+    * ``slack_fraction``: the share of samples with zero logged tension (the hybrid cable logs a log
+      interval's jerks as their impulse averaged over the interval, so a load carried by a chatter of
+      jerks is not slack);
     * ``load_height_end_m``: the load's height at the end, m.
     """
     t = jnp.asarray(log.t)
@@ -146,9 +156,11 @@ def scenario_metrics(log, lift_height: float = 0.01) -> dict:
     air = first(~on_ground)
     touch = jnp.where(air < n, time_at(first(on_ground & (idx > air))), nan)
     swing = jnp.degrees(jnp.arctan2(jnp.hypot(d[:, 0], d[:, 1]), -d[:, 2]))
+    if release_time is not None:
+        swing = jnp.where(t < release_time, swing, 0.0)
     peak_series = tension if getattr(log, "cable_tension_peak", None) is None else jnp.asarray(log.cable_tension_peak)
     impulse = (jnp.zeros((), t.dtype) if getattr(log, "cable_impulse", None) is None
                else jnp.max(jnp.asarray(log.cable_impulse)))
-    return {"peak_tension_n": jnp.maximum(jnp.max(peak_series), jnp.max(tension)), "peak_impulse_ns": impulse,
+    return {"peak_tension_n": jnp.max(peak_series), "peak_impulse_ns": impulse,
             "lift_off_s": lift, "touchdown_s": touch, "peak_swing_deg": jnp.max(swing),
             "slack_fraction": jnp.mean((tension <= 0.0).astype(t.dtype)), "load_height_end_m": z_l[-1]}

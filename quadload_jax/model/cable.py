@@ -161,6 +161,36 @@ def tautening_impulse(m_q, m_l, v_q, v_l, n, e):
     return v_q + (j / m_q)[..., None] * n, v_l - (j / m_l)[..., None] * n, j
 
 
+def separation_acceleration(n, dv, da, dist):
+    """Second derivative of the cable's span ``|d|`` in free flight, m/s^2, (...):
+    ``n.da + (|dv|^2 - (n.dv)^2) / |d|`` with ``dv = v_l - v_q`` m/s, ``da = a_l - a_q`` m/s^2 (3,) (the free
+    accelerations, no cable force), ``n`` the unit vector vehicle -> load and ``dist = |d|`` m.  Positive:
+    load and vehicle accelerate apart along the cable (F / m_q for a load hanging below a vehicle of thrust
+    F N, mass m_q kg), so a rebound comes back to the cable's length."""
+    u = jnp.sum(n * dv, axis=-1)
+    return jnp.sum(n * da, axis=-1) + (jnp.sum(dv * dv, axis=-1) - u**2) / dist
+
+
+def bounce_ends(e, u, a_sep, dt):
+    """Whether a tautening jerk ends its bounce sequence (plastic instead of a rebound at ``e u``), bool:
+    ``e u <= max(a_sep, 0) dt`` (u the separating speed m/s, a_sep :func:`separation_acceleration` m/s^2, dt
+    the step s).  Such a rebound would return after ``2 e u / a_sep <= 2 dt``, at most ``a_sep dt^2 / 2``
+    m off the cable's length, below what the step resolves; ending it removes ``mu (e u)^2 / 2 <=
+    mu (a_sep dt)^2 / 2`` J (mu the reduced mass) once per sequence.  With e = 0 every jerk is plastic."""
+    return e * u <= jnp.maximum(a_sep, 0.0) * dt
+
+
+def hanging_cable_state(params: Params, state: State, stiffness) -> CableState:
+    """:class:`CableState` of an elastic cable of stiffness k N/m holding its load hanging at rest: the
+    load along the State's cable direction at ``L + m_L g / k`` m (the static stretch: with the cable
+    straight down the tension :func:`elastic_tension` is m_L g to ~1e-9, the load in equilibrium), moving
+    with the chart's load velocity."""
+    lp, lv = cartesian_from_chart(params, state)
+    stretch = params.load_mass * params.gravity / stiffness
+    lp = state.pos + (lp - state.pos) * (1.0 + stretch / params.cable_length)
+    return CableState(jnp.zeros(lp.shape[:-1], bool), lp, lv)
+
+
 def cartesian_derivatives(k, y, load_pos, load_vel, u, trig, ext=None, pull=None):
     """The vehicle and a Cartesian load, on scalars: the equations of every cable mode that carries the load
     in Cartesian coordinates (the slack hybrid cable, the elastic one).

@@ -12,9 +12,14 @@ Frames, units and the two modes: :mod:`quadload_jax.model.cable`.  One step of l
   the end, its zero (after free RK4 sub-steps) is located the same way, keeping the side ``|d| <= L``; the
   positions are put on ``|d| = L`` (moved along n, the centre of mass kept: this removes the root
   finder's residual), the impulse :func:`quadload_jax.model.cable.tautening_impulse` is applied, and the rest of
-  the step is integrated taut (plastic: e = 0, or a rebound ``e u <= g dt`` too small to matter -- this
-  ends the infinite sequence of ever smaller bounces an e > 0 would give -- for a load below the vehicle,
-  u >= 0) or free again (e > 0: the load rebounds).
+  the step is integrated taut (plastic: e = 0, or the end of a bounce sequence,
+  :func:`quadload_jax.model.cable.bounce_ends`, for a load below the vehicle, u >= 0) or free again (e > 0:
+  the load rebounds).  A bounce sequence ends where the rebound ``e u`` is at most ``a dt``, a the
+  separation's acceleration in free flight at the event
+  (:func:`quadload_jax.model.cable.separation_acceleration`, the relative acceleration of load and vehicle
+  along the cable: about F / m_q for a load hanging below a vehicle of thrust F): such a rebound returns
+  within two steps, and ending it removes at most ``mu (a dt)^2 / 2`` J (mu the reduced mass) that the
+  rest of the sequence (with e = 1 an endless chatter) would carry.
 * At most **one switch per step**: a second event within the same step is taken up by the next step (a
   tension that dips below zero and recovers within one step is not seen).  A slack step that still ends
   with ``|d| > L`` (a second crossing) is projected back onto ``|d| = L`` with the separating radial
@@ -45,8 +50,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import plant
-from .cable import (CableState, cartesian_from_chart, chart_from_cartesian, free_vector_field, ground_contact,
-                    sync_chart, tautening_impulse)
+from .cable import (CableState, bounce_ends, cartesian_from_chart, chart_from_cartesian, free_vector_field,
+                    ground_contact, separation_acceleration, sync_chart, tautening_impulse)
 from .integrators import batch_cond, rk4_rolled, tree_where as _tree_where
 from .params import Params
 from .plant import State
@@ -219,7 +224,8 @@ def _from_slack(fs: _StepFields, state: State, cstate: CableState, e, iterations
         sa = sa._replace(pos=sa.pos + (m_l / (m_q + m_l)) * excess * n)
         lpa = lpa - (m_q / (m_q + m_l)) * excess * n
         u = jnp.sum(n * (lva - sa.vel))
-        to_taut = (e * u <= params.gravity * h) & (u >= 0) & (n[2] <= -ZMIN)
+        a_sep = separation_acceleration(n, lva - sa.vel, dza[2] - dza[0].vel, length)
+        to_taut = bounce_ends(e, u, a_sep, h) & (u >= 0) & (n[2] <= -ZMIN)
         vq, vl, j = tautening_impulse(m_q, m_l, sa.vel, lva, n, jnp.where(to_taut, 0.0, e))
         sb = sync_chart(sa._replace(vel=vq), lpa, vl)
         sb = _tree_where(to_taut, chart_from_cartesian(params, sb, lpa, vl), sb)

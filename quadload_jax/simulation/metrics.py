@@ -36,6 +36,10 @@ Definitions implemented (angles in degrees, band +-0.2 deg by default):
 Samples before ``Episodes.start`` (the mission's settle hover, :func:`episodes`) count in no metric; the
 episode windows of a mission with a settle hover begin after it.  With ``start = 0`` (default) no sample is
 masked and the metrics are computed by exactly the operations they were before the option existed.
+
+The swing metrics (``swing_max_deg``, ``swing_rms_deg``, ``t_swing_settle_s``) describe the attached load:
+with ``attached_until`` (the release time, s, traced) only the samples before it count in them (a detached
+load's "cable" is the line to wherever it fell); None (default): every sample, by the same operations.
 """
 
 from __future__ import annotations
@@ -164,8 +168,10 @@ def _max_over(values):
     return jnp.max(jnp.stack(values))
 
 
-def compute_metrics(log, episodes: Episodes, cable_length, gravity=9.81, band_deg: float = 0.2) -> dict:
-    """Metrics of one run (see module docstring).  ``log`` fields have a leading time axis only.
+def compute_metrics(log, episodes: Episodes, cable_length, gravity=9.81, band_deg: float = 0.2,
+                    attached_until=None) -> dict:
+    """Metrics of one run (see module docstring).  ``log`` fields have a leading time axis only;
+    ``attached_until``: the release time, s (the swing metrics count the samples before it), or None.
 
     Returns:
       dict name -> scalar array, keys :data:`METRIC_NAMES`.
@@ -189,6 +195,8 @@ def compute_metrics(log, episodes: Episodes, cable_length, gravity=9.81, band_de
     t_rel = [_last_exit_time(t, roll_dev, w, band_deg) for w in episodes.roll_rel]
     t_rel += [_last_exit_time(t, pitch_dev, w, band_deg) for w in episodes.pitch_rel]
     swing_dev = swing_deviation_deg(log.cable, jnp.asarray(log.ref_acc), cable_length, gravity)
+    if attached_until is not None:  # (static) a detached load swings in no metric
+        swing, swing_dev = _attached(t, attached_until, swing), _attached(t, attached_until, swing_dev)
     t_swing = [_last_exit_time(t, swing_dev, w, episodes.swing_band_deg) for w in episodes.swing]
 
     if episodes.start > 0.0:  # static: a mission with a settle hover; its samples count nowhere
@@ -199,6 +207,11 @@ def compute_metrics(log, episodes: Episodes, cable_length, gravity=9.81, band_de
     else:
         vmax, vmean = jnp.max, jnp.mean
 
+    swing_rms = jnp.sqrt(vmean(swing**2))
+    if attached_until is not None:
+        on = (t >= episodes.start) & (t < attached_until)
+        n_on = jnp.maximum(jnp.sum(on.astype(swing.dtype)), 1.0)
+        swing_rms = jnp.sqrt(jnp.sum(jnp.where(on, swing**2, 0.0)) / n_on)
     t_smax_roll = _max_over(t_roll)
     t_smax_pitch = _max_over(t_pitch)
     return {
@@ -216,9 +229,14 @@ def compute_metrics(log, episodes: Episodes, cable_length, gravity=9.81, band_de
         "t_smax_pitch_s": t_smax_pitch,
         "t_settle_exit_s": _max_over(t_exit),
         "t_settle_rel_s": _max_over(t_rel),
-        "swing_rms_deg": jnp.sqrt(vmean(swing**2)),
+        "swing_rms_deg": swing_rms,
         "t_swing_settle_s": _max_over(t_swing),
     }
+
+
+def _attached(t, attached_until, value):
+    """``value`` (>= 0) where the load is attached (t < attached_until s), else 0."""
+    return jnp.where(t < attached_until, value, 0.0)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -243,6 +261,7 @@ class OnlineMetrics(NamedTuple):
     exit_rel: jnp.ndarray  # (n_roll_rel + n_pitch_rel,) same for the relative tilt
     sum_swing2: jnp.ndarray  # sum of swing angle^2, deg^2
     exit_swing: jnp.ndarray  # (n_swing,) end of the last sample with swing deviation out of its band
+    count_swing: jnp.ndarray  # samples in the swing metrics (the attached ones)
 
 
 def _episode_arrays(episodes: Episodes):
@@ -263,7 +282,7 @@ def online_init(episodes: Episodes, dtype) -> OnlineMetrics:
         e_max=z, e_abs_max=jnp.zeros(3, dtype), sum_eh2=z, sum_ez2=z, count=z, tilt_max=jnp.zeros(2, dtype),
         swing_max=z, peak=-jnp.ones(t0.shape, dtype), enter=-jnp.ones(t0.shape, dtype),
         exit=jnp.asarray(t0, dtype), exit_rel=jnp.asarray(r0, dtype), sum_swing2=z,
-        exit_swing=jnp.asarray(_swing_arrays(episodes)[0], dtype),
+        exit_swing=jnp.asarray(_swing_arrays(episodes)[0], dtype), count_swing=z,
     )
 
 
@@ -273,8 +292,9 @@ def _swing_arrays(episodes: Episodes):
 
 
 def online_update(acc: OnlineMetrics, row, episodes: Episodes, dt_log: float, cable_length, gravity,
-                  band_deg: float = 0.2) -> OnlineMetrics:
-    """Fold one logged sample ``row`` (a Log without the time axis) into the accumulators."""
+                  band_deg: float = 0.2, attached_until=None) -> OnlineMetrics:
+    """Fold one logged sample ``row`` (a Log without the time axis) into the accumulators; ``attached_until``
+    as :func:`compute_metrics`."""
     t0, t1, axis, r0, r1, axis_rel = _episode_arrays(episodes)
     t = row.t
     err = row.ref_pos - row.quad_pos
@@ -302,6 +322,8 @@ def online_update(acc: OnlineMetrics, row, episodes: Episodes, dt_log: float, ca
     s0, s1 = _swing_arrays(episodes)
     swing_dev = swing_deviation_deg(row.cable, row.ref_acc, cable_length, gravity)
     inside_swing = (t >= s0) & (t < s1)
+    if attached_until is not None:  # (static) a detached load swings in no metric
+        swing, swing_dev = _attached(t, attached_until, swing), _attached(t, attached_until, swing_dev)
     exit_swing = jnp.where(inside_swing & (swing_dev > episodes.swing_band_deg), t + dt_log, acc.exit_swing)
 
     if episodes.start > 0.0:  # static: samples of the settle hover change no accumulator
@@ -309,6 +331,7 @@ def online_update(acc: OnlineMetrics, row, episodes: Episodes, dt_log: float, ca
         keep = lambda new, old: jnp.where(valid, new, old)  # noqa: E731
     else:
         keep = lambda new, old: new  # noqa: E731
+    one = jnp.ones((), acc.count.dtype) if attached_until is None else _attached(t, attached_until, 1.0)
     return OnlineMetrics(
         e_max=keep(jnp.maximum(acc.e_max, e_h), acc.e_max),
         e_abs_max=keep(jnp.maximum(acc.e_abs_max, jnp.abs(err)), acc.e_abs_max),
@@ -318,6 +341,7 @@ def online_update(acc: OnlineMetrics, row, episodes: Episodes, dt_log: float, ca
         swing_max=keep(jnp.maximum(acc.swing_max, swing), acc.swing_max),
         peak=peak, enter=enter, exit=exit_, exit_rel=exit_rel,
         sum_swing2=keep(acc.sum_swing2 + swing**2, acc.sum_swing2), exit_swing=exit_swing,
+        count_swing=keep(acc.count_swing + one, acc.count_swing),
     )
 
 
@@ -348,6 +372,6 @@ def online_finalize(acc: OnlineMetrics, episodes: Episodes, band_deg: float = 0.
         "t_smax_pitch_s": t_pitch,
         "t_settle_exit_s": mx(t_exit),
         "t_settle_rel_s": mx(t_rel),
-        "swing_rms_deg": jnp.sqrt(acc.sum_swing2 / acc.count),
+        "swing_rms_deg": jnp.sqrt(acc.sum_swing2 / jnp.maximum(acc.count_swing, 1.0)),
         "t_swing_settle_s": mx(t_swing),
     }

@@ -100,7 +100,10 @@ class Log(NamedTuple):
     Attributes:
       t: time, s.  quad_pos, quad_vel: vehicle, world, m and m/s (3,).  euler: (phi, theta, psi) rad.
       body_rates: (p, q, r) rad/s.  cable: (r, s) m.  cable_rate: m/s.  load_pos, load_vel: world, m, m/s.
-      load_mass: kg (constant unless a load schedule is given).  cable_tension: N.  controls: applied
+      load_mass: kg (constant unless a load schedule is given).  cable_tension: N, at the sample (0 while
+      slack); the hybrid cable adds the tautening jerks of the log interval that starts at the sample as
+      their impulse averaged over the interval, N s / s (so a load carried by a chatter of jerks, each step
+      ending slack, logs its mean pull, not 0).  controls: applied
       (U1 N, U2 N, U3 N, U4 N m) as produced by the rotors.  controls_cmd: what the controller commanded.
       rotor_speeds: rad/s (4,): what the rotors turn at (the mixer's output; with motor dynamics the lagging
       actual speed).  ref_pos, ref_vel, ref_acc: reference, world.  desired_euler: commanded

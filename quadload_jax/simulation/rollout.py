@@ -141,7 +141,9 @@ def _log_row(run: Run, y, ex, status, t, cmds, forces, desired, seen, peaks) -> 
         cab = ex["cable"]
         load_pos = jnp.where(cab.slack, cab.load_pos, load_pos)
         load_vel = jnp.where(cab.slack, cab.load_vel, load_vel)
-        tension = jnp.where(cab.slack, 0.0, jnp.maximum(tension, 0.0))
+        # the interval's jerks as their impulse averaged over it (a load carried by a chatter of jerks pulls)
+        tension = jnp.where(cab.slack, 0.0, jnp.maximum(tension, 0.0)) + peaks[1] / (run.config.log_every *
+                                                                                      run.config.dt)
     elif model.cable == "elastic":
         cp = run.cable_params
         load_pos, load_vel = ex["cable"].load_pos, ex["cable"].load_vel
@@ -175,7 +177,7 @@ def _log_step(run: Run, episodes, keep_log, band_deg, outer, _):
     row = _log_row(run, y, ex, status, t, cmds, forces, desired, seen, peaks)
     if episodes is not None:
         acc = online_update(acc, row, episodes, run.config.log_every * run.config.dt, run.params.cable_length,
-                            run.params.gravity, band_deg)
+                            run.params.gravity, band_deg, attached_until=run.release_time)
     return (carry, acc), (row if keep_log else None)
 
 

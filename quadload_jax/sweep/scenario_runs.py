@@ -24,6 +24,7 @@ from ..controllers.common import prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
 from ..controllers.gains_io import dict_to_gains
 from ..missions.square import mission_duration
+from ..model.cable import DEFAULT_STIFFNESS
 from ..model.params import make_params
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs
 from ..simulation.rollout import SimConfig, log_every_steps
@@ -111,12 +112,12 @@ def _scenario_batch(params_b, gains, mission_b, s0_b, c0_b, release_b, environme
                           environment=environment, key=keys, batch_key=True, cable_params=cable_params,
                           init_cable=c0_b, release_time=release_b, batch_release=batch_release)
 
-    def reduce(log):
+    def reduce(log, release):
         err = log.ref_pos - log.quad_pos
-        return {**scenario_metrics(log), "e_max_m": jnp.max(jnp.sqrt(jnp.sum(err**2, -1))),
+        return {**scenario_metrics(log, release_time=release), "e_max_m": jnp.max(jnp.sqrt(jnp.sum(err**2, -1))),
                 "e_max_z_m": jnp.max(jnp.abs(err[:, 2]))}
 
-    return {**jax.vmap(reduce)(res.log), "status": res.status}
+    return {**jax.vmap(reduce)(res.log, release_b), "status": res.status}
 
 
 def _stack(trees):
@@ -149,11 +150,12 @@ def run_chunk(sweep: ScenarioSweep, controller: str, members, first_id: int, bat
     ctrl, gains, config = setup if setup is not None else controller_setup(sweep, controller)
     padded = list(members) + [members[-1]] * (batch_shape - len(members))
     kw = params_kwargs(sweep.plant)
+    stiffness = DEFAULT_STIFFNESS if sweep.plant.cable == "elastic" else None  # (the run's cable_params: None)
     setups, params = [], []
     for mass, value, length, _ in padded:
         p = make_params(mass, cable_length=length, dtype=dtype, **kw)
         params.append(p)
-        setups.append(scenario_setup(member_scenario(sweep, value), p, dtype))
+        setups.append(scenario_setup(member_scenario(sweep, value), p, dtype, stiffness))
     release = sweep.scenario == "release"
     release_b = jnp.asarray([s[3] for s in setups], dtype) if release else None
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray([m[3] for m in padded], jnp.int32))
