@@ -305,6 +305,8 @@ def _parse(argv):
         (["--dt", "0.5"], "--dt"),
         (["--iters", "-1"], "--iters"),
         (["--hold-time", "0"], "--hold-time"),
+        (["--accel-ratio", "0"], "--accel-ratio"),
+        (["--pinned-share", "1.5"], "--pinned-share"),
         (["--recovery", "--drop-times", "80"], "--drop-times"),
         (["--recovery", "--drop-masses", "0.9"], "lift"),
         (["--method", "newton"], "invalid choice"),

@@ -31,16 +31,21 @@ class _Log(NamedTuple):  # what run_summary reads of a rollout's log
     ref_pos: jnp.ndarray
     quad_pos: jnp.ndarray
     quad_vel: jnp.ndarray
+    ref_vel: jnp.ndarray
+    ref_acc: jnp.ndarray
+    controls: jnp.ndarray
+    controls_cmd: jnp.ndarray
 
 
 @functools.partial(jax.jit, static_argnames="crit_values")
 def _judge(mission, offset, late, status, crit_values):
     """run_summary (library criterion) of a 9 s log that flies ``mission``'s reference ``late`` s late,
-    ``offset`` m off it, with fixed status bits."""
+    ``offset`` m off it, with fixed status bits (and the collective thrust, 10 N, off any limit)."""
     t = jnp.arange(0.0, 9.0 + 1e-9, 0.05)
-    ref = jax.vmap(lambda s: mission_reference(mission, s).pos)(t)
-    flown = jax.vmap(lambda s: mission_reference(mission, s).pos)(jnp.maximum(t - late, 0.0))
-    log = _Log(t, ref, flown + offset, jnp.zeros_like(ref))
+    ref = jax.vmap(lambda s: mission_reference(mission, s))(t)
+    flown = jax.vmap(lambda s: mission_reference(mission, s))(jnp.maximum(t - late, 0.0))
+    controls = jnp.zeros((t.shape[0], 4)).at[:, 0].set(10.0)
+    log = _Log(t, ref.pos, flown.pos + offset, flown.vel, ref.vel, ref.acc, controls, controls)
     return cm.run_summary(log, status, mission, 0.05, cm.Criterion(*crit_values), library=True)
 
 

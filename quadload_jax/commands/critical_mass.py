@@ -60,6 +60,11 @@ def add_parser(subparsers):
                    help="arrival no later than this after the reference arrives, s (2)")
     p.add_argument("--e-frac", type=finite_float("--e-frac"), default=0.1,
                    help="horizontal error tolerance as a fraction of the edge (0.1; at least 0.1 m)")
+    p.add_argument("--accel-ratio", type=finite_float("--accel-ratio"), default=0.9,
+                   help="share of the commanded acceleration the vehicle must reach in every demanding phase (0.9)")
+    p.add_argument("--pinned-share", type=finite_float("--pinned-share"), default=0.5,
+                   help="largest share of the demanding phases with the collective thrust at its limit (0.5; "
+                        "the default criterion)")
     p.add_argument("--no-unlimited", action="store_true", help="skip the no-thrust-limit reference row")
     p.add_argument("--no-fig12", action="store_true", help="skip the Fig. 12 experiment")
     p.add_argument("--fig12-duration", type=finite_float("--fig12-duration", high=MAX_RUN_TIME, unit=" s"),
@@ -126,6 +131,10 @@ def run(args) -> int:
         raise CLIError(f"--arrive-window must be >= 0 s, got {args.arrive_window}")
     if not (args.e_frac > 0):
         raise CLIError(f"--e-frac must be > 0, got {args.e_frac}")
+    if not (args.accel_ratio > 0):
+        raise CLIError(f"--accel-ratio must be > 0, got {args.accel_ratio}")
+    if not (0 <= args.pinned_share <= 1):
+        raise CLIError(f"--pinned-share must lie in [0, 1], got {args.pinned_share}")
     if args.probes < 2 or args.iters < 0 or args.mass_points < 2:
         raise CLIError("need --probes >= 2, --iters >= 0 and --mass-points >= 2")
     per_cell, option = (args.probes, "--probes") if args.method == "bisect" else (args.mass_points, "--mass-points")
@@ -176,7 +185,8 @@ def run(args) -> int:
     t0 = time.perf_counter()
     written = run_study(controllers, out, thrusts, accels, method=args.method, m_range=m_range,
                         n_mass=args.mass_points, iters=args.iters, n_probe=args.probes, hold_time=hold_time,
-                        crit=Criterion(e_frac=args.e_frac, arrive_window=args.arrive_window),
+                        crit=Criterion(e_frac=args.e_frac, arrive_window=args.arrive_window,
+                                       accel_ratio_min=args.accel_ratio, pinned_share_max=args.pinned_share),
                         unlimited=not args.no_unlimited, fig12=not args.no_fig12,
                         fig12_duration=args.fig12_duration, drop_times=drop_times, drop_masses=drop_masses,
                         dt=args.dt, dtype=dtype, plant=plant, seed=args.seed, settle_time=args.settle_time,

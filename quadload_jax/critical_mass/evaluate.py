@@ -5,7 +5,8 @@ The mission is the first edge of the paper's square (+x, 2.5 s accelerating, 10 
 its profile scaled to a peak acceleration a (edge length 31.25 a m, timing unchanged), then a hover.  Every
 cell is one member of one jitted, vmapped :func:`~quadload_jax.simulation.batch.batched_rollout` (plant parameters
 and missions batched); each run is reduced in the same call to a few scalars and two pass flags
-(:class:`Criterion`).
+(:class:`~quadload_jax.critical_mass.criterion.Criterion`, :func:`~quadload_jax.critical_mass.criterion.run_summary`,
+each cell's thrust limit 4 b w_max^2 beside its log).
 
 The plant is a :class:`~quadload_jax.presets.PlantPreset` (default the paper's ideal one): its static
 :class:`~quadload_jax.simulation.rollout.PlantModel` goes into the SimConfig, its parameters into every cell's
@@ -18,7 +19,7 @@ shifts the edge and every window of the criterion with it.
 Any mission of the library instead (``quadload critical-mass --mission SPEC``; :class:`SurfaceMission`):
 each cell flies its copy scaled (:func:`~quadload_jax.missions.library.scale_mission`, timing unchanged) to the
 cell's peak reference acceleration, and the criterion is judged relative to the scaled mission's extent
-and against its end point (:func:`run_summary`).
+and against its end point (:func:`~quadload_jax.critical_mass.criterion.run_summary`).
 """
 
 from __future__ import annotations
@@ -30,14 +31,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..model import plant as plant_mod
 from ..simulation.batch import batch_params, batched_rollout, hover_states
 from ..missions.square import SQUARE_DIRECTIONS, Mission, square_mission
-from ..missions.library import (mission_reference, motion_end, peak_acceleration, reference_samples, scale_mission,
-                        start_point, total_duration)
+from ..missions.library import peak_acceleration, reference_samples, scale_mission, total_duration
 from ..model.params import Params, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs, preset
 from ..simulation.rollout import PlantModel, SimConfig, log_every_steps
+from .criterion import Criterion, run_summary
 
 #: Edge length per unit peak acceleration with the paper's timing: accel_time (accel_time + cruise), s^2.
 _EDGE_PER_ACCEL = 2.5 * (2.5 + 10.0)
@@ -116,98 +116,6 @@ def plant_inputs(plant: PlantPreset | None, controller, dt: float, dtype=None, s
             jax.random.PRNGKey(int(seed)))
 
 
-class Criterion(NamedTuple):
-    """When a closed loop meets the one-edge mission (all tolerances relative to the edge length D, so a
-    scaled profile is judged alike in every cell).
-
-    Attributes:
-      e_frac, e_abs: horizontal tracking: max_t |p_xy,ref - p_xy| <= max(e_abs, e_frac D) (0.1 m, 0.1:
-        10 cm up to a 1 m edge, 10 % of longer edges).
-      arrive_frac, arrive_abs: arrival radius max(arrive_abs, arrive_frac D) (0.05 m, 0.02: 5 cm up to a
-        2.5 m edge; the SMC's 'sign' limit cycle alone is 1-3 cm).
-      arrive_window: arrival no later than this many seconds after the reference arrives (end of the
-        edge, 15 s); arrival time = the first time after which the vehicle stays within the arrival radius
-        of the destination (horizontal distance) until the end of the run.  (2 s; the paper's 0.55 kg
-        case arrives 4 s late and is its example of a failure.)
-      z_tol, vz_tol, drift_window: the default criterion (``pass``) also needs the altitude *held*:
-        max |z_ref - z| <= z_tol (1.0 m) and |mean vertical speed| over the last ``drift_window`` (2 s)
-        <= vz_tol (5 mm/s).  A bounded steady offset (the m_q-only PD's m_L g/(m_q K_pz), 0.49 m per kg)
-        passes; sinking (thrust too small to hover, or the Table 2 SMC whose k_z is below the load's
-        weight) fails.  The horizontal-only criterion (``pass_xy``) is evaluated from the same runs.
-      Any fatal status bit (slack cable, load above the vehicle, non-finite state) fails both; the
-      informational bits (saturation, tilt, below ground, and the priority mixer's 64 'thrust given up'
-      and 128 'torque given up') do not.
-      A library mission (:class:`SurfaceMission`) is judged alike with D its extent (the largest distance
-      of its reference from the start point: an edge's length, a circle's diameter), the destination its
-      end point and the reference's arrival the end of its motion (the start of its final hover); a
-      mission whose altitude reference moves is judged in 3-D (``vertical``).
-    """
-
-    e_frac: float = 0.1
-    e_abs: float = 0.1
-    arrive_frac: float = 0.02
-    arrive_abs: float = 0.05
-    arrive_window: float = 2.0
-    z_tol: float = 1.0
-    vz_tol: float = 0.005
-    drift_window: float = 2.0
-
-
-def run_summary(log, status, mission: Mission, dt_log: float, crit: Criterion, vertical: bool = False,
-                library: bool = False) -> dict:
-    """Scalars of one run from its (coarse) log, traceable: ``e_max_xy_m``, ``e_max_z_m``, ``vz_end_mps``
-    (mean vertical speed over the drift window), ``arrival_s``, ``first_reach_s``, ``pass_xy``, ``pass``,
-    ``slack`` (the cable went slack: status bit 1 or 256), ``status``.  ``dt_log``: the log's sample
-    interval, s.
-
-    ``vertical`` (a climb or descent, static): the tracking error and the arrival distance are measured in
-    3-D (``e_max_xy_m`` holds the 3-D error), ``pass_xy`` is the path criterion (error and arrival) and
-    ``pass`` adds the hold at the end (the drift window's vertical speed); the altitude tolerance ``z_tol``,
-    which a moving altitude reference would make meaningless, is not applied.
-
-    ``library`` (static): ``mission`` is any mission of the library (:class:`SurfaceMission`), its size D
-    the largest distance of the logged reference from its start point, the destination its end point, the
-    reference's arrival the end of its motion (:func:`~quadload_jax.missions.library.motion_end`)."""
-    t = log.t
-    err = log.ref_pos - log.quad_pos
-    axes = 3 if vertical else 2
-    e_xy = jnp.sqrt(jnp.sum(err[:, :axes] ** 2, axis=-1))
-    if library:
-        edge = jnp.max(jnp.sqrt(jnp.sum((log.ref_pos - start_point(mission)) ** 2, axis=-1)))
-        t_end_edge = motion_end(mission)
-        dest = mission_reference(mission, t_end_edge).pos
-    else:
-        edge = mission.edge_length
-        dest = mission.start + edge * mission.directions[-1]  # one edge: the destination
-        t_end_edge = (2.0 * mission.accel_time + mission.cruise_time) + mission.settle_time
-    dist = jnp.sqrt(jnp.sum((log.quad_pos[:, :axes] - dest[:axes]) ** 2, axis=-1))
-    radius = jnp.maximum(crit.arrive_abs, crit.arrive_frac * edge)
-    outside = dist > radius
-    # first time after which it stays inside: one sample after the last outside sample
-    last_out = jnp.max(jnp.where(outside, t, -jnp.inf))
-    arrival = jnp.where(outside[-1], jnp.inf, jnp.where(jnp.any(outside), last_out + dt_log, t[0]))
-    first_reach = jnp.min(jnp.where(outside, jnp.inf, t))
-    n_drift = max(1, int(round(crit.drift_window / dt_log)))
-    vz_mean = jnp.mean(log.quad_vel[-n_drift:, 2])
-    e_max_xy = jnp.max(e_xy)
-    e_max_z = jnp.max(jnp.abs(err[:, 2]))
-    ok_status = (status & plant_mod.STATUS_FATAL) == 0
-    e_tol = jnp.maximum(crit.e_abs, crit.e_frac * edge)
-    ok_xy = ok_status & (e_max_xy <= e_tol) & (arrival <= t_end_edge + crit.arrive_window)
-    ok_z = (jnp.abs(vz_mean) <= crit.vz_tol) & (True if vertical else e_max_z <= crit.z_tol)
-    return {
-        "e_max_xy_m": e_max_xy,
-        "e_max_z_m": e_max_z,
-        "vz_end_mps": vz_mean,
-        "arrival_s": arrival,
-        "first_reach_s": first_reach,
-        "pass_xy": ok_xy,
-        "pass": ok_xy & ok_z,
-        "slack": (status & (plant_mod.STATUS_SLACK | plant_mod.STATUS_CABLE_SLACKENED)) != 0,
-        "status": status,
-    }
-
-
 @functools.partial(jax.jit, static_argnames=("controller", "config", "crit", "vertical", "library"))
 def _evaluate_batch(params_b: Params, gains, mission_b: Mission, environment, key, *, controller,
                     config: SimConfig, crit: Criterion, vertical: bool = False, library: bool = False) -> dict:
@@ -217,8 +125,11 @@ def _evaluate_batch(params_b: Params, gains, mission_b: Mission, environment, ke
     res = batched_rollout(params_b, gains, mission_b, init, controller, config, keep_log=True, batch_mission=True,
                           environment=environment, key=key)
     dt_log = config.dt * config.log_every
-    return jax.vmap(lambda log, status, m: run_summary(log, status, m, dt_log, crit, vertical, library))(
-        res.log, res.status, mission_b)
+    b = res.status.shape[0]
+    u1_max = jnp.broadcast_to(4.0 * params_b.thrust_coeff * params_b.rotor_speed_max**2, (b,))
+    gravity = jnp.broadcast_to(params_b.gravity, (b,))
+    return jax.vmap(lambda log, status, m, u, g: run_summary(log, status, m, dt_log, crit, vertical, library, u, g))(
+        res.log, res.status, mission_b, u1_max, gravity)
 
 
 def cells_params(base: Params, thrusts, masses) -> Params:
@@ -266,7 +177,10 @@ def evaluate_cells(controller, gains, thrusts, accels, masses, *, base_params: P
                    direction: str = "x", mission=None) -> dict:
     """Run the one-edge mission for every (thrust N, accel m/s^2, load mass kg) triple (1-D arrays of
     one length B) in one jitted, vmapped call; returns the dict of (B,) NumPy arrays of
-    :func:`run_summary` (``pass`` for the default criterion with altitude, ``pass_xy`` horizontal only).
+    :func:`~quadload_jax.critical_mass.criterion.run_summary` (``pass`` for the default criterion: the
+    motion flown with the thrust off its limit and the altitude held; ``pass_xy`` the path only; beside them
+    ``accel_ratio``, ``pinned_share``, ``offset_z_m``, ``e_net_m``), each cell judged against its own
+    thrust limit U1_max (4 b w_max^2, N).
 
     ``plant``: the preset (None: the paper's); its parameters go into the default ``base_params`` and its
     model into the default ``config`` (a given ``config`` keeps its own model).  ``seed``: of the shared

@@ -27,10 +27,12 @@ class Surface(NamedTuple):
 
     Attributes:
       controller: name.  thrusts: (T,) total thrust limits U1_max, N.  accels: (A,) peak accelerations, m/s^2.
-      m_cm: (T, A) largest load mass found to meet the mission with the default criterion (altitude held);
-        0 where even ``m_range[0]`` fails.  m_cm_upper: (T, A) the lightest mass found to fail above it
+      m_cm: (T, A) largest load mass found to meet the mission with the default criterion (the commanded
+        acceleration achieved with the thrust off its limit, the altitude held;
+        :class:`~quadload_jax.critical_mass.criterion.Criterion`); 0 where even ``m_range[0]`` fails.  m_cm_upper: (T, A) the lightest mass found to fail above it
         (the true value lies in [m_cm, m_cm_upper]); nan where nothing in ``m_range`` failed (censored).
-      m_cm_xy, m_cm_xy_upper: the same for the horizontal-only criterion.
+      m_cm_xy, m_cm_xy_upper: the same for the path-only criterion (``pass_xy``: status, acceleration,
+        tracking and arrival; horizontal on the x edge, 3-D for a climb or descent).
       analytic: (T, A) :func:`critical_motion_mass`.  hover: (T,) :func:`hover_limit`.
       method: 'grid' or 'bisect'.  m_range: (m_min, m_max) searched.  n_runs: closed loops run.
       wall_s: wall time including compilation, s.  criterion: the :class:`Criterion`.
