@@ -143,8 +143,9 @@ def test_csv_format(tmp_path):
     path = cm.write_table(tmp_path / "t.csv", rows, cm.SURFACE_COLUMNS)
     assert open(path, "rb").read() == (
         b"controller,u1_max_N,accel_mps2,m_cm_sim_kg,m_cm_sim_upper_kg,m_cm_xy_kg,m_cm_xy_upper_kg,"
-        b"m_cm_analytic_kg,hover_limit_kg,method,note,direction,slack_share,slack_mass_max_kg\r\n"
-        b'pd,0.333333,2,0,nan,,,,inf,,"a, b",,,\r\n')
+        b"m_cm_analytic_kg,hover_limit_kg,method,note,direction,slack_share,slack_mass_max_kg,stability,"
+        b"stability_mass_kg\r\n"
+        b'pd,0.333333,2,0,nan,,,,inf,,"a, b",,,,,\r\n')
     assert [p.name for p in tmp_path.iterdir()] == ["t.csv"]
 
 
@@ -343,5 +344,8 @@ def test_cli_end_to_end(tmp_path):
     assert [(r["u1_max_N"], r["load_mass_kg"]) for r in fig12] == [("14.7151", "0.5"), ("14.7151", "0.55"),
                                                                   ("15.696", "0.5"), ("15.696", "0.55")]
     assert tuple(fig12[0]) == cm.FIG12_COLUMNS
-    assert len(read_csv(out / "critical_mass_surface.csv")) == 4  # --no-unlimited: no extra row
+    rows = read_csv(out / "critical_mass_surface.csv")
+    assert len(rows) == 4  # --no-unlimited: no extra row
+    verdicts = {r["stability"] for r in rows}  # PD's hover loop is stable at every load it can hover
+    assert "stable" in verdicts and verdicts <= {"stable", "n/a"} and {r["stability_mass_kg"] for r in rows} == {"nan"}
 

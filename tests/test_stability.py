@@ -136,3 +136,19 @@ def test_mpc_motor_lag_mode_and_its_growth_match_the_loop():
     # and as a plain run from hover grows (the first seconds: the mode still small)
     run = SimConfig(duration=5.0, log_every=10, model=config.model)
     assert _simulated_growth(params, gains, ctrl, run) == pytest.approx(s.spectral_radius, rel=0.01)
+
+
+def test_the_mpc_hover_loop_loses_stability_near_0_58_kg_and_the_cells_say_so():
+    """Instant rotors, no thrust limit: the MPC's hover loop is unstable from about 0.58 kg of unknown load (a
+    cascade mode); a critical-mass cell whose first failing mass lies above that is marked unstable, one below it
+    stable, one with no failing mass or a load beyond its hover limit n/a."""
+    from quadload_jax.stability.limits import cell_verdicts, stability_mass
+
+    ctrl, gains = get_controller("mpc", dtype=jnp.float64)
+    m_st = stability_mass(ctrl, gains, None, 1e-3, (0.3, 0.8), n_scan=3, refine=3)
+    assert 0.55 < m_st < 0.62
+    sign, _ = get_controller("smc")
+    assert np.isnan(stability_mass(sign, None, None, 1e-3, (0.3, 0.8)))  # no linearisation of the sign law
+    got = cell_verdicts(np.array([[0.7, 0.4, np.nan, 1.2]]), np.array([[1.0]]), m_st, False)
+    assert got.tolist() == [["unstable", "stable", "n/a", "n/a"]]
+    assert cell_verdicts(np.array([0.7]), np.inf, m_st, True).tolist() == ["n/a"]

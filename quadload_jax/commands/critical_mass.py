@@ -9,11 +9,14 @@ import math
 import os
 import time
 
+import jax
+
 from ..critical_mass import DROP_TIMES, Criterion, run_study, surface_mission
 from ..missions.square import square_mission
 from ..missions.spec import MISSION_HELP, parse_mission
 from ..missions.library import total_duration
 from ..options import MAX_GRID_RUNS, MAX_RUN_TIME
+from ..stability.limits import with_stability
 from .common import (CLIError, add_realism_args, build_controller, check_liftable, check_load_masses, check_run,
                      finite_float, measurement_noise, names_list, output_dir, plant_model, plant_preset, set_precision,
                      values)
@@ -67,6 +70,9 @@ def add_parser(subparsers):
                         "the default criterion)")
     p.add_argument("--no-unlimited", action="store_true", help="skip the no-thrust-limit reference row")
     p.add_argument("--no-fig12", action="store_true", help="skip the Fig. 12 experiment")
+    p.add_argument("--no-stability", action="store_true",
+                   help="skip the stability column (the hover loop linearised across the mass range: whether a "
+                        "cell's limit is a loss of stability)")
     p.add_argument("--fig12-duration", type=finite_float("--fig12-duration", high=MAX_RUN_TIME, unit=" s"),
                    default=75.0, help=f"Fig. 12 run length, s (75; more than 15, at most {MAX_RUN_TIME:g})")
     p.add_argument("--recovery", action="store_true",
@@ -114,6 +120,18 @@ def _mission(text: str, settle_time: float, dtype):
         return surface_mission(m, text.strip())
     except ValueError as e:
         raise CLIError(f"--mission: {e}") from None
+
+
+def _stability_column(args, names, noise, plant):
+    """The study's ``stability`` callback: each surface's cells judged by its controller's hover loop, linearised
+    with float64 copies of the controllers (:func:`quadload_jax.stability.limits.with_stability`)."""
+    with jax.enable_x64(True):
+        copies = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=True, measurement_noise=noise)
+                  for n in names}
+
+    def annotate(name, surface):
+        return with_stability(surface, *copies[name], plant, args.dt)
+    return annotate
 
 
 def run(args) -> int:
@@ -169,6 +187,7 @@ def run(args) -> int:
     noise = measurement_noise(args)
     controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
                                        measurement_noise=noise) for n in names}
+    stability = None if args.no_stability else _stability_column(args, names, noise, plant)
     for ctrl, _ in controllers.values():
         plant_model(args, ctrl)  # the latency: a whole number of every controller's periods
     if drop_masses is not None:
@@ -190,7 +209,7 @@ def run(args) -> int:
                         unlimited=not args.no_unlimited, fig12=not args.no_fig12,
                         fig12_duration=args.fig12_duration, drop_times=drop_times, drop_masses=drop_masses,
                         dt=args.dt, dtype=dtype, plant=plant, seed=args.seed, settle_time=args.settle_time,
-                        direction=args.direction, drop_kind=args.drop_kind, mission=mission)
+                        direction=args.direction, drop_kind=args.drop_kind, mission=mission, stability=stability)
     print(f"\n{time.perf_counter() - t0:.1f} s; wrote " + ", ".join(sorted({os.path.basename(w) for w in written}))
           + f" in {out}")
     return 0

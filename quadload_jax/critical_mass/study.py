@@ -25,7 +25,8 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
               iters: int = 6, n_probe: int = 10, hold_time: float = 10.0, crit: Criterion = Criterion(),
               unlimited: bool = True, fig12: bool = True, fig12_duration: float = 75.0, drop_times=None,
               drop_masses=None, dt: float = 1e-3, dtype=None, plant: PlantPreset | None = None, seed: int = 0,
-              settle_time: float = 0.0, direction: str = "x", drop_kind: str = "drop", mission=None) -> list:
+              settle_time: float = 0.0, direction: str = "x", drop_kind: str = "drop", mission=None,
+              stability=None) -> list:
     """Run the study and write its files into the existing directory ``out``.
 
     Args:
@@ -47,6 +48,8 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
       mission: a :class:`~quadload_jax.critical_mass.evaluate.SurfaceMission`: the surfaces fly it scaled to
         each acceleration instead of the one edge (columns ``mission``, ``mission_scale`` added); Fig. 12
         and the drops fly their own missions.
+      stability: ``f(name, Surface) -> Surface`` adding each surface's ``stability`` columns (the command's:
+        :func:`quadload_jax.stability.limits.with_stability`; None: not computed).
 
     Returns:
       the paths written, in order (``critical_mass_surface.csv`` once per controller): ``plant.json`` for
@@ -65,6 +68,8 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
                                           n_mass=n_mass, iters=iters, n_probe=n_probe, hold_time=hold_time,
                                           crit=crit, dt=dt, dtype=dtype, verbose=True, unlimited=unlimited,
                                           settle_time=settle_time, direction=direction, mission=mission, **pk))
+        if stability is not None:
+            surfaces[-1] = stability(name, surfaces[-1])
         written.append(write_table(os.path.join(out, "critical_mass_surface.csv"), surface_rows(surfaces),
                                    SURFACE_COLUMNS + (MISSION_COLUMNS if mission is not None else ())))
     print_surface_summary(surfaces)
@@ -85,3 +90,4 @@ def run_study(controllers: dict, out, thrusts, accels, *, method: str = "bisect"
         written.append(plot_recovery(rows, logs, meta, os.path.join(out, "recovery.png")))
         print_recovery(rows)
     return written
+

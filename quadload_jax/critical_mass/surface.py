@@ -50,6 +50,10 @@ class Surface(NamedTuple):
         ``'xy'`` (horizontal, altitude held) or ``'3d'`` (its altitude reference moves).
       mission: the library mission's spec (None: the one edge).  mission_scale: (A,) the factor each
         acceleration scales it by (a / its peak reference acceleration; None: the one edge).
+      stability, stability_unlimited: (T, A) and (A,) ``'stable'`` / ``'unstable'`` / ``'n/a'``: whether each
+        cell's limit is a loss of the hover loop's stability (:mod:`quadload_jax.stability.limits`; None:
+        not computed).  stability_mass: the lightest load whose hover loop is unstable, kg (nan: none or not
+        computed).
     """
 
     controller: str
@@ -75,6 +79,9 @@ class Surface(NamedTuple):
     direction: str = "x"
     mission: str | None = None
     mission_scale: np.ndarray | None = None
+    stability: np.ndarray | None = None
+    stability_unlimited: np.ndarray | None = None
+    stability_mass: float = math.nan
 
 
 def _grid_result(passed, masses):
@@ -289,7 +296,7 @@ def mission_bound(u1_max, accel, unit_acc, quad_mass: float, gravity: float) -> 
 
 SURFACE_COLUMNS = ("controller", "u1_max_N", "accel_mps2", "m_cm_sim_kg", "m_cm_sim_upper_kg", "m_cm_xy_kg",
                    "m_cm_xy_upper_kg", "m_cm_analytic_kg", "hover_limit_kg", "method", "note", "direction",
-                   "slack_share", "slack_mass_max_kg")
+                   "slack_share", "slack_mass_max_kg", "stability", "stability_mass_kg")
 #: Columns added after :data:`SURFACE_COLUMNS` for a library mission: its spec and each row's scale factor.
 MISSION_COLUMNS = ("mission", "mission_scale")
 
@@ -301,6 +308,11 @@ def _mission_cells(s, j) -> dict:
 def _slack(s, field, *index):
     x = getattr(s, field)
     return math.nan if x is None else float(x[index])
+
+
+def _stability(s, field, *index) -> dict:
+    x = getattr(s, field)
+    return {"stability": "" if x is None else str(x[index]), "stability_mass_kg": float(s.stability_mass)}
 
 
 def surface_rows(surfaces) -> list:
@@ -321,7 +333,7 @@ def surface_rows(surfaces) -> list:
                     "m_cm_analytic_kg": float(s.analytic[i, j]), "hover_limit_kg": float(s.hover[i]),
                     "method": s.method, "note": "; ".join(notes), "direction": s.direction,
                     "slack_share": _slack(s, "slack_share", i, j), "slack_mass_max_kg": _slack(s, "slack_mass", i, j),
-                    **_mission_cells(s, j),
+                    **_stability(s, "stability", i, j), **_mission_cells(s, j),
                 })
         if np.any(np.isfinite(s.m_cm_unlimited)):
             for j, a in enumerate(s.accels):
@@ -333,7 +345,8 @@ def surface_rows(surfaces) -> list:
                     "note": "no thrust limit (robustness ceiling)" + (
                         f"; censored at {s.m_range[1]:.3g} kg" if np.isnan(s.m_cm_unlimited_upper[j]) else ""),
                     "direction": s.direction, "slack_share": _slack(s, "slack_share_unlimited", j),
-                    "slack_mass_max_kg": _slack(s, "slack_mass_unlimited", j), **_mission_cells(s, j),
+                    "slack_mass_max_kg": _slack(s, "slack_mass_unlimited", j),
+                    **_stability(s, "stability_unlimited", j), **_mission_cells(s, j),
                 })
     return rows
 

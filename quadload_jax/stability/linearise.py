@@ -243,3 +243,37 @@ def critical_value(values, radii):
         if ra == 1.0:
             return float(a)
     return None
+
+
+#: the controllers (``Controller.name``) whose law switches discontinuously: no linearisation
+DISCONTINUOUS_LAWS = ("smc(sign)",)
+
+
+def linearisable(config, environment=None):
+    """``(config, environment)`` of the noise-free, taut-cable loop a linearisation takes from a rollout's: the
+    measurement noise and the turbulence off, the cable rigid (a hybrid cable's taut mode; an elastic one is
+    refused), no ground; ValueError for a wind that changes in time (steps, gusts)."""
+    model = config.model
+    if model.cable == "elastic":
+        raise ValueError("an elastic cable has no taut trim to linearise about")
+    if environment is not None:
+        wind = environment.wind
+        if wind.step_time.size or wind.gust_start.size:
+            raise ValueError("a wind with steps or gusts changes the loop in time")
+        environment = environment._replace(wind=wind._replace(turb_sigma=jnp.zeros_like(wind.turb_sigma)))
+    model = model._replace(sensing=False, cable="rigid", ground=False, turbulence=False)
+    return config._replace(model=model), environment
+
+
+def verdict(params, gains, controller, config, environment=None, start=(0.0, 0.0, 1.5)) -> str:
+    """``'stable'`` / ``'unstable'`` of the loop's hover trim at ``start`` (its noise-free taut-cable loop,
+    :func:`linearisable`), or ``'n/a'`` where it has no linearisation (a discontinuous law, no trim, a trim at a
+    rotor limit, an elastic cable, a wind that changes in time)."""
+    if controller.name in DISCONTINUOUS_LAWS:
+        return "n/a"
+    try:
+        cfg, env = linearisable(config, environment)
+        s = stability(params, gains, controller, cfg, start, env)
+    except ValueError:
+        return "n/a"
+    return "unstable" if s.spectral_radius > 1.0 else "stable"
