@@ -267,15 +267,27 @@ def test_cmd_tune_mpc_writes_weights_simulate_and_sweep_use(tmp_path):
 
 @pytest.mark.slow
 def test_difftune_benchmark_small_mode(tmp_path):
+    """The benchmark's CI size: every method's rows, the gradient at equal evaluations against the baselines,
+    the k-step lines from k-step runs, a failed held-out run counted (never dropped)."""
     env = dict(os.environ, QUADLOAD_SMALL="1")
     proc = subprocess.run([sys.executable, "sweeps/difftune_benchmark.py", "--controllers", "pd", "--starts",
                            "table2", "--quiet", "--out", str(tmp_path / "b")], capture_output=True, text=True,
                           timeout=900, cwd=ROOT, env=env)
     assert proc.returncode == 0, proc.stderr
     assert "reduction after 1 steps:" in proc.stdout and "reduction after 2 steps:" in proc.stdout
+    assert "gradient vs best baseline at equal evaluations:" in proc.stdout
     assert "wall time per step at B = 4" in proc.stdout
     rows = list(csv.DictReader(open(tmp_path / "b" / "summary.csv")))
     assert len(rows) == 2 and float(rows[1]["reduction"]) > 1.0
+    table = list(csv.DictReader(open(tmp_path / "b" / "benchmark.csv")))
+    methods = {r["method"] for r in table}
+    assert {"table 2", "single factor", "start table2", "gradient", "random", "compass", "cma"} <= methods
+    for r in table:
+        if r["method"] in ("random", "compass", "cma") and r["basis"] == "evals":
+            grad = next(g for g in table if g["method"] == "gradient" and g["steps"] == r["steps"])
+            assert int(r["evals"]) <= int(grad["evals"])  # equal budgets: never more evaluations than the gradient
+        share = float(r["plant_fatal_share"])
+        assert 0.0 <= share <= 1.0 and (share == 0.0 or float(r["plant_worst_rms_m"]) == float("inf"))
 
 
 def test_a_step_that_blows_up_the_objective_is_undone(monkeypatch):
