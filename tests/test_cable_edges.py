@@ -119,7 +119,7 @@ def test_a_pickup_with_restitution_one_ends_carried_with_positive_tension():
 # the elastic cable's hanging start
 
 
-@pytest.mark.parametrize("spec", ["setdown", "release:time=2"])
+@pytest.mark.parametrize("spec", ["setdown", pytest.param("release:time=2", marks=pytest.mark.slow)])
 def test_the_elastic_hanging_start_does_not_ring(spec):
     """At the static stretch the load hangs in equilibrium: with the controller knowing the load (its first
     command holds both) the tension stays at m_L g; with PD knowing only m_q (its first command m_q g) the

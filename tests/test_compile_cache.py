@@ -290,6 +290,7 @@ def _sweep_devices(cache: str, out, devices: str, *runner) -> bytes:
     return (out / "results.csv").read_bytes()
 
 
+@pytest.mark.slow
 def test_a_device_count_change_then_ray_workers_load_a_good_program(tmp_path):
     """A local sweep on one device, then two Ray sweeps whose workers compile for their own devices: the
     programs they store and load are good ones, and all three agree."""

@@ -54,6 +54,7 @@ def _simulated_growth(params, gains, ctrl, config, environment=None, windows=(1.
     return (amplitude(b) / amplitude(a)) ** (0.05 / (b - a))
 
 
+@pytest.mark.slow
 def test_the_latency_mode_of_the_realistic_pd_grows_in_a_plain_simulation_as_predicted(capsys):
     """The preset's vehicle (priority mixer, 30 ms rotor lag, drag) with 30 ms of measurement latency: the
     linearisation (the delay line's samples among its states) predicts a ~3 Hz mode growing per 50 ms as a plain
@@ -138,6 +139,7 @@ def test_mpc_motor_lag_mode_and_its_growth_match_the_loop():
     assert _simulated_growth(params, gains, ctrl, run) == pytest.approx(s.spectral_radius, rel=0.01)
 
 
+@pytest.mark.slow
 def test_the_mpc_hover_loop_loses_stability_near_0_58_kg_and_the_cells_say_so():
     """Instant rotors, no thrust limit: the MPC's hover loop is unstable from about 0.58 kg of unknown load (a
     cascade mode); a critical-mass cell whose first failing mass lies above that is marked unstable, one below it

@@ -125,6 +125,7 @@ def test_seed_report_prints_means_and_spreads(real3, capsys):
     assert "Over 3 seeds: mean +- std" in out and "Theta_max deg" in out and "t_swing s" in out
 
 
+@pytest.mark.slow
 def test_a_member_equals_a_direct_rollout(real3):
     spec = _spec(real3)
     row = next(r for r in _rows(real3 / "results.csv") if r["load_mass_kg"] == "0.3" and r["seed"] == "1")

@@ -14,10 +14,9 @@ import json
 import math
 
 from ..model.params import make_params
-from ..model.wind_spec import parse_wind
-from ..presets import environment_of, is_calm, model_of, params_kwargs
+from ..presets import environment_of, model_of, params_kwargs
 from ..simulation.records import SimConfig
-from ..stability import critical_value, stability, sweep
+from ..stability import critical_value, linearisable, stability, sweep
 from ..sweep.grid import parse_values
 from .common import (CLIError, build_controller, check_liftable, check_load_masses, controller_names, grid_call,
                      set_precision)
@@ -71,27 +70,24 @@ def _result_dict(s) -> dict:
 
 
 def _linearised_plant(args, controller, swept, dtype):
-    """``(SimConfig, Environment, preset)`` of the options for the linearisation: the preset noise-free, its
-    cable taut, its wind's steady part; one line (CLIError) for what has no trim to linearise about."""
+    """``(SimConfig, Environment, preset)`` of the options for the linearisation: the preset's loop, noise-free,
+    its cable taut, its wind's steady part (:func:`quadload_jax.stability.linearisable`); one line (CLIError) for
+    what has no trim to linearise about."""
     plant = plant_preset(args)
-    if plant.cable == "elastic":
-        raise CLIError("--cable elastic: the linearisation needs an inextensible taut cable (rigid, or hybrid)")
     lengths = [args.cable_length] + (list(swept[1]) if swept and swept[0] == "cable_length" else [])
     if plant.ground and max(lengths) >= START[2]:
         raise CLIError(f"a {max(lengths):g} m cable puts the load on the ground below the {START[2]:g} m hover")
-    wind = "calm"
-    if not is_calm(plant.wind):
-        w = parse_wind(plant.wind)
-        if w.step_time.size or w.gust_start.size:
-            raise CLIError("--wind: steps and gusts change the loop in time; the linearisation takes a steady wind")
-        wind = "const:" + ",".join(f"{float(v)!r}" for v in w.mean)  # the mean; the turbulence left out
-    quiet = plant._replace(noise={k: 0.0 for k in plant.noise}, cable="rigid", ground=False, wind=wind)
     taus = [plant.motor_tau] + (list(swept[1]) if swept and swept[0] == "motor_tau" else [])
     try:
-        model = model_of(quiet, controller.control_every * args.dt, motors=any(t > 0 for t in taus))
+        model = model_of(plant, controller.control_every * args.dt, motors=any(t > 0 for t in taus))
     except ValueError as e:
         raise CLIError(f"--latency: {e}") from None
-    return SimConfig(dt=args.dt, duration=1.0, model=model), environment_of(quiet, dtype), plant
+    try:
+        config, environment = linearisable(SimConfig(dt=args.dt, duration=1.0, model=model),
+                                           environment_of(plant, dtype))
+    except ValueError as e:
+        raise CLIError(f"{'--cable' if plant.cable == 'elastic' else '--wind'}: {e}") from None
+    return config, environment, plant
 
 
 def run(args) -> int:

@@ -264,16 +264,3 @@ def linearisable(config, environment=None):
     model = model._replace(sensing=False, cable="rigid", ground=False, turbulence=False)
     return config._replace(model=model), environment
 
-
-def verdict(params, gains, controller, config, environment=None, start=(0.0, 0.0, 1.5)) -> str:
-    """``'stable'`` / ``'unstable'`` of the loop's hover trim at ``start`` (its noise-free taut-cable loop,
-    :func:`linearisable`), or ``'n/a'`` where it has no linearisation (a discontinuous law, no trim, a trim at a
-    rotor limit, an elastic cable, a wind that changes in time)."""
-    if controller.name in DISCONTINUOUS_LAWS:
-        return "n/a"
-    try:
-        cfg, env = linearisable(config, environment)
-        s = stability(params, gains, controller, cfg, start, env)
-    except ValueError:
-        return "n/a"
-    return "unstable" if s.spectral_radius > 1.0 else "stable"
