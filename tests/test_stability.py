@@ -153,4 +153,18 @@ def test_the_mpc_hover_loop_loses_stability_near_0_58_kg_and_the_cells_say_so():
     assert np.isnan(stability_mass(sign, None, None, 1e-3, (0.3, 0.8)))  # no linearisation of the sign law
     got = cell_verdicts(np.array([[0.7, 0.4, np.nan, 1.2]]), np.array([[1.0]]), m_st, False)
     assert got.tolist() == [["unstable", "stable", "n/a", "n/a"]]
-    assert cell_verdicts(np.array([0.7]), np.inf, m_st, True).tolist() == ["n/a"]
+
+
+def test_a_cell_is_unstable_from_the_stability_mass_on_and_n_a_where_nothing_is_known():
+    """The critical-mass ``stability`` column: a cell whose lightest failing mass lies at or above the controller's
+    stability mass is unstable, below it stable; no failing mass, a load beyond the hover limit, no stability mass
+    (nan: the loop never turns unstable) or a law without a linearisation give what they should."""
+    from quadload_jax.stability.limits import cell_verdicts
+
+    fail = np.array([[0.7, 0.4, np.nan, 1.2], [0.58, 0.579, 0.9, 0.3]])
+    limit = np.array([[1.0], [0.8]])
+    assert cell_verdicts(fail, limit, 0.58, False).tolist() == [["unstable", "stable", "n/a", "n/a"],
+                                                                  ["unstable", "stable", "n/a", "stable"]]
+    assert cell_verdicts(fail, limit, np.nan, False).tolist() == [["stable", "stable", "n/a", "n/a"],
+                                                                    ["stable", "stable", "n/a", "stable"]]
+    assert cell_verdicts(np.array([0.7]), np.inf, 0.58, True).tolist() == ["n/a"]
