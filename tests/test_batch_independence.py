@@ -34,7 +34,7 @@ METRICS = ("e_max_m", "theta_max_deg", "rms_xy_m", "rms_z_m", "swing_max_deg", "
 #: disturbance state) to ~1e-4 over the run in float32, so its batch independence is asserted in float64 and
 #: its float32 spread measured (test_spread_across_batch_sizes_is_measured)
 #: (the float64 MPC's 4096-member batch costs ~2 min of the default suite: there it is 512, 4096 with -m slow)
-CASES = [("pd", "float32", 1e-6, 4096), ("smc-sat", "float32", 5e-6, 4096),
+CASES = [("pd", "float32", 1e-6, 4096), pytest.param("smc-sat", "float32", 5e-6, 4096, marks=pytest.mark.slow),
          pytest.param("smc-sat", "float64", 1e-9, 512, marks=pytest.mark.x64),
          pytest.param("mpc", "float64", 1e-9, 512, marks=pytest.mark.x64),
          pytest.param("mpc", "float64", 1e-9, 4096, marks=[pytest.mark.x64, pytest.mark.slow])]
@@ -99,7 +99,8 @@ def test_a_member_gives_the_same_metrics_alone_in_11_in_4096_and_in_a_chunked_sw
     assert max(worst.values()) <= tol, worst
 
 
-@pytest.mark.parametrize("name, bound", [("smc", 0.5), pytest.param("mpc", 1e-3, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("name, bound", [pytest.param("smc", 0.5, marks=pytest.mark.slow),
+                                         pytest.param("mpc", 1e-3, marks=pytest.mark.slow)])
 def test_spread_across_batch_sizes_is_measured(name, bound):
     """float32 runs of the same member in batches of 1, 11 and 4096: the discontinuous ``sign`` SMC (what one
     rounding bit does to a chattering law) and the MPC (rounding amplified by its predictor).  Printed

@@ -175,6 +175,7 @@ def _alone_and_batched(name, model, realistic, duration, rtol):
 
 
 @pytest.mark.x64
+@pytest.mark.slow
 def test_hybrid_cable_members_give_the_same_runs_alone_and_in_a_batch_with_events():
     """The paper's vehicle with the hybrid cable and the ground, PD, 1.5 s, slack starts, jerks, a cable going
     slack and a vehicle on the ground: each member alone equals its row of the batch."""
