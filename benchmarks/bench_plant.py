@@ -1,5 +1,5 @@
 """What realism costs: wall time per simulated second of the paper's ideal plant and of the realistic preset
-(priority mixer, motor lag, drag, noise, latency, hybrid cable and ground), of each feature alone, of the
+(priority mixer, motor lag, drag, motion capture and IMU, hybrid cable and ground), of each feature alone, of the
 realistic plant with the rigid cable, and of the hybrid and elastic cables (on the paper plant, a taut
 hover-and-square run: the cost of the event machinery), measured side by side in
 one run, per controller, at one batch size; prints each plant's ratio to the paper plant.
@@ -32,7 +32,7 @@ PLANTS = (
     ("paper", "paper", {}),
     ("priority mixer only", "paper", {"mixer": "priority"}),
     ("motor lag only", "paper", {"motor_tau": 0.03, "motor_rate_max": 2000.0}),
-    ("noise + latency only", "paper", {"noise": dict(preset("realistic").noise), "latency": 0.01}),
+    ("sensors only", "paper", {"sensors": "mocap-imu", "noise": dict(preset("realistic").noise), "latency": 0.01}),
     ("drag only", "paper", {"vehicle_drag": (0.2, 0.2, 0.05), "load_drag": 2.3e-3}),
     ("realistic", "realistic", {}),
     ("realistic, rigid cable", "realistic", {"cable": "rigid", "ground": False}),

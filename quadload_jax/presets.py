@@ -15,9 +15,11 @@ docs/model.md):
 * linear rotor drag 0.2, 0.2, 0.05 N s/m along body x, y, z (the order of 4 k_d w_hover with the per-rotor
   drag coefficient k_d ~ 1e-4 N/(m/s)/(rad/s) used by open quadrotor simulators) and quadratic load drag
   0.5 rho C_d A = 2.3e-3 kg/m (a 10 cm sphere, C_d = 0.47, rho = 1.225 kg/m^3);
-* motion-capture-grade measurements: position 1 mm, velocity 1 cm/s, attitude 0.1 deg, body rates
-  0.01 rad/s, acceleration 0.1 m/s^2 (one standard deviation, white, per control sample);
-* 10 ms measurement latency (capture, estimation and radio link);
+* the sensors of a vehicle flown in a motion-capture room, each at its own rate whatever the controller's
+  period (:class:`~quadload_jax.model.sensing.SensorSuite`): motion capture at 120 Hz (position 0.5 mm,
+  attitude 0.1 deg per sample, 10 ms late: capture, processing and radio link) and an IMU at 1 kHz (gyro
+  1e-4 rad/s/sqrt(Hz), accelerometer 2e-3 m/s^2/sqrt(Hz), 1 ms late), turned into the state every controller
+  reads by one estimator (:mod:`quadload_jax.model.estimator`);
 * calm air (give ``wind`` for a study with wind);
 * a cable that can go slack (``cable='hybrid'``: taut/slack with tautening jerks,
   :mod:`quadload_jax.model.cable_events`) and a ground at z = 0 (a vehicle that reaches it has crashed: fatal).
@@ -34,11 +36,15 @@ import numpy as np
 
 from .model.environment import Environment, make_environment
 from .simulation.rollout import PlantModel
-from .model.sensing import make_sensing
+from .model.sensing import ACCEL_DENSITY, GYRO_DENSITY, MOCAP_EULER_STD, MOCAP_POS_STD, imu_std, make_sensing, \
+    sensor_suite
 from .model.wind import Wind, calm
 from .model.wind_spec import parse_wind
 
 PRESETS = ("paper", "realistic")
+
+#: The sensor models (``PlantPreset.sensors``): the state sensor, or motion capture and an IMU at their own rates.
+SENSORS = ("state", "mocap-imu")
 
 #: Keys of a preset's ``noise`` mapping (standard deviations; SI, angles in rad).
 NOISE_KEYS = ("pos_std", "vel_std", "euler_std", "rate_std", "accel_std")
@@ -52,8 +58,13 @@ class PlantPreset(NamedTuple):
       mixer: ``'clip'`` or ``'priority'``.
       motor_tau: s.  motor_rate_max: rad/s^2 (inf: none).
       vehicle_drag: (3,) N s/m body frame.  load_drag: kg/m.
-      noise: dict of :data:`NOISE_KEYS` -> standard deviation (0 everywhere: perfect sensing).
-      latency: measurement delay, s (a whole number of every controller's period).
+      noise: dict of :data:`NOISE_KEYS` -> standard deviation (0 everywhere: perfect sensing); with the
+        ``'mocap-imu'`` sensors per sample of the sensor that measures it (``vel_std`` 0: nothing measures it).
+      latency: measurement delay, s: the state sensor's (a whole number of every controller's period) or the
+        motion capture's.
+      sensors: ``'state'`` (the state sensor: the whole state, white noise per control sample, ``latency``
+        late) or ``'mocap-imu'`` (motion capture at ``mocap_hz`` and an IMU at ``imu_hz``, ``imu_latency`` s
+        late, and the estimator; docs/model.md, 'Sensing').
       wind: wind spec (:func:`quadload_jax.model.wind_spec.parse_wind`), ``'calm'`` for none.
       cable: ``'rigid'``, ``'hybrid'`` or ``'elastic'`` (:data:`quadload_jax.simulation.rollout.CABLES`).
       ground: a ground plane z = 0 for the load and the vehicle (needs a hybrid or elastic cable).
@@ -70,14 +81,29 @@ class PlantPreset(NamedTuple):
     wind: str
     cable: str = "rigid"
     ground: bool = False
+    sensors: str = "state"
+    mocap_hz: float = 120.0
+    imu_hz: float = 1000.0
+    imu_latency: float = 0.001
 
 
 _ZERO_NOISE = {k: 0.0 for k in NOISE_KEYS}
 _PAPER = PlantPreset("paper", "clip", 0.0, math.inf, (0.0, 0.0, 0.0), 0.0, dict(_ZERO_NOISE), 0.0, "calm")
 _REALISTIC = PlantPreset(
     "realistic", "priority", 0.03, 2000.0, (0.2, 0.2, 0.05), 2.3e-3,
-    {"pos_std": 1e-3, "vel_std": 1e-2, "euler_std": math.radians(0.1), "rate_std": 1e-2, "accel_std": 0.1},
-    0.01, "calm", "hybrid", True)
+    {"pos_std": MOCAP_POS_STD, "vel_std": 0.0, "euler_std": MOCAP_EULER_STD, "rate_std": imu_std(GYRO_DENSITY, 1000.0),
+     "accel_std": imu_std(ACCEL_DENSITY, 1000.0)},
+    0.01, "calm", "hybrid", True, "mocap-imu", 120.0, 1000.0, 0.001)
+
+#: The state sensor's noise of scale 1 (``--noise 1`` on a preset with the state sensor): 1 mm, 1 cm/s,
+#: 0.1 deg, 0.01 rad/s, 0.1 m/s^2, one standard deviation per control sample.
+STATE_NOISE = {"pos_std": 1e-3, "vel_std": 1e-2, "euler_std": math.radians(0.1), "rate_std": 1e-2, "accel_std": 0.1}
+
+
+def reference_noise(p: "PlantPreset") -> dict:
+    """The noise of scale 1 for ``p``'s sensor model: :data:`STATE_NOISE` for the state sensor, the realistic
+    preset's motion capture and IMU for ``'mocap-imu'``."""
+    return dict(STATE_NOISE) if p.sensors == "state" else dict(_REALISTIC.noise)
 
 
 def preset(name: str) -> PlantPreset:
@@ -125,6 +151,13 @@ def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, s
     uses_motors = p.motor_tau > 0 or math.isfinite(p.motor_rate_max)
     uses_aero = any(v > 0 for v in p.vehicle_drag) or p.load_drag > 0 or not is_calm(p.wind)
     uses_sensing = any(v > 0 for v in p.noise.values())
+    if p.sensors not in SENSORS:
+        raise ValueError(f"sensors must be one of {', '.join(SENSORS)}, got {p.sensors!r}")
+    suite = None
+    if p.sensors == "mocap-imu":
+        suite = sensor_suite(p.mocap_hz, p.latency, p.imu_hz, p.imu_latency, pos_std=p.noise["pos_std"],
+                             euler_std=p.noise["euler_std"], rate_std=p.noise["rate_std"],
+                             accel_std=p.noise["accel_std"])
     turbulent = not is_calm(p.wind) and bool(np.any(np.asarray(parse_wind(p.wind).turb_sigma) > 0))
     aero_on = bool(uses_aero if aero is None else aero or uses_aero)
     return PlantModel(
@@ -132,7 +165,8 @@ def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, s
         motors=bool(uses_motors if motors is None else motors or uses_motors),
         aero=aero_on,
         sensing=bool(uses_sensing if sensing is None else sensing or uses_sensing),
-        latency=latency_periods(p.latency, control_period),
+        latency=latency_periods(p.latency, control_period) if suite is None else 0,
+        sensors=suite,
         cable=p.cable,
         ground=bool(p.ground),
         # (a sweep's wind-speed axis scales the mean wind only: the preset's spec decides the turbulence)

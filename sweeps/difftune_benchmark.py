@@ -22,7 +22,7 @@ aggressive trajectory for one vehicle mass.  Here:
   improves) and CMA-ES (the ``cma`` package; sigma 0.5 in log-gain units, population 2 n); every search
   within the tuner's bound (start / 20 .. start * 20); also compared at equal wall time (the gradient's);
 * **held out for real**: 16 masses drawn uniformly over 0.05-0.5 kg (seeded, off the training grid), on the
-  ideal plant; and the realistic preset (priority mixer, 30 ms rotor lag, drag, noise, 10 ms latency, hybrid
+  ideal plant; and the realistic preset (priority mixer, 30 ms rotor lag, drag, motion capture and IMU, hybrid
   cable and ground) with its cable length and inertia randomised by +-20 % (8 masses x 2 draws).  A fatal
   held-out run counts as failed: the fatal share is reported and the worst RMS is then infinite.
 
@@ -35,7 +35,8 @@ Prints per controller the table (method x budget: evaluations, wall time, traini
 10-step gradient run against the start, on the held-out masses) and ``gradient vs best baseline at equal
 evaluations: Q x`` (> 1: the gradient's held-out worst RMS is Q times lower than the best baseline's); writes
 ``OUT/benchmark.csv`` (every row), ``OUT/summary.csv`` (the gradient runs), ``OUT/<case>/history_<k>.csv`` and
-``OUT/<case>/gains_<method>_<k>.json``.
+``OUT/<case>/gains_<method>_<k>.json``.  ``--rejudge OUT`` judges those gain sets again (held-out masses and
+realistic draws, with the plant as it is now) into ``OUT/rejudge.csv``.
 """
 
 from __future__ import annotations
@@ -92,6 +93,9 @@ def _parser():
                    help=f"total rotor thrust, N ({MAX_THRUST}: thrust-to-weight 2 with 0.5 kg)")
     p.add_argument("--out", default="runs/difftune_small" if SMALL else "runs/difftune", help="output directory")
     p.add_argument("--quiet", action="store_true", help="no per-step progress")
+    p.add_argument("--rejudge", metavar="DIR", default=None,
+                   help="judge the gain sets a finished run saved in DIR again (the plant as it is now; the same "
+                        "options as that run) and write DIR/rejudge.csv; no search")
     return p
 
 
@@ -356,6 +360,8 @@ def main(argv=None) -> int:
         print(f"difftune_benchmark: bad arguments (controllers {bad}, steps {args.steps}, batch {args.batch})",
               file=sys.stderr)
         return 2
+    if args.rejudge is not None:
+        return rejudge(args)
     try:
         import cma  # noqa: F401
     except ImportError:
@@ -376,6 +382,52 @@ def main(argv=None) -> int:
     write_table(os.path.join(args.out, "benchmark.csv"), rows)
     write_table(os.path.join(args.out, "summary.csv"), summary)
     print(f"\nwrote {os.path.join(args.out, 'benchmark.csv')} ({len(rows)} rows) in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def rejudge(args) -> int:
+    """Every gain set of the run in ``args.rejudge`` judged again: Table 2, the single factor (from its row of
+    ``benchmark.csv``) and each saved ``gains_<method>_<k>.json``; writes ``rejudge.csv``."""
+    import csv
+    import glob
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from quadload_jax.controllers.gains_io import load_gains
+    from quadload_jax.tune import write_table
+    from quadload_jax.tune.baselines import theta_of_factor
+    from quadload_jax.tune.parametrisation import gains_from_theta
+
+    run = args.rejudge
+    try:
+        with open(os.path.join(run, "benchmark.csv")) as fh:
+            factors = {r["controller"]: float(r["factor"]) for r in csv.DictReader(fh) if r["method"] == "single factor"}
+    except (OSError, KeyError, ValueError) as e:
+        print(f"difftune_benchmark: --rejudge {run}: no readable benchmark.csv ({e})", file=sys.stderr)
+        return 2
+    rows = []
+    for c in [c.strip() for c in args.controllers.split(",") if c.strip()]:
+        case = Case(c, args)
+        sets = [("table 2", "", case.table2)]
+        if c in factors:
+            theta = np.array([theta_of_factor(factors[c], args.bound) if on else 0.0 for on in case.factor_mask])
+            sets.append((f"single factor (x{factors[c]:.3g})", "",
+                         gains_from_theta(c, case.table2, theta, args.bound, case.names)))
+        for case_dir in [os.path.join(run, c)] + sorted(glob.glob(os.path.join(run, f"{c}_*"))):
+            start = os.path.basename(case_dir)[len(c):]  # "" or "_table2", "_half": the run's start
+            for path in sorted(glob.glob(os.path.join(case_dir, "gains_*_*.json"))):
+                method, k = os.path.basename(path)[len("gains_"):-len(".json")].rsplit("_", 1)
+                sets.append((method + start, k, load_gains(path, expected_controller=c, dtype=jnp.float64)[1]))
+        for method, k, gains in sets:
+            row = {"controller": c, "method": method, "steps": k, **case.judge(gains)}
+            rows.append(row)
+            print(f"{c:4s} {method:22s} {k:>3s}  held-out worst / mean {1e3 * row['heldout_worst_rms_m']:.2f} / "
+                  f"{1e3 * row['heldout_mean_rms_m']:.2f} mm ({row['heldout_fatal_share']:.2f});  realistic draws "
+                  f"{1e3 * row['plant_worst_rms_m']:.2f} / {1e3 * row['plant_mean_rms_m']:.2f} mm "
+                  f"({row['plant_fatal_share']:.2f})", flush=True)
+    write_table(os.path.join(run, "rejudge.csv"), rows)
+    print(f"wrote {os.path.join(run, 'rejudge.csv')} ({len(rows)} rows)")
     return 0
 
 

@@ -60,6 +60,9 @@ def _cases():
     add("latency", (SIM, SWEEP, TUNE, CM, SCEN), ["--latency", "5"], f"at most {MAX_LATENCY:g}")
     add("latency-not-below-run", (SIM, SWEEP), ["--plant", "realistic", "--latency", "0.5", "--duration", "0.4"],
         "not shorter than the 0.4 s run")
+    add("imu-latency", (SIM, SWEEP), ["--plant", "realistic", "--imu-latency", "5"], f"at most {MAX_LATENCY:g}")
+    add("mocap-rate", (SIM, SWEEP, CM), ["--plant", "realistic", "--mocap-rate", "2000"], "faster than the physics step")
+    add("mocap-latency-steps", (SIM, SWEEP), ["--plant", "realistic", "--latency", "0.0105"], "whole number of physics")
     add("horizon", (TUNE,), ["--horizon", f"{BIG:g}"], f"at most {MAX_RUN_TIME:g}")
     add("hold-time", (CM,), ["--hold-time", f"{BIG:g}"], f"at most {MAX_RUN_TIME:g}")
     add("fig12-duration", (CM,), ["--fig12-duration", f"{BIG:g}"], f"at most {MAX_RUN_TIME:g}")

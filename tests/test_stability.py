@@ -9,13 +9,13 @@ import pytest
 
 from quadload_jax import simulate
 from quadload_jax.cli import main
-from quadload_jax.controllers.registry import get_controller
+from quadload_jax.controllers.registry import controller_options, get_controller
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model import plant
 from quadload_jax.model.params import make_params
-from quadload_jax.presets import environment_of, params_kwargs, preset
+from quadload_jax.presets import environment_of, measurement_stds, model_of, params_kwargs, preset
 from quadload_jax.simulation.records import PlantModel, SimConfig
-from quadload_jax.stability import critical_value, cycle_map, stability, trim
+from quadload_jax.stability import critical_value, cycle_map, linearisable, stability, trim
 
 pytestmark = pytest.mark.x64
 
@@ -56,14 +56,15 @@ def _simulated_growth(params, gains, ctrl, config, environment=None, windows=(1.
 
 @pytest.mark.slow
 def test_the_latency_mode_of_the_realistic_pd_grows_in_a_plain_simulation_as_predicted(capsys):
-    """The preset's vehicle (priority mixer, 30 ms rotor lag, drag) with 30 ms of measurement latency: the
+    """The preset's vehicle (priority mixer, 30 ms rotor lag, drag) with the state sensor 30 ms late: the
     linearisation (the delay line's samples among its states) predicts a ~3 Hz mode growing per 50 ms as a plain
     run, noise-free, grows."""
-    assert main(["stability", "--controller", "pd", "--plant", "realistic", "--latency", "0.03", "--json",
-                 "--compile-cache", "off"]) == 0
+    assert main(["stability", "--controller", "pd", "--plant", "realistic", "--sensors", "state", "--latency", "0.03",
+                 "--json", "--compile-cache", "off"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["spectral_radius"] > 1.0 and 2.5 < out["dominant_hz"] < 3.5 and out["cycle_s"] == pytest.approx(1e-3)
-    realistic = preset("realistic")._replace(noise={k: 0.0 for k in preset("realistic").noise}, latency=0.03)
+    realistic = preset("realistic")._replace(noise={k: 0.0 for k in preset("realistic").noise}, latency=0.03,
+                                             sensors="state")
     ctrl, gains = get_controller("pd", dtype=jnp.float64)
     params = make_params(0.3, dtype=jnp.float64, **params_kwargs(realistic))
     config = SimConfig(duration=5.0, log_every=1, model=PlantModel(mixer="priority", motors=True, aero=True,
@@ -137,6 +138,26 @@ def test_mpc_motor_lag_mode_and_its_growth_match_the_loop():
     # and as a plain run from hover grows (the first seconds: the mode still small)
     run = SimConfig(duration=5.0, log_every=10, model=config.model)
     assert _simulated_growth(params, gains, ctrl, run) == pytest.approx(s.spectral_radius, rel=0.01)
+
+
+@pytest.mark.slow
+def test_the_linearised_loop_with_the_estimator_grows_as_a_plain_simulation():
+    """The realistic preset's MPC at 0.3 kg, its motion capture and IMU noise-free: the linearisation carries the
+    estimator, the newest IMU sample and the three delay lines among its states over the 450 steps after which
+    the 120 Hz sampling repeats, and predicts the growth per 50 ms of a plain run of that loop (to 1 %)."""
+    real = preset("realistic")
+    real = real._replace(noise={k: 0.0 for k in real.noise})
+    model = model_of(real, 0.01)._replace(turbulence=False)
+    assert model.sensors is not None
+    ctrl, gains = get_controller("mpc", dtype=jnp.float64, **controller_options(
+        "mpc", measurement_noise=measurement_stds(preset("realistic"))))  # as simulate --plant realistic flies it
+    params = make_params(0.3, dtype=jnp.float64, **params_kwargs(real))
+    env = environment_of(real, jnp.float64)
+    config, env_lin = linearisable(SimConfig(model=model), env)
+    s = stability(params, gains, ctrl, config, environment=env_lin)
+    assert s.spectral_radius > 1.0 and 1.5 < s.dominant_hz < 2.5 and s.cycle_s == pytest.approx(0.05)
+    run = SimConfig(duration=5.0, log_every=10, model=config.model)
+    assert _simulated_growth(params, gains, ctrl, run, env_lin) == pytest.approx(s.spectral_radius, rel=0.01)
 
 
 @pytest.mark.slow

@@ -21,7 +21,7 @@ from quadload_jax.simulation.metrics import METRIC_NAMES, episodes
 from quadload_jax.missions.square import square_mission
 from quadload_jax.model.params import make_params
 from quadload_jax.model.plant import STATUS_FATAL, hover_state
-from quadload_jax.presets import environment_of, model_of, params_kwargs, preset
+from quadload_jax.presets import STATE_NOISE, environment_of, model_of, params_kwargs, preset
 from quadload_jax.simulation.rollout import SimConfig, simulate
 from quadload_jax.model.sensing import scale_noise
 from quadload_jax.sweep import SweepSpec, grid, store
@@ -206,8 +206,8 @@ def test_spec_json_and_digest():
     paper = spec._replace(grid=grid.make_grid((0.1,)), plant=None, seed=0, settle_time=0.0)
     assert paper.digest() == paper._replace(plant=preset("paper")).digest()  # no plant is the paper's
     assert paper.noise_base() == preset("paper").noise
-    # a noise-scale axis on the noiseless paper preset scales the realistic preset's noise
-    assert paper._replace(grid=grid.make_grid((0.1,), noise_scales=(1.0,))).noise_base() == preset("realistic").noise
+    # a noise-scale axis on the noiseless paper preset scales the state sensor's reference noise
+    assert paper._replace(grid=grid.make_grid((0.1,), noise_scales=(1.0,))).noise_base() == STATE_NOISE
     with pytest.raises(grid.GridError):
         grid.make_grid((0.1,), motor_taus=(-0.01,))
     with pytest.raises(grid.GridError):
@@ -223,7 +223,7 @@ def test_spec_json_and_digest():
     (["--noise-scales", "1,-0.5"], "--noise-scales: values must be >= 0"),
     (["--wind-speeds", "-2", "--plant", "realistic"], "--wind-speeds: values must be >= 0"),
     (["--wind-speeds", "2"], "has no drag"),
-    (["--controllers", "pd,mpc", "--plant", "realistic", "--latency", "0.005"], "whole number"),
+    (["--controllers", "pd,mpc", "--plant", "realistic", "--sensors", "state", "--latency", "0.005"], "whole number"),
 ])
 def test_bad_input_exit_2_one_line(args, needle, capsys, tmp_path):
     argv = ["--controllers", "pd", "--masses", "0.1", "--out", str(tmp_path / "o"), *args]

@@ -288,6 +288,17 @@ def test_difftune_benchmark_small_mode(tmp_path):
             assert int(r["evals"]) <= int(grad["evals"])  # equal budgets: never more evaluations than the gradient
         share = float(r["plant_fatal_share"])
         assert 0.0 <= share <= 1.0 and (share == 0.0 or float(r["plant_worst_rms_m"]) == float("inf"))
+    # the saved gain sets judged again give the run's own held-out numbers
+    proc = subprocess.run([sys.executable, "sweeps/difftune_benchmark.py", "--controllers", "pd", "--rejudge",
+                           str(tmp_path / "b")], capture_output=True, text=True, timeout=900, cwd=ROOT, env=env)
+    assert proc.returncode == 0, proc.stderr
+    again = list(csv.DictReader(open(tmp_path / "b" / "rejudge.csv")))
+    assert {r["method"] for r in again} >= {"table 2", "gradient_table2", "cma_table2"}
+    for r in again:
+        if r["method"] == "table 2" or r["method"].endswith("_table2"):
+            name = r["method"].removesuffix("_table2")
+            first = next(t for t in table if t["method"] == name and t["steps"] == r["steps"] and t["basis"] == "evals")
+            assert float(r["heldout_worst_rms_m"]) == pytest.approx(float(first["heldout_worst_rms_m"]), rel=1e-9)
 
 
 def test_a_step_that_blows_up_the_objective_is_undone(monkeypatch):

@@ -199,7 +199,8 @@ def run(args) -> int:
     os.makedirs(out, exist_ok=True)
     if plant.name != "paper":
         print(f"plant {plant.name}: mixer {plant.mixer}, motor tau {plant.motor_tau:g} s, rate limit "
-              f"{plant.motor_rate_max:g} rad/s^2, latency {plant.latency:g} s, wind {plant.wind}, seed {args.seed}",
+              f"{plant.motor_rate_max:g} rad/s^2, sensors {plant.sensors}, latency {plant.latency:g} s, wind "
+              f"{plant.wind}, seed {args.seed}",
               flush=True)
     t0 = time.perf_counter()
     written = run_study(controllers, out, thrusts, accels, method=args.method, m_range=m_range,

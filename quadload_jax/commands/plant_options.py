@@ -9,7 +9,9 @@ import math
 
 from ..missions.spec import MISSION_HELP
 from ..options import MAX_LATENCY, MAX_RUN_TIME, MAX_STEPS, parse_options
-from ..presets import NOISE_KEYS, PRESETS, PlantPreset, environment_of, measurement_stds, model_of, preset
+from ..model.sensing import suite_steps
+from ..presets import NOISE_KEYS, PRESETS, SENSORS, PlantPreset, environment_of, measurement_stds, model_of, preset, \
+    reference_noise
 from ..simulation.rollout import CABLES
 from ..model.wind_spec import parse_wind
 from .errors import CLIError, nonnegative_number
@@ -60,12 +62,23 @@ def add_preset_args(p):
                    help="rotor speed time constant, s (0: instant rotors)")
     g.add_argument("--motor-rate-max", type=float, default=None,
                    help="rotor speed rate limit, rad/s^2 ('inf': none)")
+    g.add_argument("--sensors", choices=SENSORS, default=None,
+                   help="'state' (the whole state, white noise per control sample, --latency late) or 'mocap-imu' "
+                        "(motion capture and an IMU at their own rates and one estimator; docs/model.md, "
+                        "'Sensing'); default the preset's (paper state, realistic mocap-imu)")
     g.add_argument("--noise", default=None,
-                   help="measurement noise: a scale of the realistic preset's (1 = 1 mm, 1 cm/s, 0.1 deg, "
-                        "0.01 rad/s, 0.1 m/s^2; 0 = none), or pos=M,vel=M/S,att=DEG,rate=RAD/S,accel=M/S2")
+                   help="measurement noise: a scale of the sensors' reference noise (state: 1 = 1 mm, 1 cm/s, "
+                        "0.1 deg, 0.01 rad/s, 0.1 m/s^2 per control sample; mocap-imu: the realistic preset's; "
+                        "0 = none), or pos=M,vel=M/S,att=DEG,rate=RAD/S,accel=M/S2 (mocap-imu: per sample of "
+                        "the motion capture (pos, att) and the IMU (rate, accel); no vel)")
     g.add_argument("--latency", type=finite_float("--latency", 0.0, MAX_LATENCY, unit=" s"), default=None,
-                   help=f"measurement latency, s (a whole number of the controller's periods; at most "
-                        f"{MAX_LATENCY:g} s and shorter than the run)")
+                   help=f"measurement latency, s: the state sensor's (a whole number of the controller's periods) "
+                        f"or the motion capture's (whole physics steps); at most {MAX_LATENCY:g} s and shorter "
+                        f"than the run")
+    g.add_argument("--mocap-rate", type=finite_float("--mocap-rate", 0.0, 1e4, above=True, unit=" Hz"),
+                   default=None, help="motion-capture sample rate with --sensors mocap-imu, Hz (120)")
+    g.add_argument("--imu-latency", type=finite_float("--imu-latency", 0.0, MAX_LATENCY, unit=" s"), default=None,
+                   help="the IMU's latency with --sensors mocap-imu, s (0.001; whole physics steps)")
     g.add_argument("--wind", default=None,
                    help="wind: calm, SPEED (m/s along +x), const:VX,VY,VZ, step:T,VX,VY,VZ, "
                         "gust:T0,DUR,VX,VY,VZ, dryden:W20|light|moderate|severe, joined by '+'")
@@ -82,19 +95,21 @@ def add_preset_args(p):
 _NOISE_ALIASES = {"pos": "pos_std", "vel": "vel_std", "att": "euler_std", "rate": "rate_std", "accel": "accel_std"}
 
 
-def _noise_option(text: str) -> dict:
-    """``--noise``: a scale of the realistic preset's noise, or ``key=value`` standard deviations."""
-    realistic = preset("realistic").noise
+def _noise_option(text: str, p: PlantPreset) -> dict:
+    """``--noise``: a scale of the reference noise of ``p``'s sensors, or ``key=value`` standard deviations."""
+    reference = reference_noise(p)
     text = text.strip()
     if "=" not in text:
         scale = nonnegative_number(text, f"--noise must be a scale or pos=..,vel=..,att=..,rate=..,accel=.., got {text!r}",
                                    f"--noise scale must be finite and >= 0, got {text!r}")
-        return {k: scale * v for k, v in realistic.items()}
+        return {k: scale * v for k, v in reference.items()}
     try:
         given = parse_options(text, "--noise", _NOISE_ALIASES, noun="key", check=lambda v: v >= 0,
                               requirement="must be >= 0")
     except ValueError as e:
         raise CLIError(str(e)) from None
+    if p.sensors == "mocap-imu" and "vel" in given:
+        raise CLIError("--noise vel=: the mocap-imu sensors measure no velocity (the estimator computes it)")
     out = {k: 0.0 for k in NOISE_KEYS}
     for key, v in given.items():
         out[_NOISE_ALIASES[key]] = math.radians(v) if key == "att" else v
@@ -108,6 +123,16 @@ def plant_preset(args) -> PlantPreset:
     except ValueError as e:
         raise CLIError(str(e)) from None
     over = {}
+    if getattr(args, "sensors", None) is not None and args.sensors != p.sensors:
+        # a change of sensor model takes that model's reference noise at the preset's noise scale
+        scale = 0.0 if not any(v > 0 for v in p.noise.values()) else 1.0
+        over["sensors"] = args.sensors
+        over["noise"] = {k: scale * v for k, v in reference_noise(p._replace(sensors=args.sensors)).items()}
+    for opt, field in (("mocap_rate", "mocap_hz"), ("imu_latency", "imu_latency")):
+        if getattr(args, opt, None) is not None:
+            if over.get("sensors", p.sensors) != "mocap-imu":
+                raise CLIError(f"--{opt.replace('_', '-')} needs --sensors mocap-imu")
+            over[field] = float(getattr(args, opt))
     if getattr(args, "mixer", None) is not None:
         if args.mixer not in ("clip", "priority"):
             raise CLIError(f"--mixer must be 'clip' or 'priority', got {args.mixer!r}")
@@ -119,7 +144,7 @@ def plant_preset(args) -> PlantPreset:
             raise CLIError(f"--motor-rate-max must be > 0 rad/s^2 (or inf), got {args.motor_rate_max}")
         over["motor_rate_max"] = args.motor_rate_max
     if getattr(args, "noise", None) is not None:
-        over["noise"] = _noise_option(args.noise)
+        over["noise"] = _noise_option(args.noise, p._replace(**{k: v for k, v in over.items() if k == "sensors"}))
     if getattr(args, "latency", None) is not None:
         over["latency"] = args.latency
     if getattr(args, "wind", None) is not None:
@@ -149,10 +174,17 @@ def plant_name(args) -> str:
 def plant_model(args, controller, **force):
     """The static :class:`~quadload_jax.simulation.rollout.PlantModel` of the options for ``controller`` (its period
     fixes the latency's whole number of periods)."""
+    p = plant_preset(args)
     try:
-        return model_of(plant_preset(args), controller.control_every * args.dt, **force)
+        model = model_of(p, controller.control_every * args.dt, **force)
     except ValueError as e:
         raise CLIError(f"--latency: {e}") from None
+    if model.sensors is not None:
+        try:
+            suite_steps(model.sensors, args.dt)
+        except ValueError as e:
+            raise CLIError(f"--sensors mocap-imu at --dt {args.dt:g}: {e}") from None
+    return model
 
 
 def environment(args, dtype):

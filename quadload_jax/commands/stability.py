@@ -14,12 +14,13 @@ import json
 import math
 
 from ..model.params import make_params
+from ..model.sensing import suite_steps
 from ..presets import environment_of, model_of, params_kwargs
 from ..simulation.records import SimConfig
 from ..stability import critical_value, linearisable, stability, sweep
 from ..sweep.grid import parse_values
 from .common import (CLIError, build_controller, check_liftable, check_load_masses, controller_names, grid_call,
-                     set_precision)
+                     measurement_noise, set_precision)
 from .limits import DT_HELP, dt_float, finite_float
 from .plant_options import add_preset_args, plant_preset
 
@@ -82,6 +83,11 @@ def _linearised_plant(args, controller, swept, dtype):
         model = model_of(plant, controller.control_every * args.dt, motors=any(t > 0 for t in taus))
     except ValueError as e:
         raise CLIError(f"--latency: {e}") from None
+    if model.sensors is not None:
+        try:
+            suite_steps(model.sensors, args.dt)
+        except ValueError as e:
+            raise CLIError(f"--sensors mocap-imu at --dt {args.dt:g}: {e}") from None
     try:
         config, environment = linearisable(SimConfig(dt=args.dt, duration=1.0, model=model),
                                            environment_of(plant, dtype))
@@ -99,7 +105,8 @@ def run(args) -> int:
     check_load_masses(masses, "--load-mass" if len(masses) == 1 else "--sweep load-mass")
     check_liftable(masses, None)
     dtype = set_precision(True)
-    controller, gains = build_controller(args.controller, dt=args.dt, x64=True)
+    # the controller every other command flies on these options: its estimator's covariances from the sensors' noise
+    controller, gains = build_controller(args.controller, dt=args.dt, x64=True, measurement_noise=measurement_noise(args))
     config, environment, plant = _linearised_plant(args, controller, swept, dtype)
     params = make_params(args.load_mass, cable_length=args.cable_length, dtype=dtype, **params_kwargs(plant))
     try:

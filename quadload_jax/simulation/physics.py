@@ -55,7 +55,7 @@ class Run(NamedTuple):
 
     @property
     def observed(self) -> bool:
-        return self.model.sensing or self.model.latency > 0
+        return self.model.sensing or self.model.latency > 0 or self.model.sensors is not None
 
     @property
     def turbulence(self) -> bool:

@@ -4,7 +4,7 @@ are compiled in), :class:`SimConfig` (step, duration, logging), :class:`Log` and
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
@@ -45,7 +45,11 @@ class PlantModel(NamedTuple):
       aero: wind, drag (``Params.vehicle_drag``, ``Params.load_drag``) and external pushes of the
         :class:`~quadload_jax.model.environment.Environment`.
       sensing: controllers act on noisy measurements (``Environment.sensing``) instead of the true state.
-      latency: measurement delay, whole control periods (>= 0).
+      latency: measurement delay of the state sensor, whole control periods (>= 0).
+      sensors: None (the state sensor: controllers read the state, noisy where ``sensing``, ``latency``
+        periods late) or a :class:`~quadload_jax.model.sensing.SensorSuite`: motion capture and an IMU at
+        their own rates and latencies, and the estimator that turns them into the state the controllers read
+        (:mod:`quadload_jax.simulation.sensors`; noise drawn where ``sensing``; ``latency`` must be 0).
       cable: ``'rigid'`` (the paper's taut rod; a negative tension is a fatal fault), ``'hybrid'``
         (taut/slack with the switches located inside the step and a tautening jerk) or ``'elastic'`` (a
         unilateral spring-damper); the last two carry a Cartesian load (:class:`~quadload_jax.model.cable.CableState`)
@@ -63,6 +67,7 @@ class PlantModel(NamedTuple):
     aero: bool = False
     sensing: bool = False
     latency: int = 0
+    sensors: Any = None
     cable: str = "rigid"
     ground: bool = False
     turbulence: bool = True
@@ -108,8 +113,9 @@ class Log(NamedTuple):
       rotor_speeds: rad/s (4,): what the rotors turn at (the mixer's output; with motor dynamics the lagging
       actual speed).  ref_pos, ref_vel, ref_acc: reference, world.  desired_euler: commanded
       (phi_d, theta_d, psi_d) rad.  status: bitmask so far.
-      measured_pos, measured_euler: what the controller saw (noisy, late) at the sample, m and rad (3,);
-        None unless ``PlantModel.sensing`` or a latency is on.
+      measured_pos, measured_euler: what the controller saw at the sample, m and rad (3,): the state sensor's
+        noisy, late measurement, or with ``PlantModel.sensors`` the estimator's estimate; None unless
+        ``PlantModel.sensing``, a latency or ``sensors`` is on.
       wind: air velocity at the vehicle, world, m/s (3,); None unless ``PlantModel.aero``.
       cable_tension_peak: the largest cable tension within the log interval that starts at the sample
         (every physics step's, N; the hybrid cable's from its RK4 stages, the elastic one's from each

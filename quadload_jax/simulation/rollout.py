@@ -6,8 +6,9 @@ Three nested scans: log samples <- controller updates (zero-order hold) <- RK4 p
 (B,) arrays and a run computes the same arithmetic alone as in a batch of any size.  The carry holds the
 plant state, the controller's state, the last velocity (for the measured acceleration), a per-run status
 bitmask (see :mod:`quadload_jax.model.plant`) and, for the parts of the real vehicle the static
-:class:`PlantModel` compiles in, the actual rotor speeds (motor lag), the measurement delay line, the
-turbulence filter state and the Cartesian load of a cable that can go slack.  A run whose state turns
+:class:`PlantModel` compiles in, the actual rotor speeds (motor lag), the measurement delay line or the
+motion capture's, IMU's and estimator's state (:mod:`quadload_jax.simulation.sensors`, run after every physics
+step), the turbulence filter state and the Cartesian load of a cable that can go slack.  A run whose state turns
 non-finite is frozen at its last finite state and flagged, so one diverging member of a batch never
 contaminates the others and logs stay plottable.
 
@@ -33,11 +34,12 @@ from ..model.dynamics import Inputs, attitude_trig, components, forces_to_inputs
 from ..model.environment import Environment, external_at, run_environment_and_keys
 from ..model.params import Params
 from ..model.rotors import MIXERS, motor_speed, speeds_from_forces
-from ..model.sensing import delay_init, delay_swap, measure_scalars
+from ..model.sensing import delay_init, delay_swap, measure_scalars, suite_steps
 from ..model.wind import turbulence_constants, turbulence_gust_step, turbulence_init, turbulence_velocity
 from ..numerics import computed_once, per_member
 from .metrics import online_finalize, online_init, online_update
 from .physics import Run, mix_with_status, physics_step
+from .sensors import suite_init, suite_seen, suite_step
 from .records import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
                       SimConfig, log_every_steps)
 
@@ -56,17 +58,24 @@ def _check(controller, config: SimConfig, init_cable, release_time):
         raise ValueError("the ground needs a hybrid or elastic cable (a rigid cable cannot rest a load on it)")
     if int(model.latency) != model.latency or model.latency < 0:
         raise ValueError(f"latency must be a whole number of control periods >= 0, got {model.latency!r}")
+    if model.sensors is not None:
+        if model.latency:
+            raise ValueError("a sensor suite has its own latencies: PlantModel.latency must be 0")
+        suite_steps(model.sensors, config.dt)
     if config.n_steps() // config.log_every < 1:
         raise ValueError("duration shorter than one log interval")
 
 
 def _observe(run: Run, y, accel, ex, i):
-    """What the controller sees at the control instant ``i`` (noisy, late) and the turbulence advanced:
+    """What the controller sees at the control instant ``i`` (the state sensor's noisy, late measurement or the
+    estimator's estimate) and the turbulence advanced:
     ``(seen ScalarState, seen accel 3-tuple, ex)``."""
     model, k = run.model, run.controller.control_every
     seen, seen_accel = y, accel
     key_i = draws.fold_in(run.run_words, i) if (model.sensing or run.turbulence) else None
-    if model.sensing:
+    if model.sensors is not None:
+        seen, seen_accel = suite_seen(run, y, ex)
+    elif model.sensing:
         seen, seen_accel = measure_scalars(run.environment.sensing, y, accel, draws.fold_in(key_i, 0))
     if model.latency > 0:
         (seen, seen_accel), line = delay_swap(ex["line"], (seen, seen_accel), (i // k) % int(model.latency))
@@ -110,13 +119,18 @@ def _control_step(run: Run, carry, _):
         drive = computed_once(tuple(speeds_from_forces(run.params, f) for f in forces))
     else:
         drive = computed_once(forces_to_inputs(run.params, forces))
+    suite = run.model.sensors is not None
     if k == 1:
         last_vel = (y.vx, y.vy, y.vz)
         y, ex, status = physics_step(run, y, drive, forces, ex, status, i, trig)
+        if suite:
+            ex = suite_step(run, y, ex, i + 1)
     else:  # the velocity one step before the period's end is the next measurement's
         def hold(c, j):
             yy, ee, ss, _ = c
             y1, e1, s1 = physics_step(run, yy, drive, forces, ee, ss, i + j)
+            if suite:
+                e1 = suite_step(run, y1, e1, i + j + 1)
             return (y1, e1, s1, (yy.vx, yy.vy, yy.vz)), None
 
         (y, ex, status, last_vel), _ = jax.lax.scan(hold, (y, ex, status, (y.vx, y.vy, y.vz)), jnp.arange(k))
@@ -190,6 +204,8 @@ def _initial_extras(run: Run, init_state, y0, init_rotor_speeds, init_cable, key
             init_rotor_speeds = jnp.minimum(plant.hover_rotor_speeds(params), params.rotor_speed_max)
         w0 = jnp.asarray(init_rotor_speeds, dtype) * jnp.ones(4, dtype)
         ex0["w"] = tuple(w0[j] for j in range(4))
+    if model.sensors is not None:
+        ex0["est"] = suite_init(run, y0)
     if model.latency > 0:
         zero = jnp.zeros((), dtype)
         ex0["line"] = delay_init((y0, (zero, zero, zero)), int(model.latency))

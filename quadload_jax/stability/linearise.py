@@ -37,6 +37,7 @@ from .. import numerics
 from ..controllers.common import prepared_gains
 from ..missions.square import square_mission
 from ..model import plant
+from ..model.sensing import suite_steps
 from ..simulation.rollout import control_periods
 
 #: the parameters a sweep may vary (fields of :class:`~quadload_jax.model.params.Params`)
@@ -74,18 +75,21 @@ class CycleMap(NamedTuple):
     z0: jnp.ndarray
     cycle_s: float
     cycles: int = 1
+    step: object = None
+    plant_states: int = 0
 
 
-def _cycle_periods(controller, latency: int = 0) -> tuple:
+def _cycle_periods(controller, latency: int = 0, step_cycle: int = 1) -> tuple:
     """``(control periods the linearised map spans, cycles it spans)``: one cycle (the slowest period), composed
-    until the delay line of ``latency`` periods is back at its first slot (its slot turns with the step index,
-    so only such a span is the same map every time)."""
-    every = controller.cycle_every or controller.control_every
-    if every % controller.control_every:
-        raise ValueError(f"cycle_every ({every}) must be a multiple of control_every ({controller.control_every})")
-    base = every // controller.control_every
-    span = math.lcm(base, int(latency)) if latency > 0 else base
-    return span, span // base
+    until the delay line of ``latency`` periods is back at its first slot and a sensor suite's sampling and
+    delay lines (``step_cycle`` physics steps, :class:`~quadload_jax.model.sensing.SuiteSteps`) repeat (their
+    slots turn with the step index, so only such a span is the same map every time)."""
+    ce = controller.control_every
+    every = controller.cycle_every or ce
+    if every % ce:
+        raise ValueError(f"cycle_every ({every}) must be a multiple of control_every ({ce})")
+    span_steps = math.lcm(every, int(latency) * ce if latency > 0 else every, int(step_cycle))
+    return span_steps // ce, span_steps // every
 
 
 _STATIC = ("controller", "config", "periods", "frozen")
@@ -98,14 +102,17 @@ def _start_leaves_raw(params, gains, mission, init_state, environment, *, contro
                                       environment=environment)
     leaves, treedef = jax.tree_util.tree_flatten(carry0[:4])
 
-    def cycle(ls):
-        out = advance((*jax.tree_util.tree_unflatten(treedef, ls), carry0[4], carry0[5]))
+    def cycle(ls, step0=None):
+        step = carry0[5] if step0 is None else jnp.asarray(step0, carry0[5].dtype)
+        out = advance((*jax.tree_util.tree_unflatten(treedef, ls), carry0[4], step))
         return jax.tree_util.tree_leaves(out[:4]), out[4]
     return leaves, cycle
 
 
-def _cycle_raw(z, fixed, params, gains, mission, init_state, environment, *, controller, config, periods, frozen):
-    """One cycle from the states ``z`` and the held leaves ``fixed``: ``(z_next, status bits)``."""
+def _cycle_raw(z, fixed, params, gains, mission, init_state, environment, *, controller, config, periods, frozen,
+               step0=None):
+    """One cycle from the states ``z`` and the held leaves ``fixed`` (from the physics step ``step0``; None: the
+    loop's start): ``(z_next, status bits)``."""
     leaves, cycle = _start_leaves_raw(params, gains, mission, init_state, environment, controller=controller,
                                       config=config, periods=periods)
     merged, offset, held = [], 0, iter(fixed)
@@ -115,7 +122,7 @@ def _cycle_raw(z, fixed, params, gains, mission, init_state, environment, *, con
         else:
             merged.append(z[offset:offset + leaf.size].reshape(leaf.shape).astype(leaf.dtype))
             offset += leaf.size
-    out, status = cycle(merged)
+    out, status = cycle(merged, step0)
     moving = [leaf for leaf, is_held in zip(out, frozen) if not is_held]
     return jnp.concatenate([jnp.ravel(leaf).astype(z.dtype) for leaf in moving]), status
 
@@ -132,6 +139,20 @@ def _cycle_and_jacobian(z, fixed, params, gains, mission, init_state, environmen
 
     jac, (z_next, status) = numerics.jacfwd(f, has_aux=True)(z)  # the marks kept in the tangents
     return z_next, status, jac
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _cycle_tangents(z, tangents, step0, fixed, params, gains, mission, init_state, environment, *, controller, config,
+                    periods, frozen):
+    """``(z after the cycle, the tangents after it)``: one cycle from ``z`` at the physics step ``step0`` and its
+    derivative along each of ``tangents`` (a tuple of (n,) vectors)."""
+    def f(x):
+        return _cycle_raw(x, fixed, params, gains, mission, init_state, environment, controller=controller,
+                          config=config, periods=periods, frozen=frozen, step0=step0)[0]
+
+    with numerics.forward_mode_marks():
+        outs = [jax.jvp(f, (z,), (t,)) for t in tangents]
+    return outs[0][0], tuple(o[1] for o in outs)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "config", "periods"))
@@ -169,7 +190,8 @@ def cycle_map(params, gains, controller, config, start=(0.0, 0.0, 1.5), environm
     gains = prepared_gains(controller, gains)
     mission = square_mission(edge_length=0.0, start=start, dtype=dtype)
     init_state = plant.hover_state(params, start)
-    periods, cycles = _cycle_periods(controller, config.model.latency)
+    step_cycle = suite_steps(config.model.sensors, config.dt).cycle if config.model.sensors is not None else 1
+    periods, cycles = _cycle_periods(controller, config.model.latency, step_cycle)
     args = (params, gains, mission, init_state, environment)
     static = dict(controller=controller, config=config, periods=periods)
     shapes = jax.eval_shape(lambda: _start_leaves_raw(*args, **static)[0])
@@ -178,8 +200,34 @@ def cycle_map(params, gains, controller, config, start=(0.0, 0.0, 1.5), environm
     z0 = jnp.concatenate([jnp.ravel(leaf).astype(dtype) for leaf, h in zip(leaves, frozen) if not h])
     bound = dict(fixed=fixed, params=params, gains=gains, mission=mission, init_state=init_state,
                  environment=environment, frozen=frozen, **static)
+    one = dict(bound, periods=periods // cycles)
+    steps_per_cycle = periods // cycles * controller.control_every
+    plant_states = sum(leaf.size for leaf, h in zip(leaves[:16], frozen[:16]) if not h)
     return CycleMap(evaluate=functools.partial(_cycle_and_jacobian, **bound), z0=z0,
-                    cycle_s=periods // cycles * controller.control_every * config.dt, cycles=cycles)
+                    cycle_s=periods // cycles * controller.control_every * config.dt, cycles=cycles,
+                    step=lambda z, t, j: _cycle_tangents(z, t, j * steps_per_cycle, **one),
+                    plant_states=plant_states)
+
+
+def _mode_frequency(cmap: CycleMap, z, mu, v) -> float:
+    """The frequency (Hz) of the mode of the k-cycle map's eigenvalue ``mu`` and eigenvector ``v`` at the trim
+    ``z``: its phase followed cycle by cycle through the plant's states (each cycle's increment within
+    (-pi, pi]), so that a mode up to half the cycle rate is told from its aliases (``arg mu / k`` alone tells
+    frequencies apart only up to ``1 / (2 k cycle_s)``)."""
+    k = cmap.cycles
+    if k == 1:
+        return abs(math.atan2(mu.imag, mu.real)) / (2.0 * math.pi * cmap.cycle_s)
+    n = cmap.plant_states
+    t = (jnp.asarray(v.real, z.dtype), jnp.asarray(v.imag, z.dtype))
+    ref = v[:n]
+    c_prev, phase, zz = np.vdot(ref, v[:n]), 0.0, z
+    for j in range(k):
+        zz, t = cmap.step(zz, t, j)
+        x = np.asarray(t[0][:n]) + 1j * np.asarray(t[1][:n])
+        c = np.vdot(ref, x)
+        phase += math.atan2((c / c_prev).imag, (c / c_prev).real)
+        c_prev = c
+    return abs(phase) / (2.0 * math.pi * k * cmap.cycle_s)
 
 
 def trim(cmap: CycleMap, iterations: int = 30, tol: float = 1e-11):
@@ -210,18 +258,19 @@ def trim(cmap: CycleMap, iterations: int = 30, tol: float = 1e-11):
 
 def stability(params, gains, controller, config, start=(0.0, 0.0, 1.5), environment=None) -> Stability:
     """:class:`Stability` of the loop's cycle about its hover trim at ``start`` (``environment``: its wind,
-    :func:`~quadload_jax.simulation.rollout.rollout`'s; a map over several cycles (a delay line) gives the growth
-    and frequency per cycle: ``|mu|^(1/k)`` and ``arg(mu) / k`` of its eigenvalues mu, frequencies up to
-    ``1 / (2 k cycle_s)``)."""
+    :func:`~quadload_jax.simulation.rollout.rollout`'s; a map over k cycles (a delay line, a sensor suite) gives
+    the growth per cycle ``|mu|^(1/k)`` of its eigenvalues mu, and the dominant mode's frequency from its phase
+    followed cycle by cycle, :func:`_mode_frequency`, up to half the cycle rate)."""
     cmap = cycle_map(params, gains, controller, config, start, environment)
     z, jacobian, res = trim(cmap)
     status = int(cmap.evaluate(z)[1])
     if status & plant.STATUS_SATURATED:
         raise ValueError("the trim holds a rotor at its limit: the loop has no derivative there")
-    lam = np.linalg.eigvals(np.asarray(jacobian))
-    lam = lam[np.argsort(-np.abs(lam), kind="stable")]
+    lam, vec = np.linalg.eig(np.asarray(jacobian))
+    order = np.argsort(-np.abs(lam), kind="stable")
+    lam, vec = lam[order], vec[:, order]
     dominant, k = lam[0], cmap.cycles
-    hz = abs(math.atan2(dominant.imag, dominant.real)) / (2.0 * math.pi * k * cmap.cycle_s)
+    hz = _mode_frequency(cmap, z, dominant, vec[:, 0])
     return Stability(spectral_radius=float(abs(dominant)) ** (1.0 / k), dominant_hz=float(hz), cycle_s=cmap.cycle_s,
                      eigenvalues=lam, n_states=int(z.size), trim_residual=res)
 

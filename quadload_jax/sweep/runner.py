@@ -42,6 +42,7 @@ from ..missions.spec import parse_mission
 from ..missions.library import mission_reference, peak_acceleration, scale_mission, start_point, start_yaw
 from ..paper import result_fields
 from ..model.params import Params, make_params, max_total_thrust, rotor_speed_for_thrust
+from ..model.sensing import suite_steps
 from ..presets import environment_of, model_of, params_kwargs
 from ..simulation.rollout import SimConfig
 from ..model.sensing import scale_noise
@@ -134,6 +135,8 @@ class ChunkRunner:
         try:
             model = model_of(preset, self.ctrl.control_every * spec.dt, motors=reaches(MOTOR_TAU),
                              aero=reaches(WIND_SPEED), sensing=reaches(NOISE_SCALE))
+            if model.sensors is not None:
+                suite_steps(model.sensors, spec.dt)
         except ValueError as e:
             raise SweepError(f"{controller}: {e}") from None
         self.config = SimConfig(dt=spec.dt, duration=spec.duration, log_every=int(spec.log_every[controller]),

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ..paper import CSV_COLUMNS
-from ..presets import PlantPreset, preset
+from ..presets import PlantPreset, preset, reference_noise
 from .grid import LOAD_MASS, MISSION_SCALE, NOISE_SCALE, PEAK_ACCEL, PLANT_COLUMNS, Grid
 
 #: Version of the manifest and of the spec digest (a change of either's meaning, or of the results a spec
@@ -107,11 +107,11 @@ class SweepSpec(NamedTuple):
 
     def noise_base(self) -> dict:
         """The measurement noise (standard deviations, :data:`~quadload_jax.presets.NOISE_KEYS`) of a noise
-        scale of 1: the preset's, or the ``realistic`` preset's when the grid has a ``noise_scale`` axis
-        and the preset's noise is zero (the paper preset)."""
+        scale of 1: the preset's, or the reference noise of its sensors when the grid has a ``noise_scale``
+        axis and the preset's noise is zero (the paper preset: :data:`~quadload_jax.presets.STATE_NOISE`)."""
         noise = dict(self.preset().noise)
         if self.grid.axis(NOISE_SCALE) is not None and not any(v > 0 for v in noise.values()):
-            noise = dict(preset("realistic").noise)
+            noise = reference_noise(self.preset())
         return noise
 
     def dtype(self):
@@ -129,16 +129,21 @@ def plant_to_json(p: PlantPreset) -> dict:
     return {"name": p.name, "mixer": p.mixer, "motor_tau": r(p.motor_tau), "motor_rate_max": r(p.motor_rate_max),
             "vehicle_drag": [r(v) for v in p.vehicle_drag], "load_drag": r(p.load_drag),
             "noise": {k: r(v) for k, v in sorted(p.noise.items())}, "latency": r(p.latency), "wind": p.wind,
-            "cable": p.cable, "ground": bool(p.ground)}
+            "cable": p.cable, "ground": bool(p.ground),
+            **({} if p.sensors == "state" else {"sensors": p.sensors, "mocap_hz": r(p.mocap_hz),
+                                                "imu_hz": r(p.imu_hz), "imu_latency": r(p.imu_latency)})}
 
 
 def plant_from_json(d: dict) -> PlantPreset:
-    """Inverse of :func:`plant_to_json` (a file written before the cable existed: rigid, no ground)."""
+    """Inverse of :func:`plant_to_json` (a file without a cable: rigid, no ground; without sensors: the state
+    sensor)."""
     return PlantPreset(name=d["name"], mixer=d["mixer"], motor_tau=float(d["motor_tau"]),
                        motor_rate_max=float(d["motor_rate_max"]),
                        vehicle_drag=tuple(float(v) for v in d["vehicle_drag"]), load_drag=float(d["load_drag"]),
                        noise={k: float(v) for k, v in d["noise"].items()}, latency=float(d["latency"]),
-                       wind=d["wind"], cable=d.get("cable", "rigid"), ground=bool(d.get("ground", False)))
+                       wind=d["wind"], cable=d.get("cable", "rigid"), ground=bool(d.get("ground", False)),
+                       sensors=d.get("sensors", "state"), mocap_hz=float(d.get("mocap_hz", 120.0)),
+                       imu_hz=float(d.get("imu_hz", 1000.0)), imu_latency=float(d.get("imu_latency", 0.001)))
 
 
 def columns(spec: SweepSpec) -> tuple:
