@@ -14,15 +14,14 @@ import json
 import math
 
 from ..model.params import make_params
-from ..model.sensing import suite_steps
-from ..presets import environment_of, model_of, params_kwargs
+from ..presets import environment_of, params_kwargs
 from ..simulation.records import SimConfig
 from ..stability import critical_value, linearisable, stability, sweep
 from ..sweep.grid import parse_values
 from .common import (CLIError, build_controller, check_liftable, check_load_masses, controller_names, grid_call,
                      measurement_noise, set_precision)
 from .limits import DT_HELP, dt_float, finite_float
-from .plant_options import add_preset_args, plant_preset
+from .plant_options import add_preset_args, plant_model, plant_preset
 
 #: ``--sweep`` names -> the parameter they vary (:data:`quadload_jax.stability.SWEEPABLE`)
 SWEEP_NAMES = {"motor-tau": "motor_tau", "load-mass": "load_mass", "cable-length": "cable_length"}
@@ -79,15 +78,7 @@ def _linearised_plant(args, controller, swept, dtype):
     if plant.ground and max(lengths) >= START[2]:
         raise CLIError(f"a {max(lengths):g} m cable puts the load on the ground below the {START[2]:g} m hover")
     taus = [plant.motor_tau] + (list(swept[1]) if swept and swept[0] == "motor_tau" else [])
-    try:
-        model = model_of(plant, controller.control_every * args.dt, motors=any(t > 0 for t in taus))
-    except ValueError as e:
-        raise CLIError(f"--latency: {e}") from None
-    if model.sensors is not None:
-        try:
-            suite_steps(model.sensors, args.dt)
-        except ValueError as e:
-            raise CLIError(f"--sensors mocap-imu at --dt {args.dt:g}: {e}") from None
+    model = plant_model(args, controller, motors=any(t > 0 for t in taus))
     try:
         config, environment = linearisable(SimConfig(dt=args.dt, duration=1.0, model=model),
                                            environment_of(plant, dtype))
