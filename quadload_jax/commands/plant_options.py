@@ -144,7 +144,7 @@ def plant_preset(args) -> PlantPreset:
             raise CLIError(f"--motor-rate-max must be > 0 rad/s^2 (or inf), got {args.motor_rate_max}")
         over["motor_rate_max"] = args.motor_rate_max
     if getattr(args, "noise", None) is not None:
-        over["noise"] = _noise_option(args.noise, p._replace(**{k: v for k, v in over.items() if k == "sensors"}))
+        over["noise"] = _noise_option(args.noise, p._replace(sensors=over.get("sensors", p.sensors)))
     if getattr(args, "latency", None) is not None:
         over["latency"] = args.latency
     if getattr(args, "wind", None) is not None:

@@ -68,20 +68,23 @@ def predict(x: Estimate, gyro: tuple, force: tuple, gravity, dt) -> Estimate:
     body frame."""
     trig = euler_trig(*x.euler)
     rates = euler_rates(trig, *gyro)
-    rot = rotation(trig)
-    acc = tuple(sum(rot[i][j] * force[j] for j in range(3)) for i in range(3))
-    acc = (acc[0], acc[1], acc[2] - gravity)
+    acc = _world(trig, force, gravity)
     vel = tuple(v + a * dt for v, a in zip(x.vel, acc))
     pos = tuple(p + 0.5 * (v0 + v1) * dt for p, v0, v1 in zip(x.pos, x.vel, vel))
     euler = tuple(e + r * dt for e, r in zip(x.euler, rates))
     return Estimate(pos, vel, euler)
 
 
-def world_acceleration(x: Estimate, force: tuple, gravity) -> tuple:
-    """The vehicle's acceleration (world, m/s^2) from a specific force (body) and the estimated attitude."""
-    rot = rotation(euler_trig(*x.euler))
+def _world(trig, force: tuple, gravity) -> tuple:
+    """``R f - g e_z``: the acceleration (world, m/s^2) of a specific force ``f`` (body) at the attitude ``trig``."""
+    rot = rotation(trig)
     acc = tuple(sum(rot[i][j] * force[j] for j in range(3)) for i in range(3))
     return acc[0], acc[1], acc[2] - gravity
+
+
+def world_acceleration(x: Estimate, force: tuple, gravity) -> tuple:
+    """The vehicle's acceleration (world, m/s^2) from a specific force (body) and the estimated attitude."""
+    return _world(euler_trig(*x.euler), force, gravity)
 
 
 def wrap_angle(a):

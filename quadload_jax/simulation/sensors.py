@@ -30,8 +30,13 @@ def _sensing(run):
     return run.environment.sensing if run.model.sensing else None
 
 
-def _key(run, n, which: int):
-    return draws.fold_in(draws.fold_in(run.run_words, n), which) if run.model.sensing else None
+def _step_key(run, n):
+    """The step ``n``'s key (None where no noise is drawn); its streams are ``fold_in(key, 2)`` (IMU) and 3."""
+    return draws.fold_in(run.run_words, n) if run.model.sensing else None
+
+
+def _stream(key, which: int):
+    return None if key is None else draws.fold_in(key, which)
 
 
 def suite_init(run, y0: ScalarState) -> dict:
@@ -51,11 +56,13 @@ def suite_init(run, y0: ScalarState) -> dict:
     return est
 
 
-def _imu_update(run, y: ScalarState, est: dict, n) -> dict:
-    """Sample the IMU at step ``n``, deliver the sample ``imu_latency`` old and predict the estimate with it."""
-    st, dt = steps_of(run), run.config.dt * steps_of(run).imu_every
+def _imu_update(run, y: ScalarState, est: dict, n, key) -> dict:
+    """Sample the IMU at step ``n`` (``key``: the step's, :func:`_step_key`), deliver the sample ``imu_latency``
+    old and predict the estimate with it."""
+    st = steps_of(run)
+    dt = run.config.dt * st.imu_every
     accel = tuple((v - v0) / dt for v, v0 in zip((y.vx, y.vy, y.vz), est["v_imu"]))
-    sample = imu_sample(_sensing(run), y, accel, run.params.gravity, _key(run, n, 2))
+    sample = imu_sample(_sensing(run), y, accel, run.params.gravity, _stream(key, 2))
     if st.imu_delay:
         line_len = st.imu_delay // st.imu_every
         sample, line = delay_swap(est["imu_line"], sample, (n // st.imu_every) % line_len)
@@ -67,14 +74,14 @@ def _imu_update(run, y: ScalarState, est: dict, n) -> dict:
 def suite_step(run, y: ScalarState, ex: dict, n) -> dict:
     """The sensors and estimator after the physics step that reached step ``n`` (>= 1) with state ``y``."""
     st = steps_of(run)
-    est = ex["est"]
+    est, key = ex["est"], _step_key(run, n)
     if st.imu_every == 1:
-        est = _imu_update(run, y, est, n)
+        est = _imu_update(run, y, est, n, key)
     else:
-        est = jax.lax.cond(n % st.imu_every == 0, lambda e: _imu_update(run, y, e, n), lambda e: e, est)
+        est = jax.lax.cond(n % st.imu_every == 0, lambda e: _imu_update(run, y, e, n, key), lambda e: e, est)
     sensing = _sensing(run)
     if run.model.sensing:  # noise drawn only at the sample steps
-        sample = jax.lax.cond(mocap_sampled(st, n), lambda: mocap_sample(sensing, y, _key(run, n, 3)),
+        sample = jax.lax.cond(mocap_sampled(st, n), lambda: mocap_sample(sensing, y, _stream(key, 3)),
                               lambda: mocap_sample(sensing, y, None))
     else:
         sample = mocap_sample(sensing, y, None)

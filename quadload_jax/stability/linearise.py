@@ -204,7 +204,7 @@ def cycle_map(params, gains, controller, config, start=(0.0, 0.0, 1.5), environm
     steps_per_cycle = periods // cycles * controller.control_every
     plant_states = sum(leaf.size for leaf, h in zip(leaves[:16], frozen[:16]) if not h)
     return CycleMap(evaluate=functools.partial(_cycle_and_jacobian, **bound), z0=z0,
-                    cycle_s=periods // cycles * controller.control_every * config.dt, cycles=cycles,
+                    cycle_s=steps_per_cycle * config.dt, cycles=cycles,
                     step=lambda z, t, j: _cycle_tangents(z, t, j * steps_per_cycle, **one),
                     plant_states=plant_states)
 
