@@ -13,7 +13,7 @@ from .model.plant import (STATUS_FATAL, STATUS_LOAD_ABOVE, STATUS_NONFINITE, STA
                           STATUS_TILT, State, describe_status, hover_state, vector_field)
 # the model's modules as attributes of the package too (``from quadload_jax import plant``)
 from .model import cable, cable_events, environment, params, plant, rotors, sensing, wind  # noqa: F401
-from .simulation.rollout import Log, RolloutResult, SimConfig, rollout, simulate
+from .simulation.rollout import Conditions, Log, Output, RolloutResult, SimConfig, rollout, simulate
 from .simulation.batch import batch_params, run_batch, sweep_load_masses
 from .controllers.registry import get_controller
 from .paper import PAPER_MASSES
@@ -22,7 +22,7 @@ __all__ = [
     "METRIC_NAMES", "compute_metrics", "episodes", "Mission", "Reference", "reference", "square_mission",
     "Params", "make_params", "max_liftable_load", "max_total_thrust", "STATUS_FATAL", "STATUS_LOAD_ABOVE",
     "STATUS_NONFINITE", "STATUS_SATURATED", "STATUS_SLACK", "STATUS_TILT", "State", "describe_status",
-    "hover_state", "vector_field", "Log", "RolloutResult", "SimConfig", "rollout", "simulate", "PAPER_MASSES",
+    "hover_state", "vector_field", "Log", "RolloutResult", "SimConfig", "Conditions", "Output", "rollout", "simulate", "PAPER_MASSES",
     "batch_params", "get_controller", "run_batch", "sweep_load_masses",
 ]
 __version__ = "0.1.0"

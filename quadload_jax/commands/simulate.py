@@ -18,6 +18,7 @@ from ..controllers.registry import with_load_estimate
 from ..io import atomic_write
 from ..simulation.metrics import METRIC_NAMES, episodes
 from ..missions.square import mission_duration
+from ..simulation.records import Conditions, Output
 from ..simulation.rollout import simulate
 from ..missions.library import start_point, start_yaw
 from ..missions.load_handling import parse_scenario, scenario_metrics, scenario_setup
@@ -184,14 +185,15 @@ def run(args) -> int:
     realistic = not config.model.is_ideal()
     gains = prepared_gains(controller, gains)
     keep_log = bool(out or plot) or scenario is not None  # the series only where something reads them
-    static = {"controller": controller, "config": config, "episodes": episodes(mission, config.duration),
-              "band_deg": args.band_deg, "keep_log": keep_log}
-    inputs = {"load_schedule": schedule, "environment": environment(args, dtype) if realistic else None,
-              "key": jax.random.PRNGKey(args.seed) if realistic else None, "cable_params": cable_params,
-              "init_cable": init_cable, "release_time": release}
+    output = Output(episodes(mission, config.duration), keep_log, args.band_deg)
+    static = {"controller": controller, "config": config, "output": output}
+    inputs = {"conditions": Conditions(load_schedule=schedule,
+                                       environment=environment(args, dtype) if realistic else None,
+                                       key=jax.random.PRNGKey(args.seed) if realistic else None,
+                                       cable_params=cable_params, release_time=release, init_cable=init_cable)}
     # the controller is what build_controller makes of these (a later run loads the compiled program)
     program = ("simulate", args.controller, args.dt, args.switching, bool(args.x64), measurement_noise(args),
-               config, static["episodes"], args.band_deg, keep_log)
+               config, output)
     res = executables.call(simulate, repr(program), (params, gains, mission, state0), inputs, static)
     metrics = {k: float(res.metrics[k]) for k in METRIC_NAMES}
     status = int(res.status)

@@ -18,6 +18,7 @@ from ..simulation.metrics import episodes as mission_episodes
 from ..missions.square import Mission, mission_duration, quasi_static_tilt, square_mission
 from ..model.params import GRAVITY, Params, make_params
 from ..presets import PlantPreset, params_kwargs
+from ..simulation.records import Conditions, Output
 from ..simulation.rollout import SimConfig, log_every_steps
 from ..missions.schedules import LoadSchedule
 from .evaluate import plant_inputs, plant_of
@@ -189,9 +190,10 @@ def drop_sweep(controllers: dict, change_times=DROP_TIMES, masses=(0.1, 0.3, 0.5
         model, _, env, key = plant_inputs(plant, ctrl, dt, dtype, seed)
         cfg = SimConfig(dt=dt, duration=end, log_every=log_every_steps(dt, ctrl.control_every, log_interval=log_dt),
                         model=model)
-        res = run_batch(params_b, gains, mission, s0, ctrl, cfg, episodes=mission_episodes(mission, cfg.duration),
-                        keep_log=True, band_deg=band_deg, load_schedule=sched, batch_schedule=True,
-                        environment=env, key=key, release_time=release, batch_release=release is not None)
+        res = run_batch(params_b, gains, mission, s0, ctrl, cfg,
+                        Conditions(load_schedule=sched, environment=env, key=key, release_time=release),
+                        Output(mission_episodes(mission, cfg.duration), True, band_deg),
+                        batched=("load_schedule",) + (("release_time",) if release is not None else ()))
         log_np = jax.tree_util.tree_map(np.asarray, res.log)
         logs[name] = log_np
         status = np.asarray(res.status)

@@ -36,6 +36,7 @@ from ..missions.square import SQUARE_DIRECTIONS, Mission, square_mission
 from ..missions.library import peak_acceleration, reference_samples, scale_mission, total_duration
 from ..model.params import Params, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs, preset
+from ..simulation.records import Conditions
 from ..simulation.rollout import PlantModel, SimConfig, log_every_steps
 from .criterion import Criterion, run_summary
 
@@ -122,8 +123,8 @@ def _evaluate_batch(params_b: Params, gains, mission_b: Mission, environment, ke
     """Hover start, rollout and :func:`run_summary` of every member (params and mission batched; the
     environment and the key shared)."""
     init = hover_states(params_b, mission_b, batch_mission=True)
-    res = batched_rollout(params_b, gains, mission_b, init, controller, config, keep_log=True, batch_mission=True,
-                          environment=environment, key=key)
+    res = batched_rollout(params_b, gains, mission_b, init, controller, config,
+                          Conditions(environment=environment, key=key), batched=("mission",))
     dt_log = config.dt * config.log_every
     b = res.status.shape[0]
     u1_max = jnp.broadcast_to(4.0 * params_b.thrust_coeff * params_b.rotor_speed_max**2, (b,))

@@ -17,6 +17,7 @@ from ..simulation.metrics import episodes as mission_episodes
 from ..missions.square import Mission
 from ..model.params import DEFAULT_TOTAL_THRUST, make_params, rotor_speed_for_thrust
 from ..presets import PlantPreset, params_kwargs
+from ..simulation.records import Conditions, Output
 from ..simulation.rollout import SimConfig, log_every_steps
 from .analytic import PAPER_ACCEL, critical_acceleration, critical_motion_mass, hover_limit, thrust_for_critical_mass
 from .evaluate import plant_inputs, plant_of, scaled_mission
@@ -114,8 +115,8 @@ def fig12_experiment(controllers: dict, masses=(0.5, 0.55), thrusts=None, durati
         model, _, env, key = plant_inputs(plant, ctrl, dt, dtype, seed)
         cfg = SimConfig(dt=dt, duration=float(duration) + float(settle_time),
                         log_every=log_every_steps(dt, ctrl.control_every, log_interval=log_dt), model=model)
-        res = run_batch(params_b, gains, mission, s0, ctrl, cfg, episodes=mission_episodes(mission, cfg.duration),
-                        keep_log=True, environment=env, key=key)
+        res = run_batch(params_b, gains, mission, s0, ctrl, cfg, Conditions(environment=env, key=key),
+                        Output(mission_episodes(mission, cfg.duration)))
         status = np.asarray(res.status)
         for i, (u, m) in enumerate(pairs):
             log = slice_log(res.log, i)

@@ -3,7 +3,8 @@ cable lengths, thrust limits) and, optionally, of gains, missions and load sched
 
 :func:`batched_rollout` is the one vmap of :func:`~quadload_jax.simulation.rollout.rollout` (unjitted, so a tuner can
 differentiate through it inside its own jitted step); :func:`run_batch` is it jitted, the entry point of
-sweeps and the critical-mass search.  Static options are keyword-only.
+sweeps and the critical-mass search.  The run's conditions and outputs are the records of
+:mod:`quadload_jax.simulation.records`; ``batched`` (a tuple, static) names the inputs with a batch axis.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from .metrics import Episodes, episodes as mission_episodes
 from ..missions.square import Mission
 from ..missions.library import start_point, start_yaw
 from ..model.params import Params
+from .records import Conditions, Output, loop_records
 from .rollout import SimConfig, rollout
 
 #: The name of the batch axis of :func:`batched_rollout`'s vmap (the hybrid cable counts its members' events
@@ -89,62 +91,49 @@ class BatchResult(NamedTuple):
     log: Any
 
 
-def batched_rollout(
-    params: Params,
-    gains,
-    mission: Mission,
-    init_state: plant.State,
-    controller,
-    config: SimConfig,
-    *,
-    episodes: Episodes | None = None,
-    keep_log: bool = True,
-    band_deg: float = 0.2,
-    load_schedule=None,
-    batch_gains: bool = False,
-    batch_mission: bool = False,
-    batch_schedule: bool = False,
-    environment=None,
-    key=None,
-    batch_environment: bool = False,
-    batch_key: bool = False,
-    cable_params=None,
-    init_cable=None,
-    release_time=None,
-    batch_release: bool = False,
-) -> BatchResult:
+#: The inputs besides ``params`` and ``init_state`` that :func:`batched_rollout` can batch (``batched``): its
+#: arguments, and the fields of :class:`~quadload_jax.simulation.records.Conditions` that take a batch axis.
+BATCHABLE = ("gains", "mission", "load_schedule", "environment", "key", "release_time")
+#: The single flags that name them one by one (``batch_gains=True`` is ``batched=("gains",)``).
+BATCH_FLAGS = {"batch_gains": "gains", "batch_mission": "mission", "batch_schedule": "load_schedule",
+               "batch_environment": "environment", "batch_key": "key", "batch_release": "release_time"}
+
+
+def batched_rollout(params: Params, gains, mission: Mission, init_state: plant.State, controller, config: SimConfig,
+                    conditions: Conditions | None = None, output: Output | None = None, *, batched=(),
+                    **options) -> BatchResult:
     """vmap of :func:`~quadload_jax.simulation.rollout.rollout` over a leading batch axis (pure, unjitted).
 
     ``init_state`` carries the batch axis on every leaf, ``params`` on every leaf or on some (the others
-    shared: :func:`params_axes`); ``gains``, ``mission``,
-    ``load_schedule``, ``environment`` (:class:`~quadload_jax.model.environment.Environment`) and ``key`` (random
-    keys, (B, 2) batched) too when ``batch_gains``, ``batch_mission``, ``batch_schedule``,
-    ``batch_environment``, ``batch_key`` (else they are shared).  With a hybrid or elastic cable
-    (``config.model.cable``) ``init_cable`` (a :class:`~quadload_jax.model.cable.CableState`, or None: taut)
-    carries the batch axis like ``init_state``; ``cable_params`` is shared, ``release_time`` (s) too unless
-    ``batch_release`` (then a (B,) array: one release time per member; ``inf``: never released).
-    With ``episodes`` the metrics are accumulated online; with ``keep_log=False`` memory does not grow with
-    the number of time steps.
+    shared: :func:`params_axes`); ``batched`` names the other inputs that carry it (of :data:`BATCHABLE`:
+    ``gains``, ``mission`` and the :class:`~quadload_jax.simulation.records.Conditions` fields
+    ``load_schedule``, ``environment``, ``key`` ((B, 2) keys) and ``release_time`` ((B,) s, ``inf``: never
+    released)); the rest are shared.  With a hybrid or elastic cable (``config.model.cable``)
+    ``conditions.init_cable`` (a :class:`~quadload_jax.model.cable.CableState`, or None: taut) carries the
+    batch axis like ``init_state``; ``cable_params`` and ``init_rotor_speeds`` are shared.  With
+    ``output.episodes`` the metrics are accumulated online; with ``keep_log=False`` memory does not grow
+    with the number of time steps.  ``**options``: any field of ``Conditions`` or ``Output`` by its name, or a
+    flag of :data:`BATCH_FLAGS` (True adds its input to ``batched``).
     """
+    batched = set(batched) | {BATCH_FLAGS[f] for f in BATCH_FLAGS if options.pop(f, False)}
+    if batched - set(BATCHABLE):
+        raise ValueError(f"batched names inputs of {BATCHABLE}, got {sorted(batched - set(BATCHABLE))}")
+    cond, out = loop_records(conditions, output, options)
 
-    def one(p, g, m, s0, sched, env, k, c0, rel):
-        res = rollout(p, g, m, s0, controller, config, episodes=episodes, keep_log=keep_log, band_deg=band_deg,
-                      load_schedule=sched, environment=env, key=k, cable_params=cable_params, init_cable=c0,
-                      release_time=rel, batch_axis=BATCH_AXIS)
+    def one(p, g, m, s0, c):
+        res = rollout(p, g, m, s0, controller, config, c, out, batch_axis=BATCH_AXIS)
         return BatchResult(res.metrics, res.status, res.log)
 
-    ax = lambda flag: 0 if flag else None  # noqa: E731
-    axes = (params_axes(params), ax(batch_gains), ax(batch_mission), 0, ax(batch_schedule), ax(batch_environment),
-            ax(batch_key), 0,
-            ax(batch_release))
-    return jax.vmap(one, in_axes=axes, axis_name=BATCH_AXIS)(params, gains, mission, init_state, load_schedule,
-                                                             environment, key, init_cable, release_time)
+    ax = lambda name: 0 if name in batched else None  # noqa: E731
+    cond_axes = Conditions(*(ax(f) for f in Conditions._fields))._replace(cable_params=None, init_cable=0,
+                                                                         init_rotor_speeds=None)
+    axes = (params_axes(params), ax("gains"), ax("mission"), 0, cond_axes)
+    return jax.vmap(one, in_axes=axes, axis_name=BATCH_AXIS)(params, gains, mission, init_state, cond)
 
 
-#: :func:`batched_rollout` jitted (``controller``, ``config`` and the keyword options static).
+#: :func:`batched_rollout` jitted (``controller``, ``config``, ``output``, ``batched`` and the option flags static).
 run_batch = jax.jit(batched_rollout, static_argnames=(
-    "controller", "config", "episodes", "keep_log", "band_deg", "batch_gains", "batch_mission", "batch_schedule",
-    "batch_environment", "batch_key", "batch_release"))
+    "controller", "config", "output", "batched", "episodes", "keep_log", "band_deg", *BATCH_FLAGS))
 
 
 def sweep_load_masses(
@@ -173,8 +162,9 @@ def sweep_load_masses(
     s0 = hover_states(params_b, mission, swing_angle)
     if estimate_load:
         gains = with_load_estimate(broadcast_tree(gains, masses.shape[0]), masses)
-    return run_batch(params_b, gains, mission, s0, controller, config, episodes=mission_episodes(mission, config.duration), keep_log=keep_log,
-                     band_deg=band_deg, batch_gains=estimate_load)
+    output = Output(mission_episodes(mission, config.duration), keep_log, band_deg)
+    return run_batch(params_b, gains, mission, s0, controller, config, output=output,
+                     batched=("gains",) if estimate_load else ())
 
 
 def slice_log(log, i: int):

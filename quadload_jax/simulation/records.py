@@ -1,5 +1,6 @@
 """The rollout's static settings and its result types: :class:`PlantModel` (which parts of the real vehicle
-are compiled in), :class:`SimConfig` (step, duration, logging), :class:`Log` and
+are compiled in), :class:`SimConfig` (step, duration, logging), :class:`Conditions` (what a run meets) and :class:`Output`
+(what it returns), :class:`Log` and
 :class:`RolloutResult` (re-exported by :mod:`quadload_jax.simulation.rollout`, where they are documented in use)."""
 
 from __future__ import annotations
@@ -97,6 +98,63 @@ class SimConfig(NamedTuple):
 
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))
+
+
+class Conditions(NamedTuple):
+    """What a run meets besides its plant, gains, mission and initial state: a pytree of arrays, each field
+    None where absent (batch it, differentiate it).
+
+    Attributes:
+      load_schedule: time-varying load mass (:class:`~quadload_jax.missions.schedules.LoadSchedule`); it
+        replaces ``params.load_mass`` in the plant only.
+      environment: sensing noise, wind and pushes (:class:`~quadload_jax.model.environment.Environment`),
+        used as ``config.model`` says (None: perfect sensing, calm air, no push).
+      key: ``jax.random`` key (``jax.random.PRNGKey(seed)``) of the run's noise and turbulence draws (None:
+        ``PRNGKey(0)``); the draw at a step is the key folded with the physics step index.
+      cable_params: restitution, stiffness, damping and ground friction of a hybrid or elastic cable
+        (:func:`~quadload_jax.model.cable.make_cable_params`; None: its defaults).
+      release_time: s; with a hybrid or elastic cable the cable is detached from this time on (the load
+        falls freely; None: never).
+      init_cable: the Cartesian load and mode at t = 0 (:class:`~quadload_jax.model.cable.CableState`; None:
+        taut, where the initial state's chart puts the load).  A slack start needs the state's cable fields
+        synced (:func:`~quadload_jax.model.cable.slack_cable_state`).
+      init_rotor_speeds: rotor speeds at t = 0, rad/s (4,), with motor dynamics (None: the speeds that hold
+        vehicle and load in hover, within the speed limit).
+    """
+
+    load_schedule: Any = None
+    environment: Any = None
+    key: Any = None
+    cable_params: Any = None
+    release_time: Any = None
+    init_cable: Any = None
+    init_rotor_speeds: Any = None
+
+
+class Output(NamedTuple):
+    """What a run returns besides its status and final state (static: hashable, a change recompiles).
+
+    Attributes:
+      episodes: :class:`~quadload_jax.simulation.metrics.Episodes` of the mission; when given, the metrics
+        are accumulated online in the carry (memory independent of the number of steps).
+      keep_log: return the logged series (False: only status, final state and online metrics).
+      band_deg: stabilisation band of the online metrics, deg.
+    """
+
+    episodes: Any = None
+    keep_log: bool = True
+    band_deg: float = 0.2
+
+
+def loop_records(conditions: Conditions | None, output: Output | None, options: dict):
+    """``(Conditions, Output)`` from the records given (None: the defaults) with ``options`` -- keyword
+    arguments named as their fields -- put in; any other keyword is a TypeError."""
+    conditions, output = conditions or Conditions(), output or Output()
+    unknown = set(options) - set(Conditions._fields) - set(Output._fields)
+    if unknown:
+        raise TypeError(f"unexpected keyword argument(s) {sorted(unknown)}")
+    return (conditions._replace(**{k: v for k, v in options.items() if k in Conditions._fields}),
+            output._replace(**{k: v for k, v in options.items() if k in Output._fields}))
 
 
 class Log(NamedTuple):

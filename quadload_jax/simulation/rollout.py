@@ -40,8 +40,8 @@ from ..numerics import computed_once, per_member
 from .metrics import online_finalize, online_init, online_update
 from .physics import Run, mix_with_status, physics_step
 from .sensors import suite_init, suite_seen, suite_step
-from .records import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Log, PlantModel, RolloutResult,  # noqa: F401
-                      SimConfig, log_every_steps)
+from .records import (CABLES, DETACHED_LENGTH, LOG_INTERVAL, Conditions, Log, Output, PlantModel,  # noqa: F401
+                      RolloutResult, SimConfig, log_every_steps, loop_records)
 
 
 def _check(controller, config: SimConfig, init_cable, release_time):
@@ -222,10 +222,10 @@ def _initial_extras(run: Run, init_state, y0, init_rotor_speeds, init_cable, key
     return ex0
 
 
-def _make_run(params, gains, mission, controller, config, environment, key_run, cable_params, load_schedule,
-              release_time, batch_axis, dtype) -> Run:
+def _make_run(params, gains, mission, controller, config, environment, key_run, conditions: Conditions, batch_axis,
+              dtype) -> Run:
     """The run's record: its arrays, the values computed once per run, its static settings."""
-    model = config.model
+    model, cable_params = config.model, conditions.cable_params
     if model.cable != "rigid" and cable_params is None:
         cable_params = make_cable_params(dtype=dtype)
     turbulence = model.aero and model.turbulence
@@ -234,7 +234,8 @@ def _make_run(params, gains, mission, controller, config, environment, key_run, 
                 run_words=draws.key_words(key_run) if (model.sensing or turbulence) else None,
                 turb=turbulence_constants(environment.wind, controller.control_every * config.dt)
                 if turbulence else None,
-                cable_params=cable_params, load_schedule=load_schedule, release_time=release_time,
+                cable_params=cable_params, load_schedule=conditions.load_schedule,
+                release_time=conditions.release_time,
                 batch_axis=batch_axis, dtype=dtype)
 
 
@@ -255,82 +256,51 @@ def _initial_carry(run: Run, init_state, episodes, init_rotor_speeds, init_cable
     return (y0, ctrl0, (y0.vx, y0.vy, y0.vz), ex0, status0, jnp.zeros((), jnp.int32)), acc0
 
 
-def rollout(
-    params: Params,
-    gains,
-    mission: Mission,
-    init_state: plant.State,
-    controller: Controller,
-    config: SimConfig = SimConfig(),
-    *,
-    episodes=None,
-    keep_log: bool = True,
-    band_deg: float = 0.2,
-    load_schedule: LoadSchedule | None = None,
-    environment: Environment | None = None,
-    key=None,
-    init_rotor_speeds=None,
-    cable_params: CableParams | None = None,
-    init_cable: CableState | None = None,
-    release_time=None,
-    batch_axis: str | None = None,
-) -> RolloutResult:
+def rollout(params: Params, gains, mission: Mission, init_state: plant.State, controller: Controller,
+            config: SimConfig = SimConfig(), conditions: Conditions | None = None, output: Output | None = None, *,
+            batch_axis: str | None = None, **options) -> RolloutResult:
     """Simulate the closed loop from ``init_state`` for ``config.duration`` seconds.
 
     Pure and unjitted (jit it, or use :func:`simulate`; vmap it for batches, see
-    :mod:`quadload_jax.simulation.batch`).  ``params``/``gains``/``mission``/``init_state``/``load_schedule``/
-    ``environment``/``key`` are pytrees of arrays; ``controller``, ``config``, ``episodes``, ``keep_log`` and
-    ``band_deg`` are static.
+    :mod:`quadload_jax.simulation.batch`).  ``params``/``gains``/``mission``/``init_state``/``conditions`` are
+    pytrees of arrays; ``controller``, ``config`` and ``output`` are static.
 
     Args:
-      episodes: :class:`~quadload_jax.simulation.metrics.Episodes` of the mission; when given, the metrics are
-        accumulated online in the carry (memory independent of the number of steps).
-      keep_log: return the logged series (False: only status, final state and online metrics).
-      band_deg: stabilisation band of the online metrics, deg.
-      load_schedule: time-varying load mass (replaces ``params.load_mass`` in the plant only).
-      environment: sensing noise, wind and pushes (:class:`~quadload_jax.model.environment.Environment`), used
-        as ``config.model`` says (None: perfect sensing, calm air, no push).
-      key: ``jax.random`` key (``jax.random.PRNGKey(seed)``) of the run's noise and turbulence draws (None:
-        ``PRNGKey(0)``); the draw at a control instant is the key folded with the physics step index.
-      init_rotor_speeds: rotor speeds at t = 0, rad/s (4,), with motor dynamics (None: the speeds that
-        hold vehicle and load in hover, within the speed limit).
-      cable_params: restitution, stiffness, damping and ground friction of a hybrid or elastic cable
-        (:func:`~quadload_jax.model.cable.make_cable_params`; None: its defaults).
-      init_cable: the Cartesian load and mode at t = 0 (:class:`~quadload_jax.model.cable.CableState`; None: taut,
-        where ``init_state``'s chart puts the load).  A slack start needs ``init_state``'s cable fields
-        synced (:func:`~quadload_jax.model.cable.slack_cable_state`).
-      release_time: s; with a hybrid or elastic cable the cable is detached from this time on (the load
-        falls freely; None: never).
+      conditions: :class:`Conditions`: the load schedule, environment, random key, cable parameters,
+        release time and the initial load and rotor speeds (None: none of them).
+      output: :class:`Output`: the episodes of the online metrics, whether to keep the log, the
+        stabilisation band (None: the log, no online metrics).
       batch_axis: the axis name of an enclosing ``vmap`` over runs (:func:`~quadload_jax.simulation.batch.batched_rollout`
         gives it): the hybrid cable then runs its event machinery only in steps where a member of the
         batch needs it (same results, :func:`~quadload_jax.model.integrators.batch_cond`).  None: no named batch.
+      **options: any field of :class:`Conditions` or :class:`Output` by its name (``keep_log=False``,
+        ``environment=env``, ...), put into the records given.
 
     Returns:
       :class:`RolloutResult` with ``n_log = n_steps // config.log_every`` logged samples, the first at
       t = 0, each recorded at the start of its log interval.
     """
-    _check(controller, config, init_cable, release_time)
+    cond, out = loop_records(conditions, output, options)
+    _check(controller, config, cond.init_cable, cond.release_time)
     dtype = init_state.vel.dtype
-    environment, key_turb0, key_run = run_environment_and_keys(config.model, environment, key, dtype)
-    run = _make_run(params, gains, mission, controller, config, environment, key_run, cable_params, load_schedule,
-                    release_time, batch_axis, dtype)
-    carry0, acc0 = _initial_carry(run, init_state, episodes, init_rotor_speeds, init_cable, key_turb0)
+    environment, key_turb0, key_run = run_environment_and_keys(config.model, cond.environment, cond.key, dtype)
+    run = _make_run(params, gains, mission, controller, config, environment, key_run, cond, batch_axis, dtype)
+    carry0, acc0 = _initial_carry(run, init_state, out.episodes, cond.init_rotor_speeds, cond.init_cable, key_turb0)
 
     def body(outer, x):
-        return _log_step(run, episodes, keep_log, band_deg, outer, x)
+        return _log_step(run, out.episodes, out.keep_log, out.band_deg, outer, x)
 
     if config.checkpoint:
         body = jax.checkpoint(body, prevent_cse=False)
     ((y, _, _, _, status, _), acc), log = jax.lax.scan(body, (carry0, acc0), None,
                                                        length=config.n_steps() // config.log_every)
-    metrics = online_finalize(acc, episodes, band_deg) if episodes is not None else None
+    metrics = online_finalize(acc, out.episodes, out.band_deg) if out.episodes is not None else None
     return RolloutResult(log=log, final_state=from_scalars(y), status=status, metrics=metrics)
 
 
-
 def control_periods(params: Params, gains, mission: Mission, init_state: plant.State, controller: Controller,
-                    config: SimConfig = SimConfig(), *, periods: int = 1, environment: Environment | None = None,
-                    key=None, init_rotor_speeds=None):
+                    config: SimConfig = SimConfig(), conditions: Conditions | None = None, *, periods: int = 1,
+                    **options):
     """The loop as a map of its carry: ``(carry0, advance)``, ``advance(carry)`` the carry ``periods`` control
     periods (``periods * controller.control_every`` physics steps) later -- the closed loop's own steps, for
     linearising the sampled closed loop (:mod:`quadload_jax.stability`).
@@ -338,14 +308,18 @@ def control_periods(params: Params, gains, mission: Mission, init_state: plant.S
     The carry is ``(ScalarState, controller state, last velocity 3-tuple, extras dict, status bits, step
     index)``, its first four holding the loop's continuous state (the extras: rotor speeds with motor
     dynamics, the delay line, the turbulence filters).  A rigid cable only (``config.model.cable``), no load
-    schedule and no release; arguments as :func:`rollout`."""
+    schedule and no release; arguments as :func:`rollout` (of :class:`Conditions`: the environment, the key
+    and the initial rotor speeds)."""
     if config.model.cable != "rigid":
         raise ValueError("control_periods takes a rigid cable (a taut trim)")
-    _check(controller, config, None, None)
+    cond, _ = loop_records(conditions, None, options)
+    if cond.load_schedule is not None or cond.release_time is not None:
+        raise ValueError("control_periods takes no load schedule and no release")
+    _check(controller, config, cond.init_cable, None)
     dtype = init_state.vel.dtype
-    environment, key_turb0, key_run = run_environment_and_keys(config.model, environment, key, dtype)
-    run = _make_run(params, gains, mission, controller, config, environment, key_run, None, None, None, None, dtype)
-    carry0, _ = _initial_carry(run, init_state, None, init_rotor_speeds, None, key_turb0)
+    environment, key_turb0, key_run = run_environment_and_keys(config.model, cond.environment, cond.key, dtype)
+    run = _make_run(params, gains, mission, controller, config, environment, key_run, cond, None, dtype)
+    carry0, _ = _initial_carry(run, init_state, None, cond.init_rotor_speeds, None, key_turb0)
 
     def advance(carry):
         carry, _ = jax.lax.scan(lambda c, x: _control_step(run, c, x), carry, None, length=periods)
@@ -353,5 +327,5 @@ def control_periods(params: Params, gains, mission: Mission, init_state: plant.S
 
     return carry0, advance
 
-simulate = jax.jit(rollout, static_argnames=("controller", "config", "episodes", "keep_log", "band_deg"))
-simulate.__doc__ = """Jitted :func:`rollout` of one run (``controller`` and ``config`` static)."""
+simulate = jax.jit(rollout, static_argnames=("controller", "config", "output", "episodes", "keep_log", "band_deg"))
+simulate.__doc__ = """Jitted :func:`rollout` of one run (``controller``, ``config`` and ``output`` static)."""

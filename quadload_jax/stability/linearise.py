@@ -38,6 +38,7 @@ from ..controllers.common import prepared_gains
 from ..missions.square import square_mission
 from ..model import plant
 from ..model.sensing import suite_steps
+from ..simulation.records import Conditions
 from ..simulation.rollout import control_periods
 
 #: the parameters a sweep may vary (fields of :class:`~quadload_jax.model.params.Params`)
@@ -98,8 +99,8 @@ _STATIC = ("controller", "config", "periods", "frozen")
 def _start_leaves_raw(params, gains, mission, init_state, environment, *, controller, config, periods):
     """The continuous leaves of the loop's carry at its start, and one cycle from such leaves:
     ``cycle(leaves) -> (leaves after the cycle, status bits)``."""
-    carry0, advance = control_periods(params, gains, mission, init_state, controller, config, periods=periods,
-                                      environment=environment)
+    carry0, advance = control_periods(params, gains, mission, init_state, controller, config,
+                                      Conditions(environment=environment), periods=periods)
     leaves, treedef = jax.tree_util.tree_flatten(carry0[:4])
 
     def cycle(ls, step0=None):

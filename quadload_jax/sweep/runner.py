@@ -33,6 +33,7 @@ import numpy as np
 from ..simulation import executables
 from ..model import plant
 from ..simulation.batch import batch_params, broadcast_tree, hover_states, params_axes, run_batch
+from ..simulation.records import Output
 from ..controllers.common import Observation, prepared_gains
 from ..controllers.registry import controller_family, controller_options, get_controller
 from ..controllers.gains_io import dict_to_gains
@@ -297,10 +298,11 @@ class ChunkRunner:
     # -- compile and run -------------------------------------------------------------------------------
     def _static(self) -> dict:
         """``run_batch``'s static options for this runner."""
-        flags = {} if self.ideal else {"batch_environment": self.batch_environment, "batch_key": True}
-        return {"controller": self.ctrl, "config": self.config, "episodes": self.episodes,
-                "keep_log": self.keep_log, "batch_gains": self.batch_gains, "band_deg": self.spec.band_deg,
-                "batch_mission": self.batch_mission, **flags}
+        flags = {"gains": self.batch_gains, "mission": self.batch_mission,
+                 "environment": self.batch_environment and not self.ideal, "key": not self.ideal}
+        return {"controller": self.ctrl, "config": self.config,
+                "output": Output(self.episodes, self.keep_log, self.spec.band_deg),
+                "batched": tuple(name for name, on in flags.items() if on)}
 
     def compile(self, *, shrink: bool = True, store: bool = True) -> float:
         """Compile for the batch shape; with ``shrink``, halve it while the compiled program's memory

@@ -27,6 +27,7 @@ from ..missions.square import mission_duration
 from ..model.cable import DEFAULT_STIFFNESS
 from ..model.params import make_params
 from ..presets import PlantPreset, environment_of, model_of, params_kwargs
+from ..simulation.records import Conditions
 from ..simulation.rollout import SimConfig, log_every_steps
 from ..missions.load_handling import SCENARIO_METRICS, Scenario, scenario_metrics, scenario_setup
 from .spec import plant_from_json, plant_to_json
@@ -108,9 +109,10 @@ def run_duration(sweep: ScenarioSweep) -> float:
 def _scenario_batch(params_b, gains, mission_b, s0_b, c0_b, release_b, environment, keys, cable_params, *,
                     controller, config: SimConfig, batch_release: bool):
     """Rollouts of a chunk and their scenario metrics, tracking error and status (all (B,))."""
-    res = batched_rollout(params_b, gains, mission_b, s0_b, controller, config, keep_log=True, batch_mission=True,
-                          environment=environment, key=keys, batch_key=True, cable_params=cable_params,
-                          init_cable=c0_b, release_time=release_b, batch_release=batch_release)
+    conditions = Conditions(environment=environment, key=keys, cable_params=cable_params, release_time=release_b,
+                            init_cable=c0_b)
+    res = batched_rollout(params_b, gains, mission_b, s0_b, controller, config, conditions,
+                          batched=("mission", "key") + (("release_time",) if batch_release else ()))
 
     def reduce(log, release):
         err = log.ref_pos - log.quad_pos

@@ -27,7 +27,7 @@ from ..model.params import Params
 from ..model.plant import STATUS_FATAL
 from ..simulation.batch import batch_params, batched_rollout, hover_states
 from ..simulation.metrics import episodes as mission_episodes
-from ..simulation.records import SimConfig
+from ..simulation.records import Output, SimConfig
 from .parametrisation import gains_from_theta
 from .problem import cached_controller
 
@@ -81,8 +81,8 @@ class CandidateEvaluator:
         def worst(thetas, base):
             gains = jax.vmap(lambda th: gains_from_theta(controller, base, th, bound, self.names))(thetas)
             gains = jax.tree_util.tree_map(lambda g: jnp.repeat(g, n_m, axis=0), gains)
-            res = batched_rollout(params_b, gains, mission, s0, ctrl, config, episodes=episodes, keep_log=False,
-                                  batch_gains=True)
+            res = batched_rollout(params_b, gains, mission, s0, ctrl, config, output=Output(episodes, False),
+                                  batched=("gains",))
             rms = jnp.hypot(res.metrics["rms_xy_m"], res.metrics["rms_z_m"]).reshape(-1, n_m)
             bad = ((res.status & STATUS_FATAL) != 0).reshape(-1, n_m) | ~jnp.isfinite(rms)
             return jnp.max(jnp.where(bad, jnp.inf, rms), axis=1)

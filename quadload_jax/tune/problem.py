@@ -37,6 +37,7 @@ from ..controllers.registry import REGISTRY, controller_family, controller_optio
 from ..simulation.metrics import Episodes, compute_metrics, episodes as mission_episodes
 from ..missions.square import Mission
 from ..model.params import Params
+from ..simulation.records import Conditions
 from ..simulation.rollout import SimConfig
 from .surrogates import SurrogateWindows, Temperatures, soft_max, surrogate_metrics, windows_for
 from .objectives import smooth_objectives
@@ -169,7 +170,8 @@ def _evaluate(gains, data: _Data, st: _Static):
     """Per-mass surrogates (dict of (B,)), true metrics (dict of (B,)) and status (B,) of ``gains``."""
     spec = st.spec
     res = batched_rollout(data.params_b, gains, data.mission, data.s0_b, st.controller, st.config,
-                          environment=data.environment, key=data.keys, batch_key=data.keys is not None)
+                          Conditions(environment=data.environment, key=data.keys),
+                          batched=("key",) if data.keys is not None else ())
 
     def judge(log, p):
         sur = surrogate_metrics(log, st.windows, p, spec.band_deg, spec.temps)

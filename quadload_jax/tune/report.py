@@ -32,6 +32,7 @@ from ..missions.square import Mission
 from ..missions.library import total_duration
 from ..model.params import Params
 from ..presets import PlantPreset, environment_of, measurement_stds, model_of
+from ..simulation.records import Conditions, Output
 from ..simulation.rollout import SimConfig
 from .optimise import TuneResult
 from .parametrisation import multipliers
@@ -75,8 +76,8 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
         else:
             params_b = batch_params(base_params, load_mass=jnp.asarray(masses, base_params.load_mass.dtype))
             res = run_batch(params_b, gains, mission, hover_states(params_b, mission), ctrl, config,
-                            episodes=mission_episodes(mission, config.duration), keep_log=False, band_deg=band_deg,
-                            environment=env)
+                            Conditions(environment=env), Output(mission_episodes(mission, config.duration), False,
+                                                                band_deg))
         out = {k: np.asarray(res.metrics[k], dtype=float) for k in METRIC_NAMES}
         out["status"] = np.asarray(res.status, dtype=np.int64)
         return _with_rms(out)
@@ -89,8 +90,8 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
                                                                   base_params.load_mass.dtype), **over)
     keys = jnp.stack([jax.random.PRNGKey(x) for x in seeds * n_b])  # mass-major: (mass i, seed j) at i N + j
     res = run_batch(params_b, gains, mission, hover_states(params_b, mission), ctrl, config,
-                    episodes=mission_episodes(mission, config.duration), keep_log=False, band_deg=band_deg,
-                    environment=env, key=keys, batch_key=True)
+                    Conditions(environment=env, key=keys), Output(mission_episodes(mission, config.duration), False,
+                                                                  band_deg), batched=("key",))
     out = {k: np.asarray(res.metrics[k], dtype=float).reshape(n_b, n_s) for k in METRIC_NAMES}
     out["status"] = np.asarray(res.status, dtype=np.int64).reshape(n_b, n_s)
     return _with_rms(out)
