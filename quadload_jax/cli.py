@@ -1,5 +1,6 @@
 """Command-line interface ``quadload``: ``simulate`` (one closed loop), ``sweep`` (batched grids, the paper's
-comparison), ``critical-mass`` (the heaviest flyable load) and ``tune`` (gradient gain tuning).
+comparison), ``critical-mass`` (the heaviest flyable load), ``tune`` (gradient gain tuning) and ``flight``
+(measured flights as ground truth).
 
 Every bad input is refused at the boundary with one line on stderr and exit code 2; outputs are written
 atomically (a temporary file renamed into place), so nothing is half-written.
@@ -9,13 +10,13 @@ from __future__ import annotations
 
 import sys
 
-from .commands import critical_mass, simulate, stability, sweep, tune
+from .commands import critical_mass, flight, simulate, stability, sweep, tune
 from .commands.compile_cache import set_compile_cache
 from .commands.common import CLIError, Parser
 
 #: subcommand -> its module in :mod:`quadload_jax.commands` (``add_parser``, ``run``).
 COMMANDS = {"simulate": simulate, "sweep": sweep, "critical-mass": critical_mass, "tune": tune,
-            "stability": stability}
+            "stability": stability, "flight": flight}
 
 
 def build_parser() -> Parser:

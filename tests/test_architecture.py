@@ -26,7 +26,7 @@ FLOORS = (
     ("model.rotors", "model.integrators", "missions", "missions.square", "missions.library", "missions.polynomial",
      "missions.heading", "missions.spec", "model.wind", "model.turbulence",
      "model.dynamics"),
-    ("model.plant", "model.cable", "model.cable_events", "model.estimator"),
+    ("model.plant", "model.cable", "model.cable_events", "model.estimator", "model.prescribed"),
     ("controllers", "controllers.common", "controllers.condensed", "controllers.kalman", "controllers.laws",
      "controllers.mpc", "controllers.mpc_axes", "controllers.mpc_weights", "controllers.pd", "controllers.qp",
      "controllers.registry", "controllers.smc",
@@ -35,11 +35,11 @@ FLOORS = (
     ("simulation.physics", "simulation.rollout"),
     ("simulation", "presets", "simulation.batch", "io", "plots", "controllers.gains_io", "simulation.executables"),
     ("paper",),
-    ("sweep.*", "critical_mass.*", "tune.*", "stability.*"),
+    ("sweep.*", "critical_mass.*", "tune.*", "stability.*", "flight.*"),
     ("commands.*",),
     ("cli", "bigsweep", "__init__"),  # and every package's __main__
 )
-APPLICATIONS = ("sweep", "critical_mass", "tune", "stability")
+APPLICATIONS = ("sweep", "critical_mass", "tune", "stability", "flight")
 MAX_LINES = 400
 #: functions longer than this (lines, docstring and nested functions included) are split by concern
 MAX_FUNCTION_LINES = 80
