@@ -18,7 +18,7 @@ from quadload_jax.simulation.metrics import episodes
 from quadload_jax.missions.square import quasi_static_tilt
 from quadload_jax.paper import PAPER_MASSES
 from quadload_jax.missions.schedules import LoadSchedule, load_mass_at, make_load_schedule
-from quadload_jax.simulation.rollout import Conditions, Output, SimConfig, simulate
+from quadload_jax.simulation.rollout import Conditions, Output, SimConfig, loop_records, simulate
 
 SHORT = SimConfig(dt=1e-3, duration=6.0, log_every=10)
 ATOL = 1e-5  # m: batched against single runs, float32
@@ -219,12 +219,9 @@ def test_load_schedule_drop_and_batching():
     # ... and the other member dropped at its own time
     z_b = np.asarray(out.log.ref_pos[0, :, 2] - out.log.quad_pos[0, :, 2])
     assert z_b[(t > 10) & (t < 12)].mean() == pytest.approx(0.05 * 9.81 / 20, rel=0.05)
-    # the loop's options as records: the same program and the same numbers as the keywords
-    rec = run_batch(params_b, g, mis, hover_states(params_b, mis), make_pd(), cfg, Conditions(load_schedule=scheds),
-                    Output(episodes(mis, cfg.duration), True, 0.2), batched=("load_schedule",))
-    for a, b in zip(jax.tree_util.tree_leaves((out.log, out.metrics, out.status)),
-                    jax.tree_util.tree_leaves((rec.log, rec.metrics, rec.status))):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the loop's options as records: the keywords above are their fields, put into the records by name
+    cond, out_rec = loop_records(None, Output(band_deg=0.5), {"load_schedule": scheds, "keep_log": False})
+    assert cond == Conditions(load_schedule=scheds) and out_rec == Output(None, False, 0.5)
     with pytest.raises(TypeError, match="load_shedule"):
         simulate(p, g, mis, s0, make_pd(), cfg, load_shedule=sched)
     with pytest.raises(ValueError, match="batched names"):

@@ -28,7 +28,6 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 
 from .dynamics import euler_rates, euler_trig, rotation
 
@@ -56,6 +55,8 @@ def estimator_gains(period: float, pos_std: float, euler_std: float, accel_densi
     Q = accel_density ** 2 * np.array([[T ** 3 / 3.0, T ** 2 / 2.0], [T ** 2 / 2.0, T]])
     H = np.array([[1.0, 0.0]])
     R = np.array([[pos_std ** 2]])
+    import scipy.linalg  # (imported where used: every command imports this module)
+
     P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, R)
     K = P @ H.T / (H @ P @ H.T + R)[0, 0]
     q_att, r_att = gyro_density ** 2 * T, euler_std ** 2
