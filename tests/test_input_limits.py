@@ -6,7 +6,7 @@ One table, one row per (limit class, command): run lengths (--duration, --settle
 and speeds, scenario rates, --latency, tune --horizon, critical-mass holds), physics steps and logged
 samples of a run, the physics step's lower bound, CPU devices, grid sizes, input files (size, waypoints),
 gains as the run's dtype holds them, the lightest load, gain scales, the square mission's reach, waypoint
-time spacing, seeds, release times inside the run.
+time spacing, seeds, release times inside the run, a flight's windows, fit steps and record size.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ from quadload_jax.options import (DT_MIN, MAX_FILE_BYTES, MAX_GRID_RUNS, MAX_LAT
                                   MIN_LOAD_MASS, MIN_TIME_SPACING)
 
 #: Where each command writes (relative to the test's working directory).
-OUT = {"simulate": "run.npz", "sweep": "sw", "scenario": "sw", "tune": "tn", "critical-mass": "cm"}
+OUT = {"simulate": "run.npz", "sweep": "sw", "scenario": "sw", "tune": "tn", "critical-mass": "cm",
+       "flight-fit": "fit.json", "flight": "w.png"}
 
 #: The cheapest valid invocation of each command (the options under test are appended).
 BASE = {
@@ -32,10 +33,13 @@ BASE = {
                  "--no-progress", "--out", OUT["scenario"]],
     "tune": ["tune", "--controller", "pd", "--masses", "0.3", "--steps", "1", "--quiet", "--out", OUT["tune"]],
     "critical-mass": ["critical-mass", "--controllers", "pd", "--no-fig12", "--out", OUT["critical-mass"]],
+    "flight-fit": ["flight", "--out", OUT["flight-fit"]],  # (each case names the flights it fits)
+    "flight": ["flight", "--data", "flight.csv", "--plot", OUT["flight"]],
 }
 
 BIG = 2 * MAX_RUN_TIME
 SIM, SWEEP, SCEN, TUNE, CM = "simulate", "sweep", "scenario", "tune", "critical-mass"
+FLIGHT, FIT = "flight", "flight-fit"
 HYBRID = ["--cable", "hybrid"]
 
 
@@ -120,12 +124,19 @@ def _cases():
     c.append(pytest.param(SCEN, ["--scenario", "release:time=1000"], "inside the 75 s run", id="release-time-scenario"))
     c.append(pytest.param(SCEN, ["--scenario", "release", "--release-times", "10,100"], "--release-times must lie",
                           id="release-times-scenario"))
+    # flights (docs/flight.md): windows, fit steps, the record's size
+    add("flight-window", (FLIGHT,), ["--windows", "500"], "outside [1, 120] s")
+    add("flight-windows-many", (FLIGHT,), ["--windows", "1,2,3,4,5,6,7,8,9"], "more than 8")
+    add("flight-steps", (FIT,), ["--fit", "flight.csv", "--steps", "100000"], "--steps must be in 1..5000")
+    add("flight-device", (FIT,), ["--fit", "/dev/zero"], "more than 64 MB")
     return c
 
 
 def _inputs(d):
     """The input files the table refers to, in the working directory ``d``."""
     (d / "two.csv").write_text("x,y,z\n0,0,1.5\n1,0,1.5\n")
+    (d / "flight.csv").write_text("t,x,y,z,qx,qy,qz,qw,load_x,load_y,load_z\n"
+                                  + "".join(f"{k / 30},0,0,3.5,0,0,0,1,0,0,0.5\n" for k in range(60)))
     (d / "many.csv").write_text("x,y,z\n" + "".join(f"{k % 2},{k // 2},1.5\n" for k in range(MAX_WAYPOINTS + 1)))
     (d / "close.csv").write_text("t,x,y,z\n0,0,0,1.5\n1e-9,0.5,0,1.5\n5,1,0,1.5\n")
     # 2 ms apart in float64, one instant in float32 (its spacing at 1e5 s is 7.8 ms)
@@ -166,6 +177,7 @@ def test_refused_at_validation(command, extra, needle, tmp_path, monkeypatch, ca
                f"within 1e-06 .. 1e+06", f"at least {MIN_LOAD_MASS:g} kg"]),
     ("tune", [f"at most {MAX_RUN_TIME:g}", "2^31", f"at most {MAX_LATENCY:g} s"]),
     ("critical-mass", [f"{DT_MIN:g} ..", f"at most {MAX_RUN_TIME:g}", f"{MAX_GRID_RUNS:.0e}", "2^31"]),
+    ("flight", ["each in [1, 120], at most 8", "1..5000"]),
 ])
 def test_limits_are_in_the_help(command, phrases, capsys):
     with pytest.raises(SystemExit):
