@@ -126,6 +126,12 @@ def latency_periods(latency: float, control_period: float) -> int:
     return int(n)
 
 
+def state_latency(p: PlantPreset) -> float:
+    """How late the state a controller reads is, s: the state sensor's latency; 0 with the ``'mocap-imu'``
+    sensors, whose estimator carries the motion capture's late samples to the present."""
+    return float(p.latency) if p.sensors == "state" else 0.0
+
+
 def is_calm(wind_spec: str) -> bool:
     return wind_spec.strip() == "calm"
 

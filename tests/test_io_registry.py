@@ -108,4 +108,11 @@ def test_variants_differ_from_their_family_only_in_factory_options():
     assert registry.controller_options("mpc-plain", physics_dt=0.002) == {"estimator": "plain", "physics_dt": 0.002}
     with pytest.raises(ValueError, match="unknown controller"):
         registry.controller_family("lqr")
-    assert registry.file_families() == ("pd", "smc", "mpc") and registry.tunable_families() == ("pd", "smc", "mpc")
+    # the state sensor's delay reaches only a controller that predicts over it; the mocap-imu estimator's is its own
+    assert registry.controller_options("mpc-actuated", latency=0.02)["latency"] == 0.02
+    assert "latency" not in registry.controller_options("pd", latency=0.02)
+    from quadload_jax.presets import preset, state_latency
+    assert state_latency(preset("realistic")) == 0.0 and state_latency(preset("realistic")._replace(sensors="state")) == 0.01
+    families = tuple(registry.REGISTRY)
+    assert families[:3] == ("pd", "smc", "mpc") and {"mpc-actuated", "pid-antiswing", "smc-adaptive"} <= set(families)
+    assert registry.file_families() == families and registry.tunable_families() == families

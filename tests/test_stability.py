@@ -93,7 +93,8 @@ def test_the_cli_refuses_the_sign_smc_and_bad_sweeps(capsys):
     assert main(["stability", "--controller", "smc"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "smc-sat" in err[0]
-    for bad in ("load=0.1", "motor-tau=-1,0.1", "motor-tau=x", "load-mass=0,0.1"):
+    for bad in ("load=0.1", "motor-tau=-1,0.1", "motor-tau=x", "load-mass=0,0.1", "latency=0,2",
+                "latency=0,0.0015"):
         assert main(["stability", "--controller", "pd", "--sweep", bad]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
     for bad in (["--cable", "elastic"], ["--wind", "step:1,2,0,0"], ["--plant", "realistic", "--cable-length", "1.6"],
@@ -111,6 +112,18 @@ def test_the_cli_json_of_a_sweep_that_never_crosses(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["critical_value"] is None and len(out["spectral_radius"]) == 2
     assert all(0.99 < r < 1.0 for r in out["spectral_radius"]) and out["cycle_s"] == pytest.approx(1e-3)
+
+
+@pytest.mark.slow
+def test_a_latency_sweep_is_the_loop_built_with_each_latency(capsys):
+    """``--sweep latency``: one loop per latency (its delay line's samples are states), each radius that of the
+    loop built with that latency directly."""
+    assert main(["stability", "--controller", "pd", "--sweep", "latency=0.002", "--json",
+                 "--compile-cache", "off"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    ctrl, gains = get_controller("pd", dtype=jnp.float64)
+    direct = stability(make_params(0.3, dtype=jnp.float64), gains, ctrl, SimConfig(model=PlantModel(latency=2)))
+    assert out["values"] == [0.002] and out["spectral_radius"][0] == pytest.approx(direct.spectral_radius, rel=1e-9)
 
 
 def test_critical_value_interpolates_the_first_crossing():

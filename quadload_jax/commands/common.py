@@ -28,7 +28,7 @@ from ..options import (CPU_DEVICES_PER_CORE, MAX_LOG_SAMPLES, MAX_RUN_TIME, MAX_
                        MIN_LOAD_MASS, REACH_MARGIN, max_cpu_devices, whole_number)
 from ..missions.library import peak_specific_thrust, total_duration
 from ..model.params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
-from ..presets import params_kwargs
+from ..presets import params_kwargs, state_latency
 from ..simulation.rollout import SimConfig, log_every_steps
 from ..sweep.grid import GridError, parse_values
 from .errors import CLIError, Parser, nonnegative_number  # noqa: F401  (re-exported)
@@ -210,17 +210,24 @@ def sim_config(args, duration: float, controller, *, keep_log: bool = False) -> 
     return SimConfig(dt=args.dt, duration=duration, log_every=log_every, model=model)
 
 
+def sensor_delay(args) -> float:
+    """The state sensor's latency of the command's plant options, s (0 with the ``mocap-imu`` sensors or
+    without plant options): what a controller that predicts over its measurement's delay is built for."""
+    return state_latency(plant_preset(args)) if hasattr(args, "plant") else 0.0
+
+
 def build_controller(name: str, *, dt: float, switching: str | None = None, x64: bool = False,
-                     measurement_noise: tuple | None = None):
+                     measurement_noise: tuple | None = None, latency: float | None = None):
     """``(controller, default_gains)`` of a registered name, with the options the command line sets
-    (``measurement_noise``: (position std m, attitude std rad) for an estimator's covariances)."""
+    (``measurement_noise``: (position std m, attitude std rad) for an estimator's covariances; ``latency``:
+    the state sensor's, s, :func:`sensor_delay`)."""
 
     if name not in controller_names():
         raise CLIError(f"unknown controller {name!r}; choose from {', '.join(controller_names())}")
     try:
         return get_controller(name, dtype=jnp.float64 if x64 else jnp.float32,
                               **controller_options(name, physics_dt=dt, switching=switching,
-                                                   measurement_noise=measurement_noise))
+                                                   measurement_noise=measurement_noise, latency=latency))
     except ImportError as e:
         raise CLIError(f"controller {name!r} is not available: {e}") from None
     except ValueError as e:  # a design the options do not allow (the MPC's periods against --dt)

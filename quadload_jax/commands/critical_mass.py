@@ -17,7 +17,7 @@ from ..missions.spec import MISSION_HELP, parse_mission
 from ..missions.library import total_duration
 from ..options import MAX_GRID_RUNS, MAX_RUN_TIME
 from ..stability.limits import with_stability
-from .common import (CLIError, add_realism_args, build_controller, check_liftable, check_load_masses, check_run,
+from .common import (sensor_delay, CLIError, add_realism_args, build_controller, check_liftable, check_load_masses, check_run,
                      finite_float, measurement_noise, names_list, output_dir, plant_model, plant_preset, set_precision,
                      values)
 from .limits import DT_HELP, dt_float
@@ -126,7 +126,8 @@ def _stability_column(args, names, noise, plant):
     """The study's ``stability`` callback: each surface's cells judged by its controller's hover loop, linearised
     with float64 copies of the controllers (:func:`quadload_jax.stability.limits.with_stability`)."""
     with jax.enable_x64(True):
-        copies = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=True, measurement_noise=noise)
+        copies = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=True, measurement_noise=noise,
+                                      latency=sensor_delay(args))
                   for n in names}
 
     def annotate(name, surface):
@@ -186,7 +187,7 @@ def run(args) -> int:
         raise CLIError("--drop-kind release needs a cable that can go slack: --cable hybrid or --cable elastic")
     noise = measurement_noise(args)
     controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
-                                       measurement_noise=noise) for n in names}
+                                       measurement_noise=noise, latency=sensor_delay(args)) for n in names}
     stability = None if args.no_stability else _stability_column(args, names, noise, plant)
     for ctrl, _ in controllers.values():
         plant_model(args, ctrl)  # the latency: a whole number of every controller's periods

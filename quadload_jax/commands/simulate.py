@@ -24,7 +24,7 @@ from ..missions.library import start_point, start_yaw
 from ..missions.load_handling import parse_scenario, scenario_metrics, scenario_setup
 from ..missions.schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from ..options import MAX_FILE_BYTES, MAX_RUN_TIME, MIN_LOAD_MASS
-from .common import (CLIError, add_plant_args, build_controller, check_release_times, check_switching, environment,
+from .common import (sensor_delay, CLIError, add_plant_args, build_controller, check_release_times, check_switching, environment,
                      finite_float, gains_file, load_estimate, measurement_noise, output_file, plant_setup,
                      set_precision, sim_config, plant_name, plant_preset)
 
@@ -159,7 +159,7 @@ def run(args) -> int:
     estimate = load_estimate(args.load_estimate)
     check_switching(args.switching, [args.controller])
     controller, gains = build_controller(args.controller, dt=args.dt, switching=args.switching, x64=args.x64,
-                                         measurement_noise=measurement_noise(args))
+                                         measurement_noise=measurement_noise(args), latency=sensor_delay(args))
     if args.gains:
         gains = gains_file(args.gains, args.controller, gains.load_mass_estimate.dtype)
     schedule_pts, masses = _schedule_points(args, estimate)

@@ -10,6 +10,7 @@ loop's fixed point and its linearisation are those of the noise-free loop).
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 
@@ -18,13 +19,16 @@ from ..presets import environment_of, params_kwargs
 from ..simulation.records import SimConfig
 from ..stability import critical_value, linearisable, stability, sweep
 from ..sweep.grid import parse_values
-from .common import (CLIError, build_controller, check_liftable, check_load_masses, controller_names, grid_call,
+from .common import (sensor_delay, CLIError, build_controller, check_liftable, check_load_masses, controller_names, grid_call,
                      measurement_noise, set_precision)
 from .limits import DT_HELP, dt_float, finite_float
 from .plant_options import add_preset_args, plant_model, plant_preset
 
 #: ``--sweep`` names -> the parameter they vary (:data:`quadload_jax.stability.SWEEPABLE`)
-SWEEP_NAMES = {"motor-tau": "motor_tau", "load-mass": "load_mass", "cable-length": "cable_length"}
+SWEEP_NAMES = {"motor-tau": "motor_tau", "load-mass": "load_mass", "cable-length": "cable_length",
+               "latency": "latency"}
+#: ``--sweep`` names that vary the loop's structure (a delay line's length), not a parameter: one program each
+STRUCTURAL = ("latency",)
 #: the laws a linearisation refuses: they switch discontinuously
 DISCONTINUOUS = ("smc",)
 
@@ -59,6 +63,8 @@ def _sweep_option(text: str | None):
     if len(values) > 200:
         raise CLIError(f"--sweep takes at most 200 values, got {len(values)}")
     key = SWEEP_NAMES[name.strip()]
+    if key == "latency" and max(values) > 1.0:
+        raise CLIError(f"--sweep latency: values must be at most 1 s, got {spec!r}")
     if any(v < 0 for v in values) or (key == "cable_length" and any(v <= 0 for v in values)):
         raise CLIError(f"--sweep {name.strip()}: values must be >= 0 (a cable length > 0), got {spec!r}")
     return key, values
@@ -87,6 +93,17 @@ def _linearised_plant(args, controller, swept, dtype):
     return config, environment, plant
 
 
+def _at_latency(args, params, gains, swept, latency: float, dtype):
+    """:func:`~quadload_jax.stability.stability` of the loop with the measurement ``latency`` (s): the state
+    sensor's, or the motion capture's with ``--sensors mocap-imu`` (its delay line's samples are states); a
+    controller that predicts over the state sensor's delay is built for each."""
+    at = argparse.Namespace(**{**vars(args), "latency": latency})
+    controller, _ = build_controller(args.controller, dt=args.dt, x64=True, measurement_noise=measurement_noise(at),
+                                     latency=sensor_delay(at))
+    config, environment, _ = _linearised_plant(at, controller, swept, dtype)
+    return stability(params, gains, controller, config, START, environment)
+
+
 def run(args) -> int:
     if args.controller in DISCONTINUOUS:
         raise CLIError(f"--controller {args.controller}: its sign switching has no derivative at the trim; "
@@ -97,12 +114,17 @@ def run(args) -> int:
     check_liftable(masses, None)
     dtype = set_precision(True)
     # the controller every other command flies on these options: its estimator's covariances from the sensors' noise
-    controller, gains = build_controller(args.controller, dt=args.dt, x64=True, measurement_noise=measurement_noise(args))
+    controller, gains = build_controller(args.controller, dt=args.dt, x64=True, measurement_noise=measurement_noise(args),
+                                         latency=sensor_delay(args))
     config, environment, plant = _linearised_plant(args, controller, swept, dtype)
     params = make_params(args.load_mass, cable_length=args.cable_length, dtype=dtype, **params_kwargs(plant))
     try:
-        results = [stability(params, gains, controller, config, START, environment)] if swept is None else \
-            sweep(params, gains, controller, config, swept[0], swept[1], START, environment)
+        if swept is None:
+            results = [stability(params, gains, controller, config, START, environment)]
+        elif swept[0] in STRUCTURAL:
+            results = [_at_latency(args, params, gains, swept, v, dtype) for v in swept[1]]
+        else:
+            results = sweep(params, gains, controller, config, swept[0], swept[1], START, environment)
     except ValueError as e:
         raise CLIError(str(e)) from None
     out = {"controller": args.controller, "plant": plant.name, "load_mass_kg": args.load_mass,

@@ -24,7 +24,7 @@ from ..sweep.grid import (SEED, check_gain_fields, check_size, make_grid, parse_
 from ..sweep.store import RESULTS, SEEDS_SUMMARY
 from . import scenario_sweep
 from .limits import whole_int
-from .common import (CLIError, add_plant_args, gains_files, build_controller, check_liftable, check_mission_reach,
+from .common import (sensor_delay, CLIError, add_plant_args, gains_files, build_controller, check_liftable, check_mission_reach,
                      finite_float, grid_call, load_estimate, measurement_noise, names_list, output_dir, plant_model, plant_preset,
                      plant_setup, set_cpu_devices, set_precision, sim_config, thrust_option, values)
 
@@ -131,7 +131,8 @@ def spec_from_args(args) -> SweepSpec:
 
     set_precision(args.x64)
     controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
-                                       measurement_noise=measurement_noise(args)) for n in names}
+                                       measurement_noise=measurement_noise(args), latency=sensor_delay(args))
+                   for n in names}
     for n, (c, _) in controllers.items():
         try:
             plant_model(args, c)  # the latency must be a whole number of every controller's period

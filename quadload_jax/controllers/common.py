@@ -57,6 +57,11 @@ class Controller(NamedTuple):
     #: physics steps after which the controller's schedule repeats (a multiple of ``control_every``: the MPC's
     #: translational period); 0: ``control_every``
     cycle_every: int = 0
+    #: the controller reads the load's horizontal offset (the state's ``cr, cs, dcr, dcs``) from a load sensor:
+    #: with the motion capture and IMU (:class:`~quadload_jax.model.sensing.SensorSuite`) the rollout then samples
+    #: the load by motion capture (:func:`quadload_jax.simulation.sensors.suite_seen`); False: the sensors carry
+    #: no load line and the cable coordinates it sees are the plant's (unread by the paper's controllers)
+    load_sensor: bool = False
 
 
 def prepared_gains(controller: Controller, gains):

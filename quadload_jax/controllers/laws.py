@@ -49,7 +49,7 @@ class ScalarController(NamedTuple):
 VIA_APPLY = ScalarController(init=None, apply=None)
 
 
-def _tilt(obs: ScalarObservation, a, da, mass_model, params, gains, ref, dref):
+def tilt_at_observation(obs: ScalarObservation, a, da, mass_model, params, gains, ref, dref):
     """Eq. 13 and its rate at the observation (:func:`~quadload_jax.controllers.common.tilt_command_with_rate`)."""
     y = obs.state
     droll, dpitch, _ = euler_rates(obs.trig, y.wx, y.wy, y.wz)
@@ -57,7 +57,7 @@ def _tilt(obs: ScalarObservation, a, da, mass_model, params, gains, ref, dref):
                                   ref.yaw, dref.yaw)
 
 
-def _kinematics(obs: ScalarObservation, ref, dref):
+def tracking_errors(obs: ScalarObservation, ref, dref):
     """Position and velocity errors and their rates per axis: (e, de, e_rate, de_rate), 3-tuples each."""
     y = obs.state
     pos, vel = (y.px, y.py, y.pz), (y.vx, y.vy, y.vz)
@@ -68,14 +68,16 @@ def _kinematics(obs: ScalarObservation, ref, dref):
     return e, de, e_rate, de_rate
 
 
-def _attitude_errors(obs: ScalarObservation, euler_d, euler_d_rate):
+def attitude_errors(obs: ScalarObservation, euler_d, euler_d_rate):
+    """``(Euler rates, e, de)`` at the observation: the measured Euler-angle rates (rad/s) and the attitude errors
+    ``euler_d - euler`` (rad) and their rates ``euler_d_rate - rates`` (rad/s), 3-tuples each."""
     y = obs.state
     rates = euler_rates(obs.trig, y.wx, y.wy, y.wz)
     euler = (y.roll, y.pitch, y.yaw)
     return rates, tuple(euler_d[i] - euler[i] for i in range(3)), tuple(euler_d_rate[i] - rates[i] for i in range(3))
 
 
-def _scale(params, ang):
+def torque_inputs(params, ang):
     """Angular accelerations -> (U2, U3, U4): (I_x/l, I_y/l, I_z) times them (Eq. 5)."""
     return (params.inertia[0] / params.arm_length * ang[0], params.inertia[1] / params.arm_length * ang[1],
             params.inertia[2] * ang[2])
@@ -90,16 +92,16 @@ def pd_law(feedforward: bool = True, attitude_rate_ff: bool = True) -> ScalarCon
     def apply(gains, params, ctrl_state, obs: ScalarObservation, ref, dref, dt):
         mass_model = params.quad_mass + gains.load_mass_estimate
         kp, kd = gains.kp_pos, gains.kd_pos
-        e, de, e_rate, de_rate = _kinematics(obs, ref, dref)
+        e, de, e_rate, de_rate = tracking_errors(obs, ref, dref)
         a = tuple(kp[i] * e[i] + kd[i] * de[i] + (ref.acc[i] if feedforward else 0.0) for i in range(3))
         da = tuple(kp[i] * e_rate[i] + kd[i] * de_rate[i] + (dref.acc[i] if feedforward else 0.0) for i in range(3))
-        (u1, phi_d, theta_d), (_, dphi, dtheta) = _tilt(obs, a, da, mass_model, params, gains, ref, dref)
+        (u1, phi_d, theta_d), (_, dphi, dtheta) = tilt_at_observation(obs, a, da, mass_model, params, gains, ref, dref)
         euler_d = (phi_d, theta_d, ref.yaw)
         euler_d_rate = (dphi, dtheta, dref.yaw)
         ff_rate = euler_d_rate if attitude_rate_ff else (0.0, 0.0, 0.0)
-        _, err, derr = _attitude_errors(obs, euler_d, ff_rate)
+        _, err, derr = attitude_errors(obs, euler_d, ff_rate)
         kpa, kda = gains.kp_att, gains.kd_att
-        u234 = _scale(params, tuple(kpa[i] * err[i] + kda[i] * derr[i] for i in range(3)))
+        u234 = torque_inputs(params, tuple(kpa[i] * err[i] + kda[i] * derr[i] for i in range(3)))
         return Inputs(u1, *u234), ctrl_state, {"desired_euler": euler_d, "desired_euler_rate": euler_d_rate}
 
     return ScalarController(init, apply)
@@ -121,7 +123,7 @@ def smc_attitude(params, gains, sw, err, derr, rates, euler_d_acc):
     gyro = gyroscopic(params.inertia, rates)
     s = tuple(derr[i] + lam[i] * err[i] for i in range(3))
     ang = tuple(k[i] * sw(s[i], width[i]) - gyro[i] + euler_d_acc[i] + lam[i] * derr[i] for i in range(3))
-    return _scale(params, ang), s
+    return torque_inputs(params, ang), s
 
 
 #: The SMC's switching laws (:func:`switching_function`).
@@ -152,6 +154,16 @@ def switching_slope(mode: str):
     raise ValueError(f"switching must be one of {SWITCHING_MODES}, got {mode!r}")
 
 
+def filtered_derivative(rate, x_f, dt, tau):
+    """The commanded Euler accelerations as a first-order filtered derivative of the command's analytic rate,
+    the exact ZOH discretisation of s/(tau s + 1): alpha = 1 - exp(-dt/tau), acc = alpha (rate - x_f)/dt,
+    x_f <- x_f + alpha (rate - x_f).  ``rate``, ``x_f``: 3-tuples, rad/s; ``dt``, ``tau``: s.  Returns
+    ``(acc 3-tuple rad/s^2, new x_f 3-tuple)``."""
+    alpha = 1.0 - jnp.exp(-dt / tau)
+    innov = tuple(rate[i] - x_f[i] for i in range(3))
+    return tuple(alpha * innov[i] / dt for i in range(3)), tuple(x_f[i] + alpha * innov[i] for i in range(3))
+
+
 def smc_law(switching: str = "sign", feedforward: bool = True) -> ScalarController:
     """The SMC cascade of :func:`quadload_jax.controllers.smc.make_smc` on scalars; its state is the
     low-pass copy x_f of the commanded Euler rates, a 3-tuple rad/s."""
@@ -163,7 +175,7 @@ def smc_law(switching: str = "sign", feedforward: bool = True) -> ScalarControll
     def apply(gains, params, ctrl_state, obs: ScalarObservation, ref, dref, dt):
         mass_model = params.quad_mass + gains.load_mass_estimate
         k, lam, width = gains.k, gains.lam, gains.boundary_layer
-        e, de, e_rate, de_rate = _kinematics(obs, ref, dref)
+        e, de, e_rate, de_rate = tracking_errors(obs, ref, dref)
         a, da, s_pos = [], [], []
         for i in range(3):
             j = i + 3  # Table 2's order: (phi, theta, psi, x, y, z)
@@ -172,15 +184,11 @@ def smc_law(switching: str = "sign", feedforward: bool = True) -> ScalarControll
             s_pos.append(s)
             a.append(lam[j] * de[i] + k[j] * sw(s, width[j]) + (ref.acc[i] if feedforward else 0.0))
             da.append(lam[j] * de_rate[i] + k[j] * dsw(s, width[j]) * ds + (dref.acc[i] if feedforward else 0.0))
-        (u1, phi_d, theta_d), (_, dphi, dtheta) = _tilt(obs, a, da, mass_model, params, gains, ref, dref)
+        (u1, phi_d, theta_d), (_, dphi, dtheta) = tilt_at_observation(obs, a, da, mass_model, params, gains, ref, dref)
         euler_d = (phi_d, theta_d, ref.yaw)
         euler_d_rate = (dphi, dtheta, dref.yaw)
-        # the commanded Euler accelerations: a first-order filtered derivative of the analytic rate (exact ZOH)
-        alpha = 1.0 - jnp.exp(-dt / gains.rate_filter_tau)
-        innov = tuple(euler_d_rate[i] - ctrl_state[i] for i in range(3))
-        euler_d_acc = tuple(alpha * innov[i] / dt for i in range(3))
-        new_state = tuple(ctrl_state[i] + alpha * innov[i] for i in range(3))
-        rates, err, derr = _attitude_errors(obs, euler_d, euler_d_rate)
+        euler_d_acc, new_state = filtered_derivative(euler_d_rate, ctrl_state, dt, gains.rate_filter_tau)
+        rates, err, derr = attitude_errors(obs, euler_d, euler_d_rate)
         u234, s_att = smc_attitude(params, gains, sw, err, derr, rates, euler_d_acc)
         info = {"desired_euler": euler_d, "desired_euler_rate": euler_d_rate, "desired_euler_acc": euler_d_acc,
                 "surfaces": (*s_att, *s_pos)}

@@ -17,6 +17,9 @@ from typing import Callable, NamedTuple
 import jax.numpy as jnp
 
 from . import mpc, pd, smc
+from . import mpc_actuated
+from . import smc_adaptive
+from . import pid_antiswing
 
 #: Gains fields no scaling or tuning ever touches: the controller's knowledge and its command limits.
 KNOWLEDGE_FIELDS = ("load_mass_estimate", "tilt_limit")
@@ -59,6 +62,8 @@ class ControllerEntry(NamedTuple):
       noise_option: the factory takes the measurement-noise variances ``noise_v`` (position, m^2) and
         ``noise_v_att`` (attitude, rad^2) of its estimator.
       param_sets: named sets of tunable parameters (``--params full``).
+      latency_option: the factory takes ``latency`` (s): how late the state it reads is (the state sensor's
+        delay), to predict the state forward over it.
     """
 
     family: str
@@ -72,6 +77,7 @@ class ControllerEntry(NamedTuple):
     switching_option: bool = False
     noise_option: bool = False
     param_sets: dict = {}
+    latency_option: bool = False
 
 
 REGISTRY = {
@@ -143,6 +149,74 @@ REGISTRY = {
         ),
         param_sets={"full": ("s_tilt", "s_thrust", "s_att", "s_yaw", "w_dist_xy", "w_dist_z")},
     ),
+    "mpc-actuated": ControllerEntry(
+        family="mpc-actuated", factory=mpc_actuated.make_mpc_actuated,
+        default_gains=mpc_actuated.mpc_actuated_gains, gains_type=mpc_actuated.ActuatedMPCGains,
+        file_fields={
+            "y_pos": ((3,), "pos"), "y_vel": ((3,), "nonneg"), "s_move": ((3,), "pos"), "kp_att": ((3,), "pos"),
+            "kd_att": ((3,), "pos"), "load_mass_estimate": ((), "nonneg"), "tilt_limit": ((), "pos"),
+            "thrust_margin": ((), "fraction"), "thrust_min": ((), "fraction"), "disturbance_cov_scale": ((3,), "pos"),
+        },
+        scalable=("y_pos", "y_vel"), physics_dt_option=True, latency_option=True,
+        # per axis only the ratios S / Y_p and Y_v / Y_p shape the QP's solution: the move and velocity weights
+        # are tuned against Y_p = 1
+        tunable=(
+            TunableParameter("s_xy", "s_move", (0, 1)),
+            TunableParameter("s_z", "s_move", (2,), altitude=True),
+            TunableParameter("y_vel_xy", "y_vel", (0, 1)),
+            TunableParameter("y_vel_z", "y_vel", (2,), altitude=True),
+            TunableParameter("w_dist_xy", "disturbance_cov_scale", (0, 1)),
+            TunableParameter("w_dist_z", "disturbance_cov_scale", (2,), altitude=True),
+            TunableParameter("kp_att", "kp_att", (0, 1), default=False),
+            TunableParameter("kd_att", "kd_att", (0, 1), default=False),
+        ),
+    ),
+    "smc-adaptive": ControllerEntry(
+        family="smc-adaptive", factory=smc_adaptive.make_smc_adaptive, default_gains=smc_adaptive.smc_adaptive_gains,
+        gains_type=smc_adaptive.AdaptiveSMCGains,
+        file_fields={
+            "k": ((6,), "pos"), "lam": ((6,), "pos"), "boundary_layer": ((6,), "pos"), "lam_i": ((3,), "nonneg"),
+            "integral_limit": ((3,), "pos"), "adapt_gain": ((), "nonneg"), "adapt_dead_zone": ((), "nonneg"),
+            "load_mass_estimate": ((), "nonneg"), "tilt_limit": ((), "pos"), "rate_filter_tau": ((), "nonneg"),
+        },
+        scalable=("k", "lam"),
+        # k enters inside the boundary layer only as k / Phi (as the SMC's): tuned as the loops' lam and k
+        tunable=(
+            TunableParameter("k_att", "k", (0, 1)),
+            TunableParameter("lam_att", "lam", (0, 1)),
+            TunableParameter("k_xy", "k", (3, 4)),
+            TunableParameter("lam_xy", "lam", (3, 4)),
+            TunableParameter("lam_i_xy", "lam_i", (0, 1)),
+            TunableParameter("k_z", "k", (5,), altitude=True),
+            TunableParameter("lam_z", "lam", (5,), altitude=True),
+            TunableParameter("lam_i_z", "lam_i", (2,), altitude=True),
+        ),
+        switching_option=True,
+    ),
+    "pid-antiswing": ControllerEntry(
+        family="pid-antiswing", factory=pid_antiswing.make_pid_antiswing,
+        default_gains=pid_antiswing.pid_antiswing_gains, gains_type=pid_antiswing.PIDAntiSwingGains,
+        file_fields={
+            "kp_pos": ((3,), "pos"), "kd_pos": ((3,), "pos"), "ki_pos": ((3,), "nonneg"),
+            "integral_limit": ((3,), "nonneg"), "kp_att": ((3,), "pos"), "kd_att": ((3,), "pos"),
+            "kp_swing": ((2,), "nonneg"), "kd_swing": ((2,), "nonneg"), "observer_gain": ((2,), "nonneg"),
+            "observer_damping": ((), "nonneg"), "swing_reference": ((), "nonneg"),
+            "load_mass_estimate": ((), "nonneg"), "tilt_limit": ((), "pos"),
+        },
+        scalable=("kp_pos", "kd_pos", "ki_pos", "kp_att", "kd_att", "kp_swing", "kd_swing"),
+        tunable=(
+            TunableParameter("kp_xy", "kp_pos", (0, 1)),
+            TunableParameter("kp_z", "kp_pos", (2,), altitude=True),
+            TunableParameter("kd_xy", "kd_pos", (0, 1)),
+            TunableParameter("kd_z", "kd_pos", (2,), altitude=True),
+            TunableParameter("ki_xy", "ki_pos", (0, 1), default=False),
+            TunableParameter("ki_z", "ki_pos", (2,), altitude=True),
+            TunableParameter("kp_att", "kp_att", (0, 1)),
+            TunableParameter("kd_att", "kd_att", (0, 1)),
+            TunableParameter("kp_swing", "kp_swing", (0, 1)),
+            TunableParameter("kd_swing", "kd_swing", (0, 1)),
+        ),
+    ),
 }
 
 #: name -> (family, factory options): the families under their own names, and the variants.
@@ -153,6 +227,10 @@ NAMES = {
     "smc-sat": ("smc", {"switching": "sat"}),
     "smc-tanh": ("smc", {"switching": "tanh"}),
     "mpc-plain": ("mpc", {"estimator": "plain"}),
+    "mpc-actuated": ("mpc-actuated", {}),
+    "smc-adaptive": ("smc-adaptive", {}),
+    "pid-antiswing": ("pid-antiswing", {}),
+    "pid-antiswing-observer": ("pid-antiswing", {"swing": "observer"}),
 }
 
 
@@ -180,11 +258,12 @@ def takes_switching(name: str) -> bool:
 
 
 def controller_options(name: str, *, physics_dt: float | None = None, switching: str | None = None,
-                       measurement_noise: tuple | None = None) -> dict:
+                       measurement_noise: tuple | None = None, latency: float | None = None) -> dict:
     """Factory options of ``name``: its variant's, plus ``physics_dt`` where the family takes it,
-    ``switching`` where :func:`takes_switching`, and where the family has an estimator the measurement
+    ``switching`` where :func:`takes_switching`, where the family has an estimator the measurement
     noise ``(position std m, attitude std rad)`` as its measurement covariances (a zero std keeps the
-    estimator's default)."""
+    estimator's default), and where it predicts over its measurement's delay the state sensor's ``latency``
+    (s; :func:`quadload_jax.presets.state_latency`; 0 keeps the factory's default)."""
     family = controller_family(name)
     opts = dict(NAMES[name][1])
     if physics_dt is not None and REGISTRY[family].physics_dt_option:
@@ -197,6 +276,8 @@ def controller_options(name: str, *, physics_dt: float | None = None, switching:
             opts["noise_v_att"] = float(att_std) ** 2
     if switching is not None and takes_switching(name):
         opts["switching"] = switching
+    if latency and REGISTRY[family].latency_option:
+        opts["latency"] = float(latency)
     return opts
 
 

@@ -16,7 +16,10 @@ motion-capture system samples the vehicle's position and attitude at ``mocap_hz`
 ``imu_hz`` (white noise of ``rate_std``/``accel_std`` per sample, ``imu_latency`` s late), on the physics
 step's clock whatever the controller's period; :mod:`quadload_jax.model.estimator` turns the two streams into
 the state every controller reads.  The draws are keyed by the physics step, so two controllers flown over the
-same motion see the same sensor noise.
+same motion see the same sensor noise.  A controller that reads the load (``Controller.load_sensor``) also
+gets the load's motion capture: its horizontal offset from below the attachment point sampled with the
+vehicle's samples, as late, with the same position noise (:func:`load_sample`;
+:mod:`quadload_jax.simulation.sensors`).
 """
 
 from __future__ import annotations
@@ -234,6 +237,17 @@ def mocap_sample(sensing: Sensing | None, y: ScalarState, key: tuple | None):
     if key is None:
         return pos, att
     return _noisy(key, ((pos, sensing.pos_std), (att, sensing.euler_std)))
+
+
+def load_sample(sensing: Sensing | None, y: ScalarState, key: tuple | None):
+    """A motion-capture sample of the load (a marker on it, as on slung-load rigs): the load's horizontal offset
+    ``(r, s)`` from below the attachment point, world frame, m, with white normal noise of ``pos_std[0]`` and
+    ``pos_std[1]`` per sample (the motion capture's position noise); ``key`` a word pair, used once (None: no
+    noise, and ``sensing`` is not read)."""
+    if key is None:
+        return y.cr, y.cs
+    n = draws.normal(key, 2, y.cr.dtype)
+    return y.cr + sensing.pos_std[0] * n[0], y.cs + sensing.pos_std[1] * n[1]
 
 
 def imu_sample(sensing: Sensing | None, y: ScalarState, accel: tuple, gravity, key: tuple | None):

@@ -7,6 +7,13 @@ motion capture's, and the history of estimates an innovation is compared with.  
 indexed by the (unbatched) step index, so only its slot is read and written; the motion capture's noise is
 drawn only at its sample steps (a ``lax.cond`` on the step index, the same for every member of a batch).
 The draws are keyed by the physics step: ``fold_in(run key, n)`` then 2 (IMU) or 3 (motion capture).
+
+For a controller that reads the load (``Controller.load_sensor``, a static flag: every other controller's
+program is the same as without it) the motion capture also tracks the load: ``ex["est"]["load"]`` holds the
+newest delivered sample of its horizontal offset (r, s) from below the attachment point and the difference of
+the last two as its rate (dr, ds) ``= (sample_k - sample_{k-1}) mocap_hz``, the samples taken with the
+vehicle's, as late (their own delay line), with the position noise drawn from a fourth stream,
+``fold_in(step key, 4)``, so the other streams' draws do not change.
 """
 
 from __future__ import annotations
@@ -17,7 +24,8 @@ import jax.numpy as jnp
 from ..model import draws
 from ..model.dynamics import ScalarState
 from ..model.estimator import Estimate, correct, predict, world_acceleration
-from ..model.sensing import delay_init, delay_swap, imu_sample, mocap_sample, mocap_sampled, suite_steps
+from ..model.sensing import delay_init, delay_swap, imu_sample, load_sample, mocap_sample, mocap_sampled, \
+    suite_steps
 
 
 def steps_of(run):
@@ -53,6 +61,10 @@ def suite_init(run, y0: ScalarState) -> dict:
         est["mocap_line"] = delay_init((x0.pos, x0.euler), st.mocap_delay)
     if st.lag:
         est["hist"] = delay_init((x0.pos, x0.euler), st.lag)
+    if run.controller.load_sensor:
+        est["load"] = (y0.cr, y0.cs, y0.dcr, y0.dcs)
+        if st.mocap_delay:
+            est["load_line"] = delay_init((y0.cr, y0.cs), st.mocap_delay)
     return est
 
 
@@ -69,6 +81,25 @@ def _imu_update(run, y: ScalarState, est: dict, n, key) -> dict:
         est = dict(est, imu_line=line)
     x = predict(est["x"], sample[0], sample[1], run.params.gravity, dt)
     return dict(est, x=x, imu=sample, v_imu=(y.vx, y.vy, y.vz))
+
+
+def _load_update(run, y: ScalarState, est: dict, n, key, valid) -> dict:
+    """The load's motion capture at step ``n``: sample the offset at the sample steps (noise from stream 4),
+    deliver the sample ``mocap_latency`` old, and where one is delivered (``valid``) hold it and its difference
+    rate."""
+    st, sensing = steps_of(run), _sensing(run)
+    if run.model.sensing:  # noise drawn only at the sample steps
+        sample = jax.lax.cond(mocap_sampled(st, n), lambda: load_sample(sensing, y, _stream(key, 4)),
+                              lambda: load_sample(sensing, y, None))
+    else:
+        sample = load_sample(sensing, y, None)
+    if st.mocap_delay:
+        sample, line = delay_swap(est["load_line"], sample, n % st.mocap_delay)
+        est = dict(est, load_line=line)
+    r, s, _, _ = est["load"]
+    rate = run.model.sensors.mocap_hz
+    new = (sample[0], sample[1], (sample[0] - r) * rate, (sample[1] - s) * rate)
+    return dict(est, load=tuple(jnp.where(valid, a, b) for a, b in zip(new, est["load"])))
 
 
 def suite_step(run, y: ScalarState, ex: dict, n) -> dict:
@@ -90,6 +121,8 @@ def suite_step(run, y: ScalarState, ex: dict, n) -> dict:
     if st.mocap_delay:
         sample, line = delay_swap(est["mocap_line"], sample, n % st.mocap_delay)
         est = dict(est, mocap_line=line)
+    if run.controller.load_sensor:
+        est = _load_update(run, y, est, n, key, valid)
     x = est["x"]
     then = (x.pos, x.euler)
     if st.lag:
@@ -106,9 +139,11 @@ def suite_step(run, y: ScalarState, ex: dict, n) -> dict:
 
 def suite_seen(run, y: ScalarState, ex: dict):
     """What the controller reads: ``(ScalarState, world acceleration 3-tuple)`` -- the estimated position,
-    velocity and attitude, the newest delivered gyro sample as body rates (the cable as it is: no controller of
-    the paper measures it)."""
+    velocity and attitude, the newest delivered gyro sample as body rates, and the cable: for a controller with
+    ``load_sensor`` the load's newest delivered motion-capture sample and its difference rate, else the cable
+    as it is (no controller of the paper measures it)."""
     est = ex["est"]
     x, (gyro, force) = est["x"], est["imu"]
-    seen = ScalarState(*x.pos, *x.vel, *x.euler, *gyro, y.cr, y.cs, y.dcr, y.dcs)
+    cable = est["load"] if run.controller.load_sensor else (y.cr, y.cs, y.dcr, y.dcs)
+    seen = ScalarState(*x.pos, *x.vel, *x.euler, *gyro, *cable)
     return seen, world_acceleration(x, force, run.params.gravity)

@@ -44,7 +44,7 @@ from ..missions.library import mission_reference, peak_acceleration, scale_missi
 from ..paper import result_fields
 from ..model.params import Params, make_params, max_total_thrust, rotor_speed_for_thrust
 from ..model.sensing import suite_steps
-from ..presets import environment_of, model_of, params_kwargs
+from ..presets import environment_of, model_of, params_kwargs, state_latency
 from ..simulation.rollout import SimConfig
 from ..model.sensing import scale_noise
 from ..model.wind import with_mean_speed
@@ -111,7 +111,7 @@ class ChunkRunner:
         noise = spec.noise_base() if NOISE_SCALE in names else dict(preset.noise)
         # The MPC's sample times are multiples of the physics step: it is built for the spec's dt; its
         # estimator's measurement covariances are set from the noise of a noise scale of 1.
-        self.options = {**controller_options(controller, physics_dt=spec.dt,
+        self.options = {**controller_options(controller, physics_dt=spec.dt, latency=state_latency(preset),
                                              measurement_noise=(noise["pos_std"], noise["euler_std"])),
                         **spec.controller_options.get(controller, {})}
         self.ctrl, self.gains = get_controller(controller, dtype=self.dtype, **self.options)

@@ -26,7 +26,7 @@ from ..controllers.gains_io import dict_to_gains
 from ..missions.square import mission_duration
 from ..model.cable import DEFAULT_STIFFNESS
 from ..model.params import make_params
-from ..presets import PlantPreset, environment_of, model_of, params_kwargs
+from ..presets import PlantPreset, environment_of, model_of, params_kwargs, state_latency
 from ..simulation.records import Conditions
 from ..simulation.rollout import SimConfig, log_every_steps
 from ..missions.load_handling import SCENARIO_METRICS, Scenario, scenario_metrics, scenario_setup
@@ -131,7 +131,8 @@ def controller_setup(sweep: ScenarioSweep, controller: str):
     Controller is a static argument of the jitted call, and a rebuilt one may compile again."""
     dtype = jnp.float64 if sweep.x64 else jnp.float32
     opts = controller_options(controller, physics_dt=sweep.dt,
-                              measurement_noise=(sweep.plant.noise["pos_std"], sweep.plant.noise["euler_std"]))
+                              measurement_noise=(sweep.plant.noise["pos_std"], sweep.plant.noise["euler_std"]),
+                              latency=state_latency(sweep.plant))
     ctrl, gains = get_controller(controller, dtype=dtype, **opts)
     fields = (sweep.gains or {}).get(controller_family(controller))
     if fields:

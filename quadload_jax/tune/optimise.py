@@ -21,7 +21,8 @@ from ..missions.square import Mission, square_mission
 from ..missions.library import total_duration
 from ..paper import PAPER_MASSES
 from ..model.params import Params, make_params
-from ..presets import PlantPreset, environment_of, is_stochastic, measurement_stds, model_of, params_kwargs
+from ..presets import (PlantPreset, environment_of, is_stochastic, measurement_stds, model_of, params_kwargs,
+                       state_latency)
 from ..simulation.rollout import SimConfig
 from .surrogates import Temperatures
 from .parametrisation import multipliers
@@ -255,7 +256,8 @@ def _setup(controller, masses, objectives, weights, robust, seed, horizon, base_
                     robust_temperature=float(robust_temperature), bound=float(bound),
                     rho_tilt=float(rho_tilt), rho_sat=float(rho_sat), band_deg=float(band_deg),
                     temps=temps, switching=switching, params=tuple(params or ()),
-                    measurement_noise=() if plant is None else measurement_stds(plant))
+                    measurement_noise=() if plant is None else measurement_stds(plant),
+                    latency=0.0 if plant is None else state_latency(plant))
     check_spec(spec)
     environment = keys = None
     seeds = ()

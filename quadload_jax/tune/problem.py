@@ -79,6 +79,8 @@ class TuneSpec(NamedTuple):
     #: (position std m, attitude std rad) of the plant's sensors, for an estimator's covariances; () = the
     #: estimator's defaults (the paper's plant)
     measurement_noise: tuple = ()
+    #: the state sensor's latency, s, for a controller that predicts over it (0: none, or the mocap-imu sensors)
+    latency: float = 0.0
 
     def tuned(self) -> tuple:
         """The tuned parameter names (theta's entries, in order; set names such as 'full' expanded)."""
@@ -126,20 +128,25 @@ def check_spec(spec: TuneSpec) -> None:
             raise ValueError(f"{name} must be finite and >= 0, got {v}")
 
 
-def cached_controller(name: str, switching: str = "sat", measurement_noise: tuple | None = None):
+def cached_controller(name: str, switching: str = "sat", measurement_noise: tuple | None = None,
+                      latency: float = 0.0):
     """The controller object for ``name`` (with ``switching`` where the family takes it, and an estimator's
     measurement covariances from ``measurement_noise``, (position std m, attitude std rad), as
     ``simulate`` and ``sweep`` build it for a noisy plant), cached: the same object on every call, so that
-    compiled code (it is a jit static argument) is reused across problems and evaluations."""
+    compiled code (it is a jit static argument) is reused across problems and evaluations.  ``latency``: the
+    state sensor's, s, for a family that predicts over it (``ControllerEntry.latency_option``)."""
     if measurement_noise is not None and not REGISTRY[controller_family(name)].noise_option:
         measurement_noise = None  # one object per controller that has no estimator
-    return _controller(name, switching, None if measurement_noise is None else tuple(measurement_noise))
+    if not REGISTRY[controller_family(name)].latency_option:
+        latency = 0.0
+    return _controller(name, switching, None if measurement_noise is None else tuple(measurement_noise),
+                       float(latency))
 
 
 @functools.lru_cache(maxsize=None)
-def _controller(name: str, switching: str, measurement_noise: tuple | None):
+def _controller(name: str, switching: str, measurement_noise: tuple | None, latency: float = 0.0):
     ctrl, _ = get_controller(name, **controller_options(name, switching=switching,
-                                                        measurement_noise=measurement_noise))
+                                                        measurement_noise=measurement_noise, latency=latency))
     return ctrl
 
 
@@ -259,7 +266,8 @@ class Problem:
         check_spec(spec)
         self.spec = spec
         self.dtype = base_params.load_mass.dtype
-        self.controller = cached_controller(spec.controller, spec.switching, spec.measurement_noise or None)
+        self.controller = cached_controller(spec.controller, spec.switching, spec.measurement_noise or None,
+                                            spec.latency)
         _, table2 = get_controller(spec.controller, dtype=self.dtype)
         self.base_gains = table2 if base_gains is None else base_gains
         self.masses = tuple(float(m) for m in masses)

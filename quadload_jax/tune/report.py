@@ -31,7 +31,7 @@ from ..simulation.metrics import METRIC_NAMES, episodes as mission_episodes
 from ..missions.square import Mission
 from ..missions.library import total_duration
 from ..model.params import Params
-from ..presets import PlantPreset, environment_of, measurement_stds, model_of
+from ..presets import PlantPreset, environment_of, measurement_stds, model_of, state_latency
 from ..simulation.records import Conditions, Output
 from ..simulation.rollout import SimConfig
 from .optimise import TuneResult
@@ -64,7 +64,8 @@ def evaluate_gains(controller: str, gains, masses, base_params: Params, mission:
     """
     if randomise and seeds is None:
         raise ValueError("a randomised plant is judged over seeds: give seeds")
-    ctrl = cached_controller(controller, switching, None if plant is None else measurement_stds(plant))
+    ctrl = cached_controller(controller, switching, None if plant is None else measurement_stds(plant),
+                             0.0 if plant is None else state_latency(plant))
     if config is None:
         model = SimConfig().model if plant is None else model_of(plant, ctrl.control_every * 1e-3)
         config = SimConfig(duration=total_duration(mission), model=model)
