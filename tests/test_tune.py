@@ -187,7 +187,7 @@ def test_default_parameters():
     np.testing.assert_allclose(np.asarray(g.kp_att / base.kp_att), [1 / up, 1 / up, 1], rtol=1e-6)
     with pytest.raises(ValueError, match="unknown pd parameter"):
         T.gains_from_theta("pd", base, jnp.zeros(1), 10.0, names=("k_att",))
-    with pytest.raises(ValueError, match="tuning supports the controllers pd, smc, mpc, not 'lqr'"):
+    with pytest.raises(ValueError, match="tuning supports the controllers pd, smc, mpc, mpc-actuated, smc-adaptive, pid-antiswing, not 'lqr'"):
         T.parameter_names("lqr")
 
 
@@ -413,7 +413,8 @@ def test_python_m_quadload_jax_tune_is_the_command(tmp_path):
                            str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.strip().splitlines() == [
-        "quadload: error: --controller must be one of pd, smc, mpc for tuning, got 'lqr'"]
+        "quadload: error: --controller must be one of pd, smc, mpc, mpc-actuated, smc-adaptive, pid-antiswing for tuning, "
+        "got 'lqr'"]
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -12,6 +12,10 @@ from ..model.plant import State
 from ..numerics import arcsin, computed_once, sincos
 
 
+#: Eq. 13's floor on U1, a fraction of the model weight m g: the angles stay defined when the demand asks for free fall
+THRUST_FLOOR = 0.1
+
+
 class Observation(NamedTuple):
     """What a controller measures at a control instant.
 
@@ -106,7 +110,7 @@ def tilt_command_with_rate(a, da, trig: dynamics.Trig, roll_rate, pitch_rate, ma
     u1_raw = mass_model * (gravity + a[2]) / tilt
     dtilt = -(t.sf * roll_rate * t.ct + t.cf * t.st * pitch_rate)  # d(cos phi cos theta)/dt
     du1_raw = mass_model * (da[2] / tilt - (gravity + a[2]) * dtilt / tilt**2)
-    floor = 0.1 * mass_model * gravity
+    floor = THRUST_FLOOR * mass_model * gravity
     u1, du1 = computed_once((jnp.maximum(u1_raw, floor), jnp.where(u1_raw > floor, du1_raw, 0.0)))
     smax = jnp.sin(tilt_limit)
     v = -mass_model * ay / u1

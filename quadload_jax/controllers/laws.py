@@ -164,6 +164,22 @@ def filtered_derivative(rate, x_f, dt, tau):
     return tuple(alpha * innov[i] / dt for i in range(3)), tuple(x_f[i] + alpha * innov[i] for i in range(3))
 
 
+def smc_inner_loop(obs: ScalarObservation, a, da, mass_model, x_f, params, gains, sw, ref, dref, dt):
+    """The SMC cascade below its position level: Eq. 13 on the desired world acceleration ``a`` (m/s^2) and its
+    rate ``da`` for the mass ``mass_model`` (kg), the commanded Euler accelerations by
+    :func:`filtered_derivative` of the command's rate (filter state ``x_f``), and the corrected Eq. 12
+    (:func:`smc_attitude`).  Returns ``(Inputs, attitude surfaces 3-tuple, new x_f, info)`` with ``info`` the
+    ``desired_euler``, ``desired_euler_rate`` and ``desired_euler_acc`` 3-tuples."""
+    (u1, phi_d, theta_d), (_, dphi, dtheta) = tilt_at_observation(obs, a, da, mass_model, params, gains, ref, dref)
+    euler_d = (phi_d, theta_d, ref.yaw)
+    euler_d_rate = (dphi, dtheta, dref.yaw)
+    euler_d_acc, new_xf = filtered_derivative(euler_d_rate, x_f, dt, gains.rate_filter_tau)
+    rates, err, derr = attitude_errors(obs, euler_d, euler_d_rate)
+    u234, s_att = smc_attitude(params, gains, sw, err, derr, rates, euler_d_acc)
+    info = {"desired_euler": euler_d, "desired_euler_rate": euler_d_rate, "desired_euler_acc": euler_d_acc}
+    return Inputs(u1, *u234), s_att, new_xf, info
+
+
 def smc_law(switching: str = "sign", feedforward: bool = True) -> ScalarController:
     """The SMC cascade of :func:`quadload_jax.controllers.smc.make_smc` on scalars; its state is the
     low-pass copy x_f of the commanded Euler rates, a 3-tuple rad/s."""
@@ -184,15 +200,9 @@ def smc_law(switching: str = "sign", feedforward: bool = True) -> ScalarControll
             s_pos.append(s)
             a.append(lam[j] * de[i] + k[j] * sw(s, width[j]) + (ref.acc[i] if feedforward else 0.0))
             da.append(lam[j] * de_rate[i] + k[j] * dsw(s, width[j]) * ds + (dref.acc[i] if feedforward else 0.0))
-        (u1, phi_d, theta_d), (_, dphi, dtheta) = tilt_at_observation(obs, a, da, mass_model, params, gains, ref, dref)
-        euler_d = (phi_d, theta_d, ref.yaw)
-        euler_d_rate = (dphi, dtheta, dref.yaw)
-        euler_d_acc, new_state = filtered_derivative(euler_d_rate, ctrl_state, dt, gains.rate_filter_tau)
-        rates, err, derr = attitude_errors(obs, euler_d, euler_d_rate)
-        u234, s_att = smc_attitude(params, gains, sw, err, derr, rates, euler_d_acc)
-        info = {"desired_euler": euler_d, "desired_euler_rate": euler_d_rate, "desired_euler_acc": euler_d_acc,
-                "surfaces": (*s_att, *s_pos)}
-        return Inputs(u1, *u234), new_state, info
+        u, s_att, new_state, info = smc_inner_loop(obs, a, da, mass_model, ctrl_state, params, gains, sw, ref, dref,
+                                                   dt)
+        return u, new_state, dict(info, surfaces=(*s_att, *s_pos))
 
     return ScalarController(init, apply)
 

@@ -65,7 +65,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ..model.dynamics import Inputs
-from .common import Controller
+from ..model.params import max_total_thrust
+from .common import THRUST_FLOOR, Controller
 from .laws import ScalarController, ScalarObservation, attitude_errors, tilt_at_observation, torque_inputs, \
     tracking_errors, vector_controller
 
@@ -158,8 +159,8 @@ def swing_estimate(gains, params, est, measured, accel, dt, corrected: bool):
 def integrate(gains, params, integral, e, u1, angles, mass_model, dt):
     """The integral action one step later: ``I + K_i e dt`` clipped to ``integral_limit``, held (conditional
     integration) for z while U1 saturates in the error's direction, for x and y while a tilt is clipped."""
-    u1_max = 4.0 * params.thrust_coeff * params.rotor_speed_max ** 2
-    floor = 0.1 * mass_model * params.gravity
+    u1_max = max_total_thrust(params)
+    floor = THRUST_FLOOR * mass_model * params.gravity
     hold_z = ((u1 >= u1_max) & (e[2] > 0.0)) | ((u1 <= floor * (1.0 + 1e-6)) & (e[2] < 0.0))
     lim = gains.tilt_limit * (1.0 - 1e-6)
     hold_xy = (jnp.abs(angles[0]) >= lim) | (jnp.abs(angles[1]) >= lim)

@@ -71,11 +71,10 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..model.dynamics import Inputs
 from ..model.params import max_total_thrust
 from .common import Controller
-from .laws import (ScalarController, ScalarObservation, attitude_errors, filtered_derivative, smc_attitude,
-                   switching_function, switching_slope, tilt_at_observation, tracking_errors, vector_controller)
+from .laws import (ScalarController, ScalarObservation, smc_inner_loop, switching_function, switching_slope,
+                   tracking_errors, vector_controller)
 
 
 class AdaptiveSMCGains(NamedTuple):
@@ -227,16 +226,10 @@ def smc_adaptive_law(switching: str = "sat", feedforward: bool = True) -> Scalar
     def apply(gains, params, ctrl_state, obs: ScalarObservation, ref, dref, dt):
         x_f, integrals, m_hat = _split_state(gains, params, ctrl_state)
         a, da, s_pos, e = position_demand(gains, obs, ref, dref, integrals, sw, dsw, feedforward)
-        (u1, phi_d, theta_d), (_, dphi, dtheta) = tilt_at_observation(obs, a, da, m_hat, params, gains, ref, dref)
-        euler_d = (phi_d, theta_d, ref.yaw)
-        euler_d_rate = (dphi, dtheta, dref.yaw)
-        euler_d_acc, new_xf = filtered_derivative(euler_d_rate, x_f, dt, gains.rate_filter_tau)
-        rates, err, derr = attitude_errors(obs, euler_d, euler_d_rate)
-        u234, s_att = smc_attitude(params, gains, sw, err, derr, rates, euler_d_acc)
-        new_i, new_m = adapted(gains, params, integrals, m_hat, e, s_pos[2], a[2], u1, dt)
-        info = {"desired_euler": euler_d, "desired_euler_rate": euler_d_rate, "desired_euler_acc": euler_d_acc,
-                "surfaces": (*s_att, *s_pos), "integral": integrals, "mass_estimate": m_hat}
-        return Inputs(u1, *u234), (*new_xf, *new_i, new_m), info
+        u, s_att, new_xf, info = smc_inner_loop(obs, a, da, m_hat, x_f, params, gains, sw, ref, dref, dt)
+        new_i, new_m = adapted(gains, params, integrals, m_hat, e, s_pos[2], a[2], u[0], dt)
+        info = dict(info, surfaces=(*s_att, *s_pos), integral=integrals, mass_estimate=m_hat)
+        return u, (*new_xf, *new_i, new_m), info
 
     return ScalarController(init, apply)
 
