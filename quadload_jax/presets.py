@@ -25,6 +25,10 @@ docs/model.md):
   :mod:`quadload_jax.model.cable_events`) and a ground at z = 0 (a vehicle that reaches it has crashed: fatal).
 
 The paper's preset keeps the rigid cable (a slack run is flagged fatal, as in the paper's model) and no ground.
+
+A preset flies a vehicle (:mod:`quadload_jax.model.vehicles`, ``PlantPreset.vehicle``; default ``paper``, Table 1):
+the vehicle gives the rigid body and the rotors, and, where the preset switches them on (``realistic``), its own
+motor lag, rate limit and drag -- the ``paper`` vehicle's are the realistic values above (:func:`preset`).
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from .model.sensing import ACCEL_DENSITY, GYRO_DENSITY, MOCAP_EULER_STD, MOCAP_P
     sensor_suite
 from .model.wind import Wind, calm
 from .model.wind_spec import parse_wind
+from .model import vehicles as vehicle_data
 
 PRESETS = ("paper", "realistic")
 
@@ -68,6 +73,8 @@ class PlantPreset(NamedTuple):
       wind: wind spec (:func:`quadload_jax.model.wind_spec.parse_wind`), ``'calm'`` for none.
       cable: ``'rigid'``, ``'hybrid'`` or ``'elastic'`` (:data:`quadload_jax.simulation.rollout.CABLES`).
       ground: a ground plane z = 0 for the load and the vehicle (needs a hybrid or elastic cable).
+      motor_tau_down: the rotors' time constant while slowing, s (None: ``motor_tau`` both ways).
+      vehicle: the :data:`~quadload_jax.model.vehicles.VEHICLES` name whose body and rotors it flies.
     """
 
     name: str
@@ -85,6 +92,8 @@ class PlantPreset(NamedTuple):
     mocap_hz: float = 120.0
     imu_hz: float = 1000.0
     imu_latency: float = 0.001
+    motor_tau_down: float | None = None
+    vehicle: str = "paper"
 
 
 _ZERO_NOISE = {k: 0.0 for k in NOISE_KEYS}
@@ -106,13 +115,24 @@ def reference_noise(p: "PlantPreset") -> dict:
     return dict(STATE_NOISE) if p.sensors == "state" else dict(_REALISTIC.noise)
 
 
-def preset(name: str) -> PlantPreset:
-    """The preset called ``name`` (ValueError for an unknown name)."""
-    if name == "paper":
-        return _PAPER
+def preset(name: str, vehicle: str = "paper") -> PlantPreset:
+    """The preset called ``name`` flying ``vehicle`` (ValueError for an unknown name of either).
+
+    The ``paper`` vehicle's presets are the module's, field for field.  Another vehicle's ``realistic`` preset
+    takes that vehicle's motor time constants (up and down), rate limit, body drag and load drag; its
+    ``paper`` preset keeps the idealisations (instant rotors, no drag).  The name becomes ``preset/vehicle``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown plant preset {name!r}; choose from {', '.join(PRESETS)}")
+    v = vehicle_data.vehicle(vehicle)
+    p = _PAPER if name == "paper" else _REALISTIC
+    if v.name == "paper":
+        return p
     if name == "realistic":
-        return _REALISTIC
-    raise ValueError(f"unknown plant preset {name!r}; choose from {', '.join(PRESETS)}")
+        fx = vehicle_data.effect_kwargs(v)
+        p = p._replace(motor_tau=fx["motor_tau"], motor_tau_down=fx["motor_tau_down"],
+                       motor_rate_max=fx["motor_rate_max"], vehicle_drag=tuple(fx["vehicle_drag"]),
+                       load_drag=fx["load_drag"])
+    return p._replace(name=f"{name}/{v.name}", vehicle=v.name)
 
 
 def latency_periods(latency: float, control_period: float) -> int:
@@ -154,7 +174,7 @@ def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, s
     feature is compiled in when the preset uses it; ``motors``/``aero``/``sensing`` force it (a sweep whose
     axes reach it, e.g. ``--motor-taus 0,0.03``).  The Dryden filters run only when the preset's wind has
     turbulence (``PlantModel.turbulence``)."""
-    uses_motors = p.motor_tau > 0 or math.isfinite(p.motor_rate_max)
+    uses_motors = p.motor_tau > 0 or (p.motor_tau_down or 0.0) > 0 or math.isfinite(p.motor_rate_max)
     uses_aero = any(v > 0 for v in p.vehicle_drag) or p.load_drag > 0 or not is_calm(p.wind)
     uses_sensing = any(v > 0 for v in p.noise.values())
     if p.sensors not in SENSORS:
@@ -181,8 +201,11 @@ def model_of(p: PlantPreset, control_period: float, *, motors=None, aero=None, s
 
 
 def params_kwargs(p: PlantPreset) -> dict:
-    """The :func:`~quadload_jax.model.params.make_params` keywords of a preset."""
-    return dict(motor_tau=p.motor_tau, motor_rate_max=p.motor_rate_max, vehicle_drag=p.vehicle_drag,
+    """The :func:`~quadload_jax.model.params.make_params` keywords of a preset: its vehicle's body and rotors
+    (:func:`~quadload_jax.model.vehicles.body_kwargs`; the paper vehicle's are make_params' defaults) and the
+    preset's motor and drag constants."""
+    return dict(**vehicle_data.body_kwargs(vehicle_data.vehicle(p.vehicle)), motor_tau=p.motor_tau,
+                motor_tau_down=p.motor_tau_down, motor_rate_max=p.motor_rate_max, vehicle_drag=p.vehicle_drag,
                 load_drag=p.load_drag)
 
 

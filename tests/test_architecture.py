@@ -22,7 +22,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "quadload_jax"
 #: Floors, lowest first.  A module may import modules of its own floor or below; a name ending in '.*'
 #: is a package with all its modules.  The applications (floor 8) do not import each other.
 FLOORS = (
-    ("model", "model.params", "options", "numerics", "model.draws"),
+    ("model", "model.params", "model.vehicles", "options", "numerics", "model.draws"),
     ("model.rotors", "model.integrators", "missions", "missions.square", "missions.library", "missions.polynomial",
      "missions.heading", "missions.spec", "model.wind", "model.turbulence",
      "model.dynamics"),
@@ -35,13 +35,13 @@ FLOORS = (
      "model.sensing", "model.environment", "model.wind_spec", "model.cable_step"),
     ("simulation.metrics", "missions.schedules", "missions.load_handling", "simulation.records", "simulation.sensors"),
     ("simulation.physics", "simulation.rollout"),
-    ("simulation", "presets", "simulation.batch", "io", "plots", "controllers.gains_io", "simulation.executables"),
+    ("simulation", "presets", "simulation.batch", "simulation.logfiles", "io", "plots", "controllers.gains_io", "simulation.executables"),
     ("paper",),
-    ("sweep.*", "critical_mass.*", "tune.*", "stability.*", "flight.*"),
+    ("sweep.*", "critical_mass.*", "tune.*", "stability.*", "flight.*", "viz.*", "env.*"),
     ("commands.*",),
     ("cli", "bigsweep", "__init__"),  # and every package's __main__
 )
-APPLICATIONS = ("sweep", "critical_mass", "tune", "stability", "flight")
+APPLICATIONS = ("sweep", "critical_mass", "tune", "stability", "flight", "viz", "env")
 MAX_LINES = 400
 #: functions longer than this (lines, docstring and nested functions included) are split by concern
 MAX_FUNCTION_LINES = 80

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from ..controllers.registry import (REGISTRY, controller_family, controller_names, controller_options,
-                                    get_controller, takes_switching)
+                                    get_controller, scaled_to_vehicle, takes_switching)
 from ..controllers.gains_io import gains_to_dict, load_gains
 from ..io import OutputError, check_output_dir as _check_output_dir, check_output_file
 from ..missions.square import Mission, square_mission
@@ -27,14 +27,15 @@ from ..missions.spec import parse_mission
 from ..options import (CPU_DEVICES_PER_CORE, MAX_LOG_SAMPLES, MAX_RUN_TIME, MAX_STEPS, MIN_CPU_DEVICE_CAP,
                        MIN_LOAD_MASS, REACH_MARGIN, max_cpu_devices, whole_number)
 from ..missions.library import peak_specific_thrust, total_duration
-from ..model.params import DEFAULT_TOTAL_THRUST, TABLE1, lift_limit, make_params, max_total_thrust
+from ..model.params import lift_limit, make_params, max_total_thrust
+from ..model.vehicles import max_thrust, vehicle
 from ..presets import params_kwargs, state_latency
 from ..simulation.rollout import SimConfig, log_every_steps
 from ..sweep.grid import GridError, parse_values
 from .errors import CLIError, Parser, nonnegative_number  # noqa: F401  (re-exported)
 from .limits import finite_float  # noqa: F401  (the commands' too)
 from .plant_options import (add_plant_args, add_realism_args, environment, measurement_noise,  # noqa: F401
-                            plant_model, plant_name, plant_preset)  # (re-exported)
+                            plant_model, plant_name, plant_preset, vehicle_of)  # (re-exported)
 
 
 def grid_call(fn, *args, **kwargs):
@@ -112,15 +113,18 @@ def check_load_masses(masses, option: str = "") -> None:
                            f"{MIN_LOAD_MASS:g} kg")
 
 
-def check_mission_reach(mission, mass: float, limit: float | None, what: str | None = None) -> None:
+def check_mission_reach(mission, mass: float, limit: float | None, what: str | None = None, *,
+                        vehicle_name: str = "paper") -> None:
     """Refuse ``mission`` (``what``: its name in the message; default the square's or ``--mission``) when
-    its peak specific thrust times the vehicle and ``mass`` kg asks more than the thrust limit ``limit`` N
-    (None: the default) within :data:`REACH_MARGIN`; a reference that is not finite is refused too."""
+    its peak specific thrust times the vehicle (``vehicle_name``'s mass) and ``mass`` kg asks more than the
+    thrust limit ``limit`` N (None: the vehicle's) within :data:`REACH_MARGIN`; a reference that is not finite
+    is refused too."""
     if what is None:
         what = (f"the square mission (--edge-length {float(mission.edge_length):g} m)" if isinstance(mission, Mission)
                 else "--mission")
-    limit = DEFAULT_TOTAL_THRUST if limit is None else limit
-    need = peak_specific_thrust(mission) * (TABLE1["quad_mass"] + mass)
+    v = vehicle(vehicle_name)
+    limit = max_thrust(v) if limit is None else limit
+    need = peak_specific_thrust(mission) * (v.quad_mass + mass)
     if not need <= limit * (1.0 + REACH_MARGIN):
         raise CLIError(f"{what} demands {need:.3g} N of thrust at its peak acceleration with {mass:g} kg, more "
                        f"than the rotors' {limit:.3g} N: slow it down or lighten it")
@@ -132,16 +136,18 @@ def check_release_times(times, duration: float, option: str) -> None:
         raise CLIError(f"{option} must lie inside the {duration:g} s run, got {max(times):g} s")
 
 
-def check_liftable(masses, total_thrust: float | None, where: str = "") -> None:
-    """Refuse a load heavier than the total thrust limit (N; None: the default, ``inf``: none) can hold."""
+def check_liftable(masses, total_thrust: float | None, where: str = "", *, vehicle_name: str = "paper") -> None:
+    """Refuse a load heavier than the total thrust limit (N; None: the vehicle's, ``inf``: none) can hold
+    besides the vehicle ``vehicle_name`` (:func:`~quadload_jax.model.params.lift_limit`)."""
+    v = vehicle(vehicle_name)
     if total_thrust is None:
-        total_thrust = DEFAULT_TOTAL_THRUST
-    lift = lift_limit(total_thrust)
+        total_thrust = max_thrust(v)
+    lift = lift_limit(total_thrust, v.quad_mass)
     heavy = max(masses)
     if heavy > lift * (1 + 1e-12):
         raise CLIError(
             f"load mass {heavy} kg is beyond what the rotors can lift: the maximum total thrust "
-            f"{total_thrust:.2f} N{where} holds at most {lift:.3f} kg besides the {TABLE1['quad_mass']} kg vehicle")
+            f"{total_thrust:.2f} N{where} holds at most {lift:.3f} kg besides the {v.quad_mass} kg vehicle")
 
 
 def thrust_option(args) -> float | None:
@@ -163,6 +169,7 @@ def plant_setup(args, load_masses, *, check_lift: bool = True, check_reach: bool
     itself).  Sets float64 on with ``args.x64``.
     """
     dtype = set_precision(args.x64)
+    plant = plant_preset(args)  # (first: it fills the vehicle's load and cable where none was given)
     if not (args.cable_length > 0):
         raise CLIError(f"--cable-length must be > 0 m, got {args.cable_length}")
     thrust = thrust_option(args)
@@ -171,7 +178,6 @@ def plant_setup(args, load_masses, *, check_lift: bool = True, check_reach: bool
     if not (args.band_deg > 0):
         raise CLIError(f"--band-deg must be > 0 deg, got {args.band_deg}")
     check_load_masses(load_masses)
-    plant = plant_preset(args)
     try:
         params = make_params(load_masses[0], cable_length=args.cable_length,
                              rotor_speed_max=math.inf if args.no_thrust_limit else None,
@@ -188,9 +194,9 @@ def plant_setup(args, load_masses, *, check_lift: bool = True, check_reach: bool
             raise CLIError(f"--mission: {e}") from None
         mission = mission if other is None else other
     if check_lift:
-        check_liftable(load_masses, thrust)
+        check_liftable(load_masses, thrust, vehicle_name=plant.vehicle)
     if check_reach:  # within the rotors' reach at its worst instant, the square as every mission
-        check_mission_reach(mission, max(load_masses), float(max_total_thrust(params)))
+        check_mission_reach(mission, max(load_masses), float(max_total_thrust(params)), vehicle_name=plant.vehicle)
     duration = total_duration(mission) if args.duration is None else args.duration
     return params, mission, duration, dtype
 
@@ -232,6 +238,24 @@ def build_controller(name: str, *, dt: float, switching: str | None = None, x64:
         raise CLIError(f"controller {name!r} is not available: {e}") from None
     except ValueError as e:  # a design the options do not allow (the MPC's periods against --dt)
         raise CLIError(f"--controller {name}: {e}") from None
+
+
+def vehicle_gains(args, name: str, gains):
+    """Controller ``name``'s default ``gains`` for the options' vehicle
+    (:func:`~quadload_jax.controllers.registry.scaled_to_vehicle`; the paper vehicle's: ``gains`` itself)."""
+    v = vehicle_of(args)
+    return scaled_to_vehicle(name, gains, v.quad_mass, v.inertia, v.arm_length)
+
+
+def vehicle_gains_fields(args, controllers: dict) -> dict:
+    """``{family: gains-file fields}`` of the default gains the options' vehicle changes, for a sweep's spec
+    (``controllers``: name -> (controller, default gains); a ``--gains`` file replaces them)."""
+    out = {}
+    for name, (_, gains) in controllers.items():
+        scaled = vehicle_gains(args, name, gains)
+        if scaled is not gains and REGISTRY[controller_family(name)].file_fields is not None:
+            out[controller_family(name)] = gains_to_dict(controller_family(name), scaled)
+    return out
 
 
 def check_switching(switching: str | None, names) -> None:

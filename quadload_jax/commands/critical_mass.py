@@ -193,7 +193,7 @@ def run(args) -> int:
         plant_model(args, ctrl)  # the latency: a whole number of every controller's periods
     if drop_masses is not None:
         try:
-            check_liftable(drop_masses, None, " of the default rotors")
+            check_liftable(drop_masses, None, " of the default rotors", vehicle_name=plant.vehicle)
         except CLIError as e:
             raise CLIError(f"--drop-masses: {e}") from None
 

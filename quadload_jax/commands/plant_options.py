@@ -1,6 +1,10 @@
 """The plant, mission and run options of the commands: their argparse arguments (:func:`add_plant_args`,
-:func:`add_realism_args`) and the validated plant preset, static plant model, environment and measurement
-noise they give (a bad value raises :class:`~quadload_jax.commands.errors.CLIError`)."""
+:func:`add_realism_args`) and the validated vehicle, plant preset, static plant model, environment and
+measurement noise they give (a bad value raises :class:`~quadload_jax.commands.errors.CLIError`).
+
+``--vehicle`` gives the physical constants, ``--plant`` which effects are on, explicit options override both;
+the load mass and cable length a command flies when none is given are the vehicle's (:func:`vehicle_of`, the
+one place they are resolved)."""
 
 from __future__ import annotations
 
@@ -14,13 +18,15 @@ from ..presets import NOISE_KEYS, PRESETS, SENSORS, PlantPreset, environment_of,
     reference_noise
 from ..simulation.rollout import CABLES
 from ..model.wind_spec import parse_wind
+from ..model.vehicles import VEHICLES, Vehicle, vehicle
 from .errors import CLIError, nonnegative_number
 from .limits import DT_HELP, dt_float, finite_float, seed_int
 
 
 def add_plant_args(p) -> None:
     """The plant, mission and run options shared by ``simulate`` and ``sweep``."""
-    p.add_argument("--cable-length", type=finite_float("--cable-length"), default=0.5, help="L, m (0.5)")
+    p.add_argument("--cable-length", type=finite_float("--cable-length"), default=None,
+                   help="L, m (default: the vehicle's; paper 0.5)")
     p.add_argument("--mission", default=None, metavar="SPEC", help=MISSION_HELP)
     p.add_argument("--dt", type=dt_float, default=1e-3, help=DT_HELP)
     p.add_argument("--duration", type=finite_float("--duration", 0.0, MAX_RUN_TIME, above=True, unit=" s"),
@@ -56,10 +62,16 @@ def add_realism_args(p) -> None:
 def add_preset_args(p):
     """The plant preset and its per-option overrides (:func:`plant_preset` reads them); returns their group."""
     g = p.add_argument_group("plant preset (default 'paper': the paper's ideal vehicle)")
+    g.add_argument("--vehicle", default="paper",
+                   help=f"the vehicle's physical constants and default load: {', '.join(VEHICLES)} (paper: Table 1; "
+                        "docs/vehicles.md); --plant chooses which effects are on")
     g.add_argument("--plant", default="paper", help=f"plant preset: {', '.join(PRESETS)} (paper)")
     g.add_argument("--mixer", default=None, help="'clip' (per-rotor clipping) or 'priority' (attitude first)")
     g.add_argument("--motor-tau", type=finite_float("--motor-tau", 0.0, unit=" s"), default=None,
-                   help="rotor speed time constant, s (0: instant rotors)")
+                   help="rotor speed time constant, s (0: instant rotors); both ways unless --motor-tau-down")
+    g.add_argument("--motor-tau-down", type=finite_float("--motor-tau-down", 0.0, unit=" s"), default=None,
+                   help="the time constant while a rotor slows, s (default: the vehicle's with --plant realistic, "
+                        "else --motor-tau's)")
     g.add_argument("--motor-rate-max", type=float, default=None,
                    help="rotor speed rate limit, rad/s^2 ('inf': none)")
     g.add_argument("--sensors", choices=SENSORS, default=None,
@@ -116,10 +128,40 @@ def _noise_option(text: str, p: PlantPreset) -> dict:
     return out
 
 
-def plant_preset(args) -> PlantPreset:
-    """The validated :class:`~quadload_jax.presets.PlantPreset` of ``--plant`` and its overrides."""
+def vehicle_of(args) -> Vehicle:
+    """The validated ``--vehicle`` (``paper`` without the option); fills the command's ``load_mass`` and
+    ``cable_length`` options that were not given (None) with the vehicle's default load and cable."""
     try:
-        p = preset(args.plant)
+        v = vehicle(getattr(args, "vehicle", None) or "paper")
+    except ValueError as e:
+        raise CLIError(f"--vehicle: {e}") from None
+    for option, value in (("load_mass", v.load_mass), ("cable_length", v.cable_length)):
+        if hasattr(args, option) and getattr(args, option) is None:
+            setattr(args, option, value)
+    return v
+
+
+def _motor_lag(args, p: PlantPreset, over: dict) -> None:
+    """``--motor-tau`` (both ways), ``--motor-tau-down`` and a ``--motor-taus`` axis (both ways) into ``over``
+    (``motor_tau_down`` only where it changes the preset's)."""
+    down = p.motor_tau_down
+    if getattr(args, "motor_tau", None) is not None:
+        over["motor_tau"] = args.motor_tau
+        down = None
+    if getattr(args, "motor_taus", None) is not None:
+        down = None
+    if getattr(args, "motor_tau_down", None) is not None:
+        down = args.motor_tau_down
+    if down != p.motor_tau_down:
+        over["motor_tau_down"] = down
+
+
+def plant_preset(args) -> PlantPreset:
+    """The validated :class:`~quadload_jax.presets.PlantPreset` of ``--plant`` flying ``--vehicle``, and its
+    overrides (:func:`vehicle_of` resolves the vehicle's defaults first)."""
+    v = vehicle_of(args)
+    try:
+        p = preset(args.plant, v.name)
     except ValueError as e:
         raise CLIError(str(e)) from None
     over = {}
@@ -137,8 +179,7 @@ def plant_preset(args) -> PlantPreset:
         if args.mixer not in ("clip", "priority"):
             raise CLIError(f"--mixer must be 'clip' or 'priority', got {args.mixer!r}")
         over["mixer"] = args.mixer
-    if getattr(args, "motor_tau", None) is not None:
-        over["motor_tau"] = args.motor_tau
+    _motor_lag(args, p, over)
     if getattr(args, "motor_rate_max", None) is not None:
         if math.isnan(args.motor_rate_max) or args.motor_rate_max <= 0:
             raise CLIError(f"--motor-rate-max must be > 0 rad/s^2 (or inf), got {args.motor_rate_max}")

@@ -89,7 +89,7 @@ def scenario_from_args(args) -> ScenarioSweep:
     runs = len(names) * len(masses) * len(swept) * len(lengths) * len(seeds)
     if runs > MAX_GRID_RUNS:
         raise CLIError(f"the sweep is {runs:.3g} runs, more than the {MAX_GRID_RUNS:.3g} a sweep may hold: split it")
-    check_liftable(masses, None)
+    check_liftable(masses, None, vehicle_name=plant.vehicle)
     # every member of a call keeps its log (the scenario metrics read it)
     check_run(duration, args.dt, latency=plant.latency, log_every=log_every_steps(args.dt, 1, log_interval=LOG_DT),
               members=min(args.chunk_size or CHUNK_SIZE, runs))

@@ -20,9 +20,9 @@ from ..simulation.records import SimConfig
 from ..stability import critical_value, linearisable, stability, sweep
 from ..sweep.grid import parse_values
 from .common import (sensor_delay, CLIError, build_controller, check_liftable, check_load_masses, controller_names, grid_call,
-                     measurement_noise, set_precision)
+                     measurement_noise, set_precision, vehicle_gains)
 from .limits import DT_HELP, dt_float, finite_float
-from .plant_options import add_preset_args, plant_model, plant_preset
+from .plant_options import add_preset_args, plant_model, plant_preset, vehicle_of
 
 #: ``--sweep`` names -> the parameter they vary (:data:`quadload_jax.stability.SWEEPABLE`)
 SWEEP_NAMES = {"motor-tau": "motor_tau", "load-mass": "load_mass", "cable-length": "cable_length",
@@ -38,10 +38,10 @@ def add_parser(subparsers):
                                                 "radius, dominant mode, critical value of a swept parameter")
     p.add_argument("--controller", required=True, help=f"one of {', '.join(controller_names())} (not the "
                                                        "discontinuous 'smc'; its 'smc-sat' and 'smc-tanh' are smooth)")
-    p.add_argument("--load-mass", type=finite_float("--load-mass", 0.0, unit=" kg"), default=0.3,
-                   help="m_L, kg (0.3), unknown to the controller")
-    p.add_argument("--cable-length", type=finite_float("--cable-length", 0.0, above=True, unit=" m"), default=0.5,
-                   help="L, m (0.5)")
+    p.add_argument("--load-mass", type=finite_float("--load-mass", 0.0, unit=" kg"), default=None,
+                   help="m_L, kg (default: the vehicle's, paper 0.3), unknown to the controller")
+    p.add_argument("--cable-length", type=finite_float("--cable-length", 0.0, above=True, unit=" m"), default=None,
+                   help="L, m (default: the vehicle's, paper 0.5)")
     p.add_argument("--dt", type=dt_float, default=1e-3, help=DT_HELP)
     p.add_argument("--sweep", default=None, metavar="NAME=VALUES",
                    help=f"vary one of {', '.join(SWEEP_NAMES)} over VALUES (a,b,c or start:stop:count)")
@@ -109,13 +109,15 @@ def run(args) -> int:
         raise CLIError(f"--controller {args.controller}: its sign switching has no derivative at the trim; "
                        "linearise smc-sat or smc-tanh instead")
     swept = _sweep_option(args.sweep)
+    vehicle = vehicle_of(args)  # --vehicle, and its load and cable where none is given
     masses = [args.load_mass] + (list(swept[1]) if swept and swept[0] == "load_mass" else [])
     check_load_masses(masses, "--load-mass" if len(masses) == 1 else "--sweep load-mass")
-    check_liftable(masses, None)
+    check_liftable(masses, None, vehicle_name=vehicle.name)
     dtype = set_precision(True)
     # the controller every other command flies on these options: its estimator's covariances from the sensors' noise
     controller, gains = build_controller(args.controller, dt=args.dt, x64=True, measurement_noise=measurement_noise(args),
                                          latency=sensor_delay(args))
+    gains = vehicle_gains(args, args.controller, gains)
     config, environment, plant = _linearised_plant(args, controller, swept, dtype)
     params = make_params(args.load_mass, cable_length=args.cable_length, dtype=dtype, **params_kwargs(plant))
     try:

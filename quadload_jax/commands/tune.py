@@ -61,7 +61,8 @@ def add_parser(subparsers):
     p.add_argument("--rho-tilt", type=finite_float("--rho-tilt"), default=1e3, help="tilt penalty weight")
     p.add_argument("--rho-sat", type=finite_float("--rho-sat"), default=1e4, help="saturation penalty weight")
     p.add_argument("--band-deg", type=finite_float("--band-deg"), default=0.2, help="t_smax band, deg (0.2)")
-    p.add_argument("--cable-length", type=finite_float("--cable-length"), default=0.5, help="L, m (0.5)")
+    p.add_argument("--cable-length", type=finite_float("--cable-length"), default=None,
+                   help="L, m (default: the vehicle's; paper 0.5)")
     p.add_argument("--max-thrust", type=finite_float("--max-thrust"), default=None,
                    help="maximum total thrust, N (default (m_q + M_max) g = 15.70 N)")
     p.add_argument("--no-thrust-limit", action="store_true", help="rotors without a speed limit")
@@ -138,12 +139,12 @@ def _plants(args):
     if args.validate_plant is None:
         return plant, plant, None
     try:
-        vplant = preset(args.validate_plant)
+        vplant = preset(args.validate_plant, plant.vehicle)
     except ValueError as e:
         raise CLIError(f"--validate-plant: {e}") from None
     # the named preset as it is: none of the tuning plant's overrides
-    vargs = {"plant": args.validate_plant, "mixer": None, "motor_tau": None, "motor_rate_max": None,
-             "noise": None, "latency": None, "wind": None}
+    vargs = {"plant": args.validate_plant, "mixer": None, "motor_tau": None, "motor_tau_down": None,
+             "motor_rate_max": None, "noise": None, "latency": None, "wind": None}
     return plant, vplant, vargs
 
 

@@ -16,6 +16,7 @@ from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 
+from ..model.params import TABLE1
 from . import mpc, pd, smc
 from . import mpc_actuated
 from . import smc_adaptive
@@ -311,3 +312,27 @@ def tunable_families() -> tuple:
 def with_load_estimate(gains, estimate):
     """Copy of ``gains`` with ``load_mass_estimate`` replaced (kg; may be batched)."""
     return gains._replace(load_mass_estimate=jnp.asarray(estimate, dtype=gains.load_mass_estimate.dtype))
+
+
+def scaled_to_vehicle(name: str, gains, quad_mass: float, inertia, arm_length: float):
+    """Default gains of ``name`` for a vehicle of mass ``quad_mass`` kg, inertia ``inertia`` (3,) kg m^2 and
+    '+'-mixer arm ``arm_length`` m, from the Table 1 vehicle's: the same closed loop in its own units.
+
+    The PD, SMC, PID and the actuated MPC work in accelerations (their laws multiply by the model's mass and
+    inertia: ``controllers.laws.torque_inputs``, Eq. 13), so their gains carry over as they are.  Two gains are
+    in the vehicle's units: the MPC's rotational move weights ``s_rot`` (1/N^2, 1/(N m)^2) keep its
+    dimensionless r = Y b^2 dT^4 / S with the input gains b = (l/I_x, l/I_y, 1/I_z) (``mpc_weights``) by
+    ``S b^2 / b_paper^2``, and the adaptive SMC's ``adapt_gain`` (kg s^2/m^2) scales with the mass, so that the
+    relative mass estimate adapts at the same rate.  Returns ``gains`` itself for the Table 1 vehicle."""
+    ref = (TABLE1["arm_length"] / TABLE1["inertia"][0], TABLE1["arm_length"] / TABLE1["inertia"][1],
+           1.0 / TABLE1["inertia"][2])
+    b = (arm_length / inertia[0], arm_length / inertia[1], 1.0 / inertia[2])
+    if (quad_mass, tuple(inertia), arm_length) == (TABLE1["quad_mass"], tuple(TABLE1["inertia"]), TABLE1["arm_length"]):
+        return gains
+    family = controller_family(name)
+    if family == "mpc":
+        factor = jnp.asarray([(x / r) ** 2 for r, x in zip(ref, b)], gains.s_rot.dtype)
+        return gains._replace(s_rot=gains.s_rot * factor)
+    if family == "smc-adaptive":
+        return gains._replace(adapt_gain=gains.adapt_gain * (quad_mass / TABLE1["quad_mass"]))
+    return gains

@@ -58,6 +58,9 @@ class Params(NamedTuple):
         force ``-R diag(vehicle_drag) R^T (v - wind)``.  Used only with ``PlantModel(aero=True)``.
       load_drag: quadratic drag of the load, 0.5 rho C_d A, kg/m, shape (): force
         ``-load_drag |v_L - wind| (v_L - wind)``.  Used only with ``PlantModel(aero=True)``.
+      motor_tau_down: the time constant while a rotor slows (command below its speed), s, shape ();
+        ``motor_tau`` is then the one while it speeds up.  Negative (:func:`make_params`' default): the same
+        as ``motor_tau``, whatever that is set to later (a sweep's or a randomisation's motor time constant).
     """
 
     quad_mass: jnp.ndarray
@@ -73,6 +76,11 @@ class Params(NamedTuple):
     motor_rate_max: jnp.ndarray
     vehicle_drag: jnp.ndarray
     load_drag: jnp.ndarray
+    motor_tau_down: jnp.ndarray
+
+
+#: ``Params.motor_tau_down`` of a symmetric lag: the falling rotor follows ``motor_tau`` (any negative value).
+SAME_TAU = -1.0
 
 
 def default_rotor_speed_max(
@@ -110,6 +118,8 @@ def make_params(
     motor_rate_max: float = math.inf,
     vehicle_drag=(0.0, 0.0, 0.0),
     load_drag: float = 0.0,
+    motor_tau_down: float | None = None,
+    rated_rotor_speed: float | None = None,
     dtype=None,
 ) -> Params:
     """Build validated :class:`Params` with Table 1 defaults.
@@ -120,7 +130,12 @@ def make_params(
       rotor_speed_max: per-rotor speed limit w_max, rad/s; ``math.inf`` for no limit.  Default: the speed
         at which the four rotors give (m_q + M_max) g in total (15.70 N, ~354 rad/s).
       max_total_thrust: alternative to ``rotor_speed_max``: the total thrust 4 b w_max^2, N.
-      motor_tau: rotor speed time constant, s (>= 0; 0: instant rotors).
+      rated_rotor_speed: the vehicle's own rotor speed limit, rad/s, used when neither ``rotor_speed_max``
+        nor ``max_total_thrust`` is given (None: the Table 1 vehicle's default above).
+      motor_tau: rotor speed time constant, s (>= 0; 0: instant rotors); while speeding up when
+        ``motor_tau_down`` is given.
+      motor_tau_down: the time constant while a rotor slows, s (>= 0; None: ``motor_tau``, stored as
+        :data:`SAME_TAU`).
       motor_rate_max: rotor speed rate limit, rad/s^2 (> 0, ``inf``: none).
       vehicle_drag: linear drag along body x, y, z, N s/m (>= 0), a number or three.
       load_drag: quadratic load drag 0.5 rho C_d A, kg/m (>= 0).
@@ -141,6 +156,8 @@ def make_params(
     if inertia.shape != (3,) or not np.all(np.isfinite(inertia)) or np.any(inertia <= 0):
         raise ValueError(f"inertia must be three positive finite numbers (kg m^2), got {inertia.tolist()}")
     _non_negative("motor_tau", motor_tau, "s")
+    if motor_tau_down is not None:
+        _non_negative("motor_tau_down", motor_tau_down, "s")
     _non_negative("load_drag", load_drag, "kg/m")
     try:
         rate = float(motor_rate_max)
@@ -151,9 +168,12 @@ def make_params(
     vehicle_drag = np.broadcast_to(np.asarray(vehicle_drag, dtype=float), (3,))
     if not np.all(np.isfinite(vehicle_drag)) or np.any(vehicle_drag < 0):
         raise ValueError(f"vehicle_drag must be three finite numbers >= 0 (N s/m), got {vehicle_drag.tolist()}")
+    if rotor_speed_max is None and max_total_thrust is None and rated_rotor_speed is not None:
+        rotor_speed_max = rated_rotor_speed
     rotor_speed_max = _rotor_speed_limit(rotor_speed_max, max_total_thrust, quad_mass, thrust_coeff, gravity)
+    tau_down = SAME_TAU if motor_tau_down is None else motor_tau_down
     values = (quad_mass, inertia, arm_length, thrust_coeff, drag_coeff, rotor_speed_max, load_mass, cable_length,
-              gravity, motor_tau, rate, vehicle_drag, load_drag)  # in the order of Params' fields
+              gravity, motor_tau, rate, vehicle_drag, load_drag, tau_down)  # in the order of Params' fields
     return Params(*(jnp.asarray(v, dtype=dtype) for v in values))
 
 

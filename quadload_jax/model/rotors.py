@@ -41,6 +41,11 @@ the error decays as ``exp(-(t - t1)/tau)``:
 ``tau = 0`` is a pure rate limit (``w_c`` reached at ``t = E/R``), ``R = inf`` a pure lag, and both
 together instant rotors (``w(t) = w_c`` for every ``t >= 0``, including 0).  The map composes exactly
 (``w(t1 + t2) = w(t2)`` started from ``w(t1)``), so stepping it over a held command is exact.
+
+The lag may be asymmetric (``Params.motor_tau_down``): ``tau`` is ``tau_up`` while the rotor speeds up
+(``e0 > 0``) and ``tau_down`` while it slows (``e0 < 0``).  The error never changes sign under a held
+command, so the sign at the command's start picks the time constant for the whole response and the
+solution above stays exact; a negative ``tau_down`` means ``tau_up`` (a symmetric lag).
 """
 
 from __future__ import annotations
@@ -233,27 +238,30 @@ def mix_with(mixer: str, params: Params, inputs):
     raise ValueError(f"unknown mixer {mixer!r}; choose one of {', '.join(MIXERS)}")
 
 
-def motor_speed(w0, w_cmd, tau, rate_max, elapsed):
+def motor_speed(w0, w_cmd, tau, rate_max, elapsed, tau_down=None):
     """Rotor speeds (..., 4) rad/s ``elapsed`` s after the command ``w_cmd`` was applied at speeds ``w0``.
 
     Solves ``dw/dt = clip((w_cmd - w)/tau, -rate_max, rate_max)`` exactly (formula: the module
     docstring): a ramp at ``rate_max`` while ``|w_cmd - w| > rate_max tau``, then the exponential with
-    time constant ``tau``.  Never overshoots ``w_cmd``; ``elapsed = 0`` gives ``w0`` except for instant
-    rotors (``tau = 0`` and ``rate_max = inf``), which give ``w_cmd`` bit-for-bit at every ``elapsed``.
+    time constant ``tau`` (``tau_down`` instead for a rotor that slows, when given and >= 0).  Never
+    overshoots ``w_cmd``; ``elapsed = 0`` gives ``w0`` except for instant rotors (time constant 0 and
+    ``rate_max = inf``), which give ``w_cmd`` bit-for-bit at every ``elapsed``.
 
     Args:
       w0: rotor speeds when the command was applied, rad/s, shape (..., 4).
       w_cmd: commanded rotor speeds, rad/s, shape (..., 4).
-      tau: time constant, s (>= 0; 0: no lag), shape () or the batch shape (...).
+      tau: time constant (while speeding up, with ``tau_down``), s (>= 0; 0: no lag), shape () or (...).
       rate_max: largest |dw/dt|, rad/s^2 (> 0; inf: no limit), shape () or (...).
       elapsed: time since the command, s (>= 0), shape () or (...); may be traced.
+      tau_down: time constant while slowing, s, shape () or (...) (None or negative: ``tau``).
 
     Differentiable in all arguments with finite gradients, also at ``tau = 0`` and ``rate_max = inf``.
     """
     tau = jnp.asarray(tau)[..., None]  # a trailing rotor axis
     rate = jnp.asarray(rate_max)[..., None]
     t = jnp.asarray(elapsed)[..., None]
-    return motor_lag(jnp.asarray(w0), jnp.asarray(w_cmd), tau, rate, t)
+    down = None if tau_down is None else jnp.asarray(tau_down)[..., None]
+    return motor_lag(jnp.asarray(w0), jnp.asarray(w_cmd), tau, rate, t, down)
 
 
 def stage_inputs(params: Params, w0: tuple, w_cmd: tuple, times: tuple):
@@ -261,17 +269,21 @@ def stage_inputs(params: Params, w0: tuple, w_cmd: tuple, times: tuple):
     :class:`Inputs`), the speeds at the last time (4 scalars, rad/s))`` from the speeds ``w0`` at the step's
     start and the held command ``w_cmd`` (4 scalars each, rad/s); ``times``: the stage times from the step's
     start, (0, dt/2, dt) s.  The lag is solved exactly (:func:`motor_lag`), once per stage time."""
-    tau, rate = params.motor_tau, params.motor_rate_max
+    tau, rate, down = params.motor_tau, params.motor_rate_max, params.motor_tau_down
     b = params.thrust_coeff
-    speeds = [computed_once(tuple(motor_lag(w0[j], w_cmd[j], tau, rate, tl) for j in range(4))) for tl in times]
+    speeds = [computed_once(tuple(motor_lag(w0[j], w_cmd[j], tau, rate, tl, down) for j in range(4)))
+              for tl in times]
     inputs = tuple(computed_once(forces_to_inputs(params, Forces(*[b * w**2 for w in ws]))) for ws in speeds)
     return inputs, speeds[2]
 
 
-def motor_lag(w0, w_cmd, tau, rate_max, elapsed):
+def motor_lag(w0, w_cmd, tau, rate_max, elapsed, tau_down=None):
     """:func:`motor_speed`'s law elementwise: arrays of one shape (or broadcastable; scalars for one rotor in
-    the rollout), rad/s, s, rad/s^2, s -> the rotor speed, rad/s."""
+    the rollout), rad/s, s, rad/s^2, s (, s) -> the rotor speed, rad/s.  ``tau_down`` (None or negative:
+    ``tau``) is the time constant of a rotor whose command is below its speed."""
     err = w_cmd - w0
+    if tau_down is not None:  # the sign of the error holds for the whole response: it picks the time constant
+        tau = jnp.where((err < 0) & (tau_down >= 0), tau_down, tau)
     size = jnp.abs(err)
     direction = jnp.sign(err)
     limited = jnp.isfinite(rate_max)

@@ -131,19 +131,23 @@ def plant_to_json(p: PlantPreset) -> dict:
             "noise": {k: r(v) for k, v in sorted(p.noise.items())}, "latency": r(p.latency), "wind": p.wind,
             "cable": p.cable, "ground": bool(p.ground),
             **({} if p.sensors == "state" else {"sensors": p.sensors, "mocap_hz": r(p.mocap_hz),
-                                                "imu_hz": r(p.imu_hz), "imu_latency": r(p.imu_latency)})}
+                                                "imu_hz": r(p.imu_hz), "imu_latency": r(p.imu_latency)}),
+            **({} if p.motor_tau_down is None else {"motor_tau_down": r(p.motor_tau_down)}),
+            **({} if p.vehicle == "paper" else {"vehicle": p.vehicle})}
 
 
 def plant_from_json(d: dict) -> PlantPreset:
     """Inverse of :func:`plant_to_json` (a file without a cable: rigid, no ground; without sensors: the state
-    sensor)."""
+    sensor; without a vehicle: ``paper``; without ``motor_tau_down``: a symmetric lag)."""
     return PlantPreset(name=d["name"], mixer=d["mixer"], motor_tau=float(d["motor_tau"]),
                        motor_rate_max=float(d["motor_rate_max"]),
                        vehicle_drag=tuple(float(v) for v in d["vehicle_drag"]), load_drag=float(d["load_drag"]),
                        noise={k: float(v) for k, v in d["noise"].items()}, latency=float(d["latency"]),
                        wind=d["wind"], cable=d.get("cable", "rigid"), ground=bool(d.get("ground", False)),
                        sensors=d.get("sensors", "state"), mocap_hz=float(d.get("mocap_hz", 120.0)),
-                       imu_hz=float(d.get("imu_hz", 1000.0)), imu_latency=float(d.get("imu_latency", 0.001)))
+                       imu_hz=float(d.get("imu_hz", 1000.0)), imu_latency=float(d.get("imu_latency", 0.001)),
+                       motor_tau_down=None if d.get("motor_tau_down") is None else float(d["motor_tau_down"]),
+                       vehicle=d.get("vehicle", "paper"))
 
 
 def columns(spec: SweepSpec) -> tuple:
