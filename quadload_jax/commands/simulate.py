@@ -20,25 +20,32 @@ from ..simulation.metrics import METRIC_NAMES, episodes
 from ..missions.square import mission_duration
 from ..simulation.records import Conditions, Output
 from ..simulation.rollout import simulate
+from ..viz.animate import MAX_FPS, MAX_SIDE, MIN_SIDE, check_options, parse_size
 from ..missions.library import start_point, start_yaw
 from ..missions.load_handling import parse_scenario, scenario_metrics, scenario_setup
 from ..missions.schedules import SCHEDULE_HELP, initial_mass, make_load_schedule, parse_schedule_points
 from ..options import MAX_FILE_BYTES, MAX_RUN_TIME, MIN_LOAD_MASS
 from .common import (sensor_delay, CLIError, add_plant_args, build_controller, check_release_times, check_switching, environment,
                      finite_float, gains_file, load_estimate, measurement_noise, output_file, plant_setup,
-                     set_precision, sim_config, plant_name, plant_preset)
+                     set_precision, sim_config, plant_name, plant_preset, vehicle_gains, vehicle_of)
 
 
 def add_parser(subparsers):
     """Add ``simulate`` to ``subparsers``; returns its parser."""
     sim = subparsers.add_parser("simulate", help="run one closed loop on the square mission and print its metrics")
     sim.add_argument("--controller", default="pd", help="pd, smc or mpc (variants: smc-sat, smc-tanh, mpc-plain)")
-    sim.add_argument("--load-mass", type=finite_float("--load-mass"), default=0.3,
-                     help=f"m_L, kg (0.3; at least {MIN_LOAD_MASS:g})")
+    sim.add_argument("--load-mass", type=finite_float("--load-mass"), default=None,
+                     help=f"m_L, kg (default: the vehicle's, paper 0.3; at least {MIN_LOAD_MASS:g})")
     sim.add_argument("--initial-swing", type=finite_float("--initial-swing"), default=0.0,
                      help="initial cable angle off the vertical in the x-z plane, deg")
     sim.add_argument("--out", default=None, help="write the logged series to this .npz")
     sim.add_argument("--plot", default=None, help="write Figs. 5/7/8/10 analogues to this .png")
+    sim.add_argument("--animate", default=None, metavar="PATH",
+                     help="write a 3-D animation of the flight to this .gif or .mp4 (docs/animations.md)")
+    sim.add_argument("--fps", type=finite_float("--fps"), default=None,
+                     help=f"the animation's frames per second of flight, real time (20; > 0, at most {MAX_FPS:g})")
+    sim.add_argument("--size", default=None, metavar="WxH",
+                     help=f"the animation's frame size in pixels (800x600; each {MIN_SIDE}..{MAX_SIDE}, even for .mp4)")
     sim.add_argument("--json", action="store_true", help="print the metrics as JSON")
     sim.add_argument("--gains", default=None,
                      help=f"gains file (JSON, as written by quadload tune; at most {MAX_FILE_BYTES / 1e6:g} MB)")
@@ -114,6 +121,7 @@ def _print_metrics(args, metrics: dict, status: int, config, cable: str, scenari
     """Print the run's metrics and status: one JSON object with ``--json``, else a heading and a line each."""
     if args.json:
         extra = {"plant": plant_name(args), "seed": args.seed} if realistic else {}
+        extra.update({"vehicle": args.vehicle} if args.vehicle != "paper" else {})
         if cable != "rigid":
             extra.update({"cable": cable, "scenario": args.scenario})
         print(json.dumps({"controller": args.controller, "load_mass_kg": args.load_mass, **extra,
@@ -131,15 +139,17 @@ def _print_metrics(args, metrics: dict, status: int, config, cable: str, scenari
     print(f"  status           {status} ({plant.describe_status(status)})")
 
 
-def _write_log(out: str, args, log, metrics: dict, status: int, config, cable: str, scenario: bool) -> None:
-    """Write the logged series, the final status, the run's settings and its metrics (JSON) to the NPZ
-    ``out`` (atomically)."""
+def _write_log(out: str, args, log, metrics: dict, status: int, config, cable: str, scenario: bool,
+               arm_length: float) -> None:
+    """Write the logged series, the final status, the run's settings (the vehicle's arm length, m, for the
+    viewer) and its metrics (JSON) to the NPZ ``out`` (atomically)."""
     data = {k: v for k, v in log._asdict().items() if v is not None}
     data["final_status"] = np.int32(status)
     data["load_mass_kg"] = np.float64(args.load_mass)  # initial; the series is data["load_mass"]
     if args.load_schedule is not None:
         data["load_schedule"] = np.array(args.load_schedule)
     data["cable_length"] = np.float64(args.cable_length)
+    data["arm_length"] = np.float64(arm_length)
     data["dt"] = np.float64(config.dt)
     data["controller"] = np.array(args.controller)
     data["cable_model"] = np.array(cable)
@@ -149,17 +159,38 @@ def _write_log(out: str, args, log, metrics: dict, status: int, config, cable: s
     atomic_write(out, lambda fh: np.savez(fh, **data))
 
 
+def _animation_options(args):
+    """``(path, fps, (width, height))`` of ``--animate``, ``--fps`` and ``--size`` (validated), or None
+    without ``--animate``."""
+    if args.animate is None:
+        if args.fps is not None or args.size is not None:
+            raise CLIError("--fps and --size need --animate PATH")
+        return None
+    path = output_file(args.animate, "animation", (".gif", ".mp4"))
+    try:
+        size = parse_size(args.size) if args.size is not None else (800, 600)
+        _, fps, size = check_options(path, 20.0 if args.fps is None else args.fps, size)
+    except ValueError as e:
+        msg = str(e)
+        flag = "--fps" if msg.startswith("fps") else "--size" if msg.startswith(("size", "an .mp4")) else "--animate"
+        raise CLIError(f"{flag}: {msg}") from None
+    return path, fps, size
+
+
 def run(args) -> int:
-    """Validate, run one jitted rollout, print the metrics, write the NPZ and the figure."""
+    """Validate, run one jitted rollout, print the metrics, write the NPZ, the figure and the animation."""
     if not (abs(args.initial_swing) < 90.0):
         raise CLIError(f"--initial-swing must be within (-90, 90) deg (load below the vehicle), got {args.initial_swing}")
     set_precision(args.x64)  # before anything builds arrays (the controller's gains)
+    vehicle_of(args)  # --vehicle, and its load and cable where none is given
     out = output_file(args.out, "output", (".npz",)) if args.out else None
     plot = output_file(args.plot, "plot", (".png", ".pdf", ".svg")) if args.plot else None
+    animation = _animation_options(args)
     estimate = load_estimate(args.load_estimate)
     check_switching(args.switching, [args.controller])
     controller, gains = build_controller(args.controller, dt=args.dt, switching=args.switching, x64=args.x64,
                                          measurement_noise=measurement_noise(args), latency=sensor_delay(args))
+    gains = vehicle_gains(args, args.controller, gains)
     if args.gains:
         gains = gains_file(args.gains, args.controller, gains.load_mass_estimate.dtype)
     schedule_pts, masses = _schedule_points(args, estimate)
@@ -184,7 +215,7 @@ def run(args) -> int:
         gains = with_load_estimate(gains, estimate)
     realistic = not config.model.is_ideal()
     gains = prepared_gains(controller, gains)
-    keep_log = bool(out or plot) or scenario is not None  # the series only where something reads them
+    keep_log = bool(out or plot or animation) or scenario is not None  # the series only where something reads them
     output = Output(episodes(mission, config.duration), keep_log, args.band_deg)
     static = {"controller": controller, "config": config, "output": output}
     inputs = {"conditions": Conditions(load_schedule=schedule,
@@ -203,7 +234,7 @@ def run(args) -> int:
 
     _print_metrics(args, metrics, status, config, cable, scenario is not None, realistic)
     if out:
-        _write_log(out, args, log, metrics, status, config, cable, scenario is not None)
+        _write_log(out, args, log, metrics, status, config, cable, scenario is not None, float(params.arm_length))
     if plot:
         from ..plots import plot_runs, plot_scenario  # matplotlib, only when a figure is asked for
 
@@ -211,4 +242,10 @@ def run(args) -> int:
         title += f", {args.scenario}, {cable} cable" if scenario else ""
         draw = plot_scenario if scenario is not None else plot_runs
         atomic_write(plot, lambda fh: draw({args.controller: log}, fh, title, fmt=os.path.splitext(plot)[1][1:]))
+    if animation:
+        from ..viz.animate import animate_run
+
+        data = {**log._asdict(), "cable_model": np.array(cable)}
+        animate_run(data, animation[0], fps=animation[1], size=animation[2], arm_length=float(params.arm_length),
+                    title=f"{args.controller}, m_L = {args.load_mass} kg" + (f", {args.scenario}" if scenario else ""))
     return 0
