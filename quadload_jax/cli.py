@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import sys
 
-from .commands import critical_mass, flight, simulate, stability, sweep, tune
+from .commands import critical_mass, flight, simulate, stability, sweep, tune, view
 from .commands.compile_cache import set_compile_cache
 from .commands.common import CLIError, Parser
 
 #: subcommand -> its module in :mod:`quadload_jax.commands` (``add_parser``, ``run``).
 COMMANDS = {"simulate": simulate, "sweep": sweep, "critical-mass": critical_mass, "tune": tune,
-            "stability": stability, "flight": flight}
+            "stability": stability, "flight": flight, "view": view}
 
 
 def build_parser() -> Parser:

@@ -14,7 +14,7 @@ import numpy as np
 from ..controllers.registry import takes_switching
 from ..paper import PAPER_MASSES
 from ..missions.library import reference_samples, scale_mission
-from ..model.params import TABLE1
+from ..model.vehicles import vehicle
 from ..presets import is_stochastic
 from ..sweep import SweepError, SweepSpec, describe, print_report, run_sweep, write_figures
 from ..sweep import ray as sweep_ray
@@ -22,11 +22,12 @@ from ..options import GAIN_SCALE_MAX, GAIN_SCALE_MIN, MAX_FILE_BYTES, MAX_GRID_R
 from ..sweep.grid import (SEED, check_gain_fields, check_size, make_grid, parse_gain_scale, parse_nonnegative,
                           seed_values)
 from ..sweep.store import RESULTS, SEEDS_SUMMARY
-from . import scenario_sweep
+from . import scenario_sweep, sweep_logs
 from .limits import whole_int
 from .common import (sensor_delay, CLIError, add_plant_args, gains_files, build_controller, check_liftable, check_mission_reach,
                      finite_float, grid_call, load_estimate, measurement_noise, names_list, output_dir, plant_model, plant_preset,
-                     plant_setup, set_cpu_devices, set_precision, sim_config, thrust_option, values)
+                     plant_setup, set_cpu_devices, set_precision, sim_config, thrust_option, values,
+                     vehicle_gains_fields)
 
 HELP = ("batched sweeps over grids of load mass, cable length, thrust, gains, motor lag, wind, noise and seeds "
         "(Tables 3, 4 for the paper's masses)")
@@ -99,6 +100,7 @@ def add_arguments(p) -> None:
                    help="on a CPU host, split it into N JAX devices so the sharded batch uses N cores (default and "
                         "auto: one per usable core; results of different counts differ in the last digits; at most "
                         f"4 per core of the machine, at least 8: here {max_cpu_devices()})")
+    sweep_logs.add_arguments(p)
 
 
 def spec_from_args(args) -> SweepSpec:
@@ -108,7 +110,7 @@ def spec_from_args(args) -> SweepSpec:
     masses = values(args.masses, "--masses", paper=PAPER_MASSES, positive=True)
     cable = None
     if args.cable_lengths is not None:
-        if args.cable_length != 0.5:
+        if args.cable_length is not None:
             raise CLIError("give --cable-length or --cable-lengths, not both")
         cable = values(args.cable_lengths, "--cable-lengths", positive=True)
     thrusts = speeds = None
@@ -149,19 +151,20 @@ def spec_from_args(args) -> SweepSpec:
     if thrusts is not None:
         top = max(thrusts)
     elif speeds is not None:
-        top = 4.0 * TABLE1["thrust_coeff"] * max(speeds) ** 2
+        top = 4.0 * vehicle(plant.vehicle).thrust_coeff * max(speeds) ** 2
     else:
         top = thrust_option(args)
-    check_liftable(masses, top, " (the largest of the grid)" if (thrusts or speeds) else "")
+    check_liftable(masses, top, " (the largest of the grid)" if (thrusts or speeds) else "", vehicle_name=plant.vehicle)
     if scaled:  # each scaled copy within reach, not the mission as given
-        _check_mission_axis(realism, mission, min(masses), top)
+        _check_mission_axis(realism, mission, min(masses), top, plant.vehicle)
     else:  # with the lightest load at the largest limit: the heavier members are run and flagged
-        check_mission_reach(mission, min(masses), top)
+        check_mission_reach(mission, min(masses), top, vehicle_name=plant.vehicle)
     log_every = {n: sim_config(args, duration, c).log_every for n, (c, _) in controllers.items()}
     # --switching goes to the family that takes it, under its own name (a variant fixes its law)
     opts = {n: ({"switching": args.switching} if args.switching is not None and takes_switching(n) else {})
             for n in names}
-    gains = gains_files(args.gains or [], names, jnp.float64 if args.x64 else jnp.float32)
+    gains = {**vehicle_gains_fields(args, controllers),  # (the vehicle's defaults; a --gains file replaces them)
+             **gains_files(args.gains or [], names, jnp.float64 if args.x64 else jnp.float32)}
     return SweepSpec(
         controllers=tuple(names), controller_options=opts, grid=grid, dt=float(args.dt), duration=float(duration),
         log_every=log_every, cable_length=float(args.cable_length if cable is None else cable[0]),
@@ -220,7 +223,7 @@ def _realism_axes(args, plant) -> dict:
     return out
 
 
-def _check_mission_axis(realism: dict, mission, mass: float, thrust) -> None:
+def _check_mission_axis(realism: dict, mission, mass: float, thrust, vehicle_name: str = "paper") -> None:
     """Refuse (CLIError, one line) a ``--peak-accels`` or ``--mission-scales`` value beyond the rotors'
     reach: the mission scaled by k (a ``--mission-scales`` factor, or a / its peak for a peak acceleration
     a) asks max_t |k a_ref(t) + g e_z| (m_q + m) of thrust, here with the lightest load ``mass`` (kg) at the
@@ -236,12 +239,14 @@ def _check_mission_axis(realism: dict, mission, mass: float, thrust) -> None:
         option, values = "--mission-scales", realism["mission_scales"]
         factors = list(values)
     for v, k in zip(values, factors):
-        check_mission_reach(scale_mission(mission, k), mass, thrust, f"{option} {v:g}: the mission then")
+        check_mission_reach(scale_mission(mission, k), mass, thrust, f"{option} {v:g}: the mission then",
+                            vehicle_name=vehicle_name)
 
 
 def run(args) -> int:
     """Validate, run (or resume) the chunked sweep, merge, print the tables or a summary, write figures."""
     set_cpu_devices(args.cpu_devices)
+    sweep_logs.check(args)
     if args.scenario is not None:
         return scenario_sweep.run(args)
     for flag, given in (("--climb-rates", args.climb_rates), ("--release-times", args.release_times)):
@@ -254,7 +259,7 @@ def run(args) -> int:
         rows = run_sweep(spec, out, resume=args.resume, restart=args.restart, chunk_size=args.chunk_size,
                          memory_limit=None if args.memory_limit is None else args.memory_limit * 1e9,
                          runner=args.runner, ray_address=args.ray_address, max_retries=args.max_retries,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, save_logs=args.save_logs, log_interval=args.log_interval)
     except SweepError as e:
         raise CLIError(str(e)) from None
     print_report(rows, spec)
@@ -264,4 +269,6 @@ def run(args) -> int:
     print(f"\nwrote {os.path.join(out, RESULTS)} ({len(rows)} rows)")
     if spec.grid.axis(SEED) is not None:
         print(f"wrote {os.path.join(out, SEEDS_SUMMARY)}")
+    if args.animate is not None:
+        sweep_logs.animate(args, out)
     return 0

@@ -8,6 +8,7 @@ The modules, in the order a sweep uses them:
 * :mod:`~quadload_jax.sweep.spec`: :class:`SweepSpec` (what is computed, plain JSON) and the columns;
 * :mod:`~quadload_jax.sweep.folder`: the folder's files (names, the lock, chunk files checked);
   :mod:`~quadload_jax.sweep.store`: the manifest, the chunk writes and the merge into results.csv;
+  :mod:`~quadload_jax.sweep.logs`: the chunks' saved trajectories (``--save-logs``);
 * :mod:`~quadload_jax.sweep.sizing`: devices, memory and batch shapes; :mod:`~quadload_jax.sweep.runner`:
   chunks sharded over the local devices; :mod:`~quadload_jax.sweep.local`: the local runner;
   :mod:`~quadload_jax.sweep.ray`: the same chunks as Ray tasks;

@@ -12,6 +12,9 @@ import sys
 
 from . import ray as ray_runner
 from . import store
+from ..simulation.logfiles import LOG_DIR
+from .folder import chunk_folder
+from .logs import settings as log_settings
 from .grid import SEED
 from .progress import Progress
 from .report import seeds_summary
@@ -23,7 +26,7 @@ from .store import SweepError
 def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: bool = False,
               chunk_size: int | None = None, memory_limit: float | None = None, runner: str = "local",
               ray_address: str | None = None, max_retries: int = 2, progress: bool = True, file=None,
-              err=None) -> list:
+              err=None, save_logs: bool = False, log_interval: float | None = None) -> list:
     """Run (or continue) a sweep into ``out_dir``; returns the merged rows (typed, as results.csv).  With a
     ``seed`` axis it also writes ``seeds_summary.csv`` (:func:`quadload_jax.sweep.report.seeds_summary`).
 
@@ -34,6 +37,9 @@ def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: b
       runner: 'local' (this process, all local devices) or 'ray' (:mod:`quadload_jax.sweep.ray`).
       max_retries: times a failed chunk is tried again before the sweep gives up on it.
       progress: draw the progress bar on ``err``.
+      save_logs: also write each chunk's trajectories (``OUT/logs/<chunk id>.npz``, :mod:`.logs`; the
+        results are the same), every ``log_interval`` s (None: 0.05 s, as near as the log allows); a folder
+        resumes only with the log settings it was started with.  Local runner only.
       file, err: where the per-controller lines and the messages go (default stdout, stderr).
 
     The run holds the folder's lock (:func:`quadload_jax.sweep.folder.hold_lock`) from start to end.
@@ -41,10 +47,14 @@ def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: b
     Raises:
       SweepError: the folder is in use by another run, another sweep in ``out_dir`` or a chunk that does
         not match its manifest (see :func:`quadload_jax.sweep.store.prepare`), chunks that failed after
-        their retries, a write that failed (a full disk), an unknown runner.
+        their retries, a write that failed (a full disk), an unknown runner, logs on the Ray runner or at an
+        interval that is not a multiple of the log's.
     """
     if runner not in ("local", "ray"):
         raise SweepError(f"unknown runner {runner!r} (local or ray)")
+    if save_logs and runner != "local":
+        raise SweepError("--save-logs runs on the local runner only")
+    logs = log_settings(spec, log_interval) if save_logs else None
     file = file or sys.stdout
     err = err or sys.stderr
     out_dir = os.path.abspath(out_dir)
@@ -54,14 +64,16 @@ def run_sweep(spec: SweepSpec, out_dir: str, *, resume: bool = False, restart: b
     except OSError as e:
         raise SweepError(f"cannot create {out_dir}: {e.strerror or e}") from None
     with store.hold_lock(out_dir):
-        return _run_locked(spec, out_dir, resume=resume, restart=restart, chunk_size=chunk_size,
+        return _run_locked(spec, out_dir, logs, resume=resume, restart=restart, chunk_size=chunk_size,
                            memory_limit=memory_limit, runner=runner, ray_address=ray_address,
                            max_retries=max_retries, progress=progress, file=file, err=err)
 
 
-def _run_locked(spec, out_dir, *, resume, restart, chunk_size, memory_limit, runner, ray_address, max_retries,
+def _run_locked(spec, out_dir, logs, *, resume, restart, chunk_size, memory_limit, runner, ray_address, max_retries,
                 progress, file, err) -> list:
-    manifest = store.prepare(out_dir, spec, resume=resume, restart=restart, err=err)
+    manifest = store.prepare(out_dir, spec, resume=resume, restart=restart, err=err, logs=logs)
+    if logs is not None:
+        chunk_folder(out_dir, LOG_DIR)
     cols = columns(spec)
     total = sum(spec.grid.size(c) for c in spec.controllers)
     done_members = store.members_done(spec, manifest)

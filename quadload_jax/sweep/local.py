@@ -29,12 +29,15 @@ def run_local(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size
     writing each as it finishes (:func:`quadload_jax.sweep.store.record_chunk`).
 
     A controller the manifest already has keeps its batch shape (the chunks of a resumed sweep are the
-    same); a new one is sized to the memory unless ``chunk_size`` is given.
+    same); a new one is sized to the memory unless ``chunk_size`` is given.  With the manifest's log
+    settings (``logs``) each chunk also writes its log file.
     """
     done = set(manifest["chunks_done"])
     fmt = spec.metric_format()
+    every = (manifest.get("logs") or {}).get("every", {})
     for name in spec.controllers:
         n_members = spec.grid.size(name)
+        save = {"save_every": every[name]} if name in every else {}
         entry = manifest["controllers"].get(name)
         if entry is not None:
             todo = [c for c in plan_chunks(entry["n_members"], entry["batch_shape"])
@@ -43,7 +46,7 @@ def run_local(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size
                 continue
             if chunk_size is not None and chunk_size != entry["batch_shape"]:
                 print(f"quadload: resuming {name} with the manifest's chunk size {entry['batch_shape']}", file=err)
-            runner = ChunkRunner(spec, name, entry["batch_shape"], memory_budget=memory_limit)
+            runner = ChunkRunner(spec, name, entry["batch_shape"], memory_budget=memory_limit, **save)
             if runner.batch_shape != entry["batch_shape"]:
                 print(f"quadload: {name}: the manifest's chunk size {entry['batch_shape']} is padded to "
                       f"{runner.batch_shape} for {runner.n_dev} devices (results may differ in the last digits)",
@@ -53,7 +56,7 @@ def run_local(spec: SweepSpec, out_dir: str, manifest: dict, cols, *, chunk_size
                       f"its rows may differ from an uninterrupted run in the last digits", file=err)
             runner.compile(shrink=False)
         else:
-            runner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit, fit=True)
+            runner = ChunkRunner(spec, name, chunk_size, memory_budget=memory_limit, fit=True, **save)
             runner.compile(shrink=chunk_size is None)
             entry = controller_entry(manifest, name, n_members, runner.batch_shape, runner.n_dev)
             write_manifest(out_dir, manifest)

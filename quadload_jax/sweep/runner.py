@@ -52,8 +52,9 @@ from .grid import (CABLE_LENGTH, GAIN_SCALE, LOAD_MASS, MAX_THRUST, MOTOR_TAU, N
                    PLANT_COLUMNS, MISSION_SCALE, REALISM_COLUMNS, ROTOR_SPEED_MAX, SEED, WIND_SPEED, gain_multipliers)
 from .spec import PLANT, SweepSpec, plant_to_json
 from .store import SweepError
+from .logs import chunk_log
 from .sizing import (DEFAULT_CAP_ACCEL, DEFAULT_CAP_PER_DEVICE, DEFAULT_MEMORY_FRACTION, LANES,  # noqa: F401
-                     auto_batch_shape, available_memory_per_device, local_devices, round_up,
+                     auto_batch_shape, available_memory_per_device, local_devices, log_bytes, round_up,
                      size_text)  # (the sizes of a call, re-exported)
 
 # Compiled programs of this process, keyed by everything that defines them (controller name and options,
@@ -69,12 +70,14 @@ _COMPILED_MAX = 8
 class ChunkResult(NamedTuple):
     """Rows of one chunk and the number of members with a fatal status.  Grid and plant cells are the
     nominal values as Python reprs (strings); the metric cells are floats, written in the spec's
-    :meth:`~quadload_jax.sweep.spec.SweepSpec.metric_format`."""
+    :meth:`~quadload_jax.sweep.spec.SweepSpec.metric_format`.  ``log``: the chunk's log file (NPZ bytes,
+    :func:`quadload_jax.sweep.logs.chunk_log`) when the runner saves logs, else None."""
 
     controller: str
     index: int
     rows: list
     n_fatal: int
+    log: bytes | None = None
 
 
 class ChunkRunner:
@@ -87,7 +90,8 @@ class ChunkRunner:
       batch_shape: members per call (rounded up to a multiple of the device count; None: sized to the memory).
       devices: the devices to shard over (default: all local devices).
       memory_budget: bytes one device may use for a call (default: half of what is available).
-      keep_log: keep the logged series (for figures of single members; batch shape 1).
+      keep_log: keep the logged series (for figures of single members; batch shape 1).  save_every: save
+      every this many logged samples of each member (the chunk's log file, :mod:`.logs`; keeps the log).
       fit: reduce a given ``batch_shape`` to what the sweep needs (a new sweep's ``--chunk-size``).
 
     Raises:
@@ -96,7 +100,8 @@ class ChunkRunner:
     """
 
     def __init__(self, spec: SweepSpec, controller: str, batch_shape: int | None = None, *, devices=None,
-                 memory_budget: float | None = None, keep_log: bool = False, fit: bool = False):
+                 memory_budget: float | None = None, keep_log: bool = False, save_every: int | None = None,
+                 fit: bool = False):
         if spec.x64 and not jax.config.jax_enable_x64:
             raise SweepError("this sweep runs in float64 (x64) but JAX runs in float32: enable x64 first "
                              "(jax_enable_x64, or JAX_ENABLE_X64=1 in the environment)")
@@ -146,7 +151,7 @@ class ChunkRunner:
         self.environment = environment_of(preset._replace(noise=noise), self.dtype)
         self.batch_environment = bool(names & {WIND_SPEED, NOISE_SCALE}) and not self.ideal
         self.episodes = mission_episodes(self.mission, self.config.duration)
-        self.keep_log = keep_log
+        self.keep_log, self.save_every = keep_log or save_every is not None, save_every
         self.batch_gains = spec.load_estimate == "true" or any(
             a.name == GAIN_SCALE or a.field is not None for a in axes)
         self.batch_mission = bool(names & {MISSION_SCALE, PEAK_ACCEL})
@@ -162,8 +167,7 @@ class ChunkRunner:
         if fit:  # a given batch shape beyond what the sweep needs would only pad (and allocate) more
             need = self.n_dev * round_up(-(-max(self.n_members, 1) // self.n_dev), LANES)
             self.batch_shape = min(self.batch_shape, need)
-        self.executable = None
-        self.compile_s = 0.0
+        self.executable, self.compile_s = None, 0.0
         self.loaded = False  # the program came from the on-disk store (executables.py)
         self._stored = None  # (parts, args, kwargs) of the stored program loaded, else None
         self.memory_bytes = None
@@ -180,7 +184,8 @@ class ChunkRunner:
     def estimate_member_bytes(self) -> float:
         """Rough bytes per member of one call, before compiling: 2 x the scan carry (plant state,
         controller state, online metrics) + 1 KiB of inputs, outputs and temporaries.  An upper bound of
-        the compiled programs' own analysis (PD 1.3 KiB vs 0.6, SMC 1.3 vs 0.7, MPC 62 vs 53 KiB)."""
+        the compiled programs' own analysis (PD 1.3 KiB vs 0.6, SMC 1.3 vs 0.7, MPC 62 vs 53 KiB).  A kept
+        log adds its samples (:func:`~quadload_jax.sweep.sizing.log_bytes`)."""
 
         def carry():
             s0 = plant.hover_state(self.base, start_point(self.mission), yaw=start_yaw(self.mission))
@@ -191,7 +196,8 @@ class ChunkRunner:
 
         leaves = jax.tree_util.tree_leaves(jax.eval_shape(carry))
         nbytes = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in leaves)
-        return 2.0 * nbytes + 1024.0
+        n_log = self.config.n_steps() // self.config.log_every
+        return 2.0 * nbytes + 1024.0 + (log_bytes(n_log, self.dtype) if self.keep_log else 0.0)
 
     # -- inputs ----------------------------------------------------------------------------------------
     def member_values(self, start: int, stop: int) -> dict:
@@ -372,7 +378,7 @@ class ChunkRunner:
 
     def rows(self, start: int, stop: int, index: int = 0) -> ChunkResult:
         """Run members [start, stop) and make their results.csv rows."""
-        metrics, status, vals, _ = self.run(start, stop)
+        metrics, status, vals, log = self.run(start, stop)
         grid_cols = PLANT_COLUMNS + tuple(c for c in vals if c in REALISM_COLUMNS or c in (MISSION_SCALE, PEAK_ACCEL)
                                           or c.startswith(GAIN_SCALE))
         fields = result_fields(metrics, status, load_estimate=self.spec.load_estimate)
@@ -386,4 +392,5 @@ class ChunkRunner:
             row.update(f)
             rows.append(row)
         n_fatal = int(np.sum((status & plant.STATUS_FATAL) != 0))
-        return ChunkResult(self.name, index, rows, n_fatal)
+        saved = chunk_log(self, log, vals, stop - start) if self.save_every else None
+        return ChunkResult(self.name, index, rows, n_fatal, saved)

@@ -8,6 +8,9 @@ from __future__ import annotations
 import math
 
 import jax
+import numpy as np
+
+from ..simulation.logfiles import FLOATS_PER_SAMPLE
 
 #: Default largest batch per device (members in one call).  On CPU the throughput peaks near 256 members
 #: (their working set stays in L2; benchmarks/bench_sweep.py, section sizes) and smaller chunks lose less
@@ -62,6 +65,12 @@ def auto_batch_shape(n_members: int, per_member_bytes: float, budget_per_device:
     per_dev = max(LANES, min(cap, by_memory))
     per_dev = 1 << int(math.floor(math.log2(per_dev)))  # powers of two: the same shapes run to run
     return n_devices * max(1, min(per_dev, need))
+
+
+def log_bytes(n_log: int, dtype) -> float:
+    """Bytes a member's kept log of ``n_log`` samples in ``dtype`` costs a call: the program's stacked
+    output and its copy on the host (2 x ``n_log`` x :data:`FLOATS_PER_SAMPLE` values)."""
+    return 2.0 * n_log * FLOATS_PER_SAMPLE * np.dtype(dtype).itemsize
 
 
 def size_text(n: float) -> str:

@@ -1,15 +1,17 @@
 """A sweep's folder: the lock, the manifest, one CSV file per finished chunk, and the merged results.
 
 Layout of ``OUT``: ``manifest.json`` (spec, its SHA-256, batch shape and device count per controller, the
-chunk ids done, each chunk's SHA-256 and row count, the output files written), ``chunks/<controller>-<index>.csv``,
-and at the end ``results.csv`` (+ ``results.json`` up to :data:`JSON_MAX_ROWS` rows; + ``seeds_summary.csv``
+chunk ids done, each chunk's SHA-256 and row count, the output files written; with ``--save-logs`` the log
+settings and each chunk's log file's SHA-256, size and member count), ``chunks/<controller>-<index>.csv``
+(with ``--save-logs`` also ``logs/<controller>-<index>.npz``, :mod:`quadload_jax.sweep.logs`), and at the end ``results.csv`` (+ ``results.json`` up to :data:`JSON_MAX_ROWS` rows; + ``seeds_summary.csv``
 when the grid has a ``seed`` axis).  Every file is written atomically (:func:`quadload_jax.io.atomic_write`):
-a chunk file first, then the manifest that lists it, so a kill loses at most the chunk in flight.
+a chunk's log file and chunk file first, then the manifest that lists them, so a kill loses at most the chunk
+in flight.
 
 What is trusted: a run holds ``OUT/.lock`` (:func:`hold_lock`) from start to end, so one sweep at a time
 writes a folder.  A chunk counts only when the manifest lists it with the SHA-256 and row count of its file:
 both are checked on ``--resume`` and again, on the bytes that are parsed, before ``results.csv`` is
-assembled; any mismatch stops the sweep with one line naming the chunk (:class:`SweepError`).  A sweep
+assembled (a chunk's log file likewise); any mismatch stops the sweep with one line naming the chunk (:class:`SweepError`).  A sweep
 removes only files its own manifest lists, and refuses a folder holding a results file that no manifest
 there lists.
 
@@ -24,6 +26,8 @@ import os
 import time
 
 from ..io import atomic_write
+from ..simulation import logfiles
+from . import logs as saved_logs
 from .folder import (CHUNK_DIR, JSON_MAX_ROWS, LOCK, MANIFEST, OUTPUTS, RESULTS, RESULTS_JSON,  # noqa: F401
                      SCENARIO_FILES, SEEDS_SUMMARY, SweepError, bad_chunk, check_chunk_file, chunk_folder,
                      chunk_id, chunk_path, file_record, hold_lock, is_chunk_id, listed_files, one_line,
@@ -83,6 +87,9 @@ def manifest_problem(m) -> str | None:
         return "chunks is not an object"
     if not isinstance(m.get("outputs", []), list):
         return "outputs is not a list"
+    if m.get("logs") is not None and not isinstance(m["logs"].get("every") if isinstance(m["logs"], dict)
+                                                    else None, dict):
+        return "logs has no decimation"
     return None
 
 
@@ -120,9 +127,12 @@ def _resumable(out_dir: str, spec: SweepSpec, old: dict) -> dict:
     done = []
     for cid in old["chunks_done"]:
         path = chunk_path(out_dir, cid)
-        if not os.path.lexists(path):
+        logged = old.get("logs") is not None
+        if not os.path.lexists(path) or (logged and not saved_logs.has_log(out_dir, cid)):
             continue
         check_chunk_file(path, cid, records.get(cid), _chunk_rows(old, cid))
+        if logged:
+            saved_logs.check_log(out_dir, cid, records.get(cid), _chunk_rows(old, cid))
         done.append(cid)
     if len(done) != len(old["chunks_done"]):
         old["complete"] = False
@@ -131,9 +141,10 @@ def _resumable(out_dir: str, spec: SweepSpec, old: dict) -> dict:
     return old
 
 
-def prepare(out_dir: str, spec: SweepSpec, *, resume: bool, restart: bool, err) -> dict:
+def prepare(out_dir: str, spec: SweepSpec, *, resume: bool, restart: bool, err, logs: dict | None = None) -> dict:
     """Create the folder and return the manifest to continue (a fresh one unless resuming the same spec).
-    Call it holding the folder's lock (:func:`hold_lock`).
+    Call it holding the folder's lock (:func:`hold_lock`).  ``logs``: the log settings of a sweep saving
+    its logs (:func:`quadload_jax.sweep.logs.settings`; None: none); a folder resumes only with its own.
 
     A finished sweep in ``out_dir`` is replaced quietly; an unfinished one only with ``restart`` (``resume``
     continues it, and refuses one of other settings).  Resuming checks every listed chunk against the
@@ -164,6 +175,9 @@ def prepare(out_dir: str, spec: SweepSpec, *, resume: bool, restart: bool, err) 
             raise SweepError(f"{out_dir} holds a sweep with other settings (spec hash {theirs}, this one "
                              f"{digest[:12]}): resume it with its own options, or use another --out")
         if resume and same:
+            problem = saved_logs.settings_problem(old.get("logs"), logs, out_dir)
+            if problem is not None:
+                raise SweepError(problem)
             refuse_foreign_outputs(out_dir, OUTPUTS, listed_files(old)[1])
             return _resumable(out_dir, spec, old)
         if not old["complete"]:
@@ -172,12 +186,13 @@ def prepare(out_dir: str, spec: SweepSpec, *, resume: bool, restart: bool, err) 
                              f"continue it or --restart to discard it")
     ids, outs = listed_files(old)
     refuse_foreign_outputs(out_dir, OUTPUTS, outs)
-    remove_listed([chunk_path(out_dir, c) for c in ids] + [os.path.join(out_dir, n) for n in outs])
+    remove_listed([chunk_path(out_dir, c) for c in ids] + [os.path.join(out_dir, n) for n in outs]
+                  + saved_logs.log_paths(out_dir, ids))
     if old is not None and (old.get("complete") is False or restart):
         print(f"quadload: starting over in {out_dir} (the earlier sweep there is discarded)", file=err)
     manifest = {"version": MANIFEST_VERSION, "spec_hash": digest, "spec": spec.to_json(), "controllers": {},
                 "chunks_done": [], "chunks": {}, "outputs": [], "complete": False,
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S"), **({"logs": logs} if logs is not None else {})}
     write_manifest(out_dir, manifest)
     return manifest
 
@@ -199,14 +214,18 @@ def members_done(spec: SweepSpec, manifest: dict) -> int:
 
 
 def record_chunk(out_dir: str, manifest: dict, result, cols, *, float_format: str) -> None:
-    """Write a finished chunk (a :class:`~quadload_jax.sweep.runner.ChunkResult`) atomically, then list it
-    in the manifest with its SHA-256 and row count (atomically).  ``float_format``: of its metric cells
-    (:meth:`SweepSpec.metric_format`)."""
+    """Write a finished chunk (a :class:`~quadload_jax.sweep.runner.ChunkResult`) atomically, its log file
+    first when it has one, then list it in the manifest with its SHA-256 and row count (and its log's
+    record; atomically).  ``float_format``: of its metric cells (:meth:`SweepSpec.metric_format`)."""
     cid = chunk_id(result.controller, result.index)
+    extra = {}
+    if result.log is not None:
+        checked_write(logfiles.log_path(out_dir, cid), result.log)
+        extra["log"] = logfiles.file_record(result.log, len(result.rows))
     data = rows_text(result.rows, cols, float_format=float_format).encode()
     checked_write(chunk_path(out_dir, cid), data)
     records = manifest.setdefault("chunks", {})
-    records[cid] = file_record(data, len(result.rows), fatal=int(result.n_fatal))
+    records[cid] = file_record(data, len(result.rows), fatal=int(result.n_fatal), **extra)
     done = manifest["chunks_done"]
     if cid not in done:
         done.append(cid)
@@ -236,6 +255,8 @@ def merge(out_dir: str, spec: SweepSpec, manifest: dict) -> list:
                 raise SweepError(f"chunk {cid} is not done: pass --resume to run it")
             path = chunk_path(out_dir, cid)
             got = parse_chunk(check_chunk_file(path, cid, records.get(cid), e - s), path, cid, cols)
+            if manifest.get("logs") is not None:
+                saved_logs.check_log(out_dir, cid, records.get(cid), e - s)
             try:
                 ids = sorted(int(r["member_id"]) for r in got)
             except ValueError:
