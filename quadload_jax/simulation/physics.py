@@ -118,7 +118,7 @@ def _vector_inputs(run: Run, drive, forces, ex, t):
     if run.model.motors:
         w0 = jnp.stack(ex["w"])
         speeds_at = lambda tl: motor_speed(w0, jnp.stack(drive), params.motor_tau,  # noqa: E731
-                                           params.motor_rate_max, tl)
+                                           params.motor_rate_max, tl, params.motor_tau_down)
     else:
         speeds_at = lambda tl: forces_to_speeds(params, forces)  # noqa: E731
     ext_at = None

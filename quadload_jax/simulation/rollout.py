@@ -14,7 +14,8 @@ contaminates the others and logs stay plottable.
 
 The controller is called through its scalar form where it has one (``Controller.law``: PD and SMC, the
 command's rate in closed form) and otherwise through its own ``apply`` on the state as vectors (the MPC, a
-user's controller).  A log sample is computed from the sample's state with
+user's controller).  :func:`loop_stepper` gives the same steps one control period at a time (an environment for
+learning steps through it).  A log sample is computed from the sample's state with
 :func:`quadload_jax.model.plant.vector_field`, so logs and metrics mean the same for every configuration.
 """
 
@@ -103,15 +104,23 @@ def _command(run: Run, ctrl_state, seen, seen_accel, seen_trig, t):
     return u, ctrl_state, info["desired_euler"]
 
 
+def _measure(run: Run, carry):
+    """The control instant of ``carry``: ``(true Trig, ScalarObservation the controller sees, extras)``."""
+    y, _, prev_vel, ex, _, i = carry
+    dt = run.config.dt
+    trig = attitude_trig(y)
+    accel = ((y.vx - prev_vel[0]) / dt, (y.vy - prev_vel[1]) / dt, (y.vz - prev_vel[2]) / dt)
+    seen, seen_accel, ex = _observe(run, y, accel, ex, i)
+    seen_trig = attitude_trig(seen) if run.observed else trig
+    return trig, ScalarObservation(seen, seen_accel, seen_trig), ex
+
+
 def _control_step(run: Run, carry, _):
     """One control period: measure, command, mix, then hold the command over ``control_every`` physics steps."""
     y, ctrl_state, prev_vel, ex, status, i = carry
     dt, k = run.config.dt, run.controller.control_every
     t = i * dt
-    trig = attitude_trig(y)
-    accel = ((y.vx - prev_vel[0]) / dt, (y.vy - prev_vel[1]) / dt, (y.vz - prev_vel[2]) / dt)
-    seen, seen_accel, ex = _observe(run, y, accel, ex, i)
-    seen_trig = attitude_trig(seen) if run.observed else trig
+    trig, (seen, seen_accel, seen_trig), ex = _measure(run, carry)
     cmd, ctrl_state, euler_d = _command(run, ctrl_state, seen, seen_accel, seen_trig, t)
     forces, mix_bits = mix_with_status(run.model.mixer, run.params, cmd)
     status = status | mix_bits
@@ -146,7 +155,7 @@ def _log_row(run: Run, y, ex, status, t, cmds, forces, desired, seen, peaks) -> 
     rotor_speeds = forces_to_speeds(run.params, jax.tree_util.tree_map(lambda f: f[0], forces))
     if model.motors:  # the speed the first RK4 stage uses
         rotor_speeds = motor_speed(jnp.stack(list(ex["w"])), rotor_speeds, run.params.motor_tau,
-                                   run.params.motor_rate_max, jnp.zeros((), dtype))
+                                   run.params.motor_rate_max, jnp.zeros((), dtype), run.params.motor_tau_down)
     ext = external_at(run.environment, t, jnp.stack(ex["gust"])) if model.aero else None
     _, aux = plant.vector_field(params, state, rotor_speeds, ext)
     load_pos, load_vel, tension = plant.load_position(params, state), plant.load_velocity(params, state), \
@@ -298,33 +307,51 @@ def rollout(params: Params, gains, mission: Mission, init_state: plant.State, co
     return RolloutResult(log=log, final_state=from_scalars(y), status=status, metrics=metrics)
 
 
-def control_periods(params: Params, gains, mission: Mission, init_state: plant.State, controller: Controller,
-                    config: SimConfig = SimConfig(), conditions: Conditions | None = None, *, periods: int = 1,
-                    **options):
-    """The loop as a map of its carry: ``(carry0, advance)``, ``advance(carry)`` the carry ``periods`` control
-    periods (``periods * controller.control_every`` physics steps) later -- the closed loop's own steps, for
-    linearising the sampled closed loop (:mod:`quadload_jax.stability`).
+def loop_stepper(params: Params, gains, mission: Mission, init_state: plant.State, controller: Controller,
+                 config: SimConfig = SimConfig(), conditions: Conditions | None = None, *, periods: int = 1,
+                 batch_axis: str | None = None, **options):
+    """The loop as a map of its carry, for every plant and cable: ``(carry0, observe, advance)``.
 
-    The carry is ``(ScalarState, controller state, last velocity 3-tuple, extras dict, status bits, step
-    index)``, its first four holding the loop's continuous state (the extras: rotor speeds with motor
-    dynamics, the delay line, the turbulence filters).  A rigid cable only (``config.model.cable``), no load
-    schedule and no release; arguments as :func:`rollout` (of :class:`Conditions`: the environment, the key
-    and the initial rotor speeds)."""
-    if config.model.cable != "rigid":
-        raise ValueError("control_periods takes a rigid cable (a taut trim)")
+    ``carry0`` is the loop's carry at t = 0, ``advance(carry)`` the carry ``periods`` control periods
+    (``periods * controller.control_every`` physics steps) later -- the closed loop's own steps, those of
+    :func:`rollout` -- and ``observe(carry)`` the :class:`~quadload_jax.controllers.laws.ScalarObservation` the
+    controller sees at the carry's next control instant (pure, keyed by the step index: the same noisy, late
+    measurement the loop computes there).  The carry is ``(ScalarState, controller state, last velocity
+    3-tuple, extras dict, status bits, step index)``: the first four hold the loop's continuous state (the
+    extras: rotor speeds with motor dynamics, the delay line, the sensors and estimator, the turbulence
+    filters, the Cartesian load of a cable that can go slack), the status is the run's bitmask so far.  A caller
+    may replace the controller state between calls (an environment writes its agent's action there).
+    Arguments as :func:`rollout` (every field of :class:`Conditions`; no metrics, no log)."""
     cond, _ = loop_records(conditions, None, options)
-    if cond.load_schedule is not None or cond.release_time is not None:
-        raise ValueError("control_periods takes no load schedule and no release")
-    _check(controller, config, cond.init_cable, None)
+    _check(controller, config, cond.init_cable, cond.release_time)
     dtype = init_state.vel.dtype
     environment, key_turb0, key_run = run_environment_and_keys(config.model, cond.environment, cond.key, dtype)
-    run = _make_run(params, gains, mission, controller, config, environment, key_run, cond, None, dtype)
-    carry0, _ = _initial_carry(run, init_state, None, cond.init_rotor_speeds, None, key_turb0)
+    run = _make_run(params, gains, mission, controller, config, environment, key_run, cond, batch_axis, dtype)
+    carry0, _ = _initial_carry(run, init_state, None, cond.init_rotor_speeds, cond.init_cable, key_turb0)
+
+    def observe(carry):
+        return _measure(run, carry)[1]
 
     def advance(carry):
         carry, _ = jax.lax.scan(lambda c, x: _control_step(run, c, x), carry, None, length=periods)
         return carry
 
+    return carry0, observe, advance
+
+
+def control_periods(params: Params, gains, mission: Mission, init_state: plant.State, controller: Controller,
+                    config: SimConfig = SimConfig(), conditions: Conditions | None = None, *, periods: int = 1,
+                    **options):
+    """``(carry0, advance)`` of :func:`loop_stepper` for a taut trim, for linearising the sampled closed loop
+    (:mod:`quadload_jax.stability`): a rigid cable only (``config.model.cable``), no load schedule and no
+    release; arguments as :func:`rollout` (of :class:`Conditions`: the environment, the key and the initial
+    rotor speeds)."""
+    if config.model.cable != "rigid":
+        raise ValueError("control_periods takes a rigid cable (a taut trim)")
+    cond, _ = loop_records(conditions, None, options)
+    if cond.load_schedule is not None or cond.release_time is not None:
+        raise ValueError("control_periods takes no load schedule and no release")
+    carry0, _, advance = loop_stepper(params, gains, mission, init_state, controller, config, cond, periods=periods)
     return carry0, advance
 
 simulate = jax.jit(rollout, static_argnames=("controller", "config", "output", "episodes", "keep_log", "band_deg"))
