@@ -371,3 +371,29 @@ def test_the_vector_environment_is_its_members_and_autoresets():
                 ended += 1
     assert ended  # some member's episode ended and was reset
     venv.close()
+
+
+@pytest.mark.parametrize("name", ["crazyflie", "x500"])
+def test_a_vehicle_preset_is_the_plant_the_actions_are_scaled_to(name):
+    """``make(vehicle=...)`` flies that vehicle: the nominal plant is its body, load and cable, the default ranges
+    are scaled to its load and cable, and with the load fixed at its default, no start offset and the zero action
+    (hover thrust, level attitude) the vehicle holds the hover point -- which fails if the plant and the action's
+    thrust scaling came from different vehicles."""
+    from quadload_jax.model import vehicles
+
+    v = vehicles.vehicle(name)
+    env, params = qe.make("hover", vehicle=name)
+    assert float(env.base_params.quad_mass) == pytest.approx(v.quad_mass, rel=1e-6)
+    assert float(env.base_params.cable_length) == pytest.approx(v.cable_length, rel=1e-6)
+    np.testing.assert_allclose(np.asarray(params.load_mass), [0.05 * v.load_mass / 0.3, 0.5 * v.load_mass / 0.3],
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(params.cable_length), [0.4 * v.cable_length / 0.5, 0.6 * v.cable_length / 0.5],
+                               rtol=1e-6)
+    with pytest.raises(ValueError, match="differs"):
+        qe.make("hover", plant=preset("paper"), vehicle=name)
+    env, params = qe.make("hover", vehicle=name, load_mass=v.load_mass, cable_length=v.cable_length, init_offset=0.0,
+                          thrust_scale=1.0)
+    _, (_, _, dones, info) = _env_run(env, params, jax.random.PRNGKey(0), jnp.zeros((50, 4)))
+    assert not bool(np.any(np.asarray(dones)))
+    assert int(np.asarray(info["status"])[-1]) & plant.STATUS_FATAL == 0
+    assert float(np.max(np.asarray(info["e_pos"]))) < 5e-3

@@ -30,6 +30,7 @@ from ..missions.load_handling import PICKUP_HEIGHT
 from ..model import plant
 from ..model.cable import hanging_cable_state, make_cable_params, slack_cable_state
 from ..model.dynamics import from_scalars
+from ..model import vehicles
 from ..model.params import make_params
 from ..simulation.records import Conditions, SimConfig
 from ..simulation.rollout import loop_stepper
@@ -205,15 +206,19 @@ def _model(task: str, preset_, dt: float, cable):
     return model._replace(cable=cable)
 
 
-def make(name: str, *, plant="paper", action: str = "attitude", load_sensor: bool = True,
-         control_dt: float = 0.01, dt: float = 1e-3, cable: str | None = None, batch_axis: str | None = None,
-         dtype=None, **overrides):
+def make(name: str, *, plant="paper", vehicle: str | None = None, action: str = "attitude",
+         load_sensor: bool = True, control_dt: float = 0.01, dt: float = 1e-3, cable: str | None = None,
+         batch_axis: str | None = None, dtype=None, **overrides):
     """``(Environment, EnvParams)`` of task ``name`` (:data:`~quadload_jax.env.tasks.TASKS`).
 
     Args:
       plant: the plant preset: ``'paper'`` or ``'realistic'`` (:func:`quadload_jax.presets.preset`: its mixer,
         motors, drag, sensors and cable, as the commands build them) or a
         :class:`~quadload_jax.presets.PlantPreset` (e.g. one of them with other noise).
+      vehicle: a vehicle preset's name (:data:`quadload_jax.model.vehicles.VEHICLES`: ``'paper'``,
+        ``'crazyflie'``, ``'x500'``) flown with ``plant`` given by name (None: the preset's own, the paper's
+        vehicle for a name); its default load and cable are the nominal plant's and scale the default ranges
+        (:func:`~quadload_jax.env.tasks.default_values`).
       action: ``'attitude'``, ``'rates'`` or ``'rotors'`` (:mod:`quadload_jax.env.inner`).
       load_sensor: the observation holds the load's (r, s) and rates, as the sensors give them (with the
         realistic preset's motion capture: a sampled, late, noisy track of the load).
@@ -237,10 +242,18 @@ def make(name: str, *, plant="paper", action: str = "attitude", load_sensor: boo
     periods = round(control_dt / dt)
     if periods < 1 or not math.isclose(periods * dt, control_dt, rel_tol=1e-9):
         raise ValueError(f"control_dt ({control_dt} s) must be a whole number of physics steps of {dt} s")
-    preset_ = plant if isinstance(plant, presets.PlantPreset) else presets.preset(plant)
+    if isinstance(plant, presets.PlantPreset):
+        if vehicle is not None and vehicle != plant.vehicle:
+            raise ValueError(f"vehicle {vehicle!r} differs from the preset's own ({plant.vehicle!r})")
+        preset_ = plant
+    else:
+        preset_ = presets.preset(plant, "paper" if vehicle is None else vehicle)
     model = _model(name, preset_, dt, cable)
-    base = make_params(0.3, dtype=dtype, **presets.params_kwargs(preset_))
-    params = env_params(name, base, preset_.motor_tau, dtype, **overrides)
+    v = vehicles.vehicle(preset_.vehicle)
+    base = make_params(v.load_mass, cable_length=v.cable_length, dtype=dtype, **presets.params_kwargs(preset_))
+    scales = {"load_scale": v.load_mass / vehicles.vehicle("paper").load_mass,
+              "cable_scale": v.cable_length / vehicles.vehicle("paper").cable_length}
+    params = env_params(name, base, preset_.motor_tau, dtype, **scales, **overrides)
     check_flyable(base, params)
     mission = task_mission(name, base, dtype)
     if name == "pickup":

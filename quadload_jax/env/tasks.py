@@ -84,13 +84,17 @@ def task_mission(name: str, base_params, dtype=None):
     raise ValueError(f"unknown task {name!r}; choose from {', '.join(TASKS)}")
 
 
-def default_values(name: str, motor_tau: float) -> dict:
+def default_values(name: str, motor_tau: float, load_scale: float = 1.0, cable_scale: float = 1.0) -> dict:
     """The defaults of task ``name``'s :class:`EnvParams` (Python numbers) for the preset's motor time constant
-    ``motor_tau`` s (``thrust_ref`` None: :func:`env_params` derives it)."""
+    ``motor_tau`` s (``thrust_ref`` None: :func:`env_params` derives it).  The load-mass range (0.05-0.5 kg) and
+    the cable-length range (0.4-0.6 m; the pickup's 0.45-0.6 m) are those of the paper's vehicle, whose default
+    load is 0.3 kg on 0.5 m; another vehicle's are scaled by its default load over 0.3 kg (``load_scale``) and
+    its default cable over 0.5 m (``cable_scale``, :mod:`quadload_jax.model.vehicles`)."""
     gains = pd_gains()
-    load = (0.05, 0.5)
+    load = (0.05 * load_scale, 0.5 * load_scale)
+    cable = (0.45, 0.6) if name == "pickup" else (0.4, 0.6)
     return dict(
-        load_mass=load, cable_length=(0.45, 0.6) if name == "pickup" else (0.4, 0.6), thrust_scale=(0.95, 1.05),
+        load_mass=load, cable_length=(cable[0] * cable_scale, cable[1] * cable_scale), thrust_scale=(0.95, 1.05),
         motor_tau=(0.67 * motor_tau, 1.33 * motor_tau), init_offset=0.3 if name == "hover" else 0.0,
         thrust_ref=None, thrust_range=0.5, tilt_max=float(gains.tilt_limit), yaw_max=math.pi, rate_max=4.0,
         kp_att=tuple(np.asarray(gains.kp_att).tolist()), kd_att=tuple(np.asarray(gains.kd_att).tolist()),
@@ -110,14 +114,16 @@ def _range(name: str, value) -> tuple:
     return lo, hi
 
 
-def env_params(name: str, base_params, preset_motor_tau: float, dtype=None, /, **overrides) -> EnvParams:
+def env_params(name: str, base_params, preset_motor_tau: float, dtype=None, /, *, load_scale: float = 1.0,
+               cable_scale: float = 1.0, **overrides) -> EnvParams:
     """Task ``name``'s :class:`EnvParams` for the nominal plant ``base_params`` and the preset's motor time constant
-    ``preset_motor_tau`` s: its defaults (:func:`default_values`) with ``overrides`` (fields by
+    ``preset_motor_tau`` s: its defaults (:func:`default_values`, with the vehicle's ``load_scale`` and
+    ``cable_scale``) with ``overrides`` (fields by
     name; a range as ``(low, high)`` or one number).  ``thrust_ref`` defaults to the hover thrust of the
     nominal vehicle with the middle of the load-mass range, (m_q + mean load) g.  ValueError for an unknown
     field or a value out of its domain (the flyability of the ranges is checked by
     :func:`quadload_jax.env.randomise.check_flyable`)."""
-    values = default_values(name, preset_motor_tau)
+    values = default_values(name, preset_motor_tau, load_scale, cable_scale)
     unknown = set(overrides) - set(values)
     if unknown:
         raise ValueError(f"unknown environment parameter(s) {sorted(unknown)}; known: {', '.join(EnvParams._fields)}")
