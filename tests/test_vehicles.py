@@ -247,3 +247,17 @@ def test_the_pd_gains_carry_over_and_the_mpc_s_rotational_weights_scale():
     b_cf = v.arm_length / v.inertia[0]
     # the dimensionless r = Y b^2 dT^4 / S is the paper's
     np.testing.assert_allclose(float(scaled.s_rot[0]) / b_cf**2, float(mpc.s_rot[0]) / b_paper**2, rtol=1e-5)
+
+
+def test_a_scenario_sweep_flies_the_vehicle_s_default_gains():
+    """A scenario sweep's spec carries the vehicle's MPC weights, as a plain sweep's does: it does not fly the
+    Table 1 vehicle's weights on a Crazyflie (and carries no gains for the paper's vehicle)."""
+    from quadload_jax.commands.scenario_sweep import scenario_from_args
+
+    v = vehicle("crazyflie")
+    _, mpc = get_controller("mpc")
+    expected = scaled_to_vehicle("mpc", mpc, v.quad_mass, v.inertia, v.arm_length)
+    common = ["sweep", "--scenario", "pickup", "--cable", "hybrid", "--controllers", "mpc", "--out", "unused"]
+    sweep = scenario_from_args(build_parser().parse_args(common + ["--vehicle", "crazyflie", "--masses", "0.005"]))
+    np.testing.assert_allclose(np.asarray(sweep.gains["mpc"]["s_rot"], float), np.asarray(expected.s_rot), rtol=1e-6)
+    assert scenario_from_args(build_parser().parse_args(common + ["--masses", "0.1"])).gains is None

@@ -17,7 +17,7 @@ from ..missions.spec import MISSION_HELP, parse_mission
 from ..missions.library import total_duration
 from ..options import MAX_GRID_RUNS, MAX_RUN_TIME
 from ..stability.limits import with_stability
-from .common import (sensor_delay, CLIError, add_realism_args, build_controller, check_liftable, check_load_masses, check_run,
+from .common import (sensor_delay, vehicle_gains, CLIError, add_realism_args, build_controller, check_liftable, check_load_masses, check_run,
                      finite_float, measurement_noise, names_list, output_dir, plant_model, plant_preset, set_precision,
                      values)
 from .limits import DT_HELP, dt_float
@@ -129,6 +129,7 @@ def _stability_column(args, names, noise, plant):
         copies = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=True, measurement_noise=noise,
                                       latency=sensor_delay(args))
                   for n in names}
+        copies = {n: (c, vehicle_gains(args, n, g)) for n, (c, g) in copies.items()}
 
     def annotate(name, surface):
         return with_stability(surface, *copies[name], plant, args.dt)
@@ -188,6 +189,7 @@ def run(args) -> int:
     noise = measurement_noise(args)
     controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
                                        measurement_noise=noise, latency=sensor_delay(args)) for n in names}
+    controllers = {n: (c, vehicle_gains(args, n, g)) for n, (c, g) in controllers.items()}  # the vehicle's defaults
     stability = None if args.no_stability else _stability_column(args, names, noise, plant)
     for ctrl, _ in controllers.values():
         plant_model(args, ctrl)  # the latency: a whole number of every controller's periods

@@ -17,7 +17,7 @@ from ..missions.load_handling import parse_scenario, profile_duration
 from ..sweep.grid import seed_values
 from ..sweep.scenarios import RESULTS, SCENARIO_AXIS, ScenarioSweep, run_scenario_sweep
 from ..sweep.store import SweepError
-from .common import (sensor_delay, CLIError, build_controller, check_liftable, check_load_masses, check_release_times, check_run,
+from .common import (sensor_delay, vehicle_gains_fields, CLIError, build_controller, check_liftable, check_load_masses, check_release_times, check_run,
                      gains_files, grid_call, measurement_noise, names_list, output_dir, plant_model, plant_preset,
                      set_precision, values)
 
@@ -97,11 +97,12 @@ def scenario_from_args(args) -> ScenarioSweep:
         raise CLIError("give --resume or --restart, not both")
     output_dir(args.out)
     set_precision(args.x64)
-    for n in names:
-        ctrl, _ = build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
-                                   measurement_noise=measurement_noise(args), latency=sensor_delay(args))
+    built = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
+                                 measurement_noise=measurement_noise(args), latency=sensor_delay(args)) for n in names}
+    for ctrl, _ in built.values():
         plant_model(args, ctrl)  # the latency: a whole number of every controller's periods
-    gains = gains_files(args.gains or [], names, np.float64 if args.x64 else np.float32) or None
+    gains = {**vehicle_gains_fields(args, built),  # (the vehicle's defaults; a --gains file replaces them)
+             **gains_files(args.gains or [], names, np.float64 if args.x64 else np.float32)} or None
     options = {k: v for k, v in scenario.options.items() if k != key}
     return ScenarioSweep(scenario.name, options, tuple(names), tuple(float(m) for m in masses),
                          tuple(float(v) for v in swept), tuple(float(v) for v in lengths), seeds, plant,
