@@ -122,14 +122,19 @@ def _mission(text: str, settle_time: float, dtype):
         raise CLIError(f"--mission: {e}") from None
 
 
+def _controllers(args, names, noise, x64: bool) -> dict:
+    """``{name: (Controller, default gains)}`` of the options, the gains the vehicle's
+    (:func:`~quadload_jax.commands.common.vehicle_gains`)."""
+    built = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=x64, measurement_noise=noise,
+                                 latency=sensor_delay(args)) for n in names}
+    return {n: (c, vehicle_gains(args, n, g)) for n, (c, g) in built.items()}
+
+
 def _stability_column(args, names, noise, plant):
     """The study's ``stability`` callback: each surface's cells judged by its controller's hover loop, linearised
     with float64 copies of the controllers (:func:`quadload_jax.stability.limits.with_stability`)."""
     with jax.enable_x64(True):
-        copies = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=True, measurement_noise=noise,
-                                      latency=sensor_delay(args))
-                  for n in names}
-        copies = {n: (c, vehicle_gains(args, n, g)) for n, (c, g) in copies.items()}
+        copies = _controllers(args, names, noise, True)
 
     def annotate(name, surface):
         return with_stability(surface, *copies[name], plant, args.dt)
@@ -187,9 +192,7 @@ def run(args) -> int:
     if args.recovery and args.drop_kind == "release" and plant.cable == "rigid":
         raise CLIError("--drop-kind release needs a cable that can go slack: --cable hybrid or --cable elastic")
     noise = measurement_noise(args)
-    controllers = {n: build_controller(n, dt=args.dt, switching=args.switching, x64=args.x64,
-                                       measurement_noise=noise, latency=sensor_delay(args)) for n in names}
-    controllers = {n: (c, vehicle_gains(args, n, g)) for n, (c, g) in controllers.items()}  # the vehicle's defaults
+    controllers = _controllers(args, names, noise, args.x64)
     stability = None if args.no_stability else _stability_column(args, names, noise, plant)
     for ctrl, _ in controllers.values():
         plant_model(args, ctrl)  # the latency: a whole number of every controller's periods
